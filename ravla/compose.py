@@ -1,0 +1,226 @@
+"""The stages of ``ravla compose``, their manifests, and skip / force.
+
+Each stage reads what earlier stages wrote to the store and writes under ``stage_dir(name)`` a
+``manifest.json``: the hash of the spec sections it depends on, the hashes of its input stages'
+manifests, and ravla's version. A stage whose manifest matches is skipped; ``force`` re-runs it
+(and so invalidates the stages after it, whose input hash changes).
+
+A stage is a function ``run(ctx: StageContext) -> dict`` (its summary, stored in the manifest).
+Stages not yet available in this installation are reported as such and stop the run there.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import logging
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from ravla.errors import RavlaError
+from ravla.registry import registry
+from ravla.spec import Spec
+from ravla.store.base import Store
+from ravla.version import __version__
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class StageDef:
+    name: str
+    target: str  # "module:function"
+    sections: tuple[str, ...]  # spec sections the output depends on
+    inputs: tuple[str, ...]  # stages whose outputs it reads
+
+
+STAGES: tuple[StageDef, ...] = (
+    StageDef("collect", "ravla.data.collect:run",
+             ("seed", "embodiment", "tasks", "source", "context"), ()),
+    StageDef("pretrain", "ravla.train.pretrain:run",
+             ("seed", "embodiment", "segments", "backbone", "head", "pretrain"), ("collect",)),
+    StageDef("encode", "ravla.train.encode:run", ("segments", "backbone"), ("collect", "pretrain")),
+    StageDef("fit-retriever", "ravla.train.fit_retriever:run",
+             ("seed", "segments", "retriever", "methods", "fit_retriever"), ("encode",)),
+    StageDef("fit-policy", "ravla.train.fit_policy:run",
+             ("seed", "segments", "index", "methods", "head", "fit_policy"), ("encode", "fit-retriever", "pretrain")),
+    StageDef("evaluate", "ravla.evaluate.run:run",
+             ("seed", "embodiment", "context", "index", "methods", "evaluate"), ("collect", "fit-policy")),
+    StageDef("report", "ravla.evaluate.report:run", ("evaluate",), ("evaluate",)),
+)
+STAGE_NAMES = tuple(s.name for s in STAGES)
+TRAINING_STAGES = ("pretrain", "encode", "fit-retriever", "fit-policy")
+
+
+def _stage(name: str) -> StageDef:
+    for s in STAGES:
+        if s.name == name:
+            return s
+    raise RavlaError(f"unknown stage '{name}'; stages: {', '.join(STAGE_NAMES)}")
+
+
+Progress = Callable[..., Iterable[Any]]
+
+
+def _no_progress(it: Iterable[T], total: int | None = None, desc: str = "") -> Iterable[T]:
+    return it
+
+
+@dataclass
+class StageContext:
+    """What a stage gets: the spec, the store, its own directory, and a progress wrapper."""
+
+    spec: Spec
+    store: Store
+    stage: str
+    progress: Progress = _no_progress  # progress(iterable, total=None, desc="") -> iterable
+    _embodiment: Any = field(default=None, repr=False)
+
+    @property
+    def dir(self) -> Path:
+        return self.store.stage_dir(self.stage)
+
+    def stage_dir(self, name: str) -> Path:
+        return self.store.stage_dir(name)
+
+    def embodiment(self) -> Any:
+        if self._embodiment is None:
+            self._embodiment = registry().build("embodiments", self.spec.embodiment)
+        return self._embodiment
+
+    def tasks(self, which: str) -> list[str]:
+        """Task ids of ``train`` or ``held_out``, groups expanded."""
+        from ravla.embodiment import resolve_tasks
+
+        names = getattr(self.spec.tasks, which)
+        return resolve_tasks(self.embodiment(), names, where=f"tasks.{which}")
+
+    def check_no_leak(self, tasks: Iterable[str]) -> None:
+        """Refuse training data that contains a held-out task (DESIGN.md §4)."""
+        held = set(self.tasks("held_out"))
+        leaked = sorted(set(tasks) & held)
+        if leaked:
+            raise RavlaError(
+                f"held-out task(s) {', '.join(leaked)} in the input of training stage '{self.stage}'",
+                where="tasks.held_out",
+            )
+
+
+@dataclass
+class StageResult:
+    name: str
+    status: str  # "ran" | "skipped" | "unavailable"
+    seconds: float = 0.0
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def manifest_path(store: Store, stage: str) -> Path:
+    return store.stage_dir(stage) / "manifest.json"
+
+
+def read_manifest(store: Store, stage: str) -> dict[str, Any] | None:
+    p = manifest_path(store, stage)
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError:
+        return None  # a torn manifest means the stage did not finish: run it again
+
+
+def _input_hash(spec: Spec, store: Store, stage: StageDef) -> dict[str, str]:
+    inputs = {}
+    for name in stage.inputs:
+        m = read_manifest(store, name)
+        inputs[name] = m["hash"] if m else "missing"
+    return inputs
+
+
+def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str]) -> str:
+    payload = {"spec": spec.section_hash(*stage.sections), "inputs": inputs, "version": __version__}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def _load(stage: StageDef) -> Callable[[StageContext], dict[str, Any]] | None:
+    module, _, fn = stage.target.partition(":")
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name and (exc.name == module or module.startswith(exc.name + ".")):
+            return None  # this stage is not part of this installation yet
+        raise
+    return getattr(mod, fn)
+
+
+def compose(
+    spec: Spec,
+    *,
+    until: str | None = None,
+    force: Iterable[str] = (),
+    store: Store | None = None,
+    progress: Progress = _no_progress,
+    on_stage: Callable[[StageResult], None] | None = None,
+) -> list[StageResult]:
+    """Run the stages in order, skipping those whose manifest matches; returns one result each."""
+    from ravla.store import open_store
+
+    force = set(force)
+    if "all" in force:
+        force = set(STAGE_NAMES)
+    for f in force:
+        _stage(f)
+    last = _stage(until).name if until else STAGE_NAMES[-1]
+    store = store or open_store(spec)
+    results: list[StageResult] = []
+    for stage in STAGES:
+        inputs = _input_hash(spec, store, stage)
+        digest = _stage_hash(spec, stage, inputs)
+        old = read_manifest(store, stage.name)
+        fn = _load(stage)
+        if fn is None:
+            result = StageResult(stage.name, "unavailable")
+            results.append(result)
+            if on_stage:
+                on_stage(result)
+            log.warning("stage %s is not available in this installation; stopping here", stage.name)
+            break
+        if old and old.get("hash") == digest and stage.name not in force:
+            result = StageResult(stage.name, "skipped", 0.0, old.get("summary", {}))
+        else:
+            ctx = StageContext(spec, store, stage.name, progress)
+            t0 = time.perf_counter()
+            with store.writer():
+                manifest_path(store, stage.name).unlink(missing_ok=True)
+                summary = fn(ctx) or {}
+                seconds = time.perf_counter() - t0
+                manifest = {
+                    "stage": stage.name, "hash": digest, "inputs": inputs, "version": __version__,
+                    "sections": list(stage.sections), "seconds": round(seconds, 3), "summary": summary,
+                }
+                _atomic_write(manifest_path(store, stage.name), json.dumps(manifest, indent=2, default=str))
+            result = StageResult(stage.name, "ran", seconds, summary)
+        results.append(result)
+        if on_stage:
+            on_stage(result)
+        if stage.name == last:
+            break
+    return results
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def iter_stages(until: str | None = None) -> Iterator[StageDef]:
+    for s in STAGES:
+        yield s
+        if s.name == until:
+            return

@@ -1,0 +1,276 @@
+"""The spec: one pydantic model, loaded from YAML, that composes every part of an experiment.
+
+Plugin-typed sections are ``{kind: <name>, ...options}``; each is validated by its plugin's own
+options model, found through the registry, so a typo is reported with its full path
+(``retriever.hidden_size: extra field not permitted``). Overrides from the command line,
+``-o a.b=value``, are applied to the YAML before validation; ``value`` is read as YAML.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, ValidationError, model_validator
+
+from ravla.errors import RavlaError
+from ravla.registry import PluginSpec, first_error, registry
+
+
+def _plugin_value(v: Any) -> PluginSpec:
+    if isinstance(v, PluginSpec):
+        return v
+    raise ValueError("expected a validated plugin section")  # dicts are resolved in _resolve_plugins
+
+
+Plugin = Annotated[PluginSpec, PlainValidator(_plugin_value), PlainSerializer(lambda p: p.dump())]
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, validate_default=True)
+
+
+class TasksSpec(Section):
+    train: list[str] = Field(default_factory=list)  # task ids or task-group names of the embodiment
+    held_out: list[str] = Field(default_factory=list)  # never enter pretrain / fit-retriever / fit-policy
+
+
+class ContextSpec(Section):
+    demos_per_task: int = Field(3, ge=1)  # buffer size N per held-out task; 3 for LIBERO (sec. 4.1), 4 for UR5e
+
+
+class SegmentsSpec(Section):
+    horizon: int = Field(16, ge=1)  # action horizon h (sec. 4.1)
+    stride: int = Field(4, ge=1)  # slicing stride s (appendix E)
+
+
+class AdherenceSpec(Section):
+    weight: float = Field(0.1, ge=0)  # lambda (appendix E)
+    margin: float = Field(0.01, ge=0)  # m (appendix E)
+
+
+class MethodSpec(Section):
+    name: str
+    grounding: Plugin
+    adherence: AdherenceSpec | None = None  # the contextual adherence loss; None trains with L_rel only
+    retriever: Plugin | None = None  # overrides the spec's retriever for this method (table 1's rows)
+
+
+class HeadSpec(Section):
+    layers: int = Field(16, ge=2)  # DiT blocks, alternating self- / cross-attention (GR00T N1.5)
+    hidden: int = Field(256, ge=8)
+    heads: int = Field(8, ge=1)
+    horizon: int = Field(16, ge=1)  # action horizon (sec. 4.1)
+    denoising_steps: int = Field(4, ge=1)  # Euler steps at inference (sec. 4.1)
+    prior: Literal["retrieved-mean", "gaussian"] = "retrieved-mean"  # A^(0) (sec. 3.3, remark)
+    prior_noise: float = Field(1.0, ge=0)  # std of the noise added to the retrieved-mean prior in training
+    beta_alpha: float = 1.5  # flow time ~ Beta(alpha, beta), as GR00T N1.5
+    beta_beta: float = 1.0
+    dropout: float = Field(0.0, ge=0, lt=1)
+
+
+class TrainSpec(Section):
+    steps: int = Field(1000, ge=0)
+    batch_size: int = Field(64, ge=1)
+    lr: float = Field(3e-4, gt=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    threads: int = Field(2, ge=1)  # torch intra-op threads
+
+
+class EvaluateSpec(Section):
+    trials_per_task: int = Field(50, ge=1)  # 50 on LIBERO, 12 on the UR5e (sec. 4.1)
+    replan_every: int = Field(8, ge=1)  # actions of each 16-step chunk executed before re-planning
+    workers: int = Field(1, ge=1)  # rollout processes; 1 runs in-process
+    sctx_samples: int = Field(1000, ge=1)  # S_ctx averaged over this many samples (table 3)
+    videos: bool = True
+
+
+class Spec(Section):
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+    seed: int = 0
+    store: Plugin
+    embodiment: Plugin
+    tasks: TasksSpec = Field(default_factory=TasksSpec)
+    source: Plugin
+    context: ContextSpec = Field(default_factory=ContextSpec)
+    segments: SegmentsSpec = Field(default_factory=SegmentsSpec)
+    backbone: Plugin
+    retriever: Plugin
+    index: Plugin
+    methods: list[MethodSpec] = Field(default_factory=list)
+    head: HeadSpec = Field(default_factory=HeadSpec)
+    pretrain: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=2000))
+    fit_retriever: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=1000, batch_size=256, lr=1e-4))
+    fit_policy: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=2000, lr=1e-4))
+    evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Spec":
+        if self.head.horizon != self.segments.horizon:
+            raise ValueError(f"head.horizon ({self.head.horizon}) must equal segments.horizon ({self.segments.horizon})")
+        names = [m.name for m in self.methods]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"methods: duplicate name(s) {', '.join(sorted(dup))}")
+        both = set(self.tasks.train) & set(self.tasks.held_out)
+        if both:
+            raise ValueError(f"tasks: {', '.join(sorted(both))} both in train and held_out")
+        return self
+
+    def resolved(self) -> dict[str, Any]:
+        """The spec with every default filled in, as plain data."""
+        return self.model_dump(mode="json")
+
+    def section_hash(self, *sections: str) -> str:
+        """sha256 of the named sections (dotted paths allowed), the input of a stage's manifest."""
+        full = self.resolved()
+        picked = {s: _get(full, s.split(".")) for s in sorted(sections)}
+        return hashlib.sha256(json.dumps(picked, sort_keys=True).encode()).hexdigest()
+
+    def method(self, name: str) -> MethodSpec:
+        for m in self.methods:
+            if m.name == name:
+                return m
+        raise RavlaError(f"unknown method '{name}'; methods: {', '.join(m.name for m in self.methods)}")
+
+
+# Plugin sections, their groups and defaults (the embedded defaults: local zarr, the UR5e twin, CPU).
+PLUGIN_SECTIONS: dict[str, tuple[str, dict[str, Any] | None]] = {
+    "store": ("stores", {"kind": "zarr"}),
+    "embodiment": ("embodiments", {"kind": "ur5e"}),
+    "source": ("sources", {"kind": "scripted"}),
+    "backbone": ("backbones", {"kind": "tiny"}),
+    "retriever": ("retrievers", {"kind": "action-aware"}),
+    "index": ("indexes", {"kind": "exact"}),
+}
+
+
+def _get(d: Any, path: list[str]) -> Any:
+    for p in path:
+        d = d[int(p)] if isinstance(d, list) else d.get(p)
+    return d
+
+
+def apply_override(raw: dict[str, Any], override: str) -> None:
+    """Apply ``a.b.c=value`` to raw YAML data; list items by index or by ``name``."""
+    if "=" not in override:
+        raise RavlaError(f"override '{override}' is not of the form path=value", where="-o")
+    path, _, text = override.partition("=")
+    keys = [k for k in path.strip().split(".") if k]
+    if not keys:
+        raise RavlaError(f"override '{override}' has an empty path", where="-o")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        value = text
+    if keys[0] == "grounding" and "grounding" not in raw:
+        # `-o grounding.k=4`: every method whose grounding has that option
+        hit = False
+        for m in raw.get("methods") or []:
+            g = m.get("grounding") if isinstance(m, dict) else None
+            if isinstance(g, dict) and _accepts("grounding", g, keys[1]):
+                _set(g, keys[1:], value, override)
+                hit = True
+        if not hit:
+            raise RavlaError(f"no method's grounding has option '{keys[1]}'", where=f"-o {override}")
+        return
+    _set(raw, keys, value, override)
+
+
+def _accepts(group: str, section: dict[str, Any], key: str) -> bool:
+    try:
+        plugin = registry().get(group, section.get("kind", ""))
+    except RavlaError:
+        return False
+    return key in plugin.Options.model_fields
+
+
+def _set(node: Any, keys: list[str], value: Any, override: str) -> None:
+    for i, k in enumerate(keys):
+        last = i == len(keys) - 1
+        if isinstance(node, list):
+            idx = next((j for j, m in enumerate(node) if isinstance(m, dict) and m.get("name") == k), None)
+            if idx is None:
+                try:
+                    idx = int(k)
+                    node[idx]
+                except (ValueError, IndexError):
+                    raise RavlaError(f"no list item '{k}'", where=f"-o {override}") from None
+            if last:
+                node[idx] = value
+            else:
+                node = node[idx]
+        elif isinstance(node, dict):
+            if last:
+                node[k] = value
+            else:
+                node = node.setdefault(k, {})
+        else:
+            raise RavlaError(f"'{'.'.join(keys[:i])}' is not a mapping", where=f"-o {override}")
+
+
+def _resolve_plugins(raw: dict[str, Any], where: str) -> dict[str, Any]:
+    reg = registry()
+    out = dict(raw)
+    for section, (group, default) in PLUGIN_SECTIONS.items():
+        value = out.get(section, default)
+        out[section] = reg.options(group, value, where=f"{where}{section}")
+    methods = out.get("methods")
+    if isinstance(methods, list):
+        resolved = []
+        for i, m in enumerate(methods):
+            if not isinstance(m, dict):
+                raise RavlaError(f"expected a mapping, got {type(m).__name__}", where=f"{where}methods[{i}]")
+            m = dict(m)
+            label = f"{where}methods[{i}]"
+            if "grounding" not in m:
+                raise RavlaError("missing 'grounding'", where=label)
+            m["grounding"] = reg.options("grounding", m["grounding"], where=f"{label}.grounding")
+            if m.get("retriever") is not None:
+                m["retriever"] = reg.options("retrievers", m["retriever"], where=f"{label}.retriever")
+            resolved.append(m)
+        out["methods"] = resolved
+    return out
+
+
+def spec_from_dict(raw: Any, *, source: str = "spec") -> Spec:
+    """Validate raw data (already overridden) into a Spec; errors name ``source`` and the field."""
+    if not isinstance(raw, dict):
+        raise RavlaError(f"a spec must be a mapping, got {type(raw).__name__}", where=source)
+    prefix = f"{source}: "
+    unknown = set(raw) - set(Spec.model_fields)
+    if unknown:
+        raise RavlaError(
+            f"unknown top-level key '{sorted(unknown)[0]}'; keys: {', '.join(Spec.model_fields)}", where=source
+        )
+    resolved = _resolve_plugins(copy.deepcopy(raw), prefix)
+    try:
+        return Spec.model_validate(resolved)
+    except ValidationError as exc:
+        loc, msg = first_error(exc)
+        raise RavlaError(msg, where=f"{source}: {loc}" if loc else source) from None
+
+
+def load_spec(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Spec:
+    """Read a YAML spec, apply ``-o`` overrides, validate. Every failure is a one-line RavlaError."""
+    path = Path(path)
+    if not path.is_file():
+        raise RavlaError("spec file not found", where=str(path))
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else str(path)
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise RavlaError(f"malformed YAML: {problem}", where=where) from None
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise RavlaError(f"a spec must be a mapping, got {type(raw).__name__}", where=str(path))
+    for o in overrides:
+        apply_override(raw, o)
+    return spec_from_dict(raw, source=str(path))

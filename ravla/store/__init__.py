@@ -1,0 +1,30 @@
+"""Stores: the episode store and context buffers behind one small interface (DESIGN.md §7)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ravla.errors import RavlaError
+from ravla.store.base import BufferData, EpisodeStore, Store
+
+__all__ = ["BufferData", "EpisodeStore", "Store", "open_store"]
+
+
+def open_store(target: Any, *, create: bool = True) -> Store:
+    """The store of a Spec (built from its ``store`` section), or of a store directory."""
+    from ravla.registry import registry
+    from ravla.spec import Spec
+
+    if isinstance(target, Store):
+        return target
+    if isinstance(target, Spec):
+        return registry().build("stores", target.store, name=target.name)
+    path = Path(target)
+    if not path.exists():
+        raise RavlaError("store path does not exist", where=str(path))
+    if path.name == "episodes.zarr":
+        path = path.parent
+    from ravla.store.zarr_store import ZarrStore
+
+    return ZarrStore(ZarrStore.Options(root=str(path.parent)), path=path, create=False)

@@ -173,3 +173,16 @@ class Store(ABC):
         for name in self.buffers():
             problems.extend(self.buffer_problems(name))
         return problems
+
+
+def buffer_problems(name: str, data: BufferData, stored: np.ndarray) -> list[str]:
+    """Name every segment of buffer ``name`` whose content no longer matches its stored hash."""
+    if len(stored) != len(data):
+        return [f"buffer '{name}': {len(data)} segments but {len(stored)} hashes"]
+    got = data.segment_hashes()
+    bad = np.flatnonzero(got != stored)
+    return [
+        f"buffer '{name}' segment {i} (episode {int(data.episode[i])}, t {int(data.t[i])}, task {data.task[i]}): "
+        "hash mismatch"
+        for i in bad
+    ]

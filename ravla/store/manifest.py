@@ -1,0 +1,56 @@
+"""The store manifest: layout, the ravla version that wrote it, normalisation statistics.
+
+Written atomically (temporary file + rename), so a crash leaves the old or the new manifest,
+never half of one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from ravla.errors import RavlaError
+from ravla.store.base import LAYOUT
+from ravla.version import __version__
+
+
+def _major_minor(v: str) -> tuple[str, ...]:
+    return tuple(v.split("+")[0].split(".")[:2])
+
+
+def new_manifest(backend: str) -> dict[str, Any]:
+    return {"layout": LAYOUT, "ravla_version": __version__, "backend": backend}
+
+
+def check_manifest(m: dict[str, Any], where: str) -> None:
+    """Refuse a store of another layout or written by an incompatible ravla version."""
+    layout = m.get("layout")
+    if layout != LAYOUT:
+        raise RavlaError(
+            f"store has layout {layout!r}, this ravla ({__version__}) reads {LAYOUT!r}; "
+            "re-create it with this version or use the ravla that wrote it",
+            where=where,
+        )
+    written = str(m.get("ravla_version", "?"))
+    if _major_minor(written) != _major_minor(__version__) and "unknown" not in written + __version__:
+        raise RavlaError(
+            f"store was written by ravla {written}, this is ravla {__version__}; "
+            "use that version or re-create the store",
+            where=where,
+        )
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise RavlaError(f"corrupted JSON ({exc.msg} at line {exc.lineno})", where=str(path)) from None
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)

@@ -1,0 +1,252 @@
+"""``ravla compose | validate | plugins | buffer | bench | serve``: a thin layer over the Python API.
+
+A ``RavlaError`` (a user mistake) is printed as one line on stderr with exit status 2; anything
+else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+import yaml
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from ravla.errors import RavlaError
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, no_args_is_help=True,
+                  help="Retrieval-augmented VLA policies: compose experiments from a YAML spec.")
+buffer_app = typer.Typer(no_args_is_help=True, help="Inspect, verify, import and export stores.")
+bench_app = typer.Typer(no_args_is_help=True, help="Measurements the project reports.")
+app.add_typer(buffer_app, name="buffer")
+app.add_typer(bench_app, name="bench")
+
+out = Console()
+err = Console(stderr=True)
+
+OverrideOpt = typer.Option([], "-o", "--override", help="Override a spec field: -o a.b=value (value is YAML).")
+
+
+def _progress_factory(progress: Progress):
+    def wrap(it: Iterable[Any], total: int | None = None, desc: str = "") -> Iterable[Any]:
+        task = progress.add_task(desc, total=total)
+        try:
+            for x in it:
+                yield x
+                progress.advance(task)
+        finally:
+            progress.remove_task(task)
+
+    return wrap
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("left"), TimeRemainingColumn(), console=err, transient=True)
+
+
+@app.command()
+def validate(spec: Path, override: list[str] = OverrideOpt) -> None:
+    """Print the fully resolved spec (every default filled in), or the error."""
+    from ravla.spec import load_spec
+
+    s = load_spec(spec, override)
+    out.print(yaml.safe_dump(s.resolved(), sort_keys=False, default_flow_style=None).rstrip(), markup=False,
+              highlight=False)
+
+
+@app.command()
+def compose(
+    spec: Path,
+    override: list[str] = OverrideOpt,
+    until: Optional[str] = typer.Option(None, help="Stop after this stage."),
+    force: list[str] = typer.Option([], help="Re-run this stage (repeatable; 'all' for every stage)."),
+) -> None:
+    """Run the stages collect → pretrain → encode → fit-retriever → fit-policy → evaluate → report."""
+    from ravla.compose import compose as run
+
+    s = _load(spec, override)
+    with _progress() as progress:
+        def on_stage(r: Any) -> None:
+            mark = {"ran": "[green]ran[/]", "skipped": "[dim]skipped (up to date)[/]",
+                    "unavailable": "[yellow]not available in this installation[/]"}[r.status]
+            err.print(f"  {r.name:<14} {mark} {r.seconds:8.1f}s")
+
+        results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
+    table = Table(title=f"ravla compose {s.name}")
+    for col in ("stage", "status", "seconds", "summary"):
+        table.add_column(col)
+    for r in results:
+        table.add_row(r.name, r.status, f"{r.seconds:.1f}", _short(r.summary))
+    out.print(table)
+    for r in results:
+        if r.name == "report" and r.summary.get("table"):
+            out.print(r.summary["table"], markup=False, highlight=False)
+
+
+def _load(spec: Path, override: list[str]) -> Any:
+    from ravla.spec import load_spec
+
+    return load_spec(spec, override)
+
+
+def _short(summary: dict[str, Any], limit: int = 90) -> str:
+    parts = [f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))]
+    text = ", ".join(parts)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+@app.command()
+def plugins() -> None:
+    """Every installed plugin kind: group, kind, distribution, options with defaults."""
+    from ravla.registry import GROUPS, registry
+
+    table = Table(title="ravla plugins")
+    for col in ("group", "kind", "distribution", "options (defaults)"):
+        table.add_column(col, overflow="fold")
+    broken = []
+    for group in GROUPS:
+        for info in registry().info(group):
+            if info.plugin is None:
+                broken.append(info)
+                table.add_row(group, info.kind, info.distribution, f"[red]failed to load: {info.error}[/]")
+                continue
+            opts = ", ".join(f"{name}={_default(f)}" for name, f in info.plugin.Options.model_fields.items())
+            table.add_row(group, info.kind, info.distribution, opts or "—")
+    out.print(table)
+    for info in broken:
+        err.print(f"plugin {info.group}/{info.kind} ({info.distribution}, {info.target}) failed to load: {info.error}",
+                  markup=False, highlight=False)
+
+
+def _default(field: Any) -> str:
+    from pydantic_core import PydanticUndefined
+
+    if field.default is not PydanticUndefined:
+        return repr(field.default)
+    if field.default_factory is not None:
+        try:
+            return repr(field.default_factory())
+        except TypeError:
+            return "…"
+    return "(required)"
+
+
+@buffer_app.command("info")
+def buffer_info(store: Path) -> None:
+    """Episodes per task and split, frames, arrays, buffers and the manifest of a store."""
+    from collections import Counter
+
+    from ravla.store import open_store
+
+    st = open_store(store, create=False)
+    eps = st.episodes
+    table = Table(title=f"{store}: {len(eps)} episodes, {int(eps.episode_ends[-1]) if len(eps) else 0} frames")
+    for col in ("task", "split", "episodes", "success"):
+        table.add_column(col)
+    counts, ok = Counter(), Counter()
+    for m in eps.metas():
+        counts[(m.task, m.split)] += 1
+        ok[(m.task, m.split)] += int(m.success)
+    for (task, split), n in sorted(counts.items()):
+        table.add_row(task, split, str(n), str(ok[(task, split)]))
+    out.print(table)
+    out.print(f"arrays: {', '.join(eps.keys()) or 'none'}")
+    for name in st.buffers():
+        b = st.read_buffer(name, verify=False)
+        out.print(f"buffer {name}: {len(b)} segments, keys {tuple(b.keys.shape)}, features {tuple(b.features.shape)}")
+    m = st.manifest()
+    out.print(f"layout {m.get('layout')}, written by ravla {m.get('ravla_version')}, "
+              f"normalisation: {'yes' if m.get('normalization') else 'no'}")
+
+
+@buffer_app.command("verify")
+def buffer_verify(store: Path) -> None:
+    """Recompute every episode and segment hash; name what changed (exit 2 if anything did)."""
+    from ravla.store import open_store
+
+    st = open_store(store, create=False)
+    with _progress() as progress:
+        task = progress.add_task("verify", total=None)
+        problems = st.verify()
+        progress.remove_task(task)
+    n_seg = sum(len(st.read_buffer(b, verify=False)) for b in st.buffers()) if not problems else None
+    if problems:
+        for p in problems:
+            err.print(p, markup=False, highlight=False)
+        raise RavlaError(f"{len(problems)} problem(s) found", where=str(store))
+    out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their hashes")
+
+
+@buffer_app.command("import")
+def buffer_import(
+    source: Path,
+    store: Path = typer.Option(..., help="Store directory (created if missing), e.g. stores/my-demos."),
+    format: str = typer.Option(..., help="lerobot | libero-hdf5"),
+    task: Optional[str] = typer.Option(None, help="Task id for files that do not name one (hdf5)."),
+    split: str = typer.Option("train", help="train | context | eval | other"),
+    wait: bool = typer.Option(False, help="Wait for another writer instead of failing."),
+) -> None:
+    """Import a LeRobot v3 dataset or a LIBERO/robomimic hdf5 file into a store."""
+    from ravla.data.interchange import import_episodes
+
+    n = import_episodes(source, store, format=format, task=task, split=split, wait=wait)
+    out.print(f"imported {n} episodes from {source} into {store}")
+
+
+@buffer_app.command("export")
+def buffer_export(
+    store: Path,
+    dest: Path,
+    format: str = typer.Option("lerobot", help="lerobot"),
+    split: Optional[str] = typer.Option(None, help="Only this split."),
+) -> None:
+    """Export a store's episodes as a LeRobotDataset v3 (image mode)."""
+    from ravla.data.interchange import export_episodes
+
+    n = export_episodes(store, dest, format=format, split=split)
+    out.print(f"exported {n} episodes from {store} to {dest}")
+
+
+# Commands contributed by the parts of ravla that own them (each module exposes register(app)).
+_EXTENSIONS = (
+    ("ravla.bench.store", "bench"),
+    ("ravla.bench.env", "bench"),
+    ("ravla.bench.latency", "bench"),
+    ("ravla.bench.retrieval", "bench"),
+    ("ravla.serve.cli", "app"),
+)
+
+
+def _register_extensions() -> None:
+    targets = {"bench": bench_app, "app": app, "buffer": buffer_app}
+    for module, target in _EXTENSIONS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name and module.startswith(exc.name):
+                continue  # that part is not in this installation
+            logging.getLogger(__name__).warning("commands of %s unavailable: %s", module, exc)
+            continue
+        mod.register(targets[target])
+
+
+def main(argv: list[str] | None = None) -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _register_extensions()
+    try:
+        app(args=argv, standalone_mode=True)
+    except RavlaError as exc:
+        err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

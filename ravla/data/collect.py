@@ -1,0 +1,82 @@
+"""The ``collect`` stage: fill the episode store from the spec's source.
+
+Train tasks get the source's own count (``source.demos_per_task``); held-out tasks get
+``context.demos_per_task`` episodes with split ``context`` and seeds disjoint from training and
+evaluation (``SEED_BASE``). What is already stored is kept: a re-run only adds what is missing,
+and a store collected with another embodiment or source is refused rather than mixed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections import Counter
+from typing import Any
+
+from ravla.compose import StageContext
+from ravla.data.normalize import compute_stats
+from ravla.embodiment import SEED_BASE
+from ravla.errors import RavlaError
+from ravla.registry import registry
+
+log = logging.getLogger(__name__)
+
+
+def _origin(ctx: StageContext) -> str:
+    spec = ctx.spec
+    d = {"embodiment": spec.embodiment.dump(), "source": spec.source.kind}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def run(ctx: StageContext) -> dict[str, Any]:
+    spec, store = ctx.spec, ctx.store
+    train, held = ctx.tasks("train"), ctx.tasks("held_out")
+    leaked = sorted(set(train) & set(held))
+    if leaked:
+        raise RavlaError(f"held-out task(s) {', '.join(leaked)} also in the training tasks", where="tasks")
+    if not train:
+        raise RavlaError("no training tasks", where="tasks.train")
+    origin = _origin(ctx)
+    eps = store.episodes
+    if len(eps) and store.manifest().get("episodes_origin") not in (None, origin):
+        raise RavlaError(
+            "the stored episodes were collected with another embodiment or source; use another spec "
+            "name, or move the store's episodes.zarr away first",
+            where=f"embodiment / source (store {getattr(store, 'path', 'memory')})",
+        )
+    store.update_manifest(episodes_origin=origin)
+    source = registry().build("sources", spec.source, embodiment=ctx.embodiment())
+    per_task = getattr(source.options, "demos_per_task", None)
+    have = Counter((m.task, m.split) for m in eps.metas())
+    last_seed: dict[tuple[str, str], int] = {}
+    for m in eps.metas():
+        if m.seed is not None:
+            last_seed[(m.task, m.split)] = max(m.seed, last_seed.get((m.task, m.split), -1))
+    added = Counter()
+    plan = [("train", train, per_task), ("context", held, spec.context.demos_per_task)]
+    total = sum(len(tasks) * (n or 0) for _, tasks, n in plan) or None
+    for split, tasks, n in plan:
+        for task in tasks:
+            missing = None if n is None else n - have[(task, split)]
+            if missing is not None and missing <= 0:
+                continue
+            if missing is None and have[(task, split)]:
+                continue  # a file source already imported this task
+            base = last_seed.get((task, split), SEED_BASE[split] - 1) + 1
+            it = source.episodes([task], split=split, per_task=missing or 0, seed_base=base)
+            for ep in ctx.progress(it, total=missing, desc=f"collect {task} ({split})"):
+                eps.append(ep)
+                added[(task, split)] += 1
+    train_idx = eps.select(split="train", tasks=train)
+    stats = compute_stats(eps, train_idx)
+    store.update_manifest(normalization=stats)
+    counts = Counter((m.task, m.split) for m in eps.metas())
+    return {
+        "episodes": len(eps),
+        "frames": int(eps.episode_ends[-1]) if len(eps) else 0,
+        "added": {f"{t}/{s}": n for (t, s), n in sorted(added.items())},
+        "per_task": {f"{t}/{s}": n for (t, s), n in sorted(counts.items())},
+        "source_stats": source.stats() if hasattr(source, "stats") else {},
+        "total_planned": total,
+    }

@@ -75,7 +75,12 @@ def read_hdf5(path: Path, *, flip: bool = True, task: str | None = None) -> Iter
             data: dict[str, np.ndarray] = {"action": np.asarray(g["actions"], dtype=np.float32)}
             for keys in STATE:
                 if all(k in obs for k in keys):
-                    data["state"] = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in keys], axis=1)
+                    parts = [np.asarray(obs[k], dtype=np.float32) for k in keys]
+                    T = len(data["action"])
+                    for k, part in zip(keys, parts):
+                        if len(part) != T:
+                            raise RavlaError(f"'obs/{k}' has {len(part)} steps but 'actions' has {T}", where=where)
+                    data["state"] = np.concatenate(parts, axis=1)
                     break
             else:
                 raise RavlaError(f"missing state keys (need {' + '.join(STATE[0])} or {' + '.join(STATE[1])})",

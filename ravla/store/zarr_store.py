@@ -73,7 +73,7 @@ class ZarrEpisodes(EpisodeStore):
     def episode_ends(self) -> np.ndarray:
         if self._ends is None:
             root = self._group()
-            self._ends = np.zeros(0, np.int64) if root is None else np.asarray(root["meta/episode_ends"][:])
+            self._ends = np.zeros(0, np.int64) if root is None else _committed(root)
         return self._ends
 
     def __len__(self) -> int:
@@ -165,6 +165,24 @@ class ZarrEpisodes(EpisodeStore):
             codec = ZstdCodec(level=3)
         return data.create_array(key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=chunks,
                                  compressors=codec)
+
+
+def _committed(root: zarr.Group) -> np.ndarray:
+    """The committed prefix of ``meta/episode_ends``.
+
+    Growing the array and writing its new entry are two writes; a crash between them leaves a
+    trailing fill value (0), which is not past the previous end. Such an entry, and anything
+    the data arrays or the metadata do not cover, is an append that never committed.
+    """
+    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    prev = np.concatenate([[0], ends[:-1]])
+    bad = np.flatnonzero(ends <= prev)
+    n = int(bad[0]) if bad.size else len(ends)
+    n = min(n, root["meta/episode_info"].shape[0])
+    rows = min((a.shape[0] for _, a in root["data"].arrays()), default=0)
+    while n and ends[n - 1] > rows:
+        n -= 1
+    return ends[:n]
 
 
 class ZarrStore(Store):

@@ -1,0 +1,62 @@
+"""Retrieved context as the head consumes it, gathered from a buffer's arrays by segment id."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ravla.store.base import BufferData
+
+
+@dataclass
+class Context:
+    """K segments per sample (normalised state/action units). Missing segments: valid False."""
+
+    features: Tensor  # (B, K, T, D) H', padding rows zero
+    states: Tensor  # (B, K, S) s'
+    chunks: Tensor  # (B, K, h, A) A'
+    chunk_mask: Tensor  # (B, K, h) bool, False past the episode's end
+    valid: Tensor  # (B, K) bool, False for a missing (padded) segment
+    distance: Tensor  # (B,) ℓ2 distance from the query key to the first segment's key (RICL's d)
+
+    @property
+    def k(self) -> int:
+        return int(self.features.shape[1])
+
+    def cat(self, other: "Context") -> "Context":
+        """Stack two contexts along the batch (same K)."""
+        return Context(*(torch.cat([getattr(self, f), getattr(other, f)]) for f in
+                         ("features", "states", "chunks", "chunk_mask", "valid", "distance")))
+
+
+class ContextTable:
+    """A buffer's values as tensors, normalised once; ``gather(ids, query)`` builds a Context."""
+
+    def __init__(self, data: BufferData, normalize_state, normalize_action):
+        self.keys = torch.as_tensor(np.asarray(data.keys, dtype=np.float32))  # (N, key_dim)
+        self.features = torch.as_tensor(np.asarray(data.features, dtype=np.float32))  # (N, T, D)
+        self.states = normalize_state(torch.as_tensor(np.asarray(data.states, dtype=np.float32)))  # (N, S)
+        self.chunks = normalize_action(torch.as_tensor(np.asarray(data.chunks, dtype=np.float32)))  # (N, h, A)
+        self.mask = torch.as_tensor(np.asarray(data.mask, dtype=bool))  # (N, h)
+        self.episode = np.asarray(data.episode, dtype=np.int64)
+        self.task = np.asarray(data.task)
+        self.t = np.asarray(data.t, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return int(self.keys.shape[0])
+
+    def gather(self, ids: np.ndarray | Tensor, query: Tensor | None = None) -> Context:
+        """ids (B, K) int, −1 = missing; query (B, key_dim) keys for the distance (None: 0)."""
+        ids = torch.as_tensor(np.asarray(ids), dtype=torch.long)
+        valid = ids >= 0
+        safe = ids.clamp_min(0)
+        feats = self.features[safe] * valid[..., None, None]
+        if query is None or len(self) == 0:
+            dist = torch.zeros(ids.shape[0])
+        else:
+            dist = (query.float() - self.keys[safe[:, 0]]).norm(dim=-1)
+            dist = torch.where(valid[:, 0], dist, torch.full_like(dist, float("inf")))
+        return Context(feats, self.states[safe], self.chunks[safe], self.mask[safe] & valid[..., None], valid, dist)

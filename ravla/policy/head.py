@@ -1,0 +1,150 @@
+"""The action head g_ψ (sec. 2.2, 3.1; GR00T N1.5's flow-matching head).
+
+Tokens of the DiT's own sequence: one state token (state encoder) and h action tokens (action
+encoder on the noisy chunk A^(k), plus positions). Memory of its cross-attention layers: the
+current observation's features H_t, and — chosen per layer by the grounding scheme — the retrieved
+segments, each encoded as [H' tokens; one s' token; h A' tokens] with type and step embeddings
+("the proprioceptive state and action sequences are encoded using separate linear encoders",
+sec. 3.1, footnote). Padding (text padding in H, steps past an episode's end in A', missing
+segments) is masked.
+
+Flow time embedding → AdaLN of every block. Output: the velocity F̂ (B, h, A). Inference: Euler
+from A^(0) in ``denoising_steps`` steps; A^(0) is the retrieved segments' mean chunk when
+``prior: retrieved-mean`` (sec. 3.3, remark) and context exists, else N(0, I).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from ravla.backbones.base import feature_mask
+from ravla.grounding.base import Grounding, Memory, SegmentMemory
+from ravla.policy.context import Context
+from ravla.policy.dit import KV, DiT
+from ravla.spec import HeadSpec
+
+
+def timestep_embedding(k: Tensor, dim: int) -> Tensor:
+    """k (B,) in [0, 1] → (B, dim) sinusoidal features of 1000·k (GR00T's 1000 time buckets)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
+    a = 1000.0 * k.float()[:, None] * freqs[None]
+    return torch.cat([torch.cos(a), torch.sin(a)], dim=-1)
+
+
+class ActionHead(nn.Module):
+    def __init__(self, spec: HeadSpec, *, feature_dim: int, state_dim: int, action_dim: int):
+        super().__init__()
+        self.spec = spec
+        C, h = spec.hidden, spec.horizon
+        self.horizon, self.action_dim, self.state_dim, self.feature_dim = h, action_dim, state_dim, feature_dim
+        self.obs_proj = nn.Sequential(nn.LayerNorm(feature_dim), nn.Linear(feature_dim, C))
+        self.seg_feat = nn.Sequential(nn.LayerNorm(feature_dim), nn.Linear(feature_dim, C))
+        self.seg_state = nn.Linear(state_dim, C)
+        self.seg_action = nn.Linear(action_dim, C)
+        self.seg_type = nn.Parameter(torch.randn(3, C) * 0.02)  # H' / s' / A' tokens
+        self.seg_pos = nn.Parameter(torch.randn(1, 1, h, C) * 0.02)
+        self.state_enc = nn.Sequential(nn.Linear(state_dim, C), nn.SiLU(), nn.Linear(C, C))
+        self.action_enc = nn.Sequential(nn.Linear(action_dim, C), nn.SiLU(), nn.Linear(C, C))
+        self.action_pos = nn.Parameter(torch.randn(1, h, C) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(C, C), nn.SiLU(), nn.Linear(C, C))
+        self.dit = DiT(C, spec.heads, spec.layers, spec.dropout)
+        self.decoder = nn.Linear(C, action_dim)
+
+    # -- memory ------------------------------------------------------------------------------
+
+    def obs_memory(self, features: Tensor, mask: Tensor | None = None) -> Memory:
+        """H_t (B, T, D), mask (B, T) → Memory (B, T, C)."""
+        mask = feature_mask(features) if mask is None else mask
+        return Memory(self.obs_proj(features), mask)
+
+    def segment_memory(self, ctx: Context) -> SegmentMemory:
+        """Context of K segments → SegmentMemory (B, K, T + 1 + h, C)."""
+        f = self.seg_feat(ctx.features) + self.seg_type[0]  # (B, K, T, C)
+        s = (self.seg_state(ctx.states) + self.seg_type[1])[:, :, None]  # (B, K, 1, C)
+        a = self.seg_action(ctx.chunks) + self.seg_pos + self.seg_type[2]  # (B, K, h, C)
+        fmask = feature_mask(ctx.features) & ctx.valid[..., None]
+        mask = torch.cat([fmask, ctx.valid[..., None], ctx.chunk_mask & ctx.valid[..., None]], dim=2)
+        return SegmentMemory(torch.cat([f, s, a], dim=2), mask)
+
+    def memory_cache(self, features: Tensor, mask: Tensor | None, ctx: Context | None,
+                     grounding: Grounding) -> list[KV]:
+        """Keys/values of every cross-attention layer, computed once per chunk."""
+        obs = self.obs_memory(features, mask)
+        seg = self.segment_memory(ctx) if (ctx is not None and grounding.uses_context) else None
+        return self.dit.cache(grounding.layer_memories(obs, seg, self.dit.n_cross))
+
+    # -- flow --------------------------------------------------------------------------------
+
+    def velocity(self, x: Tensor, k: Tensor, state: Tensor, cache: list[KV]) -> Tensor:
+        """A^(k) (B, h, A), k (B,), s_t (B, S), cached memory → F̂ (B, h, A)."""
+        temb = self.time_mlp(timestep_embedding(k, self.spec.hidden))
+        tokens = torch.cat([self.state_enc(state)[:, None], self.action_enc(x) + self.action_pos], dim=1)
+        out = self.dit(tokens, temb, cache)
+        return self.decoder(out[:, 1:])
+
+    def forward(self, x: Tensor, k: Tensor, state: Tensor, features: Tensor, mask: Tensor | None,
+                ctx: Context | None, grounding: Grounding) -> Tensor:
+        """One velocity prediction (training): (B, h, A)."""
+        return self.velocity(x, k, state, self.memory_cache(features, mask, ctx, grounding))
+
+    def prior_mean(self, ctx: Context | None) -> Tensor | None:
+        """Mean chunk of the valid retrieved segments (B, h, A), when the informed prior applies."""
+        if self.spec.prior != "retrieved-mean" or ctx is None or ctx.k == 0:
+            return None
+        w = ctx.valid.float()[..., None, None]  # (B, K, 1, 1)
+        return (ctx.chunks * w).sum(1) / w.sum(1).clamp_min(1.0)
+
+    def initial(self, batch: int, ctx: Context | None, grounding: Grounding, *, train: bool,
+                generator: torch.Generator | None = None) -> Tensor:
+        """A^(0) (B, h, A): retrieved mean (+ prior_noise·ε in training) or ε ~ N(0, I)."""
+        shape = (batch, self.horizon, self.action_dim)
+        eps = torch.randn(shape, generator=generator)
+        mean = self.prior_mean(ctx) if grounding.uses_context else None
+        if mean is None:
+            return eps
+        return mean + self.spec.prior_noise * eps if train else mean.clone()
+
+    @torch.no_grad()
+    def sample(self, features: Tensor, mask: Tensor | None, state: Tensor, ctx: Context | None,
+               grounding: Grounding, *, steps: int | None = None, generator: torch.Generator | None = None,
+               trajectory: list[Tensor] | None = None) -> Tensor:
+        """An action chunk in normalised units (B, h, A). ``trajectory`` collects A^(0), …, A^(1)."""
+        steps = steps or self.spec.denoising_steps
+        B = features.shape[0]
+        cache = self.memory_cache(features, mask, ctx, grounding)  # K/V once for all steps
+        x = self.initial(B, ctx, grounding, train=False, generator=generator)
+        if trajectory is not None:
+            trajectory.append(x.clone())
+        dk = 1.0 / steps
+        for i in range(steps):
+            k = torch.full((B,), i * dk)
+            x = x + dk * self.velocity(x, k, state, cache)
+            if trajectory is not None:
+                trajectory.append(x.clone())
+        return blend(x, ctx, grounding)
+
+
+def blend(pi: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
+    """RICL's A = w·A'_1 + (1 − w)·π; identity for other schemes."""
+    if ctx is None or not grounding.uses_context:
+        return pi
+    w = grounding.interpolation(ctx.distance)
+    if w is None:
+        return pi
+    w = torch.where(ctx.valid[:, 0], w, torch.zeros_like(w))[:, None, None]
+    return w * ctx.chunks[:, 0] + (1 - w) * pi
+
+
+def unblend_target(actions: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
+    """The chunk π must produce so that ``blend`` gives ``actions``: (A − w·A'_1) / (1 − w)."""
+    if ctx is None or not grounding.uses_context:
+        return actions
+    w = grounding.interpolation(ctx.distance)
+    if w is None:
+        return actions
+    w = torch.where(ctx.valid[:, 0], w, torch.zeros_like(w))[:, None, None]
+    return (actions - w * ctx.chunks[:, 0]) / (1 - w)

@@ -1,0 +1,70 @@
+"""Training objective of the action head (sec. 3.3).
+
+    L_rel    = ‖F − g(H_t, H_ret,  s_t, A^(k), k)‖²
+    L_irrel  = ‖F − g(H_t, H_rand, s_t, A^(k), k)‖²    (same F, A^(k), k and H_t: features reused)
+    L_adhere = max(0, m − (L_irrel − L_rel))
+    L        = L_rel + λ·L_adhere                         m = 0.01, λ = 0.1 (appendix E)
+
+Squared errors are averaged over the valid (unpadded) steps of the target chunk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ravla.grounding.base import Grounding
+from ravla.policy.context import Context
+from ravla.policy.flow import interpolate, sample_time
+from ravla.policy.head import ActionHead, unblend_target
+from ravla.spec import AdherenceSpec
+
+
+def flow_mse(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """pred, target (B, h, A), mask (B, h) bool → scalar mean over valid steps and dimensions."""
+    w = mask.to(pred.dtype)[..., None]
+    return ((pred - target) ** 2 * w).sum() / (w.sum() * pred.shape[-1]).clamp_min(1.0)
+
+
+def adherence_loss(l_rel: Tensor, l_irrel: Tensor, margin: float) -> Tensor:
+    """max(0, m − (L_irrel − L_rel))."""
+    return torch.clamp(margin - (l_irrel - l_rel), min=0.0)
+
+
+@dataclass
+class Batch:
+    """A training batch in normalised units."""
+
+    features: Tensor  # (B, T, D) H_t
+    mask: Tensor  # (B, T) bool
+    state: Tensor  # (B, S) s_t
+    actions: Tensor  # (B, h, A) target chunk
+    action_mask: Tensor  # (B, h) bool
+
+
+def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context | None,
+              rand_ctx: Context | None = None, adherence: AdherenceSpec | None = None,
+              generator: torch.Generator | None = None) -> dict[str, Tensor]:
+    """{"loss", "rel", and with adherence "irrel", "adhere"}; ``loss`` is what to minimise."""
+    B = batch.actions.shape[0]
+    target = unblend_target(batch.actions, ctx, grounding)
+    a0 = head.initial(B, ctx, grounding, train=True, generator=generator)
+    k = sample_time(B, head.spec.beta_alpha, head.spec.beta_beta, generator)
+    x = interpolate(a0, target, k)
+    flow = target - a0  # F = A − A^(0)
+    use_adhere = adherence is not None and rand_ctx is not None and grounding.uses_context
+    if not use_adhere:
+        pred = head(x, k, batch.state, batch.features, batch.mask, ctx, grounding)
+        rel = flow_mse(pred, flow, batch.action_mask)
+        return {"loss": rel, "rel": rel.detach()}
+    # one forward for both contexts: H_t, A^(k), k and F are shared (the features are reused)
+    pred = head(torch.cat([x, x]), torch.cat([k, k]), torch.cat([batch.state, batch.state]),
+                torch.cat([batch.features, batch.features]), torch.cat([batch.mask, batch.mask]),
+                ctx.cat(rand_ctx), grounding)
+    rel = flow_mse(pred[:B], flow, batch.action_mask)
+    irrel = flow_mse(pred[B:], flow, batch.action_mask)
+    adhere = adherence_loss(rel, irrel, adherence.margin)
+    return {"loss": rel + adherence.weight * adhere, "rel": rel.detach(), "irrel": irrel.detach(),
+            "adhere": adhere.detach()}

@@ -1,0 +1,32 @@
+"""The retriever R: observation → key z for cosine top-K search (sec. 3.1).
+
+A retriever embeds the backbone's *input tokens* (``TokenBatch``); one that needs raw pixels
+instead (``siglip2``) says so with ``needs_images`` and receives ``images`` too. Keys are unit
+vectors, so cosine similarity is a dot product and ℓ2 distance is ``sqrt(2 − 2·cos)``.
+
+Built as ``Retriever(options, token_dim=E, cameras=[...])``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+from torch import Tensor, nn
+
+from ravla.backbones.base import TokenBatch
+
+
+class Retriever(nn.Module, ABC):
+    dim: int  # key width (512 for action-aware, appendix E)
+    trainable: bool = False  # True: fit-retriever trains it with the behavioural alignment loss
+    needs_images: bool = False  # True: embed() reads ``images`` instead of tokens
+
+    @abstractmethod
+    def embed(self, tokens: TokenBatch, images: dict[str, Tensor] | None = None) -> Tensor:
+        """TokenBatch (B, N, E) [+ images {camera: uint8 (B, H, W, 3)}] → z (B, dim), unit ℓ2 norm."""
+
+
+def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    """(B, N, C), (B, N) bool → (B, C): mean over the real tokens."""
+    w = mask.to(x.dtype)[..., None]
+    return (x * w).sum(1) / w.sum(1).clamp_min(1.0)

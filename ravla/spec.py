@@ -87,6 +87,10 @@ class EvaluateSpec(Section):
     workers: int = Field(1, ge=1)  # rollout processes; 1 runs in-process
     sctx_samples: int = Field(1000, ge=1)  # S_ctx averaged over this many samples (table 3)
     videos: bool = True
+    max_steps: int | None = Field(None, ge=1)  # overrides every task's step budget (None: the task's own)
+    video_stride: int = Field(2, ge=1)  # record every n-th control step for the rollout videos
+    alignment_tolerance: int = Field(1, ge=0)  # retrieval alignment counts a hit within ± this many strides (§9)
+    expert_reference: bool = False  # add an "expert" row: the scripted expert on the same seeds (upper bound)
 
 
 class Spec(Section):

@@ -1,0 +1,90 @@
+"""The report's figures, drawn with matplotlib's Agg backend (no display needed).
+
+- success per task and method, with Wilson 95% intervals (tables 1 and 2 as bars);
+- latency per chunk vs retrieved segments K, one line per grounding scheme (figure 6);
+- S_ctx vs success rate, one point per method (table 3's trend).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def success_per_task(evaluation: dict[str, Any], path: Path) -> Path:
+    tasks = list(evaluation["held_out"])
+    methods = list(evaluation["methods"])
+    cols = tasks + (["average"] if len(tasks) > 1 else [])
+    width = 0.8 / max(1, len(methods))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.4 * len(cols) * max(1, len(methods)) ** 0.5), 3.6), dpi=120)
+    x = np.arange(len(cols))
+    for i, name in enumerate(methods):
+        r = evaluation["methods"][name]["rates"]
+        cells = [r["tasks"][t]["success"] for t in tasks] + ([r["average"]["success"]] if len(tasks) > 1 else [])
+        vals = np.array([c["rate"] for c in cells])
+        lo = np.array([c["ci95"][0] for c in cells])
+        hi = np.array([c["ci95"][1] for c in cells])
+        ax.bar(x + (i - (len(methods) - 1) / 2) * width, vals, width, label=name,
+               yerr=np.stack([np.clip(vals - lo, 0, None), np.clip(hi - vals, 0, None)]), capsize=2)
+    ax.set_xticks(x, cols, rotation=20, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_title(f"held-out success, {evaluation['trials_per_task']} trials per task")
+    ax.legend(fontsize=7, ncols=min(4, len(methods)))
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def latency_vs_k(evaluation: dict[str, Any], path: Path) -> Path:
+    lines: dict[str, list[tuple[int, float, float, float, str]]] = {}
+    for name, m in evaluation["methods"].items():
+        lat = m["latency_ms"]
+        if m.get("k") is None or not lat.get("n"):
+            continue
+        scheme = (m.get("grounding") or {}).get("kind", m.get("kind", "?"))
+        lines.setdefault(scheme, []).append((int(m["k"]), lat["median"], lat["p10"], lat["p90"], name))
+    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
+    for scheme, pts in sorted(lines.items()):
+        pts.sort()
+        k = np.array([p[0] for p in pts])
+        med = np.array([p[1] for p in pts])
+        err = np.stack([med - np.array([p[2] for p in pts]), np.array([p[3] for p in pts]) - med])
+        ax.errorbar(k, med, yerr=err, marker="o", capsize=3, label=scheme)
+        for p in pts:
+            ax.annotate(p[4], (p[0], p[1]), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("retrieved segments K")
+    ax.set_ylabel("latency per chunk, ms (median, p10–p90)")
+    ax.set_title("latency per action chunk vs K")
+    if lines:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def sctx_vs_success(evaluation: dict[str, Any], path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
+    for name, m in evaluation["methods"].items():
+        s = (m.get("sctx") or {}).get("mean")
+        if s is None:
+            continue
+        rate = m["rates"]["average"]["success"]["rate"]
+        ax.scatter([s], [rate])
+        ax.annotate(name, (s, rate), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("relative contextual sensitivity S_ctx")
+    ax.set_ylabel("average success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("S_ctx vs success (table 3)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,290 @@
+"""The ``report`` stage: the evaluation rendered as the paper's tables, plots and rollout videos.
+
+Writes under ``stores/<name>/report/``:
+
+- ``results.json``: every number of the evaluation, the spec hash, seeds, versions, stage timings;
+- ``report.md``: tables in the paper's layout (methods as rows, tasks as columns: table 2 with
+  sub-goal and success per task, groups as table 1, S_ctx as table 3), trial counts and Wilson
+  95% intervals, retrieval alignment, latency, the seeds;
+- ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``;
+- ``videos/<method>__<task>__<success|failure>.gif``.
+
+Its summary carries the main table as text (``table``), which ``ravla compose`` prints last.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import sys
+import time
+from importlib import metadata as md
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ravla.compose import STAGE_NAMES, StageContext, read_manifest
+from ravla.errors import RavlaError
+from ravla.evaluate import plots
+from ravla.evaluate.run import EVALUATION
+from ravla.evaluate.video import write_gif
+
+log = logging.getLogger(__name__)
+
+DISTRIBUTIONS = ("ravla", "ravla-ur5e", "ravla-libero", "torch", "numpy", "mujoco", "mink", "zarr", "faiss-cpu",
+                 "transformers", "dtaidistance", "matplotlib", "imageio", "pillow")
+
+
+def run(ctx: StageContext) -> dict[str, Any]:
+    src = ctx.stage_dir("evaluate") / EVALUATION
+    if not src.is_file():
+        raise RavlaError("no evaluation to report; run the evaluate stage first", where=str(src))
+    evaluation = json.loads(src.read_text())
+    timings = {}
+    for stage in STAGE_NAMES:
+        m = read_manifest(ctx.store, stage)
+        if m and stage != "report":
+            timings[stage] = m.get("seconds")
+    info = {
+        "name": ctx.spec.name,
+        "spec_hash": ctx.spec.section_hash(*[k for k in type(ctx.spec).model_fields if k != "store"]),
+        "command": " ".join(["ravla", *sys.argv[1:]]) if Path(sys.argv[0]).name == "ravla" else None,
+        "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "versions": versions(),
+        "stage_seconds": timings,
+    }
+    return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
+                        evaluation_dir=ctx.stage_dir("evaluate"))
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for dist in DISTRIBUTIONS:
+        try:
+            out[dist] = md.version(dist)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, Any], spec: dict[str, Any] | None = None,
+                 evaluation_dir: Path | None = None) -> dict[str, Any]:
+    """Render ``evaluation`` (as the evaluate stage wrote it) into ``out_dir``; the stage summary."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = {**info, "spec": spec, "evaluation": evaluation}
+    (out_dir / "results.json").write_text(json.dumps(results, indent=1))
+    figures = {
+        "success_per_task": plots.success_per_task(evaluation, out_dir / "success_per_task.png"),
+        "latency_vs_k": plots.latency_vs_k(evaluation, out_dir / "latency_vs_k.png"),
+        "sctx_vs_success": plots.sctx_vs_success(evaluation, out_dir / "sctx_vs_success.png"),
+    }
+    videos = []
+    if evaluation_dir is not None:
+        for name, m in evaluation["methods"].items():
+            for v in m.get("videos", []):
+                src = evaluation_dir / v["file"]
+                if not src.is_file():
+                    log.warning("video frames %s missing; skipped", src)
+                    continue
+                gif = out_dir / "videos" / (Path(v["file"]).stem + ".gif")
+                write_gif(np.load(src)["frames"], gif, success=v["outcome"] == "success")
+                videos.append({**v, "method": name, "gif": str(gif.relative_to(out_dir))})
+    main = main_table(evaluation)
+    md_text = render_markdown(evaluation, info, figures, videos, main)
+    (out_dir / "report.md").write_text(md_text)
+    return {
+        "methods": len(evaluation["methods"]),
+        "tasks": len(evaluation["held_out"]),
+        "videos": len(videos),
+        "report": str(out_dir / "report.md"),
+        "table": main,
+    }
+
+
+# -- tables -----------------------------------------------------------------------------------------
+
+def _f(x: float | None, digits: int = 3) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def _md(header: list[str], rows: list[list[str]], align: list[str] | None = None) -> str:
+    align = align or ["l"] + ["r"] * (len(header) - 1)
+    sep = ["---" if a == "l" else "---:" for a in align]
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(sep) + " |"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main_table(evaluation: dict[str, Any]) -> str:
+    """Paper table 2's layout: per task its sub-goal rate (italic) and success rate, then the average."""
+    tasks = evaluation["held_out"]
+    subgoals = evaluation.get("subgoals", {})
+    header = ["Method"]
+    for t in tasks:
+        if subgoals.get(t):
+            header.append(f"{t}: *{subgoals[t]}*")
+        header.append(f"{t}: success")
+    header.append("Average")
+    best = _best(evaluation)
+    rows = []
+    for name, m in evaluation["methods"].items():
+        r = m["rates"]
+        row = [name]
+        for t in tasks:
+            if subgoals.get(t):
+                row.append(_f(r["tasks"][t]["subgoal"]["rate"]))
+            row.append(_mark(r["tasks"][t]["success"]["rate"], best.get(t)))
+        row.append(_mark(r["average"]["success"]["rate"], best.get("__average__"), digits=4))
+        rows.append(row)
+    return _md(header, rows)
+
+
+def _best(evaluation: dict[str, Any]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    learned = {n: m for n, m in evaluation["methods"].items() if m.get("kind") != "expert"}
+    if len(learned) < 2:
+        return out
+    for t in evaluation["held_out"]:
+        out[t] = max(m["rates"]["tasks"][t]["success"]["rate"] for m in learned.values())
+    out["__average__"] = max(m["rates"]["average"]["success"]["rate"] for m in learned.values())
+    return out
+
+
+def _mark(x: float, best: float | None, digits: int = 3) -> str:
+    s = _f(x, digits)
+    return f"**{s}**" if best is not None and best > 0 and abs(x - best) < 1e-12 else s
+
+
+def ci_table(evaluation: dict[str, Any]) -> str:
+    tasks = evaluation["held_out"]
+    header = ["Method", *tasks, "Average"]
+    rows = []
+    for name, m in evaluation["methods"].items():
+        r = m["rates"]
+        cells = [r["tasks"][t]["success"] for t in tasks] + [r["average"]["success"]]
+        rows.append([name] + [f"{c['successes']}/{c['trials']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
+                              for c in cells])
+    return _md(header, rows)
+
+
+def group_table(evaluation: dict[str, Any]) -> str | None:
+    groups = list(evaluation.get("groups") or {})
+    if not groups:
+        return None
+    header = ["Retriever", "Method", *groups, "Average"]
+    rows = []
+    for name, m in evaluation["methods"].items():
+        r = m["rates"]
+        retriever = (m.get("retriever") or {}).get("kind", "–") if m.get("k") else "–"
+        cells = [_f(r["groups"][g]["success"]["rate"]) if g in r["groups"] else "–" for g in groups]
+        rows.append([retriever, name, *cells, _f(r["average"]["success"]["rate"], 4)])
+    return _md(header, rows, ["l", "l"] + ["r"] * (len(groups) + 1))
+
+
+def sctx_table(evaluation: dict[str, Any]) -> str:
+    rows = []
+    for name, m in evaluation["methods"].items():
+        s = m.get("sctx") or {}
+        rows.append([name, _f(s.get("mean"), 4), _f(s.get("median"), 4), str(s.get("n", "–")),
+                     _f(m["rates"]["average"]["success"]["rate"])])
+    return _md(["Method", "S_ctx (mean)", "median", "samples", "Average success"], rows)
+
+
+def retrieval_table(evaluation: dict[str, Any]) -> str:
+    rows = []
+    for name, m in evaluation["methods"].items():
+        a = m.get("alignment") or {}
+        same = m.get("retrieval_same_task")
+        retriever = (m.get("retriever") or {}).get("kind", "–")
+        rows.append([name, retriever if m.get("k") else "–", _f(a.get("accuracy")),
+                     str(a.get("segments", "–")), _f(same)])
+    return _md(["Method", "Retriever", "Alignment accuracy (±1 stride)", "segments", "retrieved from the same task"],
+               rows)
+
+
+def latency_table(evaluation: dict[str, Any]) -> str:
+    rows = []
+    for name, m in evaluation["methods"].items():
+        lat = m["latency_ms"]
+        rows.append([name, "–" if m.get("k") is None else str(m["k"]), _f(lat.get("median"), 1),
+                     _f(lat.get("p10"), 1), _f(lat.get("p90"), 1), str(lat.get("n", 0))])
+    return _md(["Method", "K", "median ms", "p10", "p90", "chunks"], rows)
+
+
+def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: dict[str, Path],
+                    videos: list[dict[str, Any]], main: str) -> str:
+    tasks = evaluation["held_out"]
+    v = info.get("versions", {})
+    total = sum(s for s in (info.get("stage_seconds") or {}).values() if s)
+    parts = [
+        f"# ravla report: {info.get('name')}",
+        "",
+        f"Generated {info.get('generated')}. Spec hash `{str(info.get('spec_hash'))[:16]}`. "
+        f"ravla {v.get('ravla', '?')}, torch {v.get('torch', '?')}, mujoco {v.get('mujoco', '?')}, "
+        f"python {v.get('python', '?')}.",
+    ]
+    if info.get("command"):
+        parts += ["", f"Command: `{info['command']}`"]
+    if total:
+        stages = ", ".join(f"{k} {s:.0f} s" for k, s in info["stage_seconds"].items() if s is not None)
+        parts += ["", f"Wall time of the stages: {total:.0f} s ({stages})."]
+    parts += [
+        "",
+        f"Held-out tasks: {', '.join(tasks)}. {evaluation['trials_per_task']} trials per task and method, "
+        f"re-planning every {evaluation['replan_every']} steps of each chunk, step budget "
+        + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items()) + ".",
+        "",
+        "## Success on held-out tasks (paper table 2 layout)",
+        "",
+        "Sub-goal rate (italic column names) and success rate per task; Average is the mean of the "
+        "per-task success rates. Bold: best learned method.",
+        "",
+        main,
+        "",
+        "### Trials and Wilson 95% intervals",
+        "",
+        ci_table(evaluation),
+    ]
+    g = group_table(evaluation)
+    if g:
+        parts += ["", "## Per task group (paper table 1 layout)", "", g]
+    parts += [
+        "",
+        "## Contextual sensitivity (paper table 3)",
+        "",
+        f"S_ctx = ‖π(D_ret) − π(D_rand)‖ / ‖π(D_ret)‖ with the same denoising noise, over "
+        f"{evaluation.get('sctx_samples')} samples (observations from the rollouts, random context "
+        "drawn from the whole buffer). – : the policy exposes no context.",
+        "",
+        sctx_table(evaluation),
+        "",
+        "## Retrieval",
+        "",
+        "Alignment accuracy (DESIGN.md §9): for two context demonstrations of a held-out task, the share "
+        "of one's segments whose top-1 segment in the other is the DTW-aligned one, within ±1 stride.",
+        "",
+        retrieval_table(evaluation),
+        "",
+        "## Latency per action chunk (retrieval included)",
+        "",
+        latency_table(evaluation),
+        "",
+        "## Figures",
+        "",
+        *[f"![{k}]({p.name})" for k, p in figures.items()],
+    ]
+    if videos:
+        parts += ["", "## Rollout videos", ""]
+        parts += [f"- {x['method']} · {x['task']} · {x['outcome']} (seed {x['seed']}, {x['steps']} steps): "
+                  f"[{x['gif']}]({x['gif']})" for x in videos]
+    parts += ["", "## Seeds", ""]
+    for t in tasks:
+        s = evaluation["seeds"][t]
+        parts.append(f"- {t}: evaluation seeds {s[0]}–{s[-1]} ({len(s)})" if s == list(range(s[0], s[0] + len(s)))
+                     else f"- {t}: evaluation seeds {s}")
+    ctxinfo = evaluation.get("context") or {}
+    for t, s in (ctxinfo.get("seeds") or {}).items():
+        parts.append(f"- {t}: context demonstrations' seeds {s}")
+    return "\n".join(parts) + "\n"

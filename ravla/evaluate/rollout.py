@@ -1,0 +1,105 @@
+"""One closed-loop rollout: observe → (retrieve → act) once per chunk → execute → repeat.
+
+The policy is asked for a chunk of h actions (16 in the paper); the first ``replan_every`` of them
+are executed, then it is asked again from the new observation, until the task's success predicate
+holds or its step budget is spent. Each policy call is timed (retrieval included): that is the
+latency per chunk the report shows.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ravla.embodiment import Env, Observation
+from ravla.errors import RavlaError
+from ravla.evaluate.metrics import Trial
+from ravla.evaluate.policy import Attachable, Policy
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RolloutResult:
+    trial: Trial
+    latencies: list[float] = field(default_factory=list)  # seconds per policy call
+    frames: np.ndarray | None = None  # uint8 (F, H, n_cams * W, 3): cameras side by side, every video_stride steps
+    observations: list[Observation] = field(default_factory=list)  # kept for S_ctx
+    retrieved: int = 0  # retrieved segments seen, over all chunks
+    retrieved_same_task: int = 0  # of those, from the task being run
+
+
+def frame(obs: Observation) -> np.ndarray | None:
+    """The cameras of one observation side by side: uint8 (H, n_cams * W, 3), None without images."""
+    images = obs.get("images") or {}
+    if not images:
+        return None
+    ims = [np.asarray(images[c]) for c in sorted(images)]
+    h = min(im.shape[0] for im in ims)
+    return np.concatenate([im[:h] for im in ims], axis=1).astype(np.uint8)
+
+
+def rollout(
+    env: Env,
+    policy: Policy,
+    *,
+    seed: int,
+    replan_every: int,
+    max_steps: int | None = None,
+    record_video: bool = False,
+    video_stride: int = 2,
+    keep_observations: int = 0,
+) -> RolloutResult:
+    """Run one episode of ``env`` under ``policy``; the env must be freshly made for ``seed``."""
+    task = env.task
+    budget = int(max_steps or task.max_steps)
+    obs = env.reset()
+    policy.reset()
+    if isinstance(policy, Attachable):
+        policy.attach(env)
+    frames: list[np.ndarray] = []
+    if record_video and (f := frame(obs)) is not None:
+        frames.append(f)
+    observations: list[Observation] = []
+    # which policy calls keep their observation for S_ctx: spread over the expected number of chunks
+    expected_chunks = max(1, -(-budget // replan_every))
+    keep_at = set(np.linspace(0, expected_chunks - 1, keep_observations).round().astype(int).tolist()) \
+        if keep_observations > 0 else set()
+    result = RolloutResult(Trial(task.id, seed, False, False, 0, 0))
+    steps = chunks = 0
+    success = subgoal = False
+    while steps < budget and not success:
+        if chunks in keep_at:
+            observations.append(obs)
+        t0 = time.perf_counter()
+        out = policy.infer(obs)
+        result.latencies.append(time.perf_counter() - t0)
+        chunks += 1
+        actions = np.asarray(out["actions"], dtype=np.float32)
+        if actions.ndim != 2 or actions.shape[0] == 0:
+            raise RavlaError(f"policy returned actions of shape {actions.shape}; expected (h, action_dim)")
+        if out.get("segment_tasks") is not None:
+            names = list(out["segment_tasks"])
+            result.retrieved += len(names)
+            result.retrieved_same_task += sum(n == task.id for n in names)
+        for a in actions[:replan_every]:
+            obs = env.step(a)
+            steps += 1
+            subgoal = subgoal or bool(env.subgoal())
+            if record_video and steps % video_stride == 0 and (f := frame(obs)) is not None:
+                frames.append(f)
+            if env.success():
+                success = True
+                break
+            if steps >= budget:
+                break
+    if record_video and frames and (f := frame(obs)) is not None and steps % video_stride != 0:
+        frames.append(f)  # the last frame, so a video ends where the episode did
+    result.trial = Trial(task.id, seed, success, subgoal or success, steps, chunks)
+    result.frames = np.stack(frames) if frames else None
+    result.observations = observations
+    return result

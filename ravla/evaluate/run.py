@@ -1,0 +1,275 @@
+"""The ``evaluate`` stage: every method, closed loop, on the held-out tasks only.
+
+For each held-out task the buffer holds the ``context.demos_per_task`` demonstrations that
+``collect`` recorded with split ``context`` (seeds from ``SEED_BASE["context"]``); the evaluation
+seeds are ``SEED_BASE["eval"] + i`` for i < ``evaluate.trials_per_task``, the same for every
+method, and are checked to be disjoint from every stored episode's seed. Per method it measures
+success and sub-goal rates (per task, per group, average; Wilson 95% intervals), latency per
+chunk, S_ctx (table 3) and retrieval alignment accuracy (DESIGN.md §9), and keeps one success and
+one failure per task for the report's videos.
+
+Writes ``evaluation.json`` and ``videos/*.npz`` under the stage directory; ``report`` renders them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import pickle
+import time
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ravla.compose import StageContext
+from ravla.embodiment import SEED_BASE, Embodiment
+from ravla.errors import RavlaError
+from ravla.evaluate.alignment import buffer_alignment
+from ravla.evaluate.metrics import rates, summary_stats
+from ravla.evaluate.policy import Policy, has_context
+from ravla.evaluate.rollout import RolloutResult
+from ravla.evaluate.scripted import ExpertPolicy
+from ravla.evaluate.sensitivity import contextual_sensitivity
+from ravla.evaluate.workers import Job, PolicyFactory, RolloutSettings, run_trials
+
+log = logging.getLogger(__name__)
+
+EVALUATION = "evaluation.json"
+MAX_SCTX_OBSERVATIONS = 250  # observations kept for S_ctx per method; each gets several random contexts
+
+
+def eval_seeds(trials: int) -> list[int]:
+    return [SEED_BASE["eval"] + i for i in range(trials)]
+
+
+def check_context(ctx: StageContext, held: list[str], seeds: list[int]) -> dict[str, list[int]]:
+    """The context episodes of each held-out task (≥ N of them); evaluation seeds never reused."""
+    eps = ctx.store.episodes
+    n = ctx.spec.context.demos_per_task
+    out: dict[str, list[int]] = {}
+    for task in held:
+        idx = eps.select(split="context", tasks=[task])
+        if len(idx) < n:
+            raise RavlaError(
+                f"held-out task '{task}' has {len(idx)} context demonstration(s) in the store, needs {n}; "
+                "run the collect stage (ravla compose ... --force collect)", where="context.demos_per_task")
+        out[task] = idx[:n]
+    used = {m.seed for m in eps.metas() if m.seed is not None and m.task in held}
+    clash = sorted(used & set(seeds))
+    if clash:
+        raise RavlaError(f"evaluation seed(s) {clash[:5]} are also seeds of stored episodes of held-out tasks",
+                         where="evaluate.trials_per_task")
+    return out
+
+
+def report_groups(ctx: StageContext, embodiment: Embodiment, held: list[str]) -> dict[str, list[str]]:
+    """Groups named in ``tasks.held_out``, and the embodiment's groups made only of held-out tasks."""
+    groups = embodiment.groups()
+    out = {g: list(groups[g]) for g in ctx.spec.tasks.held_out if g in groups}
+    for g, members in groups.items():
+        if g not in out and len(members) > 1 and set(members) <= set(held):
+            out[g] = list(members)
+    return out
+
+
+def method_k(method: Any) -> int:
+    """Retrieved segments per chunk for the latency-vs-K plot: the grounding's ``k``, 0 for none."""
+    g = method.grounding
+    if g.kind == "none":
+        return 0
+    return int(getattr(g.options, "k", 1) or 1)
+
+
+def load_method(store_path: str | None, method: str, embodiment: Embodiment, *, store: Any = None) -> Policy:
+    """A trained method's policy, adapted to the evaluation protocol (picklable as a partial)."""
+    from ravla.evaluate.adapter import adapt
+    from ravla.store import open_store
+
+    import ravla
+
+    store = store if store is not None else open_store(store_path)
+    return adapt(ravla.load_policy(store, method))
+
+
+def run(ctx: StageContext) -> dict[str, Any]:
+    spec, ev = ctx.spec, ctx.spec.evaluate
+    embodiment = ctx.embodiment()
+    held = ctx.tasks("held_out")
+    if not held:
+        raise RavlaError("no held-out tasks; evaluation runs on held-out tasks only", where="tasks.held_out")
+    seeds = eval_seeds(ev.trials_per_task)
+    context = check_context(ctx, held, seeds)
+    groups = report_groups(ctx, embodiment, held)
+    store_path = getattr(ctx.store, "path", None)
+    entries: list[tuple[str, PolicyFactory, dict[str, Any]]] = []
+    if ev.expert_reference:
+        entries.append(("expert", ExpertPolicy, {"kind": "expert", "k": None}))
+    for m in spec.methods:
+        factory = partial(load_method, str(store_path) if store_path else None, m.name)
+        if store_path is None:
+            factory = partial(load_method, None, m.name, store=ctx.store)
+        entries.append((m.name, factory, {"kind": "method", "grounding": m.grounding.dump(),
+                                          "retriever": (m.retriever or spec.retriever).dump(), "k": method_k(m)}))
+    if not entries:
+        raise RavlaError("no methods to evaluate", where="methods")
+    out = evaluate_methods(
+        entries, embodiment=embodiment, embodiment_section=spec.embodiment.dump(), held=held, seeds=seeds,
+        groups=groups, ev=ev, out_dir=ctx.dir, progress=ctx.progress, seed=spec.seed,
+        alignment=lambda policy: _alignment(ctx, policy, held),
+    )
+    out.update({
+        "name": spec.name,
+        "spec_hash": spec.section_hash(*_SECTIONS),
+        "context": {"demos_per_task": spec.context.demos_per_task,
+                    "episodes": context,
+                    "seeds": {t: [ctx.store.episodes.meta(i).seed for i in idx] for t, idx in context.items()}},
+    })
+    (ctx.dir / EVALUATION).write_text(json.dumps(out, indent=1, default=_json_default))
+    return {name: {"success": m["rates"]["average"]["success"]["rate"],
+                   "subgoal": m["rates"]["average"]["subgoal"]["rate"],
+                   "trials": m["rates"]["average"]["success"]["trials"],
+                   "sctx": (m["sctx"] or {}).get("mean"),
+                   "latency_ms": m["latency_ms"].get("median")}
+            for name, m in out["methods"].items()}
+
+
+_SECTIONS = ("seed", "embodiment", "tasks", "context", "index", "methods", "evaluate")
+
+
+def evaluate_methods(
+    entries: list[tuple[str, PolicyFactory, dict[str, Any]]],
+    *,
+    embodiment: Embodiment,
+    embodiment_section: dict[str, Any],
+    held: list[str],
+    seeds: list[int],
+    groups: dict[str, list[str]],
+    ev: Any,  # EvaluateSpec
+    out_dir: Path,
+    progress: Callable[..., Any] | None = None,
+    seed: int = 0,
+    alignment: Callable[[Policy], dict[str, Any] | None] | None = None,
+) -> dict[str, Any]:
+    """Roll out every (name, factory, info) entry on ``held`` × ``seeds``; the evaluation record."""
+    tasks = embodiment.tasks()
+    settings = RolloutSettings(ev.replan_every, ev.max_steps, ev.video_stride)
+    n_trials = len(held) * len(seeds)
+    video_dir = out_dir / "videos"
+    video_dir.mkdir(parents=True, exist_ok=True)
+    methods: dict[str, Any] = {}
+    for name, factory, info in entries:
+        t0 = time.perf_counter()
+        policy = factory(embodiment)  # in this process: S_ctx, alignment, and the rollouts when workers == 1
+        context_hooks = has_context(policy)
+        keep = math.ceil(min(ev.sctx_samples, MAX_SCTX_OBSERVATIONS) / n_trials) if context_hooks else 0
+        jobs = [Job(t, s, record_video=ev.videos, keep_observations=keep) for t in held for s in seeds]
+        workers = ev.workers
+        if workers > 1 and not _picklable(factory):
+            log.warning("method %s: its policy cannot be sent to worker processes (an in-memory store?); "
+                        "running its rollouts in this process", name)
+            workers = 1
+        results = run_trials(jobs, factory if workers > 1 else (lambda _emb, p=policy: p), settings,
+                             embodiment_section=embodiment_section, embodiment=embodiment, workers=workers,
+                             progress=progress, desc=f"evaluate {name}")
+        trials = [r.trial for r in results]
+        latencies = [x * 1000 for r in results for x in r.latencies[1:]]  # the first call of each trial warms up
+        if not latencies:
+            latencies = [x * 1000 for r in results for x in r.latencies]
+        record: dict[str, Any] = {
+            **info,
+            "metadata": _metadata(policy),
+            "rates": rates(trials, held, groups),
+            "trials": [t.dump() for t in trials],
+            "latency_ms": summary_stats(latencies),
+            "sctx": None,
+            "alignment": None,
+            "retrieval_same_task": _same_task(results),
+            "videos": _save_videos(name, results, video_dir) if ev.videos else [],
+        }
+        if context_hooks:
+            obs = [o for r in results for o in r.observations]
+            log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))
+            record["sctx"] = contextual_sensitivity(policy, obs, ev.sctx_samples, seed=seed)
+        if alignment is not None and info.get("kind") == "method":
+            record["alignment"] = alignment(policy)
+        record["seconds"] = time.perf_counter() - t0
+        methods[name] = record
+        log.info("method %s: success %.3f over %d trials (%.0f s)", name,
+                 record["rates"]["average"]["success"]["rate"], len(trials), record["seconds"])
+    return {
+        "held_out": held,
+        "groups": groups,
+        "seeds": {t: list(seeds) for t in held},
+        "instructions": {t: tasks[t].instruction for t in held},
+        "subgoals": {t: tasks[t].subgoal for t in held},
+        "max_steps": {t: int(ev.max_steps or tasks[t].max_steps) for t in held},
+        "replan_every": ev.replan_every,
+        "trials_per_task": len(seeds),
+        "workers": ev.workers,
+        "sctx_samples": ev.sctx_samples,
+        "methods": methods,
+    }
+
+
+def _picklable(obj: Any) -> bool:
+    try:
+        pickle.dumps(obj)
+        return True
+    except Exception:
+        return False
+
+
+def _metadata(policy: Any) -> dict[str, Any]:
+    meta = getattr(policy, "metadata", None)
+    try:
+        return json.loads(json.dumps(meta(), default=str)) if callable(meta) else {}
+    except Exception:  # metadata is informative only
+        return {}
+
+
+def _same_task(results: list[RolloutResult]) -> float | None:
+    n = sum(r.retrieved for r in results)
+    return sum(r.retrieved_same_task for r in results) / n if n else None
+
+
+def _save_videos(method: str, results: list[RolloutResult], video_dir: Path) -> list[dict[str, Any]]:
+    """The lowest-seed success and lowest-seed failure of each task, as npz frame stacks."""
+    picked: dict[tuple[str, bool], RolloutResult] = {}
+    for r in sorted(results, key=lambda r: (r.trial.task, r.trial.seed)):
+        key = (r.trial.task, r.trial.success)
+        if key not in picked and r.frames is not None and len(r.frames) > 1:
+            picked[key] = r
+    out = []
+    for (task, ok), r in sorted(picked.items()):
+        outcome = "success" if ok else "failure"
+        path = video_dir / f"{method}__{task}__{outcome}.npz"
+        np.savez_compressed(path, frames=r.frames)
+        out.append({"task": task, "outcome": outcome, "seed": r.trial.seed, "steps": r.trial.steps,
+                    "frames": int(len(r.frames)), "file": str(path.relative_to(video_dir.parent))})
+    return out
+
+
+def _alignment(ctx: StageContext, policy: Any, held: list[str]) -> dict[str, Any] | None:
+    """Alignment accuracy from the keys the policy retrieves over (its buffer), on held-out context demos."""
+    buffer_of = getattr(policy, "buffer", None)
+    if not callable(buffer_of):
+        return None
+    buffer = buffer_of()
+    if buffer is None or len(buffer) == 0:
+        return None
+    eps = ctx.store.episodes
+    wanted = {int(e) for e, t in zip(buffer.episode, buffer.task) if str(t) in held}
+    actions = {e: eps.get(e, keys=["action"]).data["action"] for e in sorted(wanted)}
+    return buffer_alignment(buffer, actions, held, tolerance=ctx.spec.evaluate.alignment_tolerance)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,6 @@
+"""The evaluation tests' own modules (toy embodiment, scripted context policies) are importable."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))

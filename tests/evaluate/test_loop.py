@@ -1,0 +1,116 @@
+"""The evaluation loop, S_ctx and the report on a point-mass embodiment (fast; the MuJoCo twin's
+versions are in test_ur5e.py)."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ravla.evaluate.report import write_report
+from ravla.evaluate.rollout import rollout
+from ravla.evaluate.run import evaluate_methods
+from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy
+from ravla.evaluate.sensitivity import contextual_sensitivity
+from ravla.spec import EvaluateSpec
+
+from scripted_policies import CopyRetrieved, IgnoresContext, toy_buffer
+from toy import ToyEmbodiment
+
+SEEDS = list(range(100_000, 100_008))
+
+
+class Counting:
+    def __init__(self):
+        self.calls = 0
+
+    def reset(self):
+        pass
+
+    def infer(self, obs):
+        self.calls += 1
+        return {"actions": np.zeros((16, 3), np.float32)}
+
+
+def expert_success(emb, task, seeds):
+    n = 0
+    for s in seeds:
+        env = emb.make_env(task, s)
+        obs, ex = env.reset(), emb.expert(env)
+        for _ in range(env.task.max_steps):
+            obs = env.step(ex.act(obs))
+            if env.success():
+                n += 1
+                break
+    return n
+
+
+def test_rollout_replans_every_n_steps_until_budget():
+    emb = ToyEmbodiment()
+    p = Counting()
+    r = rollout(emb.make_env("reach-left", 1), p, seed=1, replan_every=4, max_steps=20)
+    assert p.calls == 5 and r.trial.steps == 20 and r.trial.chunks == 5 and not r.trial.success
+    assert len(r.latencies) == 5
+
+
+def test_expert_replay_reaches_expert_rate_and_zero_reaches_none(tmp_path):
+    emb = ToyEmbodiment()
+    held = ["reach-left", "reach-right"]
+    want = {t: expert_success(emb, t, SEEDS) for t in held}
+    assert 0 < want["reach-left"] < len(SEEDS)  # the clumsy seeds make this a real comparison
+    ev = EvaluateSpec(trials_per_task=len(SEEDS), replan_every=8, sctx_samples=50)
+    out = evaluate_methods([("expert", ExpertPolicy, {"kind": "expert", "k": None}),
+                            ("zero", ZeroPolicy, {"kind": "method", "k": 0})],
+                           embodiment=emb, embodiment_section={}, held=held, seeds=SEEDS, groups={},
+                           ev=ev, out_dir=tmp_path)
+    for t in held:
+        got = out["methods"]["expert"]["rates"]["tasks"][t]["success"]
+        assert got["successes"] == want[t] and got["trials"] == len(SEEDS)
+        assert out["methods"]["zero"]["rates"]["tasks"][t]["success"]["successes"] == 0
+        assert out["methods"]["zero"]["rates"]["tasks"][t]["subgoal"]["successes"] == 0
+    assert [t["seed"] for t in out["methods"]["zero"]["trials"][:len(SEEDS)]] == SEEDS
+
+
+def test_sctx_is_zero_without_context_use_and_positive_when_copying():
+    emb = ToyEmbodiment()
+    buf = toy_buffer(emb, ["reach-left", "reach-right", "reach-down"], [5, 6])
+    obs = [emb.make_env("reach-left", s).reset() for s in range(20)]
+    ignoring = contextual_sensitivity(IgnoresContext(buf), obs, 200, seed=0)
+    copying = contextual_sensitivity(CopyRetrieved(buf), obs, 200, seed=0)
+    assert ignoring["n"] == 200 and ignoring["mean"] == 0.0
+    assert copying["n"] == 200 and copying["mean"] > 0.01
+
+
+def test_report_files_exist_and_parse(tmp_path):
+    emb = ToyEmbodiment()
+    held = ["reach-left", "reach-right"]
+    buf = toy_buffer(emb, held + ["reach-down"], [5, 6])
+    ev = EvaluateSpec(trials_per_task=4, replan_every=4, sctx_samples=40, video_stride=1)
+    copy = lambda _e: CopyRetrieved(buf)  # noqa: E731  (in-process: no pickling needed)
+    evaluation = evaluate_methods(
+        [("expert", ExpertPolicy, {"kind": "expert", "k": None}),
+         ("zero", ZeroPolicy, {"kind": "method", "k": 0, "grounding": {"kind": "none"}}),
+         ("copy", copy, {"kind": "method", "k": 1, "grounding": {"kind": "ricl"}, "retriever": {"kind": "state"}})],
+        embodiment=emb, embodiment_section={}, held=held, seeds=SEEDS[:4], groups={"toy-side": held},
+        ev=ev, out_dir=tmp_path / "evaluate")
+    assert evaluation["methods"]["copy"]["sctx"]["mean"] > 0
+    assert evaluation["methods"]["copy"]["retrieval_same_task"] is not None
+    out = tmp_path / "report"
+    summary = write_report(evaluation, out, info={"name": "toy", "versions": {}}, evaluation_dir=tmp_path / "evaluate")
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["evaluation"]["methods"]) == {"expert", "zero", "copy"}
+    for png in ("success_per_task.png", "latency_vs_k.png", "sctx_vs_success.png"):
+        with Image.open(out / png) as im:
+            im.verify()
+    gifs = sorted((out / "videos").glob("*.gif"))
+    assert any("expert__reach-left__success" in g.name for g in gifs)
+    assert any("zero__reach-left__failure" in g.name for g in gifs)
+    for g in gifs:
+        with Image.open(g) as im:
+            assert im.n_frames > 1
+    md = (out / "report.md").read_text()
+    rows = [line for line in md.splitlines() if line.startswith("| ")]
+    for name in ("expert", "zero", "copy"):
+        assert any(line.startswith(f"| {name} |") for line in rows), name
+    assert "| Method | reach-left: *approach* | reach-left: success" in summary["table"]
+    assert summary["videos"] == len(gifs)

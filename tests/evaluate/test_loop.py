@@ -114,3 +114,28 @@ def test_report_files_exist_and_parse(tmp_path):
         assert any(line.startswith(f"| {name} |") for line in rows), name
     assert "| Method | reach-left: *approach* | reach-left: success" in summary["table"]
     assert summary["videos"] == len(gifs)
+
+
+def _fold(tmp_path, task, n_ctx):
+    emb = ToyEmbodiment()
+    ev = EvaluateSpec(trials_per_task=4, replan_every=4, sctx_samples=10, videos=False)
+    e = evaluate_methods([("expert", ExpertPolicy, {"kind": "expert", "k": None}),
+                          ("ra-vla", ZeroPolicy, {"kind": "method", "k": 1, "grounding": {"kind": "pairwise"}})],
+                         embodiment=emb, embodiment_section={}, held=[task], seeds=SEEDS[:4], groups={},
+                         ev=ev, out_dir=tmp_path / task / "evaluate")
+    e["context"] = {"demos_per_task": n_ctx, "seeds": {task: [10_000 + i for i in range(n_ctx)]}}
+    write_report(e, tmp_path / task / "report", info={"name": f"fold-{task}", "versions": {}})
+    return tmp_path / task
+
+
+def test_leave_one_out_folds_merge_into_one_table(tmp_path):
+    from ravla.evaluate.merge import load_results, sizes_table, write_merged
+
+    folds = [_fold(tmp_path, "reach-left", 1), _fold(tmp_path, "reach-right", 2)]
+    summary = write_merged(folds, tmp_path / "merged", name="toy-loo")
+    merged = json.loads((tmp_path / "merged" / "results.json").read_text())["evaluation"]
+    assert merged["held_out"] == ["reach-left", "reach-right"]
+    assert merged["methods"]["expert"]["rates"]["average"]["success"]["trials"] == 8
+    assert "reach-right: success" in summary["table"]
+    table = sizes_table([load_results(f) for f in folds])
+    assert table.splitlines()[0] == "| | 1 | 2 |"

@@ -18,7 +18,7 @@ import json
 import shutil
 from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import zarr
@@ -34,10 +34,10 @@ from ravla.store.manifest import check_manifest, new_manifest, read_json, write_
 
 
 class ZarrEpisodes(EpisodeStore):
-    def __init__(self, path: Path, lowdim_chunk: int, lock: WriterLock, on_write: Any = None):
+    def __init__(self, path: Path, options: Any, lock: WriterLock, on_write: Any = None):
         self.path = path
+        self.options = options
         self._on_write = on_write  # called before the first write (the store writes its manifest)
-        self.lowdim_chunk = lowdim_chunk
         self._lock = lock
         self._root: zarr.Group | None = None
         self._ends: np.ndarray | None = None
@@ -158,10 +158,11 @@ class ZarrEpisodes(EpisodeStore):
 
     def _create(self, data: zarr.Group, key: str, value: np.ndarray) -> zarr.Array:
         if key.startswith(IMAGE_PREFIX):
-            chunks = (1, *value.shape[1:])
-            codec = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+            chunks = (self.options.image_chunk, *value.shape[1:])
+            codec = (BloscCodec(cname="lz4", clevel=5, shuffle="shuffle") if self.options.image_codec == "lz4"
+                     else ZstdCodec(level=3))
         else:
-            chunks = (self.lowdim_chunk, *value.shape[1:])
+            chunks = (self.options.lowdim_chunk, *value.shape[1:])
             codec = ZstdCodec(level=3)
         return data.create_array(key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=chunks,
                                  compressors=codec)
@@ -189,6 +190,8 @@ class ZarrStore(Store):
     class Options(Options):
         root: str = "stores"  # parent directory; the store is <root>/<spec name>
         lowdim_chunk: int = Field(512, ge=1)  # rows per chunk of actions/states
+        image_chunk: int = Field(1, ge=1)  # frames per image chunk; 1 read fastest (ravla bench store)
+        image_codec: Literal["lz4", "zstd"] = "lz4"  # blosc-lz4 decodes faster; zstd packs smaller
 
     def __init__(self, options: "ZarrStore.Options", *, name: str | None = None, path: str | Path | None = None,
                  create: bool = True):
@@ -203,7 +206,7 @@ class ZarrStore(Store):
             check_manifest(self._manifest_raw(), str(self.path))
         elif not create:
             raise RavlaError("no ravla store here (no manifest.json)", where=str(self.path))
-        self.episodes = ZarrEpisodes(self.path / "episodes.zarr", options.lowdim_chunk, self._lock,
+        self.episodes = ZarrEpisodes(self.path / "episodes.zarr", options, self._lock,
                                      self._ensure_manifest)
 
     def _manifest_raw(self) -> dict[str, Any]:

@@ -1,0 +1,138 @@
+"""``ravla bench store``: episode appends per second and random segment-batch reads per second.
+
+A batch is what training reads: for each of 256 random segments, its action chunk (h rows), the
+state at its first step and that step's image from every camera. The main measurement runs on a
+store of at least 10,000 segments; ``--variants`` also compares image chunking and codecs on a
+smaller store, which is how the defaults were chosen.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ravla.data.episode import Episode, EpisodeMeta
+from ravla.data.segments import segment_starts
+from ravla.store.zarr_store import ZarrStore
+
+CAMERAS = ("agentview", "wrist")
+
+
+def synthetic_episode(i: int, T: int, size: int) -> Episode:
+    """Images like a CPU render of a tabletop: smooth shading, flat regions, a moving object."""
+    rng = np.random.default_rng(i)
+    yy, xx = np.mgrid[0:size, 0:size]
+    base = np.stack([(yy * 255 // size), (xx * 255 // size), np.full_like(yy, 90)], -1).astype(np.uint8)
+    data: dict[str, np.ndarray] = {
+        "action": rng.normal(size=(T, 7)).astype(np.float32),
+        "state": rng.normal(size=(T, 13)).astype(np.float32),
+    }
+    for c, cam in enumerate(CAMERAS):
+        frames = np.repeat(base[None], T, 0)
+        for t in range(T):
+            x = (t * 2 + 7 * c + i) % (size - 12)
+            frames[t, size // 3:size // 3 + 12, x:x + 12] = (200, 40 + 60 * c, 30)
+        data[f"image.{cam}"] = frames
+    return Episode(data, EpisodeMeta(task=f"task-{i % 8}", instruction="bench", source="bench", seed=i))
+
+
+def measure(root: Path, *, episodes: int, frames: int, size: int, batch: int, batches: int, horizon: int,
+            stride: int, **store_options: Any) -> dict[str, Any]:
+    st = ZarrStore(ZarrStore.Options(root=str(root), **store_options), name="bench")
+    eps = [synthetic_episode(i, frames, size) for i in range(min(episodes, 16))]
+    t0 = time.perf_counter()
+    with st.writer():
+        for i in range(episodes):
+            st.episodes.append(eps[i % len(eps)])
+    append_s = time.perf_counter() - t0
+    ends = st.episodes.episode_ends
+    starts = np.concatenate([[0], ends[:-1]])
+    seg_ep, seg_t = [], []
+    for e in range(len(ends)):
+        s = segment_starts(int(ends[e] - starts[e]), horizon, stride)
+        seg_ep.append(np.full(len(s), e))
+        seg_t.append(s)
+    seg_ep, seg_t = np.concatenate(seg_ep), np.concatenate(seg_t)
+    n_seg = len(seg_ep)
+    reader = ZarrStore(ZarrStore.Options(root=str(root), **store_options), name="bench")  # cold caches
+    rng = np.random.default_rng(0)
+    times = []
+    for _ in range(batches):
+        pick = rng.integers(0, n_seg, batch)
+        first = starts[seg_ep[pick]] + seg_t[pick]
+        last = ends[seg_ep[pick]] - 1
+        chunk_idx = np.minimum(first[:, None] + np.arange(horizon)[None], last[:, None]).reshape(-1)
+        t1 = time.perf_counter()
+        reader.episodes.read("action", chunk_idx)
+        reader.episodes.read("state", first)
+        for cam in CAMERAS:
+            reader.episodes.read(f"image.{cam}", first)
+        times.append(time.perf_counter() - t1)
+    disk = sum(f.stat().st_size for f in (root / "bench").rglob("*") if f.is_file())
+    raw = sum(a.nbytes for a in eps[0].data.values()) * episodes
+    return {
+        "episodes": episodes, "frames_per_episode": frames, "image_size": size, "segments": n_seg,
+        "store_options": store_options,
+        "append_episodes_per_s": round(episodes / append_s, 2),
+        "append_frames_per_s": round(episodes * frames / append_s, 1),
+        "batch": batch, "batch_read_median_ms": round(1000 * float(np.median(times)), 2),
+        "batch_read_p90_ms": round(1000 * float(np.percentile(times, 90)), 2),
+        "batches_per_s": round(1 / float(np.median(times)), 2),
+        "segments_per_s": round(batch / float(np.median(times)), 1),
+        "disk_mb": round(disk / 2**20, 1), "compression_ratio": round(raw / max(disk, 1), 2),
+    }
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("store")
+    def bench_store(
+        episodes: int = typer.Option(400, help="Episodes in the main store."),
+        frames: int = typer.Option(104, help="Frames per episode (26 segments each at stride 4)."),
+        image_size: int = typer.Option(96, help="Square image size of both cameras."),
+        batch: int = typer.Option(256, help="Segments per random batch read."),
+        batches: int = typer.Option(30, help="Batches timed."),
+        variants: bool = typer.Option(True, help="Also compare image chunking and codecs on a small store."),
+        root: Optional[Path] = typer.Option(None, help="Where to build the bench stores (default: a temp dir)."),
+    ) -> None:
+        """Appends/s and random 256-segment batch reads/s on a store of >= 10,000 segments."""
+        console = Console()
+        base = Path(root) if root else Path(tempfile.mkdtemp(prefix="ravla-bench-"))
+        rows = []
+        try:
+            runs = [dict(episodes=episodes)]
+            if variants:
+                runs += [dict(episodes=60, image_chunk=1, image_codec="zstd"),
+                         dict(episodes=60, image_chunk=16, image_codec="lz4"),
+                         dict(episodes=60, image_chunk=1, image_codec="lz4")]
+            for k, run in enumerate(runs):
+                d = base / f"run{k}"
+                opts = {key: v for key, v in run.items() if key != "episodes"}
+                r = measure(d, episodes=run["episodes"], frames=frames, size=image_size, batch=batch,
+                            batches=batches, horizon=16, stride=4, **opts)
+                rows.append(r)
+                shutil.rmtree(d, ignore_errors=True)
+        finally:
+            if root is None:
+                shutil.rmtree(base, ignore_errors=True)
+        table = Table(title="ravla bench store (zarr, local disk)")
+        for col in ("episodes", "segments", "image chunk / codec", "append ep/s", "append frames/s",
+                    "256-seg batch ms (p50/p90)", "batches/s", "segments/s", "disk MB", "ratio"):
+            table.add_column(col)
+        for r in rows:
+            o = r["store_options"]
+            table.add_row(str(r["episodes"]), str(r["segments"]),
+                          f"{o.get('image_chunk', 1)} / {o.get('image_codec', 'lz4')}",
+                          str(r["append_episodes_per_s"]), str(r["append_frames_per_s"]),
+                          f"{r['batch_read_median_ms']} / {r['batch_read_p90_ms']}", str(r["batches_per_s"]),
+                          str(r["segments_per_s"]), str(r["disk_mb"]), str(r["compression_ratio"]))
+        console.print(table)
+        console.print(json.dumps(rows), markup=False, highlight=False, soft_wrap=True)

@@ -1,0 +1,113 @@
+"""A plugin package outside the repo adds a kind by declaring an entry point; no file of ravla changes.
+
+The test writes a small distribution, installs it with pip into a directory of its own, and runs
+ravla in a subprocess with that directory on its path: exactly how a user's package is found.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+PYPROJECT = """
+[build-system]
+requires = ["setuptools>=68"]
+build-backend = "setuptools.build_meta"
+
+[project]
+name = "ravla-contrib-demo"
+version = "0.3.1"
+
+[project.entry-points."ravla.retrievers"]
+random-proj = "ravla_contrib_demo.retriever:RandomProjection"
+
+[project.entry-points."ravla.indexes"]
+broken = "ravla_contrib_demo.broken:BrokenIndex"
+"""
+
+RETRIEVER = '''
+"""A retriever that embeds tokens with a fixed random projection."""
+import torch
+from pydantic import Field
+from ravla.registry import Options
+
+
+class RandomProjection:
+    class Options(Options):
+        dim: int = Field(64, ge=1)
+        seed: int = 0
+
+    def __init__(self, options, **context):
+        g = torch.Generator().manual_seed(options.seed)
+        self.options = options
+        self.weight = None
+        self._g = g
+
+    def embed(self, tokens):  # (B, N, D) -> (B, dim)
+        if self.weight is None:
+            self.weight = torch.randn(tokens.shape[-1], self.options.dim, generator=self._g)
+        z = tokens.mean(1) @ self.weight
+        return torch.nn.functional.normalize(z, dim=-1)
+'''
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("contrib")
+    pkg = root / "src" / "ravla_contrib_demo"
+    pkg.mkdir(parents=True)
+    (root / "src" / "pyproject.toml").write_text(PYPROJECT)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "retriever.py").write_text(RETRIEVER)
+    (pkg / "broken.py").write_text("import not_a_real_module_xyz\n")
+    site = root / "site"
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                        "--no-index", "--target", str(site), str(root / "src")], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    return site
+
+
+def run(site: Path, *args: str, code: str | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    cmd = [sys.executable, "-c", code] if code else [sys.executable, "-m", "ravla.cli", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+
+
+@pytest.mark.slow
+def test_listed_with_its_distribution_and_options(site):
+    r = run(site, "plugins")
+    assert r.returncode == 0, r.stderr
+    row = next(line for line in r.stdout.splitlines() if "random-proj" in line)
+    assert "ravla-contrib-demo" in row and "dim=64" in row
+    # the broken plugin is reported by name with its error, and the rest still load
+    assert "indexes/broken (ravla-contrib-demo" in r.stderr and "not_a_real_module_xyz" in r.stderr
+    assert any("action-aware" in line and "failed" not in line for line in r.stdout.splitlines())
+
+
+@pytest.mark.slow
+def test_usable_from_a_spec(site, tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("name: contrib\nretriever: {kind: random-proj, dim: 32}\n")
+    code = textwrap.dedent(f"""
+        import torch, ravla
+        from ravla.registry import registry
+        spec = ravla.load_spec({str(spec)!r})
+        r = registry().build("retrievers", spec.retriever)
+        z = r.embed(torch.randn(3, 5, 16))
+        print(spec.retriever.kind, spec.retriever.options.dim, tuple(z.shape))
+    """)
+    r = run(site, code=code)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["random-proj", "32", "(3,", "32)"]
+    spec.write_text("name: contrib\nretriever: {kind: random-proj, dims: 32}\n")
+    r = run(site, "validate", str(spec))
+    assert r.returncode == 2 and "retriever.dims: extra field not permitted" in r.stderr
+    spec.write_text("name: contrib\nindex: {kind: broken}\n")
+    r = run(site, "validate", str(spec))
+    assert r.returncode == 2 and "index.kind: indexes kind 'broken' from ravla-contrib-demo failed to load" in r.stderr

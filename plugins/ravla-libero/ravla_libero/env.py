@@ -1,0 +1,114 @@
+"""One LIBERO task instance (task, seed) behind ravla's ``Env`` protocol.
+
+Which initial state a seed gets:
+- eval seeds (``seed >= SEED_BASE["eval"]``): upstream's fixed init state number
+  ``(seed - SEED_BASE["eval"]) % 50``, set exactly as upstream's evaluation does (seed, reset,
+  ``set_init_state``), so trial i of an evaluation is LIBERO's trial i;
+- train and context seeds: a fresh placement drawn by the task's own bddl samplers (``env.seed(seed)``
+  then ``reset``), the same distribution upstream drew its init states from, so a context
+  demonstration never starts where an evaluation episode starts.
+
+Upstream's traps handled here: ``env.sim`` is replaced on every hard reset, so it is never cached
+(we also build with ``hard_reset=False``, which keeps one sim per env and makes reset 3× faster);
+images are flipped right side up in :mod:`ravla_libero.observation`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ravla.embodiment import SEED_BASE, Observation, TaskInfo
+from ravla_libero.observation import CAMERAS, observation
+from ravla_libero.suites import LiberoTask
+
+log = logging.getLogger(__name__)
+
+NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)  # hold still, gripper open
+
+
+def build_control_env(task: LiberoTask, *, cameras: tuple[str, ...], image_size: int, render: bool) -> Any:
+    """LIBERO's ``ControlEnv`` for a task: Panda, OSC_POSE, 20 Hz (upstream's defaults)."""
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    kwargs: dict[str, Any] = dict(
+        bddl_file_name=str(task.bddl), hard_reset=False, has_renderer=False, control_freq=20,
+        horizon=10_000, ignore_done=True,  # ravla counts steps itself (TaskInfo.max_steps)
+    )
+    if render and cameras:
+        kwargs.update(has_offscreen_renderer=True, use_camera_obs=True,
+                      camera_names=[CAMERAS[c] for c in cameras], camera_heights=image_size,
+                      camera_widths=image_size)
+    else:
+        kwargs.update(has_offscreen_renderer=False, use_camera_obs=False, camera_names=[])
+    return ControlEnv(**kwargs)
+
+
+def init_index(seed: int) -> int | None:
+    """Upstream init-state number for an eval seed, None for train/context seeds (sampled placement)."""
+    return (seed - SEED_BASE["eval"]) % 50 if seed >= SEED_BASE["eval"] else None
+
+
+class LiberoEnv:
+    """Observation: ``{"images": {cam: (H, W, 3) uint8}, "state": (8,) float32, "instruction": str}``;
+    action (7,) OSC_POSE deltas in [-1, 1] (see :mod:`ravla_libero.observation`)."""
+
+    def __init__(self, task: LiberoTask, seed: int, control: Any, *, cameras: tuple[str, ...],
+                 init_state: np.ndarray | None, settle_steps: int, no_reflections: bool,
+                 release: Callable[[Any], None]):
+        self.libero_task = task
+        self.task: TaskInfo = task.info
+        self.seed = seed
+        self._control = control
+        self._cameras = cameras
+        self._init_state = init_state
+        self._settle_steps = settle_steps
+        self._no_reflections = no_reflections
+        self._release = release
+        self.raw: dict[str, np.ndarray] = {}  # LIBERO's last raw observation (privileged, for experts)
+
+    @property
+    def robosuite_env(self) -> Any:
+        """The live robosuite env (its ``.sim`` may change on reset: read it through here, every time)."""
+        if self._control is None:
+            raise RuntimeError("LiberoEnv used after close()")
+        return self._control.env
+
+    def reset(self) -> Observation:
+        c = self._control
+        c.seed(self.seed)  # LIBERO seeds numpy's global RNG; fixtures are placed from it even for init states
+        raw = c.reset()
+        if self._no_reflections:
+            # Reflective materials cost a second render pass in the kitchen scenes (see docs).
+            c.env.sim.model.mat_reflectance[:] = 0
+        if self._init_state is not None:
+            raw = c.set_init_state(self._init_state)
+        for _ in range(self._settle_steps):  # let objects settle, as upstream evaluations do
+            raw, _, _, _ = c.step(NOOP)
+        self.raw = raw
+        return observation(raw, self._cameras, self.task.instruction)
+
+    def step(self, action: np.ndarray) -> Observation:
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)  # (7,)
+        self.raw, _, _, _ = self._control.step(a)
+        return observation(self.raw, self._cameras, self.task.instruction)
+
+    def success(self) -> bool:
+        return bool(self._control.check_success())  # LIBERO's own goal check
+
+    def holds(self, predicate: tuple[str, ...]) -> bool:
+        """Whether one bddl predicate, e.g. ``("open", "wooden_cabinet_1_middle_region")``, holds now."""
+        return bool(self.robosuite_env._eval_predicate(list(predicate)))
+
+    def subgoal(self) -> bool:
+        """The first conjunct of a multi-part goal (libero_10); the whole goal otherwise."""
+        goal = self.libero_task.goal
+        return self.holds(goal[0]) if len(goal) > 1 else self.success()
+
+    def close(self) -> None:
+        if self._control is not None:
+            self._release(self._control)
+            self._control = None

@@ -91,6 +91,8 @@ class EvaluateSpec(Section):
     video_stride: int = Field(2, ge=1)  # record every n-th control step for the rollout videos
     alignment_tolerance: int = Field(1, ge=0)  # retrieval alignment counts a hit within ± this many strides (§9)
     expert_reference: bool = False  # add an "expert" row: the scripted expert on the same seeds (upper bound)
+    latency_ks: list[int] = Field(default_factory=lambda: [1, 2, 4, 8])  # K of the latency-vs-K curve (figure 6)
+    latency_runs: int = Field(20, ge=0)  # chunks timed per K (0: no curve; the rollouts' latency is still kept)
 
 
 class Spec(Section):

@@ -61,6 +61,8 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
             "trials": [t.dump() for t in trials],
             "latency_ms": _merge_stats([p["latency_ms"] for p in parts]),
             "sctx": _merge_stats([p["sctx"] for p in parts if p.get("sctx")]) or None,
+            "latency_by_k": {k: _merge_stats([(p.get("latency_by_k") or {}).get(k) for p in parts])
+                             for k in sorted({k for p in parts for k in (p.get("latency_by_k") or {})}, key=int)},
             "alignment": _merge_alignment([p["alignment"] for p in parts if p.get("alignment")]),
             "retrieval_same_task": _mean([p.get("retrieval_same_task") for p in parts]),
             "videos": [{**v, "fold": i} for i, p in enumerate(parts) for v in p.get("videos", [])],

@@ -44,26 +44,38 @@ def success_per_task(evaluation: dict[str, Any], path: Path) -> Path:
 
 
 def latency_vs_k(evaluation: dict[str, Any], path: Path) -> Path:
-    lines: dict[str, list[tuple[int, float, float, float, str]]] = {}
+    """One curve per method timed at several K (its context hooks); else one point per method at its K,
+    joined per grounding scheme."""
+    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
+    points: dict[str, list[tuple[int, float, float, float, str]]] = {}
+    drawn = 0
     for name, m in evaluation["methods"].items():
+        curve = {int(k): v for k, v in (m.get("latency_by_k") or {}).items() if v.get("n")}
+        if len(curve) > 1:
+            ks = sorted(curve)
+            med = np.array([curve[k]["median"] for k in ks])
+            err = np.stack([med - [curve[k]["p10"] for k in ks], np.array([curve[k]["p90"] for k in ks]) - med])
+            ax.errorbar(ks, med, yerr=err, marker="o", capsize=3, label=name)
+            drawn += 1
+            continue
         lat = m["latency_ms"]
         if m.get("k") is None or not lat.get("n"):
             continue
         scheme = (m.get("grounding") or {}).get("kind", m.get("kind", "?"))
-        lines.setdefault(scheme, []).append((int(m["k"]), lat["median"], lat["p10"], lat["p90"], name))
-    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
-    for scheme, pts in sorted(lines.items()):
+        points.setdefault(scheme, []).append((int(m["k"]), lat["median"], lat["p10"], lat["p90"], name))
+    for scheme, pts in sorted(points.items()):
         pts.sort()
         k = np.array([p[0] for p in pts])
         med = np.array([p[1] for p in pts])
         err = np.stack([med - np.array([p[2] for p in pts]), np.array([p[3] for p in pts]) - med])
-        ax.errorbar(k, med, yerr=err, marker="o", capsize=3, label=scheme)
+        ax.errorbar(k, med, yerr=err, marker="s", linestyle="--", capsize=3, label=f"{scheme} (rollouts)")
         for p in pts:
             ax.annotate(p[4], (p[0], p[1]), fontsize=6, xytext=(3, 3), textcoords="offset points")
-    ax.set_xlabel("retrieved segments K")
-    ax.set_ylabel("latency per chunk, ms (median, p10–p90)")
+        drawn += 1
+    ax.set_xlabel("context segments K")
+    ax.set_ylabel("latency per chunk, ms (median, p10-p90)")
     ax.set_title("latency per action chunk vs K")
-    if lines:
+    if drawn:
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path)

@@ -201,16 +201,31 @@ def retrieval_table(evaluation: dict[str, Any]) -> str:
         rows.append([name, retriever if m.get("k") else "–", _f(a.get("accuracy")),
                      str(a.get("segments", "–")), _f(same)])
     return _md(["Method", "Retriever", "Alignment accuracy (±1 stride)", "segments", "retrieved from the same task"],
-               rows)
+               rows, ["l", "l", "r", "r", "r"])
 
 
 def latency_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
         lat = m["latency_ms"]
-        rows.append([name, "–" if m.get("k") is None else str(m["k"]), _f(lat.get("median"), 1),
-                     _f(lat.get("p10"), 1), _f(lat.get("p90"), 1), str(lat.get("n", 0))])
+        rows.append([name, "–" if m.get("k") is None else str(m["k"]), _f(lat.get("median"), 2),
+                     _f(lat.get("p10"), 2), _f(lat.get("p90"), 2), str(lat.get("n", 0))])
     return _md(["Method", "K", "median ms", "p10", "p90", "chunks"], rows)
+
+
+def latency_k_table(evaluation: dict[str, Any]) -> str | None:
+    curves = {n: m["latency_by_k"] for n, m in evaluation["methods"].items() if m.get("latency_by_k")}
+    if not curves:
+        return None
+    ks = sorted({int(k) for c in curves.values() for k in c})
+    rows = []
+    for name, c in curves.items():
+        cells = []
+        for k in ks:
+            v = c.get(str(k)) or {}
+            cells.append(_f(v.get("median"), 1) if v.get("n") else ("refused" if v.get("error") else "–"))
+        rows.append([name, *cells])
+    return _md(["Method", *[f"K={k} ms" for k in ks]], rows)
 
 
 def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: dict[str, Path],
@@ -218,13 +233,15 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     tasks = evaluation["held_out"]
     v = info.get("versions", {})
     total = sum(s for s in (info.get("stage_seconds") or {}).values() if s)
-    parts = [
-        f"# ravla report: {info.get('name')}",
-        "",
-        f"Generated {info.get('generated')}. Spec hash `{str(info.get('spec_hash'))[:16]}`. "
-        f"ravla {v.get('ravla', '?')}, torch {v.get('torch', '?')}, mujoco {v.get('mujoco', '?')}, "
-        f"python {v.get('python', '?')}.",
-    ]
+    head = []
+    if info.get("generated"):
+        head.append(f"Generated {info['generated']}.")
+    if isinstance(info.get("spec_hash"), str):
+        head.append(f"Spec hash `{info['spec_hash'][:16]}`.")
+    if v:
+        head.append(", ".join(f"{d} {v[d]}" for d in ("ravla", "ravla-ur5e", "torch", "mujoco", "python") if d in v)
+                    + ".")
+    parts = [f"# ravla report: {info.get('name')}", "", " ".join(head)]
     if info.get("command"):
         parts += ["", f"Command: `{info['command']}`"]
     if total:
@@ -270,6 +287,12 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "## Latency per action chunk (retrieval included)",
         "",
         latency_table(evaluation),
+    ]
+    lk = latency_k_table(evaluation)
+    if lk:
+        parts += ["", "Median latency per chunk with K segments given explicitly (figure 6; "
+                  "random buffer segments, after a warm-up call):", "", lk]
+    parts += [
         "",
         "## Figures",
         "",

@@ -29,6 +29,7 @@ from ravla.compose import StageContext
 from ravla.embodiment import SEED_BASE, Embodiment
 from ravla.errors import RavlaError
 from ravla.evaluate.alignment import buffer_alignment
+from ravla.evaluate.latency import latency_by_k
 from ravla.evaluate.metrics import rates, summary_stats
 from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
@@ -186,6 +187,7 @@ def evaluate_methods(
             "trials": [t.dump() for t in trials],
             "latency_ms": summary_stats(latencies),
             "sctx": None,
+            "latency_by_k": {},
             "alignment": None,
             "retrieval_same_task": _same_task(results),
             "videos": _save_videos(name, results, video_dir) if ev.videos else [],
@@ -194,6 +196,8 @@ def evaluate_methods(
             obs = [o for r in results for o in r.observations]
             log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))
             record["sctx"] = contextual_sensitivity(policy, obs, ev.sctx_samples, seed=seed)
+            if info.get("k"):  # a method that uses context: time it at other K too (figure 6)
+                record["latency_by_k"] = latency_by_k(policy, obs, ev.latency_ks, ev.latency_runs, seed=seed)
         if alignment is not None and info.get("kind") == "method":
             record["alignment"] = alignment(policy)
         record["seconds"] = time.perf_counter() - t0

@@ -115,9 +115,27 @@ def _collect(stream: Iterator[tuple[int, RolloutResult]], total: int,
     done = 0
     for i, res in progress(stream, total=total, desc=desc):
         out[i] = res
+        _keep_video_candidates(out, i)
         done += 1
         if done == total or done % max(1, total // 10) == 0:
             elapsed = time.perf_counter() - t0
             left = elapsed / done * (total - done)
             log.info("%s: %d/%d trials, %.0f s elapsed, about %.0f s left", desc, done, total, elapsed, left)
     return [r for r in out if r is not None]
+
+
+def _keep_video_candidates(out: list[RolloutResult | None], i: int) -> None:
+    """Frames are kept only for the lowest-seed success and failure of each task (the report's
+    videos); the others are dropped as results arrive, so memory stays small for long evaluations."""
+    new = out[i]
+    if new is None or new.frames is None:
+        return
+    key = (new.trial.task, new.trial.success)
+    for j, old in enumerate(out):
+        if j == i or old is None or old.frames is None or (old.trial.task, old.trial.success) != key:
+            continue
+        if old.trial.seed < new.trial.seed:
+            new.frames = None
+        else:
+            old.frames = None
+        return

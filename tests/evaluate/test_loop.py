@@ -95,6 +95,8 @@ def test_report_files_exist_and_parse(tmp_path):
         ev=ev, out_dir=tmp_path / "evaluate")
     assert evaluation["methods"]["copy"]["sctx"]["mean"] > 0
     assert evaluation["methods"]["copy"]["retrieval_same_task"] is not None
+    assert sorted(evaluation["methods"]["copy"]["latency_by_k"], key=int) == ["1", "2", "4", "8"]
+    assert evaluation["methods"]["zero"]["latency_by_k"] == {}  # no context hooks, no curve
     out = tmp_path / "report"
     summary = write_report(evaluation, out, info={"name": "toy", "versions": {}}, evaluation_dir=tmp_path / "evaluate")
     results = json.loads((out / "results.json").read_text())

@@ -31,7 +31,9 @@ def synthetic_episode(i: int, T: int, size: int) -> Episode:
     """Images like a CPU render of a tabletop: smooth shading, flat regions, a moving object."""
     rng = np.random.default_rng(i)
     yy, xx = np.mgrid[0:size, 0:size]
-    base = np.stack([(yy * 255 // size), (xx * 255 // size), np.full_like(yy, 90)], -1).astype(np.uint8)
+    # shading in bands, as a lit table and wall render; flat colours compress like real frames
+    base = np.stack([(yy * 255 // size) // 24 * 24, (xx * 255 // size) // 24 * 24, np.full_like(yy, 90)], -1)
+    base = base.astype(np.uint8)
     data: dict[str, np.ndarray] = {
         "action": rng.normal(size=(T, 7)).astype(np.float32),
         "state": rng.normal(size=(T, 13)).astype(np.float32),

@@ -1,0 +1,1 @@
+"""The real UR5e through ur_rtde: backend, safety, watchdog, gripper client, loopback controller."""

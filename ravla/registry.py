@@ -96,7 +96,7 @@ class Registry:
             except Exception as exc:  # a broken plugin must not break the others
                 info.plugin = None
                 info.error = f"{type(exc).__name__}: {exc}"
-                log.warning("plugin %s '%s' (%s) failed to load: %s", info.group, info.kind,
+                log.debug("plugin %s '%s' (%s) failed to load: %s", info.group, info.kind,
                             info.distribution, info.error)
         return info.plugin
 

@@ -1,0 +1,233 @@
+"""One task instance of the MuJoCo twin: reset, a 10 Hz end-effector-delta step, predicates.
+
+Action, float32 (7,), in the task frame (``robot.BASE_TO_TASK``; x from the robot into the workspace,
+z up, table top at z = 0):
+
+    [dx, dy, dz]      TCP translation, m, clipped to +-MAX_DPOS per axis per step
+    [drx, dry, drz]   TCP rotation as axis-angle, rad, applied on the left (R' = exp(dr) R),
+                      norm clipped to MAX_DROT per step
+    gripper           -1 fully open (85 mm) ... +1 closed with full force; linear in between
+
+State, float32 (13,): 6 joint angles (rad), TCP position (3, m, task frame), TCP rotation as
+axis-angle relative to the tool-down frame, rotvec(TOOL_DOWN^T R) (3, rad; zero when the gripper
+points straight down with fingers closing along y), gripper pad gap (1, m, 0..0.085).
+
+A step: target pose = measured TCP pose + action, joint targets from IK (mink) starting at the
+measured joints, then ``SUBSTEPS`` physics steps with the servo set-points ramped to the targets
+over the first half of them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ravla.embodiment import TaskInfo
+from ravla.errors import RavlaError
+from ravla_ur5e import gl, robot
+from ravla_ur5e.scene import SUBSTEPS, Scene
+
+import mujoco  # noqa: E402  (after ravla_ur5e.scene chose MUJOCO_GL)
+
+from ravla_ur5e.ik import TcpIK  # noqa: E402
+from ravla_ur5e.rotation import mat_to_rotvec, rotvec_to_mat  # noqa: E402
+
+if TYPE_CHECKING:
+    from ravla_ur5e.tasks import TaskDef
+
+log = logging.getLogger(__name__)
+
+MAX_DPOS = 0.05  # m per step (0.5 m/s at 10 Hz, inside the UR5e's 1 m/s tool speed limit)
+MAX_DROT = 0.5  # rad per step
+WORKSPACE = np.array([[0.15, -0.55, 0.005], [0.9, 0.55, 0.6]])  # TCP target box, m (task frame)
+STATE_NAMES = (*(f"q_{j}" for j in robot.JOINT_NAMES), "tcp_x", "tcp_y", "tcp_z", "tcp_rx", "tcp_ry", "tcp_rz",
+               "gripper_width")
+ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
+
+
+class SimEnv:
+    """One (task, seed): the scene, objects and arm perturbation are fixed by the seed."""
+
+    def __init__(self, task: "TaskDef", seed: int, *, image_size: int, cameras: tuple[str, ...],
+                 render: bool = True, init_joint_noise: float = 0.06):
+        self.taskdef = task
+        self.task: TaskInfo = task.info
+        self.seed = seed
+        self.cameras = tuple(cameras)
+        self.image_size = image_size
+        rng = np.random.default_rng([seed, _task_number(task.info.id)])
+        self.scene = Scene()
+        self.layout: dict[str, Any] = task.build(self.scene, rng)
+        self.q_init = np.asarray(robot.HOME) + rng.normal(0.0, init_joint_noise, 6)
+        self.model = self.scene.compile(image_size)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._arm_q = np.array([m.joint(j).qposadr[0] for j in robot.JOINT_NAMES])
+        self._arm_v = np.array([m.joint(j).dofadr[0] for j in robot.JOINT_NAMES])
+        self._finger_q = np.array([m.joint(f"finger_{s}").qposadr[0] for s in "lr"])
+        self._arm_act = np.array([m.actuator(j).id for j in robot.JOINT_NAMES])
+        self._finger_act = np.array([m.actuator(f"finger_{s}").id for s in "lr"])
+        self._tcp = m.site("tcp").id
+        self.robot_geoms = frozenset(
+            g for g in range(m.ngeom)
+            if m.body(m.geom_bodyid[g]).name in ("link4", "link5", "link6", "hand", "finger_l", "finger_r"))
+        self.pad_geoms = (m.geom("pad_l").id, m.geom("pad_r").id)
+        self.ik = TcpIK()
+        self._renderer = None
+        if render:
+            missing = [c for c in self.cameras if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0]
+            if missing:
+                raise RavlaError(f"unknown camera(s) {', '.join(missing)}; cameras: agentview, wrist",
+                                 where="embodiment.cameras")
+            gl.require()
+            self._renderer = mujoco.Renderer(m, image_size, image_size)
+        self.render_enabled = render
+        self.steps = 0
+        self._subgoal_reached = False
+        self._gripper_cmd = -1.0
+        self._geom_cache: dict[str, frozenset[int]] = {}
+
+    # -- the Env protocol ------------------------------------------------------------------------
+    def reset(self) -> dict[str, Any]:
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self._arm_q] = self.q_init
+        d.qpos[self._finger_q] = robot.FINGER_STROKE
+        for joint, value in self.scene.init.items():
+            d.qpos[m.joint(joint).qposadr[0]] = value
+        d.ctrl[self._arm_act] = self.q_init
+        d.ctrl[self._finger_act] = robot.FINGER_STROKE
+        mujoco.mj_forward(m, d)
+        for _ in range(SUBSTEPS):  # let objects settle on the table
+            mujoco.mj_step(m, d)
+        self.steps = 0
+        self._subgoal_reached = False
+        self._gripper_cmd = -1.0
+        return self.observe()
+
+    def step(self, action: np.ndarray) -> dict[str, Any]:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,) or not np.isfinite(a).all():
+            raise RavlaError(f"action must be 7 finite numbers [dx,dy,dz,drx,dry,drz,gripper], got {a.shape}")
+        m, d = self.model, self.data
+        dpos = np.clip(a[:3], -MAX_DPOS, MAX_DPOS)
+        drot = a[3:6]
+        n = float(np.linalg.norm(drot))
+        if n > MAX_DROT:
+            drot = drot * (MAX_DROT / n)
+        grip = float(np.clip(a[6], -1.0, 1.0))
+        pos, rot = self.tcp_pose()
+        target_pos = np.clip(pos + dpos, WORKSPACE[0], WORKSPACE[1])
+        target_rot = rotvec_to_mat(drot) @ rot
+        q0 = d.qpos[self._arm_q].copy()
+        q1 = self.ik.solve(q0, target_pos, target_rot)
+        # -1 → fully open; +1 → aim past closed so that the servo force saturates on the object
+        finger = robot.FINGER_STROKE * (1 - grip) / 2 - robot.FINGER_SQUEEZE * (1 + grip) / 2
+        d.ctrl[self._finger_act] = finger
+        self._gripper_cmd = grip
+        ramp = SUBSTEPS // 2
+        for k in range(SUBSTEPS):
+            alpha = min(1.0, (k + 1) / ramp)
+            d.ctrl[self._arm_act] = q0 + alpha * (q1 - q0)
+            mujoco.mj_step(m, d)
+        self.steps += 1
+        if not self._subgoal_reached and self.taskdef.subgoal(self):
+            self._subgoal_reached = True
+        return self.observe()
+
+    def success(self) -> bool:
+        return bool(self.taskdef.success(self))
+
+    def subgoal(self) -> bool:
+        """Whether the sub-goal was reached at any step so far (the paper's table 2 counts it so)."""
+        return self._subgoal_reached or bool(self.taskdef.subgoal(self))
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- observation -----------------------------------------------------------------------------
+    def observe(self) -> dict[str, Any]:
+        images = {c: self.render(c) for c in self.cameras} if self.render_enabled else {}
+        return {"images": images, "state": self.state(), "instruction": self.task.instruction}
+
+    def render(self, camera: str) -> np.ndarray:
+        """uint8 (H, W, 3) from ``camera``."""
+        if self._renderer is None:
+            raise RavlaError("this environment was made with render=False")
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render().copy()
+
+    def state(self) -> np.ndarray:
+        """float32 (13,): joints (6), TCP position (3), TCP rotation vs tool-down (3), gripper gap (1)."""
+        pos, rot = self.tcp_pose()
+        r = mat_to_rotvec(robot.TOOL_DOWN.T @ rot)
+        return np.concatenate([self.data.qpos[self._arm_q], pos, r, [self.gripper_width()]]).astype(np.float32)
+
+    # -- privileged state, for predicates and experts ---------------------------------------------
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        d = self.data
+        return d.site_xpos[self._tcp].copy(), d.site_xmat[self._tcp].reshape(3, 3).copy()
+
+    def gripper_width(self) -> float:
+        return float(np.clip(self.data.qpos[self._finger_q], 0.0, robot.FINGER_STROKE).sum())
+
+    def body_pos(self, name: str) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+    def body_yaw(self, name: str) -> float:
+        x = self.data.body(name).xmat.reshape(3, 3)[:, 0]
+        return float(np.arctan2(x[1], x[0]))
+
+    def joint(self, name: str) -> float:
+        return float(self.data.joint(name).qpos[0])
+
+    def contacts(self) -> list[tuple[int, int]]:
+        c = self.data.contact
+        n = self.data.ncon
+        return list(zip(c.geom1[:n].tolist(), c.geom2[:n].tolist()))
+
+    def geoms_of(self, body: str) -> frozenset[int]:
+        """Geom ids of ``body`` and its descendants."""
+        if body in self._geom_cache:
+            return self._geom_cache[body]
+        m = self.model
+        root = m.body(body).id
+        ids = set()
+        for g in range(m.ngeom):
+            b = int(m.geom_bodyid[g])
+            while b not in (0, root):
+                b = int(m.body_parentid[b])
+            if b == root:
+                ids.add(g)
+        self._geom_cache[body] = frozenset(ids)
+        return self._geom_cache[body]
+
+    def touching(self, geoms: frozenset[int]) -> bool:
+        """Whether any robot geom touches any of ``geoms``."""
+        rg = self.robot_geoms
+        return any((a in rg and b in geoms) or (b in rg and a in geoms) for a, b in self.contacts())
+
+    def held(self, body: str) -> bool:
+        """Both finger pads touch ``body`` and the gripper is commanded closed."""
+        geoms = self.geoms_of(body)
+        pads = set()
+        for a, b in self.contacts():
+            if a in self.pad_geoms and b in geoms:
+                pads.add(a)
+            elif b in self.pad_geoms and a in geoms:
+                pads.add(b)
+        return len(pads) == 2 and self._gripper_cmd > 0
+
+
+def _task_number(task_id: str) -> int:
+    """A stable integer of the task id, so two tasks with one seed get different layouts."""
+    return int.from_bytes(hashlib.sha256(task_id.encode()).digest()[:4], "little")
+
+
+Predicate = Callable[[SimEnv], bool]

@@ -79,6 +79,7 @@ class TrainSpec(Section):
     lr: float = Field(3e-4, gt=0)
     weight_decay: float = Field(1e-4, ge=0)
     threads: int = Field(2, ge=1)  # torch intra-op threads
+    grad_clip: float = Field(1.0, gt=0)  # max gradient norm (GR00T N1.5's fine-tuning default)
 
 
 class EvaluateSpec(Section):

@@ -1,0 +1,118 @@
+"""The composed policy: backbone + retriever + context buffer + grounding + action head.
+
+    policy = ravla.load_policy(store, "ra-vla")            # retrieves from the 'context' buffer
+    out = policy.infer({"images": {"front": img, "wrist": img2}, "state": s, "instruction": "close the drawer"})
+    out["actions"]        # (h, action_dim) float32, embodiment units: the action chunk A_t
+    out["segment_ids"]    # (K,) int64 rows of the buffer that were retrieved (−1: none), best first
+    out["scores"]         # (K,) float32 their cosine similarity to the query key
+    out["segment_tasks"], out["segment_episodes"], out["segment_t"]   # provenance of those rows
+    out["distance"]       # ℓ2 distance to the nearest segment in retrieval space (RICL's d)
+
+    policy.infer(obs, context=ids)                   # explicit context: buffer rows (K,), e.g.
+    policy.infer(obs, context=policy.random_context(rng))   # random context, for S_ctx (table 3)
+    policy.reset()                                   # start of an episode: re-seeds the noise
+    policy.metadata()                                # action/observation spec, normalisation, horizon, spec hash
+
+An observation may carry ``"context_ids"`` instead of the keyword (for clients over the wire).
+Observations follow ``ravla.embodiment``: ``{"images": {camera: uint8 (H, W, 3)}, "state":
+float32 (state_dim,), "instruction": str}``. Nothing is batched: one observation, one chunk.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from ravla.errors import RavlaError
+from ravla.grounding.base import Grounding
+from ravla.policy.context import ContextTable
+from ravla.policy.head import ActionHead
+from ravla.policy.normalize import Normalizer
+
+
+class Policy:
+    def __init__(self, *, backbone: Any, retriever: Any, head: ActionHead, grounding: Grounding,
+                 table: ContextTable | None, index: Any, normalization: dict[str, Any], meta: dict[str, Any],
+                 rows: np.ndarray | None = None, seed: int = 0, steps: int | None = None):
+        self.backbone, self.retriever, self.head, self.grounding = backbone, retriever, head, grounding
+        self.table, self.index = table, index
+        self.rows = rows if rows is not None else (np.arange(len(table)) if table is not None else np.zeros(0, np.int64))
+        self.normalization = normalization
+        self.norm_s, self.norm_a = Normalizer(normalization["state"]), Normalizer(normalization["action"])
+        self._meta = meta
+        self.seed, self.steps = seed, steps or head.spec.denoising_steps
+        self.k = grounding.k if grounding.uses_context else 0
+        if self.k and (table is None or len(table) == 0):
+            raise RavlaError(f"method '{meta.get('method')}' needs a context buffer, and its buffer is empty",
+                             where=str(meta.get("buffer")))
+        self.reset()
+
+    def reset(self) -> None:
+        self._gen = torch.Generator().manual_seed(self.seed)
+
+    def metadata(self) -> dict[str, Any]:
+        return dict(self._meta)
+
+    def random_context(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        """K buffer rows drawn uniformly (without replacement where the buffer allows): (K,) int64."""
+        rng = rng or np.random.default_rng()
+        n = len(self.rows)
+        return self.rows[rng.choice(n, size=self.k, replace=n < self.k)].astype(np.int64)
+
+    def _local(self, context: Any) -> np.ndarray:
+        """Buffer rows → positions in the loaded (possibly task-filtered) table."""
+        want = np.asarray(context, dtype=np.int64).reshape(-1)
+        pos = {int(r): i for i, r in enumerate(self.rows)}
+        missing = [int(r) for r in want if r >= 0 and int(r) not in pos]
+        if missing:
+            raise RavlaError(f"context row(s) {missing[:5]} not in the loaded buffer ({len(self.rows)} rows)",
+                             where="context")
+        return np.array([pos[int(r)] if r >= 0 else -1 for r in want], dtype=np.int64)
+
+    @torch.no_grad()
+    def infer(self, obs: dict[str, Any], *, context: Any = None) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        for key in ("images", "state", "instruction"):
+            if key not in obs:
+                raise RavlaError(f"observation has no '{key}' (keys: {', '.join(obs)})", where="obs")
+        if context is None and obs.get("context_ids") is not None:
+            context = obs["context_ids"]
+        images = {c: torch.as_tensor(np.asarray(v))[None] for c, v in obs["images"].items()}
+        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)).reshape(1, -1)
+        if state.shape[1] != self.head.state_dim:
+            raise RavlaError(f"state has {state.shape[1]} dims, the policy expects {self.head.state_dim}",
+                             where="obs.state")
+        tok, h, m = self.backbone(images, [str(obs["instruction"])])
+        ctx, local, scores = None, np.zeros((1, 0), np.int64), np.zeros((1, 0), np.float32)
+        t_ret = 0.0
+        if self.k:
+            t1 = time.perf_counter()
+            z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (1, key_dim)
+            if context is None:
+                scores, local = self.index.search(z.numpy(), self.k)
+            else:
+                local = self._local(context)[None]
+                safe = np.maximum(local, 0)
+                scores = np.where(local >= 0, (z @ self.table.keys[safe[0]].T).numpy(), -np.inf).astype(np.float32)
+            t_ret = time.perf_counter() - t1
+            ctx = self.table.gather(local, z)
+        a = self.head.sample(h, m, self.norm_s(state), ctx, self.grounding, steps=self.steps, generator=self._gen)
+        actions = self.norm_a.inverse(a)[0].numpy().astype(np.float32)  # (h, action_dim)
+        valid = local[0] >= 0
+        rows = np.where(valid, self.rows[np.maximum(local[0], 0)] if len(self.rows) else -1, -1).astype(np.int64)
+        out: dict[str, Any] = {
+            "actions": actions,
+            "segment_ids": rows,
+            "scores": np.asarray(scores[0], dtype=np.float32),
+            "distance": float(ctx.distance[0]) if ctx is not None else float("nan"),
+            "timing": {"total_s": time.perf_counter() - t0, "retrieval_s": t_ret},
+        }
+        if self.table is not None and self.k:
+            safe = np.maximum(local[0], 0)
+            out["segment_tasks"] = [str(self.table.task[i]) if v else "" for i, v in zip(safe, valid)]
+            out["segment_episodes"] = np.where(valid, self.table.episode[safe], -1)
+            out["segment_t"] = np.where(valid, self.table.t[safe], -1)
+        return out

@@ -1,0 +1,94 @@
+"""The ``encode`` stage: H' = f_φ(V', L') for every segment of every episode, once (sec. 3.1).
+
+For the train split (train tasks) and the context split (held-out tasks' buffer demonstrations)
+it caches, under ``encode/<split>/``, per segment: the backbone's input tokens (what the retriever
+reads), the features H' (padding rows zero), s', A' in raw units, the chunk mask and provenance.
+``fit-retriever`` turns these into the context buffers; no later stage runs the backbone on a
+buffer segment again.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ravla.compose import StageContext
+from ravla.policy import checkpoint
+from ravla.train.pretrain import train_episodes
+from ravla.train.segments import Segments, read_images, segments_of
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("train", "context")
+BATCH = 64
+ARRAYS = ("tokens", "token_mask", "is_text", "features", "states", "chunks", "mask", "episode", "t", "task", "frame")
+
+
+def load_backbone(ctx_or_dir: Any) -> tuple[Any, dict[str, Any]]:
+    d = ctx_or_dir.stage_dir("pretrain") if hasattr(ctx_or_dir, "stage_dir") else Path(ctx_or_dir)
+    payload = checkpoint.load(d / "backbone.pt")
+    return checkpoint.build_plugin(payload, cameras=payload["cameras"], image_size=tuple(payload["image_size"])), payload
+
+
+@torch.no_grad()
+def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode"
+                    ) -> dict[str, np.ndarray]:
+    tokens, tmask, feats = [], [], []
+    starts = range(0, len(seg), BATCH)
+    it = progress(starts, total=len(starts), desc=desc) if progress else starts
+    is_text = None
+    for s in it:
+        ids = np.arange(s, min(s + BATCH, len(seg)))
+        imgs = {c: torch.from_numpy(a) for c, a in read_images(episodes, seg, ids).items()}
+        tok, h, _ = backbone(imgs, [seg.instruction[i] for i in ids])
+        tokens.append(tok.tokens.numpy())
+        tmask.append(tok.mask.numpy())
+        feats.append(h.numpy())
+        is_text = tok.is_text.numpy()
+    return {"tokens": np.concatenate(tokens).astype(np.float32), "token_mask": np.concatenate(tmask),
+            "is_text": is_text, "features": np.concatenate(feats).astype(np.float32), "states": seg.states,
+            "chunks": seg.chunks, "mask": seg.mask, "episode": seg.episode, "t": seg.t,
+            "task": seg.task.astype(str), "frame": seg.frame}
+
+
+def save_split(d: Path, arrays: dict[str, np.ndarray], instructions: list[str]) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    for name in ARRAYS:
+        np.save(d / f"{name}.npy", arrays[name])
+    (d / "instructions.txt").write_text("\n".join(instructions))
+
+
+def load_split(d: Path) -> dict[str, np.ndarray]:
+    """The cached arrays of one split; ``task`` as str. Memory-mapped where large."""
+    out = {n: np.load(d / f"{n}.npy", mmap_mode="r" if n in ("tokens", "features") else None) for n in ARRAYS}
+    return out
+
+
+def run(ctx: StageContext) -> dict[str, Any]:
+    spec, store = ctx.spec, ctx.store
+    torch.set_num_threads(spec.pretrain.threads)
+    backbone, _ = load_backbone(ctx)
+    eps = store.episodes
+    train_idx = train_episodes(ctx)
+    held = ctx.tasks("held_out")
+    splits = {"train": train_idx, "context": eps.select(split="context", tasks=held)}
+    summary: dict[str, Any] = {}
+    for split, idx in splits.items():
+        d = ctx.dir / split
+        if not idx:
+            log.warning("encode: no %s episodes", split)
+            summary[split] = {"segments": 0, "episodes": 0}
+            if d.exists():
+                for f in d.iterdir():
+                    f.unlink()
+            continue
+        seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
+        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}")
+        save_split(d, arrays, seg.instruction)
+        summary[split] = {"segments": len(seg), "episodes": len(idx),
+                          "features": list(arrays["features"].shape[1:]), "tokens": list(arrays["tokens"].shape[1:])}
+    return summary

@@ -1,0 +1,217 @@
+"""The ``fit-retriever`` stage: behavioural alignment of the retriever (sec. 3.2), then the buffers.
+
+1. Behavioural pairs: for each train task, pairs of its demonstrations are aligned by DTW on their
+   action sequences (``ravla.data.dtw.aligned_pairs``); aligned segments are positives.
+2. A trainable retriever (``action-aware``) is trained with InfoNCE (τ from its options) on batches
+   of positive pairs, every other segment of the batch a negative. Others (``visual``, ``siglip2``)
+   are used as they are.
+3. Keys z' for every segment of the train and context splits; the context buffers are written with
+   ``store.write_buffer``: ``train`` and ``context`` for the spec's retriever, ``train@<id>`` and
+   ``context@<id>`` for a method's own retriever (``methods[i].retriever``).
+
+Its summary reports the retrieval alignment accuracy (DESIGN.md §9) on the held-out tasks'
+context demonstrations, for every retriever (and for a trainable one, before training too).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+
+from ravla.backbones.base import TokenBatch
+from ravla.compose import StageContext
+from ravla.data.dtw import aligned_pairs
+from ravla.policy import checkpoint
+from ravla.registry import PluginSpec, registry
+from ravla.retrievers.alignment import alignment_accuracy, info_nce
+from ravla.spec import MethodSpec, Spec
+from ravla.store.base import BufferData
+from ravla.train.encode import load_split
+from ravla.train.loop import train
+from ravla.train.segments import episode_actions
+
+log = logging.getLogger(__name__)
+
+MAX_PAIRS_PER_TASK = 256  # demonstration pairs aligned per task (all of them when fewer)
+BATCH = 256  # segments embedded at once when writing keys
+DEFAULT = "default"
+
+
+def retriever_id(spec: Spec, rs: PluginSpec | None) -> str:
+    """``default`` for the spec's retriever, else ``<kind>-<hash of its options>``."""
+    if rs is None or rs.dump() == spec.retriever.dump():
+        return DEFAULT
+    return f"{rs.kind}-{hashlib.sha256(json.dumps(rs.dump(), sort_keys=True).encode()).hexdigest()[:8]}"
+
+
+def method_retriever(spec: Spec, method: MethodSpec) -> tuple[str, PluginSpec]:
+    rid = retriever_id(spec, method.retriever)
+    return rid, spec.retriever if rid == DEFAULT else method.retriever
+
+
+def buffer_name(split: str, rid: str) -> str:
+    return split if rid == DEFAULT else f"{split}@{rid}"
+
+
+def retrievers(spec: Spec) -> dict[str, PluginSpec]:
+    out = {DEFAULT: spec.retriever}
+    for m in spec.methods:
+        rid, rs = method_retriever(spec, m)
+        out.setdefault(rid, rs)
+    return out
+
+
+def tokens_of(split: dict[str, np.ndarray], ids: np.ndarray) -> TokenBatch:
+    return TokenBatch(torch.from_numpy(np.asarray(split["tokens"][ids])), torch.from_numpy(split["token_mask"][ids]),
+                      torch.from_numpy(split["is_text"]))
+
+
+def images_of(episodes: Any, split: dict[str, np.ndarray], ids: np.ndarray, cameras: list[str]) -> dict[str, torch.Tensor]:
+    frames = split["frame"][ids]
+    return {c: torch.from_numpy(episodes.read(f"image.{c}", frames)) for c in cameras}
+
+
+def embed_all(retriever: Any, episodes: Any, split: dict[str, np.ndarray], cameras: list[str]) -> np.ndarray:
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(split["episode"]), BATCH):
+            ids = np.arange(s, min(s + BATCH, len(split["episode"])))
+            imgs = images_of(episodes, split, ids, cameras) if retriever.needs_images else None
+            out.append(retriever.embed(tokens_of(split, ids), imgs).numpy())
+    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, retriever.dim), np.float32)
+
+
+def episode_segments(split: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
+    """Episode → its segment rows, in time order."""
+    out: dict[int, list[int]] = {}
+    for row, e in enumerate(split["episode"]):
+        out.setdefault(int(e), []).append(row)
+    return {e: np.asarray(sorted(rows, key=lambda r: split["t"][r]), dtype=np.int64) for e, rows in out.items()}
+
+
+def dtw_pairs(episodes: Any, split: dict[str, np.ndarray], rng: np.random.Generator,
+              max_pairs_per_task: int = MAX_PAIRS_PER_TASK) -> np.ndarray:
+    """Positive pairs (P, 2) of segment rows, from DTW over pairs of demonstrations of one task."""
+    by_ep = episode_segments(split)
+    by_task: dict[str, list[int]] = {}
+    for e, rows in by_ep.items():
+        by_task.setdefault(str(split["task"][rows[0]]), []).append(e)
+    actions = {e: episode_actions(episodes, e) for e in by_ep}
+    pairs = []
+    for task, eps in sorted(by_task.items()):
+        combos = [(a, b) for a in eps for b in eps if a != b]
+        if len(combos) > max_pairs_per_task:
+            combos = [combos[i] for i in rng.choice(len(combos), max_pairs_per_task, replace=False)]
+        for a, b in combos:
+            ra, rb = by_ep[a], by_ep[b]
+            p = aligned_pairs(actions[a], actions[b], split["t"][ra], split["t"][rb])
+            pairs.append(np.stack([ra[p[:, 0]], rb[p[:, 1]]], axis=1))
+    return np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+
+
+def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarray] | None,
+                       cameras: list[str], keys: np.ndarray | None = None) -> dict[str, float]:
+    """Per held-out task: alignment accuracy between its first two context demonstrations."""
+    if split is None:
+        return {}
+    keys = embed_all(retriever, episodes, split, cameras) if keys is None else keys
+    by_ep = episode_segments(split)
+    by_task: dict[str, list[int]] = {}
+    for e, rows in by_ep.items():
+        by_task.setdefault(str(split["task"][rows[0]]), []).append(e)
+    out = {}
+    for task, eps in sorted(by_task.items()):
+        if len(eps) < 2:
+            continue
+        ra, rb = by_ep[eps[0]], by_ep[eps[1]]
+        pairs = aligned_pairs(episode_actions(episodes, eps[0]), episode_actions(episodes, eps[1]),
+                              split["t"][ra], split["t"][rb])
+        out[task] = round(alignment_accuracy(keys[ra], keys[rb], pairs), 4)
+    return out
+
+
+def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.ndarray, spec: Any, *, seed: int,
+        progress: Any = None) -> dict[str, Any]:
+    """Train a retriever with InfoNCE on positive pairs (P, 2) of rows of ``split``."""
+    tau = float(getattr(retriever.options, "tau", 0.01))
+    cameras = getattr(retriever, "cameras", [])
+    retriever.train()
+
+    def step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        # a segment twice in one batch would be its own negative: keep each segment once
+        seen: set[int] = set()
+        keep = []
+        for i in ids:
+            a, b = (int(x) for x in pairs[i])
+            if a not in seen and b not in seen and a != b:
+                seen.update((a, b))
+                keep.append((a, b))
+        p = np.asarray(keep, dtype=np.int64)
+        rows = np.concatenate([p[:, 0], p[:, 1]])
+        imgs = images_of(episodes, split, rows, cameras) if retriever.needs_images else None
+        z = retriever.embed(tokens_of(split, rows), imgs)
+        return {"loss": info_nce(z[: len(p)], z[len(p):], tau)}
+
+    summary = train(retriever.parameters(), spec, len(pairs), step, seed=seed, progress=progress,
+                    desc="fit-retriever")
+    retriever.eval()
+    return summary
+
+
+def buffer_data(split: dict[str, np.ndarray], keys: np.ndarray, attrs: dict[str, Any]) -> BufferData:
+    return BufferData(keys=keys, features=np.asarray(split["features"]), states=split["states"],
+                      chunks=split["chunks"], mask=split["mask"], episode=split["episode"], t=split["t"],
+                      task=split["task"].astype(object), attrs=attrs)
+
+
+def run(ctx: StageContext) -> dict[str, Any]:
+    spec, store = ctx.spec, ctx.store
+    torch.set_num_threads(spec.fit_retriever.threads)
+    torch.manual_seed(spec.seed)
+    enc = ctx.stage_dir("encode")
+    train_split = load_split(enc / "train")
+    ctx.check_no_leak(set(np.unique(train_split["task"]).tolist()))
+    context_split = load_split(enc / "context") if (enc / "context" / "episode.npy").is_file() else None
+    if context_split is not None and len(context_split["episode"]) == 0:
+        context_split = None
+    backbone_ckpt = checkpoint.load(ctx.stage_dir("pretrain") / "backbone.pt")
+    cameras = list(backbone_ckpt["cameras"])
+    token_dim = int(train_split["tokens"].shape[-1])
+    rng = np.random.default_rng(spec.seed)
+    eps = store.episodes
+    pairs = None
+    summary: dict[str, Any] = {}
+    for rid, rs in retrievers(spec).items():
+        retriever = registry().build("retrievers", rs, token_dim=token_dim, cameras=cameras)
+        info: dict[str, Any] = {"kind": rs.kind}
+        if retriever.trainable:
+            if pairs is None:
+                pairs = dtw_pairs(eps, train_split, rng)
+                log.info("fit-retriever: %d DTW-aligned pairs", len(pairs))
+            info["pairs"] = int(len(pairs))
+            info["alignment_untrained"] = held_out_alignment(retriever, eps, context_split, cameras)
+            if len(pairs):
+                info.update(fit(retriever, eps, train_split, pairs, spec.fit_retriever, seed=spec.seed,
+                                progress=ctx.progress))
+        attrs = {"retriever": rs.dump(), "retriever_id": rid, "spec_hash": checkpoint.spec_hash(spec),
+                 "normalization": store.manifest().get("normalization")}
+        for split_name, split in (("train", train_split), ("context", context_split)):
+            if split is None:
+                continue
+            keys = embed_all(retriever, eps, split, cameras)
+            store.write_buffer(buffer_name(split_name, rid), buffer_data(split, keys, {**attrs, "split": split_name}))
+            if split_name == "context":
+                info["alignment"] = held_out_alignment(retriever, eps, split, cameras, keys)
+            info[f"{split_name}_segments"] = int(len(keys))
+        checkpoint.save(ctx.dir / f"{rid}.pt", {**checkpoint.plugin_payload("retrievers", rs.kind, retriever),
+                                                 "token_dim": token_dim, "cameras": cameras,
+                                                 "normalization": store.manifest().get("normalization"),
+                                                 "spec_hash": checkpoint.spec_hash(spec)})
+        summary[rid] = info
+    return summary
+

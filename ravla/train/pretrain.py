@@ -1,0 +1,82 @@
+"""The ``pretrain`` stage: backbone + context-free action head on the train episodes.
+
+That pair is the **Vanilla VLA** baseline; afterwards the backbone is frozen for good (``encode``
+caches its features, ``fit-policy`` never touches it). The head's weights initialise every
+method's head in ``fit-policy``.
+
+Writes ``pretrain/backbone.pt`` and ``pretrain/head.pt``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+
+from ravla.compose import StageContext
+from ravla.errors import RavlaError
+from ravla.grounding.none import NoGrounding
+from ravla.policy import checkpoint
+from ravla.policy.head import ActionHead
+from ravla.policy.losses import Batch, head_loss
+from ravla.policy.normalize import Normalizer, read_stats
+from ravla.registry import registry
+from ravla.train.loop import train
+from ravla.train.segments import read_images, segments_of
+
+log = logging.getLogger(__name__)
+
+
+def train_episodes(ctx: StageContext) -> list[int]:
+    """Train-split episodes of the train tasks, refusing any held-out task (DESIGN.md §4)."""
+    tasks = ctx.tasks("train")
+    ctx.check_no_leak(tasks)
+    eps = ctx.store.episodes
+    idx = eps.select(split="train", tasks=tasks)
+    ctx.check_no_leak({eps.meta(i).task for i in idx})
+    if not idx:
+        raise RavlaError("no train episodes in the store (run collect)", where="tasks.train")
+    return idx
+
+
+def run(ctx: StageContext) -> dict[str, Any]:
+    spec, store = ctx.spec, ctx.store
+    torch.set_num_threads(spec.pretrain.threads)
+    torch.manual_seed(spec.seed)
+    idx = train_episodes(ctx)
+    eps = store.episodes
+    seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
+    stats = read_stats(store.manifest())
+    norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
+    images = read_images(eps, seg, np.arange(len(seg)))  # first frames of every segment, in memory
+    states = norm_s(torch.from_numpy(seg.states))
+    chunks = norm_a(torch.from_numpy(seg.chunks))
+    masks = torch.from_numpy(seg.mask)
+    emb = ctx.embodiment().spec()
+    backbone = registry().build("backbones", spec.backbone, cameras=seg.cameras, image_size=tuple(emb.image_size))
+    head = ActionHead(spec.head, feature_dim=backbone.feature_dim, state_dim=seg.states.shape[1],
+                      action_dim=seg.chunks.shape[2])
+    grounding = NoGrounding()
+    backbone.train(), head.train()
+
+    def step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        _, h, m = backbone({c: torch.from_numpy(images[c][ids]) for c in seg.cameras}, [seg.instruction[i] for i in ids])
+        batch = Batch(h, m, states[ids], chunks[ids], masks[ids])
+        return head_loss(head, grounding, batch, None, generator=gen)
+
+    summary = train(list(backbone.parameters()) + list(head.parameters()), spec.pretrain, len(seg), step,
+                    seed=spec.seed, progress=ctx.progress, desc="pretrain")
+    common = {"normalization": stats, "spec_hash": checkpoint.spec_hash(spec),
+              "stage_hash": spec.section_hash("seed", "embodiment", "segments", "backbone", "head", "pretrain"),
+              "embodiment": emb.dump()}
+    checkpoint.save(ctx.dir / "backbone.pt",
+                    {**checkpoint.plugin_payload("backbones", spec.backbone.kind, backbone, cameras=seg.cameras,
+                                                 image_size=list(emb.image_size)), **common})
+    checkpoint.save(ctx.dir / "head.pt", {"head": spec.head.model_dump(mode="json"), "state": head.state_dict(),
+                                          "dims": {"feature": backbone.feature_dim, "state": seg.states.shape[1],
+                                                   "action": seg.chunks.shape[2]}, **common})
+    return {**summary, "segments": len(seg), "episodes": len(idx),
+            "params": {"backbone": sum(p.numel() for p in backbone.parameters()),
+                       "head": sum(p.numel() for p in head.parameters())}}

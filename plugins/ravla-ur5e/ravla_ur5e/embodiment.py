@@ -97,4 +97,4 @@ class UR5e:
 
         if not isinstance(env, SimEnv):
             raise RavlaError("scripted experts need the sim backend's privileged state", where="embodiment.backend")
-        return PhaseExpert(env, env.taskdef.plan(env))
+        return PhaseExpert(env, env.taskdef.plan(env), retries=env.taskdef.retries)

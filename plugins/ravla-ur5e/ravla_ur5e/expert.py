@@ -24,6 +24,7 @@ from ravla_ur5e.rotation import mat_to_rotvec, yaw_mat
 
 log = logging.getLogger(__name__)
 
+TRANSIT_Z = 0.22  # m, height of a carried object's centre while it moves between places
 Target = Callable[[SimEnv], tuple[np.ndarray, float]]  # → TCP position (3,), tool yaw (rad)
 
 
@@ -139,7 +140,8 @@ def place(body: str, goal: Callable[[SimEnv], np.ndarray], carry_z: float = 0.12
           lower: float = 0.0) -> list[Phase]:
     """Carry the held ``body`` above ``goal`` (its centre at ``carry_z`` above the goal), lower
     it to ``goal + lower`` (``lower`` > 0 drops it from that height), open, and move up."""
-    high = lambda env: np.asarray(goal(env)) + [0, 0, carry_z]  # noqa: E731
+    # carried high enough to pass over every fixture (cabinet handles stand 0.16 m tall)
+    high = lambda env: np.asarray(goal(env)) * [1, 1, 0] + [0, 0, max(float(goal(env)[2]) + carry_z, TRANSIT_Z)]  # noqa: E731
     low = lambda env: np.asarray(goal(env)) + [0, 0, lower]  # noqa: E731
     up = lambda env: env.tcp_pose()[0] * [1, 1, 0] + [0, 0, float(goal(env)[2]) + carry_z + retreat]  # noqa: E731
     lost = lambda env: not env.held(body)  # noqa: E731

@@ -157,9 +157,9 @@ class Scene:
             f'<geom type="cylinder" size="{r + 0.005} 0.006" pos="{-r} 0 0.006" rgba="{lid}" {VISUAL}/>'
             f'<geom type="box" size="0.01 0.02 0.008" pos="{-2 * r - 0.005} 0 0.008" rgba="{lid}" {VISUAL}/></body>'
             # pedal: hinge at its back end, plate reaching toward the robot, resting 0.25 rad up
-            f'<body name="{name}_pedalbody" pos="{-r - 0.005} 0 0.018" quat="{np.cos(0.125):.6f} 0 {-np.sin(0.125):.6f} 0">'
+            f'<body name="{name}_pedalbody" pos="{-r - 0.005} 0 0.018" quat="{np.cos(0.125):.6f} 0 {np.sin(0.125):.6f} 0">'
             f'<inertial pos="-0.06 0 0" mass="0.1" diaginertia="2e-4 2e-4 2e-4"/>'
-            f'<joint name="{name}_pedal" type="hinge" axis="0 1 0" range="0 0.25" stiffness="1.5" damping="0.3"/>'
+            f'<joint name="{name}_pedal" type="hinge" axis="0 -1 0" range="0 0.25" stiffness="1.5" damping="0.3"/>'
             f'<geom name="{name}_pedal" type="box" size="0.065 0.05 0.008" pos="-0.065 0 0" rgba="{COLOURS["red"]}" {FIXTURE}/>'
             f"</body>"
             f'<geom type="box" size="0.012 0.05 0.009" pos="{-r - 0.005} 0 0.009" rgba="{lid}" {WORLD}/>'

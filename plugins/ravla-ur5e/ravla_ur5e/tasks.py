@@ -41,6 +41,7 @@ class TaskDef:
     subgoal: Predicate
     plan: Plan  # the scripted expert's phases
     paper: bool = False  # one of the paper's four (table 2)
+    retries: int = 2  # times the expert may start its plan again (a lost grasp, a block off the line)
 
 
 # -- layout ---------------------------------------------------------------------------------------
@@ -104,8 +105,22 @@ DISTRACTORS = (  # (kind, colour): small free objects
 )
 
 
-def _distractors(scene: Scene, lay: Layout, avoid: set[str], fixtures: set[str], slot=None) -> None:
-    """1-3 small objects whose colours are not the task's, plus maybe one fixture the task lacks."""
+def _distractor_fixture(scene: Scene, lay: Layout, fixtures: set[str], slot) -> None:
+    """Maybe (60 %) one fixture the task does not use, in the free back slot; placed before objects."""
+    rng = lay.rng
+    if rng.random() < 0.6:
+        choice = [f for f in ("bin", "drawer", "can") if f not in fixtures]
+        kind = choice[rng.integers(len(choice))]
+        if kind == "bin":
+            _fixture_bin(scene, lay, "other_bin", slot, "grey")
+        elif kind == "drawer":
+            _fixture_drawer(scene, lay, "other_drawer", slot, 0.0)
+        else:
+            _fixture_can(scene, lay, "other_can", slot)
+
+
+def _distractors(scene: Scene, lay: Layout, avoid: set[str]) -> None:
+    """1-3 small objects whose colours are not the task's."""
     rng = lay.rng
     pool = [d for d in DISTRACTORS if d[1] not in avoid]
     for i in rng.permutation(len(pool))[: rng.integers(1, 4)]:
@@ -119,15 +134,6 @@ def _distractors(scene: Scene, lay: Layout, avoid: set[str], fixtures: set[str],
             scene.box(f"distractor_{colour}", (x, y), (half, half, half), colour, yaw=float(rng.uniform(-0.8, 0.8)))
         else:
             scene.cylinder(f"distractor_{colour}", (x, y), half, half * 1.4, colour)
-    if slot is not None and rng.random() < 0.6:
-        choice = [f for f in ("bin", "drawer", "can") if f not in fixtures]
-        kind = choice[rng.integers(len(choice))]
-        if kind == "bin":
-            _fixture_bin(scene, lay, "other_bin", slot, "grey")
-        elif kind == "drawer":
-            _fixture_drawer(scene, lay, "other_drawer", slot, 0.0)
-        else:
-            _fixture_can(scene, lay, "other_can", slot)
 
 
 # -- predicates -------------------------------------------------------------------------------
@@ -180,6 +186,9 @@ def _pick_place_task(tid: str, instruction: str, *, obj: tuple, goal: tuple, pap
         if gkind == "bin":
             _fixture_bin(scene, lay, gname, slots[0], gcolour)
             fixtures.add("bin")
+        _distractor_fixture(scene, lay, fixtures, slots[1])
+        if gkind == "bin":
+            pass
         elif gkind == "box":
             hx, hy, hz = goal[3]
             x, y = lay.place(max(hx, hy) * 1.2, clearance=0.02)
@@ -192,7 +201,7 @@ def _pick_place_task(tid: str, instruction: str, *, obj: tuple, goal: tuple, pap
             scene.box(oname, (x, y), (ohalf, ohalf, ohz), ocolour, yaw=float(rng.uniform(-0.7, 0.7)))
         else:
             scene.cylinder(oname, (x, y), ohalf, ohz, ocolour)
-        _distractors(scene, lay, {ocolour, gcolour}, fixtures, slot=slots[1])
+        _distractors(scene, lay, {ocolour, gcolour})
         return {}
 
     yaw = (lambda env: box_yaw(env, oname)) if okind == "box" else (lambda env: 0.0)
@@ -229,7 +238,8 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
         slots = lay.slots()
         opening = float(rng.uniform(0.12, 0.16)) if close else float(rng.uniform(0.0, 0.01))
         _fixture_drawer(scene, lay, name, slots[0], opening)
-        _distractors(scene, lay, set(), {"drawer"}, slot=slots[1])
+        _distractor_fixture(scene, lay, {"drawer"}, slots[1])
+        _distractors(scene, lay, set())
         return {}
 
     def front(env: SimEnv) -> np.ndarray:
@@ -279,7 +289,8 @@ def _pedal_task() -> TaskDef:
         lay = Layout(rng)
         slots = lay.slots()
         _fixture_can(scene, lay, name, slots[0])
-        _distractors(scene, lay, set(), {"can"}, slot=slots[1])
+        _distractor_fixture(scene, lay, {"can"}, slots[1])
+        _distractors(scene, lay, set())
         return {}
 
     success = lambda env: env.joint(f"{name}_lid") > 0.6  # noqa: E731
@@ -308,9 +319,10 @@ def _button_task() -> TaskDef:
     def build(scene: Scene, rng: np.random.Generator) -> dict:
         lay = Layout(rng)
         slots = lay.slots()
+        _distractor_fixture(scene, lay, set(), slots[0])
         x, y = lay.place(0.045, clearance=0.03)
         scene.button(name, (x, y), "orange")
-        _distractors(scene, lay, {"orange"}, set(), slot=slots[0])
+        _distractors(scene, lay, {"orange"})
         return {}
 
     success = lambda env: env.joint(name) < -0.01  # noqa: E731
@@ -336,18 +348,19 @@ def _push_task() -> TaskDef:
     def build(scene: Scene, rng: np.random.Generator) -> dict:
         lay = Layout(rng)
         slots = lay.slots()
+        _distractor_fixture(scene, lay, set(), slots[0])
         for _ in range(100):
             x, y = rng.uniform(0.36, 0.52), rng.uniform(-0.2, 0.2)
             ang = rng.uniform(0, 2 * np.pi)
             dist = rng.uniform(0.12, 0.18)
             gx, gy = x + dist * np.cos(ang), y + dist * np.sin(ang)
-            if 0.33 < gx < 0.56 and -0.24 < gy < 0.24:
+            box = (min(x, gx) - 0.09, max(x, gx) + 0.09, min(y, gy) - 0.09, max(y, gy) + 0.09)
+            if 0.33 < gx < 0.56 and -0.24 < gy < 0.24 and lay.free(*box):
                 break
         scene.box(obj, (x, y), (half, half, half), "cyan", yaw=float(rng.uniform(-0.3, 0.3)))
         scene.mark(mark, (gx, gy), 0.03, "green")
-        # the block's path and the mark stay clear of distractors
-        lay.reserve(min(x, gx) - 0.09, max(x, gx) + 0.09, min(y, gy) - 0.09, max(y, gy) + 0.09)
-        _distractors(scene, lay, {"cyan", "green"}, set(), slot=slots[0])
+        lay.reserve(*box)  # the block's path and the mark stay clear of distractors
+        _distractors(scene, lay, {"cyan", "green"})
         return {}
 
     def dist(env: SimEnv) -> float:
@@ -369,25 +382,34 @@ def _push_task() -> TaskDef:
 
     yaw0 = {}
 
-    def fixed_yaw(env: SimEnv) -> float:
-        if "yaw" not in yaw0:
-            yaw0["yaw"] = push_yaw(env)
+    def approach_yaw(env: SimEnv) -> float:
+        yaw0["yaw"] = push_yaw(env)
         return yaw0["yaw"]
+
+    def fixed_yaw(env: SimEnv) -> float:
+        """The push yaw as chosen during the approach, held while descending and pushing."""
+        return yaw0.get("yaw", push_yaw(env))
+
+    def misaligned(env: SimEnv) -> bool:
+        """The block slid off the pusher's line: lift and approach again."""
+        v = (env.body_pos(obj) - env.tcp_pose()[0])[:2]
+        return float(v @ direction(env)[:2]) < 0.85 * float(np.linalg.norm(v))
 
     def plan(env: SimEnv) -> list[Phase]:
         yaw0.clear()
         start = lambda env: behind(env, half + 0.045)  # noqa: E731
+        # half-closed (gripper 0, 30 mm gap): the two pads press the face at two points
         return [
-            Phase("approach", at(lambda env: start(env) + [0, 0, 0.1], fixed_yaw), 1.0, speed=0.05, tol=0.02),
-            Phase("descend", at(start, fixed_yaw), 1.0, speed=0.03, tol=0.008),
-            Phase("push", at(lambda env: behind(env, half + 0.005) + direction(env) * 0.02, fixed_yaw), 1.0,
-                  speed=0.012, tol=0.002, until=success, max_steps=60),
+            Phase("approach", at(lambda env: start(env) + [0, 0, 0.1], approach_yaw), 0.0, speed=0.05, tol=0.02),
+            Phase("descend", at(start, fixed_yaw), 0.0, speed=0.03, tol=0.008),
+            Phase("push", at(lambda env: behind(env, half + 0.005) + direction(env) * 0.02, fixed_yaw), 0.0,
+                  speed=0.012, tol=0.002, until=success, max_steps=60, abort=misaligned),
             Phase("retreat", at(lambda env: env.tcp_pose()[0] - direction(env) * 0.03 * [1, 1, 0] + [0, 0, 0.03],
-                                fixed_yaw), 1.0, speed=0.03, tol=0.01, max_steps=3),
+                                fixed_yaw), 0.0, speed=0.03, tol=0.01, max_steps=3),
         ]
 
-    return TaskDef(TaskInfo("push-to-mark", "push the cyan block to the green mark", 120, subgoal="touch block"),
-                   build, success, touching, plan)
+    return TaskDef(TaskInfo("push-to-mark", "push the cyan block to the green mark", 150, subgoal="touch block"),
+                   build, success, touching, plan, retries=4)
 
 
 def _lift_task() -> TaskDef:
@@ -396,9 +418,10 @@ def _lift_task() -> TaskDef:
     def build(scene: Scene, rng: np.random.Generator) -> dict:
         lay = Layout(rng)
         slots = lay.slots()
+        _distractor_fixture(scene, lay, set(), slots[0])
         x, y = lay.place(half)
         scene.box(obj, (x, y), (half, half, half), "orange", yaw=float(rng.uniform(-0.7, 0.7)))
-        _distractors(scene, lay, {"orange"}, set(), slot=slots[0])
+        _distractors(scene, lay, {"orange"})
         return {}
 
     success = lambda env: env.held(obj) and env.body_pos(obj)[2] > 0.12  # noqa: E731

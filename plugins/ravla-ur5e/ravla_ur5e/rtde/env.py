@@ -117,11 +117,11 @@ class RtdeEnv:
         return {c: np.zeros((*self.image_size, 3), dtype=np.uint8) for c in self.cameras}
 
 
-def make_env(task: TaskInfo, arm_options: ArmOptions | dict[str, Any], *, cameras: tuple[str, ...] = (),
+def connect_env(task: TaskInfo, arm_options: ArmOptions | dict[str, Any], *, cameras: tuple[str, ...] = (),
              image_size: tuple[int, int] | int = (96, 96), camera_source: CameraSource | None = None,
              move_home: bool = True) -> RtdeEnv:
-    """Connect to the arm and return an Env for ``task``: what the UR5e embodiment's ``make_env`` calls
-    for ``backend: rtde``. ``env.close()`` pauses the arm; ``env.arm.close()`` disconnects it."""
+    """Connect to the arm and return an Env for ``task`` (``ravla_ur5e.rtde.make_env`` calls this).
+    ``env.close()`` pauses the arm; ``env.arm.close()`` disconnects it."""
     opts = arm_options if isinstance(arm_options, ArmOptions) else ArmOptions.model_validate(arm_options)
     size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
     arm = RtdeArm(opts).connect()

@@ -1,0 +1,195 @@
+"""``ravla serve``, ``ravla run``, ``ravla buffer add`` and ``ravla bench serve``.
+
+``register(app)`` adds ``serve`` and ``run`` to the top-level app and, when the app has them,
+``add`` to its ``buffer`` group and ``serve`` to its ``bench`` group (``register_buffer`` and
+``register_bench`` do the last two alone).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ravla.errors import RavlaError
+
+out = Console()
+err = Console(stderr=True)
+log = logging.getLogger(__name__)
+
+TokenOpt = typer.Option(None, "--token", envvar="RAVLA_TOKEN", help="Shared secret; required off loopback.")
+ROBOTS = ("ur5e-rtde", "sim")
+
+
+def _store_of(target: str) -> tuple[Any, Any]:
+    """(spec or None, store) from a spec YAML or a store directory."""
+    import ravla
+
+    if target.endswith((".yaml", ".yml")):
+        spec = ravla.load_spec(Path(target))
+        return spec, ravla.open_store(spec)
+    return None, ravla.open_store(Path(target))
+
+
+def serve(
+    spec_or_store: str = typer.Argument(..., help="A spec YAML, or a store directory (stores/<name>)."),
+    method: str = typer.Option(..., "--method", "-m", help="The trained method to serve, e.g. ra-vla."),
+    host: str = typer.Option("127.0.0.1", help="Address to bind; anything but loopback needs --token."),
+    port: int = typer.Option(8000, help="TCP port."),
+    token: Optional[str] = TokenOpt,
+    buffer: str = typer.Option("context", help="The buffer retrieved from (split name or stored buffer)."),
+    threads: Optional[int] = typer.Option(None, help="torch intra-op threads."),
+) -> None:
+    """Serve one composed policy over websockets (msgpack, openpi's array encoding)."""
+    import ravla
+    from ravla.serve.server import PolicyServer
+
+    _, store = _store_of(spec_or_store)
+    policy = ravla.load_policy(store, method, buffer=buffer, threads=threads)
+    server = PolicyServer(policy, host=host, port=port, token=token)
+    err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
+    server.run()
+
+
+def run(
+    spec: Path = typer.Argument(..., help="The spec whose store records the episodes."),
+    robot: str = typer.Option("ur5e-rtde", help=f"Which robot: {', '.join(ROBOTS)}."),
+    host: Optional[str] = typer.Option(None, help="The UR controller's address (ur5e-rtde)."),
+    server: Optional[str] = typer.Option(None, help="ws://host:port of a policy server; else in-process."),
+    method: Optional[str] = typer.Option(None, "--method", "-m", help="In-process: the trained method to run."),
+    token: Optional[str] = TokenOpt,
+    task: Optional[str] = typer.Option(None, help="Task id (default: the spec's first held-out task)."),
+    episodes: int = typer.Option(1, min=1),
+    max_steps: Optional[int] = typer.Option(None, help="Steps per episode (default: the task's)."),
+    replan_every: Optional[int] = typer.Option(None, help="Actions of each chunk run before re-planning."),
+    split: str = typer.Option("eval", help="Split the recorded episodes get (eval, context, train, other)."),
+    source: str = typer.Option("rollout", help="Source tag of the recorded episodes."),
+    seed: int = typer.Option(0),
+    ask: Optional[bool] = typer.Option(None, "--ask/--no-ask", help="Ask the operator for success (default on a tty)."),
+) -> None:
+    """Control loop robot → policy → robot, recording every episode into the store."""
+    import ravla
+    from ravla.embodiment import resolve_tasks
+    from ravla.registry import PluginSpec, registry
+    from ravla.serve.run_loop import check_compatible, run_episodes
+
+    if robot not in ROBOTS:
+        raise RavlaError(f"unknown robot '{robot}'; robots: {', '.join(ROBOTS)}", where="--robot")
+    if (server is None) == (method is None):
+        raise RavlaError("give either --server ws://... or --method M (in-process)", where="--server")
+    s = ravla.load_spec(spec)
+    store = ravla.open_store(s)
+    reg = registry()
+    emb_spec = s.embodiment
+    if robot == "ur5e-rtde":
+        if s.embodiment.kind != "ur5e":
+            raise RavlaError(f"--robot ur5e-rtde needs a ur5e embodiment, the spec has '{s.embodiment.kind}'",
+                             where="embodiment.kind")
+        if not host:
+            raise RavlaError("--robot ur5e-rtde needs --host (the controller's address)", where="--host")
+        opts = s.embodiment.options.model_copy(deep=True)
+        opts.backend = "rtde"
+        opts.rtde = {**opts.rtde, "host": host}
+        emb_spec = PluginSpec(kind="ur5e", options=opts)
+    embodiment = reg.build("embodiments", emb_spec)
+    es = embodiment.spec()
+    task = task or (resolve_tasks(embodiment, s.tasks.held_out, where="tasks.held_out") or [None])[0]
+    if task is None:
+        raise RavlaError("no --task given and the spec has no held-out task", where="--task")
+    if server:
+        from ravla.serve.client import PolicyClient
+
+        policy = PolicyClient(server, token=token)
+    else:
+        policy = ravla.load_policy(store, method)
+    check_compatible(policy.metadata(), es.action_dim, es.state_dim, es.cameras)
+    env = embodiment.make_env(task, seed)
+    arm = getattr(env, "arm", None)
+    ask = sys.stdin.isatty() if ask is None else ask
+    judge = _operator_judge if (ask and robot == "ur5e-rtde") else None
+    try:
+        results = run_episodes(env, policy, store, episodes=episodes, max_steps=max_steps,
+                               replan_every=replan_every or s.evaluate.replan_every, split=split, source=source,
+                               seed=seed, judge=judge, on_stop=arm.stop if arm is not None else None,
+                               extra={"robot": robot, "server": server, "host": host})
+    except KeyboardInterrupt:
+        err.print("[yellow]interrupted: the arm was stopped and the partial episode recorded[/]")
+        raise typer.Exit(130)
+    finally:
+        if arm is not None:
+            arm.close()
+    table = Table("episode", "task", "steps", "success", "infer median ms", "infer p99 ms")
+    for r in results:
+        table.add_row(str(r["episode"]), r["task"], str(r["steps"]), str(r["success"]),
+                      f"{r.get('infer_median_s', 0) * 1e3:.1f}", f"{r.get('infer_p99_s', 0) * 1e3:.1f}")
+    out.print(table)
+
+
+def _operator_judge(env: Any) -> tuple[bool, bool]:
+    success = typer.confirm(f"{env.task.id}: did the episode succeed?", default=False)
+    subgoal = success or typer.confirm("was the sub-goal reached?", default=False)
+    return success, subgoal
+
+
+def buffer_add(
+    source: str = typer.Argument(..., help="A store directory or spec YAML holding the demonstration."),
+    episode: list[int] = typer.Option(..., "--episode", "-e", help="Episode index in that store (repeatable)."),
+    server: str = typer.Option("ws://127.0.0.1:8000", help="The running policy server."),
+    token: Optional[str] = TokenOpt,
+) -> None:
+    """Add demonstrations to a running server's buffer: the next retrieval can return them."""
+    from ravla.serve.client import PolicyClient
+
+    _, store = _store_of(source)
+    with PolicyClient(server, token=token) as client:
+        for i in episode:
+            if not 0 <= i < len(store.episodes):
+                raise RavlaError(f"episode {i} not in the store ({len(store.episodes)} episodes)", where="--episode")
+            r = client.add_demo(store.episodes.get(i))
+            out.print(f"episode {i} ({store.episodes.meta(i).task}): {r.get('segments_added', '?')} segments added; "
+                      f"buffer now {r.get('buffer_segments', '?')}")
+
+
+def bench_serve(
+    spec_or_store: Optional[str] = typer.Argument(None, help="Spec or store with a trained method; none: the synthetic stand-in."),
+    method: Optional[str] = typer.Option(None, "--method", "-m"),
+    requests: int = typer.Option(200, min=10, help="Requests per measurement."),
+    clients: int = typer.Option(4, min=1, help="Concurrent clients for the throughput measurement."),
+    threads: int = typer.Option(1, help="torch threads of the served policy."),
+    port: int = typer.Option(0, help="Server port (0: a free one)."),
+) -> None:
+    """Round-trip latency on loopback vs in-process inference (median, p99), and throughput with N clients."""
+    from ravla.serve.bench import bench
+
+    if (spec_or_store is None) != (method is None):
+        raise RavlaError("give both SPEC_OR_STORE and --method, or neither (synthetic stand-in policy)", where="--method")
+    res = bench(spec_or_store, method, requests=requests, clients=clients, threads=threads, port=port)
+    table = Table("measure", "median ms", "p99 ms", "requests/s")
+    for row in res["rows"]:
+        table.add_row(row["name"], f"{row['median_ms']:.2f}", f"{row['p99_ms']:.2f}",
+                      f"{row['rps']:.1f}" if row.get("rps") else "")
+    out.print(f"policy: {res['policy']}")
+    out.print(table)
+
+
+def register_buffer(app_buffer: typer.Typer) -> None:
+    app_buffer.command("add")(buffer_add)
+
+
+def register_bench(app_bench: typer.Typer) -> None:
+    app_bench.command("serve")(bench_serve)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("serve")(serve)
+    app.command("run")(run)
+    for group in getattr(app, "registered_groups", []):
+        if group.name == "buffer" and group.typer_instance is not None:
+            register_buffer(group.typer_instance)
+        if group.name == "bench" and group.typer_instance is not None:
+            register_bench(group.typer_instance)

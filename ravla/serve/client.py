@@ -1,0 +1,106 @@
+"""The policy client: what a robot computer runs. Needs numpy, msgpack and websockets only -- no torch.
+
+    from ravla.serve.client import PolicyClient
+    policy = PolicyClient("ws://gpu-node:8000", token="...")   # metadata arrives on connect
+    policy.metadata()["action_dim"]
+    out = policy.infer({"images": {...}, "state": s, "instruction": "close the drawer"})
+    out["actions"]            # (h, action_dim) float32
+    out["server_timing"]      # {"server_s", "queue_s", "model_s"}; out["roundtrip_s"] as measured here
+    policy.add_demo(episode)  # a corrective demonstration: the next retrieval can return it
+    policy.reset()
+
+It has the policy's own ``infer / reset / metadata``, so a control loop takes either.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+import urllib.request
+from typing import Any
+from urllib.parse import urlsplit
+
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
+
+from ravla.errors import RavlaError
+from ravla.serve import protocol
+
+
+class PolicyClient:
+    def __init__(self, url: str = "ws://127.0.0.1:8000", *, token: str | None = None, timeout: float = 30.0,
+                 max_answer_bytes: int = 64 * 1024 * 1024):
+        self.url, self.token, self.timeout = url, token, timeout
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        try:
+            # entered here, closed by close(): the client outlives any one block
+            self._ws = connect(url, additional_headers=headers, open_timeout=timeout, max_size=max_answer_bytes,
+                               compression=None).__enter__()
+        except InvalidStatus as exc:
+            code = exc.response.status_code
+            why = "missing or wrong token" if code == 401 else f"HTTP {code}"
+            raise RavlaError(f"policy server {url} refused the connection: {why}", where="--token" if code == 401 else None) from None
+        except (OSError, TimeoutError) as exc:
+            raise RavlaError(f"cannot reach policy server {url}: {exc}") from None
+        first = protocol.unpack(self._ws.recv(timeout=timeout))
+        if not isinstance(first, dict) or first.get("type") != "metadata":
+            raise RavlaError(f"{url} is not a ravla policy server (first message was not metadata)")
+        self._metadata: dict[str, Any] = first["metadata"]
+        self._ids = itertools.count(1)
+
+    def metadata(self) -> dict[str, Any]:
+        return dict(self._metadata)
+
+    def request(self, kind: str, **fields: Any) -> dict[str, Any]:
+        """One request, its answer; an error answer raises RavlaError with the server's message."""
+        rid = next(self._ids)
+        t0 = time.perf_counter()
+        self._ws.send(protocol.pack({"type": kind, "id": rid, **fields}))
+        answer = protocol.unpack(self._ws.recv(timeout=self.timeout))
+        roundtrip = time.perf_counter() - t0
+        if answer.get("id") != rid:
+            raise RavlaError(f"policy server answered request {answer.get('id')}, expected {rid}")
+        if not answer.get("ok"):
+            raise RavlaError(f"policy server: {answer.get('error')}")
+        answer["roundtrip_s"] = roundtrip
+        return answer
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        answer = self.request("infer", obs=obs)
+        out = dict(answer["result"])
+        out["server_timing"], out["roundtrip_s"] = answer["timing"], answer["roundtrip_s"]
+        return out
+
+    def reset(self) -> None:
+        self.request("reset")
+
+    def add_demo(self, episode: Any) -> dict[str, Any]:
+        """Add an episode (ravla Episode, or {"data": {...}, "meta": {"task", "instruction"}}) to the buffer."""
+        if hasattr(episode, "data") and hasattr(episode, "meta"):
+            m = episode.meta
+            episode = {"data": dict(episode.data), "meta": {"task": m.task, "instruction": m.instruction,
+                                                            "source": m.source, "split": m.split, "success": m.success}}
+        result = self.request("add_demo", episode=episode)["result"]
+        if "metadata" in result:
+            self._metadata = result["metadata"]
+        return result
+
+    def health(self) -> dict[str, Any]:
+        """GET /healthz of the same server."""
+        u = urlsplit(self.url)
+        scheme = "https" if u.scheme == "wss" else "http"
+        req = urllib.request.Request(f"{scheme}://{u.netloc}/healthz")
+        if self.token:
+            req.add_header("Authorization", f"Bearer {self.token}")
+        with urllib.request.urlopen(req, timeout=self.timeout) as r:
+            return json.loads(r.read())
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> "PolicyClient":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

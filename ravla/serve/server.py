@@ -1,0 +1,225 @@
+"""The policy server: one composed policy behind a websocket, after openpi's ``WebsocketPolicyServer``.
+
+    server = PolicyServer(ravla.load_policy(store, "ra-vla"), host="127.0.0.1", port=8000)
+    server.run()                     # until Ctrl-C; or start() / stop() around other work
+
+- metadata on connect (the policy's ``metadata()``: action/observation spec, normalisation,
+  horizon, spec hash, plus ``metadata_hash``), server-side timing with every answer;
+- ``infer``, ``reset``, ``metadata`` and ``add_demo`` requests (``protocol.py``); ``add_demo``
+  hands an episode to the policy's ``add_episode`` so the next retrieval can return it: the buffer
+  grows at test time, with no restart and no retraining;
+- the model runs on one executor thread, so the event loop keeps answering health checks,
+  handshakes and malformed requests while it computes, and requests reach the model in order;
+- ``GET /healthz`` answers ``{"status": "ok", ...}`` without a websocket;
+- binds to loopback by default; any other address needs a token, sent by clients as
+  ``Authorization: Bearer <token>`` (or ``?token=``), and a handshake without it gets 401;
+- a request over ``max_request_bytes`` closes that connection (1009); arrays are checked against
+  the metadata's shapes and dtypes; a malformed request gets an error answer and the connection,
+  and every other one, goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import http
+import ipaddress
+import json
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from ravla.data.episode import Episode, EpisodeMeta, check_episode
+from ravla.errors import RavlaError
+from ravla.serve import protocol
+from ravla.version import __version__
+
+log = logging.getLogger(__name__)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class PolicyServer:
+    def __init__(self, policy: Any, *, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
+                 max_request_bytes: int = protocol.MAX_REQUEST_BYTES):
+        if not is_loopback(host) and not token:
+            raise RavlaError(f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)",
+                             where="--host")
+        if token is not None and len(token) < 8:
+            raise RavlaError("the token must be at least 8 characters", where="--token")
+        self.policy, self.host, self.port, self.token = policy, host, port, token
+        self.max_request_bytes = max_request_bytes
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ravla-policy")
+        self._refresh_metadata()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self.requests = 0
+
+    def _refresh_metadata(self) -> None:
+        meta = dict(self.policy.metadata())
+        meta["metadata_hash"] = protocol.metadata_hash(meta)
+        meta["server"] = {"ravla": __version__, "requests": list(protocol.REQUESTS),
+                          "add_demo": callable(getattr(self.policy, "add_episode", None)),
+                          "max_request_bytes": self.max_request_bytes}
+        self.metadata = meta
+
+    # -- running ------------------------------------------------------------------------------
+    async def serve(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        async with serve(self._handler, self.host, self.port, process_request=self._process_request,
+                         max_size=self.max_request_bytes, compression=None) as server:
+            self.port = server.sockets[0].getsockname()[1]  # the real one when port=0
+            log.info("serving %s on ws://%s:%d", self.metadata.get("method"), self.host, self.port)
+            self._ready.set()
+            await self._stop.wait()
+
+    def run(self) -> None:
+        """Serve until Ctrl-C."""
+        try:
+            asyncio.run(self.serve())
+        except KeyboardInterrupt:
+            log.info("server stopped")
+        finally:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+    def start(self, timeout: float = 10.0) -> "PolicyServer":
+        """Serve on a background thread; returns once listening (``self.port`` is then the bound port)."""
+        def target() -> None:
+            try:
+                asyncio.run(self.serve())
+            except BaseException as exc:  # handed to start()
+                self._error = exc
+                self._ready.set()
+
+        self._thread = threading.Thread(target=target, daemon=True, name="ravla-serve")
+        self._thread.start()
+        if not self._ready.wait(timeout) or self._error is not None:
+            raise RavlaError(f"policy server did not start on {self.host}:{self.port}: {self._error}")
+        return self
+
+    def stop(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+    def __enter__(self) -> "PolicyServer":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    # -- HTTP before the upgrade: health check and token ---------------------------------------
+    def _authorized(self, request: Request) -> bool:
+        if self.token is None:
+            return True
+        auth = request.headers.get("Authorization", "")
+        given = auth[len("Bearer "):] if auth.startswith("Bearer ") else ""
+        if not given:
+            given = (parse_qs(urlsplit(request.path).query).get("token") or [""])[0]
+        return hmac.compare_digest(given.encode(), self.token.encode())
+
+    def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        path = urlsplit(request.path).path
+        if path == "/healthz":
+            body = {"status": "ok", "requests": self.requests}
+            if self._authorized(request):
+                body.update(method=self.metadata.get("method"), metadata_hash=self.metadata["metadata_hash"])
+            data = json.dumps(body).encode()
+            headers = Headers([("Content-Type", "application/json"), ("Content-Length", str(len(data)))])
+            return Response(http.HTTPStatus.OK.value, "OK", headers, data)
+        if not self._authorized(request):
+            log.warning("refused a connection from %s: missing or wrong token", connection.remote_address)
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
+        return None
+
+    # -- the websocket ------------------------------------------------------------------------
+    async def _handler(self, ws: ServerConnection) -> None:
+        await ws.send(protocol.pack({"type": "metadata", "metadata": self.metadata}))
+        try:
+            async for message in ws:
+                answer = await self._answer(message)
+                await ws.send(protocol.pack(answer))
+        except ConnectionClosed:
+            pass
+
+    async def _answer(self, message: bytes | str) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        rid = None
+        try:
+            if isinstance(message, str):
+                raise protocol.ProtocolError("requests are binary msgpack, got a text frame")
+            req = protocol.unpack(message)
+            if not isinstance(req, dict):
+                raise protocol.ProtocolError(f"a request is a map, got {type(req).__name__}")
+            rid = req.get("id")
+            kind = req.get("type")
+            if kind not in protocol.REQUESTS:
+                raise protocol.ProtocolError(f"unknown request type {kind!r}; types: {', '.join(protocol.REQUESTS)}")
+            call = self._prepare(kind, req)
+            queued = time.perf_counter()
+            result, model_s, started = await asyncio.get_running_loop().run_in_executor(self._executor, _timed, call)
+            self.requests += 1
+            if kind == "add_demo":
+                self._refresh_metadata()
+                result = {**result, "metadata": self.metadata}
+            timing = {"server_s": time.perf_counter() - t0, "queue_s": started - queued, "model_s": model_s}
+            return {"id": rid, "ok": True, "result": result, "timing": timing}
+        except (protocol.ProtocolError, RavlaError) as exc:
+            log.info("request %s refused: %s", rid, exc)
+            return {"id": rid, "ok": False, "error": str(exc)}
+        except Exception as exc:  # a bug in the policy must not take the server down
+            log.exception("request %s failed", rid)
+            return {"id": rid, "ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
+
+    def _prepare(self, kind: str, req: dict[str, Any]) -> Any:
+        """Validate on the event loop; return the call the executor runs."""
+        if kind == "infer":
+            obs = protocol.check_observation(req.get("obs"), self.metadata)
+            return lambda: self.policy.infer(obs)
+        if kind == "reset":
+            return lambda: (self.policy.reset(), {})[1]
+        if kind == "metadata":
+            return lambda: self.metadata
+        add = getattr(self.policy, "add_episode", None)
+        if not callable(add):
+            raise RavlaError(f"policy '{self.metadata.get('method')}' cannot add demonstrations at test time "
+                             "(it has no add_episode)")
+        ep = protocol.check_episode(req.get("episode"), self.metadata)
+        m = ep["meta"]
+        meta = EpisodeMeta(task=m["task"], instruction=m["instruction"], source=str(m.get("source", "operator")),
+                           split=str(m.get("split", "context")), success=bool(m.get("success", True)),
+                           extra={"added_by": "add_demo"})
+        episode = Episode(ep["data"], meta)
+        check_episode(episode, where="add_demo.episode")
+        return lambda: dict(add(episode) or {})
+
+
+def _timed(call: Any) -> tuple[Any, float, float]:
+    started = time.perf_counter()
+    result = call()
+    return result, time.perf_counter() - started, started

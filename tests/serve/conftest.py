@@ -1,0 +1,46 @@
+"""Fixtures: the numpy NearestPolicy and a policy server around it on a free loopback port."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from nearest_policy import NearestPolicy  # noqa: E402
+
+from ravla.serve.server import PolicyServer  # noqa: E402
+
+
+@pytest.fixture
+def policy():
+    return NearestPolicy()
+
+
+@pytest.fixture
+def server(policy):
+    with PolicyServer(policy, host="127.0.0.1", port=0) as s:
+        yield s
+
+
+@pytest.fixture
+def loopback_controller(tmp_path):
+    """A loopback UR controller process on its own 127.0.0.x address (needs ravla-ur5e and ur-rtde)."""
+    pytest.importorskip("rtde_control")
+    pytest.importorskip("ravla_ur5e.rtde.loopback")
+    import os
+    import select
+    import subprocess
+
+    host = f"127.0.0.{200 + os.getpid() % 50}"
+    events = tmp_path / "events.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "ravla_ur5e.rtde.loopback", "--host", host, "--events", str(events),
+                             "--tick-hz", "125"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 20.0)
+        assert ready and "ready" in proc.stdout.readline(), "loopback controller did not start"
+        yield host, events
+    finally:
+        proc.kill()
+        proc.wait(timeout=5)

@@ -1,0 +1,99 @@
+"""The control loop: loopback UR controller ← rtde backend ← policy server, episodes recorded."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from nearest_policy import NearestPolicy
+
+from ravla.embodiment import TaskInfo
+from ravla.serve.client import PolicyClient
+from ravla.serve.run_loop import run_episodes
+from ravla.serve.server import PolicyServer
+
+pytestmark = pytest.mark.timeout(90)
+
+CAMS = ("agentview", "wrist")
+
+
+def _events(path: Path) -> list[str]:
+    return [json.loads(line)["event"] for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_run_loop_records_each_episode_through_the_server(loopback_controller):
+    from ravla.store.memory import MemoryStore
+    from ravla_ur5e.rtde.arm import ArmOptions
+    from ravla_ur5e.rtde.env import connect_env
+
+    host, events = loopback_controller
+    policy = NearestPolicy(scale=0.005, cameras=CAMS, image_size=(16, 16))
+    store = MemoryStore(MemoryStore.Options())
+    task = TaskInfo(id="close-drawer", instruction="close the drawer", max_steps=12)
+    env = connect_env(task, ArmOptions(host=host, rtde_hz=125.0), cameras=CAMS, image_size=16)
+    try:
+        with PolicyServer(policy, port=0) as server, PolicyClient(server.url) as client:
+            results = run_episodes(env, client, store, episodes=2, replan_every=4, split="eval", source="rollout")
+    finally:
+        env.arm.close()
+    assert [r["steps"] for r in results] == [12, 12] and [r["episode"] for r in results] == [0, 1]
+    assert results[0]["infer_calls"] == 3  # 12 steps, a new chunk every 4
+    ep = store.episodes.get(1)
+    assert ep.data["action"].shape == (12, 7) and ep.data["state"].shape == (12, 13)
+    assert ep.data["image.agentview"].shape == (12, 16, 16, 3) and ep.data["image.agentview"].dtype == np.uint8
+    assert ep.meta.task == "close-drawer" and ep.meta.source == "rollout" and ep.meta.split == "eval"
+    assert ep.meta.extra["policy"] == "nearest" and ep.meta.extra["interrupted"] is False
+    # the recorded state is the arm's: the TCP moved between the first and the last step
+    assert np.linalg.norm(ep.data["state"][-1, 6:9] - ep.data["state"][0, 6:9]) > 1e-3
+    assert policy.resets == 2
+    names = _events(events)
+    assert names.count("moveJ") == 2  # reset() moved home before each episode
+    assert names[-2:] == ["stopScript", "program_stopped"]
+
+
+@pytest.mark.slow
+def test_ravla_run_stops_the_arm_cleanly_on_ctrl_c(loopback_controller, tmp_path):
+    pytest.importorskip("ravla_ur5e.embodiment")
+    host, events = loopback_controller
+    spec = tmp_path / "run.yaml"
+    spec.write_text(f"""
+name: runtest
+store: {{kind: zarr, root: {tmp_path}/stores}}
+embodiment: {{kind: ur5e, image_size: 16, rtde: {{rtde_hz: 125.0}}}}
+tasks: {{train: [open-drawer], held_out: [close-drawer]}}
+source: {{kind: scripted}}
+backbone: {{kind: tiny}}
+retriever: {{kind: action-aware}}
+index: {{kind: exact}}
+""")
+    policy = NearestPolicy(scale=0.005, cameras=CAMS, image_size=(16, 16))
+    with PolicyServer(policy, port=0) as server:
+        proc = subprocess.Popen([sys.executable, "-m", "ravla.cli", "run", str(spec), "--robot", "ur5e-rtde",
+                                 "--host", host, "--server", server.url, "--max-steps", "1000", "--no-ask"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        deadline = time.monotonic() + 40
+        while policy.calls < 3 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr
+    names = _events(events)
+    i = names.index("servoStop")
+    assert names[i + 1] == "stopScript"
+    import ravla
+
+    store = ravla.open_store(ravla.load_spec(spec))
+    assert len(store.episodes) == 1
+    meta = store.episodes.meta(0)
+    assert meta.extra["interrupted"] is True and meta.success is False
+    assert len(store.episodes.get(0)) >= 8

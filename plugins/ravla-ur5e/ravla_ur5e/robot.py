@@ -85,21 +85,21 @@ def _inertial(i: int) -> str:
 
 def hand_xml(wrist_camera: bool = True, fingers: bool = True) -> str:
     """The gripper body tree, attached to the flange; its z axis is the approach direction."""
-    pad = 'type="box" size="0.011 0.006 0.03" rgba="0.15 0.15 0.15 1" friction="1.5 0.02 0.002" condim="4" contype="2" conaffinity="1" margin="0.003" gap="0.003" solref="0.01 1" solimp="0.95 0.99 0.001"'
+    pad = 'type="box" size="0.011 0.006 0.03" rgba="0.35 0.35 0.38 1" friction="1.5 0.02 0.002" condim="4" contype="2" conaffinity="1" margin="0.003" gap="0.003" solref="0.01 1" solimp="0.95 0.99 0.001"'
     cam = ""
     if wrist_camera:
         # beside the palm, looking past the fingertips at the grasp point
-        eye, look = np.array([0.06, 0.0, 0.035]), np.array([0.0, 0.0, 0.2])
+        eye, look = np.array([0.07, 0.0, 0.05]), np.array([-0.01, 0.0, 0.25])
         z = -(look - eye) / np.linalg.norm(look - eye)
         x = np.array([0.0, 1.0, 0.0])
         y = np.cross(z, x)
         cam = (f'<camera name="wrist" pos="{eye[0]} {eye[1]} {eye[2]}" '
-               f'xyaxes="{x[0]:.6f} {x[1]:.6f} {x[2]:.6f} {y[0]:.6f} {y[1]:.6f} {y[2]:.6f}" fovy="80"/>')
+               f'xyaxes="{x[0]:.6f} {x[1]:.6f} {x[2]:.6f} {y[0]:.6f} {y[1]:.6f} {y[2]:.6f}" fovy="65"/>')
     hand = f"""
 <body name="hand" pos="0 0 0" gravcomp="1">
   <inertial pos="0 0 0.04" mass="0.6" diaginertia="0.0008 0.0008 0.0005"/>
   <geom type="cylinder" size="0.038 0.012" pos="0 0 0.012" rgba="0.2 0.2 0.2 1" contype="2" conaffinity="1" margin="0.003" gap="0.003"/>
-  <geom name="palm" type="box" size="0.025 0.06 0.022" pos="0 0 0.046" rgba="0.2 0.2 0.2 1" contype="2" conaffinity="1" margin="0.003" gap="0.003"/>
+  <geom name="palm" type="box" size="0.025 0.06 0.022" pos="0 0 0.046" rgba="0.45 0.45 0.48 1" contype="2" conaffinity="1" margin="0.003" gap="0.003"/>
   <site name="tcp" pos="0 0 {TCP_OFFSET}" size="0.004" rgba="1 0 0 0" group="5"/>
   {cam}
   {{fingers}}

@@ -1,0 +1,169 @@
+"""``ravla bench env``: how fast an embodiment steps, renders and makes demonstrations, on one core.
+
+For each task (any embodiment, built through the registry):
+
+- env steps/s with every camera rendered, and without rendering (a step = whatever the embodiment
+  does per control step; for the UR5e twin: IK, the physics substeps of one 10 Hz step, and the
+  cameras). Actions come from the task's expert, so contacts are those of real demonstrations;
+  only ``env.step`` is timed.
+- expert success over ``--expert-seeds`` seeds (physics only: rendering does not change the
+  physics), with the mean episode length.
+- demonstrations per minute: successful rendered rollouts through the ``scripted`` source's
+  rollout, building and resetting environments included.
+
+The process is pinned to one CPU core and torch / llvmpipe to one thread, so the figures are per
+core. Output: a rich table and one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from typing import Any, Optional
+
+import numpy as np
+import typer
+import yaml
+from rich.console import Console
+from rich.table import Table
+
+from ravla.errors import RavlaError
+
+
+def _one_core() -> str:
+    """Pin this process to one core and one thread per library; returns a description."""
+    os.environ["LP_NUM_THREADS"] = "1"  # llvmpipe (Mesa's CPU GL) rasterises on this many threads
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    try:
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+        return f"cpu {cpu}"
+    except (AttributeError, OSError):
+        return "unpinned"
+
+
+def _embodiment(kind: str, overrides: list[str]) -> Any:
+    from ravla.registry import registry
+
+    section: dict[str, Any] = {"kind": kind}
+    for o in overrides:
+        key, sep, value = o.partition("=")
+        if not sep:
+            raise RavlaError(f"expected key=value, got '{o}'", where="--option")
+        section[key.strip()] = yaml.safe_load(value)
+    reg = registry()
+    return reg.build("embodiments", reg.options("embodiments", section, where="embodiment"))
+
+
+def _time_steps(emb: Any, task: str, steps: int, render: bool, seed0: int) -> tuple[float, int]:
+    """Seconds spent in ``env.step`` over ``steps`` expert-driven steps, and the steps done."""
+    spent, done, seed = 0.0, 0, seed0
+    while done < steps:
+        env = emb.make_env(task, seed, render=render)
+        try:
+            obs = env.reset()
+            expert = emb.expert(env)
+            for _ in range(env.task.max_steps):
+                action = expert.act(obs)
+                t0 = time.perf_counter()
+                obs = env.step(action)
+                spent += time.perf_counter() - t0
+                done += 1
+                if done >= steps or env.success():
+                    break
+        finally:
+            env.close()
+        seed += 1
+    return spent, done
+
+
+def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int,
+            seed_base: int = 0) -> dict[str, Any]:
+    from ravla.data.scripted import rollout
+
+    rows = []
+    for task in tasks:
+        r: dict[str, Any] = {"task": task}
+        s, n = _time_steps(emb, task, steps, True, seed_base)
+        r["steps_per_s_rendered"] = round(n / s, 1)
+        s, n = _time_steps(emb, task, steps, False, seed_base)
+        r["steps_per_s_physics"] = round(n / s, 1)
+        ok, lengths = 0, []
+        for seed in range(seed_base, seed_base + expert_seeds):
+            env = emb.make_env(task, seed, render=False)
+            try:
+                data, success = rollout(env, emb.expert(env))
+            finally:
+                env.close()
+            ok += success
+            lengths.append(len(data["action"]))
+        r["expert_success"] = ok
+        r["expert_seeds"] = expert_seeds
+        r["mean_steps"] = round(float(np.mean(lengths)), 1) if lengths else 0.0
+        t0, kept, seed = time.perf_counter(), 0, seed_base
+        while kept < demos and seed < seed_base + 3 * demos:
+            env = emb.make_env(task, seed, render=True)
+            try:
+                _, success = rollout(env, emb.expert(env))
+            finally:
+                env.close()
+            kept += success
+            seed += 1
+        r["demos_per_min"] = round(60 * kept / (time.perf_counter() - t0), 1)
+        rows.append(r)
+    total_r = sum(steps / r["steps_per_s_rendered"] for r in rows)
+    total_p = sum(steps / r["steps_per_s_physics"] for r in rows)
+    summary = {
+        "steps_per_s_rendered": round(len(rows) * steps / total_r, 1) if rows else 0.0,
+        "steps_per_s_physics": round(len(rows) * steps / total_p, 1) if rows else 0.0,
+        "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
+        "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
+    }
+    return {"tasks": rows, "summary": summary}
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("env")
+    def bench_env(
+        embodiment: str = typer.Option("ur5e", help="Embodiment kind (installed plugin)."),
+        option: list[str] = typer.Option([], "--option", "-o", help="Embodiment option key=value, e.g. image_size=64."),
+        tasks: Optional[list[str]] = typer.Option(None, "--tasks", help="Tasks or task groups (default: all)."),
+        steps: int = typer.Option(200, help="Env steps timed per task, rendered and physics-only each."),
+        expert_seeds: int = typer.Option(50, help="Seeds per task for the expert's success rate."),
+        demos: int = typer.Option(3, help="Rendered demonstrations per task timed for demos/min."),
+    ) -> None:
+        """Env steps/s (rendered and physics-only), expert success and demos/min, on one core."""
+        from ravla.embodiment import resolve_tasks
+
+        pinned = _one_core()
+        emb = _embodiment(embodiment, option)
+        names = [t for arg in (tasks or []) for t in arg.split(",") if t] or list(emb.tasks())
+        task_ids = resolve_tasks(emb, names, where="--tasks")
+        spec = emb.spec()
+        t0 = time.perf_counter()
+        result = measure(emb, task_ids, steps=steps, expert_seeds=expert_seeds, demos=demos)
+        result.update(
+            embodiment=embodiment, options=option, cameras=list(spec.cameras), image_size=list(spec.image_size),
+            control_hz=spec.control_hz, steps_per_task=steps, pinned=pinned, mujoco_gl=os.environ.get("MUJOCO_GL"),
+            machine=platform.processor() or platform.machine(), seconds=round(time.perf_counter() - t0, 1),
+        )
+        h, w = spec.image_size
+        table = Table(title=f"ravla bench env: {embodiment}, {len(spec.cameras)} cameras {h}x{w}, one core "
+                            f"({pinned}, MUJOCO_GL={result['mujoco_gl']})")
+        for col in ("task", "steps/s rendered", "steps/s physics", "expert success", "mean steps", "demos/min"):
+            table.add_column(col, justify="left" if col == "task" else "right")
+        for r in result["tasks"]:
+            table.add_row(r["task"], str(r["steps_per_s_rendered"]), str(r["steps_per_s_physics"]),
+                          f"{r['expert_success']}/{r['expert_seeds']}", str(r["mean_steps"]), str(r["demos_per_min"]))
+        s = result["summary"]
+        table.add_row("[bold]all", str(s["steps_per_s_rendered"]), str(s["steps_per_s_physics"]),
+                      f"min {s['expert_success_min']:.0%}", "", str(s["demos_per_min"]))
+        console = Console()
+        console.print(table)
+        typer.echo(json.dumps(result))

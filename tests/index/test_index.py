@@ -1,0 +1,63 @@
+"""Indexes: exact top-K against numpy, padding, faiss flat/IVF/HNSW recall."""
+
+import numpy as np
+import pytest
+
+from ravla.index.exact import ExactIndex
+from ravla.index.faiss_index import FaissIndex
+
+
+def unit(n, d, seed):
+    x = np.random.default_rng(seed).standard_normal((n, d)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_exact_matches_numpy_and_appends():
+    keys, q = unit(500, 32, 0), unit(7, 32, 1)
+    idx = ExactIndex(dim=32)
+    idx.add(keys[:200])
+    idx.add(keys[200:])
+    assert len(idx) == 500
+    s, i = idx.search(q, 5)
+    ref = np.argsort(-(q @ keys.T), axis=1)[:, :5]
+    assert np.array_equal(i, ref)
+    assert np.allclose(s, np.take_along_axis(q @ keys.T, ref, 1), atol=1e-5)
+    assert s.dtype == np.float32 and i.dtype == np.int64
+
+
+def test_fewer_keys_than_k_pads():
+    idx = ExactIndex(dim=4)
+    idx.add(unit(2, 4, 0))
+    s, i = idx.search(unit(1, 4, 1), 4)
+    assert list(i[0, 2:]) == [-1, -1] and np.isinf(s[0, 2:]).all()
+    empty = ExactIndex(dim=4)
+    assert (empty.search(unit(1, 4, 1), 2)[1] == -1).all()
+
+
+def recall(found, truth):
+    return np.mean([len(set(f) & set(t)) / len(t) for f, t in zip(found, truth)])
+
+
+@pytest.mark.parametrize("kind", ["flat", "ivf", "hnsw"])
+def test_faiss_recall_against_exact(kind):
+    # clustered keys, like a buffer of segments of a few demonstrations
+    rng = np.random.default_rng(0)
+    centers = unit(40, 32, 1)
+    keys = centers[rng.integers(0, 40, 4000)] + 0.1 * rng.standard_normal((4000, 32)).astype(np.float32)
+    keys /= np.linalg.norm(keys, axis=1, keepdims=True)
+    q = keys[rng.choice(4000, 50, replace=False)] + 0.01
+    exact = ExactIndex(dim=32)
+    exact.add(keys)
+    _, truth = exact.search(q, 8)
+    idx = FaissIndex(FaissIndex.Options(type=kind, nlist=64, nprobe=8), dim=32)
+    idx.add(keys)
+    _, found = idx.search(q, 8)
+    assert found.shape == (50, 8)
+    assert recall(found, truth) >= (1.0 if kind == "flat" else 0.9)
+
+
+def test_faiss_ivf_small_buffers_shrink_nlist():
+    idx = FaissIndex(FaissIndex.Options(type="ivf"), dim=8)
+    idx.add(unit(50, 8, 0))
+    s, i = idx.search(unit(2, 8, 1), 3)
+    assert (i >= 0).all() and i.shape == (2, 3)

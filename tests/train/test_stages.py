@@ -1,0 +1,123 @@
+"""The training stages' contracts, on small structured demonstrations (fast, no simulator): what they
+write, own-demonstration exclusion, DTW pairs, and the held-out leak check."""
+
+import numpy as np
+import pytest
+import torch
+
+import toy_world as tw
+import ravla.train.encode as encode
+import ravla.train.fit_policy as fit_policy
+import ravla.train.fit_retriever as fit_retriever
+import ravla.train.pretrain as pretrain
+from ravla.compose import StageContext
+from ravla.errors import RavlaError
+from ravla.registry import registry
+from ravla.store.base import BufferData
+
+torch.set_num_threads(1)
+TRAIN, HELD = ["reach-left", "reach-right", "pick-center"], ["visit-two"]
+
+
+@pytest.fixture(scope="module")
+def run():
+    store = tw.make_store(TRAIN, HELD, demos=3, context_demos=2)
+    spec = tw.make_spec(TRAIN, HELD, steps=(3, 3, 3), methods=[
+        {"name": "vanilla", "grounding": {"kind": "none"}},
+        {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 2}, "adherence": {}},
+        {"name": "raea-visual", "grounding": {"kind": "concat", "k": 2}, "retriever": {"kind": "visual"}},
+    ])
+    emb = tw.ToyEmbodiment()
+    out = {}
+    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
+                      ("fit-policy", fit_policy)):
+        out[name] = mod.run(StageContext(spec, store, name, _embodiment=emb))
+    return store, spec, emb, out
+
+
+def test_stage_outputs(run):
+    store, spec, _, out = run
+    assert (store.stage_dir("pretrain") / "backbone.pt").is_file()
+    assert (store.stage_dir("pretrain") / "head.pt").is_file()
+    n_train = out["encode"]["train"]["segments"]
+    assert n_train == sum(len(range(0, n, 4)) for n in store.episodes.episode_lengths()[:9])
+    rid = [k for k in out["fit-retriever"] if k != "default"][0]
+    assert rid.startswith("visual-")
+    assert set(store.buffers()) == {"train", "context", f"train@{rid}", f"context@{rid}"}
+    buf = store.read_buffer("train")
+    assert buf.keys.shape == (n_train, 64) and np.allclose(np.linalg.norm(buf.keys, axis=1), 1, atol=1e-5)
+    assert buf.features.shape[0] == n_train and buf.chunks.shape[1:] == (16, 3)
+    assert set(buf.task) == set(TRAIN)
+    assert set(store.read_buffer("context").task) == set(HELD)
+    assert store.read_buffer(f"train@{rid}").keys.shape[1] == 32  # visual: pooled token width
+    for m in ("vanilla", "ra-vla", "raea-visual"):
+        assert (store.stage_dir("fit-policy") / f"{m}.pt").is_file()
+    assert out["fit-policy"]["raea-visual"]["retriever"] == rid
+
+
+def test_features_are_cached_not_recomputed(run):
+    store = run[0]
+    split = encode.load_split(store.stage_dir("encode") / "train")
+    backbone, _ = encode.load_backbone(store)
+    from ravla.train.segments import read_images, segments_of
+
+    seg = segments_of(store.episodes, store.episodes.select(split="train"), 16, 4)
+    ids = np.arange(3)
+    imgs = {c: torch.from_numpy(a) for c, a in read_images(store.episodes, seg, ids).items()}
+    with torch.no_grad():
+        _, h, _ = backbone(imgs, [seg.instruction[i] for i in ids])
+    assert np.allclose(split["features"][:3], h.numpy(), atol=1e-5)
+    assert np.array_equal(store.read_buffer("train").features, np.asarray(split["features"]))
+
+
+def test_context_excludes_the_samples_own_demonstration():
+    rng = np.random.default_rng(0)
+    keys = rng.standard_normal((60, 8)).astype(np.float32)
+    keys /= np.linalg.norm(keys, axis=1, keepdims=True)
+    episode = np.repeat(np.arange(6), 10)
+    spec = registry().options("indexes", {"kind": "exact"}, where="index")
+    ids, scores = fit_policy.retrieve_excluding_own(spec, keys, episode, 3)
+    assert (ids >= 0).all()
+    assert not (episode[ids] == episode[:, None]).any()
+    # and they are the best of the others
+    sims = keys @ keys.T
+    sims[episode[:, None] == episode[None]] = -np.inf
+    assert np.array_equal(ids, np.argsort(-sims, axis=1)[:, :3])
+    rand = fit_policy.random_other(episode, np.arange(60), 4, rng)
+    assert not (episode[rand] == episode[:, None]).any()
+
+
+def test_dtw_pairs_stay_within_a_task(run):
+    store = run[0]
+    split = encode.load_split(store.stage_dir("encode") / "train")
+    pairs = fit_retriever.dtw_pairs(store.episodes, split, np.random.default_rng(0))
+    assert len(pairs) > 0
+    assert (split["task"][pairs[:, 0]] == split["task"][pairs[:, 1]]).all()
+    assert (split["episode"][pairs[:, 0]] != split["episode"][pairs[:, 1]]).all()
+
+
+def test_a_held_out_task_in_the_training_buffer_is_refused(run):
+    store, spec, emb, _ = run
+    buf = store.read_buffer("train")
+    leaked = BufferData(**{n: getattr(buf, n) for n in BufferData.ARRAYS}, attrs=buf.attrs)
+    leaked.task = leaked.task.copy()
+    leaked.task[0] = "visit-two"
+    original = buf
+    store.write_buffer("train", leaked)
+    try:
+        with pytest.raises(RavlaError, match="held-out task"):
+            fit_policy.run(StageContext(spec, store, "fit-policy", _embodiment=emb))
+    finally:
+        store.write_buffer("train", original)
+
+
+def test_policy_runs_with_k2_pairwise(run):
+    from ravla.policy.load import load_policy
+
+    store = run[0]
+    p = load_policy(store, "ra-vla")
+    ep = store.episodes.get(store.episodes.select(split="context")[0])
+    out = p.infer({"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0],
+                   "instruction": ep.meta.instruction})
+    assert out["actions"].shape == (16, 3) and out["segment_ids"].shape == (2,)
+    assert out["scores"][0] >= out["scores"][1]

@@ -15,7 +15,9 @@ import hashlib
 import importlib
 import json
 import logging
+import sys
 import time
+import types
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,3 +226,14 @@ def iter_stages(until: str | None = None) -> Iterator[StageDef]:
         yield s
         if s.name == until:
             return
+
+
+class _CallableModule(types.ModuleType):
+    """Importing this module sets ``ravla.compose`` to it, hiding the API function of the same name;
+    calling the module runs :func:`compose`, so ``ravla.compose(spec)`` works either way."""
+
+    def __call__(self, spec: Spec, **kw: Any) -> list[StageResult]:
+        return compose(spec, **kw)
+
+
+sys.modules[__name__].__class__ = _CallableModule

@@ -185,6 +185,8 @@ def apply_override(raw: dict[str, Any], override: str) -> None:
         if not hit:
             raise RavlaError(f"no method's grounding has option '{keys[1]}'", where=f"-o {override}")
         return
+    if keys[0] in PLUGIN_SECTIONS and keys[0] not in raw and len(keys) > 1:
+        raw[keys[0]] = dict(PLUGIN_SECTIONS[keys[0]][1] or {})  # `-o store.root=x` extends the default
     _set(raw, keys, value, override)
 
 

@@ -1,0 +1,64 @@
+"""The stage runner: manifests, skip when nothing changed, --force, --until, and no leaks."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import ravla
+from ravla.compose import StageContext
+from ravla.errors import RavlaError
+
+SPEC = """
+name: runner
+store: {{kind: zarr, root: {root}}}
+embodiment: {{kind: ur5e, image_size: 32}}
+tasks: {{train: [{train}], held_out: [{held}]}}
+source: {{kind: scripted, demos_per_task: 1}}
+context: {{demos_per_task: 1}}
+"""
+
+
+def load(tmp_path, train="stack-box", held="close-drawer", overrides=()):
+    p = tmp_path / "spec.yaml"
+    p.write_text(SPEC.format(root=tmp_path / "stores", train=train, held=held))
+    return ravla.load_spec(p, list(overrides))
+
+
+@pytest.mark.slow
+def test_collect_runs_once_then_skips_until_its_sections_change(tmp_path):
+    spec = load(tmp_path)
+    first = ravla.compose(spec, until="collect")
+    assert [(r.name, r.status) for r in first] == [("collect", "ran")]
+    manifest = json.loads((tmp_path / "stores/runner/collect/manifest.json").read_text())
+    assert manifest["summary"]["per_task"] == {"close-drawer/context": 1, "stack-box/train": 1}
+    assert set(manifest["sections"]) >= {"embodiment", "tasks", "source", "context"}
+    again = ravla.compose(spec, until="collect")
+    assert [(r.name, r.status) for r in again] == [("collect", "skipped")]
+    forced = ravla.compose(spec, until="collect", force=["collect"])
+    assert forced[0].status == "ran" and forced[0].summary["added"] == {}  # nothing duplicated
+    more = ravla.compose(load(tmp_path, overrides=["context.demos_per_task=2"]), until="collect")
+    assert more[0].status == "ran" and more[0].summary["added"] == {"close-drawer/context": 1}
+    store = ravla.open_store(spec)
+    seeds = sorted(m.seed for m in store.episodes.metas() if m.split == "context")
+    assert len(seeds) == 2 and seeds[0] >= 10_000  # context seeds are disjoint from training seeds
+    assert store.manifest()["normalization"]["action"]["mean"]
+    # evaluation-independent sections do not invalidate collect
+    assert ravla.compose(load(tmp_path, overrides=["context.demos_per_task=2", "evaluate.trials_per_task=2"]),
+                         until="collect")[0].status == "skipped"
+
+
+def test_unknown_stage_names_the_choices(tmp_path):
+    spec = load(tmp_path)
+    with pytest.raises(RavlaError, match="unknown stage 'train'; stages: collect, pretrain"):
+        ravla.compose(spec, until="train")
+
+
+def test_a_held_out_task_in_training_data_is_refused(tmp_path):
+    spec = load(tmp_path, train="paper-four", held="close-drawer")
+    with pytest.raises(RavlaError, match="close-drawer also in the training tasks"):
+        ravla.compose(spec, until="collect")
+    ctx = StageContext(load(tmp_path), ravla.open_store(load(tmp_path)), "pretrain")
+    with pytest.raises(RavlaError, match="held-out task\\(s\\) close-drawer in the input of training stage 'pretrain'"):
+        ctx.check_no_leak(["stack-box", "close-drawer"])

@@ -1,0 +1,72 @@
+"""The spec: defaults filled in, plugin options validated by their plugins, overrides, errors with paths."""
+
+from __future__ import annotations
+
+import pytest
+
+from ravla.errors import RavlaError
+from ravla.spec import load_spec
+
+BASE = """
+name: demo
+embodiment: {kind: ur5e}
+tasks: {train: [stack-box], held_out: [close-drawer]}
+methods:
+  - {name: vanilla, grounding: {kind: none}}
+  - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}
+  - {name: raea, grounding: {kind: concat}}
+"""
+
+
+def write(tmp_path, text: str = BASE):
+    p = tmp_path / "spec.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_defaults_are_filled_in(tmp_path):
+    spec = load_spec(write(tmp_path))
+    r = spec.resolved()
+    assert r["store"]["kind"] == "zarr" and r["store"]["root"] == "stores"
+    assert r["segments"] == {"horizon": 16, "stride": 4}
+    assert r["retriever"]["kind"] == "action-aware"
+    assert r["methods"][1]["grounding"]["kind"] == "pairwise" and r["methods"][1]["grounding"]["k"] == 1
+    assert r["methods"][0]["adherence"] is None
+    assert r["head"]["denoising_steps"] == 4 and r["head"]["prior"] == "retrieved-mean"
+    assert r["context"]["demos_per_task"] == 3
+    assert "image_size" in r["embodiment"]  # the plugin's own defaults
+
+
+def test_overrides_by_path_index_and_method_name(tmp_path):
+    spec = load_spec(write(tmp_path), ["seed=7", "methods.ra-vla.grounding.k=4", "methods.0.name=plain",
+                                       "evaluate.trials_per_task=3", "store.root=/tmp/elsewhere"])
+    assert spec.seed == 7 and spec.method("ra-vla").grounding.options.k == 4
+    assert spec.methods[0].name == "plain" and spec.evaluate.trials_per_task == 3
+    assert spec.store.options.root == "/tmp/elsewhere"
+
+
+def test_grounding_override_applies_to_every_method_that_has_the_option(tmp_path):
+    spec = load_spec(write(tmp_path), ["grounding.k=2"])
+    assert spec.method("ra-vla").grounding.options.k == 2
+    assert spec.method("raea").grounding.options.k == 2
+
+
+def test_section_hash_changes_only_with_its_sections(tmp_path):
+    a = load_spec(write(tmp_path))
+    b = load_spec(write(tmp_path), ["evaluate.trials_per_task=3"])
+    assert a.section_hash("segments", "backbone") == b.section_hash("segments", "backbone")
+    assert a.section_hash("evaluate") != b.section_hash("evaluate")
+
+
+@pytest.mark.parametrize("override,match", [
+    (["retriever.hidden_size=3"], r"retriever.hidden_size: extra field not permitted"),
+    (["retriever.kind=action_aware"], r"retriever.kind: unknown retriever 'action_aware'; installed: .*action-aware"),
+    (["methods.ra-vla.grounding.k=many"], r"methods\[1\].grounding.k: Input should be a valid integer"),
+    (["segments.horizon=8"], r"head.horizon \(16\) must equal segments.horizon \(8\)"),
+    (["tasks.held_out=[stack-box]"], r"stack-box both in train and held_out"),
+    (["methods.1.name=vanilla"], r"duplicate name\(s\) vanilla"),
+    (["nonsense"], r"not of the form path=value"),
+])
+def test_errors_name_the_field(tmp_path, override, match):
+    with pytest.raises(RavlaError, match=match):
+        load_spec(write(tmp_path), override)

@@ -53,12 +53,12 @@ def load(target: str | None, method: str | None, threads: int) -> tuple[Any, str
         return SyntheticPolicy(), SYNTHETIC
     import torch
 
-    import ravla
+    from ravla.policy.load import load_policy
     from ravla.serve.cli import _store_of
 
     torch.set_num_threads(threads)
     _, store = _store_of(target)
-    return ravla.load_policy(store, method, threads=threads), f"{method} from {target} (ravla.load_policy)"
+    return load_policy(store, method, threads=threads), f"{method} from {target} (ravla.load_policy)"
 
 
 def observation(meta: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
@@ -142,6 +142,8 @@ def bench(target: str | None, method: str | None, *, requests: int = 200, client
     finally:
         proc.terminate()
         proc.join(5)
+        q.close()
+        q.join_thread()
     flat = [x for xs in lat for x in xs]
     rows = [_row("in-process infer", inproc, 1.0 / float(np.mean(inproc))),
             _row("loopback round trip, 1 client", one, 1.0 / float(np.mean(one))),

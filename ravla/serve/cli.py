@@ -28,12 +28,13 @@ ROBOTS = ("ur5e-rtde", "sim")
 
 def _store_of(target: str) -> tuple[Any, Any]:
     """(spec or None, store) from a spec YAML or a store directory."""
-    import ravla
+    from ravla.spec import load_spec
+    from ravla.store import open_store
 
     if target.endswith((".yaml", ".yml")):
-        spec = ravla.load_spec(Path(target))
-        return spec, ravla.open_store(spec)
-    return None, ravla.open_store(Path(target))
+        spec = load_spec(Path(target))
+        return spec, open_store(spec)
+    return None, open_store(Path(target))
 
 
 def serve(
@@ -46,11 +47,15 @@ def serve(
     threads: Optional[int] = typer.Option(None, help="torch intra-op threads."),
 ) -> None:
     """Serve one composed policy over websockets (msgpack, openpi's array encoding)."""
-    import ravla
-    from ravla.serve.server import PolicyServer
+    from ravla.serve.server import PolicyServer, is_loopback
+
+    if not is_loopback(host) and not token:  # before loading a model for nothing
+        raise RavlaError(f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)",
+                         where="--host")
+    from ravla.policy.load import load_policy
 
     _, store = _store_of(spec_or_store)
-    policy = ravla.load_policy(store, method, buffer=buffer, threads=threads)
+    policy = load_policy(store, method, buffer=buffer, threads=threads)
     server = PolicyServer(policy, host=host, port=port, token=token)
     err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
     server.run()
@@ -73,8 +78,9 @@ def run(
     ask: Optional[bool] = typer.Option(None, "--ask/--no-ask", help="Ask the operator for success (default on a tty)."),
 ) -> None:
     """Control loop robot → policy → robot, recording every episode into the store."""
-    import ravla
     from ravla.embodiment import resolve_tasks
+    from ravla.spec import load_spec
+    from ravla.store import open_store
     from ravla.registry import PluginSpec, registry
     from ravla.serve.run_loop import check_compatible, run_episodes
 
@@ -82,8 +88,8 @@ def run(
         raise RavlaError(f"unknown robot '{robot}'; robots: {', '.join(ROBOTS)}", where="--robot")
     if (server is None) == (method is None):
         raise RavlaError("give either --server ws://... or --method M (in-process)", where="--server")
-    s = ravla.load_spec(spec)
-    store = ravla.open_store(s)
+    s = load_spec(spec)
+    store = open_store(s)
     reg = registry()
     emb_spec = s.embodiment
     if robot == "ur5e-rtde":
@@ -106,7 +112,9 @@ def run(
 
         policy = PolicyClient(server, token=token)
     else:
-        policy = ravla.load_policy(store, method)
+        from ravla.policy.load import load_policy
+
+        policy = load_policy(store, method)
     check_compatible(policy.metadata(), es.action_dim, es.state_dim, es.cameras)
     env = embodiment.make_env(task, seed)
     arm = getattr(env, "arm", None)

@@ -59,7 +59,7 @@ def _decode(obj: dict) -> Any:
         data = get("data")
         if len(data) != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize:
             raise ProtocolError(f"array of shape {shape} {dtype} has {len(data)} bytes")
-        return np.frombuffer(data, dtype=dtype).reshape(shape)
+        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()  # writable, owned by the receiver
     if b"__npgeneric__" in obj:
         return np.dtype(obj[b"dtype"]).type(obj[b"data"])
     return obj

@@ -208,7 +208,7 @@ class RtdeArm:
         for what, obj in (("control.disconnect", self.control), ("receive.disconnect", self.receive)):
             if obj is not None:
                 try:
-                    self._call(what, obj.disconnect, timeout=2.0)
+                    self._call(what, obj.disconnect, timeout=1.5)
                 except Exception as exc:
                     log.warning("%s failed: %s", what, exc)
         if self.gripper:

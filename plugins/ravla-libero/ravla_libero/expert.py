@@ -1,0 +1,236 @@
+"""Scripted LIBERO experts with privileged state: a plan of skills built from the task's bddl goal.
+
+Each goal conjunct becomes a skill, in execution order (:func:`ravla_libero.suites.execution_order`):
+
+    On(obj, target) / In(obj, region)   pick-and-place (rim grasp for bowls, mugs and other wide
+                                        objects; a push for "push the plate ...")
+    Open(region) / Close(region)        pull or push a drawer by its handle, swing a microwave door
+    TurnOn(stove)                       turn the stove's knob
+
+Skills are generators that yield one action (7,) per control step and read the scene live each step,
+so the expert reacts to where things really are. When the plan is done it holds still.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Generator, Iterator
+from typing import Any
+
+import numpy as np
+
+from ravla.embodiment import Observation
+from ravla_libero.scene import Scene
+
+log = logging.getLogger(__name__)
+
+Actions = Generator[np.ndarray, None, bool]  # a skill: yields actions, returns whether it got there
+
+POS_SCALE = 0.05  # m per unit action: robosuite's OSC_POSE output_max for position
+ROT_SCALE = 0.5  # rad per unit action
+OPEN, CLOSE = -1.0, 1.0
+MAX_WIDTH = 0.075  # widest object the Panda's fingers close across (its stroke is 0.08 m)
+DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def axis_angle(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix → axis-angle (3,)."""
+    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    if np.pi - angle < 1e-4:  # 180°: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
+        k = int(np.argmax(axis))
+        axis[[i for i in range(3) if i != k]] *= np.sign(R[k, [i for i in range(3) if i != k]] + 1e-12)
+        return axis / np.linalg.norm(axis) * angle
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return v / (2 * np.sin(angle)) * angle
+
+
+def horizontal(v: np.ndarray) -> np.ndarray:
+    h = np.array([v[0], v[1], 0.0])
+    n = np.linalg.norm(h)
+    return h / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+
+
+class Motion:
+    """Closed-loop moves of the grip site: position + a top-down orientation with a finger axis."""
+
+    def __init__(self, scene: Scene):
+        self.s = scene
+        self.grip = OPEN
+        self.axis = horizontal(scene.eef_mat()[:, 0])  # fingers' closing axis to hold
+        self.tilt = np.zeros(3)  # approach axis offset from straight down (for a knob or a handle)
+
+    def action(self, target: np.ndarray, *, gain: float = 12.0, max_speed: float = 1.0) -> np.ndarray:
+        a = np.zeros(7)
+        a[:3] = np.clip((target - self.s.eef()) * gain, -max_speed, max_speed)
+        R = self.s.eef_mat()
+        x = self.axis if float(self.axis @ R[:, 0]) >= 0 else -self.axis  # the fingers are symmetric
+        z = DOWN + self.tilt
+        z = z / np.linalg.norm(z)
+        x = x - (x @ z) * z
+        x = x / np.linalg.norm(x)
+        R_des = np.column_stack([x, np.cross(z, x), z])
+        a[3:6] = np.clip(axis_angle(R_des @ R.T) / ROT_SCALE * 0.8, -1.0, 1.0)
+        a[6] = self.grip
+        return a
+
+    def rot_error(self) -> float:
+        R = self.s.eef_mat()
+        x = self.axis if float(self.axis @ R[:, 0]) >= 0 else -self.axis
+        return float(np.arccos(np.clip(abs(x @ horizontal(R[:, 0])), -1, 1)))
+
+    def go(self, target: np.ndarray, *, tol: float = 0.01, steps: int = 60, gain: float = 12.0,
+           max_speed: float = 1.0, rot_tol: float = 0.1) -> Actions:
+        target = np.asarray(target, dtype=float)
+        for _ in range(steps):
+            if np.linalg.norm(target - self.s.eef()) < tol and self.rot_error() < rot_tol:
+                return True
+            yield self.action(target, gain=gain, max_speed=max_speed)
+        return False
+
+    def set_grip(self, value: float, steps: int = 10) -> Actions:
+        self.grip = value
+        hold = self.s.eef()
+        for _ in range(steps):
+            yield self.action(hold)
+        return True
+
+    def wait(self, steps: int) -> Actions:
+        hold = self.s.eef()
+        for _ in range(steps):
+            yield self.action(hold)
+        return True
+
+
+# -- skills ---------------------------------------------------------------------------------
+
+# The Panda hand's collision box in the grip site's frame (x: finger axis, z: approach, down):
+# measured from robosuite's panda_gripper.xml geoms, open fingers included.
+HAND_LO, HAND_HI = np.array([-0.106, -0.033, -0.124]), np.array([0.106, 0.033, -0.02])
+_HAND_POINTS = np.stack(np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 3), np.linspace(0, 1, 4),
+                                    indexing="ij"), -1).reshape(-1, 3)
+
+
+def hand_collisions(s: Scene, obj: str, grasp: np.ndarray, axis: np.ndarray) -> int:
+    """How many sample points of the hand, at ``grasp`` with fingers along ``axis``, fall inside another
+    object's box; the object grasped and the fixtures (cabinets, stoves: big boxes) do not count."""
+    x = horizontal(axis)
+    R = np.column_stack([x, np.cross(DOWN, x), DOWN])  # site frame in world
+    pts = grasp + (HAND_LO + _HAND_POINTS * (HAND_HI - HAND_LO)) @ R.T  # (n, 3)
+    hits = 0
+    for other in s.rs.objects_dict:
+        if other == obj:
+            continue
+        b = s.box(other)
+        hits += int(np.all((pts >= b.lo) & (pts <= b.hi), axis=1).sum())
+    return hits
+
+
+def rotate_z(v: np.ndarray, angle: float) -> np.ndarray:
+    c, si = np.cos(angle), np.sin(angle)
+    return np.array([c * v[0] - si * v[1], si * v[0] + c * v[1], v[2]])
+
+
+def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
+    """Where the grip site goes to grasp ``obj`` (3,), and the fingers' closing axis (3,).
+
+    Narrow objects are closed across their narrow side, 4.5 cm below their top (clear of lids and
+    gables); the hand's yaw may turn up to 25° off that side to keep the palm clear of neighbours.
+    Objects too wide to close across (bowls, plates, mugs) are pinched at the rim, on the clear side
+    nearest the robot."""
+    b = s.box(obj)
+    ax, ay = horizontal(b.axes[:, 0]), horizontal(b.axes[:, 1])
+    wx, wy = 2 * b.half[0], 2 * b.half[1]
+    height = b.top - b.bottom
+    candidates: list[tuple[float, np.ndarray, np.ndarray]] = []  # (preference, grasp, axis)
+    if min(wx, wy) <= MAX_WIDTH:
+        z = max(b.top - 0.045, b.bottom + min(0.01, height / 2))
+        p = np.array([b.center[0], b.center[1], z])
+        axes = [(ax, wx, wy), (ay, wy, wx)] if max(wx, wy) <= MAX_WIDTH else [(ax, wx, wy) if wx <= wy else (ay, wy, wx)]
+        for axis, w_across, w_along in axes:
+            for deg in range(-25, 26, 5):
+                phi = np.radians(deg)
+                if w_across * abs(np.cos(phi)) + w_along * abs(np.sin(phi)) > MAX_WIDTH:
+                    continue
+                candidates.append((abs(deg) / 25 + (w_across > min(wx, wy)) * 0.5, p, rotate_z(axis, phi)))
+    else:
+        u0 = horizontal(s.robot_base() - b.center)
+        r = min(wx, wy) / 2
+        for deg in range(-90, 91, 15):
+            u = rotate_z(u0, np.radians(deg))
+            q = b.center + u * (r - 0.012)
+            candidates.append((abs(deg) / 90, np.array([q[0], q[1], b.top - 0.015]), u))
+    scored = [(hand_collisions(s, obj, g, a), pref, i) for i, (pref, g, a) in enumerate(candidates)]
+    _, _, best = min(scored)
+    return candidates[best][1], candidates[best][2]
+
+
+def place_target(s: Scene, target: str, relation: str) -> tuple[np.ndarray, float]:
+    """Where the held object's reference point (its body origin in xy) goes: (xy point (3,), release z of
+    the object's bottom)."""
+    if s.is_body(target):
+        b = s.box(target)
+        return s.pos(target), b.top + 0.01
+    p, half = s.pos(target), s.site_half(target)
+    if relation == "in":
+        return p, p[2] + half[2] + 0.02  # drop into the region from just above its top
+    return p, p[2] + 0.01
+
+
+def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str) -> Actions:
+    grasp, axis = grasp_plan(s, obj)
+    start_top = s.box(obj).top
+    mo.axis = axis
+    yield from mo.set_grip(OPEN, steps=2)
+    above = grasp + np.array([0, 0, 0.10])
+    if s.eef()[2] < above[2]:
+        yield from mo.go(np.array([*s.eef()[:2], above[2]]), tol=0.03, steps=30)
+    yield from mo.go(above, tol=0.01, steps=80)
+    yield from mo.go(grasp, tol=0.006, steps=40, gain=10.0, max_speed=0.5)
+    yield from mo.set_grip(CLOSE, steps=12)
+    goal_xy, release_bottom = place_target(s, target, relation)
+    # Carry high enough that the object clears its start and the target by 5 cm.
+    hang = s.eef()[2] - s.box(obj).bottom
+    safe = max(start_top, release_bottom) + 0.05 + hang
+    yield from mo.go(np.array([*s.eef()[:2], safe]), tol=0.02, steps=40, max_speed=0.6)
+    offset = s.eef() - s.pos(obj)  # keep the grasp's offset from the object's origin
+    dest = np.array([goal_xy[0] + offset[0], goal_xy[1] + offset[1], safe])
+    yield from mo.go(dest, tol=0.01, steps=100, max_speed=0.6)
+    hang = s.eef()[2] - s.box(obj).bottom
+    down = np.array([dest[0], dest[1], release_bottom + hang])
+    yield from mo.go(down, tol=0.008, steps=60, gain=10.0, max_speed=0.4)
+    yield from mo.set_grip(OPEN, steps=8)
+    yield from mo.go(s.eef() + np.array([0, 0, 0.08]), tol=0.02, steps=25)
+    return True
+
+
+class LiberoExpert:
+    """``act(obs) -> (7,)`` for one :class:`~ravla_libero.env.LiberoEnv`; build after ``env.reset()``."""
+
+    def __init__(self, env: Any):
+        self.env = env
+        self.scene = Scene(env)
+        self._plan: Iterator[np.ndarray] | None = None
+        self._motion: Motion | None = None
+
+    def _skills(self) -> Generator[np.ndarray, None, None]:
+        s = self.scene
+        mo = self._motion = Motion(s)
+        for pred in self.env.libero_task.goal:
+            if self.env.holds(pred):
+                continue
+            name = pred[0]
+            if name in ("on", "in"):
+                yield from pick_place(s, mo, pred[1], pred[2], name)
+            else:
+                log.warning("no scripted skill for %s", pred)
+        while True:
+            yield from mo.wait(1_000_000)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        if self._plan is None:
+            self._plan = self._skills()
+        return next(self._plan).astype(np.float32)

@@ -21,7 +21,7 @@ import urllib.request
 from typing import Any
 from urllib.parse import urlsplit
 
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from ravla.errors import RavlaError
@@ -56,8 +56,14 @@ class PolicyClient:
         """One request, its answer; an error answer raises RavlaError with the server's message."""
         rid = next(self._ids)
         t0 = time.perf_counter()
-        self._ws.send(protocol.pack({"type": kind, "id": rid, **fields}))
-        answer = protocol.unpack(self._ws.recv(timeout=self.timeout))
+        try:
+            self._ws.send(protocol.pack({"type": kind, "id": rid, **fields}))
+            answer = protocol.unpack(self._ws.recv(timeout=self.timeout))
+        except ConnectionClosed as exc:
+            why = "request too large" if exc.rcvd is not None and exc.rcvd.code == 1009 else "connection closed"
+            raise RavlaError(f"policy server {self.url}: {why} ({exc})") from None
+        except TimeoutError:
+            raise RavlaError(f"policy server {self.url} did not answer '{kind}' within {self.timeout:g} s") from None
         roundtrip = time.perf_counter() - t0
         if answer.get("id") != rid:
             raise RavlaError(f"policy server answered request {answer.get('id')}, expected {rid}")

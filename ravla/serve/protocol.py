@@ -80,7 +80,10 @@ def unpack(data: bytes) -> Any:
 
 def metadata_hash(metadata: dict[str, Any]) -> str:
     """sha256 of the metadata's JSON form, so a client can tell two servers' policies apart."""
-    return hashlib.sha256(json.dumps(metadata, sort_keys=True, default=str).encode()).hexdigest()
+    def plain(o: Any) -> Any:
+        return o.tolist() if hasattr(o, "tolist") else str(o)
+
+    return hashlib.sha256(json.dumps(metadata, sort_keys=True, default=plain).encode()).hexdigest()
 
 
 # -- validation against the policy's metadata --------------------------------------------------------

@@ -97,3 +97,22 @@ index: {{kind: exact}}
     meta = store.episodes.meta(0)
     assert meta.extra["interrupted"] is True and meta.success is False
     assert len(store.episodes.get(0)) >= 8
+
+
+def test_run_loop_in_process_on_the_twin():
+    reg = pytest.importorskip("ravla.registry").registry()
+    try:
+        cls = reg.get("embodiments", "ur5e")
+    except Exception as exc:  # the twin plugin is not installed here
+        pytest.skip(f"ur5e embodiment unavailable: {exc}")
+    from ravla.store.memory import MemoryStore
+
+    emb = cls(cls.Options(image_size=16))
+    env = emb.make_env("close-drawer", 0)
+    policy = NearestPolicy(scale=0.005, cameras=CAMS, image_size=(16, 16))
+    store = MemoryStore(MemoryStore.Options())
+    results = run_episodes(env, policy, store, max_steps=6, replan_every=4, split="other", source="rollout")
+    assert results[0]["steps"] == 6 and results[0]["infer_calls"] == 2
+    ep = store.episodes.get(0)
+    assert ep.data["image.wrist"].shape == (6, 16, 16, 3) and ep.meta.split == "other"
+    assert ep.meta.success == env.success()

@@ -180,3 +180,11 @@ def test_client_imports_without_torch():
             "assert not bad, bad; print('ok')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def test_a_lost_server_is_a_clear_error_for_the_client(policy):
+    s = PolicyServer(policy, port=0).start()
+    c = PolicyClient(s.url, timeout=5)
+    s.stop()
+    with pytest.raises(RavlaError, match="connection closed"):
+        c.infer(observation())

@@ -12,9 +12,10 @@ State, float32 (13,): 6 joint angles (rad), TCP position (3, m, task frame), TCP
 axis-angle relative to the tool-down frame, rotvec(TOOL_DOWN^T R) (3, rad; zero when the gripper
 points straight down with fingers closing along y), gripper pad gap (1, m, 0..0.085).
 
-A step: target pose = measured TCP pose + action, joint targets from IK (mink) starting at the
-measured joints, then ``SUBSTEPS`` physics steps with the servo set-points ramped to the targets
-over the first half of them.
+A step: target pose = last target pose + action (or measured pose + action when the TCP is more
+than ``TRACK_TOL`` from the last target, e.g. held back by a contact, so forces stay bounded),
+joint targets from IK (mink), then ``SUBSTEPS`` physics steps with the servo set-points ramped
+linearly to the targets over the whole step (continuous motion, as servoL streaming gives).
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ log = logging.getLogger(__name__)
 
 MAX_DPOS = 0.05  # m per step (0.5 m/s at 10 Hz, inside the UR5e's 1 m/s tool speed limit)
 MAX_DROT = 0.5  # rad per step
+FINGER_SPEED = 0.1  # m/s per finger set-point (the 2F-85 closes at 20-150 mm/s)
+FINGER_STEP = FINGER_SPEED / 10.0  # m per 10 Hz control step
+TRACK_TOL = 0.01  # m: within this of the last target, the next delta adds to that target
 WORKSPACE = np.array([[0.15, -0.55, 0.005], [0.9, 0.55, 0.6]])  # TCP target box, m (task frame)
 STATE_NAMES = (*(f"q_{j}" for j in robot.JOINT_NAMES), "tcp_x", "tcp_y", "tcp_z", "tcp_rx", "tcp_ry", "tcp_rz",
                "gripper_width")
@@ -89,10 +93,17 @@ class SimEnv:
         self.steps = 0
         self._subgoal_reached = False
         self._gripper_cmd = -1.0
+        self._target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # last (pos, rot, joints)
         self._geom_cache: dict[str, frozenset[int]] = {}
+
+        self._reset_state()  # predicates are meaningful before the first reset too
 
     # -- the Env protocol ------------------------------------------------------------------------
     def reset(self) -> dict[str, Any]:
+        self._reset_state()
+        return self.observe()
+
+    def _reset_state(self) -> None:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[self._arm_q] = self.q_init
@@ -107,7 +118,7 @@ class SimEnv:
         self.steps = 0
         self._subgoal_reached = False
         self._gripper_cmd = -1.0
-        return self.observe()
+        self._target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # last (pos, rot, joints)
 
     def step(self, action: np.ndarray) -> dict[str, Any]:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -121,18 +132,26 @@ class SimEnv:
             drot = drot * (MAX_DROT / n)
         grip = float(np.clip(a[6], -1.0, 1.0))
         pos, rot = self.tcp_pose()
-        target_pos = np.clip(pos + dpos, WORKSPACE[0], WORKSPACE[1])
-        target_rot = rotvec_to_mat(drot) @ rot
-        q0 = d.qpos[self._arm_q].copy()
-        q1 = self.ik.solve(q0, target_pos, target_rot)
+        q = d.qpos[self._arm_q].copy()
+        if self._target is not None and np.linalg.norm(self._target[0] - pos) < TRACK_TOL:
+            base_pos, base_rot, q_start = self._target  # tracking: deltas add to the last target
+        else:
+            base_pos, base_rot, q_start = pos, rot, q  # first step, or held back by a contact
+        target_pos = np.clip(base_pos + dpos, WORKSPACE[0], WORKSPACE[1])
+        target_rot = rotvec_to_mat(drot) @ base_rot
+        q1 = self.ik.solve(q_start, target_pos, target_rot)
+        q0 = d.ctrl[self._arm_act].copy()
+        self._target = (target_pos, target_rot, q1)
         # -1 → fully open; +1 → aim past closed so that the servo force saturates on the object
         finger = robot.FINGER_STROKE * (1 - grip) / 2 - robot.FINGER_SQUEEZE * (1 + grip) / 2
-        d.ctrl[self._finger_act] = finger
         self._gripper_cmd = grip
-        ramp = SUBSTEPS // 2
-        for k in range(SUBSTEPS):
-            alpha = min(1.0, (k + 1) / ramp)
+        f0 = float(d.ctrl[self._finger_act[0]])
+        # the fingers' set-point moves at most FINGER_SPEED: fast pads tunnel into light objects
+        f_step = np.clip(finger - f0, -FINGER_STEP, FINGER_STEP) / SUBSTEPS
+        for k in range(SUBSTEPS):  # set-points ramp over the whole step: motion without stop-and-go
+            alpha = (k + 1) / SUBSTEPS
             d.ctrl[self._arm_act] = q0 + alpha * (q1 - q0)
+            d.ctrl[self._finger_act] = f0 + (k + 1) * f_step
             mujoco.mj_step(m, d)
         self.steps += 1
         if not self._subgoal_reached and self.taskdef.subgoal(self):

@@ -37,13 +37,13 @@ BASE_TO_TASK = np.diag([-1.0, -1.0, 1.0])
 TOOL_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 
 FINGER_STROKE = 0.0425  # m per finger; pad gap 0..85 mm like the 2F-85
-FINGER_FORCE = 20.0  # N per finger at full squeeze (the 2F-85 grips with 20-235 N)
+FINGER_FORCE = 10.0  # N per finger at full squeeze (the 2F-85 grips with 20-235 N; softer contacts of light objects here)
 FINGER_SQUEEZE = 0.012  # m past closed the servo aims at when fully closed, so force saturates
 TCP_OFFSET = 0.115  # m from the flange to the grasp point, 15 mm above the fingertips
 
 # soft enough that the pads close gently (3000 squirted 11 of 18 cylinders out of the grasp)
 _FINGER_KP = 1000.0  # N / m
-_ARM_KP = (6000.0, 6000.0, 4000.0, 800.0, 800.0, 800.0)  # N m / rad, position servos
+_ARM_KP = (40000.0, 40000.0, 28000.0, 3000.0, 3000.0, 3000.0)  # N m / rad: stiff, so a step lags < 2 mm
 _ARM_FORCE = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)  # N m, UR5e joint torque limits
 
 

@@ -45,6 +45,7 @@ def serve(
     token: Optional[str] = TokenOpt,
     buffer: str = typer.Option("context", help="The buffer retrieved from (split name or stored buffer)."),
     threads: Optional[int] = typer.Option(None, help="torch intra-op threads."),
+    max_request_mb: float = typer.Option(64.0, help="Largest request (an add_demo episode) in MiB."),
 ) -> None:
     """Serve one composed policy over websockets (msgpack, openpi's array encoding)."""
     from ravla.serve.server import PolicyServer, is_loopback
@@ -56,7 +57,7 @@ def serve(
 
     _, store = _store_of(spec_or_store)
     policy = load_policy(store, method, buffer=buffer, threads=threads)
-    server = PolicyServer(policy, host=host, port=port, token=token)
+    server = PolicyServer(policy, host=host, port=port, token=token, max_request_bytes=int(max_request_mb * 2**20))
     err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
     server.run()
 

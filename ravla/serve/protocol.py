@@ -29,7 +29,9 @@ import msgpack
 import numpy as np
 
 REQUESTS = ("infer", "reset", "metadata", "add_demo")
-MAX_REQUEST_BYTES = 16 * 1024 * 1024  # a request over this closes the connection (websocket close 1009)
+# a request over this closes the connection (websocket close 1009); an add_demo episode of 300 steps
+# with two 96x96 cameras is about 17 MB, so the default leaves room for longer or larger ones
+MAX_REQUEST_BYTES = 64 * 1024 * 1024
 _DTYPES = {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
            "float16", "float32", "float64"}
 

@@ -97,19 +97,23 @@ class RtdeArm:
         o = self.o
         self.info = probe(o.host, timeout=o.connect_timeout)
         try:
-            self.receive = rtde_receive.RTDEReceiveInterface(o.host, o.rtde_hz, STATE_VARIABLES)
-            flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
-            flags |= getattr(rtde_control.RTDEControlInterface, "FLAG_NO_EXT_FT", 0)
-            self.control = rtde_control.RTDEControlInterface(o.host, o.rtde_hz, flags)
-        except RuntimeError as exc:
-            raise RavlaError(f"ur_rtde could not connect to {o.host}: {exc}") from None
-        if not self._call("isProgramRunning", self.control.isProgramRunning):
-            raise RavlaError(f"the ur_rtde control script is not running on {o.host}; is the arm in remote control?")
-        self._call("setTcp", self.control.setTcp, [0.0, 0.0, o.tcp_offset, 0.0, 0.0, 0.0])
-        time.sleep(3.0 / o.rtde_hz)  # the pose streamed next is the new TCP's
-        if o.gripper:
-            self.gripper = Gripper(o.host, timeout=o.call_timeout).connect()
-            self.gripper.activate()
+            try:
+                self.receive = rtde_receive.RTDEReceiveInterface(o.host, o.rtde_hz, STATE_VARIABLES)
+                flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
+                flags |= getattr(rtde_control.RTDEControlInterface, "FLAG_NO_EXT_FT", 0)
+                self.control = rtde_control.RTDEControlInterface(o.host, o.rtde_hz, flags)
+            except RuntimeError as exc:
+                raise RavlaError(f"ur_rtde could not connect to {o.host}: {exc}") from None
+            if not self._call("isProgramRunning", self.control.isProgramRunning):
+                raise RavlaError(f"the ur_rtde control script is not running on {o.host}; is the arm in remote control?")
+            self._call("setTcp", self.control.setTcp, [0.0, 0.0, o.tcp_offset, 0.0, 0.0, 0.0])
+            time.sleep(3.0 / o.rtde_hz)  # the pose streamed next is the new TCP's
+            if o.gripper:
+                self.gripper = Gripper(o.host, timeout=o.call_timeout).connect()
+                self.gripper.activate()
+        except BaseException:
+            self.close()  # what was opened is stopped and disconnected
+            raise
         self.watchdog = Watchdog(o.action_deadline, self.stop, self.connected)
         log.info("connected to UR controller %s (%s)", o.host, self.info.get("polyscope"))
         return self

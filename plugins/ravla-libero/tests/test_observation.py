@@ -1,0 +1,67 @@
+"""Rendered observations: right side up (the table fills the lower half of agentview), not constant."""
+
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+from ravla.embodiment import SEED_BASE
+from ravla_libero.embodiment import Libero
+from ravla_libero.observation import quat_to_axis_angle
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    emb = Libero(Libero.Options(image_size=SIZE, keep_envs=0))
+    env = emb.make_env("libero_goal.put_the_bowl_on_the_plate", SEED_BASE["eval"])
+    obs = env.reset()
+    yield env, obs
+    env.close()
+
+
+@pytest.mark.slow
+def test_images_right_side_up_and_not_constant(rendered):
+    env, obs = rendered
+    img, wrist = obs["images"]["agentview"], obs["images"]["wrist"]
+    assert img.shape == (SIZE, SIZE, 3) and img.dtype == np.uint8 and wrist.shape == (SIZE, SIZE, 3)
+    assert img.std() > 10 and wrist.std() > 10
+    # Reference: MuJoCo's own renderer returns rows top first; its segmentation marks the table.
+    m, d = env.robosuite_env.sim.model._model, env.robosuite_env.sim.data._data
+    with mujoco.Renderer(m, SIZE, SIZE) as r:
+        r.update_scene(d, camera="agentview")
+        ref = r.render().astype(float)
+        r.enable_segmentation_rendering()
+        r.update_scene(d, camera="agentview")
+        seg = r.render()
+    table = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("table_collision", "table_visual")}
+    mask = np.isin(seg[..., 0], list(table)) & (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
+    rows = np.nonzero(mask)[0]
+    assert rows.size > 0.1 * SIZE * SIZE
+    assert np.mean(rows >= SIZE // 2) > 0.75  # the table is in the lower half
+
+    def dist(a):
+        return float(np.abs(a.astype(float) - ref).mean())
+
+    assert dist(img) < 0.5 * dist(img[::-1])  # ours matches the right-side-up reference, not its flip
+
+
+@pytest.mark.slow
+def test_images_change_when_the_robot_moves(rendered):
+    env, obs = rendered
+    before = obs["images"]["wrist"].astype(int)
+    for _ in range(5):
+        obs = env.step(np.array([0, 0, 1.0, 0, 0, 0, -1]))
+    assert np.abs(obs["images"]["wrist"].astype(int) - before).mean() > 2
+
+
+def test_axis_angle_matches_robosuite():
+    from robosuite.utils.transform_utils import quat2axisangle
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        np.testing.assert_allclose(quat_to_axis_angle(q), quat2axisangle(q.copy()), atol=1e-9)

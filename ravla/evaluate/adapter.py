@@ -1,7 +1,12 @@
-"""The trained policy (``ravla.load_policy``) seen through the evaluation's protocol.
+"""The trained policy (``ravla.load_policy``, ``ravla.policy.policy.Policy``) seen through the
+evaluation's protocol.
 
-The composed policy answers ``infer(obs)`` and ``reset()`` itself; this adapter adds what S_ctx
-and retrieval alignment need where the policy offers it, and passes everything else through.
+Its ``infer(obs)`` already answers ``actions``, ``segment_ids`` (buffer rows, best first) and
+``segment_tasks``; ``infer(obs, context=rows)`` acts on explicit context. Its denoising noise comes
+from a generator that ``reset()`` re-seeds with ``policy.seed``, so ``act_with(..., seed=s)`` sets
+the seed and resets before each call: two calls with the same seed differ only in their context,
+as S_ctx requires. The hooks speak in positions 0..n−1 of the loaded buffer (``policy.rows``
+maps them to buffer rows).
 """
 
 from __future__ import annotations
@@ -11,57 +16,57 @@ from typing import Any
 import numpy as np
 
 from ravla.embodiment import Observation
+from ravla.evaluate.alignment import KeyedSegments
 
 
 class EvalPolicy:
-    """Wraps a loaded policy; exposes :class:`~ravla.evaluate.policy.ContextHooks` when it can."""
+    """A loaded policy that retrieves: infer/reset plus the context hooks."""
 
     def __init__(self, policy: Any):
         self.policy = policy
+        self._rows = np.asarray(policy.rows, dtype=np.int64)  # (n,) buffer row of each position
+        self._pos = {int(r): i for i, r in enumerate(self._rows)}
 
     def infer(self, obs: Observation) -> dict[str, Any]:
-        out = dict(self.policy.infer(obs))
-        segs = out.get("segments")
-        tasks = self._segment_tasks(segs)
-        if tasks is not None:
-            out["segment_tasks"] = tasks
-        return out
+        return self.policy.infer(obs)
 
     def reset(self) -> None:
         self.policy.reset()
 
     def metadata(self) -> dict[str, Any]:
-        meta = getattr(self.policy, "metadata", None)
-        return meta() if callable(meta) else {}
+        return self.policy.metadata()
 
     # -- context hooks ---------------------------------------------------------------------------
-    def buffer(self) -> Any:
-        b = getattr(self.policy, "buffer", None)
-        return b() if callable(b) else b
-
     def buffer_size(self) -> int:
-        return len(self.buffer())
+        return len(self._rows)
 
     def retrieve(self, obs: Observation) -> np.ndarray:
-        got = self.policy.retrieve(obs)
-        ids = got["segments"] if isinstance(got, dict) else got[0] if isinstance(got, tuple) else got
-        return np.asarray(ids, dtype=np.int64).reshape(-1)
+        rows = np.asarray(self.policy.infer(obs)["segment_ids"], dtype=np.int64).reshape(-1)
+        return np.array([self._pos[int(r)] for r in rows if r >= 0], dtype=np.int64)
 
     def act_with(self, obs: Observation, segments: np.ndarray, *, seed: int) -> np.ndarray:
-        out = self.policy.infer(obs, context=np.asarray(segments, dtype=np.int64), seed=seed)
+        keep = self.policy.seed
+        self.policy.seed = int(seed)
+        self.policy.reset()
+        try:
+            out = self.policy.infer(obs, context=self._rows[np.asarray(segments, dtype=np.int64)])
+        finally:
+            self.policy.seed = keep
+            self.policy.reset()
         return np.asarray(out["actions"], dtype=np.float32)
 
-    def _segment_tasks(self, segs: Any) -> list[str] | None:
-        if segs is None:
+    def keyed_segments(self) -> KeyedSegments | None:
+        """The loaded buffer's retrieval keys and provenance, for retrieval alignment accuracy."""
+        table = self.policy.table
+        if table is None or len(table) == 0:
             return None
-        b = self.buffer()
-        if b is None:
-            return None
-        return [str(b.task[int(i)]) for i in np.asarray(segs).reshape(-1)]
+        keys = table.keys.numpy() if hasattr(table.keys, "numpy") else np.asarray(table.keys)
+        return KeyedSegments(keys=np.asarray(keys, dtype=np.float32), episode=np.asarray(table.episode),
+                             t=np.asarray(table.t), task=np.asarray(table.task).astype(str))
 
 
-class _Plain:
-    """A loaded policy without retrieval hooks: infer / reset only."""
+class PlainPolicy:
+    """A loaded policy that uses no context (vanilla): infer / reset only."""
 
     def __init__(self, policy: Any):
         self.policy = policy
@@ -73,11 +78,10 @@ class _Plain:
         self.policy.reset()
 
     def metadata(self) -> dict[str, Any]:
-        meta = getattr(self.policy, "metadata", None)
-        return meta() if callable(meta) else {}
+        return self.policy.metadata()
 
 
-def adapt(policy: Any) -> Any:
-    if callable(getattr(policy, "retrieve", None)) and getattr(policy, "buffer", None) is not None:
+def adapt(policy: Any) -> EvalPolicy | PlainPolicy:
+    if getattr(policy, "k", 0) and getattr(policy, "table", None) is not None:
         return EvalPolicy(policy)
-    return _Plain(policy)
+    return PlainPolicy(policy)

@@ -9,13 +9,26 @@ Over all ordered pairs of a task's context demonstrations.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from itertools import permutations
 from typing import Any
 
 import numpy as np
 
 from ravla.data.dtw import aligned_pairs
-from ravla.store.base import BufferData
+
+
+@dataclass
+class KeyedSegments:
+    """What alignment needs of a buffer (a ``BufferData`` has these too): N segments."""
+
+    keys: np.ndarray  # (N, key_dim) retrieval keys
+    episode: np.ndarray  # (N,) int64 episode index in the episode store
+    t: np.ndarray  # (N,) int64 first step of the segment
+    task: np.ndarray  # (N,) str
+
+    def __len__(self) -> int:
+        return int(self.keys.shape[0])
 
 
 def pair_accuracy(
@@ -36,12 +49,12 @@ def pair_accuracy(
 
 
 def buffer_alignment(
-    buffer: BufferData, actions: dict[int, np.ndarray], tasks: list[str], *, tolerance: int = 1,
+    buffer: Any, actions: dict[int, np.ndarray], tasks: list[str], *, tolerance: int = 1,
     max_pairs: int | None = None,
 ) -> dict[str, Any]:
     """Alignment accuracy per task and overall, from a buffer's keys and its episodes' actions.
 
-    ``actions`` maps episode index → (T, A) action sequence of the episodes whose segments are in
+    ``buffer``: a ``BufferData`` or :class:`KeyedSegments`. ``actions`` maps episode index → (T, A) action sequence of the episodes whose segments are in
     ``buffer``; only tasks with at least two episodes there are measured.
     """
     per_task: dict[str, dict[str, Any]] = {}
@@ -62,6 +75,6 @@ def buffer_alignment(
             "aligned": total_ok, "segments": total_n, "tolerance_strides": tolerance}
 
 
-def _rows(buffer: BufferData, episode: int) -> np.ndarray:
+def _rows(buffer: Any, episode: int) -> np.ndarray:
     rows = np.flatnonzero(buffer.episode == episode)
     return rows[np.argsort(buffer.t[rows], kind="stable")]

@@ -259,10 +259,10 @@ def _save_videos(method: str, results: list[RolloutResult], video_dir: Path) -> 
 
 def _alignment(ctx: StageContext, policy: Any, held: list[str]) -> dict[str, Any] | None:
     """Alignment accuracy from the keys the policy retrieves over (its buffer), on held-out context demos."""
-    buffer_of = getattr(policy, "buffer", None)
-    if not callable(buffer_of):
+    keyed = getattr(policy, "keyed_segments", None)
+    if not callable(keyed):
         return None
-    buffer = buffer_of()
+    buffer = keyed()
     if buffer is None or len(buffer) == 0:
         return None
     eps = ctx.store.episodes

@@ -46,7 +46,7 @@ class CopyRetrieved:
     def reset(self):
         pass
 
-    def buffer(self):
+    def keyed_segments(self):
         return self._buffer
 
     def buffer_size(self):

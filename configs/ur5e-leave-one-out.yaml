@@ -1,0 +1,45 @@
+# Paper table 2 on the UR5e twin: the leave-one-out protocol over the paper's four real-world
+# tasks. Each fold holds one of the four out and trains on the other three plus the twin's extra
+# training tasks (they stand in for the paper's auxiliary LIBERO data); the held-out task's buffer
+# holds N = 4 demonstrations; 12 trials per task; vanilla, RAEA, RICL-R and RA-VLA, all with the
+# action-aware retriever (sec. 4.1, table 2).
+#
+# This file is the stack-box fold. All four folds, then one table:
+#
+#   for t in stack-box throw-trash close-drawer press-pedal; do
+#     ravla compose configs/ur5e-leave-one-out.yaml -o name=ur5e-loo-$t \
+#       -o "tasks.train=[loo-$t-train]" -o "tasks.held_out=[loo-$t-heldout]"
+#   done
+#   ravla report merge stores/ur5e-loo-stack-box stores/ur5e-loo-throw-trash \
+#     stores/ur5e-loo-close-drawer stores/ur5e-loo-press-pedal --out docs/results/ur5e-table2 --name ur5e-table2
+#
+# Sizes are chosen for this 2-core CPU machine (a fold is training-bound: a few hours per fold
+# at these step counts); the model sizes are the tiny backbone's, not GR00T N1.5's.
+name: ur5e-loo-stack-box
+seed: 0
+store: {kind: zarr, root: stores}
+embodiment: {kind: ur5e, backend: sim, image_size: 96}
+tasks:
+  train: [loo-stack-box-train]               # the other three of the four + the extra training tasks
+  held_out: [loo-stack-box-heldout]
+source: {kind: scripted, demos_per_task: 30}  # 30 demonstrations per task, as the paper's UR5e data
+context: {demos_per_task: 4}                 # N = 4 for the UR5e (sec. 4.1)
+segments: {horizon: 16, stride: 4}           # h = 16, s = 4 (sec. 4.1, appendix E)
+backbone: {kind: tiny}
+retriever: {kind: action-aware, hidden: 512, heads: 8, layers: 2, intermediate: 1024, tau: 0.01}  # appendix E
+index: {kind: exact}
+methods:
+  - {name: vanilla, grounding: {kind: none}}
+  - {name: raea, grounding: {kind: concat, k: 1}}
+  - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
+  - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}  # appendix E
+head: {layers: 16, hidden: 256, heads: 8, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
+pretrain: {steps: 2000, batch_size: 64}
+fit_retriever: {steps: 1000, batch_size: 256, lr: 1.0e-4}
+fit_policy: {steps: 2000, batch_size: 64, lr: 1.0e-4}
+evaluate:
+  trials_per_task: 12                        # 12 trials per task (sec. 4.1)
+  replan_every: 8
+  workers: 2
+  sctx_samples: 1000                         # table 3
+  expert_reference: true

@@ -1,0 +1,41 @@
+# Paper table 1 on the UR5e twin: a held-out task group (the paper's four tasks, group
+# `heldout`), trained on the twin's extra training tasks only; 3 context demonstrations per
+# held-out task; at least 20 trials per task. The matrix: retriever {visual (off-the-shelf),
+# action-aware (ours)} x method {RAEA, RICL-G, RICL-R}, plus vanilla and RA-VLA (action-aware).
+#
+#   ravla compose configs/ur5e-table1.yaml
+#
+# `visual` pools the frozen backbone's input tokens, standing in for the paper's off-the-shelf
+# SigLIP 2 (its weights cannot be downloaded here; `siglip2` is the plugin for machines that have them).
+name: ur5e-table1
+seed: 0
+store: {kind: zarr, root: stores}
+embodiment: {kind: ur5e, backend: sim, image_size: 96}
+tasks:
+  train: [train-extra]
+  held_out: [heldout]
+source: {kind: scripted, demos_per_task: 30}
+context: {demos_per_task: 3}                 # three demonstrations per held-out task (table 1)
+segments: {horizon: 16, stride: 4}
+backbone: {kind: tiny}
+retriever: {kind: action-aware, hidden: 512, heads: 8, layers: 2, intermediate: 1024, tau: 0.01}  # appendix E
+index: {kind: exact}
+methods:
+  - {name: vanilla, grounding: {kind: none}}
+  - {name: raea-visual, grounding: {kind: concat, k: 1}, retriever: {kind: visual}}
+  - {name: ricl-g-visual, grounding: {kind: ricl, lambda_w: 1.0}, retriever: {kind: visual}}
+  - {name: ricl-r-visual, grounding: {kind: ricl, lambda_w: 0.2}, retriever: {kind: visual}}
+  - {name: raea, grounding: {kind: concat, k: 1}}
+  - {name: ricl-g, grounding: {kind: ricl, lambda_w: 1.0}}                                  # appendix E
+  - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
+  - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}
+head: {layers: 16, hidden: 256, heads: 8, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
+pretrain: {steps: 2000, batch_size: 64}
+fit_retriever: {steps: 1000, batch_size: 256, lr: 1.0e-4}
+fit_policy: {steps: 2000, batch_size: 64, lr: 1.0e-4}
+evaluate:
+  trials_per_task: 20
+  replan_every: 8
+  workers: 2
+  sctx_samples: 1000
+  expert_reference: true

@@ -1,0 +1,34 @@
+"""The shipped specs validate and name tasks the UR5e twin has, without leaking held-out tasks."""
+
+from pathlib import Path
+
+import pytest
+
+from ravla.embodiment import resolve_tasks
+from ravla.registry import registry
+from ravla.spec import load_spec
+
+CONFIGS = Path(__file__).parents[2] / "configs"
+SPECS = ["quickstart.yaml", "ur5e-leave-one-out.yaml", "ur5e-table1.yaml", "ur5e-sizes.yaml"]
+
+
+@pytest.mark.parametrize("name", SPECS)
+def test_spec_validates_and_its_tasks_exist(name):
+    spec = load_spec(CONFIGS / name)
+    emb = registry().build("embodiments", spec.embodiment)
+    train = resolve_tasks(emb, spec.tasks.train, where="tasks.train")
+    held = resolve_tasks(emb, spec.tasks.held_out, where="tasks.held_out")
+    assert held and train and not set(train) & set(held)
+    assert spec.methods
+
+
+def test_leave_one_out_folds_by_override():
+    for t in ("stack-box", "throw-trash", "close-drawer", "press-pedal"):
+        spec = load_spec(CONFIGS / "ur5e-leave-one-out.yaml",
+                         [f"name=ur5e-loo-{t}", f"tasks.train=[loo-{t}-train]", f"tasks.held_out=[loo-{t}-heldout]"])
+        emb = registry().build("embodiments", spec.embodiment)
+        assert resolve_tasks(emb, spec.tasks.held_out, where="h") == [t]
+        train = resolve_tasks(emb, spec.tasks.train, where="t")
+        assert t not in train and len(train) >= 3 + 8
+        assert [m.name for m in spec.methods] == ["vanilla", "raea", "ricl-r", "ra-vla"]
+        assert spec.context.demos_per_task == 4 and spec.evaluate.trials_per_task >= 12

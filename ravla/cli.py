@@ -58,8 +58,8 @@ def validate(spec: Path, override: list[str] = OverrideOpt) -> None:
     from ravla.spec import load_spec
 
     s = load_spec(spec, override)
-    out.print(yaml.safe_dump(s.resolved(), sort_keys=False, default_flow_style=None).rstrip(), markup=False,
-              highlight=False)
+    # plain echo: a console that wraps lines would break the YAML
+    typer.echo(yaml.safe_dump(s.resolved(), sort_keys=False, default_flow_style=None, width=110).rstrip())
 
 
 @app.command()

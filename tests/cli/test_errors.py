@@ -109,3 +109,19 @@ def test_bad_import_names_the_file_and_exits_2(tmp_path):
                             "libero-hdf5"), "x_demo.hdf5", "not a readable hdf5 file")
     assert_user_error(ravla("buffer", "import", str(bad), "--store", str(tmp_path / "st"), "--format", "rlds"),
                       "unknown format 'rlds'")
+
+
+def test_validate_prints_a_resolved_spec_that_loads_to_itself(tmp_path):
+    import yaml
+
+    from ravla.spec import load_spec
+
+    p = spec(tmp_path, "name: x\nstore: {kind: zarr, lowdim_chunk: 64}\ntasks: {train: [stack-box]}\n"
+                       "methods: [{name: ra-vla, grounding: {kind: pairwise}}]\n")
+    r = ravla("validate", p)
+    assert r.returncode == 0, r.stderr
+    printed = yaml.safe_load(r.stdout)
+    assert printed["store"]["lowdim_chunk"] == 64 and printed["segments"]["stride"] == 4
+    again = tmp_path / "resolved.yaml"
+    again.write_text(r.stdout)
+    assert load_spec(again).resolved() == printed

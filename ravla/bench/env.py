@@ -12,7 +12,9 @@ For each task (any embodiment, built through the registry):
   rollout, building and resetting environments included.
 
 The process is pinned to one CPU core and torch / llvmpipe to one thread, so the figures are per
-core. Output: a rich table and one JSON line.
+core. Each rate is given per wall-clock second and per CPU second of this process: on a machine
+shared with other work the wall figure drops while the CPU figure (what one free core would do)
+does not. Output: a rich table and one JSON line.
 """
 
 from __future__ import annotations
@@ -61,9 +63,9 @@ def _embodiment(kind: str, overrides: list[str]) -> Any:
     return reg.build("embodiments", reg.options("embodiments", section, where="embodiment"))
 
 
-def _time_steps(emb: Any, task: str, steps: int, render: bool, seed0: int) -> tuple[float, int]:
-    """Seconds spent in ``env.step`` over ``steps`` expert-driven steps, and the steps done."""
-    spent, done, seed = 0.0, 0, seed0
+def _time_steps(emb: Any, task: str, steps: int, render: bool, seed0: int) -> tuple[float, float, int]:
+    """Wall and CPU seconds spent in ``env.step`` over ``steps`` expert-driven steps, and the steps done."""
+    spent, cpu, done, seed = 0.0, 0.0, 0, seed0
     while done < steps:
         env = emb.make_env(task, seed, render=render)
         try:
@@ -71,16 +73,17 @@ def _time_steps(emb: Any, task: str, steps: int, render: bool, seed0: int) -> tu
             expert = emb.expert(env)
             for _ in range(env.task.max_steps):
                 action = expert.act(obs)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 obs = env.step(action)
                 spent += time.perf_counter() - t0
+                cpu += time.process_time() - c0
                 done += 1
                 if done >= steps or env.success():
                     break
         finally:
             env.close()
         seed += 1
-    return spent, done
+    return spent, cpu, done
 
 
 def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int,
@@ -90,10 +93,10 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
     rows = []
     for task in tasks:
         r: dict[str, Any] = {"task": task}
-        s, n = _time_steps(emb, task, steps, True, seed_base)
-        r["steps_per_s_rendered"] = round(n / s, 1)
-        s, n = _time_steps(emb, task, steps, False, seed_base)
-        r["steps_per_s_physics"] = round(n / s, 1)
+        s, c, n = _time_steps(emb, task, steps, True, seed_base)
+        r["steps_per_s_rendered"], r["steps_per_cpu_s_rendered"] = round(n / s, 1), round(n / c, 1)
+        s, c, n = _time_steps(emb, task, steps, False, seed_base)
+        r["steps_per_s_physics"], r["steps_per_cpu_s_physics"] = round(n / s, 1), round(n / c, 1)
         ok, lengths = 0, []
         for seed in range(seed_base, seed_base + expert_seeds):
             env = emb.make_env(task, seed, render=False)
@@ -106,7 +109,7 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
         r["expert_success"] = ok
         r["expert_seeds"] = expert_seeds
         r["mean_steps"] = round(float(np.mean(lengths)), 1) if lengths else 0.0
-        t0, kept, seed = time.perf_counter(), 0, seed_base
+        t0, c0, kept, seed = time.perf_counter(), time.process_time(), 0, seed_base
         while kept < demos and seed < seed_base + 3 * demos:
             env = emb.make_env(task, seed, render=True)
             try:
@@ -116,15 +119,18 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
             kept += success
             seed += 1
         r["demos_per_min"] = round(60 * kept / (time.perf_counter() - t0), 1)
+        r["demos_per_cpu_min"] = round(60 * kept / (time.process_time() - c0), 1)
         rows.append(r)
-    total_r = sum(steps / r["steps_per_s_rendered"] for r in rows)
-    total_p = sum(steps / r["steps_per_s_physics"] for r in rows)
-    summary = {
-        "steps_per_s_rendered": round(len(rows) * steps / total_r, 1) if rows else 0.0,
-        "steps_per_s_physics": round(len(rows) * steps / total_p, 1) if rows else 0.0,
+    def overall(key: str) -> float:  # total steps / total time, over the tasks
+        return round(len(rows) * steps / sum(steps / r[key] for r in rows), 1) if rows else 0.0
+
+    summary = {k: overall(k) for k in ("steps_per_s_rendered", "steps_per_cpu_s_rendered", "steps_per_s_physics",
+                                       "steps_per_cpu_s_physics")}
+    summary.update({
         "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
         "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
-    }
+        "demos_per_cpu_min": round(float(np.mean([r["demos_per_cpu_min"] for r in rows])), 1) if rows else 0.0,
+    })
     return {"tasks": rows, "summary": summary}
 
 
@@ -156,14 +162,18 @@ def register(app: typer.Typer) -> None:
         h, w = spec.image_size
         table = Table(title=f"ravla bench env: {embodiment}, {len(spec.cameras)} cameras {h}x{w}, one core "
                             f"({pinned}, MUJOCO_GL={result['mujoco_gl']})")
-        for col in ("task", "steps/s rendered", "steps/s physics", "expert success", "mean steps", "demos/min"):
+        for col in ("task", "steps/s rendered (wall | cpu)", "steps/s physics (wall | cpu)", "expert success",
+                    "mean steps", "demos/min (wall | cpu)"):
             table.add_column(col, justify="left" if col == "task" else "right")
         for r in result["tasks"]:
-            table.add_row(r["task"], str(r["steps_per_s_rendered"]), str(r["steps_per_s_physics"]),
-                          f"{r['expert_success']}/{r['expert_seeds']}", str(r["mean_steps"]), str(r["demos_per_min"]))
+            table.add_row(r["task"], f"{r['steps_per_s_rendered']} | {r['steps_per_cpu_s_rendered']}",
+                          f"{r['steps_per_s_physics']} | {r['steps_per_cpu_s_physics']}",
+                          f"{r['expert_success']}/{r['expert_seeds']}", str(r["mean_steps"]),
+                          f"{r['demos_per_min']} | {r['demos_per_cpu_min']}")
         s = result["summary"]
-        table.add_row("[bold]all", str(s["steps_per_s_rendered"]), str(s["steps_per_s_physics"]),
-                      f"min {s['expert_success_min']:.0%}", "", str(s["demos_per_min"]))
-        console = Console()
+        table.add_row("[bold]all", f"{s['steps_per_s_rendered']} | {s['steps_per_cpu_s_rendered']}",
+                      f"{s['steps_per_s_physics']} | {s['steps_per_cpu_s_physics']}",
+                      f"min {s['expert_success_min']:.0%}", "", f"{s['demos_per_min']} | {s['demos_per_cpu_min']}")
+        console = Console(width=132)
         console.print(table)
         typer.echo(json.dumps(result))

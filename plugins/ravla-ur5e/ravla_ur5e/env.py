@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -47,7 +46,8 @@ MAX_DROT = 0.5  # rad per step
 FINGER_SPEED = 0.1  # m/s per finger set-point (the 2F-85 closes at 20-150 mm/s)
 FINGER_STEP = FINGER_SPEED / 10.0  # m per 10 Hz control step
 TRACK_TOL = 0.01  # m: within this of the last target, the next delta adds to that target
-WORKSPACE = np.array([[0.15, -0.55, 0.005], [0.9, 0.55, 0.6]])  # TCP target box, m (task frame)
+# TCP target box, m (task frame); the lowest TCP puts the fingertips on the table
+WORKSPACE = np.array([[0.15, -0.55, 0.015], [0.9, 0.55, 0.6]])
 STATE_NAMES = (*(f"q_{j}" for j in robot.JOINT_NAMES), "tcp_x", "tcp_y", "tcp_z", "tcp_rx", "tcp_ry", "tcp_rz",
                "gripper_width")
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
@@ -248,5 +248,3 @@ def _task_number(task_id: str) -> int:
     """A stable integer of the task id, so two tasks with one seed get different layouts."""
     return int.from_bytes(hashlib.sha256(task_id.encode()).digest()[:4], "little")
 
-
-Predicate = Callable[[SimEnv], bool]

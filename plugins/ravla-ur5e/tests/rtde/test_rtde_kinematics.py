@@ -27,7 +27,7 @@ def test_rotvec_round_trip_including_half_turns():
 
 
 def test_dh_fk_matches_the_twins_mjcf():
-    pytest.importorskip("ravla_ur5e.gl")  # picks MUJOCO_GL before mujoco is imported, for later tests that render
+    pytest.importorskip("ravla_ur5e.gl").choose()  # MUJOCO_GL before mujoco is imported, for later tests that render
     ik = pytest.importorskip("ravla_ur5e.ik")
     twin = ik.TcpIK()
     rng = np.random.default_rng(1)

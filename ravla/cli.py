@@ -215,19 +215,26 @@ def buffer_export(
     out.print(f"exported {n} episodes from {store} to {dest}")
 
 
-# Commands contributed by the parts of ravla that own them (each module exposes register(app)).
+# Commands contributed by the parts of ravla that own them: (module, function, group, the first
+# command-line words that need them; None = no command, i.e. the help). Imported only when needed,
+# so `ravla validate` does not pay for torch.
 _EXTENSIONS = (
-    ("ravla.bench.store", "bench"),
-    ("ravla.bench.env", "bench"),
-    ("ravla.bench.latency", "bench"),
-    ("ravla.bench.retrieval", "bench"),
-    ("ravla.serve.cli", "app"),
+    ("ravla.bench.store", "register", "bench", ("bench", None)),
+    ("ravla.bench.env", "register", "bench", ("bench", None)),
+    ("ravla.bench.latency", "register", "bench", ("bench", None)),
+    ("ravla.bench.retrieval", "register", "bench", ("bench", None)),
+    ("ravla.serve.cli", "register_bench", "bench", ("bench",)),
+    ("ravla.serve.cli", "register_buffer", "buffer", ("buffer",)),
+    ("ravla.serve.cli", "register", "app", ("serve", "run", None)),  # with None it adds the two above
 )
 
 
-def _register_extensions() -> None:
+def _register_extensions(argv: list[str]) -> None:
+    first = next((a for a in argv if not a.startswith("-")), None)
     targets = {"bench": bench_app, "app": app, "buffer": buffer_app}
-    for module, target in _EXTENSIONS:
+    for module, fn, target, wanted_by in _EXTENSIONS:
+        if first not in wanted_by:
+            continue
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:
@@ -235,12 +242,12 @@ def _register_extensions() -> None:
                 continue  # that part is not in this installation
             logging.getLogger(__name__).warning("commands of %s unavailable: %s", module, exc)
             continue
-        mod.register(targets[target])
+        getattr(mod, fn)(targets[target])
 
 
 def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    _register_extensions()
+    _register_extensions(sys.argv[1:] if argv is None else argv)
     try:
         app(args=argv, standalone_mode=True)
     except RavlaError as exc:

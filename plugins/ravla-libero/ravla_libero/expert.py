@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ravla.embodiment import Observation
-from ravla_libero.scene import Scene
+from ravla_libero.scene import Joint, Scene
 
 log = logging.getLogger(__name__)
 
@@ -61,26 +61,34 @@ class Motion:
         self.s = scene
         self.grip = OPEN
         self.axis = horizontal(scene.eef_mat()[:, 0])  # fingers' closing axis to hold
-        self.tilt = np.zeros(3)  # approach axis offset from straight down (for a knob or a handle)
+        self.approach = DOWN.copy()  # where the fingers point; horizontal to grasp a drawer handle
 
     def action(self, target: np.ndarray, *, gain: float = 12.0, max_speed: float = 1.0) -> np.ndarray:
         a = np.zeros(7)
         a[:3] = np.clip((target - self.s.eef()) * gain, -max_speed, max_speed)
         R = self.s.eef_mat()
-        x = self.axis if float(self.axis @ R[:, 0]) >= 0 else -self.axis  # the fingers are symmetric
-        z = DOWN + self.tilt
-        z = z / np.linalg.norm(z)
-        x = x - (x @ z) * z
-        x = x / np.linalg.norm(x)
-        R_des = np.column_stack([x, np.cross(z, x), z])
-        a[3:6] = np.clip(axis_angle(R_des @ R.T) / ROT_SCALE * 0.8, -1.0, 1.0)
+        a[3:6] = np.clip(axis_angle(self.target_rotation(R) @ R.T) / ROT_SCALE * 0.8, -1.0, 1.0)
         a[6] = self.grip
         return a
 
+    def target_rotation(self, R: np.ndarray) -> np.ndarray:
+        """The grip site's wanted frame: fingers along ``axis`` (either sign: they are symmetric),
+        pointing along ``approach``."""
+        z = self.approach / np.linalg.norm(self.approach)
+        x = self.axis - (self.axis @ z) * z
+        if np.linalg.norm(x) < 1e-3:  # finger axis along the approach: keep the fingers as they are
+            x = R[:, 0] - (R[:, 0] @ z) * z
+        x = x / np.linalg.norm(x)
+        if float(x @ R[:, 0]) < 0:
+            x = -x
+        return np.column_stack([x, np.cross(z, x), z])
+
     def rot_error(self) -> float:
         R = self.s.eef_mat()
-        x = self.axis if float(self.axis @ R[:, 0]) >= 0 else -self.axis
-        return float(np.arccos(np.clip(abs(x @ horizontal(R[:, 0])), -1, 1)))
+        return float(np.linalg.norm(axis_angle(self.target_rotation(R) @ R.T)))
+
+    def set_axis(self, axis: np.ndarray) -> None:
+        self.axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
 
     def go(self, target: np.ndarray, *, tol: float = 0.01, steps: int = 60, gain: float = 12.0,
            max_speed: float = 1.0, rot_tol: float = 0.1) -> Actions:
@@ -115,18 +123,14 @@ _HAND_POINTS = np.stack(np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 3), 
 
 
 def hand_collisions(s: Scene, obj: str, grasp: np.ndarray, axis: np.ndarray) -> int:
-    """How many sample points of the hand, at ``grasp`` with fingers along ``axis``, fall inside another
-    object's box; the object grasped and the fixtures (cabinets, stoves: big boxes) do not count."""
+    """How many sample points of the hand, at ``grasp`` with fingers along ``axis``, fall inside the box
+    of a geom of anything but the robot and the object grasped (open drawers and handles included)."""
     x = horizontal(axis)
     R = np.column_stack([x, np.cross(DOWN, x), DOWN])  # site frame in world
     pts = grasp + (HAND_LO + _HAND_POINTS * (HAND_HI - HAND_LO)) @ R.T  # (n, 3)
-    hits = 0
-    for other in s.rs.objects_dict:
-        if other == obj:
-            continue
-        b = s.box(other)
-        hits += int(np.all((pts >= b.lo) & (pts <= b.hi), axis=1).sum())
-    return hits
+    lo, hi = s.obstacle_boxes(exclude=obj)  # (g, 3) each
+    inside = np.all((pts[None] >= lo[:, None]) & (pts[None] <= hi[:, None]), axis=2)  # (g, n)
+    return int(inside.any(axis=0).sum())
 
 
 def rotate_z(v: np.ndarray, angle: float) -> np.ndarray:
@@ -176,19 +180,23 @@ def place_target(s: Scene, target: str, relation: str) -> tuple[np.ndarray, floa
         return s.pos(target), b.top + 0.01
     p, half = s.pos(target), s.site_half(target)
     if relation == "in":
+        if s.joint(target) is not None:  # a drawer's inside: lower onto its floor
+            return p, p[2] - half[2] + 0.03
         return p, p[2] + half[2] + 0.02  # drop into the region from just above its top
-    return p, p[2] + 0.01
+    return p, p[2] + half[2] + 0.01
 
 
 def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str) -> Actions:
     grasp, axis = grasp_plan(s, obj)
     start_top = s.box(obj).top
-    mo.axis = axis
+    mo.set_axis(axis)
+    mo.approach = DOWN.copy()
     yield from mo.set_grip(OPEN, steps=2)
     above = grasp + np.array([0, 0, 0.10])
-    if s.eef()[2] < above[2]:
-        yield from mo.go(np.array([*s.eef()[:2], above[2]]), tol=0.03, steps=30)
-    yield from mo.go(above, tol=0.01, steps=80)
+    transit = max(s.eef()[2], above[2])  # travel no lower than we are: clear of opened drawers
+    yield from mo.go(np.array([*s.eef()[:2], transit]), tol=0.03, steps=30)
+    yield from mo.go(np.array([*above[:2], transit]), tol=0.02, steps=80)
+    yield from mo.go(above, tol=0.01, steps=40)
     yield from mo.go(grasp, tol=0.006, steps=40, gain=10.0, max_speed=0.5)
     yield from mo.set_grip(CLOSE, steps=12)
     goal_xy, release_bottom = place_target(s, target, relation)
@@ -207,6 +215,124 @@ def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str) -> Ac
     return True
 
 
+def open_close(s: Scene, mo: Motion, region: str, want_open: bool) -> Actions:
+    """A drawer: grasp its handle from the front (fingers vertical) and pull, or push it shut.
+    A door (the microwave's): push it shut from its open edge."""
+    j = s.joint(region)
+    if j is None:
+        log.warning("no joint to open/close for %s", region)
+        return False
+    if j.kind != "slide":
+        return (yield from swing_door(s, mo, region, j, want_open))
+    handle, out = s.handle(j)  # handle centre, horizontal direction the drawer opens toward
+    holds = (lambda: s.env.holds(("open", region))) if want_open else (lambda: s.env.holds(("close", region)))
+    if want_open:
+        mo.set_axis(np.array([0.0, 0.0, 1.0]))
+        yield from mo.set_grip(OPEN, steps=2)
+        pre = handle + out * 0.12
+        yield from mo.go(np.array([*s.eef()[:2], max(s.eef()[2], pre[2] + 0.05)]), tol=0.03, steps=30)
+        mo.approach = -out
+        yield from mo.go(pre + np.array([0, 0, 0.05]), tol=0.02, steps=80, rot_tol=0.15)
+        yield from mo.go(pre, tol=0.01, steps=40, rot_tol=0.1)
+        yield from mo.go(handle + out * 0.004, tol=0.006, steps=40, max_speed=0.4)
+        yield from mo.set_grip(CLOSE, steps=12)
+        for _ in range(60):  # pull until open and 2 cm more
+            if holds():
+                break
+            yield mo.action(s.eef() + out * 0.05, max_speed=0.4)
+        yield from mo.go(s.eef() + out * 0.02, tol=0.006, steps=10, max_speed=0.4)
+        yield from mo.set_grip(OPEN, steps=8)
+        yield from mo.go(s.eef() + out * 0.08, tol=0.02, steps=25)
+        mo.approach = DOWN.copy()
+        mo.set_axis(out)  # the vertical finger axis turned down with the hand: the shortest rotation
+        yield from mo.go(s.eef() + np.array([0, 0, 0.08]), tol=0.03, steps=40, rot_tol=0.2)
+        return holds()
+    # Close: fingers shut and pointing down, push the handle in.
+    yield from mo.set_grip(CLOSE, steps=2)
+    mo.set_axis(np.cross(out, [0, 0, 1.0]))
+    pre = handle + out * 0.05
+    yield from mo.go(pre + np.array([0, 0, 0.10]), tol=0.02, steps=80)
+    yield from mo.go(pre, tol=0.01, steps=40)
+    for _ in range(80):
+        if holds():
+            break
+        yield mo.action(s.eef() - out * 0.05, max_speed=0.5)
+    yield from mo.go(s.eef() - out * 0.01, tol=0.005, steps=8)
+    yield from mo.go(s.eef() + out * 0.05 + np.array([0, 0, 0.05]), tol=0.02, steps=25)
+    return holds()
+
+
+def swing_door(s: Scene, mo: Motion, region: str, j: Joint, want_open: bool) -> Actions:
+    """Push a hinged door (the microwave's) shut: press its free edge around the hinge."""
+    if want_open:
+        log.warning("opening a hinged door is not scripted (%s)", region)
+        return False
+    yield from mo.set_grip(CLOSE, steps=2)
+    for _ in range(4):
+        if s.env.holds(("close", region)):
+            return True
+        edge, push = s.door_edge(j)  # a point on the door far from the hinge, and the closing direction there
+        start = edge - push * 0.04
+        yield from mo.go(np.array([*s.eef()[:2], max(s.eef()[2], start[2] + 0.08)]), tol=0.03, steps=30)
+        yield from mo.go(start + np.array([0, 0, 0.08]), tol=0.02, steps=60)
+        yield from mo.go(start, tol=0.01, steps=40)
+        for _ in range(25):
+            if s.env.holds(("close", region)):
+                break
+            edge, push = s.door_edge(j)
+            yield mo.action(s.eef() + push * 0.05, max_speed=0.5)
+    return s.env.holds(("close", region))
+
+
+def turn_on(s: Scene, mo: Motion, name: str) -> Actions:
+    """A stove: grasp the knob from above and turn it (positive about its vertical axis)."""
+    j = s.joint(name)
+    if j is None:
+        log.warning("no knob joint for %s", name)
+        return False
+    b = s.box(name, body=j.body)
+    ax, ay = horizontal(b.axes[:, 0]), horizontal(b.axes[:, 1])
+    axis = ax if b.half[0] <= b.half[1] else ay
+    grasp = np.array([b.center[0], b.center[1], b.top - 0.012])
+    mo.set_axis(axis)
+    yield from mo.set_grip(OPEN, steps=2)
+    yield from mo.go(np.array([*s.eef()[:2], max(s.eef()[2], grasp[2] + 0.1)]), tol=0.03, steps=30)
+    yield from mo.go(grasp + np.array([0, 0, 0.08]), tol=0.01, steps=80)
+    yield from mo.go(grasp, tol=0.006, steps=40, max_speed=0.4)
+    yield from mo.set_grip(CLOSE, steps=12)
+    sign = np.sign(j.axis[2]) or 1.0
+    for _ in range(40):
+        if s.env.holds(("turnon", name)) and s.joint_qpos(name) > 0.7:
+            break
+        mo.axis = rotate_z(horizontal(s.eef_mat()[:, 0]), sign * 0.4)
+        yield mo.action(grasp)
+    yield from mo.set_grip(OPEN, steps=8)
+    yield from mo.go(s.eef() + np.array([0, 0, 0.08]), tol=0.02, steps=25)
+    return s.env.holds(("turnon", name))
+
+
+def push(s: Scene, mo: Motion, obj: str, target: str) -> Actions:
+    """Slide an object across the table into a region with the closed fingertips."""
+    yield from mo.set_grip(CLOSE, steps=2)
+    for _ in range(3):
+        if s.env.holds(("on", obj, target)):
+            return True
+        b = s.box(obj)
+        c, t = b.center.copy(), s.pos(target)
+        d = horizontal(t - c)
+        r = float(max(b.half[0], b.half[1]))
+        z = b.bottom + 0.012
+        start = np.array([*(c - d * (r + 0.03))[:2], z])
+        mo.set_axis(np.cross(d, [0, 0, 1.0]))
+        yield from mo.go(np.array([*s.eef()[:2], max(s.eef()[2], b.top + 0.08)]), tol=0.03, steps=30)
+        yield from mo.go(np.array([*start[:2], b.top + 0.08]), tol=0.015, steps=80)
+        yield from mo.go(start, tol=0.008, steps=40, max_speed=0.5)
+        end = np.array([*(t - d * (r + 0.005))[:2], z])
+        yield from mo.go(end, tol=0.008, steps=80, max_speed=0.35)
+        yield from mo.go(s.eef() + np.array([0, 0, 0.08]), tol=0.02, steps=25)
+    return s.env.holds(("on", obj, target))
+
+
 class LiberoExpert:
     """``act(obs) -> (7,)`` for one :class:`~ravla_libero.env.LiberoEnv`; build after ``env.reset()``."""
 
@@ -223,8 +349,16 @@ class LiberoExpert:
             if self.env.holds(pred):
                 continue
             name = pred[0]
-            if name in ("on", "in"):
+            if name == "on" and "push" in self.env.task.instruction:
+                yield from push(s, mo, pred[1], pred[2])
+            elif name in ("on", "in"):
+                if name == "in" and s.joint(pred[2]) is not None and not self.env.holds(("open", pred[2])):
+                    yield from open_close(s, mo, pred[2], True)  # "open the top drawer and put the bowl inside"
                 yield from pick_place(s, mo, pred[1], pred[2], name)
+            elif name in ("open", "close"):
+                yield from open_close(s, mo, pred[1], name == "open")
+            elif name == "turnon":
+                yield from turn_on(s, mo, pred[1])
             else:
                 log.warning("no scripted skill for %s", pred)
         while True:

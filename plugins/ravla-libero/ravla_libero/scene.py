@@ -36,6 +36,18 @@ class Box:
         return float(self.lo[2])
 
 
+@dataclass(frozen=True)
+class Joint:
+    """A drawer slide, door hinge or knob of an articulated fixture."""
+
+    id: int
+    kind: str  # "slide" | "hinge"
+    body: int  # the moving body
+    axis: np.ndarray  # (3,) world
+    anchor: np.ndarray  # (3,) world
+    open_sign: float  # +1 when increasing qpos opens (turns on), -1 when decreasing does
+
+
 class Scene:
     def __init__(self, env: Any):
         self.env = env  # a LiberoEnv
@@ -126,7 +138,7 @@ class Scene:
         """Extent of an object's colliding geoms (visual-only geoms are ignored)."""
         m, d = self.m, self.d
         b = self.body_id(name) if body is None else body
-        geoms = [g for g in self._subtree.get(b, []) if m.geom_contype[g] or m.geom_conaffinity[g]]
+        geoms = self._body_geoms(b)
         geoms = geoms or self._subtree.get(b, [])
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         pts = []
@@ -138,6 +150,71 @@ class Scene:
         local = (world - p) @ R
         llo, lhi = local.min(0), local.max(0)
         return Box(world.min(0), world.max(0), p + R @ ((llo + lhi) / 2), (lhi - llo) / 2, R.copy())
+
+    def joint(self, name: str) -> Joint | None:
+        """The slide or hinge that ``name`` (a region site or an articulated object) moves, if any."""
+        rs = self.rs
+        if name in rs.object_sites_dict:
+            joints, owner = rs.object_sites_dict[name].joints, self.parent(name)
+        else:
+            obj = rs.get_object(name)
+            joints, owner = (getattr(obj, "joints", None) if obj is not None else None), name
+        m, d = self.m, self.d
+        for jname in joints or []:
+            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jname)
+            kind = {int(mujoco.mjtJoint.mjJNT_SLIDE): "slide", int(mujoco.mjtJoint.mjJNT_HINGE): "hinge"}.get(
+                int(m.jnt_type[jid]))
+            if jid < 0 or kind is None:
+                continue
+            art = getattr(rs.get_object(owner), "object_properties", {}).get("articulation", {}) if owner else {}
+            ranges = art.get("default_open_ranges") or art.get("default_turnon_ranges") or [1.0]
+            return Joint(jid, kind, int(m.jnt_bodyid[jid]), d.xaxis[jid].copy(), d.xanchor[jid].copy(),
+                         1.0 if float(np.mean(ranges)) > 0 else -1.0)
+        return None
+
+    def _body_geoms(self, body: int) -> list[int]:
+        m = self.m
+        return [g for g in self._subtree.get(body, []) if m.geom_contype[g] or m.geom_conaffinity[g]]
+
+    def handle(self, j: Joint) -> tuple[np.ndarray, np.ndarray]:
+        """A drawer's handle centre (3,) and the horizontal direction (3,) it opens toward: the handle is
+        the drawer's geom that sticks out furthest that way."""
+        out = j.open_sign * j.axis
+        out = np.array([out[0], out[1], 0.0]) / (np.linalg.norm(out[:2]) + 1e-12)
+        geoms = self._body_geoms(j.body)
+        best = max(geoms, key=lambda g: float(self.d.geom_xpos[g] @ out))
+        return self.d.geom_xpos[best].copy(), out
+
+    def door_edge(self, j: Joint) -> tuple[np.ndarray, np.ndarray]:
+        """A hinged door's free edge at mid height (3,) and the horizontal direction (3,) that closes it."""
+        box = self.box("", body=j.body)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        corners = box.center + (signs * box.half) @ box.axes.T
+        r = corners - j.anchor
+        r_h = r - np.outer(r @ j.axis, j.axis)
+        far = corners[int(np.argmax(np.linalg.norm(r_h, axis=1)))]
+        edge = np.array([far[0], far[1], box.center[2]])
+        v = -j.open_sign * np.cross(j.axis, edge - j.anchor)
+        v = np.array([v[0], v[1], 0.0])
+        return edge, v / (np.linalg.norm(v) + 1e-12)
+
+    def obstacle_boxes(self, exclude: str) -> tuple[np.ndarray, np.ndarray]:
+        """World AABBs (lo, hi), each (g, 3), of every colliding geom except the robot's, the floor's and
+        ``exclude``'s."""
+        m, d = self.m, self.d
+        skip = set(self.geoms(exclude))
+        keep = [g for g in range(m.ngeom)
+                if (m.geom_contype[g] or m.geom_conaffinity[g]) and g not in skip
+                and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and not self._is_robot(g)]
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        c, h = m.geom_aabb[keep, :3], m.geom_aabb[keep, 3:]  # (g, 3)
+        local = c[:, None] + signs[None] * h[:, None]  # (g, 8, 3)
+        world = d.geom_xpos[keep][:, None] + np.einsum("gij,gkj->gki", d.geom_xmat[keep].reshape(-1, 3, 3), local)
+        return world.min(1), world.max(1)
+
+    def _is_robot(self, g: int) -> bool:
+        name = mujoco.mj_id2name(self.m, mujoco.mjtObj.mjOBJ_BODY, int(self.m.geom_bodyid[g])) or ""
+        return name.startswith(("robot0_", "gripper0_", "mount0_"))
 
     def joint_qpos(self, name: str) -> float:
         """The first joint of an object or a region site (drawer slide, knob, door hinge)."""

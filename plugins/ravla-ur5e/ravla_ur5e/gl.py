@@ -5,7 +5,7 @@ once too, so a failed EGL context cannot be retried as OSMesa in the same proces
 therefore probed in a short child process (about half a second, once per process; children
 inherit the result through the environment). A ``MUJOCO_GL`` the user set is respected as is.
 
-Import this module before anything that imports mujoco (``ravla_ur5e.scene`` does).
+Every module of this package that imports mujoco (or mink) calls :func:`choose` first.
 """
 
 from __future__ import annotations

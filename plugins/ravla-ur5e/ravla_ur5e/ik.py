@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import logging
 
-import mink
-import mujoco
 import numpy as np
 
-from ravla_ur5e import robot
+from ravla_ur5e import gl, robot
+
+gl.choose()  # before mink imports mujoco (a no-op once chosen)
+
+import mink  # noqa: E402
+import mujoco  # noqa: E402
 
 log = logging.getLogger(__name__)
 

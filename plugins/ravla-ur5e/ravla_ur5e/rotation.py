@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
+
+from ravla_ur5e import gl
+
+gl.choose()  # before mujoco is imported (a no-op once chosen)
+
+import mujoco  # noqa: E402
 
 
 def rotvec_to_mat(v: np.ndarray) -> np.ndarray:

@@ -194,7 +194,7 @@ class Scene:
   <light directional="true" castshadow="false" dir="-0.3 0.2 -1" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
   <geom name="table" type="plane" size="1.2 0.9 0.05" pos="0.35 0 0" rgba="0.78 0.72 0.62 1" {WORLD}/>
   <geom type="box" size="1.6 1.6 0.01" pos="0.3 0 -0.75" rgba="0.35 0.37 0.4 1" {VISUAL}/>
-  <camera name="agentview" pos="1.1 0.0 0.62" xyaxes="0 1 0 -0.6738 0.0000 0.7390" fovy="52"/>
+  <camera name="agentview" pos="1.0 0.0 0.75" xyaxes="0 1 0 -0.8064 0.0000 0.5914" fovy="50"/>
   {robot.arm_xml()}
   {''.join(self.bodies)}
 </worldbody>

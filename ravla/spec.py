@@ -94,6 +94,8 @@ class EvaluateSpec(Section):
     expert_reference: bool = False  # add an "expert" row: the scripted expert on the same seeds (upper bound)
     latency_ks: list[int] = Field(default_factory=lambda: [1, 2, 4, 8])  # K of the latency-vs-K curve (figure 6)
     latency_runs: int = Field(20, ge=0)  # chunks timed per K (0: no curve; the rollouts' latency is still kept)
+    threads: int = Field(1, ge=1)  # torch threads per rollout process: batch-1 inference beside the renderer
+    # gains nothing from more, and oversubscribed cores made chunks ~10x slower here (docs/evaluation.md)
 
 
 class Spec(Section):

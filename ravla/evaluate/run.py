@@ -88,12 +88,11 @@ def method_k(method: Any) -> int:
 def load_method(store_path: str | None, method: str, embodiment: Embodiment, *, store: Any = None) -> Policy:
     """A trained method's policy, adapted to the evaluation protocol (picklable as a partial)."""
     from ravla.evaluate.adapter import adapt
+    from ravla.policy.load import load_policy
     from ravla.store import open_store
 
-    import ravla
-
     store = store if store is not None else open_store(store_path)
-    return adapt(ravla.load_policy(store, method))
+    return adapt(load_policy(store, method))
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -117,11 +116,15 @@ def run(ctx: StageContext) -> dict[str, Any]:
                                           "retriever": (m.retriever or spec.retriever).dump(), "k": method_k(m)}))
     if not entries:
         raise RavlaError("no methods to evaluate", where="methods")
-    out = evaluate_methods(
-        entries, embodiment=embodiment, embodiment_section=spec.embodiment.dump(), held=held, seeds=seeds,
-        groups=groups, ev=ev, out_dir=ctx.dir, progress=ctx.progress, seed=spec.seed,
-        alignment=lambda policy: _alignment(ctx, policy, held),
-    )
+    threads = _torch_threads(ev.threads)
+    try:
+        out = evaluate_methods(
+            entries, embodiment=embodiment, embodiment_section=spec.embodiment.dump(), held=held, seeds=seeds,
+            groups=groups, ev=ev, out_dir=ctx.dir, progress=ctx.progress, seed=spec.seed,
+            alignment=lambda policy: _alignment(ctx, policy, held),
+        )
+    finally:
+        _torch_threads(threads)
     out.update({
         "name": spec.name,
         "spec_hash": spec.section_hash(*_SECTIONS),
@@ -130,12 +133,12 @@ def run(ctx: StageContext) -> dict[str, Any]:
                     "seeds": {t: [ctx.store.episodes.meta(i).seed for i in idx] for t, idx in context.items()}},
     })
     (ctx.dir / EVALUATION).write_text(json.dumps(out, indent=1, default=_json_default))
-    return {name: {"success": m["rates"]["average"]["success"]["rate"],
-                   "subgoal": m["rates"]["average"]["subgoal"]["rate"],
-                   "trials": m["rates"]["average"]["success"]["trials"],
-                   "sctx": (m["sctx"] or {}).get("mean"),
-                   "latency_ms": m["latency_ms"].get("median")}
-            for name, m in out["methods"].items()}
+    # flat values: the CLI's stage table shows scalars; the per-method details are in evaluation.json
+    summary: dict[str, Any] = {"trials_per_method": len(held) * len(seeds)}
+    for name, m in out["methods"].items():
+        s = m["sctx"]["mean"] if m["sctx"] and m["sctx"].get("mean") is not None else None
+        summary[name] = f"{m['rates']['average']['success']['rate']:.3f}" + (f" (S_ctx {s:.3f})" if s is not None else "")
+    return summary
 
 
 _SECTIONS = ("seed", "embodiment", "tasks", "context", "index", "methods", "evaluate")
@@ -157,7 +160,7 @@ def evaluate_methods(
 ) -> dict[str, Any]:
     """Roll out every (name, factory, info) entry on ``held`` × ``seeds``; the evaluation record."""
     tasks = embodiment.tasks()
-    settings = RolloutSettings(ev.replan_every, ev.max_steps, ev.video_stride)
+    settings = RolloutSettings(ev.replan_every, ev.max_steps, ev.video_stride, ev.threads)
     n_trials = len(held) * len(seeds)
     video_dir = out_dir / "videos"
     video_dir.mkdir(parents=True, exist_ok=True)
@@ -217,6 +220,18 @@ def evaluate_methods(
         "sctx_samples": ev.sctx_samples,
         "methods": methods,
     }
+
+
+def _torch_threads(n: int | None) -> int | None:
+    """Set torch's intra-op threads (when torch is importable); returns the previous count."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    prev = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    return prev
 
 
 def _picklable(obj: Any) -> bool:

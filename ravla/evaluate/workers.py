@@ -39,6 +39,7 @@ class RolloutSettings:
     replan_every: int
     max_steps: int | None = None
     video_stride: int = 2
+    threads: int = 1  # torch intra-op threads in each worker process
 
 
 def build_embodiment(section: dict[str, Any]) -> Embodiment:
@@ -97,7 +98,7 @@ def run_trials(
         policy = factory(emb)
         stream: Iterator[tuple[int, RolloutResult]] = ((i, run_job(emb, policy, j, settings)) for i, j in enumerate(jobs))
         return _collect(stream, len(jobs), progress, desc)
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = settings.threads
     with mp.get_context("spawn").Pool(workers, initializer=_init,
                                       initargs=(embodiment_section, factory, settings, threads)) as pool:
         stream = pool.imap_unordered(_indexed, list(enumerate(jobs)))

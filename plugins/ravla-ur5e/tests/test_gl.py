@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 SCRIPT = """
 import ravla_ur5e.gl as gl
 gl.BACKENDS = ("bogus-backend",)
@@ -22,6 +24,7 @@ print("GL", os.environ["MUJOCO_GL"])
 """
 
 
+@pytest.mark.slow
 def test_no_backend_leaves_physics_and_raises_on_render():
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=120)
@@ -30,6 +33,7 @@ def test_no_backend_leaves_physics_and_raises_on_render():
     assert "GL disable" in out.stdout
 
 
+@pytest.mark.slow
 def test_the_first_working_backend_is_chosen():
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     code = "import ravla_ur5e.scene, os; print(os.environ['MUJOCO_GL'])"

@@ -91,3 +91,25 @@ def test_the_red_bin_is_red_in_the_third_person_view(emb):
         assert red.sum() > 30
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("half", [0.015, 0.0375])  # 3 cm and 7.5 cm cubes, 0.2 kg
+def test_gripper_lifts_3_to_8_cm_objects(half):
+    from ravla.embodiment import TaskInfo
+    from ravla_ur5e.env import SimEnv
+    from ravla_ur5e.expert import PhaseExpert, box_yaw, pick
+    from ravla_ur5e.tasks import TaskDef
+
+    def build(scene, rng):
+        scene.box("cube", (0.45, 0.05), (half, half, half), "red", yaw=0.3, mass=0.2)
+        return {}
+
+    lifted = lambda env: env.held("cube") and env.body_pos("cube")[2] > half + 0.1  # noqa: E731
+    task = TaskDef(TaskInfo("lift-test", "lift the cube", 60), build, lifted, lifted,
+                   lambda env: pick("cube", max(half, 0.018), lambda env: box_yaw(env, "cube"), clear=0.15))
+    env = SimEnv(task, 0, image_size=32, cameras=(), render=False)
+    _, ok = rollout(env, PhaseExpert(env, task.plan(env)))
+    assert ok
+    for _ in range(10):  # and it stays in the hand
+        env.step(np.array([0.0, 0.02, 0, 0, 0, 0, 1.0]))
+    assert env.held("cube") and abs(env.gripper_width() - 2 * half) < 0.006

@@ -1,6 +1,6 @@
 """``ravla bench serve``: what the websocket costs over calling the policy in-process.
 
-Three measurements on one machine, with the server in its own process (as on a GPU node):
+Three measurements on one machine, each side in its own fresh process (the server as on a GPU node):
 in-process ``policy.infer``; one client's round trip on loopback; ``clients`` concurrent clients'
 round trips and the requests per second they get together (the model runs one request at a time,
 so that number is the server's capacity, not one client's).
@@ -12,6 +12,7 @@ shapes, and says so in its output: the transport is then nearly all there is to 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import threading
 import time
 from typing import Any
@@ -20,6 +21,7 @@ import numpy as np
 
 from ravla.errors import RavlaError
 
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 SYNTHETIC = "synthetic stand-in (numpy: mean-pooled image features, cosine top-1 over 1024 keys of 512-d; not a trained ravla policy)"
 
 
@@ -68,12 +70,12 @@ def observation(meta: dict[str, Any], rng: np.random.Generator) -> dict[str, Any
             "state": rng.normal(size=int(meta["state_dim"])).astype(np.float32), "instruction": "stack the box"}
 
 
-def _serve(target: str | None, method: str | None, threads: int, port: int, q: Any) -> None:
+def _serve(target: str | None, method: str | None, threads: int, port: int, conn: Any) -> None:
     from ravla.serve.server import PolicyServer
 
     policy, _ = load(target, method, threads)
     server = PolicyServer(policy, host="127.0.0.1", port=port).start()
-    q.put(server.port)
+    conn.send(server.port)
     while True:
         time.sleep(3600)
 
@@ -84,41 +86,65 @@ def _row(name: str, times: list[float], rps: float | None = None) -> dict[str, A
             "rps": rps}
 
 
-def bench(target: str | None, method: str | None, *, requests: int = 200, clients: int = 4, threads: int = 1,
-          port: int = 0) -> dict[str, Any]:
-    from ravla.serve.client import PolicyClient
-
+def _inprocess(target: str | None, method: str | None, threads: int, requests: int, conn: Any) -> None:
     policy, desc = load(target, method, threads)
     meta = policy.metadata()
     rng = np.random.default_rng(0)
     obs = [observation(meta, rng) for _ in range(8)]
     for o in obs[:3]:
         policy.infer(o)  # warm-up (first calls allocate)
-    inproc = []
+    times = []
     for i in range(requests):
         t0 = time.perf_counter()
         policy.infer(obs[i % len(obs)])
-        inproc.append(time.perf_counter() - t0)
-    del policy
+        times.append(time.perf_counter() - t0)
+    conn.send((desc, meta, times))
+
+
+def _child(ctx: Any, target: Any, *args: Any) -> tuple[Any, Any]:
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=target, args=(*args, send), daemon=True)
+    proc.start()
+    return proc, recv
+
+
+def bench(target: str | None, method: str | None, *, requests: int = 200, clients: int = 4, threads: int = 1,
+          port: int = 0) -> dict[str, Any]:
+    """Both sides run in fresh processes with the same thread settings (``threads`` for torch and
+    the BLAS libraries: a multithreaded BLAS on a busy CPU costs a worker thread tens of ms)."""
+    from ravla.serve.client import PolicyClient
 
     ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    proc = ctx.Process(target=_serve, args=(target, method, threads, port, q), daemon=True)
-    proc.start()
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: str(threads) for k in _THREAD_VARS})
     try:
-        try:
-            bound = q.get(timeout=300)
-        except Exception:
-            raise RavlaError("the benchmark's policy server did not start") from None
-        url = f"ws://127.0.0.1:{bound}"
+        proc, recv = _child(ctx, _inprocess, target, method, threads, requests)
+        if not recv.poll(600):
+            raise RavlaError("the in-process measurement did not finish within 600 s")
+        desc, meta, inproc = recv.recv()
+        proc.join(10)
+        proc, recv = _child(ctx, _serve, target, method, threads, port)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    rng = np.random.default_rng(0)
+    obs = [observation(meta, rng) for _ in range(8)]
+    try:
+        if not recv.poll(300):
+            raise RavlaError("the benchmark's policy server did not start within 300 s")
+        url = f"ws://127.0.0.1:{recv.recv()}"
         with PolicyClient(url) as c:
             for o in obs[:3]:
                 c.infer(o)
-            one, server_side = [], []
+            one, server_side, model = [], [], []
             for i in range(requests):
                 r = c.infer(obs[i % len(obs)])
                 one.append(r["roundtrip_s"])
                 server_side.append(r["server_timing"]["server_s"])
+                model.append(r["server_timing"]["model_s"])
         lat: list[list[float]] = [[] for _ in range(clients)]
         per = max(1, requests // clients)
         conns = [PolicyClient(url) for _ in range(clients)]
@@ -142,11 +168,11 @@ def bench(target: str | None, method: str | None, *, requests: int = 200, client
     finally:
         proc.terminate()
         proc.join(5)
-        q.close()
-        q.join_thread()
+        recv.close()
     flat = [x for xs in lat for x in xs]
     rows = [_row("in-process infer", inproc, 1.0 / float(np.mean(inproc))),
             _row("loopback round trip, 1 client", one, 1.0 / float(np.mean(one))),
             _row("  of which server-side", server_side),
+            _row("  of which the model", model),
             _row(f"loopback round trip, {clients} clients", flat, len(flat) / wall)]
-    return {"policy": desc, "rows": rows, "requests": requests, "clients": clients}
+    return {"policy": desc, "rows": rows, "requests": requests, "clients": clients, "threads": threads}

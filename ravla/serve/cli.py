@@ -169,7 +169,7 @@ def bench_serve(
     method: Optional[str] = typer.Option(None, "--method", "-m"),
     requests: int = typer.Option(200, min=10, help="Requests per measurement."),
     clients: int = typer.Option(4, min=1, help="Concurrent clients for the throughput measurement."),
-    threads: int = typer.Option(1, help="torch threads of the served policy."),
+    threads: int = typer.Option(1, help="torch and BLAS threads of the policy, in-process and served alike."),
     port: int = typer.Option(0, help="Server port (0: a free one)."),
 ) -> None:
     """Round-trip latency on loopback vs in-process inference (median, p99), and throughput with N clients."""
@@ -182,7 +182,7 @@ def bench_serve(
     for row in res["rows"]:
         table.add_row(row["name"], f"{row['median_ms']:.2f}", f"{row['p99_ms']:.2f}",
                       f"{row['rps']:.1f}" if row.get("rps") else "")
-    out.print(f"policy: {res['policy']}")
+    out.print(f"policy: {res['policy']}; {res['requests']} requests, {res['clients']} clients, {res['threads']} thread(s)")
     out.print(table)
 
 

@@ -41,11 +41,19 @@ def pair_accuracy(
     tolerance: int = 1,
 ) -> tuple[int, int]:
     """(aligned, segments) for a's segments retrieved in b."""
+    ok, n, _ = _pair(keys_a, keys_b, actions_a, actions_b, starts_a, starts_b, tolerance)
+    return ok, n
+
+
+def _pair(keys_a, keys_b, actions_a, actions_b, starts_a, starts_b, tolerance) -> tuple[int, int, float]:
+    """(aligned, segments, expected aligned count of a uniformly random top-1)."""
     a = keys_a / np.maximum(np.linalg.norm(keys_a, axis=1, keepdims=True), 1e-12)
     b = keys_b / np.maximum(np.linalg.norm(keys_b, axis=1, keepdims=True), 1e-12)
     top1 = (a @ b.T).argmax(axis=1)  # (Na,)
     want = aligned_pairs(actions_a, actions_b, starts_a, starts_b)[:, 1]  # (Na,)
-    return int((np.abs(top1 - want) <= tolerance).sum()), int(len(top1))
+    nb = len(keys_b)
+    window = np.minimum(want + tolerance, nb - 1) - np.maximum(want - tolerance, 0) + 1  # (Na,) hits possible
+    return int((np.abs(top1 - want) <= tolerance).sum()), int(len(top1)), float((window / nb).sum())
 
 
 def buffer_alignment(
@@ -59,19 +67,24 @@ def buffer_alignment(
     """
     per_task: dict[str, dict[str, Any]] = {}
     total_ok = total_n = 0
+    total_chance = 0.0
     for task in tasks:
         eps = sorted({int(e) for e, t in zip(buffer.episode, buffer.task) if str(t) == task and int(e) in actions})
         pairs = list(permutations(eps, 2))[: max_pairs or None]
         ok = n = 0
+        chance = 0.0
         for ea, eb in pairs:
             ia, ib = _rows(buffer, ea), _rows(buffer, eb)
-            o, m = pair_accuracy(buffer.keys[ia], buffer.keys[ib], actions[ea], actions[eb],
-                                 buffer.t[ia], buffer.t[ib], tolerance)
-            ok, n = ok + o, n + m
+            o, m, c = _pair(np.asarray(buffer.keys[ia]), np.asarray(buffer.keys[ib]), actions[ea], actions[eb],
+                            np.asarray(buffer.t[ia]), np.asarray(buffer.t[ib]), tolerance)
+            ok, n, chance = ok + o, n + m, chance + c
         if n:
-            per_task[task] = {"accuracy": ok / n, "aligned": ok, "segments": n, "pairs": len(pairs)}
-            total_ok, total_n = total_ok + ok, total_n + n
+            per_task[task] = {"accuracy": ok / n, "chance": chance / n, "aligned": ok, "segments": n,
+                              "pairs": len(pairs)}
+            total_ok, total_n, total_chance = total_ok + ok, total_n + n, total_chance + chance
+    # chance: the accuracy of a top-1 drawn uniformly from the other demonstration's segments
     return {"tasks": per_task, "accuracy": total_ok / total_n if total_n else None,
+            "chance": total_chance / total_n if total_n else None,
             "aligned": total_ok, "segments": total_n, "tolerance_strides": tolerance}
 
 

@@ -102,7 +102,8 @@ def _merge_alignment(parts: list[dict[str, Any]]) -> dict[str, Any] | None:
     if not parts:
         return None
     ok, n = sum(p["aligned"] for p in parts), sum(p["segments"] for p in parts)
-    return {"accuracy": ok / n, "aligned": ok, "segments": n,
+    chance = sum((p.get("chance") or 0) * p["segments"] for p in parts) / n
+    return {"accuracy": ok / n, "chance": chance, "aligned": ok, "segments": n,
             "tasks": {t: v for p in parts for t, v in p.get("tasks", {}).items()},
             "tolerance_strides": parts[0].get("tolerance_strides")}
 

@@ -81,6 +81,8 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
         "sctx_vs_success": plots.sctx_vs_success(evaluation, out_dir / "sctx_vs_success.png"),
     }
     videos = []
+    for old in (out_dir / "videos").glob("*.gif"):
+        old.unlink()  # a re-run's videos replace the last run's, none left over
     if evaluation_dir is not None:
         for name, m in evaluation["methods"].items():
             for v in m.get("videos", []):
@@ -198,10 +200,10 @@ def retrieval_table(evaluation: dict[str, Any]) -> str:
         a = m.get("alignment") or {}
         same = m.get("retrieval_same_task")
         retriever = (m.get("retriever") or {}).get("kind", "–")
-        rows.append([name, retriever if m.get("k") else "–", _f(a.get("accuracy")),
+        rows.append([name, retriever if m.get("k") else "–", _f(a.get("accuracy")), _f(a.get("chance")),
                      str(a.get("segments", "–")), _f(same)])
-    return _md(["Method", "Retriever", "Alignment accuracy (±1 stride)", "segments", "retrieved from the same task"],
-               rows, ["l", "l", "r", "r", "r"])
+    return _md(["Method", "Retriever", "Alignment accuracy (±1 stride)", "chance", "segments",
+                "retrieved from the same task"], rows, ["l", "l", "r", "r", "r", "r"])
 
 
 def latency_table(evaluation: dict[str, Any]) -> str:
@@ -280,7 +282,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "## Retrieval",
         "",
         "Alignment accuracy (DESIGN.md §9): for two context demonstrations of a held-out task, the share "
-        "of one's segments whose top-1 segment in the other is the DTW-aligned one, within ±1 stride.",
+        "of one's segments whose top-1 segment in the other is the DTW-aligned one, within ±1 stride; "
+        "chance: the same for a top-1 drawn at random (short demonstrations make ±1 stride a wide window).",
         "",
         retrieval_table(evaluation),
         "",

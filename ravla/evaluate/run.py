@@ -164,6 +164,8 @@ def evaluate_methods(
     n_trials = len(held) * len(seeds)
     video_dir = out_dir / "videos"
     video_dir.mkdir(parents=True, exist_ok=True)
+    for old in video_dir.glob("*.npz"):
+        old.unlink()  # frames of an earlier run must not pass for this one's
     methods: dict[str, Any] = {}
     for name, factory, info in entries:
         t0 = time.perf_counter()

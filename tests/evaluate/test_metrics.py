@@ -50,3 +50,20 @@ def test_alignment_accuracy_perfect_for_phase_keys_and_low_for_shuffled():
     keys_b = phase(b, sb)[rng.permutation(len(sb))]
     bad, _ = pair_accuracy(phase(a, sa), keys_b, a, b, sa, sb)
     assert bad < ok
+
+
+def test_buffer_alignment_reports_accuracy_and_chance():
+    from ravla.evaluate.alignment import KeyedSegments, buffer_alignment
+
+    ta = 64
+    acts = {0: np.stack([np.minimum(np.arange(ta) / 40, 1.0), np.zeros(ta)], 1),
+            1: np.stack([np.minimum(np.arange(ta + 16) / 50, 1.0), np.zeros(ta + 16)], 1)}
+    rows = []
+    for e, a in acts.items():
+        for t in range(0, len(a), 4):
+            rows.append((e, t, [np.cos(a[t, 0] * 3), np.sin(a[t, 0] * 3), t / len(a)]))
+    buf = KeyedSegments(keys=np.array([r[2] for r in rows], np.float32), episode=np.array([r[0] for r in rows]),
+                        t=np.array([r[1] for r in rows]), task=np.array(["x"] * len(rows)))
+    out = buffer_alignment(buf, acts, ["x", "absent"])
+    assert out["tasks"]["x"]["pairs"] == 2 and "absent" not in out["tasks"]
+    assert out["accuracy"] > 0.8 and 0 < out["chance"] < 0.3

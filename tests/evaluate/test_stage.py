@@ -1,0 +1,68 @@
+"""The evaluate stage's guards and the quickstart end to end (reduced), through the real CLI."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ravla.compose import StageContext
+from ravla.errors import RavlaError
+from ravla.evaluate.run import run as evaluate
+from ravla.spec import load_spec
+from ravla.store.memory import MemoryStore
+
+ROOT = Path(__file__).parents[2]
+QUICKSTART = ROOT / "configs" / "quickstart.yaml"
+
+
+def _ctx(store):
+    return StageContext(load_spec(QUICKSTART), store, "evaluate")
+
+
+def test_refuses_without_enough_context_demonstrations(episode_factory):
+    store = MemoryStore()
+    with store.writer():
+        store.episodes.append(episode_factory(task="close-drawer", seed=10_000, split="context"))
+    with pytest.raises(RavlaError, match=r"context.demos_per_task.*'close-drawer' has 1 context"):
+        evaluate(_ctx(store))
+
+
+def test_refuses_evaluation_seeds_that_a_stored_episode_used(episode_factory):
+    store = MemoryStore()
+    with store.writer():
+        for i in range(3):
+            store.episodes.append(episode_factory(task="close-drawer", seed=10_000 + i, split="context"))
+        store.episodes.append(episode_factory(task="close-drawer", seed=100_001, split="context"))
+    with pytest.raises(RavlaError, match="evaluation seed.*100001"):
+        evaluate(_ctx(store))
+
+
+@pytest.mark.slow
+def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
+    """The README's command on configs/quickstart.yaml, cut to seconds per stage."""
+    overrides = [
+        f"store.root={tmp_path}", "tasks.train=[open-drawer, press-button]", "source.demos_per_task=2",
+        "context.demos_per_task=2", "pretrain.steps=2", "fit_retriever.steps=2", "fit_policy.steps=2",
+        "evaluate.trials_per_task=1", "evaluate.sctx_samples=8", "evaluate.latency_runs=1",
+        "evaluate.latency_ks=[1, 2]", "evaluate.max_steps=24",
+    ]
+    args = [sys.executable, "-m", "ravla.cli", "compose", str(QUICKSTART)]
+    for o in overrides:
+        args += ["-o", o]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = r.stdout.splitlines()
+    assert any(line.startswith("| Method | close-drawer: *touch drawer* | close-drawer: success") for line in lines)
+    for method in ("expert", "vanilla", "ricl-r", "ra-vla"):
+        assert any(line.startswith(f"| {method} |") for line in lines), method
+    report = tmp_path / "quickstart" / "report"
+    results = json.loads((report / "results.json").read_text())
+    ev = results["evaluation"]
+    assert ev["held_out"] == ["close-drawer"] and ev["seeds"]["close-drawer"] == [100_000]
+    assert ev["methods"]["expert"]["rates"]["tasks"]["close-drawer"]["success"]["successes"] == 1
+    assert ev["methods"]["ra-vla"]["sctx"]["n"] == 8
+    assert ev["methods"]["ra-vla"]["alignment"]["segments"] > 0
+    assert ev["methods"]["vanilla"]["sctx"] is None  # vanilla has no context to vary
+    assert (report / "report.md").is_file() and list((report / "videos").glob("*.gif"))

@@ -13,6 +13,7 @@ Writes ``evaluation.json`` and ``videos/*.npz`` under the stage directory; ``rep
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -35,7 +36,7 @@ from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
 from ravla.evaluate.scripted import ExpertPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
-from ravla.evaluate.workers import Job, PolicyFactory, RolloutSettings, run_trials
+from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSettings, run_trials
 
 log = logging.getLogger(__name__)
 
@@ -167,48 +168,15 @@ def evaluate_methods(
     for old in video_dir.glob("*.npz"):
         old.unlink()  # frames of an earlier run must not pass for this one's
     methods: dict[str, Any] = {}
-    for name, factory, info in entries:
-        t0 = time.perf_counter()
-        policy = factory(embodiment)  # in this process: S_ctx, alignment, and the rollouts when workers == 1
-        context_hooks = has_context(policy)
-        keep = math.ceil(min(ev.sctx_samples, MAX_SCTX_OBSERVATIONS) / n_trials) if context_hooks else 0
-        jobs = [Job(t, s, record_video=ev.videos, keep_observations=keep) for t in held for s in seeds]
-        workers = ev.workers
-        if workers > 1 and not _picklable(factory):
-            log.warning("method %s: its policy cannot be sent to worker processes (an in-memory store?); "
-                        "running its rollouts in this process", name)
-            workers = 1
-        results = run_trials(jobs, factory if workers > 1 else (lambda _emb, p=policy: p), settings,
-                             embodiment_section=embodiment_section, embodiment=embodiment, workers=workers,
-                             progress=progress, desc=f"evaluate {name}")
-        trials = [r.trial for r in results]
-        latencies = [x * 1000 for r in results for x in r.latencies[1:]]  # the first call of each trial warms up
-        if not latencies:
-            latencies = [x * 1000 for r in results for x in r.latencies]
-        record: dict[str, Any] = {
-            **info,
-            "metadata": _metadata(policy),
-            "rates": rates(trials, held, groups),
-            "trials": [t.dump() for t in trials],
-            "latency_ms": summary_stats(latencies),
-            "sctx": None,
-            "latency_by_k": {},
-            "alignment": None,
-            "retrieval_same_task": _same_task(results),
-            "videos": _save_videos(name, results, video_dir) if ev.videos else [],
-        }
-        if context_hooks:
-            obs = [o for r in results for o in r.observations]
-            log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))
-            record["sctx"] = contextual_sensitivity(policy, obs, ev.sctx_samples, seed=seed)
-            if info.get("k"):  # a method that uses context: time it at other K too (figure 6)
-                record["latency_by_k"] = latency_by_k(policy, obs, ev.latency_ks, ev.latency_runs, seed=seed)
-        if alignment is not None and info.get("kind") == "method":
-            record["alignment"] = alignment(policy)
-        record["seconds"] = time.perf_counter() - t0
-        methods[name] = record
-        log.info("method %s: success %.3f over %d trials (%.0f s)", name,
-                 record["rates"]["average"]["success"]["rate"], len(trials), record["seconds"])
+    parallel = ev.workers > 1 and n_trials > 1 and any(_picklable(f) for _, f, _ in entries)
+    with contextlib.ExitStack() as stack:
+        pool = stack.enter_context(RolloutPool(min(ev.workers, n_trials), embodiment_section, ev.threads)) \
+            if parallel else None
+        for name, factory, info in entries:
+            methods[name] = _evaluate_one(name, factory, info, embodiment=embodiment,
+                                          embodiment_section=embodiment_section, held=held, seeds=seeds,
+                                          groups=groups, ev=ev, settings=settings, video_dir=video_dir, pool=pool,
+                                          progress=progress, seed=seed, alignment=alignment)
     return {
         "held_out": held,
         "groups": groups,
@@ -222,6 +190,56 @@ def evaluate_methods(
         "sctx_samples": ev.sctx_samples,
         "methods": methods,
     }
+
+
+def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, embodiment: Embodiment,
+                  embodiment_section: dict[str, Any], held: list[str], seeds: list[int],
+                  groups: dict[str, list[str]], ev: Any, settings: RolloutSettings, video_dir: Path,
+                  pool: RolloutPool | None, progress: Callable[..., Any] | None, seed: int,
+                  alignment: Callable[[Policy], dict[str, Any] | None] | None) -> dict[str, Any]:
+    """One method's record: rollouts (in ``pool`` when given), rates, latency, S_ctx, alignment, videos."""
+    n_trials = len(held) * len(seeds)
+    t0 = time.perf_counter()
+    policy = factory(embodiment)  # in this process: S_ctx, alignment, and the rollouts when workers == 1
+    context_hooks = has_context(policy)
+    keep = math.ceil(min(ev.sctx_samples, MAX_SCTX_OBSERVATIONS) / n_trials) if context_hooks else 0
+    jobs = [Job(t, s, record_video=ev.videos, keep_observations=keep) for t in held for s in seeds]
+    use_pool = pool
+    if pool is not None and not _picklable(factory):
+        log.warning("method %s: its policy cannot be sent to worker processes (an in-memory store?); "
+                    "running its rollouts in this process", name)
+        use_pool = None
+    results = run_trials(jobs, factory if use_pool else (lambda _emb, p=policy: p), settings,
+                         embodiment_section=embodiment_section, embodiment=embodiment, pool=use_pool, key=name,
+                         progress=progress, desc=f"evaluate {name}")
+    trials = [r.trial for r in results]
+    latencies = [x * 1000 for r in results for x in r.latencies[1:]]  # the first call of each trial warms up
+    if not latencies:
+        latencies = [x * 1000 for r in results for x in r.latencies]
+    record: dict[str, Any] = {
+        **info,
+        "metadata": _metadata(policy),
+        "rates": rates(trials, held, groups),
+        "trials": [t.dump() for t in trials],
+        "latency_ms": summary_stats(latencies),
+        "sctx": None,
+        "latency_by_k": {},
+        "alignment": None,
+        "retrieval_same_task": _same_task(results),
+        "videos": _save_videos(name, results, video_dir) if ev.videos else [],
+    }
+    if context_hooks:
+        obs = [o for r in results for o in r.observations]
+        log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))
+        record["sctx"] = contextual_sensitivity(policy, obs, ev.sctx_samples, seed=seed)
+        if info.get("k"):  # a method that uses context: time it at other K too (figure 6)
+            record["latency_by_k"] = latency_by_k(policy, obs, ev.latency_ks, ev.latency_runs, seed=seed)
+    if alignment is not None and info.get("kind") == "method":
+        record["alignment"] = alignment(policy)
+    record["seconds"] = time.perf_counter() - t0
+    log.info("method %s: success %.3f over %d trials (%.0f s)", name,
+             record["rates"]["average"]["success"]["rate"], len(trials), record["seconds"])
+    return record
 
 
 def _torch_threads(n: int | None) -> int | None:

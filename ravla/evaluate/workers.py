@@ -59,24 +59,48 @@ def run_job(embodiment: Embodiment, policy: Policy, job: Job, settings: RolloutS
         env.close()
 
 
-# -- worker process state (spawn: one embodiment and one policy per process) -------------------
+# -- worker processes (spawn): one embodiment per process, the policy of the method at hand ---------
 _worker: dict[str, Any] = {}
 
 
-def _init(section: dict[str, Any], factory: PolicyFactory, settings: RolloutSettings, threads: int) -> None:
-    os.environ.setdefault("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+def _init(section: dict[str, Any], threads: int) -> None:
     try:
         import torch
 
         torch.set_num_threads(threads)
     except ImportError:  # a scripted policy needs no torch
         pass
-    embodiment = build_embodiment(section)
-    _worker.update(embodiment=embodiment, policy=factory(embodiment), settings=settings)
+    _worker["embodiment"] = build_embodiment(section)
 
 
-def _work(job: Job) -> RolloutResult:
-    return run_job(_worker["embodiment"], _worker["policy"], job, _worker["settings"])
+def _work(item: tuple[int, Job, str, PolicyFactory, RolloutSettings]) -> tuple[int, RolloutResult]:
+    i, job, key, factory, settings = item
+    if _worker.get("key") != key:  # a new method: drop the last one's policy, build this one's once
+        _worker.pop("policy", None)
+        _worker["policy"] = factory(_worker["embodiment"])
+        _worker["key"] = key
+    return i, run_job(_worker["embodiment"], _worker["policy"], job, settings)
+
+
+class RolloutPool:
+    """Worker processes kept across methods (``with RolloutPool(...) as pool``), so each process
+    starts (imports torch and MuJoCo, builds the embodiment) once per evaluation, not per method."""
+
+    def __init__(self, workers: int, embodiment_section: dict[str, Any], threads: int = 1):
+        self.workers = workers
+        self._args = (embodiment_section, threads)
+        self._pool: Any = None
+
+    def __enter__(self) -> "RolloutPool":
+        self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init, initargs=self._args)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._pool.terminate() if exc[0] is not None else self._pool.close()
+        self._pool.join()
+
+    def imap(self, items: list[tuple[int, Job, str, PolicyFactory, RolloutSettings]]) -> Iterator[tuple[int, RolloutResult]]:
+        return self._pool.imap_unordered(_work, items)
 
 
 def run_trials(
@@ -87,26 +111,25 @@ def run_trials(
     embodiment_section: dict[str, Any],
     embodiment: Embodiment | None = None,
     workers: int = 1,
+    pool: RolloutPool | None = None,
+    key: str = "policy",
     progress: Callable[..., Iterable[Any]] | None = None,
     desc: str = "rollouts",
 ) -> list[RolloutResult]:
-    """Every job's result, in the order of ``jobs``."""
+    """Every job's result, in the order of ``jobs``; in ``pool`` when given, else in-process
+    (``workers == 1``) or in a pool made for this call. ``key`` names the policy (the method) so
+    that pool workers build it once."""
     progress = progress or (lambda it, total=None, desc="": it)
-    workers = max(1, min(workers, len(jobs)))
-    if workers == 1:
+    if pool is None and workers > 1 and len(jobs) > 1:
+        with RolloutPool(min(workers, len(jobs)), embodiment_section, settings.threads) as own:
+            return run_trials(jobs, factory, settings, embodiment_section=embodiment_section, pool=own, key=key,
+                              progress=progress, desc=desc)
+    if pool is None:
         emb = embodiment or build_embodiment(embodiment_section)
         policy = factory(emb)
         stream: Iterator[tuple[int, RolloutResult]] = ((i, run_job(emb, policy, j, settings)) for i, j in enumerate(jobs))
         return _collect(stream, len(jobs), progress, desc)
-    threads = settings.threads
-    with mp.get_context("spawn").Pool(workers, initializer=_init,
-                                      initargs=(embodiment_section, factory, settings, threads)) as pool:
-        stream = pool.imap_unordered(_indexed, list(enumerate(jobs)))
-        return _collect(stream, len(jobs), progress, desc)
-
-
-def _indexed(item: tuple[int, Job]) -> tuple[int, RolloutResult]:
-    return item[0], _work(item[1])
+    return _collect(pool.imap([(i, j, key, factory, settings) for i, j in enumerate(jobs)]), len(jobs), progress, desc)
 
 
 def _collect(stream: Iterator[tuple[int, RolloutResult]], total: int,

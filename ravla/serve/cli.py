@@ -57,7 +57,8 @@ def serve(
 
     _, store = _store_of(spec_or_store)
     policy = load_policy(store, method, buffer=buffer, threads=threads)
-    server = PolicyServer(policy, host=host, port=port, token=token, max_request_bytes=int(max_request_mb * 2**20))
+    server = PolicyServer(policy, host=host, port=port, token=token, max_request_bytes=int(max_request_mb * 2**20),
+                          warmup=True)
     err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
     server.run()
 
@@ -117,6 +118,9 @@ def run(
 
         policy = load_policy(store, method)
     check_compatible(policy.metadata(), es.action_dim, es.state_dim, es.cameras)
+    from ravla.serve.protocol import blank_observation
+
+    policy.infer(blank_observation(policy.metadata()))  # warm-up, before the arm is connected
     env = embodiment.make_env(task, seed)
     arm = getattr(env, "arm", None)
     ask = sys.stdin.isatty() if ask is None else ask

@@ -97,6 +97,13 @@ def _image_hw(metadata: dict[str, Any]) -> tuple[int, int] | None:
     return (int(size), int(size)) if isinstance(size, (int, float)) else (int(size[0]), int(size[1]))
 
 
+def blank_observation(metadata: dict[str, Any]) -> dict[str, Any]:
+    """An observation of the metadata's shapes (black frames, zero state), e.g. to warm a model up."""
+    hw = _image_hw(metadata) or (96, 96)
+    return {"images": {c: np.zeros((*hw, 3), np.uint8) for c in metadata.get("cameras") or []},
+            "state": np.zeros(int(metadata.get("state_dim") or 0), np.float32), "instruction": "warm up"}
+
+
 def check_observation(obs: Any, metadata: dict[str, Any]) -> dict[str, Any]:
     """The observation with arrays of the policy's dtypes; ProtocolError naming the first problem."""
     if not isinstance(obs, dict):

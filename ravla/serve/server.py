@@ -56,7 +56,7 @@ def is_loopback(host: str) -> bool:
 
 class PolicyServer:
     def __init__(self, policy: Any, *, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
-                 max_request_bytes: int = protocol.MAX_REQUEST_BYTES):
+                 max_request_bytes: int = protocol.MAX_REQUEST_BYTES, warmup: bool = False):
         if not is_loopback(host) and not token:
             raise RavlaError(f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)",
                              where="--host")
@@ -64,6 +64,7 @@ class PolicyServer:
             raise RavlaError("the token must be at least 8 characters", where="--token")
         self.policy, self.host, self.port, self.token = policy, host, port, token
         self.max_request_bytes = max_request_bytes
+        self.warmup = warmup  # one inference before listening: the first client does not pay for lazy init
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ravla-policy")
         self._refresh_metadata()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -85,6 +86,11 @@ class PolicyServer:
     async def serve(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
+        if self.warmup:
+            t0 = time.perf_counter()
+            blank = protocol.blank_observation(self.metadata)
+            await self._loop.run_in_executor(self._executor, lambda: (self.policy.infer(blank), self.policy.reset()))
+            log.info("warm-up inference took %.2f s", time.perf_counter() - t0)
         async with serve(self._handler, self.host, self.port, process_request=self._process_request,
                          max_size=self.max_request_bytes, compression=None) as server:
             self.port = server.sockets[0].getsockname()[1]  # the real one when port=0

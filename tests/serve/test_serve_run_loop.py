@@ -80,7 +80,7 @@ index: {{kind: exact}}
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
         deadline = time.monotonic() + 40
-        while policy.calls < 3 and time.monotonic() < deadline and proc.poll() is None:
+        while policy.calls < 4 and time.monotonic() < deadline and proc.poll() is None:  # warm-up + 3 chunks
             time.sleep(0.05)
         assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signal.SIGINT)

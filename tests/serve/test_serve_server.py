@@ -188,3 +188,11 @@ def test_a_lost_server_is_a_clear_error_for_the_client(policy):
     s.stop()
     with pytest.raises(RavlaError, match="connection closed"):
         c.infer(observation())
+
+
+def test_warmup_runs_one_inference_before_listening(policy):
+    with PolicyServer(policy, port=0, warmup=True) as s:
+        assert policy.calls == 1 and policy.resets == 1
+        with PolicyClient(s.url) as c:
+            c.infer(observation())
+    assert policy.calls == 2

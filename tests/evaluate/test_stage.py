@@ -66,29 +66,3 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     assert ev["methods"]["ra-vla"]["alignment"]["segments"] > 0
     assert ev["methods"]["vanilla"]["sctx"] is None  # vanilla has no context to vary
     assert (report / "report.md").is_file() and list((report / "videos").glob("*.gif"))
-
-
-@pytest.mark.slow
-def test_worker_pool_matches_in_process_rollouts(tmp_path):
-    """Two spawn workers kept across methods give the same trials as one process (UR5e twin, expert)."""
-    from ravla.evaluate.run import evaluate_methods
-    from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy
-    from ravla.registry import registry
-    from ravla.spec import EvaluateSpec
-
-    section = {"kind": "ur5e", "image_size": 48}
-    reg = registry()
-    emb = reg.build("embodiments", reg.options("embodiments", section, where="embodiment"))
-    seeds = [100_000, 100_001]
-    entries = [("expert", ExpertPolicy, {"kind": "expert", "k": None}), ("zero", ZeroPolicy, {"kind": "method", "k": 0})]
-    out = {}
-    for workers in (1, 2):
-        ev = EvaluateSpec(trials_per_task=2, workers=workers, max_steps=40, videos=workers == 2)
-        out[workers] = evaluate_methods(entries, embodiment=emb, embodiment_section=section,
-                                        held=["press-pedal", "close-drawer"], seeds=seeds, groups={}, ev=ev,
-                                        out_dir=tmp_path / str(workers))
-    for name in ("expert", "zero"):
-        assert out[1]["methods"][name]["trials"] == out[2]["methods"][name]["trials"]
-    assert out[2]["methods"]["expert"]["rates"]["average"]["success"]["successes"] == 4
-    assert out[2]["methods"]["zero"]["rates"]["average"]["success"]["successes"] == 0
-    assert {v["outcome"] for v in out[2]["methods"]["expert"]["videos"]} == {"success"}

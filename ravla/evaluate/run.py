@@ -69,11 +69,13 @@ def check_context(ctx: StageContext, held: list[str], seeds: list[int]) -> dict[
 
 
 def report_groups(ctx: StageContext, embodiment: Embodiment, held: list[str]) -> dict[str, list[str]]:
-    """Groups named in ``tasks.held_out``, and the embodiment's groups made only of held-out tasks."""
+    """Groups of several tasks named in ``tasks.held_out``, and the embodiment's other groups made only
+    of held-out tasks (one per set of members)."""
     groups = embodiment.groups()
-    out = {g: list(groups[g]) for g in ctx.spec.tasks.held_out if g in groups}
+    out = {g: list(groups[g]) for g in ctx.spec.tasks.held_out if g in groups and len(groups[g]) > 1}
     for g, members in groups.items():
-        if g not in out and len(members) > 1 and set(members) <= set(held):
+        same = any(set(members) == set(m) for m in out.values())  # e.g. "heldout" and "paper-four"
+        if g not in out and not same and len(members) > 1 and set(members) <= set(held):
             out[g] = list(members)
     return out
 

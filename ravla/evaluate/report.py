@@ -289,12 +289,15 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         "## Latency per action chunk (retrieval included)",
         "",
+        f"Timed inside the rollouts ({evaluation.get('workers', 1)} rollout process(es) sharing the machine's "
+        "cores with the renderer), the first chunk of each trial left out.",
+        "",
         latency_table(evaluation),
     ]
     lk = latency_k_table(evaluation)
     if lk:
-        parts += ["", "Median latency per chunk with K segments given explicitly (figure 6; "
-                  "random buffer segments, after a warm-up call):", "", lk]
+        parts += ["", "Median latency per chunk with K segments given explicitly (figure 6; random buffer "
+                  "segments, one process, after a warm-up call):", "", lk]
     parts += [
         "",
         "## Figures",

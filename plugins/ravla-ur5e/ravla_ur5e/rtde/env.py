@@ -25,12 +25,13 @@ from ravla.embodiment import TaskInfo
 from ravla.errors import RavlaError
 from ravla_ur5e import robot
 from ravla_ur5e.rtde import kinematics as kin
-from ravla_ur5e.rtde.arm import ArmOptions, RtdeArm
+from ravla_ur5e.rtde.arm import ArmOptions, RtdeArm, base_to_task
 
 log = logging.getLogger(__name__)
 
 MAX_DPOS = 0.05  # m per step, as the twin (ravla_ur5e.env.MAX_DPOS)
 MAX_DROT = 0.5  # rad per step, as the twin (ravla_ur5e.env.MAX_DROT)
+TRACK_TOL = 0.01  # m, as the twin (ravla_ur5e.env.TRACK_TOL): within it, deltas add to the last target
 GRIPPER_STROKE = 0.085  # m, the 2F-85's opening
 
 CameraSource = Callable[[], dict[str, np.ndarray]]
@@ -50,6 +51,7 @@ class RtdeEnv:
         self._success = False
         self._subgoal = False
         self._next = 0.0
+        self._target: tuple[np.ndarray, np.ndarray] | None = None  # last commanded (pos, rot)
         self._warned = False
 
     def reset(self) -> dict[str, Any]:
@@ -58,6 +60,7 @@ class RtdeEnv:
         self.arm.grip(0.0)
         self.steps, self._success, self._subgoal = 0, False, False
         self._next = time.monotonic()
+        self._target = None
         return self.observe()
 
     def step(self, action: np.ndarray) -> dict[str, Any]:
@@ -70,7 +73,12 @@ class RtdeEnv:
         if n > MAX_DROT:
             drot = drot * (MAX_DROT / n)
         pos, rot = self.arm.tcp()
-        self.arm.servo(pos + dpos, kin.rotvec_to_matrix(drot) @ rot)
+        # as the twin: a delta adds to the last target while the arm tracks it, so the servo lag of
+        # one step is not lost at every step; held back (a contact), it adds to the measured pose
+        if self._target is not None and np.linalg.norm(self._target[0] - pos) < TRACK_TOL:
+            pos, rot = self._target
+        sent = self.arm.servo(pos + dpos, kin.rotvec_to_matrix(drot) @ rot)
+        self._target = base_to_task(sent)  # what the safety limits let through
         self.arm.grip((float(np.clip(a[6], -1.0, 1.0)) + 1.0) / 2.0)
         self.steps += 1
         # hold the control rate: the next step starts one period after this one was due

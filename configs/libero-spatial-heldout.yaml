@@ -1,0 +1,40 @@
+# Paper table 1 on LIBERO, held-out suite libero_spatial: train on the other three suites, hold this
+# one out; its tasks enter only the evaluation buffer, 3 demonstrations per held-out task; evaluation
+# on LIBERO's own fixed init states (eval trial i = upstream init state i, as upstream's evaluation).
+#
+#   ravla compose configs/libero-spatial-heldout.yaml                              # 50 trials: GPU machine
+#   ravla compose configs/libero-spatial-heldout.yaml -o evaluate.trials_per_task=5  # a CPU check
+#
+# Needs the LIBERO plugin (docs/embodiments/libero.md, "Install"). Demonstrations come from the
+# plugin's privileged-state scripted experts (failed rollouts are discarded); with the upstream
+# human demonstrations on disk, use `source: {kind: libero-hdf5, ...}` instead. Rendering on CPU is a
+# few steps/s with two 128x128 cameras: collecting 30 tasks x 20 demos and 10 x 50 evaluation
+# trials is GPU-machine (or many-core) work.
+name: libero-spatial-heldout
+seed: 0
+store: {kind: zarr, root: stores}
+embodiment: {kind: libero, image_size: 128, cameras: [agentview, wrist]}   # LIBERO's 128x128 renders
+tasks:
+  train: [libero_object, libero_goal, libero_10]
+  held_out: [libero_spatial]
+source: {kind: libero-scripted, demos_per_task: 20}
+context: {demos_per_task: 3}                 # three demonstrations per held-out task (table 1)
+segments: {horizon: 16, stride: 4}           # h = 16, s = 4 (sec. 4.1, appendix E)
+backbone: {kind: tiny}
+retriever: {kind: action-aware, hidden: 512, heads: 8, layers: 2, intermediate: 1024, tau: 0.01}  # appendix E
+index: {kind: exact}
+methods:                                     # the comparison matrix of the paper's table 1
+  - {name: vanilla, grounding: {kind: none}}
+  - {name: raea, grounding: {kind: concat, k: 1}}
+  - {name: ricl-g, grounding: {kind: ricl, lambda_w: 1.0}}                                  # appendix E
+  - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
+  - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}  # appendix E
+head: {layers: 16, hidden: 256, heads: 8, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
+pretrain: {steps: 2000, batch_size: 64}
+fit_retriever: {steps: 1000, batch_size: 256, lr: 1.0e-4}
+fit_policy: {steps: 2000, batch_size: 64, lr: 1.0e-4}
+evaluate:
+  trials_per_task: 50                        # 50 trials per task on LIBERO (sec. 4.1)
+  replan_every: 8
+  workers: 1
+  sctx_samples: 1000                         # table 3

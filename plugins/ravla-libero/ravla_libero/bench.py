@@ -1,0 +1,174 @@
+"""``ravla bench libero``: expert success per task on upstream's init states, and how fast LIBERO runs.
+
+- Expert success: for every task of the chosen suites, the scripted expert on upstream's first
+  ``--inits`` fixed init states (eval seeds), physics only (rendering does not change physics);
+  per task successes and mean steps of the successful episodes; per suite the average.
+- Speed, on one task per suite: physics-only and rendered control steps/s (both cameras at
+  ``--image-size``), rendered with and without reflections (``no_reflections``), env build and
+  reset times, and demonstrations per hour = successful rendered demos per wall hour, building and
+  resetting included, estimated from those timings and the measured success rate.
+
+Pinned to one core, llvmpipe on one thread. Output: rich tables, then one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from typing import Any, Optional
+
+import numpy as np
+import typer
+
+from ravla.embodiment import SEED_BASE
+
+SPEED_TASKS = {  # one per suite; libero_goal's is a kitchen scene (reflective materials)
+    "libero_spatial": "libero_spatial.pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate",
+    "libero_object": "libero_object.pick_up_the_alphabet_soup_and_place_it_in_the_basket",
+    "libero_goal": "libero_goal.put_the_bowl_on_the_plate",
+    "libero_10": "libero_10.KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
+}
+
+
+def _one_core() -> str:
+    os.environ["LP_NUM_THREADS"] = "1"  # llvmpipe rasterises on this many threads
+    try:
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+        return f"cpu {cpu}"
+    except (AttributeError, OSError):
+        return "unpinned"
+
+
+def expert_success(emb: Any, task: str, inits: int) -> dict[str, Any]:
+    ok, steps = 0, []
+    t0 = time.perf_counter()
+    for i in range(inits):
+        env = emb.make_env(task, SEED_BASE["eval"] + i, render=False)
+        try:
+            obs = env.reset()
+            expert = emb.expert(env)
+            for n in range(1, env.task.max_steps + 1):
+                obs = env.step(expert.act(obs))
+                if env.success():
+                    ok += 1
+                    steps.append(n)
+                    break
+        finally:
+            env.close()
+    return {"task": task, "success": ok, "inits": inits, "mean_steps": round(float(np.mean(steps)), 1) if steps else None,
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
+    from ravla_libero.embodiment import Libero
+
+    out: dict[str, Any] = {"task": task}
+    for label, opts in (("physics", dict(render=False)),
+                        ("rendered", dict(image_size=image_size, no_reflections=True)),
+                        ("rendered_reflections", dict(image_size=image_size, no_reflections=False))):
+        emb = Libero(Libero.Options(keep_envs=1, **opts))
+        t0 = time.perf_counter()
+        env = emb.make_env(task, SEED_BASE["eval"])
+        t1 = time.perf_counter()
+        obs = env.reset()
+        t2 = time.perf_counter()
+        expert = emb.expert(env)
+        spent = 0.0
+        for _ in range(steps):
+            a = expert.act(obs)
+            t = time.perf_counter()
+            obs = env.step(a)
+            spent += time.perf_counter() - t
+        env.close()
+        out[f"{label}_steps_per_s"] = round(steps / spent, 2)
+        out[f"{label}_build_s"] = round(t1 - t0, 2)
+        out[f"{label}_reset_s"] = round(t2 - t1, 2)
+        emb.close()
+    return out
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("libero")
+    def bench_libero(
+        suites: Optional[list[str]] = typer.Option(None, "--suites", help="Suites (default: the four)."),
+        inits: int = typer.Option(20, help="Upstream init states per task for the expert's success."),
+        image_size: int = typer.Option(128, help="Camera size for the rendered timings."),
+        steps: int = typer.Option(60, help="Control steps timed per speed measurement."),
+        skip_speed: bool = typer.Option(False, help="Only the expert success table."),
+        skip_experts: bool = typer.Option(False, help="Only the speed table."),
+    ) -> None:
+        """Scripted-expert success per LIBERO task (upstream init states) and steps/s, demos/hour."""
+        from rich.console import Console
+        from rich.table import Table
+
+        from ravla_libero.embodiment import Libero
+        from ravla_libero.suites import SUITES
+
+        pinned = _one_core()
+        names = [s for arg in (suites or []) for s in arg.split(",") if s] or list(SUITES)
+        console = Console()
+        result: dict[str, Any] = {"pinned": pinned, "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
+                                  "machine": platform.processor() or platform.machine(), "inits": inits}
+        t_start = time.perf_counter()
+        if not skip_experts:
+            emb = Libero(Libero.Options(render=False, keep_envs=1))
+            rows, per_suite = [], {}
+            for suite in names:
+                table = Table(title=f"{suite}: scripted expert on upstream init states 0..{inits - 1}")
+                for col in ("task", "success", "mean steps", "s"):
+                    table.add_column(col, justify="left" if col == "task" else "right")
+                suite_rows = []
+                for task in emb.groups()[suite]:
+                    r = expert_success(emb, task, inits)
+                    suite_rows.append(r)
+                    table.add_row(task.split(".", 1)[1], f"{r['success']}/{r['inits']}", str(r["mean_steps"]),
+                                  str(r["seconds"]))
+                rate = float(np.mean([r["success"] / r["inits"] for r in suite_rows]))
+                per_suite[suite] = round(rate, 3)
+                table.add_row("[bold]suite average", f"{rate:.0%}", "", "")
+                console.print(table)
+                rows += suite_rows
+            emb.close()
+            result.update(experts=rows, suite_success=per_suite)
+        if not skip_speed:
+            table = Table(title=f"LIBERO speed, one core ({pinned}), two cameras {image_size}x{image_size}")
+            for col in ("task", "physics steps/s", "rendered steps/s", "rendered, reflections", "build s",
+                        "reset s", "demos/hour"):
+                table.add_column(col, justify="left" if col == "task" else "right")
+            rates = {r["task"]: r["success"] / r["inits"] for r in result.get("experts", [])}
+            means = {r["task"]: r["mean_steps"] for r in result.get("experts", [])}
+            speeds = []
+            for suite in names:
+                task = SPEED_TASKS[suite]
+                r = speed(task, image_size=image_size, steps=steps)
+                # one demo: settle steps + the expert's mean episode (rendered) + a reset; kept with p(success)
+                ep = (means.get(task) or 200) + 10
+                per_demo = ep / r["rendered_steps_per_s"] + r["rendered_reset_s"]
+                r["demos_per_hour"] = round(3600 / per_demo * rates.get(task, 1.0), 1)
+                speeds.append(r)
+                table.add_row(task.split(".", 1)[1][:48], str(r["physics_steps_per_s"]), str(r["rendered_steps_per_s"]),
+                              str(r["rendered_reflections_steps_per_s"]), str(r["rendered_build_s"]),
+                              str(r["rendered_reset_s"]), str(r["demos_per_hour"]))
+            console.print(table)
+            result["speed"] = speeds
+        result["seconds"] = round(time.perf_counter() - t_start, 1)
+        typer.echo(json.dumps(result))
+
+
+def main() -> None:
+    """``python -m ravla_libero.bench ...``: the same command without the ravla CLI."""
+    app = typer.Typer(add_completion=False)
+    register(app)
+
+    @app.callback()
+    def _root() -> None:  # keeps "libero" a subcommand, as under `ravla bench`
+        pass
+
+    app()
+
+
+if __name__ == "__main__":
+    main()

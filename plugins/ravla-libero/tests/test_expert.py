@@ -1,0 +1,35 @@
+"""The scripted experts succeed, judged by LIBERO's own check_success, on at least one task per suite."""
+
+import numpy as np
+import pytest
+
+from ravla.embodiment import SEED_BASE, Expert
+
+CASES = [  # (task, upstream init state) — one per suite
+    ("libero_spatial.pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate", 0),
+    ("libero_object.pick_up_the_alphabet_soup_and_place_it_in_the_basket", 0),
+    ("libero_goal.turn_on_the_stove", 0),
+    ("libero_10.LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket", 0),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task,init", CASES, ids=[c[0].split(".")[0] for c in CASES])
+def test_expert_succeeds(physics, task, init):
+    env = physics.make_env(task, SEED_BASE["eval"] + init)
+    obs = env.reset()
+    expert = physics.expert(env)
+    assert isinstance(expert, Expert)
+    done_at, sub_at = None, None
+    for t in range(env.task.max_steps):
+        a = expert.act(obs)
+        assert a.shape == (7,) and np.all(np.abs(a) <= 1.0)
+        obs = env.step(a)
+        if sub_at is None and env.subgoal():
+            sub_at = t
+        if env.success():
+            done_at = t
+            break
+    env.close()
+    assert done_at is not None, f"{task} not solved in {env.task.max_steps} steps"
+    assert sub_at is not None and sub_at <= done_at

@@ -14,6 +14,9 @@
     policy.metadata()                                # action/observation spec, normalisation, horizon, spec hash
 
 An observation may carry ``"context_ids"`` instead of the keyword (for clients over the wire).
+Public attributes: ``k`` (segments retrieved, 0 for a context-free method), ``rows`` (buffer row of
+each loaded segment; a ``tasks`` filter keeps a subset), ``table`` (the loaded segments' keys,
+features, states, chunks, provenance), ``seed`` (what ``reset`` re-seeds the noise with).
 Observations follow ``ravla.embodiment``: ``{"images": {camera: uint8 (H, W, 3)}, "state":
 float32 (state_dim,), "instruction": str}``. Nothing is batched: one observation, one chunk.
 """

@@ -28,6 +28,8 @@ from ravla.train.segments import read_images, segments_of
 
 log = logging.getLogger(__name__)
 
+PRELOAD_BYTES = 1 << 30  # segment images kept in memory up to 1 GiB
+
 
 def train_episodes(ctx: StageContext) -> list[int]:
     """Train-split episodes of the train tasks, refusing any held-out task (DESIGN.md §4)."""
@@ -50,7 +52,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
     stats = read_stats(store.manifest())
     norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
-    images = read_images(eps, seg, np.arange(len(seg)))  # first frames of every segment, in memory
+    cams = {c: eps.read(f"image.{c}", seg.frame[:1]) for c in seg.cameras}
+    image_bytes = len(seg) * sum(a.nbytes for a in cams.values())
+    # first frames of every segment: in memory when they fit comfortably, else read per batch
+    images = read_images(eps, seg, np.arange(len(seg))) if image_bytes <= PRELOAD_BYTES else None
     states = norm_s(torch.from_numpy(seg.states))
     chunks = norm_a(torch.from_numpy(seg.chunks))
     masks = torch.from_numpy(seg.mask)
@@ -62,7 +67,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     backbone.train(), head.train()
 
     def step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
-        _, h, m = backbone({c: torch.from_numpy(images[c][ids]) for c in seg.cameras}, [seg.instruction[i] for i in ids])
+        imgs = {c: images[c][ids] for c in seg.cameras} if images is not None else read_images(eps, seg, ids)
+        _, h, m = backbone({c: torch.from_numpy(a) for c, a in imgs.items()}, [seg.instruction[i] for i in ids])
         batch = Batch(h, m, states[ids], chunks[ids], masks[ids])
         return head_loss(head, grounding, batch, None, generator=gen)
 

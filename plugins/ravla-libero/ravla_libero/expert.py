@@ -160,6 +160,13 @@ def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
                 if w_across * abs(np.cos(phi)) + w_along * abs(np.sin(phi)) > MAX_WIDTH:
                     continue
                 candidates.append((abs(deg) / 25 + (w_across > min(wx, wy)) * 0.5, p, rotate_z(axis, phi)))
+    elif "moka_pot" in obj:
+        # Too wide across its body (8.2 cm): take the handle, the thin geom reaching furthest out.
+        g, centre = s.handle_geom(obj)
+        R = b.axes
+        local = R.T @ (centre - s.pos(obj))
+        thin = 0 if abs(local[0]) < abs(local[1]) else 1  # the handle sticks out along the other axis
+        candidates.append((0.0, centre + np.array([0, 0, 0.01]), horizontal(R[:, thin])))
     else:
         u0 = horizontal(s.robot_base() - b.center)
         r = min(wx, wy) / 2
@@ -179,11 +186,28 @@ def place_target(s: Scene, target: str, relation: str) -> tuple[np.ndarray, floa
         b = s.box(target)
         return s.pos(target), b.top + 0.01
     p, half = s.pos(target), s.site_half(target)
+    if relation == "on" and min(half[0], half[1]) > 0.05:
+        p = free_spot(s, target, p, half)
     if relation == "in":
         if s.joint(target) is not None:  # a drawer's inside: lower onto its floor
             return p, p[2] - half[2] + 0.03
         return p, p[2] + half[2] + 0.02  # drop into the region from just above its top
     return p, p[2] + half[2] + 0.01
+
+
+def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """The point of a large region (a stove's cook region) furthest from objects already on it, so a
+    second moka pot goes beside the first; the centre when the region is empty."""
+    R = s.site_mat(site)
+    others = [s.pos(o) for o in s.rs.objects_dict
+              if np.all(np.abs(R.T @ (s.pos(o) - centre))[:2] < half[:2]) and s.box(o).bottom < centre[2] + 0.1]
+    held = s.eef()
+    others = [o for o in others if np.linalg.norm((o - held)[:2]) > 0.06]  # not the one in the hand
+    if not others:
+        return centre
+    grid = np.linspace(-1, 1, 5)
+    pts = [centre + R @ np.array([gx * (half[0] - 0.03), gy * (half[1] - 0.03), 0]) for gx in grid for gy in grid]
+    return max(pts, key=lambda q: (min(np.linalg.norm((q - o)[:2]) for o in others), -np.linalg.norm(q - centre)))
 
 
 def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str) -> Actions:

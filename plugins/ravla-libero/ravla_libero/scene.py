@@ -185,6 +185,24 @@ class Scene:
         best = max(geoms, key=lambda g: float(self.d.geom_xpos[g] @ out))
         return self.d.geom_xpos[best].copy(), out
 
+    def handle_geom(self, name: str) -> tuple[int, np.ndarray]:
+        """An object's handle: of its thin geoms (under 2 cm across one horizontal axis), the one whose
+        centre is furthest from the object's origin. Returns the geom and its centre (3,)."""
+        m, d = self.m, self.d
+        b = self.body_id(name)
+        R, p = d.xmat[b].reshape(3, 3), d.xpos[b]
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        best, best_r, best_c = -1, -1.0, p
+        for g in self._body_geoms(b):
+            c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+            pts = (d.geom_xpos[g] + (c + signs * h) @ d.geom_xmat[g].reshape(3, 3).T - p) @ R  # local corners
+            ext = pts.max(0) - pts.min(0)
+            centre_local = (pts.max(0) + pts.min(0)) / 2
+            r = float(np.linalg.norm(centre_local[:2]))
+            if min(ext[0], ext[1]) < 0.02 and r > best_r:
+                best, best_r, best_c = g, r, p + R @ centre_local
+        return best, best_c
+
     def door_edge(self, j: Joint) -> tuple[np.ndarray, np.ndarray]:
         """A hinged door's free edge at mid height (3,) and the horizontal direction (3,) that closes it."""
         box = self.box("", body=j.body)

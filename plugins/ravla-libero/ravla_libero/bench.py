@@ -99,6 +99,7 @@ def register(app: typer.Typer) -> None:
         steps: int = typer.Option(60, help="Control steps timed per speed measurement."),
         skip_speed: bool = typer.Option(False, help="Only the expert success table."),
         skip_experts: bool = typer.Option(False, help="Only the speed table."),
+        pin: bool = typer.Option(True, help="Pin to one core (for per-core speed figures)."),
     ) -> None:
         """Scripted-expert success per LIBERO task (upstream init states) and steps/s, demos/hour."""
         from rich.console import Console
@@ -107,7 +108,7 @@ def register(app: typer.Typer) -> None:
         from ravla_libero.embodiment import Libero
         from ravla_libero.suites import SUITES
 
-        pinned = _one_core()
+        pinned = _one_core() if pin else "unpinned"
         names = [s for arg in (suites or []) for s in arg.split(",") if s] or list(SUITES)
         console = Console()
         result: dict[str, Any] = {"pinned": pinned, "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
@@ -124,6 +125,7 @@ def register(app: typer.Typer) -> None:
                 for task in emb.groups()[suite]:
                     r = expert_success(emb, task, inits)
                     suite_rows.append(r)
+                    console.print(f"{task}: {r['success']}/{r['inits']} in {r['seconds']} s", highlight=False)
                     table.add_row(task.split(".", 1)[1], f"{r['success']}/{r['inits']}", str(r["mean_steps"]),
                                   str(r["seconds"]))
                 rate = float(np.mean([r["success"] / r["inits"] for r in suite_rows]))

@@ -10,7 +10,7 @@ Which initial state a seed gets:
 
 Upstream's traps handled here: ``env.sim`` is replaced on every hard reset, so it is never cached
 (we also build with ``hard_reset=False``, which keeps one sim per env and makes reset 3× faster);
-images are flipped right side up in :mod:`ravla_libero.observation`.
+images are turned right side up (rotated 180°) in :mod:`ravla_libero.observation`.
 """
 
 from __future__ import annotations

@@ -271,18 +271,24 @@ def open_close(s: Scene, mo: Motion, region: str, want_open: bool) -> Actions:
         mo.set_axis(out)  # the vertical finger axis turned down with the hand: the shortest rotation
         yield from mo.go(s.eef() + np.array([0, 0, 0.08]), tol=0.03, steps=40, rot_tol=0.2)
         return holds()
-    # Close: fingers shut and pointing down, push the handle in.
+    # Close: fingers shut, pointing into the cabinet at the handle's height, spread along the face
+    # (pointing down, the palm would catch the handle of the drawer above).
     yield from mo.set_grip(CLOSE, steps=2)
-    mo.set_axis(np.cross(out, [0, 0, 1.0]))
-    pre = handle + out * 0.05
-    yield from mo.go(pre + np.array([0, 0, 0.10]), tol=0.02, steps=80)
-    yield from mo.go(pre, tol=0.01, steps=40)
+    side = np.cross(out, [0, 0, 1.0])
+    mo.set_axis(side)
+    pre = handle + out * 0.12
+    yield from mo.go(np.array([*s.eef()[:2], max(s.eef()[2], pre[2] + 0.08)]), tol=0.03, steps=30)
+    yield from mo.go(pre + np.array([0, 0, 0.08]), tol=0.02, steps=60)
+    mo.approach = -out
+    yield from mo.go(pre, tol=0.01, steps=60, rot_tol=0.1)
     for _ in range(80):
         if holds():
             break
-        yield mo.action(s.eef() - out * 0.05, max_speed=0.5)
+        yield mo.action(np.array([*(s.eef() - out * 0.05)[:2], handle[2]]), max_speed=0.5)
     yield from mo.go(s.eef() - out * 0.01, tol=0.005, steps=8)
-    yield from mo.go(s.eef() + out * 0.05 + np.array([0, 0, 0.05]), tol=0.02, steps=25)
+    yield from mo.go(s.eef() + out * 0.08, tol=0.02, steps=25)
+    mo.approach = DOWN.copy()
+    yield from mo.go(s.eef() + np.array([0, 0, 0.08]), tol=0.03, steps=40, rot_tol=0.2)
     return holds()
 
 

@@ -9,10 +9,12 @@ State, float32 (8,), the convention of openpi's and OpenVLA-OFT's LIBERO policie
 (The axis-angle of a gripper pointing straight down sits near |angle| = π, where it can flip sign;
 upstream policies live with that, and ravla keeps their convention so imported demonstrations match.)
 
-Images: robosuite renders with OpenGL's origin (bottom-left), so every frame arrives upside down; we
-flip rows (``img[::-1]``), which is exactly robosuite's ``IMAGE_CONVENTION = "opencv"``. The wrist
-camera gets the same flip. (openpi's LIBERO example also mirrors columns, ``img[::-1, ::-1]``, to
-match its re-rendered datasets; ravla shows the camera's true view.)
+Images: robosuite renders with OpenGL's origin (bottom-left), so every frame arrives upside down.
+We rotate both cameras by 180° (``img[::-1, ::-1]``), the convention of the LIBERO ecosystem:
+upstream-derived training data (OpenVLA's and openpi's re-rendered LIBERO datasets, LeRobot's LIBERO
+datasets) and their evaluation code use it, and so does ravla's ``libero-hdf5`` importer, so a policy
+trained on any of them sees the same pixels here. Rows come out right side up (the table in the
+lower half of agentview); columns are mirrored with respect to the raw camera.
 """
 
 from __future__ import annotations
@@ -52,5 +54,5 @@ def observation(raw: dict[str, np.ndarray], cameras: tuple[str, ...], instructio
     for cam in cameras:
         img = raw.get(f"{CAMERAS[cam]}_image")
         if img is not None:
-            images[cam] = np.ascontiguousarray(img[::-1])  # (H, W, 3) uint8, right side up
+            images[cam] = np.ascontiguousarray(img[::-1, ::-1])  # (H, W, 3) uint8, rotated 180°
     return {"images": images, "state": state(raw), "instruction": instruction}

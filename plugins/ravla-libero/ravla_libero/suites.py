@@ -6,6 +6,8 @@ group names are the suite names. The order inside a suite is upstream's (task or
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -66,7 +68,8 @@ def suite_tasks(suite: str) -> tuple[LiberoTask, ...]:
     mod = libero()
     from libero.libero import benchmark
 
-    bench = benchmark.get_benchmark_dict()[suite](task_order_index=0)
+    with contextlib.redirect_stdout(io.StringIO()):  # upstream prints "[info] using task orders ..."
+        bench = benchmark.get_benchmark_dict()[suite](task_order_index=0)
     root_bddl, root_init = Path(mod.get_libero_path("bddl_files")), Path(mod.get_libero_path("init_states"))
     out = []
     for i in range(bench.get_num_tasks()):

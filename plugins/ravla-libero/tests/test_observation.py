@@ -45,7 +45,10 @@ def test_images_right_side_up_and_not_constant(rendered):
     def dist(a):
         return float(np.abs(a.astype(float) - ref).mean())
 
-    assert dist(img) < 0.5 * dist(img[::-1])  # ours matches the right-side-up reference, not its flip
+    # MuJoCo's reference is the raw camera view; ours is it rotated 180° from robosuite's upside-down
+    # frame, i.e. the reference mirrored left-right: rows match, not the upside-down raw frame.
+    assert dist(img[:, ::-1]) < 0.5 * dist(img[::-1, ::-1])
+    assert dist(img[:, ::-1]) < 0.5 * dist(img[::-1])
 
 
 @pytest.mark.slow

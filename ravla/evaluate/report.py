@@ -50,13 +50,20 @@ def run(ctx: StageContext) -> dict[str, Any]:
     info = {
         "name": ctx.spec.name,
         "spec_hash": ctx.spec.section_hash(*[k for k in type(ctx.spec).model_fields if k != "store"]),
-        "command": " ".join(["ravla", *sys.argv[1:]]) if Path(sys.argv[0]).name == "ravla" else None,
+        "command": _command(),
         "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "versions": versions(),
         "stage_seconds": timings,
     }
     return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
                         evaluation_dir=ctx.stage_dir("evaluate"))
+
+
+def _command() -> str | None:
+    """The ``ravla ...`` command line that is running, when it is the CLI (``ravla`` or ``-m ravla.cli``)."""
+    if Path(sys.argv[0]).name in ("ravla", "cli.py"):
+        return " ".join(["ravla", *sys.argv[1:]])
+    return None
 
 
 def versions() -> dict[str, str]:

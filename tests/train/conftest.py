@@ -29,9 +29,15 @@ def ur5e_run():
     t0 = time.perf_counter()
     emb = ur5e_demos.embodiment(48)
     store = ur5e_demos.make_store(emb, TRAIN, HELD_OUT, demos=3, context_demos=3)
+    # unseen demonstrations of the train tasks, in no stage's input (split "other"): the retriever test's probe
+    from ravla.embodiment import SEED_BASE
+
+    probe = [i for t in TRAIN for s in range(2)
+             if (ep := ur5e_demos.demo(emb, t, SEED_BASE["eval"] + s, "other")) is not None
+             for i in [store.episodes.append(ep)]]
     spec = toy_world.make_spec(TRAIN, HELD_OUT, steps=(30, 100, 30))
     summaries = {}
     for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
                       ("fit-policy", fit_policy)):
         summaries[name] = mod.run(StageContext(spec, store, name, _embodiment=emb))
-    return {"store": store, "spec": spec, "emb": emb, "summaries": summaries, "seconds": time.perf_counter() - t0}
+    return {"store": store, "spec": spec, "emb": emb, "summaries": summaries, "probe": probe, "seconds": time.perf_counter() - t0}

@@ -3,7 +3,7 @@
 Statistics come from ``store.manifest()["normalization"]``: ``{"state": {"mean", "std", "min",
 "max"}, "action": {...}}``, computed on the train split by ``collect``. The model works in z-scored
 units; a dimension with (near) zero spread keeps unit scale. Checkpoints carry the statistics and
-loading one whose statistics differ from the store's is an error.
+loading one whose statistics differ from the store's is an error (``ravla.data.normalize.check_stats``).
 """
 
 from __future__ import annotations
@@ -28,16 +28,6 @@ def read_stats(manifest: dict[str, Any], where: str = "store manifest") -> dict[
             if f not in stats[part]:
                 raise RavlaError(f"normalisation statistics lack '{part}.{f}'", where=f"{where}: normalization")
     return stats
-
-
-def same_stats(a: dict[str, Any], b: dict[str, Any], rtol: float = 1e-5) -> bool:
-    try:
-        return all(
-            np.allclose(np.asarray(a[p][f], dtype=np.float64), np.asarray(b[p][f], dtype=np.float64), rtol=rtol, atol=1e-7)
-            for p in ("state", "action") for f in ("mean", "std")
-        )
-    except (KeyError, ValueError, TypeError):
-        return False
 
 
 class Normalizer:

@@ -1,7 +1,6 @@
 """The action head: cost per cross-attention layer vs K, masks, the informed prior, K/V caching,
 RICL's interpolation."""
 
-import pytest
 import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode

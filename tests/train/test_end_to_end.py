@@ -80,8 +80,9 @@ def test_explicit_and_random_context(ur5e_run):
     assert list(rand["segment_ids"]) == list(ids)
     s_ctx = np.linalg.norm(retrieved["actions"] - rand["actions"]) / np.linalg.norm(retrieved["actions"])
     assert s_ctx > 0
-    wire = policy.infer({**obs, "context_ids": ids})
-    assert np.allclose(wire["actions"], rand["actions"], atol=1e-5) or True  # noise differs unless reset
+    policy.reset()
+    wire = policy.infer({**obs, "context_ids": ids})  # the same, as a client over the wire sends it
+    assert list(wire["segment_ids"]) == list(ids) and np.allclose(wire["actions"], rand["actions"], atol=1e-5)
     with pytest.raises(RavlaError, match="not in the loaded buffer"):
         policy.infer(obs, context=[10**6])
 

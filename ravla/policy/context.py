@@ -48,6 +48,17 @@ class ContextTable:
     def __len__(self) -> int:
         return int(self.keys.shape[0])
 
+    def extend(self, data: BufferData, normalize_state, normalize_action) -> None:
+        """Append segments (a demonstration added at test time), normalised as the rest."""
+        more = ContextTable(data, normalize_state, normalize_action)
+        if more.features.shape[1:] != self.features.shape[1:]:
+            raise ValueError(f"features {tuple(more.features.shape[1:])} differ from the buffer's "
+                             f"{tuple(self.features.shape[1:])}")
+        for name in ("keys", "features", "states", "chunks", "mask"):
+            setattr(self, name, torch.cat([getattr(self, name), getattr(more, name)]))
+        for name in ("episode", "task", "t"):
+            setattr(self, name, np.concatenate([getattr(self, name), getattr(more, name)]))
+
     def gather(self, ids: np.ndarray | Tensor, query: Tensor | None = None) -> Context:
         """ids (B, K) int, −1 = missing; query (B, key_dim) keys for the distance (None: 0)."""
         ids = torch.as_tensor(np.asarray(ids), dtype=torch.long)

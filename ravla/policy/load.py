@@ -47,6 +47,7 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     bb_payload = checkpoint.load(store.stage_dir("pretrain") / "backbone.pt")
     check_stats(bb_payload["normalization"], stats, where="pretrain/backbone.pt")
     backbone = checkpoint.build_plugin(bb_payload, cameras=bb_payload["cameras"], image_size=tuple(bb_payload["image_size"]))
+    backbone.prepare()
     rid = ckpt["retriever_id"]
     r_payload = checkpoint.load(store.stage_dir("fit-retriever") / f"{rid}.pt")
     retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
@@ -57,10 +58,11 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     head.eval()
     reg = registry()
     grounding = reg.build("grounding", reg.options("grounding", ckpt["grounding"], where=f"{method}.grounding"))
-    table, rows, idx, name = None, None, None, None
+    table, rows, idx, name, table_attrs = None, None, None, None, {}
     if grounding.uses_context:
         name = buffer if buffer in store.buffers() else buffer_name(buffer, rid)
         data = store.read_buffer(name)
+        table_attrs = data.attrs
         if data.attrs.get("retriever_id") not in (None, rid):
             raise RavlaError(f"buffer '{name}' was keyed by retriever '{data.attrs['retriever_id']}', "
                              f"the method uses '{rid}'", where="buffer")
@@ -83,7 +85,8 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     meta = {
         "method": method, "grounding": ckpt["grounding"], "k": grounding.k if grounding.uses_context else 0,
         "retriever": rid, "buffer": name, "buffer_segments": int(len(rows)) if rows is not None else 0,
-        "horizon": head.horizon, "denoising_steps": steps or head.spec.denoising_steps,
+        "horizon": head.horizon, "stride": int((table_attrs.get("segments") or {}).get("stride", 4)),
+        "denoising_steps": steps or head.spec.denoising_steps,
         "action_dim": head.action_dim, "state_dim": head.state_dim, **emb,
         "normalization": ckpt["normalization"], "spec_hash": ckpt["spec_hash"],
     }

@@ -12,6 +12,7 @@
     policy.infer(obs, context=policy.random_context(rng))   # random context, for S_ctx (table 3)
     policy.reset()                                   # start of an episode: re-seeds the noise
     policy.metadata()                                # action/observation spec, normalisation, horizon, spec hash
+    policy.add_episode(episode)                      # a demonstration added at test time: retrievable at once
 
 An observation may carry ``"context_ids"`` instead of the keyword (for clients over the wire).
 Public attributes: ``k`` (segments retrieved, 0 for a context-free method), ``rows`` (buffer row of
@@ -29,11 +30,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from ravla.data.episode import Episode
 from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
 from ravla.policy.context import ContextTable
 from ravla.policy.head import ActionHead
 from ravla.policy.normalize import Normalizer
+from ravla.store.base import BufferData
 
 
 class Policy:
@@ -74,6 +77,40 @@ class Policy:
             raise RavlaError(f"context row(s) {missing[:5]} not in the loaded buffer ({len(self.rows)} rows)",
                              where="context")
         return np.array([pos[int(r)] if r >= 0 else -1 for r in want], dtype=np.int64)
+
+    @torch.no_grad()
+    def add_episode(self, episode: Episode) -> dict[str, Any]:
+        """Add a demonstration to the running buffer; the next retrieval can return its segments.
+
+        No restart, no retraining (the paper's impact statement): the episode is sliced as the
+        buffer was (horizon, stride), encoded by the frozen backbone, keyed by the retriever and
+        appended to the table and the index. Its segments get new buffer rows after the existing
+        ones and a new episode number. Returns ``{"segments_added", "rows", "buffer_segments"}``.
+        """
+        from ravla.store.memory import MemoryStore
+        from ravla.train.segments import read_images, segments_of
+
+        if not self.k:
+            raise RavlaError(f"method '{self._meta.get('method')}' retrieves no context; it has no buffer to add to",
+                             where="method")
+        scratch = MemoryStore()
+        with scratch.writer():
+            scratch.episodes.append(episode)  # validated: keys, lengths, NaN/inf
+        seg = segments_of(scratch.episodes, [0], self.head.horizon, int(self._meta.get("stride", 4)))
+        images = {c: torch.from_numpy(a) for c, a in read_images(scratch.episodes, seg, np.arange(len(seg))).items()}
+        tok, h, _ = self.backbone(images, seg.instruction)
+        z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (n, key_dim)
+        n = len(seg)
+        number = int(self.table.episode.max()) + 1 if len(self.table) else 0
+        data = BufferData(keys=z.numpy().astype(np.float32), features=h.numpy().astype(np.float32), states=seg.states,
+                          chunks=seg.chunks, mask=seg.mask, episode=np.full(n, number, dtype=np.int64), t=seg.t,
+                          task=seg.task)
+        rows = np.arange(n, dtype=np.int64) + (int(self.rows.max()) + 1 if len(self.rows) else 0)
+        self.table.extend(data, self.norm_s, self.norm_a)
+        self.index.add(data.keys)
+        self.rows = np.concatenate([self.rows, rows])
+        self._meta["buffer_segments"] = int(len(self.rows))
+        return {"segments_added": n, "rows": rows.tolist(), "buffer_segments": int(len(self.rows))}
 
     @torch.no_grad()
     def infer(self, obs: dict[str, Any], *, context: Any = None) -> dict[str, Any]:

@@ -199,7 +199,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
                 info.update(fit(retriever, eps, train_split, pairs, spec.fit_retriever, seed=spec.seed,
                                 progress=ctx.progress))
         attrs = {"retriever": rs.dump(), "retriever_id": rid, "spec_hash": checkpoint.spec_hash(spec),
-                 "normalization": store.manifest().get("normalization")}
+                 "normalization": store.manifest().get("normalization"), "segments": spec.segments.model_dump()}
         for split_name, split in (("train", train_split), ("context", context_split)):
             if split is None:
                 continue

@@ -51,3 +51,25 @@ def test_bad_demo_is_refused_and_the_buffer_is_unchanged(ur5e_run):
     assert len(policy.rows) == before and len(policy.table) == before
     with pytest.raises(RavlaError, match="retrieves no context"):
         load_policy(store, "vanilla").add_episode(demo)
+
+
+@pytest.mark.slow
+def test_served_real_policy_takes_a_demo_over_the_wire(ur5e_run):
+    from ravla.serve.client import PolicyClient
+    from ravla.serve.server import PolicyServer
+
+    store, emb = ur5e_run["store"], ur5e_run["emb"]
+    policy = load_policy(store, "ra-vla", tasks=["close-drawer"])
+    demo = ur5e_demos.demo(emb, "stack-box", SEED_BASE["context"] + 79, "context")
+    obs = first_obs(demo)
+    in_process = policy.infer(obs)["actions"]
+    policy.reset()
+    with PolicyServer(policy, host="127.0.0.1", port=0) as server, PolicyClient(server.url) as client:
+        meta = client.metadata()
+        assert meta["method"] == "ra-vla" and meta["horizon"] == 16 and meta["spec_hash"]
+        first = client.infer(obs)
+        np.testing.assert_allclose(first["actions"], in_process, atol=1e-5)  # the wire changes nothing
+        assert first["segment_tasks"] == ["close-drawer"]
+        added = client.add_demo(demo)
+        after = client.infer(obs)
+    assert after["segment_tasks"] == ["stack-box"] and int(after["segment_ids"][0]) == added["rows"][0]

@@ -98,7 +98,7 @@ def _load(spec: Path, override: list[str]) -> Any:
 
 
 def _short(summary: dict[str, Any], limit: int = 90) -> str:
-    parts = [f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))]
+    parts = [f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list)) and k != "table"]
     text = ", ".join(parts)
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
@@ -226,6 +226,7 @@ _EXTENSIONS = (
     ("ravla.serve.cli", "register_bench", "bench", ("bench",)),
     ("ravla.serve.cli", "register_buffer", "buffer", ("buffer",)),
     ("ravla.serve.cli", "register", "app", ("serve", "run", None)),  # with None it adds the two above
+    ("ravla.evaluate.cli", "register", "app", ("report", None)),
 )
 
 

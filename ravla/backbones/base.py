@@ -51,6 +51,9 @@ class Backbone(nn.Module, ABC):
     def features(self, tokens: TokenBatch) -> tuple[Tensor, Tensor]:
         """TokenBatch (B, N, E) → H (B, T, D) float32 with padding rows zeroed, mask (B, T) bool."""
 
+    def prepare(self) -> None:
+        """Load anything loaded lazily (e.g. a text encoder) now, so a policy's first call is not slow."""
+
     def forward(self, images: dict[str, Tensor], instructions: list[str]) -> tuple[TokenBatch, Tensor, Tensor]:
         """Both halves: (TokenBatch, H (B, T, D), mask (B, T))."""
         tok = self.tokens(images, instructions)

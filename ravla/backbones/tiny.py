@@ -68,6 +68,9 @@ class TinyBackbone(Backbone):
     def n_tokens(self) -> int:
         return int(self._is_text.numel())
 
+    def prepare(self) -> None:
+        MiniLMText.shared().embed("", self.options.text_tokens)
+
     def _text(self, instructions: list[str]) -> tuple[Tensor, Tensor]:
         o = self.options
         enc = MiniLMText.shared()

@@ -7,9 +7,10 @@
       buffers/<buf>.zarr/    a context buffer: keys, features, states, chunks, mask, episode, t, task, sha256
       <stage>/               each stage's files and its manifest.json
 
-Chunking (measured with ``ravla bench store``): images one frame per chunk, which gave the
-fastest random reads of segment frames (DESIGN.md §11; zarr sharding read through ``oindex`` was
-8x slower); low-dimensional arrays in chunks of ``lowdim_chunk`` rows.
+Chunking and compression (measured with ``ravla bench store``, docs/benchmarks/store.md): images
+one frame per chunk, zstd, which gave the fastest random reads of segment frames (16-frame chunks
+append 3x faster but read slower; DESIGN.md §11: zarr sharding read through ``oindex`` was 8x
+slower); low-dimensional arrays in chunks of ``lowdim_chunk`` rows, zstd.
 """
 
 from __future__ import annotations
@@ -191,7 +192,7 @@ class ZarrStore(Store):
         root: str = "stores"  # parent directory; the store is <root>/<spec name>
         lowdim_chunk: int = Field(512, ge=1)  # rows per chunk of actions/states
         image_chunk: int = Field(1, ge=1)  # frames per image chunk; 1 read fastest (ravla bench store)
-        image_codec: Literal["lz4", "zstd"] = "lz4"  # blosc-lz4 decodes faster; zstd packs smaller
+        image_codec: Literal["lz4", "zstd"] = "zstd"  # zstd read faster and packed 2x smaller (ravla bench store)
 
     def __init__(self, options: "ZarrStore.Options", *, name: str | None = None, path: str | Path | None = None,
                  create: bool = True):

@@ -122,15 +122,18 @@ _HAND_POINTS = np.stack(np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 3), 
                                     indexing="ij"), -1).reshape(-1, 3)
 
 
-def hand_collisions(s: Scene, obj: str, grasp: np.ndarray, axis: np.ndarray) -> int:
+def hand_collisions(s: Scene, obj: str, grasp: np.ndarray, axis: np.ndarray) -> tuple[int, int]:
     """How many sample points of the hand, at ``grasp`` with fingers along ``axis``, fall inside the box
-    of a geom of anything but the robot and the object grasped (open drawers and handles included)."""
+    of a geom of another object, and of a fixture (cabinets, drawers and handles, stoves)."""
     x = horizontal(axis)
     R = np.column_stack([x, np.cross(DOWN, x), DOWN])  # site frame in world
     pts = grasp + (HAND_LO + _HAND_POINTS * (HAND_HI - HAND_LO)) @ R.T  # (n, 3)
-    lo, hi = s.obstacle_boxes(exclude=obj)  # (g, 3) each
-    inside = np.all((pts[None] >= lo[:, None]) & (pts[None] <= hi[:, None]), axis=2)  # (g, n)
-    return int(inside.any(axis=0).sum())
+    hits = []
+    for movable in (True, False):
+        lo, hi = s.obstacle_boxes(exclude=obj, movable=movable)  # (g, 3) each
+        inside = np.all((pts[None] >= lo[:, None]) & (pts[None] <= hi[:, None]), axis=2)  # (g, n)
+        hits.append(int(inside.any(axis=0).sum()))
+    return hits[0], hits[1]
 
 
 def rotate_z(v: np.ndarray, angle: float) -> np.ndarray:
@@ -174,8 +177,12 @@ def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
             u = rotate_z(u0, np.radians(deg))
             q = b.center + u * (r - 0.012)
             candidates.append((abs(deg) / 90, np.array([q[0], q[1], b.top - 0.015]), u))
-    scored = [(hand_collisions(s, obj, g, a), pref, i) for i, (pref, g, a) in enumerate(candidates)]
-    _, _, best = min(scored)
+    hits = [hand_collisions(s, obj, g, a) for _, g, a in candidates]
+    # Fixture boxes count only when some grasp avoids them: an object inside a drawer touches the
+    # drawer's boxes from every side, and then the preferred side is the best guess.
+    fixtures_matter = min(h[1] for h in hits) == 0
+    scored = [(h[0], h[1] if fixtures_matter else 0, c[0], i) for i, (h, c) in enumerate(zip(hits, candidates))]
+    best = min(scored)[-1]
     return candidates[best][1], candidates[best][2]
 
 

@@ -216,14 +216,18 @@ class Scene:
         v = np.array([v[0], v[1], 0.0])
         return edge, v / (np.linalg.norm(v) + 1e-12)
 
-    def obstacle_boxes(self, exclude: str) -> tuple[np.ndarray, np.ndarray]:
-        """World AABBs (lo, hi), each (g, 3), of every colliding geom except the robot's, the floor's and
+    def obstacle_boxes(self, exclude: str, *, movable: bool) -> tuple[np.ndarray, np.ndarray]:
+        """World AABBs (lo, hi), each (g, 3), of the colliding geoms of the movable objects
+        (``movable``) or of everything else (fixtures, table), never the robot's, the floor's or
         ``exclude``'s."""
         m, d = self.m, self.d
         skip = set(self.geoms(exclude))
+        objects = {g for o in self.rs.objects_dict for g in self.geoms(o)}
         keep = [g for g in range(m.ngeom)
-                if (m.geom_contype[g] or m.geom_conaffinity[g]) and g not in skip
+                if (m.geom_contype[g] or m.geom_conaffinity[g]) and g not in skip and (g in objects) == movable
                 and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and not self._is_robot(g)]
+        if not keep:
+            return np.zeros((0, 3)), np.zeros((0, 3))
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         c, h = m.geom_aabb[keep, :3], m.geom_aabb[keep, 3:]  # (g, 3)
         local = c[:, None] + signs[None] * h[:, None]  # (g, 8, 3)

@@ -227,6 +227,7 @@ _EXTENSIONS = (
     ("ravla.serve.cli", "register_buffer", "buffer", ("buffer",)),
     ("ravla.serve.cli", "register", "app", ("serve", "run", None)),  # with None it adds the two above
     ("ravla.evaluate.cli", "register", "app", ("report", None)),
+    ("ravla_libero.bench", "register", "bench", ("bench", None)),  # when the LIBERO plugin is installed
 )
 
 
@@ -239,7 +240,7 @@ def _register_extensions(argv: list[str]) -> None:
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:
-            if exc.name and module.startswith(exc.name):
+            if exc.name and (module.startswith(exc.name) or exc.name.startswith(module.split(".")[0])):
                 continue  # that part is not in this installation
             logging.getLogger(__name__).warning("commands of %s unavailable: %s", module, exc)
             continue

@@ -3,7 +3,7 @@
     data/demo_<i>/actions                 (T, 7)
     data/demo_<i>/obs/agentview_rgb       (T, H, W, 3)   robomimic: obs/agentview_image
     data/demo_<i>/obs/eye_in_hand_rgb     (T, H, W, 3)   robomimic: obs/robot0_eye_in_hand_image
-    data/demo_<i>/obs/ee_states           (T, 6)         robomimic: obs/robot0_eef_pos + robot0_eef_quat
+    data/demo_<i>/obs/ee_states           (T, 6)         robomimic: obs/robot0_eef_pos + robot0_eef_quat (→ axis-angle)
     data/demo_<i>/obs/gripper_states      (T, 2)         robomimic: obs/robot0_gripper_qpos
 
 The task id is the file name without ``_demo.hdf5``; the instruction comes from the file's
@@ -30,6 +30,16 @@ CAMERAS = {  # ravla camera -> candidate hdf5 keys (LIBERO first, then robomimic
     "wrist": ("eye_in_hand_rgb", "robot0_eye_in_hand_image"),
 }
 STATE = (("ee_states", "gripper_states"), ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"))
+
+
+def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
+    """(T, 4) quaternions (x, y, z, w), robosuite's order → (T, 3) axis-angle."""
+    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    q = np.where(q[:, 3:4] < 0, -q, q)  # the rotation of angle < pi
+    s = np.linalg.norm(q[:, :3], axis=1, keepdims=True)
+    angle = 2 * np.arctan2(s, q[:, 3:4])
+    axis = np.where(s > 1e-8, q[:, :3] / np.maximum(s, 1e-12), 0.0)
+    return (axis * angle).astype(np.float32)
 
 
 def task_of(path: Path) -> str:
@@ -80,6 +90,8 @@ def read_hdf5(path: Path, *, flip: bool = True, task: str | None = None) -> Iter
                     for k, part in zip(keys, parts):
                         if len(part) != T:
                             raise RavlaError(f"'obs/{k}' has {len(part)} steps but 'actions' has {T}", where=where)
+                    if "robot0_eef_quat" in keys:  # robomimic: quaternion → axis-angle, as LIBERO's ee_states
+                        parts[1] = quat_to_axis_angle(parts[1])
                     data["state"] = np.concatenate(parts, axis=1)
                     break
             else:

@@ -73,3 +73,23 @@ def test_import_into_a_store(tmp_path):
     assert import_episodes(p, tmp_path / "st", format="libero-hdf5", split="context") == 3
     st = ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="st")
     assert [m.split for m in st.episodes.metas()] == ["context"] * 3 and st.verify() == []
+
+
+def test_robomimic_layout_gives_the_same_8d_state_as_libero(tmp_path):
+    p = tmp_path / "lift_demo.hdf5"
+    T = 5
+    angles = 0.3 * np.arange(T)  # rotations about z
+    rotvec = np.stack([np.zeros(T), np.zeros(T), angles], 1)
+    quat = np.stack([np.zeros(T), np.zeros(T), np.sin(angles / 2), np.cos(angles / 2)], 1)  # (x, y, z, w)
+    with h5py.File(p, "w") as f:
+        g = f.create_group("data").create_group("demo_0")
+        g["actions"] = np.zeros((T, 7), np.float32)
+        obs = g.create_group("obs")
+        obs["agentview_image"] = np.zeros((T, 8, 8, 3), np.uint8)
+        obs["robot0_eye_in_hand_image"] = np.zeros((T, 8, 8, 3), np.uint8)
+        obs["robot0_eef_pos"] = np.ones((T, 3), np.float32)
+        obs["robot0_eef_quat"] = -quat.astype(np.float32)  # the same rotations, the other sign
+        obs["robot0_gripper_qpos"] = np.zeros((T, 2), np.float32)
+    ep = next(read_hdf5(p))
+    assert ep.data["state"].shape == (T, 8)
+    np.testing.assert_allclose(ep.data["state"][:, 3:6], rotvec, atol=1e-5)

@@ -35,7 +35,7 @@ from rich.table import Table
 from ravla.errors import RavlaError
 
 
-def _one_core() -> str:
+def pin_one_core() -> str:
     """Pin this process to one core and one thread per library; returns a description."""
     os.environ["LP_NUM_THREADS"] = "1"  # llvmpipe (Mesa's CPU GL) rasterises on this many threads
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -147,7 +147,7 @@ def register(app: typer.Typer) -> None:
         """Env steps/s (rendered and physics-only), expert success and demos/min, on one core."""
         from ravla.embodiment import resolve_tasks
 
-        pinned = _one_core()
+        pinned = pin_one_core()
         emb = _embodiment(embodiment, option)
         names = [t for arg in (tasks or []) for t in arg.split(",") if t] or list(emb.tasks())
         task_ids = resolve_tasks(emb, names, where="--tasks")

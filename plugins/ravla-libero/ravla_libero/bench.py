@@ -22,6 +22,7 @@ from typing import Any, Optional
 import numpy as np
 import typer
 
+from ravla.bench.env import pin_one_core
 from ravla.embodiment import SEED_BASE
 
 SPEED_TASKS = {  # one per suite; libero_goal's is a kitchen scene (reflective materials)
@@ -30,16 +31,6 @@ SPEED_TASKS = {  # one per suite; libero_goal's is a kitchen scene (reflective m
     "libero_goal": "libero_goal.put_the_bowl_on_the_plate",
     "libero_10": "libero_10.KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
 }
-
-
-def _one_core() -> str:
-    os.environ["LP_NUM_THREADS"] = "1"  # llvmpipe rasterises on this many threads
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return f"cpu {cpu}"
-    except (AttributeError, OSError):
-        return "unpinned"
 
 
 def expert_success(emb: Any, task: str, inits: int) -> dict[str, Any]:
@@ -108,7 +99,7 @@ def register(app: typer.Typer) -> None:
         from ravla_libero.embodiment import Libero
         from ravla_libero.suites import SUITES
 
-        pinned = _one_core() if pin else "unpinned"
+        pinned = pin_one_core() if pin else "unpinned"
         names = [s for arg in (suites or []) for s in arg.split(",") if s] or list(SUITES)
         console = Console()
         result: dict[str, Any] = {"pinned": pinned, "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),

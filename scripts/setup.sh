@@ -22,9 +22,9 @@ python -m pip install -q --upgrade pip
 # torch is pinned to the CPU build (an unpinned torch pulls a multi-GB CUDA build)
 python -m pip install -q "torch==2.13.0"
 if [ "$want_tests" = 1 ]; then
-  python -m pip install -q -e ".[test]" -e plugins/ravla-ur5e
+  python -m pip install -q -e ".[test]" -e "plugins/ravla-ur5e[rtde]"
 else
-  python -m pip install -q -e . -e plugins/ravla-ur5e
+  python -m pip install -q -e . -e "plugins/ravla-ur5e[rtde]"
 fi
 if [ "$want_tests" = 1 ] && [ -f plugins/ravla-libero/install.sh ]; then
   bash plugins/ravla-libero/install.sh

@@ -27,8 +27,9 @@ def server(policy):
 @pytest.fixture
 def loopback_controller(tmp_path):
     """A loopback UR controller process on its own 127.0.0.x address (needs ravla-ur5e and ur-rtde)."""
-    pytest.importorskip("rtde_control")
-    pytest.importorskip("ravla_ur5e.rtde.loopback")
+    import rtde_control  # noqa: F401  (the real client; part of the test install, never skipped)
+
+    import ravla_ur5e.rtde.loopback  # noqa: F401
     import os
     import select
     import subprocess

@@ -60,7 +60,7 @@ def test_run_loop_records_each_episode_through_the_server(loopback_controller):
 
 @pytest.mark.slow
 def test_ravla_run_stops_the_arm_cleanly_on_ctrl_c(loopback_controller, tmp_path):
-    pytest.importorskip("ravla_ur5e.embodiment")
+    import ravla_ur5e.embodiment  # noqa: F401
     host, events = loopback_controller
     spec = tmp_path / "run.yaml"
     spec.write_text(f"""
@@ -100,11 +100,9 @@ index: {{kind: exact}}
 
 
 def test_run_loop_in_process_on_the_twin():
-    reg = pytest.importorskip("ravla.registry").registry()
-    try:
-        cls = reg.get("embodiments", "ur5e")
-    except Exception as exc:  # the twin plugin is not installed here
-        pytest.skip(f"ur5e embodiment unavailable: {exc}")
+    from ravla.registry import registry
+
+    cls = registry().get("embodiments", "ur5e")  # the twin is part of the test install
     from ravla.store.memory import MemoryStore
 
     emb = cls(cls.Options(image_size=16))

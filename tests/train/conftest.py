@@ -15,7 +15,7 @@ HELD_OUT = ["close-drawer", "stack-box", "throw-trash"]
 def ur5e_run():
     """Every training stage, once, on real scripted UR5e-twin demonstrations (3 per train task,
     3 context demonstrations per held-out task), all five methods of table 1."""
-    pytest.importorskip("ravla_ur5e")
+    import ravla_ur5e  # noqa: F401  (part of the test install: a missing plugin is an error, not a skip)
     import toy_world
     import ur5e_demos
 

@@ -17,7 +17,9 @@ PLUGIN_ROOT = Path(__file__).resolve().parents[2]
 if str(PLUGIN_ROOT) not in sys.path:  # the plugin may not be installed (pip install -e plugins/ravla-ur5e)
     sys.path.insert(0, str(PLUGIN_ROOT))
 
-pytest.importorskip("rtde_control", reason="ur-rtde is not installed")
+# the real ur_rtde client is what these tests exercise: a missing ur-rtde (pip install -e
+# "plugins/ravla-ur5e[rtde]", as scripts/setup.sh does) is an error, not a skip
+import rtde_control  # noqa: E402,F401
 
 # a different block of addresses per test process, so two runs at once do not collide
 _hosts = itertools.count(20 + (os.getpid() % 23) * 10)

@@ -27,8 +27,11 @@ def test_rotvec_round_trip_including_half_turns():
 
 
 def test_dh_fk_matches_the_twins_mjcf():
-    pytest.importorskip("ravla_ur5e.gl").choose()  # MUJOCO_GL before mujoco is imported, for later tests that render
-    ik = pytest.importorskip("ravla_ur5e.ik")
+    from ravla_ur5e import gl
+
+    gl.choose()  # MUJOCO_GL before mujoco is imported, for later tests that render
+    from ravla_ur5e import ik
+
     twin = ik.TcpIK()
     rng = np.random.default_rng(1)
     for _ in range(5):

@@ -240,7 +240,7 @@ def _register_extensions(argv: list[str]) -> None:
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:
-            if exc.name and (module.startswith(exc.name) or exc.name.startswith(module.split(".")[0])):
+            if exc.name and module.startswith(exc.name):
                 continue  # that part is not in this installation
             logging.getLogger(__name__).warning("commands of %s unavailable: %s", module, exc)
             continue

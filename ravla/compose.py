@@ -18,7 +18,7 @@ import logging
 import sys
 import time
 import types
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -56,7 +56,6 @@ STAGES: tuple[StageDef, ...] = (
     StageDef("report", "ravla.evaluate.report:run", ("evaluate",), ("evaluate",)),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
-TRAINING_STAGES = ("pretrain", "encode", "fit-retriever", "fit-policy")
 
 
 def _stage(name: str) -> StageDef:
@@ -220,12 +219,6 @@ def _atomic_write(path: Path, text: str) -> None:
     tmp.write_text(text)
     tmp.replace(path)
 
-
-def iter_stages(until: str | None = None) -> Iterator[StageDef]:
-    for s in STAGES:
-        yield s
-        if s.name == until:
-            return
 
 
 class _CallableModule(types.ModuleType):

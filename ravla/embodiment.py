@@ -13,7 +13,7 @@ Action: float32 (action_dim,), in the embodiment's own units (e.g. end-effector 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -96,12 +96,6 @@ class Embodiment(Protocol):
     def make_env(self, task: str, seed: int, *, render: bool = True) -> Env: ...
 
     def expert(self, env: Env) -> Expert: ...
-
-
-@dataclass
-class TaskSplit:
-    train: list[str] = field(default_factory=list)
-    held_out: list[str] = field(default_factory=list)
 
 
 def resolve_tasks(embodiment: Embodiment, names: list[str], *, where: str) -> list[str]:

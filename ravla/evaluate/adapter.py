@@ -19,13 +19,11 @@ from ravla.embodiment import Observation
 from ravla.evaluate.alignment import KeyedSegments
 
 
-class EvalPolicy:
-    """A loaded policy that retrieves: infer/reset plus the context hooks."""
+class PlainPolicy:
+    """A loaded policy that uses no context (vanilla): infer / reset only."""
 
     def __init__(self, policy: Any):
         self.policy = policy
-        self._rows = np.asarray(policy.rows, dtype=np.int64)  # (n,) buffer row of each position
-        self._pos = {int(r): i for i, r in enumerate(self._rows)}
 
     def infer(self, obs: Observation) -> dict[str, Any]:
         return self.policy.infer(obs)
@@ -35,6 +33,15 @@ class EvalPolicy:
 
     def metadata(self) -> dict[str, Any]:
         return self.policy.metadata()
+
+
+class EvalPolicy(PlainPolicy):
+    """A loaded policy that retrieves: infer/reset plus the context hooks."""
+
+    def __init__(self, policy: Any):
+        super().__init__(policy)
+        self._rows = np.asarray(policy.rows, dtype=np.int64)  # (n,) buffer row of each position
+        self._pos = {int(r): i for i, r in enumerate(self._rows)}
 
     # -- context hooks ---------------------------------------------------------------------------
     def buffer_size(self) -> int:
@@ -63,22 +70,6 @@ class EvalPolicy:
         keys = table.keys.numpy() if hasattr(table.keys, "numpy") else np.asarray(table.keys)
         return KeyedSegments(keys=np.asarray(keys, dtype=np.float32), episode=np.asarray(table.episode),
                              t=np.asarray(table.t), task=np.asarray(table.task).astype(str))
-
-
-class PlainPolicy:
-    """A loaded policy that uses no context (vanilla): infer / reset only."""
-
-    def __init__(self, policy: Any):
-        self.policy = policy
-
-    def infer(self, obs: Observation) -> dict[str, Any]:
-        return self.policy.infer(obs)
-
-    def reset(self) -> None:
-        self.policy.reset()
-
-    def metadata(self) -> dict[str, Any]:
-        return self.policy.metadata()
 
 
 def adapt(policy: Any) -> EvalPolicy | PlainPolicy:

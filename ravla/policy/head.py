@@ -128,23 +128,23 @@ class ActionHead(nn.Module):
         return blend(x, ctx, grounding)
 
 
-def blend(pi: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
-    """RICL's A = w·A'_1 + (1 − w)·π; identity for other schemes."""
+def _ricl_weight(ctx: Context | None, grounding: Grounding) -> Tensor | None:
+    """RICL's w(d) per sample, (B, 1, 1), 0 where the first segment is missing; None: no blending."""
     if ctx is None or not grounding.uses_context:
-        return pi
+        return None
     w = grounding.interpolation(ctx.distance)
     if w is None:
-        return pi
-    w = torch.where(ctx.valid[:, 0], w, torch.zeros_like(w))[:, None, None]
-    return w * ctx.chunks[:, 0] + (1 - w) * pi
+        return None
+    return torch.where(ctx.valid[:, 0], w, torch.zeros_like(w))[:, None, None]
+
+
+def blend(pi: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
+    """RICL's A = w·A'_1 + (1 − w)·π; identity for other schemes."""
+    w = _ricl_weight(ctx, grounding)
+    return pi if w is None else w * ctx.chunks[:, 0] + (1 - w) * pi
 
 
 def unblend_target(actions: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
     """The chunk π must produce so that ``blend`` gives ``actions``: (A − w·A'_1) / (1 − w)."""
-    if ctx is None or not grounding.uses_context:
-        return actions
-    w = grounding.interpolation(ctx.distance)
-    if w is None:
-        return actions
-    w = torch.where(ctx.valid[:, 0], w, torch.zeros_like(w))[:, None, None]
-    return (actions - w * ctx.chunks[:, 0]) / (1 - w)
+    w = _ricl_weight(ctx, grounding)
+    return actions if w is None else (actions - w * ctx.chunks[:, 0]) / (1 - w)

@@ -46,7 +46,7 @@ STAGES: tuple[StageDef, ...] = (
              ("seed", "embodiment", "tasks", "source", "context"), ()),
     StageDef("pretrain", "ravla.train.pretrain:run",
              ("seed", "embodiment", "segments", "backbone", "head", "pretrain"), ("collect",)),
-    StageDef("encode", "ravla.train.encode:run", ("segments", "backbone"), ("collect", "pretrain")),
+    StageDef("encode", "ravla.train.encode:run", ("segments", "backbone", "context"), ("collect", "pretrain")),
     StageDef("fit-retriever", "ravla.train.fit_retriever:run",
              ("seed", "segments", "retriever", "methods", "fit_retriever"), ("encode",)),
     StageDef("fit-policy", "ravla.train.fit_policy:run",

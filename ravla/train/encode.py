@@ -68,14 +68,25 @@ def load_split(d: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def context_episodes(ctx: StageContext) -> list[int]:
+    """The buffer demonstrations: the first ``context.demos_per_task`` context episodes of each held-out task.
+
+    A store may hold more (collected for a larger N earlier); the buffer never takes them.
+    """
+    eps, n = ctx.store.episodes, ctx.spec.context.demos_per_task
+    out: list[int] = []
+    for task in ctx.tasks("held_out"):
+        out += eps.select(split="context", tasks=[task])[:n]
+    return out
+
+
 def run(ctx: StageContext) -> dict[str, Any]:
     spec, store = ctx.spec, ctx.store
     torch.set_num_threads(spec.pretrain.threads)
     backbone, _ = load_backbone(ctx)
     eps = store.episodes
     train_idx = train_episodes(ctx)
-    held = ctx.tasks("held_out")
-    splits = {"train": train_idx, "context": eps.select(split="context", tasks=held)}
+    splits = {"train": train_idx, "context": context_episodes(ctx)}
     summary: dict[str, Any] = {}
     for split, idx in splits.items():
         d = ctx.dir / split

@@ -121,3 +121,19 @@ def test_policy_runs_with_k2_pairwise(run):
                    "instruction": ep.meta.instruction})
     assert out["actions"].shape == (16, 3) and out["segment_ids"].shape == (2,)
     assert out["scores"][0] >= out["scores"][1]
+
+
+def test_encode_buffers_only_the_first_n_context_demonstrations():
+    """A store holding more context demos than ``context.demos_per_task`` (collected for a larger N
+    earlier) buffers only the first N of each held-out task."""
+    store = tw.make_store(TRAIN[:1], HELD, demos=2, context_demos=3)
+    spec = tw.make_spec(TRAIN[:1], HELD, steps=(2, 2, 2))
+    spec = spec.model_copy(update={"context": spec.context.model_copy(update={"demos_per_task": 2})})
+    emb = tw.ToyEmbodiment()
+    pretrain.run(StageContext(spec, store, "pretrain", _embodiment=emb))
+    out = encode.run(StageContext(spec, store, "encode", _embodiment=emb))
+    ctx_eps = store.episodes.select(split="context", tasks=HELD)
+    assert len(ctx_eps) == 3
+    split = encode.load_split(store.stage_dir("encode") / "context")
+    assert set(np.unique(split["episode"]).tolist()) == set(ctx_eps[:2])
+    assert out["context"]["episodes"] == 2

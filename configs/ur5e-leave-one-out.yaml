@@ -13,8 +13,8 @@
 #   ravla report merge stores/ur5e-loo-stack-box stores/ur5e-loo-throw-trash \
 #     stores/ur5e-loo-close-drawer stores/ur5e-loo-press-pedal --out docs/results/ur5e-table2 --name ur5e-table2
 #
-# Sizes are chosen for this 2-core CPU machine (a fold is training-bound: a few hours per fold
-# at these step counts); the model sizes are the tiny backbone's, not GR00T N1.5's.
+# Sizes are chosen for this 2-core CPU machine (about half an hour per fold, see below)
+# and the model is the tiny backbone, not GR00T N1.5.
 name: ur5e-loo-stack-box
 seed: 0
 store: {kind: zarr, root: stores}
@@ -26,17 +26,22 @@ source: {kind: scripted, demos_per_task: 30}  # 30 demonstrations per task, as t
 context: {demos_per_task: 4}                 # N = 4 for the UR5e (sec. 4.1)
 segments: {horizon: 16, stride: 4}           # h = 16, s = 4 (sec. 4.1, appendix E)
 backbone: {kind: tiny}
-retriever: {kind: action-aware, hidden: 512, heads: 8, layers: 2, intermediate: 1024, tau: 0.01}  # appendix E
+# Model and training sizes fit this 2-core CPU machine (one pretrain step of the 16-block, 256-wide
+# head with the backbone took ~2 s here; this one ~0.27 s). On a GPU machine use appendix E's:
+#   retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 / hidden 256 / heads 8,
+#   pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at batch 256.
+retriever: {kind: action-aware, hidden: 256, heads: 4, layers: 2, intermediate: 512, tau: 0.01}  # tau: appendix E
 index: {kind: exact}
 methods:
   - {name: vanilla, grounding: {kind: none}}
   - {name: raea, grounding: {kind: concat, k: 1}}
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}  # appendix E
-head: {layers: 16, hidden: 256, heads: 8, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
-pretrain: {steps: 2000, batch_size: 64}
-fit_retriever: {steps: 1000, batch_size: 256, lr: 1.0e-4}
-fit_policy: {steps: 2000, batch_size: 64, lr: 1.0e-4}
+head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
+# one torch thread per process: two threads on this 2-core machine spin and run several times slower
+pretrain: {steps: 2000, batch_size: 32, threads: 1}
+fit_retriever: {steps: 600, batch_size: 256, lr: 1.0e-4, threads: 1}
+fit_policy: {steps: 2000, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:
   trials_per_task: 12                        # 12 trials per task (sec. 4.1)
   replan_every: 8

@@ -251,6 +251,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         head.append(", ".join(f"{d} {v[d]}" for d in ("ravla", "ravla-ur5e", "torch", "mujoco", "python") if d in v)
                     + ".")
     parts = [f"# ravla report: {info.get('name')}", "", " ".join(head)]
+    if info.get("fold_commands"):
+        parts += ["", "Folds:", ""] + [f"- `{c}`" for c in info["fold_commands"] if c]
     if info.get("command"):
         parts += ["", f"Command: `{info['command']}`"]
     if total:

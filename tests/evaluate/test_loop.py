@@ -126,7 +126,8 @@ def _fold(tmp_path, task, n_ctx):
                          embodiment=emb, embodiment_section={}, held=[task], seeds=SEEDS[:4], groups={},
                          ev=ev, out_dir=tmp_path / task / "evaluate")
     e["context"] = {"demos_per_task": n_ctx, "seeds": {task: [10_000 + i for i in range(n_ctx)]}}
-    write_report(e, tmp_path / task / "report", info={"name": f"fold-{task}", "versions": {}})
+    write_report(e, tmp_path / task / "report",
+                 info={"name": f"fold-{task}", "versions": {}, "command": f"ravla compose loo.yaml -o name={task}"})
     return tmp_path / task
 
 
@@ -139,5 +140,7 @@ def test_leave_one_out_folds_merge_into_one_table(tmp_path):
     assert merged["held_out"] == ["reach-left", "reach-right"]
     assert merged["methods"]["expert"]["rates"]["average"]["success"]["trials"] == 8
     assert "reach-right: success" in summary["table"]
+    md = (tmp_path / "merged" / "report.md").read_text()
+    assert "- `ravla compose loo.yaml -o name=reach-left`" in md and "name=reach-right`" in md
     table = sizes_table([load_results(f) for f in folds])
     assert table.splitlines()[0] == "| | 1 | 2 |"

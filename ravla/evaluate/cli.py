@@ -1,7 +1,9 @@
-"""``ravla report merge | sizes``: reports over several stores (table 2's folds, table 4's sweep)."""
+"""``ravla report merge | sizes | diagnose``: reports over several stores (table 2's folds, table 4's sweep)
+and the offline diagnosis of one store's methods."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import typer
@@ -24,6 +26,20 @@ def register(app: typer.Typer) -> None:
 
         summary = write_merged(stores, out, name=name)
         Console().print(summary["table"], markup=False, highlight=False)
+
+    @report_app.command("diagnose")
+    def diagnose(
+        store: Path = typer.Argument(..., help="Store directory of a run (after fit-policy)."),
+        method: list[str] = typer.Option([], "--method", help="Method to diagnose (repeatable; default: all)."),
+        seed: int = typer.Option(0, help="Denoising seed."),
+        replan_every: int = typer.Option(None, help="Steps of the chunk compared (default: the evaluation's)."),
+    ) -> None:
+        """Offline, leave one demonstration out: retrieval error vs the head's error per method."""
+        from ravla.evaluate.diagnose import diagnose_store, render
+
+        out = diagnose_store(store, methods=method or None, seed=seed, replan_every=replan_every)
+        print(render(out))
+        print(json.dumps({m: d["overall"] for m, d in out["methods"].items()}))
 
     @report_app.command("sizes")
     def sizes(

@@ -1,0 +1,172 @@
+"""Offline diagnosis of a method on its held-out demonstrations: does retrieval find the right
+behaviour, and does the head follow it?
+
+Leave-one-demonstration-out over the context buffer: every segment of every held-out demonstration
+is a query (its first frame, state and instruction, as a rollout would observe them); the method
+retrieves its K segments from the buffer *without that demonstration*, as a fresh rollout would
+(its own trajectory is not in the buffer), and predicts a chunk with its usual denoising. Against
+the demonstration's own chunk (normalised action units, valid steps only, the first
+``replan_every`` steps, the ones a rollout executes):
+
+- ``policy``: mean squared error of the predicted chunk;
+- ``retrieved``: of the top-1 retrieved chunk itself, i.e. of copying the retrieval (the informed
+  prior's mean) — retrieval quality, independent of the head;
+- ``same_task``: share of retrieved segments from the query's task;
+- ``mean_action``: of predicting the training mean action (zero in normalised units), a reference;
+- ``gain``: ``retrieved − policy``; positive where the head improves on its retrieval, negative
+  where it moves away from a good retrieval.
+
+A method that uses no context gets ``policy`` only. ``ravla report diagnose <store>`` runs it over
+every trained method of a store and writes ``report/diagnosis.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ravla.errors import RavlaError
+
+
+def _query(store: Any, episode: int, t: int, cameras: list[str], cache: dict[int, Any]) -> dict[str, Any]:
+    if episode not in cache:
+        cache[episode] = store.episodes.get(episode)
+    ep = cache[episode]
+    return {"images": {c: np.asarray(ep.data[f"image.{c}"][t]) for c in cameras},
+            "state": np.asarray(ep.data["state"][t], dtype=np.float32), "instruction": ep.meta.instruction}
+
+
+@torch.no_grad()
+def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int, seed: int = 0,
+                    max_queries_per_task: int | None = None) -> dict[str, Any]:
+    """Per-task and overall errors of one loaded ``ravla.policy.policy.Policy`` (see module doc).
+
+    queries: the held-out demonstrations' segments (a ``BufferData``: episode, t, task, chunks in
+    raw units, mask), normally the store's ``context`` buffer.
+    """
+    table = policy.table
+    uses_context = bool(policy.k)
+    cameras = list(policy.backbone.cameras)
+    n_exec = min(replan_every, policy.head.horizon)
+    truths = policy.norm_a(torch.as_tensor(np.asarray(queries.chunks, dtype=np.float32)))[:, :n_exec]
+    masks = torch.as_tensor(np.asarray(queries.mask, dtype=bool))[:, :n_exec]
+    q_task, q_ep = np.asarray(queries.task).astype(str), np.asarray(queries.episode, dtype=np.int64)
+    cache: dict[int, Any] = {}
+    per_task: dict[str, dict[str, list[float]]] = {}
+    for task in sorted(set(q_task)):
+        rows = np.flatnonzero(q_task == task)
+        if len(np.unique(q_ep[rows])) < 2:
+            continue  # leave-one-out needs another demonstration of the task
+        if max_queries_per_task:
+            rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), max_queries_per_task)).round().astype(int)]
+        acc: dict[str, list[float]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": []}
+        for q in rows:
+            ep, t = int(q_ep[q]), int(queries.t[q])
+            truth, valid = truths[q], masks[q]
+            if not bool(valid.any()):
+                continue
+            acc["mean_action"].append(float((truth[valid] ** 2).mean()))  # predicting the training mean
+            obs = _query(store, ep, t, cameras, cache)
+            context = None
+            if uses_context:
+                images = {c: torch.as_tensor(v)[None] for c, v in obs["images"].items()}
+                tok, _, _ = policy.backbone(images, [obs["instruction"]])
+                z = policy.retriever.embed(tok, images if policy.retriever.needs_images else None)  # (1, key_dim)
+                sims = (z @ table.keys.T)[0].numpy()
+                sims[table.episode == ep] = -np.inf  # the query's own demonstration is not in the buffer
+                top = np.argsort(-sims)[: policy.k]
+                context = policy.rows[top]
+                ret, both = table.chunks[top[0], :n_exec], valid & table.mask[top[0], :n_exec]
+                acc["retrieved"].append(float(((ret - truth)[both] ** 2).mean()) if bool(both.any()) else float("nan"))
+                acc["same_task"].append(float(np.mean([str(table.task[i]) == task for i in top])))
+            policy.seed = seed
+            policy.reset()
+            out = policy.infer(obs, context=context)
+            pred = policy.norm_a(torch.as_tensor(out["actions"]))[:n_exec]
+            acc["policy"].append(float(((pred - truth)[valid] ** 2).mean()))
+        per_task[task] = acc
+    return _summarise(per_task, uses_context)
+
+
+def _summarise(per_task: dict[str, dict[str, list[float]]], uses_context: bool) -> dict[str, Any]:
+    def stats(acc: dict[str, list[float]]) -> dict[str, Any]:
+        out: dict[str, Any] = {"queries": len(acc["policy"]), "policy": _mean(acc["policy"]),
+                               "mean_action": _mean(acc["mean_action"])}
+        if uses_context:
+            out["retrieved"] = _mean(acc["retrieved"])
+            out["same_task"] = _mean(acc["same_task"])
+            out["gain"] = (out["retrieved"] - out["policy"]) if None not in (out["retrieved"], out["policy"]) else None
+        return out
+
+    merged: dict[str, list[float]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": []}
+    for acc in per_task.values():
+        for k in merged:
+            merged[k] += acc[k]
+    return {"tasks": {t: stats(a) for t, a in per_task.items()}, "overall": stats(merged)}
+
+
+def _mean(xs: list[float]) -> float | None:
+    xs = [x for x in xs if np.isfinite(x)]
+    return float(np.mean(xs)) if xs else None
+
+
+def diagnose_store(store_path: Path, *, methods: list[str] | None = None, seed: int = 0,
+                   replan_every: int | None = None, max_queries_per_task: int | None = None) -> dict[str, Any]:
+    """Every trained method of a store (or ``methods``), diagnosed; written to ``report/diagnosis.*``.
+
+    replan_every: default the evaluation's (``evaluate/evaluation.json``), else 8.
+    """
+    from ravla.policy.load import load_policy
+    from ravla.store import open_store
+
+    store = open_store(store_path)
+    if replan_every is None:
+        ev = store.stage_dir("evaluate") / "evaluation.json"
+        replan_every = int(json.loads(ev.read_text()).get("replan_every", 8)) if ev.is_file() else 8
+    if "context" not in store.buffers():
+        raise RavlaError("the store has no context buffer (run the stages up to fit-retriever)", where=str(store_path))
+    queries = store.read_buffer("context")
+    trained = sorted(p.stem for p in store.stage_dir("fit-policy").glob("*.pt"))
+    names = methods or trained
+    unknown = [m for m in names if m not in trained]
+    if unknown:
+        raise RavlaError(f"no trained method(s) {', '.join(unknown)}; trained: {', '.join(trained) or 'none'}",
+                         where="--method")
+    out: dict[str, Any] = {"store": str(store_path), "replan_every": replan_every, "seed": seed, "methods": {}}
+    for name in names:
+        policy = load_policy(store, name, seed=seed)
+        out["methods"][name] = diagnose_policy(policy, store, queries, replan_every=replan_every, seed=seed,
+                                               max_queries_per_task=max_queries_per_task)
+    report = store.stage_dir("report")
+    report.mkdir(parents=True, exist_ok=True)
+    (report / "diagnosis.json").write_text(json.dumps(out, indent=1))
+    (report / "diagnosis.md").write_text(render(out))
+    return out
+
+
+def render(out: dict[str, Any]) -> str:
+    rows = ["| Method | queries | policy MSE | top-1 retrieved MSE | gain | retrieved from the same task "
+            "| mean-action MSE |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+
+    def f(x: Any) -> str:
+        return "–" if x is None else f"{x:.4f}"
+
+    for name, d in out["methods"].items():
+        o = d["overall"]
+        rows.append(f"| {name} | {o['queries']} | {f(o['policy'])} | {f(o.get('retrieved'))} | {f(o.get('gain'))} "
+                    f"| {f(o.get('same_task'))} | {f(o.get('mean_action'))} |")
+    return "\n".join([
+        "## Offline diagnosis: leave one demonstration out",
+        "",
+        f"Each held-out demonstration's segments queried against the buffer without that demonstration; "
+        f"errors in normalised action units over the first {out['replan_every']} steps of the chunk "
+        "(what a rollout executes). *gain* = retrieved − policy: > 0 the head improves on copying its "
+        "retrieval, < 0 it moves away from it. *mean-action*: predicting the training mean action (reference).",
+        "",
+        *rows,
+        "",
+    ])

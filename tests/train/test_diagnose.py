@@ -1,0 +1,64 @@
+"""Offline diagnosis (``ravla report diagnose``): leave-one-demonstration-out retrieval and the
+head's error, on a small trained toy store."""
+
+import numpy as np
+import torch
+
+import toy_world as tw
+import ravla.train.encode as encode
+import ravla.train.fit_policy as fit_policy
+import ravla.train.fit_retriever as fit_retriever
+import ravla.train.pretrain as pretrain
+from ravla.compose import StageContext
+from ravla.data.normalize import compute_stats
+from ravla.evaluate.diagnose import diagnose_policy, render
+from ravla.policy.load import load_policy
+from ravla.store.memory import MemoryStore
+
+torch.set_num_threads(1)
+TRAIN, HELD = ["reach-left", "reach-right"], ["visit-two"]
+
+
+def trained(context_seeds):
+    store = MemoryStore(MemoryStore.Options())
+    for t in TRAIN:
+        for s in range(3):
+            store.episodes.append(tw.demo(t, s))
+    for s in context_seeds:
+        store.episodes.append(tw.demo(HELD[0], s, split="context"))
+    store.update_manifest(normalization=compute_stats(store.episodes, store.episodes.select(split="train")))
+    spec = tw.make_spec(TRAIN, HELD, steps=(3, 3, 3), methods=[
+        {"name": "vanilla", "grounding": {"kind": "none"}},
+        {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}])
+    spec = spec.model_copy(update={"context": spec.context.model_copy(update={"demos_per_task": len(context_seeds)})})
+    emb = tw.ToyEmbodiment()
+    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
+                      ("fit-policy", fit_policy)):
+        mod.run(StageContext(spec, store, name, _embodiment=emb))
+    return store
+
+
+def test_a_twin_demonstration_is_retrieved_exactly_and_the_own_one_never():
+    twins = trained([10_000, 10_000])  # two identical demonstrations: leave-one-out finds the other copy
+    q = twins.read_buffer("context")
+    d = diagnose_policy(load_policy(twins, "ra-vla"), twins, q, replan_every=8)["overall"]
+    assert d["queries"] == int(q.mask[:, :8].any(axis=1).sum())
+    assert d["retrieved"] == 0.0 and d["same_task"] == 1.0
+    assert d["gain"] == -d["policy"] and d["policy"] > 0  # a 3-step head does not copy exactly
+
+    distinct = trained([10_000, 10_001])
+    d2 = diagnose_policy(load_policy(distinct, "ra-vla"), distinct, distinct.read_buffer("context"),
+                         replan_every=8)["overall"]
+    assert d2["retrieved"] > 0.0  # its own segment (error 0) is excluded from retrieval
+    assert d2["mean_action"] > 0.0
+
+
+def test_a_context_free_method_gets_only_its_own_error():
+    store = trained([10_000, 10_001])
+    out = {"replan_every": 8, "methods": {
+        "vanilla": diagnose_policy(load_policy(store, "vanilla"), store, store.read_buffer("context"), replan_every=8)}}
+    v = out["methods"]["vanilla"]["overall"]
+    assert v["policy"] > 0 and "retrieved" not in v
+    line = [r for r in render(out).splitlines() if r.startswith("| vanilla")][0]
+    assert line.split("|")[4].strip() == "–"
+    assert np.isfinite(v["mean_action"])

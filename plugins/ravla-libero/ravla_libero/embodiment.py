@@ -32,6 +32,7 @@ class Libero:
         render: bool = True  # False: physics only, observations carry no images
         settle_steps: int = Field(10, ge=0)  # no-op steps after reset, not counted (openpi's LIBERO eval: 10)
         no_reflections: bool = True  # mat_reflectance = 0: faster renders in the kitchen scenes
+        multisampling: bool = False  # robosuite's 4x MSAA offscreen buffer; off renders ~2x faster on CPU (docs)
         include_libero_90: bool = False  # also offer the 90 tasks of LIBERO-90 as a group
         keep_envs: int = Field(2, ge=0)  # built envs kept for reuse (building one takes seconds)
 
@@ -73,7 +74,7 @@ class Libero:
         control = self._take(t, render)
         return LiberoEnv(t, seed, control, cameras=tuple(self.options.cameras) if render else (),
                          init_state=init, settle_steps=self.options.settle_steps,
-                         no_reflections=self.options.no_reflections,
+                         no_reflections=self.options.no_reflections, multisampling=self.options.multisampling,
                          release=lambda c, key=(task, render): self._give(key, c))
 
     def expert(self, env: LiberoEnv) -> Expert:

@@ -52,13 +52,28 @@ def init_index(seed: int) -> int | None:
     return (seed - SEED_BASE["eval"]) % 50 if seed >= SEED_BASE["eval"] else None
 
 
+def single_sample(sim: Any) -> None:
+    """Re-create the offscreen context without multisampling (robosuite's default is 4 samples).
+
+    On llvmpipe the 4x MSAA buffer costs about as much as the scene itself: a kitchen step with two
+    128x128 cameras rendered 3.1 steps/s with it and 6.3 without (docs/embodiments/libero.md).
+    """
+    ctx = getattr(sim, "_render_context_offscreen", None)
+    if ctx is None or ctx.con.offSamples == 0:
+        return
+    sim.model.vis.quality.offsamples = 0
+    ctx.gl_ctx.make_current()
+    ctx.con.free()
+    ctx._set_mujoco_context_and_buffers()
+
+
 class LiberoEnv:
     """Observation: ``{"images": {cam: (H, W, 3) uint8}, "state": (8,) float32, "instruction": str}``;
     action (7,) OSC_POSE deltas in [-1, 1] (see :mod:`ravla_libero.observation`)."""
 
     def __init__(self, task: LiberoTask, seed: int, control: Any, *, cameras: tuple[str, ...],
                  init_state: np.ndarray | None, settle_steps: int, no_reflections: bool,
-                 release: Callable[[Any], None]):
+                 release: Callable[[Any], None], multisampling: bool = False):
         self.libero_task = task
         self.task: TaskInfo = task.info
         self.seed = seed
@@ -67,6 +82,7 @@ class LiberoEnv:
         self._init_state = init_state
         self._settle_steps = settle_steps
         self._no_reflections = no_reflections
+        self._multisampling = multisampling
         self._release = release
         self.raw: dict[str, np.ndarray] = {}  # LIBERO's last raw observation (privileged, for experts)
 
@@ -84,6 +100,8 @@ class LiberoEnv:
         if self._no_reflections:
             # Reflective materials cost a second render pass in the kitchen scenes (see docs).
             c.env.sim.model.mat_reflectance[:] = 0
+        if not self._multisampling:
+            single_sample(c.env.sim)
         if self._init_state is not None:
             raw = c.set_init_state(self._init_state)
         for _ in range(self._settle_steps):  # let objects settle, as upstream evaluations do

@@ -68,3 +68,19 @@ def test_axis_angle_matches_robosuite():
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         np.testing.assert_allclose(quat_to_axis_angle(q), quat2axisangle(q.copy()), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_offscreen_buffer_single_sampled_unless_asked(rendered):
+    env, obs = rendered
+    assert env.robosuite_env.sim._render_context_offscreen.con.offSamples == 0
+    emb = Libero(Libero.Options(image_size=SIZE, keep_envs=0, multisampling=True))
+    msaa = emb.make_env("libero_goal.put_the_bowl_on_the_plate", SEED_BASE["eval"])
+    try:
+        obs_msaa = msaa.reset()
+        assert msaa.robosuite_env.sim._render_context_offscreen.con.offSamples > 0
+        # the same scene, only edges anti-aliased
+        diff = np.abs(obs_msaa["images"]["agentview"].astype(float) - obs["images"]["agentview"].astype(float))
+        assert diff.mean() < 12
+    finally:
+        msaa.close()

@@ -19,10 +19,11 @@ context: {demos_per_task: 3}                 # three demonstrations per held-out
 segments: {horizon: 16, stride: 4}
 backbone: {kind: tiny}
 # Model and training sizes fit this 2-core CPU machine (one pretrain step of the 16-block, 256-wide
-# head with the backbone took ~2 s here; this one ~0.27 s). On a GPU machine use appendix E's:
+# head with the backbone took ~2 s here, this one ~0.27 s; a retriever step at hidden 256, batch 256
+# took ~3 s). On a GPU machine use appendix E's:
 #   retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 / hidden 256 / heads 8,
 #   pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at batch 256.
-retriever: {kind: action-aware, hidden: 256, heads: 4, layers: 2, intermediate: 512, tau: 0.01}  # tau: appendix E
+retriever: {kind: action-aware, hidden: 128, heads: 4, layers: 2, intermediate: 512, tau: 0.01}  # tau: appendix E
 index: {kind: exact}
 methods:
   - {name: vanilla, grounding: {kind: none}}
@@ -36,7 +37,7 @@ methods:
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
 # one torch thread per process: two threads on this 2-core machine spin and run several times slower
 pretrain: {steps: 2000, batch_size: 32, threads: 1}
-fit_retriever: {steps: 600, batch_size: 256, lr: 1.0e-4, threads: 1}
+fit_retriever: {steps: 600, batch_size: 128, lr: 1.0e-4, threads: 1}
 fit_policy: {steps: 2000, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:
   trials_per_task: 20

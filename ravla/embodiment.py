@@ -63,7 +63,11 @@ class EmbodimentSpec:
 
 @runtime_checkable
 class Env(Protocol):
-    """One task instance (task, seed). ``reset`` → observation; ``step(action)`` → observation."""
+    """One task instance (task, seed). ``reset`` → observation; ``step(action)`` → observation.
+
+    Optional: ``step_blind(action) -> None``, the same step without producing an observation (no
+    rendering); the evaluation uses it for the steps inside a chunk whose observation it never reads.
+    """
 
     task: TaskInfo
 

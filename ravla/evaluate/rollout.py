@@ -4,6 +4,10 @@ The policy is asked for a chunk of h actions (16 in the paper); the first ``repl
 are executed, then it is asked again from the new observation, until the task's success predicate
 holds or its step budget is spent. Each policy call is timed (retrieval included): that is the
 latency per chunk the report shows.
+
+Steps whose observation nobody reads (inside a chunk, not a video frame) go through the env's
+optional ``step_blind(action)`` when it has one: the same physics without rendering the cameras,
+which on a CPU renderer is most of a LIBERO step.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ def rollout(
     result = RolloutResult(Trial(task.id, seed, False, False, 0, 0))
     steps = chunks = 0
     success = subgoal = False
+    blind = getattr(env, "step_blind", None)
     while steps < budget and not success:
         if chunks in keep_at:
             observations.append(obs)
@@ -86,8 +91,14 @@ def rollout(
             names = list(out["segment_tasks"])
             result.retrieved += len(names)
             result.retrieved_same_task += sum(n == task.id for n in names)
-        for a in actions[:replan_every]:
-            obs = env.step(a)
+        executed = actions[:replan_every]
+        for i, a in enumerate(executed):
+            needed = (blind is None or i == len(executed) - 1 or steps + 1 >= budget
+                      or (record_video and (steps + 1) % video_stride == 0))
+            if needed:
+                obs = env.step(a)
+            else:
+                blind(a)
             steps += 1
             subgoal = subgoal or bool(env.subgoal())
             if record_video and steps % video_stride == 0 and (f := frame(obs)) is not None:

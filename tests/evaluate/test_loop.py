@@ -144,3 +144,45 @@ def test_leave_one_out_folds_merge_into_one_table(tmp_path):
     assert "- `ravla compose loo.yaml -o name=reach-left`" in md and "name=reach-right`" in md
     table = sizes_table([load_results(f) for f in folds])
     assert table.splitlines()[0] == "| | 1 | 2 |"
+
+
+class _Chunked:
+    """Plans 16 steps toward the target from the observed position (open loop within the chunk)."""
+
+    def __init__(self, target):
+        self.target = np.asarray(target, np.float32)
+
+    def reset(self):
+        pass
+
+    def infer(self, obs):
+        d = np.clip((self.target - obs["state"][:2]) / 16, -0.05, 0.05)
+        return {"actions": np.tile([*d, 1.0], (16, 1)).astype(np.float32)}
+
+
+def test_steps_inside_a_chunk_are_blind_when_the_env_can_and_nothing_else_changes():
+    from toy import TARGETS, ToyEnv
+
+    class BlindEnv(ToyEnv):
+        observed = blind = 0
+
+        def step(self, action):
+            self.observed += 1
+            return super().step(action)
+
+        def step_blind(self, action):
+            self.blind += 1
+            super().step(action)
+
+    emb = ToyEmbodiment()
+    task = emb.tasks()["reach-left"]
+    plain = rollout(ToyEnv(task, 3), _Chunked(TARGETS["reach-left"]), seed=3, replan_every=8, max_steps=36)
+    env = BlindEnv(task, 3)
+    fast = rollout(env, _Chunked(TARGETS["reach-left"]), seed=3, replan_every=8, max_steps=36)
+    assert fast.trial == plain.trial and fast.trial.success and (fast.trial.steps, fast.trial.chunks) == (31, 4)
+    assert env.observed == 3 and env.blind == 28  # one observed step per chunk (the one the next plan reads)
+    vid = BlindEnv(task, 3)
+    with_video = rollout(vid, _Chunked(TARGETS["reach-left"]), seed=3, replan_every=8, max_steps=36,
+                         record_video=True, video_stride=2)
+    assert with_video.trial == plain.trial and vid.observed == 15  # every video frame (even steps) is rendered
+    assert len(with_video.frames) == 17  # the first, 15, and the last

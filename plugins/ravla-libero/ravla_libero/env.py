@@ -52,6 +52,13 @@ def init_index(seed: int) -> int | None:
     return (seed - SEED_BASE["eval"]) % 50 if seed >= SEED_BASE["eval"] else None
 
 
+def _blank(camera_name: str | None = None, width: int = 0, height: int = 0, depth: bool = False,
+           **_: Any) -> Any:
+    """``MjSim.render``'s result shape, all zeros: what a blind step's camera sensors get."""
+    img = np.zeros((height, width, 3), np.uint8)
+    return (img, np.zeros((height, width), np.float32)) if depth else img
+
+
 def single_sample(sim: Any) -> None:
     """Re-create the offscreen context without multisampling (robosuite's default is 4 samples).
 
@@ -113,6 +120,21 @@ class LiberoEnv:
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)  # (7,)
         self.raw, _, _, _ = self._control.step(a)
         return observation(self.raw, self._cameras, self.task.instruction)
+
+    def step_blind(self, action: np.ndarray) -> None:
+        """A step whose observation nobody reads: physics and privileged state, no camera renders.
+
+        robosuite renders a camera when its image observable samples, on its own clock; for this
+        step ``sim.render`` hands back blank frames instead, so every observable keeps its clock
+        and the next ``step`` renders exactly when and what an uninterrupted run would.
+        """
+        sim = self.robosuite_env.sim
+        sim.render = _blank  # an instance attribute over MjSim.render, for this step only
+        try:
+            a = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)  # (7,)
+            self.raw, _, _, _ = self._control.step(a)
+        finally:
+            del sim.render
 
     def success(self) -> bool:
         return bool(self._control.check_success())  # LIBERO's own goal check

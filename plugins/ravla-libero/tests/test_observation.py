@@ -84,3 +84,33 @@ def test_offscreen_buffer_single_sampled_unless_asked(rendered):
         assert diff.mean() < 12
     finally:
         msaa.close()
+
+
+@pytest.mark.slow
+def test_blind_steps_render_nothing_and_change_nothing_else():
+    emb = Libero(Libero.Options(image_size=SIZE, keep_envs=0))
+    task, seed = "libero_goal.put_the_bowl_on_the_plate", SEED_BASE["eval"] + 1
+    a, b = emb.make_env(task, seed), emb.make_env(task, seed)
+    try:
+        a.reset(), b.reset()
+        act = np.array([0.3, -0.2, 0.4, 0, 0, 0.1, -1.0])
+        renders = {"n": 0}
+        ctx = b.robosuite_env.sim._render_context_offscreen
+        real_render = ctx.render
+
+        def counting(*args, **kwargs):
+            renders["n"] += 1
+            return real_render(*args, **kwargs)
+
+        ctx.render = counting
+        for _ in range(7):
+            obs_a = a.step(act)
+            b.step_blind(act)
+        assert renders["n"] == 0
+        obs_a, obs_b = a.step(act), b.step(act)
+        assert renders["n"] == 2  # both cameras, on the observed step only
+        np.testing.assert_allclose(obs_b["state"], obs_a["state"], atol=1e-9)
+        for cam in ("agentview", "wrist"):
+            assert np.array_equal(obs_b["images"][cam], obs_a["images"][cam])
+    finally:
+        a.close(), b.close()

@@ -36,5 +36,6 @@ fit_policy: {steps: 2000, batch_size: 64, lr: 1.0e-4}
 evaluate:
   trials_per_task: 50                        # 50 trials per task on LIBERO (sec. 4.1)
   replan_every: 8
+  video_stride: 8                            # a frame per chunk: the other steps are not rendered (step_blind)
   workers: 1
   sctx_samples: 1000                         # table 3

@@ -4,7 +4,9 @@
   ``--inits`` fixed init states (eval seeds), physics only (rendering does not change physics);
   per task successes and mean steps of the successful episodes; per suite the average.
 - Speed, on one task per suite: physics-only and rendered control steps/s (both cameras at
-  ``--image-size``), rendered with and without reflections (``no_reflections``), env build and
+  ``--image-size``), "blind" (a rendering env stepped with ``step_blind``, as evaluation steps
+  inside a chunk), rendered without and with robosuite's 4x MSAA buffer (``multisampling``) and
+  with reflections (``no_reflections=False``), env build and
   reset times, and demonstrations per hour = successful rendered demos per wall hour, building and
   resetting included, estimated from those timings and the measured success rate.
 
@@ -58,7 +60,9 @@ def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
 
     out: dict[str, Any] = {"task": task}
     for label, opts in (("physics", dict(render=False)),
+                        ("blind", dict(image_size=image_size)),
                         ("rendered", dict(image_size=image_size, no_reflections=True)),
+                        ("rendered_msaa", dict(image_size=image_size, no_reflections=True, multisampling=True)),
                         ("rendered_reflections", dict(image_size=image_size, no_reflections=False))):
         emb = Libero(Libero.Options(keep_envs=1, **opts))
         t0 = time.perf_counter()
@@ -71,7 +75,10 @@ def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
         for _ in range(steps):
             a = expert.act(obs)
             t = time.perf_counter()
-            obs = env.step(a)
+            if label == "blind":  # a rendering env stepped as evaluation does inside a chunk
+                env.step_blind(a)
+            else:
+                obs = env.step(a)
             spent += time.perf_counter() - t
         env.close()
         out[f"{label}_steps_per_s"] = round(steps / spent, 2)
@@ -128,8 +135,8 @@ def register(app: typer.Typer) -> None:
             result.update(experts=rows, suite_success=per_suite)
         if not skip_speed:
             table = Table(title=f"LIBERO speed, one core ({pinned}), two cameras {image_size}x{image_size}")
-            for col in ("task", "physics steps/s", "rendered steps/s", "rendered, reflections", "build s",
-                        "reset s", "demos/hour"):
+            for col in ("task", "physics steps/s", "blind steps/s", "rendered steps/s", "rendered, 4x MSAA",
+                        "rendered, reflections", "build s", "reset s", "demos/hour"):
                 table.add_column(col, justify="left" if col == "task" else "right")
             rates = {r["task"]: r["success"] / r["inits"] for r in result.get("experts", [])}
             means = {r["task"]: r["mean_steps"] for r in result.get("experts", [])}
@@ -142,7 +149,8 @@ def register(app: typer.Typer) -> None:
                 per_demo = ep / r["rendered_steps_per_s"] + r["rendered_reset_s"]
                 r["demos_per_hour"] = round(3600 / per_demo * rates.get(task, 1.0), 1)
                 speeds.append(r)
-                table.add_row(task.split(".", 1)[1][:48], str(r["physics_steps_per_s"]), str(r["rendered_steps_per_s"]),
+                table.add_row(task.split(".", 1)[1][:40], str(r["physics_steps_per_s"]), str(r["blind_steps_per_s"]),
+                              str(r["rendered_steps_per_s"]), str(r["rendered_msaa_steps_per_s"]),
                               str(r["rendered_reflections_steps_per_s"]), str(r["rendered_build_s"]),
                               str(r["rendered_reset_s"]), str(r["demos_per_hour"]))
             console.print(table)

@@ -15,7 +15,9 @@ images are turned right side up (rotated 180°) in :mod:`ravla_libero.observatio
 
 from __future__ import annotations
 
+import atexit
 import logging
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -44,7 +46,42 @@ def build_control_env(task: LiberoTask, *, cameras: tuple[str, ...], image_size:
                       camera_widths=image_size)
     else:
         kwargs.update(has_offscreen_renderer=False, use_camera_obs=False, camera_names=[])
-    return ControlEnv(**kwargs)
+    control = ControlEnv(**kwargs)
+    if render and cameras:
+        _track_gl(control)
+    return control
+
+
+_RENDERING: "weakref.WeakSet[Any]" = weakref.WeakSet()  # built envs that hold an EGL/OSMesa context
+_exit_hook = False
+
+
+def _track_gl(control: Any) -> None:
+    """Free the GL contexts of envs still alive at exit before robosuite terminates the EGL display.
+
+    robosuite registers ``eglTerminate`` with ``atexit`` when it creates its first context; contexts
+    garbage-collected after that print an ``EGL_NOT_INITIALIZED`` traceback per env. atexit runs
+    last-registered first, so a hook registered after robosuite's (after the first build) runs
+    before it.
+    """
+    global _exit_hook
+    _RENDERING.add(control)
+    if not _exit_hook:
+        atexit.register(_free_all_gl)
+        _exit_hook = True
+
+
+def _free_all_gl() -> None:
+    for control in list(_RENDERING):
+        sim = getattr(getattr(control, "env", None), "sim", None)
+        ctx = getattr(sim, "_render_context_offscreen", None)
+        gl = getattr(ctx, "gl_ctx", None)
+        if gl is not None and hasattr(gl, "free"):
+            try:
+                gl.free()
+            except Exception as e:  # noqa: BLE001 - exiting anyway; one line, not a traceback
+                log.debug("freeing a GL context at exit: %s", e)
+    _RENDERING.clear()
 
 
 def init_index(seed: int) -> int | None:

@@ -16,6 +16,7 @@ images are turned right side up (rotated 180°) in :mod:`ravla_libero.observatio
 from __future__ import annotations
 
 import atexit
+import gc
 import logging
 import weakref
 from collections.abc import Callable
@@ -60,7 +61,8 @@ def _track_gl(control: Any) -> None:
     """Free the GL contexts of envs still alive at exit before robosuite terminates the EGL display.
 
     robosuite registers ``eglTerminate`` with ``atexit`` when it creates its first context; contexts
-    garbage-collected after that print an ``EGL_NOT_INITIALIZED`` traceback per env. atexit runs
+    garbage-collected after that (an unclosed env's sim and render context reference each other, so
+    they wait for the cycle collector) print an ``EGL_NOT_INITIALIZED`` traceback each. atexit runs
     last-registered first, so a hook registered after robosuite's (after the first build) runs
     before it.
     """
@@ -72,6 +74,8 @@ def _track_gl(control: Any) -> None:
 
 
 def _free_all_gl() -> None:
+    # envs dropped unclosed leave a sim <-> render-context cycle: collect it while EGL is still up
+    gc.collect()
     for control in list(_RENDERING):
         sim = getattr(getattr(control, "env", None), "sim", None)
         ctx = getattr(sim, "_render_context_offscreen", None)

@@ -132,3 +132,16 @@ def test_a_process_with_live_rendering_envs_exits_without_gl_tracebacks():
     assert out.returncode == 0, out.stderr[-2000:]
     assert "stepped (32, 32, 3)" in out.stdout
     assert "Traceback" not in out.stderr and "EGLError" not in out.stderr, out.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_exit_hook_frees_the_gl_context_of_every_live_rendering_env():
+    from ravla_libero import env as env_mod
+
+    emb = Libero(Libero.Options(image_size=32, keep_envs=1))
+    e = emb.make_env("libero_goal.put_the_bowl_on_the_plate", SEED_BASE["eval"])
+    e.reset()
+    gl = e.robosuite_env.sim._render_context_offscreen.gl_ctx
+    assert gl._context
+    env_mod._free_all_gl()
+    assert not gl._context  # freed while the display is still up; robosuite's __del__ then does nothing

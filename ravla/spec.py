@@ -43,6 +43,12 @@ class ContextSpec(Section):
     demos_per_task: int = Field(3, ge=1)  # buffer size N per held-out task; 3 for LIBERO (sec. 4.1), 4 for UR5e
 
 
+class CollectSpec(Section):
+    # processes that roll out demonstrations, one task at a time each; the episodes are the same as
+    # with 1 (per-task seeds, appended in task order), so this is not part of the stage's hash
+    workers: int = Field(1, ge=1)
+
+
 class SegmentsSpec(Section):
     horizon: int = Field(16, ge=1)  # action horizon h (sec. 4.1)
     stride: int = Field(4, ge=1)  # slicing stride s (appendix E)
@@ -105,6 +111,7 @@ class Spec(Section):
     embodiment: Plugin
     tasks: TasksSpec = Field(default_factory=TasksSpec)
     source: Plugin
+    collect: CollectSpec = Field(default_factory=CollectSpec)
     context: ContextSpec = Field(default_factory=ContextSpec)
     segments: SegmentsSpec = Field(default_factory=SegmentsSpec)
     backbone: Plugin

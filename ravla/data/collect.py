@@ -4,6 +4,11 @@ Train tasks get the source's own count (``source.demos_per_task``); held-out tas
 ``context.demos_per_task`` episodes with split ``context`` and seeds disjoint from training and
 evaluation (``SEED_BASE``). What is already stored is kept: a re-run only adds what is missing,
 and a store collected with another embodiment or source is refused rather than mixed.
+
+``collect.workers > 1`` rolls out several tasks at once in ``spawn`` processes (each builds its own
+embodiment and source from the spec); their episodes are appended in the serial order, task by
+task, so the store is the same as with one worker. Resuming then works per task rather than per
+episode.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     added = Counter()
     plan = [("train", train, per_task), ("context", held, spec.context.demos_per_task)]
     total = sum(len(tasks) * (n or 0) for _, tasks, n in plan) or None
+    jobs: list[tuple[str, str, int, int]] = []  # (task, split, missing, first seed)
     for split, tasks, n in plan:
         for task in tasks:
             missing = None if n is None else n - have[(task, split)]
@@ -63,9 +69,28 @@ def run(ctx: StageContext) -> dict[str, Any]:
                 continue
             if missing is None and have[(task, split)]:
                 continue  # a file source already imported this task
-            base = last_seed.get((task, split), SEED_BASE[split] - 1) + 1
-            it = source.episodes([task], split=split, per_task=missing or 0, seed_base=base)
-            for ep in ctx.progress(it, total=missing, desc=f"collect {task} ({split})"):
+            jobs.append((task, split, missing or 0, last_seed.get((task, split), SEED_BASE[split] - 1) + 1))
+    workers = min(spec.collect.workers, len(jobs))
+    worker_stats: dict[str, Any] = {}
+    if workers > 1 and per_task is not None:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker,
+                                          initargs=(spec.embodiment.dump(), spec.source.dump())) as pool:
+            results = pool.imap(_collect_task, jobs)  # in job order: appended as the serial loop would
+            for (task, split, _, _), (episodes, stats) in ctx.progress(zip(jobs, results), total=len(jobs),
+                                                                       desc=f"collect ({workers} workers)"):
+                for ep in episodes:
+                    eps.append(ep)
+                    added[(task, split)] += 1
+                for t, st in stats.items():
+                    acc = worker_stats.setdefault(t, {})
+                    for k, v in st.items():
+                        acc[k] = acc.get(k, 0) + v
+    else:
+        for task, split, missing, base in jobs:
+            it = source.episodes([task], split=split, per_task=missing, seed_base=base)
+            for ep in ctx.progress(it, total=missing or None, desc=f"collect {task} ({split})"):
                 eps.append(ep)
                 added[(task, split)] += 1
     train_idx = eps.select(split="train", tasks=train)
@@ -77,6 +102,24 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "frames": int(eps.episode_ends[-1]) if len(eps) else 0,
         "added": {f"{t}/{s}": n for (t, s), n in sorted(added.items())},
         "per_task": {f"{t}/{s}": n for (t, s), n in sorted(counts.items())},
-        "source_stats": source.stats() if hasattr(source, "stats") else {},
+        "source_stats": worker_stats or (source.stats() if hasattr(source, "stats") else {}),
         "total_planned": total,
     }
+
+
+_worker_source: Any = None
+
+
+def _init_worker(embodiment: dict[str, Any], source: dict[str, Any]) -> None:
+    global _worker_source
+    reg = registry()
+    emb = reg.build("embodiments", reg.options("embodiments", embodiment, where="embodiment"))
+    _worker_source = reg.build("sources", reg.options("sources", source, where="source"), embodiment=emb)
+
+
+def _collect_task(job: tuple[str, str, int, int]) -> tuple[list[Any], dict[str, Any]]:
+    """One task's missing episodes, rolled out in a worker; with the source's stats for that task."""
+    task, split, missing, base = job
+    episodes = list(_worker_source.episodes([task], split=split, per_task=missing, seed_base=base))
+    stats = _worker_source.stats() if hasattr(_worker_source, "stats") else {}
+    return episodes, {task: stats.get(task, {})} if task in stats else {}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 import ravla
@@ -47,6 +48,30 @@ def test_collect_runs_once_then_skips_until_its_sections_change(tmp_path):
     # evaluation-independent sections do not invalidate collect
     assert ravla.compose(load(tmp_path, overrides=["context.demos_per_task=2", "evaluate.trials_per_task=2"]),
                          until="collect")[0].status == "skipped"
+
+
+@pytest.mark.slow
+def test_parallel_collect_stores_what_serial_collect_stores(tmp_path):
+    def collect(sub, workers):
+        (tmp_path / sub).mkdir()
+        spec = load(tmp_path / sub, train="stack-box, press-button", overrides=[
+            "source.demos_per_task=2", f"collect.workers={workers}"])
+        ravla.compose(spec, until="collect")
+        return ravla.open_store(spec), spec
+
+    (serial, s1), (parallel, s2) = collect("one", 1), collect("two", 2)
+    assert s1.section_hash("seed", "embodiment", "tasks", "source", "context") == \
+        s2.section_hash("seed", "embodiment", "tasks", "source", "context")
+    a, b = serial.episodes, parallel.episodes
+    assert len(a) == len(b) == 5
+    assert [(m.task, m.split, m.seed) for m in a.metas()] == [(m.task, m.split, m.seed) for m in b.metas()]
+    for i in range(len(a)):
+        ea, eb = a.get(i), b.get(i)
+        assert set(ea.data) == set(eb.data)
+        for k in ea.data:
+            assert np.array_equal(ea.data[k], eb.data[k]), (i, k)
+    summary = json.loads((tmp_path / "two/stores/runner/collect/manifest.json").read_text())["summary"]
+    assert summary["source_stats"]["stack-box"]["kept"] == 2
 
 
 def test_unknown_stage_names_the_choices(tmp_path):

@@ -8,8 +8,8 @@
 # Needs the LIBERO plugin (docs/embodiments/libero.md, "Install"). Demonstrations come from the
 # plugin's privileged-state scripted experts (failed rollouts are discarded); with the upstream
 # human demonstrations on disk, use `source: {kind: libero-hdf5, ...}` instead. Rendering on CPU is a
-# few steps/s with two 128x128 cameras: collecting 30 tasks x 20 demos and 10 x 50 evaluation
-# trials is GPU-machine (or many-core) work.
+# few steps/s with two 128x128 cameras (evaluation renders only the observed step of each chunk):
+# the 5-trial check is about two hours on 2 cores, mostly collecting; 50 trials is GPU-machine work.
 name: libero-goal-heldout
 seed: 0
 store: {kind: zarr, root: stores}
@@ -17,11 +17,14 @@ embodiment: {kind: libero, image_size: 128, cameras: [agentview, wrist]}   # LIB
 tasks:
   train: [libero_spatial, libero_object, libero_10]
   held_out: [libero_goal]
-source: {kind: libero-scripted, demos_per_task: 20}
+source: {kind: libero-scripted, demos_per_task: 5}   # 30 tasks x 5 rendered demos: the CPU-sized set
+collect: {workers: 2}                        # two tasks' demonstrations rendered at once
 context: {demos_per_task: 3}                 # three demonstrations per held-out task (table 1)
 segments: {horizon: 16, stride: 4}           # h = 16, s = 4 (sec. 4.1, appendix E)
 backbone: {kind: tiny}
-retriever: {kind: action-aware, hidden: 512, heads: 8, layers: 2, intermediate: 1024, tau: 0.01}  # appendix E
+# Model and training sizes as configs/ur5e-table1.yaml (CPU-sized; appendix E's on a GPU machine:
+# retriever hidden 512 / heads 8 / intermediate 1024, head 16 x 256 / 8 heads, batch 64 / 256, 20 demos).
+retriever: {kind: action-aware, hidden: 128, heads: 4, layers: 2, intermediate: 512, tau: 0.01}  # tau: appendix E
 index: {kind: exact}
 methods:                                     # the comparison matrix of the paper's table 1
   - {name: vanilla, grounding: {kind: none}}
@@ -29,13 +32,13 @@ methods:                                     # the comparison matrix of the pape
   - {name: ricl-g, grounding: {kind: ricl, lambda_w: 1.0}}                                  # appendix E
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}  # appendix E
-head: {layers: 16, hidden: 256, heads: 8, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
-pretrain: {steps: 2000, batch_size: 64}
-fit_retriever: {steps: 1000, batch_size: 256, lr: 1.0e-4}
-fit_policy: {steps: 2000, batch_size: 64, lr: 1.0e-4}
+head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
+pretrain: {steps: 2000, batch_size: 32, threads: 1}
+fit_retriever: {steps: 600, batch_size: 128, lr: 1.0e-4, threads: 1}
+fit_policy: {steps: 2000, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:
   trials_per_task: 50                        # 50 trials per task on LIBERO (sec. 4.1)
   replan_every: 8
   video_stride: 8                            # a frame per chunk: the other steps are not rendered (step_blind)
-  workers: 1
+  workers: 2
   sctx_samples: 1000                         # table 3

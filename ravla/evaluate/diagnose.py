@@ -63,13 +63,15 @@ def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int,
             continue  # leave-one-out needs another demonstration of the task
         if max_queries_per_task:
             rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), max_queries_per_task)).round().astype(int)]
-        acc: dict[str, list[float]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": []}
+        acc: dict[str, list[Any]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": [],
+                                     "policy_dims": [], "retrieved_dims": [], "mean_action_dims": []}
         for q in rows:
             ep, t = int(q_ep[q]), int(queries.t[q])
             truth, valid = truths[q], masks[q]
             if not bool(valid.any()):
                 continue
             acc["mean_action"].append(float((truth[valid] ** 2).mean()))  # predicting the training mean
+            acc["mean_action_dims"].append((truth[valid] ** 2).mean(0).numpy())
             obs = _query(store, ep, t, cameras, cache)
             context = None
             if uses_context:
@@ -82,31 +84,44 @@ def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int,
                 context = policy.rows[top]
                 ret, both = table.chunks[top[0], :n_exec], valid & table.mask[top[0], :n_exec]
                 acc["retrieved"].append(float(((ret - truth)[both] ** 2).mean()) if bool(both.any()) else float("nan"))
+                if bool(both.any()):
+                    acc["retrieved_dims"].append(((ret - truth)[both] ** 2).mean(0).numpy())
                 acc["same_task"].append(float(np.mean([str(table.task[i]) == task for i in top])))
             policy.seed = seed
             policy.reset()
             out = policy.infer(obs, context=context)
             pred = policy.norm_a(torch.as_tensor(out["actions"]))[:n_exec]
             acc["policy"].append(float(((pred - truth)[valid] ** 2).mean()))
+            acc["policy_dims"].append(((pred - truth)[valid] ** 2).mean(0).numpy())
         per_task[task] = acc
-    return _summarise(per_task, uses_context)
+    out = _summarise(per_task, uses_context)
+    out["action_names"] = list(policy.metadata().get("action_names") or [])
+    return out
 
 
-def _summarise(per_task: dict[str, dict[str, list[float]]], uses_context: bool) -> dict[str, Any]:
-    def stats(acc: dict[str, list[float]]) -> dict[str, Any]:
+def _summarise(per_task: dict[str, dict[str, list[Any]]], uses_context: bool) -> dict[str, Any]:
+    def stats(acc: dict[str, list[Any]]) -> dict[str, Any]:
         out: dict[str, Any] = {"queries": len(acc["policy"]), "policy": _mean(acc["policy"]),
                                "mean_action": _mean(acc["mean_action"])}
+        dims = {"policy": _dims(acc["policy_dims"]), "mean_action": _dims(acc["mean_action_dims"])}
         if uses_context:
             out["retrieved"] = _mean(acc["retrieved"])
             out["same_task"] = _mean(acc["same_task"])
             out["gain"] = (out["retrieved"] - out["policy"]) if None not in (out["retrieved"], out["policy"]) else None
+            dims["retrieved"] = _dims(acc["retrieved_dims"])
+        out["per_dim"] = dims
         return out
 
-    merged: dict[str, list[float]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": []}
+    merged: dict[str, list[Any]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": [],
+                                    "policy_dims": [], "retrieved_dims": [], "mean_action_dims": []}
     for acc in per_task.values():
         for k in merged:
             merged[k] += acc[k]
     return {"tasks": {t: stats(a) for t, a in per_task.items()}, "overall": stats(merged)}
+
+
+def _dims(rows: list[np.ndarray]) -> list[float] | None:
+    return [float(x) for x in np.mean(np.stack(rows), axis=0)] if rows else None
 
 
 def _mean(xs: list[float]) -> float | None:
@@ -159,6 +174,22 @@ def render(out: dict[str, Any]) -> str:
         o = d["overall"]
         rows.append(f"| {name} | {o['queries']} | {f(o['policy'])} | {f(o.get('retrieved'))} | {f(o.get('gain'))} "
                     f"| {f(o.get('same_task'))} | {f(o.get('mean_action'))} |")
+    names = next((d.get("action_names") for d in out["methods"].values() if d.get("action_names")), None)
+    dim_rows: list[str] = []
+    first = next(iter(out["methods"].values()), None)
+    n_dims = len((first or {}).get("overall", {}).get("per_dim", {}).get("policy") or [])
+    if n_dims:
+        names = names if names and len(names) == n_dims else [str(i) for i in range(n_dims)]
+        dim_rows = ["| | " + " | ".join(names) + " |", "| --- |" + " ---: |" * n_dims]
+        ref = first["overall"]["per_dim"]["mean_action"]
+        dim_rows.append("| mean action | " + " | ".join(f(x) for x in ref) + " |")
+        for name, d in out["methods"].items():
+            pd = d["overall"]["per_dim"]
+            if pd.get("retrieved"):
+                dim_rows.append(f"| {name}: top-1 retrieved | " + " | ".join(f(x) for x in pd["retrieved"]) + " |")
+            if pd.get("policy"):
+                dim_rows.append(f"| {name}: policy | " + " | ".join(f(x) for x in pd["policy"]) + " |")
+    per_dim = ["", "Per action dimension (MSE, normalised units):", "", *dim_rows] if dim_rows else []
     return "\n".join([
         "## Offline diagnosis: leave one demonstration out",
         "",
@@ -168,5 +199,6 @@ def render(out: dict[str, Any]) -> str:
         "retrieval, < 0 it moves away from it. *mean-action*: predicting the training mean action (reference).",
         "",
         *rows,
+        *per_dim,
         "",
     ])

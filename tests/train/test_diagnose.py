@@ -44,6 +44,8 @@ def test_a_twin_demonstration_is_retrieved_exactly_and_the_own_one_never():
     d = diagnose_policy(load_policy(twins, "ra-vla"), twins, q, replan_every=8)["overall"]
     assert d["queries"] == int(q.mask[:, :8].any(axis=1).sum())
     assert d["retrieved"] == 0.0 and d["same_task"] == 1.0
+    assert d["per_dim"]["retrieved"] == [0.0, 0.0, 0.0] and len(d["per_dim"]["policy"]) == 3
+    assert abs(np.mean(d["per_dim"]["policy"]) - d["policy"]) < 1e-5  # dims average to the total
     assert d["gain"] == -d["policy"] and d["policy"] > 0  # a 3-step head does not copy exactly
 
     distinct = trained([10_000, 10_001])

@@ -40,18 +40,27 @@ class EvalPolicy(PlainPolicy):
 
     def __init__(self, policy: Any):
         super().__init__(policy)
-        self._rows = np.asarray(policy.rows, dtype=np.int64)  # (n,) buffer row of each position
-        self._pos = {int(r): i for i, r in enumerate(self._rows)}
+        self._seen = -1  # len(policy.rows) the position map below was built for
+
+    def _refresh(self) -> None:
+        """Positions follow the policy's buffer, which ``add_episode`` can grow after wrapping."""
+        if len(self.policy.rows) != self._seen:
+            self._rows = np.asarray(self.policy.rows, dtype=np.int64)  # (n,) buffer row of each position
+            self._pos = {int(r): i for i, r in enumerate(self._rows)}
+            self._seen = len(self._rows)
 
     # -- context hooks ---------------------------------------------------------------------------
     def buffer_size(self) -> int:
+        self._refresh()
         return len(self._rows)
 
     def retrieve(self, obs: Observation) -> np.ndarray:
+        self._refresh()
         rows = np.asarray(self.policy.infer(obs)["segment_ids"], dtype=np.int64).reshape(-1)
         return np.array([self._pos[int(r)] for r in rows if r >= 0], dtype=np.int64)
 
     def act_with(self, obs: Observation, segments: np.ndarray, *, seed: int) -> np.ndarray:
+        self._refresh()
         keep = self.policy.seed
         self.policy.seed = int(seed)
         self.policy.reset()

@@ -40,6 +40,23 @@ def test_added_demo_is_retrieved_by_the_next_query(ur5e_run):
 
 
 @pytest.mark.slow
+def test_evaluation_wrapper_sees_demos_added_after_wrapping(ur5e_run):
+    from ravla.evaluate.adapter import adapt
+
+    store, emb = ur5e_run["store"], ur5e_run["emb"]
+    policy = load_policy(store, "ra-vla", tasks=["close-drawer"])
+    wrapped = adapt(policy)
+    before = wrapped.buffer_size()
+    demo = ur5e_demos.demo(emb, "stack-box", SEED_BASE["context"] + 79, "context")
+    added = policy.add_episode(demo)
+    assert wrapped.buffer_size() == before + added["segments_added"]
+    pos = wrapped.retrieve(first_obs(demo))  # positions in the grown buffer, not a KeyError
+    assert list(pos) == [before]  # the added demo's first segment, right after the old rows
+    a = wrapped.act_with(first_obs(demo), pos, seed=3)
+    assert a.shape == (16, 7) and np.isfinite(a).all()
+
+
+@pytest.mark.slow
 def test_bad_demo_is_refused_and_the_buffer_is_unchanged(ur5e_run):
     store, emb = ur5e_run["store"], ur5e_run["emb"]
     policy = load_policy(store, "ra-vla")

@@ -73,7 +73,27 @@ def versions() -> dict[str, str]:
             out[dist] = md.version(dist)
         except md.PackageNotFoundError:
             pass
+    commit = _git_commit()
+    if commit:
+        out["ravla_git"] = commit
     return out
+
+
+def _git_commit() -> str | None:
+    """The checkout's commit (``+dirty`` with uncommitted changes) when ravla runs from a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                             text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (rev + ("+dirty" if dirty else "")) if rev else None
 
 
 def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, Any], spec: dict[str, Any] | None = None,
@@ -248,8 +268,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     if isinstance(info.get("spec_hash"), str):
         head.append(f"Spec hash `{info['spec_hash'][:16]}`.")
     if v:
-        head.append(", ".join(f"{d} {v[d]}" for d in ("ravla", "ravla-ur5e", "torch", "mujoco", "python") if d in v)
-                    + ".")
+        head.append(", ".join(f"{d} {v[d]}" for d in ("ravla", "ravla_git", "ravla-ur5e", "torch", "mujoco", "python")
+                              if d in v) + ".")
     parts = [f"# ravla report: {info.get('name')}", "", " ".join(head)]
     if info.get("fold_commands"):
         parts += ["", "Folds:", ""] + [f"- `{c}`" for c in info["fold_commands"] if c]

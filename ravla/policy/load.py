@@ -60,7 +60,8 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     grounding = reg.build("grounding", reg.options("grounding", ckpt["grounding"], where=f"{method}.grounding"))
     table, rows, idx, name, table_attrs = None, None, None, None, {}
     if grounding.uses_context:
-        name = buffer if buffer in store.buffers() else buffer_name(buffer, rid)
+        # a split name picks the buffer keyed by this method's retriever; any other name is taken as is
+        name = buffer_name(buffer, rid) if buffer in ("context", "train") else buffer
         data = store.read_buffer(name)
         table_attrs = data.attrs
         if data.attrs.get("retriever_id") not in (None, rid):

@@ -137,3 +137,16 @@ def test_encode_buffers_only_the_first_n_context_demonstrations():
     split = encode.load_split(store.stage_dir("encode") / "context")
     assert set(np.unique(split["episode"]).tolist()) == set(ctx_eps[:2])
     assert out["context"]["episodes"] == 2
+
+
+def test_a_method_with_its_own_retriever_loads_the_buffer_that_retriever_keyed(run):
+    from ravla.policy.load import load_policy
+
+    store = run[0]
+    rid = [k for k in run[3]["fit-retriever"] if k != "default"][0]
+    visual = load_policy(store, "raea-visual")  # buffer="context": the split, keyed by its own retriever
+    assert visual.metadata()["buffer"] == f"context@{rid}"
+    assert visual.table.keys.shape[1] == 32 and len(visual.rows) == len(store.read_buffer("context"))
+    assert load_policy(store, "ra-vla").metadata()["buffer"] == "context"
+    with pytest.raises(RavlaError, match="keyed by retriever"):
+        load_policy(store, "ra-vla", buffer=f"context@{rid}")  # an explicit name is taken as is, and checked

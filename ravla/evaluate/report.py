@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import platform
+import shlex
 import sys
 import time
 from importlib import metadata as md
@@ -62,7 +63,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
 def _command() -> str | None:
     """The ``ravla ...`` command line that is running, when it is the CLI (``ravla`` or ``-m ravla.cli``)."""
     if Path(sys.argv[0]).name in ("ravla", "cli.py"):
-        return " ".join(["ravla", *sys.argv[1:]])
+        return shlex.join(["ravla", *sys.argv[1:]])  # quoted: the line can be pasted into a shell
     return None
 
 

@@ -34,7 +34,7 @@ from ravla.errors import RavlaError
 
 def _query(store: Any, episode: int, t: int, cameras: list[str], cache: dict[int, Any]) -> dict[str, Any]:
     if episode not in cache:
-        cache[episode] = store.episodes.get(episode)
+        cache[episode] = store.episodes.get(episode, keys=["state", *(f"image.{c}" for c in cameras)])
     ep = cache[episode]
     return {"images": {c: np.asarray(ep.data[f"image.{c}"][t]) for c in cameras},
             "state": np.asarray(ep.data["state"][t], dtype=np.float32), "instruction": ep.meta.instruction}
@@ -63,15 +63,14 @@ def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int,
             continue  # leave-one-out needs another demonstration of the task
         if max_queries_per_task:
             rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), max_queries_per_task)).round().astype(int)]
+        cache.clear()  # queries come task by task: keep only this task's demonstrations in memory
         acc: dict[str, list[Any]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": [],
-                                     "policy_dims": [], "retrieved_dims": [], "mean_action_dims": []}
+                                     "policy_dims": [], "retrieved_dims": [], "mean_action_dims": [], "gain": []}
         for q in rows:
             ep, t = int(q_ep[q]), int(queries.t[q])
             truth, valid = truths[q], masks[q]
             if not bool(valid.any()):
                 continue
-            acc["mean_action"].append(float((truth[valid] ** 2).mean()))  # predicting the training mean
-            acc["mean_action_dims"].append((truth[valid] ** 2).mean(0).numpy())
             obs = _query(store, ep, t, cameras, cache)
             context = None
             if uses_context:
@@ -81,21 +80,29 @@ def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int,
                 sims = (z @ table.keys.T)[0].numpy()
                 sims[table.episode == ep] = -np.inf  # the query's own demonstration is not in the buffer
                 top = np.argsort(-sims)[: policy.k]
+                top = top[np.isfinite(sims[top])]  # never the query's own demonstration, even if K exceeds the rest
+                if len(top) == 0:
+                    continue
                 context = policy.rows[top]
                 ret, both = table.chunks[top[0], :n_exec], valid & table.mask[top[0], :n_exec]
                 acc["retrieved"].append(float(((ret - truth)[both] ** 2).mean()) if bool(both.any()) else float("nan"))
                 if bool(both.any()):
                     acc["retrieved_dims"].append(((ret - truth)[both] ** 2).mean(0).numpy())
                 acc["same_task"].append(float(np.mean([str(table.task[i]) == task for i in top])))
+            acc["mean_action"].append(float((truth[valid] ** 2).mean()))  # predicting the training mean
+            acc["mean_action_dims"].append((truth[valid] ** 2).mean(0).numpy())
             policy.seed = seed
             policy.reset()
             out = policy.infer(obs, context=context)
             pred = policy.norm_a(torch.as_tensor(out["actions"]))[:n_exec]
             acc["policy"].append(float(((pred - truth)[valid] ** 2).mean()))
+            if uses_context:  # retrieved − policy on the same query (NaN where the retrieval had no common step)
+                acc["gain"].append(acc["retrieved"][-1] - acc["policy"][-1])
             acc["policy_dims"].append(((pred - truth)[valid] ** 2).mean(0).numpy())
         per_task[task] = acc
     out = _summarise(per_task, uses_context)
     out["action_names"] = list(policy.metadata().get("action_names") or [])
+    out["steps_compared"] = n_exec
     return out
 
 
@@ -107,17 +114,21 @@ def _summarise(per_task: dict[str, dict[str, list[Any]]], uses_context: bool) ->
         if uses_context:
             out["retrieved"] = _mean(acc["retrieved"])
             out["same_task"] = _mean(acc["same_task"])
-            out["gain"] = (out["retrieved"] - out["policy"]) if None not in (out["retrieved"], out["policy"]) else None
+            out["gain"] = _mean(acc["gain"])
             dims["retrieved"] = _dims(acc["retrieved_dims"])
         out["per_dim"] = dims
         return out
 
     merged: dict[str, list[Any]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": [],
-                                    "policy_dims": [], "retrieved_dims": [], "mean_action_dims": []}
+                                    "policy_dims": [], "retrieved_dims": [], "mean_action_dims": [], "gain": []}
     for acc in per_task.values():
         for k in merged:
             merged[k] += acc[k]
     return {"tasks": {t: stats(a) for t, a in per_task.items()}, "overall": stats(merged)}
+
+
+def _steps(out: dict[str, Any]) -> int:
+    return next((d["steps_compared"] for d in out["methods"].values() if "steps_compared" in d), out["replan_every"])
 
 
 def _dims(rows: list[np.ndarray]) -> list[float] | None:
@@ -194,7 +205,7 @@ def render(out: dict[str, Any]) -> str:
         "## Offline diagnosis: leave one demonstration out",
         "",
         f"Each held-out demonstration's segments queried against the buffer without that demonstration; "
-        f"errors in normalised action units over the first {out['replan_every']} steps of the chunk "
+        f"errors in normalised action units over the first {_steps(out)} steps of the chunk "
         "(what a rollout executes). *gain* = retrieved − policy: > 0 the head improves on copying its "
         "retrieval, < 0 it moves away from it. *mean-action*: predicting the training mean action (reference).",
         "",

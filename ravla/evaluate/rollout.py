@@ -77,6 +77,7 @@ def rollout(
     steps = chunks = 0
     success = subgoal = False
     blind = getattr(env, "step_blind", None)
+    last_blind = False  # whether the last step was blind: then ``obs`` is from an earlier step
     while steps < budget and not success:
         if chunks in keep_at:
             observations.append(obs)
@@ -99,6 +100,7 @@ def rollout(
                 obs = env.step(a)
             else:
                 blind(a)
+            last_blind = not needed
             steps += 1
             subgoal = subgoal or bool(env.subgoal())
             if record_video and steps % video_stride == 0 and (f := frame(obs)) is not None:
@@ -108,8 +110,8 @@ def rollout(
                 break
             if steps >= budget:
                 break
-    if record_video and frames and (f := frame(obs)) is not None and steps % video_stride != 0:
-        frames.append(f)  # the last frame, so a video ends where the episode did
+    if record_video and frames and not last_blind and (f := frame(obs)) is not None and steps % video_stride != 0:
+        frames.append(f)  # the last frame, so a video ends where the episode did (not a stale one)
     result.trial = Trial(task.id, seed, success, subgoal or success, steps, chunks)
     result.frames = np.stack(frames) if frames else None
     result.observations = observations

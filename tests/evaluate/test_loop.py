@@ -185,4 +185,4 @@ def test_steps_inside_a_chunk_are_blind_when_the_env_can_and_nothing_else_change
     with_video = rollout(vid, _Chunked(TARGETS["reach-left"]), seed=3, replan_every=8, max_steps=36,
                          record_video=True, video_stride=2)
     assert with_video.trial == plain.trial and vid.observed == 15  # every video frame (even steps) is rendered
-    assert len(with_video.frames) == 17  # the first, 15, and the last
+    assert len(with_video.frames) == 16  # the first and 15; success came on a blind step: no stale last frame

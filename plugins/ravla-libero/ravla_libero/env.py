@@ -157,9 +157,12 @@ class LiberoEnv:
         self.raw = raw
         return observation(raw, self._cameras, self.task.instruction)
 
-    def step(self, action: np.ndarray) -> Observation:
+    def _advance(self, action: np.ndarray) -> None:
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)  # (7,)
         self.raw, _, _, _ = self._control.step(a)
+
+    def step(self, action: np.ndarray) -> Observation:
+        self._advance(action)
         return observation(self.raw, self._cameras, self.task.instruction)
 
     def step_blind(self, action: np.ndarray) -> None:
@@ -172,8 +175,7 @@ class LiberoEnv:
         sim = self.robosuite_env.sim
         sim.render = _blank  # an instance attribute over MjSim.render, for this step only
         try:
-            a = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)  # (7,)
-            self.raw, _, _, _ = self._control.step(a)
+            self._advance(action)
         finally:
             del sim.render
 

@@ -50,16 +50,16 @@ def eval_seeds(trials: int) -> list[int]:
 
 def check_context(ctx: StageContext, held: list[str], seeds: list[int]) -> dict[str, list[int]]:
     """The context episodes of each held-out task (≥ N of them); evaluation seeds never reused."""
+    from ravla.train.encode import context_episodes
+
     eps = ctx.store.episodes
     n = ctx.spec.context.demos_per_task
-    out: dict[str, list[int]] = {}
-    for task in held:
-        idx = eps.select(split="context", tasks=[task])
+    out = context_episodes(ctx)  # what encode buffered: the first N of each task
+    for task, idx in out.items():
         if len(idx) < n:
             raise RavlaError(
                 f"held-out task '{task}' has {len(idx)} context demonstration(s) in the store, needs {n}; "
                 "run the collect stage (ravla compose ... --force collect)", where="context.demos_per_task")
-        out[task] = idx[:n]
     used = {m.seed for m in eps.metas() if m.seed is not None and m.task in held}
     clash = sorted(used & set(seeds))
     if clash:

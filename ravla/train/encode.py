@@ -68,16 +68,13 @@ def load_split(d: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def context_episodes(ctx: StageContext) -> list[int]:
-    """The buffer demonstrations: the first ``context.demos_per_task`` context episodes of each held-out task.
+def context_episodes(ctx: StageContext) -> dict[str, list[int]]:
+    """The buffer demonstrations per held-out task: its first ``context.demos_per_task`` context episodes.
 
     A store may hold more (collected for a larger N earlier); the buffer never takes them.
     """
     eps, n = ctx.store.episodes, ctx.spec.context.demos_per_task
-    out: list[int] = []
-    for task in ctx.tasks("held_out"):
-        out += eps.select(split="context", tasks=[task])[:n]
-    return out
+    return {task: eps.select(split="context", tasks=[task])[:n] for task in ctx.tasks("held_out")}
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -86,7 +83,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     backbone, _ = load_backbone(ctx)
     eps = store.episodes
     train_idx = train_episodes(ctx)
-    splits = {"train": train_idx, "context": context_episodes(ctx)}
+    splits = {"train": train_idx, "context": [i for idx in context_episodes(ctx).values() for i in idx]}
     summary: dict[str, Any] = {}
     for split, idx in splits.items():
         d = ctx.dir / split

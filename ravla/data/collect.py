@@ -83,10 +83,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
                 for ep in episodes:
                     eps.append(ep)
                     added[(task, split)] += 1
-                for t, st in stats.items():
-                    acc = worker_stats.setdefault(t, {})
-                    for k, v in st.items():
-                        acc[k] = acc.get(k, 0) + v
+                worker_stats.update(stats)  # a task is one job: its stats come whole from one worker
     else:
         for task, split, missing, base in jobs:
             it = source.episodes([task], split=split, per_task=missing, seed_base=base)
@@ -122,4 +119,4 @@ def _collect_task(job: tuple[str, str, int, int]) -> tuple[list[Any], dict[str, 
     task, split, missing, base = job
     episodes = list(_worker_source.episodes([task], split=split, per_task=missing, seed_base=base))
     stats = _worker_source.stats() if hasattr(_worker_source, "stats") else {}
-    return episodes, {task: stats.get(task, {})} if task in stats else {}
+    return episodes, {task: stats[task]} if task in stats else {}

@@ -32,6 +32,10 @@ import torch
 from ravla.errors import RavlaError
 
 
+# per-query values collected per task, then summarised per task and over all tasks
+_ACC = ("policy", "retrieved", "same_task", "mean_action", "gain", "policy_dims", "retrieved_dims", "mean_action_dims")
+
+
 def _query(store: Any, episode: int, t: int, cameras: list[str], cache: dict[int, Any]) -> dict[str, Any]:
     if episode not in cache:
         cache[episode] = store.episodes.get(episode, keys=["state", *(f"image.{c}" for c in cameras)])
@@ -64,8 +68,7 @@ def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int,
         if max_queries_per_task:
             rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), max_queries_per_task)).round().astype(int)]
         cache.clear()  # queries come task by task: keep only this task's demonstrations in memory
-        acc: dict[str, list[Any]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": [],
-                                     "policy_dims": [], "retrieved_dims": [], "mean_action_dims": [], "gain": []}
+        acc: dict[str, list[Any]] = {k: [] for k in _ACC}
         for q in rows:
             ep, t = int(q_ep[q]), int(queries.t[q])
             truth, valid = truths[q], masks[q]
@@ -119,8 +122,7 @@ def _summarise(per_task: dict[str, dict[str, list[Any]]], uses_context: bool) ->
         out["per_dim"] = dims
         return out
 
-    merged: dict[str, list[Any]] = {"policy": [], "retrieved": [], "same_task": [], "mean_action": [],
-                                    "policy_dims": [], "retrieved_dims": [], "mean_action_dims": [], "gain": []}
+    merged: dict[str, list[Any]] = {k: [] for k in _ACC}
     for acc in per_task.values():
         for k in merged:
             merged[k] += acc[k]

@@ -5,6 +5,12 @@ until ``per_task`` episodes succeed or ``per_task * max_attempts_per_demo`` seed
 Failed rollouts are discarded and counted (``stats()``), never yielded. An episode ends at the
 first step after which the task's success predicate holds, or at the task's ``max_steps``.
 
+With ``precheck`` (the default when rendering), each seed is first rolled out physics only and
+rendered only if that succeeded: rendering never changes the physics, and the expert reads state,
+so the rendered rollout repeats it; a failing seed then costs a physics-only rollout (about 10x
+cheaper in MuJoCo scenes) instead of a rendered one. A rendered rollout that fails anyway is
+discarded like any other, with a warning.
+
 Arrays of one episode (T control steps; the observation at step t is the one before action t):
 
     action          float32 (T, action_dim)
@@ -59,6 +65,7 @@ class ScriptedSource:
         demos_per_task: int = Field(20, ge=1)  # successful demonstrations per training task
         max_attempts_per_demo: int = Field(3, ge=1)  # seeds tried per wanted demo before giving up on a task
         render: bool = True  # False stores no images (physics-only, for quick checks)
+        precheck: bool = True  # render a seed only after a physics-only rollout of it succeeded
 
     def __init__(self, options: "ScriptedSource.Options | None" = None, *, embodiment: Embodiment | None = None,
                  **context: Any):
@@ -77,11 +84,13 @@ class ScriptedSource:
             kept, seed = 0, seed_base
             attempts = per_task * self.options.max_attempts_per_demo
             while kept < per_task and seed < seed_base + attempts:
-                env = self.embodiment.make_env(task, seed, render=self.options.render)
-                try:
-                    data, ok = rollout(env, self.embodiment.expert(env))
-                finally:
-                    env.close()
+                checked = self.options.render and self.options.precheck
+                if checked and not self._run(task, seed, render=False)[1]:
+                    stats["discarded"] += 1
+                    log.info("scripted %s seed %d failed (physics-only precheck); discarded", task, seed)
+                    seed += 1
+                    continue
+                data, ok = self._run(task, seed, render=self.options.render)
                 if ok:
                     kept += 1
                     stats["kept"] += 1
@@ -90,11 +99,20 @@ class ScriptedSource:
                                                     split=split, success=True, seed=seed))
                 else:
                     stats["discarded"] += 1
-                    log.info("scripted %s seed %d failed after %d steps; discarded", task, seed, len(data["action"]))
+                    (log.warning if checked else log.info)(
+                        "scripted %s seed %d failed after %d steps%s; discarded", task, seed, len(data["action"]),
+                        " (rendered, after a successful physics-only precheck)" if checked else "")
                 seed += 1
             if kept < per_task:
                 log.warning("scripted %s: only %d of %d demonstrations succeeded in %d attempts",
                             task, kept, per_task, attempts)
+
+    def _run(self, task: str, seed: int, *, render: bool) -> tuple[dict[str, np.ndarray], bool]:
+        env = self.embodiment.make_env(task, seed, render=render)
+        try:
+            return rollout(env, self.embodiment.expert(env))
+        finally:
+            env.close()
 
     def stats(self) -> dict[str, dict[str, int]]:
         return {t: dict(s) for t, s in self._stats.items()}

@@ -47,3 +47,44 @@ def test_failed_rollouts_are_discarded_and_counted(emb):
 
 def test_scripted_is_the_registered_source():
     assert registry().get("sources", "scripted") is ScriptedSource
+
+
+class Counting:
+    """Wraps an embodiment, recording the render flag of every env it builds."""
+
+    def __init__(self, emb, max_steps=None):
+        self.emb, self.max_steps, self.built = emb, max_steps, []
+
+    def tasks(self):
+        from dataclasses import replace
+
+        tasks = self.emb.tasks()
+        return {k: replace(v, max_steps=self.max_steps) for k, v in tasks.items()} if self.max_steps else tasks
+
+    def make_env(self, task, seed, *, render=True):
+        self.built.append(render)
+        env = self.emb.make_env(task, seed, render=render)
+        env.task = self.tasks()[task]
+        return env
+
+    def expert(self, env):
+        return self.emb.expert(env)
+
+
+def test_precheck_renders_only_seeds_whose_physics_only_rollout_succeeded(emb):
+    failing = Counting(emb, max_steps=1)  # no expert finishes in one step
+    src = ScriptedSource(ScriptedSource.Options(max_attempts_per_demo=2), embodiment=failing)
+    assert list(src.episodes(["stack-box"], split="train", per_task=2, seed_base=0)) == []
+    assert failing.built == [False] * 4  # four seeds tried, none rendered
+    assert src.stats() == {"stack-box": {"kept": 0, "discarded": 4}}
+
+    checked, plain = Counting(emb), Counting(emb)
+    with_check = list(ScriptedSource(embodiment=checked).episodes(["press-button"], split="train", per_task=2, seed_base=7))
+    without = list(ScriptedSource(ScriptedSource.Options(precheck=False), embodiment=plain)
+                   .episodes(["press-button"], split="train", per_task=2, seed_base=7))
+    assert checked.built == [False, True, False, True] and plain.built == [True, True]
+    assert [e.meta.seed for e in with_check] == [e.meta.seed for e in without] == [7, 8]
+    for a, b in zip(with_check, without):  # the rendered rollout after the check is the same episode
+        assert a.data.keys() == b.data.keys()
+        for k in a.data:
+            np.testing.assert_array_equal(a.data[k], b.data[k])

@@ -9,7 +9,8 @@
 # plugin's privileged-state scripted experts (failed rollouts are discarded); with the upstream
 # human demonstrations on disk, use `source: {kind: libero-hdf5, ...}` instead. Rendering on CPU is a
 # few steps/s with two 128x128 cameras (evaluation renders only the observed step of each chunk):
-# the 5-trial check is about two hours on 2 cores, mostly collecting; 50 trials is GPU-machine work.
+# the 5-trial check is under two hours on 2 cores (docs/results/libero-goal-heldout); 50 trials and
+# appendix E's sizes are GPU-machine work.
 name: libero-spatial-heldout
 seed: 0
 store: {kind: zarr, root: stores}
@@ -17,12 +18,12 @@ embodiment: {kind: libero, image_size: 128, cameras: [agentview, wrist]}   # LIB
 tasks:
   train: [libero_object, libero_goal, libero_10]
   held_out: [libero_spatial]
-source: {kind: libero-scripted, demos_per_task: 5}   # 30 tasks x 5 rendered demos: the CPU-sized set
+source: {kind: libero-scripted, demos_per_task: 2}   # 30 tasks x 2 rendered demos: the CPU-sized set (20 on a GPU machine)
 collect: {workers: 2}                        # two tasks' demonstrations rendered at once
 context: {demos_per_task: 3}                 # three demonstrations per held-out task (table 1)
 segments: {horizon: 16, stride: 4}           # h = 16, s = 4 (sec. 4.1, appendix E)
 backbone: {kind: tiny}
-# Model and training sizes as configs/ur5e-table1.yaml (CPU-sized; appendix E's on a GPU machine:
+# Model sizes as configs/ur5e-table1.yaml, fewer training steps (CPU-sized, to fit a session; appendix E's on a GPU machine:
 # retriever hidden 512 / heads 8 / intermediate 1024, head 16 x 256 / 8 heads, batch 64 / 256, 20 demos).
 retriever: {kind: action-aware, hidden: 128, heads: 4, layers: 2, intermediate: 512, tau: 0.01}  # tau: appendix E
 index: {kind: exact}
@@ -33,12 +34,13 @@ methods:                                     # the comparison matrix of the pape
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}  # appendix E
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
-pretrain: {steps: 2000, batch_size: 32, threads: 1}
-fit_retriever: {steps: 600, batch_size: 128, lr: 1.0e-4, threads: 1}
-fit_policy: {steps: 2000, batch_size: 32, lr: 1.0e-4, threads: 1}
+pretrain: {steps: 1500, batch_size: 32, threads: 1}
+fit_retriever: {steps: 400, batch_size: 128, lr: 1.0e-4, threads: 1}
+fit_policy: {steps: 1000, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:
   trials_per_task: 50                        # 50 trials per task on LIBERO (sec. 4.1)
   replan_every: 8
   video_stride: 8                            # a frame per chunk: the other steps are not rendered (step_blind)
   workers: 2
+  short_context: skip                        # a task whose expert gave < 3 demonstrations is left out, and listed
   sctx_samples: 1000                         # table 3

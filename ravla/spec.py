@@ -97,6 +97,9 @@ class EvaluateSpec(Section):
     max_steps: int | None = Field(None, ge=1)  # overrides every task's step budget (None: the task's own)
     video_stride: int = Field(2, ge=1)  # record every n-th control step for the rollout videos
     alignment_tolerance: int = Field(1, ge=0)  # retrieval alignment counts a hit within ± this many strides (§9)
+    # a held-out task with fewer than context.demos_per_task demonstrations (e.g. its scripted expert
+    # failed every attempt): "error" stops the stage, "skip" leaves the task out and the report says so
+    short_context: Literal["error", "skip"] = "error"
     expert_reference: bool = False  # add an "expert" row: the scripted expert on the same seeds (upper bound)
     latency_ks: list[int] = Field(default_factory=lambda: [1, 2, 4, 8])  # K of the latency-vs-K curve (figure 6)
     latency_runs: int = Field(20, ge=0)  # chunks timed per K (0: no curve; the rollouts' latency is still kept)

@@ -283,7 +283,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         f"Held-out tasks: {', '.join(tasks)}. {evaluation['trials_per_task']} trials per task and method, "
         f"re-planning every {evaluation['replan_every']} steps of each chunk, step budget "
-        + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items()) + ".",
+        + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items()) + "."
+        + "".join(f" Not evaluated: {t} ({why})." for t, why in (evaluation.get("not_evaluated") or {}).items()),
         "",
         "## Success on held-out tasks (paper table 2 layout)",
         "",

@@ -48,24 +48,36 @@ def eval_seeds(trials: int) -> list[int]:
     return [SEED_BASE["eval"] + i for i in range(trials)]
 
 
-def check_context(ctx: StageContext, held: list[str], seeds: list[int]) -> dict[str, list[int]]:
-    """The context episodes of each held-out task (≥ N of them); evaluation seeds never reused."""
+def check_context(ctx: StageContext, held: list[str],
+                  seeds: list[int]) -> tuple[dict[str, list[int]], dict[str, str]]:
+    """The context episodes of each held-out task (≥ N of them), and the tasks left out for having
+    fewer (``evaluate.short_context: skip``; otherwise that is an error); evaluation seeds never reused."""
     from ravla.train.encode import context_episodes
 
     eps = ctx.store.episodes
     n = ctx.spec.context.demos_per_task
     out = context_episodes(ctx)  # what encode buffered: the first N of each task
-    for task, idx in out.items():
-        if len(idx) < n:
+    short: dict[str, str] = {}
+    for task, idx in list(out.items()):
+        if len(idx) >= n:
+            continue
+        if ctx.spec.evaluate.short_context != "skip":
             raise RavlaError(
                 f"held-out task '{task}' has {len(idx)} context demonstration(s) in the store, needs {n}; "
-                "run the collect stage (ravla compose ... --force collect)", where="context.demos_per_task")
+                "run the collect stage (ravla compose ... --force collect), or set evaluate.short_context: skip",
+                where="context.demos_per_task")
+        short[task] = f"{len(idx)} of {n} context demonstrations"
+        log.warning("held-out task %s has %s: not evaluated (evaluate.short_context: skip)", task, short[task])
+        del out[task]
+    if len(short) == len(held):
+        raise RavlaError(f"no held-out task has {n} context demonstrations; nothing to evaluate",
+                         where="context.demos_per_task")
     used = {m.seed for m in eps.metas() if m.seed is not None and m.task in held}
     clash = sorted(used & set(seeds))
     if clash:
         raise RavlaError(f"evaluation seed(s) {clash[:5]} are also seeds of stored episodes of held-out tasks",
                          where="evaluate.trials_per_task")
-    return out
+    return out, short
 
 
 def report_groups(ctx: StageContext, embodiment: Embodiment, held: list[str]) -> dict[str, list[str]]:
@@ -105,8 +117,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
     if not held:
         raise RavlaError("no held-out tasks; evaluation runs on held-out tasks only", where="tasks.held_out")
     seeds = eval_seeds(ev.trials_per_task)
-    context = check_context(ctx, held, seeds)
-    groups = report_groups(ctx, embodiment, held)
+    context, short = check_context(ctx, held, seeds)
+    held = [t for t in held if t not in short]
+    groups = {g: [t for t in members if t in held] for g, members in report_groups(ctx, embodiment, held).items()}
     store_path = getattr(ctx.store, "path", None)
     entries: list[tuple[str, PolicyFactory, dict[str, Any]]] = []
     if ev.expert_reference:
@@ -130,6 +143,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         _torch_threads(threads)
     out.update({
         "name": spec.name,
+        "not_evaluated": short,
         "spec_hash": spec.section_hash(*_SECTIONS),
         "context": {"demos_per_task": spec.context.demos_per_task,
                     "episodes": context,

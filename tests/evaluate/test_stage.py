@@ -29,6 +29,26 @@ def test_refuses_without_enough_context_demonstrations(episode_factory):
         evaluate(_ctx(store))
 
 
+def test_short_context_skip_leaves_out_only_the_short_task(episode_factory):
+    from ravla.evaluate.run import check_context
+
+    store = MemoryStore()
+    with store.writer():
+        for i in range(3):
+            store.episodes.append(episode_factory(task="close-drawer", seed=10_000 + i, split="context"))
+        store.episodes.append(episode_factory(task="press-pedal", seed=10_000, split="context"))
+    spec = load_spec(QUICKSTART, ["tasks.held_out=[close-drawer,press-pedal]", "context.demos_per_task=3",
+                                   "evaluate.short_context=skip"])
+    ctx = StageContext(spec, store, "evaluate")
+    context, short = check_context(ctx, ctx.tasks("held_out"), [100_000])
+    assert context == {"close-drawer": [0, 1, 2]}
+    assert short == {"press-pedal": "1 of 3 context demonstrations"}
+    # the default still refuses, naming the task and the way out
+    ctx = StageContext(load_spec(QUICKSTART, ["tasks.held_out=[close-drawer,press-pedal]", "context.demos_per_task=3"]), store, "evaluate")
+    with pytest.raises(RavlaError, match=r"'press-pedal' has 1 context.*short_context: skip"):
+        check_context(ctx, ctx.tasks("held_out"), [100_000])
+
+
 def test_refuses_evaluation_seeds_that_a_stored_episode_used(episode_factory):
     store = MemoryStore()
     with store.writer():

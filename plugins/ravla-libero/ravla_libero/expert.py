@@ -186,7 +186,7 @@ def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
     return candidates[best][1], candidates[best][2]
 
 
-def place_target(s: Scene, target: str, relation: str) -> tuple[np.ndarray, float]:
+def place_target(s: Scene, obj: str, target: str, relation: str) -> tuple[np.ndarray, float]:
     """Where the held object's reference point (its body origin in xy) goes: (xy point (3,), release z of
     the object's bottom)."""
     if s.is_body(target):
@@ -196,8 +196,12 @@ def place_target(s: Scene, target: str, relation: str) -> tuple[np.ndarray, floa
     if relation == "on" and min(half[0], half[1]) > 0.05:
         p = free_spot(s, target, p, half)
     if relation == "in":
-        if s.joint(target) is not None:  # a drawer's inside: lower onto its floor
-            return p, p[2] - half[2] + 0.03
+        j = s.joint(target)
+        if j is not None:  # a drawer's inside: just behind its front, dropped from 2.5 cm over its floor
+            along, floor_top = s.drawer_inside(j)
+            _, out = s.handle(j)
+            r = float(max(s.box(obj).half[:2]))
+            return p + out * (along - r - 0.012 - float(p @ out)), floor_top + 0.025
         return p, p[2] + half[2] + 0.02  # drop into the region from just above its top
     return p, p[2] + half[2] + 0.01
 
@@ -230,11 +234,15 @@ def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str) -> Ac
     yield from mo.go(above, tol=0.01, steps=40)
     yield from mo.go(grasp, tol=0.006, steps=40, gain=10.0, max_speed=0.5)
     yield from mo.set_grip(CLOSE, steps=12)
-    goal_xy, release_bottom = place_target(s, target, relation)
+    goal_xy, release_bottom = place_target(s, obj, target, relation)
     # Carry high enough that the object clears its start and the target by 5 cm.
     hang = s.eef()[2] - s.box(obj).bottom
     safe = max(start_top, release_bottom) + 0.05 + hang
     yield from mo.go(np.array([*s.eef()[:2], safe]), tol=0.02, steps=40, max_speed=0.6)
+    j = s.joint(target) if relation == "in" else None
+    if j is not None:  # into a drawer: carry the object over its walls
+        safe = max(safe, s.box("", body=j.body).top + 0.03 + hang)
+        yield from mo.go(np.array([*s.eef()[:2], safe]), tol=0.02, steps=20, max_speed=0.6)
     offset = s.eef() - s.pos(obj)  # keep the grasp's offset from the object's origin
     dest = np.array([goal_xy[0] + offset[0], goal_xy[1] + offset[1], safe])
     yield from mo.go(dest, tol=0.01, steps=100, max_speed=0.6)

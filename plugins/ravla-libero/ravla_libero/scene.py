@@ -185,6 +185,26 @@ class Scene:
         best = max(geoms, key=lambda g: float(self.d.geom_xpos[g] @ out))
         return self.d.geom_xpos[best].copy(), out
 
+    def drawer_inside(self, j: Joint) -> tuple[float, float]:
+        """A drawer's inside: its front wall's inner face as a coordinate along the direction the drawer
+        opens toward, and the height of its floor's top. The floor is the drawer's flattest broad geom;
+        the front wall, a thin geom taller than a handle standing at the floor's front edge."""
+        m, d = self.m, self.d
+        _, out = self.handle(j)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        boxes = []
+        for g in self._body_geoms(j.body):
+            c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+            pts = d.geom_xpos[g] + (c + signs * h) @ d.geom_xmat[g].reshape(3, 3).T
+            boxes.append((pts.min(0), pts.max(0), pts @ out))
+        flat = max(boxes, key=lambda b: (b[1][0] - b[0][0]) * (b[1][1] - b[0][1]) / (b[1][2] - b[0][2] + 1e-3))
+        floor_along = flat[2].max()
+        # the front wall: thin along ``out``, taller than a handle, at the floor's front edge
+        front = [b for b in boxes if np.ptp(b[2]) < 0.02 and b[1][2] - b[0][2] > 0.03
+                 and b[2].min() - 0.01 <= floor_along <= b[2].max() + 0.01]
+        inner = min((b[2].min() for b in front), default=floor_along)
+        return float(inner), float(flat[1][2])
+
     def handle_geom(self, name: str) -> tuple[int, np.ndarray]:
         """An object's handle: of its thin geoms (under 2 cm across one horizontal axis), the one whose
         centre is furthest from the object's origin. Returns the geom and its centre (3,)."""

@@ -33,3 +33,25 @@ def test_expert_succeeds(physics, task, init):
     env.close()
     assert done_at is not None, f"{task} not solved in {env.task.max_steps} steps"
     assert sub_at is not None and sub_at <= done_at
+
+
+@pytest.mark.slow
+def test_expert_puts_a_bowl_upright_inside_an_open_drawer(physics):
+    """KITCHEN_SCENE4 starts with the bottom drawer open and the middle drawer's handle just above it:
+    the bowl goes in behind the drawer's front, dropped flat (LIBERO's In holds, the bowl upright)."""
+    task = "libero_10.KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"
+    env = physics.make_env(task, SEED_BASE["eval"])
+    obs = env.reset()
+    expert = physics.expert(env)
+    inside = ("in", "akita_black_bowl_1", "white_cabinet_1_bottom_region")
+    for _ in range(250):
+        obs = env.step(expert.act(obs))
+        if env.holds(inside):
+            break
+    for _ in range(20):  # let it settle: still inside, still upright
+        obs = env.step(expert.act(obs))
+    up = expert.scene.d.xmat[expert.scene.body_id("akita_black_bowl_1")].reshape(3, 3)[:, 2]
+    held = env.holds(inside)
+    env.close()
+    assert held
+    assert up[2] > 0.95

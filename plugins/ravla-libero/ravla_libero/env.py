@@ -5,11 +5,14 @@ Which initial state a seed gets:
   ``(seed - SEED_BASE["eval"]) % 50``, set exactly as upstream's evaluation does (seed, reset,
   ``set_init_state``), so trial i of an evaluation is LIBERO's trial i;
 - train and context seeds: a fresh placement drawn by the task's own bddl samplers (``env.seed(seed)``
-  then ``reset``), the same distribution upstream drew its init states from, so a context
+  then a *hard* ``reset``), the same distribution upstream drew its init states from, so a context
   demonstration never starts where an evaluation episode starts.
 
-Upstream's traps handled here: ``env.sim`` is replaced on every hard reset, so it is never cached
-(we also build with ``hard_reset=False``, which keeps one sim per env and makes reset 3× faster);
+Upstream's traps handled here: ``env.sim`` is replaced on every hard reset, so it is never cached.
+We build with ``hard_reset=False`` (one sim per env, resets 3× faster), which is right for eval
+seeds — ``set_init_state`` then sets every body — but a soft reset samples objects that start on a
+fixture (a bowl on the stove or on a cabinet) from stale fixture poses: they appear at the robot's
+base, 1 m up. Sampled placements therefore always take a hard reset.
 images are turned right side up (rotated 180°) in :mod:`ravla_libero.observation`.
 """
 
@@ -144,6 +147,7 @@ class LiberoEnv:
     def reset(self) -> Observation:
         c = self._control
         c.seed(self.seed)  # LIBERO seeds numpy's global RNG; fixtures are placed from it even for init states
+        c.env.hard_reset = self._init_state is None  # a sampled placement needs the fresh model (module doc)
         raw = c.reset()
         if self._no_reflections:
             # Reflective materials cost a second render pass in the kitchen scenes (see docs).

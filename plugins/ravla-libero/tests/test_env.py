@@ -44,3 +44,23 @@ def test_eval_seeds_replay_upstream_and_other_seeds_sample(physics):
     c, d = milk(SEED_BASE["context"]), milk(SEED_BASE["context"])
     np.testing.assert_allclose(c, d, atol=1e-9)
     assert np.linalg.norm(c - a) > 1e-3  # a sampled placement, not eval trial 0
+
+
+def test_sampled_placement_puts_objects_that_start_on_a_fixture_on_it(physics):
+    """A soft reset sampled a bowl "on the stove" from stale fixture poses: at the robot's base,
+    a metre up. Sampled seeds take a hard reset: the bddl's (:init (On bowl stove_region)) holds,
+    judged by LIBERO's own predicate, and the same seed gives the same placement."""
+    tid = "libero_spatial.pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate"
+    on_stove = ("on", "akita_black_bowl_1", "flat_stove_1_cook_region")
+    def start(seed):
+        env = physics.make_env(tid, seed)
+        env.reset()
+        rs = env.robosuite_env
+        bowl = rs.sim.data.body_xpos[rs.obj_body_id["akita_black_bowl_1"]].copy()
+        held = env.holds(on_stove)
+        env.close()
+        return bowl, held
+    for seed in (SEED_BASE["train"], SEED_BASE["train"] + 1, SEED_BASE["context"]):
+        bowl, held = start(seed)
+        assert held, (seed, bowl)
+    np.testing.assert_allclose(start(SEED_BASE["train"])[0], start(SEED_BASE["train"])[0], atol=1e-9)

@@ -77,6 +77,7 @@ class ScriptedSource:
 
     def episodes(self, tasks: list[str], *, split: str, per_task: int, seed_base: int) -> Iterator[Episode]:
         known = self.embodiment.tasks()
+        checked = self.options.render and self.options.precheck
         for task in tasks:
             if task not in known:
                 raise RavlaError(f"unknown task '{task}'; tasks: {', '.join(known)}", where="tasks")
@@ -84,7 +85,6 @@ class ScriptedSource:
             kept, seed = 0, seed_base
             attempts = per_task * self.options.max_attempts_per_demo
             while kept < per_task and seed < seed_base + attempts:
-                checked = self.options.render and self.options.precheck
                 if checked and not self._run(task, seed, render=False)[1]:
                     stats["discarded"] += 1
                     log.info("scripted %s seed %d failed (physics-only precheck); discarded", task, seed)

@@ -17,14 +17,22 @@ ROOT = Path(__file__).parents[2]
 QUICKSTART = ROOT / "configs" / "quickstart.yaml"
 
 
-def _ctx(store):
-    return StageContext(load_spec(QUICKSTART), store, "evaluate")
+def _ctx(store, *overrides):
+    return StageContext(load_spec(QUICKSTART, list(overrides)), store, "evaluate")
+
+
+def _context_store(episode_factory, per_task):
+    """A store holding ``per_task[task]`` context demonstrations of each task, seeds 10 000 + i."""
+    store = MemoryStore()
+    with store.writer():
+        for task, n in per_task.items():
+            for i in range(n):
+                store.episodes.append(episode_factory(task=task, seed=10_000 + i, split="context"))
+    return store
 
 
 def test_refuses_without_enough_context_demonstrations(episode_factory):
-    store = MemoryStore()
-    with store.writer():
-        store.episodes.append(episode_factory(task="close-drawer", seed=10_000, split="context"))
+    store = _context_store(episode_factory, {"close-drawer": 1})
     with pytest.raises(RavlaError, match=r"context.demos_per_task.*'close-drawer' has 1 context"):
         evaluate(_ctx(store))
 
@@ -32,28 +40,21 @@ def test_refuses_without_enough_context_demonstrations(episode_factory):
 def test_short_context_skip_leaves_out_only_the_short_task(episode_factory):
     from ravla.evaluate.run import check_context
 
-    store = MemoryStore()
-    with store.writer():
-        for i in range(3):
-            store.episodes.append(episode_factory(task="close-drawer", seed=10_000 + i, split="context"))
-        store.episodes.append(episode_factory(task="press-pedal", seed=10_000, split="context"))
-    spec = load_spec(QUICKSTART, ["tasks.held_out=[close-drawer,press-pedal]", "context.demos_per_task=3",
-                                   "evaluate.short_context=skip"])
-    ctx = StageContext(spec, store, "evaluate")
+    store = _context_store(episode_factory, {"close-drawer": 3, "press-pedal": 1})
+    both = ("tasks.held_out=[close-drawer,press-pedal]", "context.demos_per_task=3")
+    ctx = _ctx(store, *both, "evaluate.short_context=skip")
     context, short = check_context(ctx, ctx.tasks("held_out"), [100_000])
     assert context == {"close-drawer": [0, 1, 2]}
     assert short == {"press-pedal": "1 of 3 context demonstrations"}
     # the default still refuses, naming the task and the way out
-    ctx = StageContext(load_spec(QUICKSTART, ["tasks.held_out=[close-drawer,press-pedal]", "context.demos_per_task=3"]), store, "evaluate")
+    ctx = _ctx(store, *both)
     with pytest.raises(RavlaError, match=r"'press-pedal' has 1 context.*short_context: skip"):
         check_context(ctx, ctx.tasks("held_out"), [100_000])
 
 
 def test_refuses_evaluation_seeds_that_a_stored_episode_used(episode_factory):
-    store = MemoryStore()
+    store = _context_store(episode_factory, {"close-drawer": 3})
     with store.writer():
-        for i in range(3):
-            store.episodes.append(episode_factory(task="close-drawer", seed=10_000 + i, split="context"))
         store.episodes.append(episode_factory(task="close-drawer", seed=100_001, split="context"))
     with pytest.raises(RavlaError, match="evaluation seed.*100001"):
         evaluate(_ctx(store))

@@ -15,6 +15,7 @@ import numpy as np
 
 GRIP_SITE = "gripper0_grip_site"  # what robosuite's OSC controller moves
 FINGER_PADS = ("gripper0_finger1_pad_collision", "gripper0_finger2_pad_collision")
+_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)  # box corners
 
 
 @dataclass(frozen=True)
@@ -136,16 +137,11 @@ class Scene:
 
     def box(self, name: str, *, body: int | None = None) -> Box:
         """Extent of an object's colliding geoms (visual-only geoms are ignored)."""
-        m, d = self.m, self.d
+        d = self.d
         b = self.body_id(name) if body is None else body
         geoms = self._body_geoms(b)
         geoms = geoms or self._subtree.get(b, [])
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-        pts = []
-        for g in geoms:
-            c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-            pts.append(d.geom_xpos[g] + (c + signs * h) @ d.geom_xmat[g].reshape(3, 3).T)
-        world = np.concatenate(pts)  # (8 n, 3)
+        world = np.concatenate([self._corners(g) for g in geoms])  # (8 n, 3)
         R, p = d.xmat[b].reshape(3, 3), d.xpos[b]
         local = (world - p) @ R
         llo, lhi = local.min(0), local.max(0)
@@ -172,6 +168,11 @@ class Scene:
                          1.0 if float(np.mean(ranges)) > 0 else -1.0)
         return None
 
+    def _corners(self, g: int) -> np.ndarray:
+        """The 8 world corners (8, 3) of geom ``g``'s bounding box, in its own frame."""
+        c, h = self.m.geom_aabb[g, :3], self.m.geom_aabb[g, 3:]
+        return self.d.geom_xpos[g] + (c + _SIGNS * h) @ self.d.geom_xmat[g].reshape(3, 3).T
+
     def _body_geoms(self, body: int) -> list[int]:
         m = self.m
         return [g for g in self._subtree.get(body, []) if m.geom_contype[g] or m.geom_conaffinity[g]]
@@ -189,13 +190,10 @@ class Scene:
         """A drawer's inside: its front wall's inner face as a coordinate along the direction the drawer
         opens toward, and the height of its floor's top. The floor is the drawer's flattest broad geom;
         the front wall, a thin geom taller than a handle standing at the floor's front edge."""
-        m, d = self.m, self.d
         _, out = self.handle(j)
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         boxes = []
         for g in self._body_geoms(j.body):
-            c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-            pts = d.geom_xpos[g] + (c + signs * h) @ d.geom_xmat[g].reshape(3, 3).T
+            pts = self._corners(g)
             boxes.append((pts.min(0), pts.max(0), pts @ out))
         flat = max(boxes, key=lambda b: (b[1][0] - b[0][0]) * (b[1][1] - b[0][1]) / (b[1][2] - b[0][2] + 1e-3))
         floor_along = flat[2].max()
@@ -208,14 +206,12 @@ class Scene:
     def handle_geom(self, name: str) -> tuple[int, np.ndarray]:
         """An object's handle: of its thin geoms (under 2 cm across one horizontal axis), the one whose
         centre is furthest from the object's origin. Returns the geom and its centre (3,)."""
-        m, d = self.m, self.d
+        d = self.d
         b = self.body_id(name)
         R, p = d.xmat[b].reshape(3, 3), d.xpos[b]
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         best, best_r, best_c = -1, -1.0, p
         for g in self._body_geoms(b):
-            c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-            pts = (d.geom_xpos[g] + (c + signs * h) @ d.geom_xmat[g].reshape(3, 3).T - p) @ R  # local corners
+            pts = (self._corners(g) - p) @ R  # local corners
             ext = pts.max(0) - pts.min(0)
             centre_local = (pts.max(0) + pts.min(0)) / 2
             r = float(np.linalg.norm(centre_local[:2]))
@@ -226,8 +222,7 @@ class Scene:
     def door_edge(self, j: Joint) -> tuple[np.ndarray, np.ndarray]:
         """A hinged door's free edge at mid height (3,) and the horizontal direction (3,) that closes it."""
         box = self.box("", body=j.body)
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-        corners = box.center + (signs * box.half) @ box.axes.T
+        corners = box.center + (_SIGNS * box.half) @ box.axes.T
         r = corners - j.anchor
         r_h = r - np.outer(r @ j.axis, j.axis)
         far = corners[int(np.argmax(np.linalg.norm(r_h, axis=1)))]
@@ -248,9 +243,8 @@ class Scene:
                 and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and not self._is_robot(g)]
         if not keep:
             return np.zeros((0, 3)), np.zeros((0, 3))
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         c, h = m.geom_aabb[keep, :3], m.geom_aabb[keep, 3:]  # (g, 3)
-        local = c[:, None] + signs[None] * h[:, None]  # (g, 8, 3)
+        local = c[:, None] + _SIGNS[None] * h[:, None]  # (g, 8, 3)
         world = d.geom_xpos[keep][:, None] + np.einsum("gij,gkj->gki", d.geom_xmat[keep].reshape(-1, 3, 3), local)
         return world.min(1), world.max(1)
 

@@ -31,6 +31,8 @@ ROT_SCALE = 0.5  # rad per unit action
 OPEN, CLOSE = -1.0, 1.0
 MAX_WIDTH = 0.075  # widest object the Panda's fingers close across (its stroke is 0.08 m)
 DOWN = np.array([0.0, 0.0, -1.0])
+WRIST_MARGIN = 0.05  # rad kept from the wrist joint's limits
+WRIST_SLACK = 0.3  # rad: a smaller turn against the limit is a correction, not worth turning the hand round
 
 
 def axis_angle(R: np.ndarray) -> np.ndarray:
@@ -81,7 +83,13 @@ class Motion:
         x = x / np.linalg.norm(x)
         if float(x @ R[:, 0]) < 0:
             x = -x
-        return np.column_stack([x, np.cross(z, x), z])
+        near, far = (np.column_stack([v, np.cross(z, v), z]) for v in (x, -x))
+        # The fingers are symmetric, so the nearer of the two frames is wanted — unless reaching it
+        # turns the wrist past its limit (the OSC then stalls there and drifts): then the other way.
+        q, lo, hi = self.s.wrist()
+        turn = float(axis_angle(near @ R.T) @ R[:, 2])  # ≈ the wrist joint's change
+        past = q + turn > hi - WRIST_MARGIN if turn > 0 else q + turn < lo + WRIST_MARGIN
+        return far if past and abs(turn) > WRIST_SLACK else near
 
     def rot_error(self) -> float:
         R = self.s.eef_mat()
@@ -105,6 +113,15 @@ class Motion:
         for _ in range(steps):
             yield self.action(hold)
         return True
+
+    def wait_still(self, speed: float = 0.05, steps: int = 60) -> Actions:
+        """Hold until no object moves faster than ``speed`` (m/s), so plans see where things rest."""
+        hold = self.s.eef()
+        for _ in range(steps):
+            if self.s.fastest_object() < speed:
+                return True
+            yield self.action(hold)
+        return False
 
     def wait(self, steps: int) -> Actions:
         hold = self.s.eef()
@@ -390,6 +407,7 @@ class LiberoExpert:
     def _skills(self) -> Generator[np.ndarray, None, None]:
         s = self.scene
         mo = self._motion = Motion(s)
+        yield from mo.wait_still()
         for pred in self.env.libero_task.goal:
             if self.env.holds(pred):
                 continue

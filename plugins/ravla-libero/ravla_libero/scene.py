@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 GRIP_SITE = "gripper0_grip_site"  # what robosuite's OSC controller moves
+WRIST_JOINT = "robot0_joint7"
 FINGER_PADS = ("gripper0_finger1_pad_collision", "gripper0_finger2_pad_collision")
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)  # box corners
 
@@ -84,6 +85,12 @@ class Scene:
         q = self.env.raw["robot0_gripper_qpos"]
         return float(q[0] - q[1])
 
+    def wrist(self) -> tuple[float, float, float]:
+        """The last arm joint (it turns the hand about its approach axis): position, lower, upper limit."""
+        j = self._id(mujoco.mjtObj.mjOBJ_JOINT, WRIST_JOINT)
+        lo, hi = self.m.jnt_range[j]
+        return float(self.d.qpos[self.m.jnt_qposadr[j]]), float(lo), float(hi)
+
     def robot_base(self) -> np.ndarray:
         return self.d.xpos[self._id(mujoco.mjtObj.mjOBJ_BODY, "robot0_base")].copy()
 
@@ -110,6 +117,18 @@ class Scene:
         if self.is_body(name):
             return self.d.xpos[self.body_id(name)].copy()
         return self.d.site_xpos[self._id(mujoco.mjtObj.mjOBJ_SITE, name)].copy()
+
+    def fastest_object(self) -> float:
+        """The largest linear speed (m/s) of a free object: some upstream init states start objects
+        inside one another, and they fly off before coming to rest."""
+        m, d = self.m, self.d
+        speed = 0.0
+        for b in self.rs.obj_body_id.values():
+            j = m.body_jntadr[b]
+            if j >= 0 and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                a = m.jnt_dofadr[j]
+                speed = max(speed, float(np.linalg.norm(d.qvel[a:a + 3])))
+        return speed
 
     def site_mat(self, name: str) -> np.ndarray:
         return self.d.site_xmat[self._id(mujoco.mjtObj.mjOBJ_SITE, name)].reshape(3, 3).copy()

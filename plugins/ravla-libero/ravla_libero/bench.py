@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Iterator
 from typing import Any, Optional
 
 import numpy as np
@@ -53,6 +54,38 @@ def expert_success(emb: Any, task: str, inits: int) -> dict[str, Any]:
             env.close()
     return {"task": task, "success": ok, "inits": inits, "mean_steps": round(float(np.mean(steps)), 1) if steps else None,
             "seconds": round(time.perf_counter() - t0, 1)}
+
+
+_WORKER_EMB: Any = None
+
+
+def _expert_success_in_worker(job: tuple[str, int]) -> dict[str, Any]:
+    """One task's expert success in a worker process (one physics-only embodiment per process)."""
+    global _WORKER_EMB
+    if _WORKER_EMB is None:
+        from ravla_libero.embodiment import Libero
+
+        _WORKER_EMB = Libero(Libero.Options(render=False, keep_envs=1))
+    return expert_success(_WORKER_EMB, *job)
+
+
+def expert_rows(tasks: list[str], inits: int, workers: int) -> Iterator[dict[str, Any]]:
+    """Each task's expert success, in ``tasks`` order, from ``workers`` processes."""
+    global _WORKER_EMB
+    if workers <= 1:
+        try:
+            for task in tasks:
+                yield _expert_success_in_worker((task, inits))
+        finally:
+            if _WORKER_EMB is not None:
+                _WORKER_EMB.close()
+                _WORKER_EMB = None
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        yield from pool.map(_expert_success_in_worker, [(t, inits) for t in tasks])
 
 
 def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
@@ -98,6 +131,8 @@ def register(app: typer.Typer) -> None:
         skip_speed: bool = typer.Option(False, help="Only the expert success table."),
         skip_experts: bool = typer.Option(False, help="Only the speed table."),
         pin: bool = typer.Option(True, help="Pin to one core (for per-core speed figures)."),
+        workers: int = typer.Option(1, min=1, help="Processes for the expert success (one task each at a time; "
+                                                   "speed figures are still taken in this process)."),
     ) -> None:
         """Scripted-expert success per LIBERO task (upstream init states) and steps/s, demos/hour."""
         from rich.console import Console
@@ -113,15 +148,15 @@ def register(app: typer.Typer) -> None:
                                   "machine": platform.processor() or platform.machine(), "inits": inits}
         t_start = time.perf_counter()
         if not skip_experts:
-            emb = Libero(Libero.Options(render=False, keep_envs=1))
+            groups = Libero(Libero.Options(render=False)).groups()
             rows, per_suite = [], {}
             for suite in names:
                 table = Table(title=f"{suite}: scripted expert on upstream init states 0..{inits - 1}")
                 for col in ("task", "success", "mean steps", "s"):
                     table.add_column(col, justify="left" if col == "task" else "right")
                 suite_rows = []
-                for task in emb.groups()[suite]:
-                    r = expert_success(emb, task, inits)
+                for r in expert_rows(groups[suite], inits, workers):
+                    task = r["task"]
                     suite_rows.append(r)
                     console.print(f"{task}: {r['success']}/{r['inits']} in {r['seconds']} s", highlight=False)
                     table.add_row(task.split(".", 1)[1], f"{r['success']}/{r['inits']}", str(r["mean_steps"]),
@@ -131,7 +166,6 @@ def register(app: typer.Typer) -> None:
                 table.add_row("[bold]suite average", f"{rate:.0%}", "", "")
                 console.print(table)
                 rows += suite_rows
-            emb.close()
             result.update(experts=rows, suite_success=per_suite)
         if not skip_speed:
             table = Table(title=f"LIBERO speed, one core ({pinned}), two cameras {image_size}x{image_size}")

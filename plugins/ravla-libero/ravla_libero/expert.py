@@ -31,6 +31,7 @@ ROT_SCALE = 0.5  # rad per unit action
 OPEN, CLOSE = -1.0, 1.0
 MAX_WIDTH = 0.075  # widest object the Panda's fingers close across (its stroke is 0.08 m)
 DOWN = np.array([0.0, 0.0, -1.0])
+CLOSE_TILT = np.radians(45)  # fingers pointing into the cabinet and this far down, to push a drawer shut
 WRIST_MARGIN = 0.05  # rad kept from the wrist joint's limits
 WRIST_SLACK = 0.3  # rad: a smaller turn against the limit is a correction, not worth turning the hand round
 
@@ -203,15 +204,16 @@ def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
     return candidates[best][1], candidates[best][2]
 
 
-def place_target(s: Scene, obj: str, target: str, relation: str) -> tuple[np.ndarray, float]:
+def place_target(s: Scene, obj: str, target: str, relation: str,
+                 slot: tuple[int, int] = (0, 1)) -> tuple[np.ndarray, float]:
     """Where the held object's reference point (its body origin in xy) goes: (xy point (3,), release z of
-    the object's bottom)."""
+    the object's bottom). ``slot`` (k, n): the goal puts n objects on this target and this is the k-th."""
     if s.is_body(target):
         b = s.box(target)
         return s.pos(target), b.top + 0.01
     p, half = s.pos(target), s.site_half(target)
     if relation == "on" and min(half[0], half[1]) > 0.05:
-        p = free_spot(s, target, p, half)
+        p = side_by_side(s, obj, target, p, half, slot) if slot[1] > 1 else free_spot(s, target, p, half)
     if relation == "in":
         j = s.joint(target)
         if j is not None:  # a drawer's inside: just behind its front, dropped from 2.5 cm over its floor
@@ -221,6 +223,19 @@ def place_target(s: Scene, obj: str, target: str, relation: str) -> tuple[np.nda
             return p + out * (along - r - 0.012 - float(p @ out)), floor_top + 0.025
         return p, p[2] + half[2] + 0.02  # drop into the region from just above its top
     return p, p[2] + half[2] + 0.01
+
+
+def side_by_side(s: Scene, obj: str, site: str, centre: np.ndarray, half: np.ndarray,
+                 slot: tuple[int, int]) -> np.ndarray:
+    """The k-th of n evenly spaced spots across a large region (both moka pots on one stove), along the
+    region's axis nearest the held object's narrow side, so neighbours stand side by side."""
+    k, n = slot
+    R, b = s.site_mat(site), s.box(obj)
+    narrow = horizontal(b.axes[:, int(np.argmin(b.half[:2]))])
+    i = int(np.argmax(np.abs(R[:, :2].T @ narrow)))  # the region axis the objects line up along
+    margin = min(0.025, half[i] / 2)
+    t = (k / (n - 1) - 0.5) * 2 * (half[i] - margin)
+    return centre + R[:, i] * t
 
 
 def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -238,7 +253,8 @@ def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.n
     return max(pts, key=lambda q: (min(np.linalg.norm((q - o)[:2]) for o in others), -np.linalg.norm(q - centre)))
 
 
-def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str) -> Actions:
+def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str,
+               slot: tuple[int, int] = (0, 1)) -> Actions:
     grasp, axis = grasp_plan(s, obj)
     start_top = s.box(obj).top
     mo.set_axis(axis)
@@ -251,7 +267,7 @@ def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str) -> Ac
     yield from mo.go(above, tol=0.01, steps=40)
     yield from mo.go(grasp, tol=0.006, steps=40, gain=10.0, max_speed=0.5)
     yield from mo.set_grip(CLOSE, steps=12)
-    goal_xy, release_bottom = place_target(s, obj, target, relation)
+    goal_xy, release_bottom = place_target(s, obj, target, relation, slot)
     # Carry high enough that the object clears its start and the target by 5 cm.
     hang = s.eef()[2] - s.box(obj).bottom
     safe = max(start_top, release_bottom) + 0.05 + hang
@@ -303,15 +319,16 @@ def open_close(s: Scene, mo: Motion, region: str, want_open: bool) -> Actions:
         mo.set_axis(out)  # the vertical finger axis turned down with the hand: the shortest rotation
         yield from mo.go(s.eef() + np.array([0, 0, 0.08]), tol=0.03, steps=40, rot_tol=0.2)
         return holds()
-    # Close: fingers shut, pointing into the cabinet at the handle's height, spread along the face
-    # (pointing down, the palm would catch the handle of the drawer above).
+    # Close: fingers shut, spread along the face, pointing into the cabinet and 45° down at the handle's
+    # height (straight down, the palm would catch the handle of the drawer above; level, the wrist
+    # swings into what stands beside the cabinet — KITCHEN_SCENE4's wine rack).
     yield from mo.set_grip(CLOSE, steps=2)
     side = np.cross(out, [0, 0, 1.0])
     mo.set_axis(side)
-    pre = handle + out * 0.12
+    pre = handle + out * 0.07  # tilted, the fingertips reach the handle first: no need to start further out
     yield from mo.go(np.array([*s.eef()[:2], max(s.eef()[2], pre[2] + 0.08)]), tol=0.03, steps=30)
     yield from mo.go(pre + np.array([0, 0, 0.08]), tol=0.02, steps=60)
-    mo.approach = -out
+    mo.approach = -out + DOWN * np.tan(CLOSE_TILT)
     yield from mo.go(pre, tol=0.01, steps=60, rot_tol=0.1)
     for _ in range(80):
         if holds():
@@ -408,7 +425,10 @@ class LiberoExpert:
         s = self.scene
         mo = self._motion = Motion(s)
         yield from mo.wait_still()
-        for pred in self.env.libero_task.goal:
+        goal = self.env.libero_task.goal
+        for pred in goal:
+            sharing = [p for p in goal if p[0] == pred[0] and len(p) == 3 and p[2] == pred[-1]]
+            slot = (sharing.index(pred), len(sharing)) if pred in sharing else (0, 1)
             if self.env.holds(pred):
                 continue
             name = pred[0]
@@ -417,7 +437,7 @@ class LiberoExpert:
             elif name in ("on", "in"):
                 if name == "in" and s.joint(pred[2]) is not None and not self.env.holds(("open", pred[2])):
                     yield from open_close(s, mo, pred[2], True)  # "open the top drawer and put the bowl inside"
-                yield from pick_place(s, mo, pred[1], pred[2], name)
+                yield from pick_place(s, mo, pred[1], pred[2], name, slot)
             elif name in ("open", "close"):
                 yield from open_close(s, mo, pred[1], name == "open")
             elif name == "turnon":

@@ -12,9 +12,21 @@ CASES = [  # (task, upstream init state) — one per suite
     ("libero_10.LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket", 0),
 ]
 
+HARD = [  # (task, init state): each failed before the expert learnt what its comment says
+    # the second grasp's nearer finger frame is past the wrist joint's limit: turn the other way round
+    ("libero_10.LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket", 3),
+    # the init state starts the milk inside the table; it flies off and lands by the cream cheese
+    ("libero_10.LIVING_ROOM_SCENE2_put_both_the_cream_cheese_box_and_the_butter_in_the_basket", 0),
+    # two moka pots on one stove: side by side, not the second onto the first
+    ("libero_10.KITCHEN_SCENE8_put_both_moka_pots_on_the_stove", 0),
+    # push the drawer shut tilted down, the wrist clear of the wine rack beside the cabinet
+    ("libero_10.KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it", 0),
+]
+
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task,init", CASES, ids=[c[0].split(".")[0] for c in CASES])
+@pytest.mark.parametrize("task,init", CASES + HARD, ids=[c[0].split(".")[0] for c in CASES]
+                         + [c[0].split(".")[1][:24] for c in HARD])
 def test_expert_succeeds(physics, task, init):
     env = physics.make_env(task, SEED_BASE["eval"] + init)
     obs = env.reset()
@@ -55,3 +67,15 @@ def test_expert_puts_a_bowl_upright_inside_an_open_drawer(physics):
     env.close()
     assert held
     assert up[2] > 0.95
+
+
+@pytest.mark.slow
+def test_bench_expert_rows_from_worker_processes_keep_task_order():
+    """``ravla bench libero --workers 2``: each task in its own process, rows in the tasks' order."""
+    from ravla_libero.bench import expert_rows
+
+    tasks = ["libero_goal.turn_on_the_stove", "libero_goal.open_the_middle_drawer_of_the_cabinet"]
+    rows = list(expert_rows(tasks, 1, workers=2))
+    assert [r["task"] for r in rows] == tasks
+    assert [r["success"] for r in rows] == [1, 1]
+    assert all(r["mean_steps"] > 0 for r in rows)

@@ -32,6 +32,8 @@ OPEN, CLOSE = -1.0, 1.0
 MAX_WIDTH = 0.075  # widest object the Panda's fingers close across (its stroke is 0.08 m)
 DOWN = np.array([0.0, 0.0, -1.0])
 CLOSE_TILT = np.radians(45)  # fingers pointing into the cabinet and this far down, to push a drawer shut
+GRASP_TRIES = 2
+DRAWER_GAP = 0.012  # m between a dropped object and a drawer's front wall
 WRIST_MARGIN = 0.05  # rad kept from the wrist joint's limits
 WRIST_SLACK = 0.3  # rad: a smaller turn against the limit is a correction, not worth turning the hand round
 
@@ -220,7 +222,7 @@ def place_target(s: Scene, obj: str, target: str, relation: str,
             along, floor_top = s.drawer_inside(j)
             _, out = s.handle(j)
             r = float(max(s.box(obj).half[:2]))
-            return p + out * (along - r - 0.012 - float(p @ out)), floor_top + 0.025
+            return p + out * (along - r - DRAWER_GAP - float(p @ out)), floor_top + 0.025
         return p, p[2] + half[2] + 0.02  # drop into the region from just above its top
     return p, p[2] + half[2] + 0.01
 
@@ -255,23 +257,28 @@ def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.n
 
 def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str,
                slot: tuple[int, int] = (0, 1)) -> Actions:
-    grasp, axis = grasp_plan(s, obj)
-    start_top = s.box(obj).top
-    mo.set_axis(axis)
-    mo.approach = DOWN.copy()
-    yield from mo.set_grip(OPEN, steps=2)
-    above = grasp + np.array([0, 0, 0.10])
-    transit = max(s.eef()[2], above[2])  # travel no lower than we are: clear of opened drawers
-    yield from mo.go(np.array([*s.eef()[:2], transit]), tol=0.03, steps=30)
-    yield from mo.go(np.array([*above[:2], transit]), tol=0.02, steps=80)
-    yield from mo.go(above, tol=0.01, steps=40)
-    yield from mo.go(grasp, tol=0.006, steps=40, gain=10.0, max_speed=0.5)
-    yield from mo.set_grip(CLOSE, steps=12)
-    goal_xy, release_bottom = place_target(s, obj, target, relation, slot)
-    # Carry high enough that the object clears its start and the target by 5 cm.
-    hang = s.eef()[2] - s.box(obj).bottom
-    safe = max(start_top, release_bottom) + 0.05 + hang
-    yield from mo.go(np.array([*s.eef()[:2], safe]), tol=0.02, steps=40, max_speed=0.6)
+    start_top, start_bottom = s.box(obj).top, s.box(obj).bottom
+    for attempt in range(GRASP_TRIES):  # a light bowl's rim can slip out from between the pads: again
+        grasp, axis = grasp_plan(s, obj)
+        mo.set_axis(axis)
+        mo.approach = DOWN.copy()
+        yield from mo.set_grip(OPEN, steps=2)
+        above = grasp + np.array([0, 0, 0.10])
+        transit = max(s.eef()[2], above[2])  # travel no lower than we are: clear of opened drawers
+        yield from mo.go(np.array([*s.eef()[:2], transit]), tol=0.03, steps=30)
+        yield from mo.go(np.array([*above[:2], transit]), tol=0.02, steps=80)
+        yield from mo.go(above, tol=0.01, steps=40)
+        yield from mo.go(grasp, tol=0.006, steps=40, gain=10.0, max_speed=0.5)
+        yield from mo.set_grip(CLOSE, steps=12)
+        goal_xy, release_bottom = place_target(s, obj, target, relation, slot)
+        # Carry high enough that the object clears its start and the target by 5 cm.
+        hang = s.eef()[2] - s.box(obj).bottom
+        safe = max(start_top, release_bottom) + 0.05 + hang
+        yield from mo.go(np.array([*s.eef()[:2], safe]), tol=0.02, steps=40, max_speed=0.6)
+        if s.box(obj).bottom - start_bottom > 0.02 or attempt == GRASP_TRIES - 1:
+            break
+        log.info("%s did not come up with the hand (attempt %d): trying again", obj, attempt + 1)
+        yield from mo.set_grip(OPEN, steps=8)
     j = s.joint(target) if relation == "in" else None
     if j is not None:  # into a drawer: carry the object over its walls
         safe = max(safe, s.box("", body=j.body).top + 0.03 + hang)

@@ -21,12 +21,14 @@ HARD = [  # (task, init state): each failed before the expert learnt what its co
     ("libero_10.KITCHEN_SCENE8_put_both_moka_pots_on_the_stove", 0),
     # push the drawer shut tilted down, the wrist clear of the wine rack beside the cabinet
     ("libero_10.KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it", 0),
+    # the bowl's rim slips out from between the pads: it did not come up with the hand, so grasp again
+    ("libero_10.KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it", 6),
 ]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task,init", CASES + HARD, ids=[c[0].split(".")[0] for c in CASES]
-                         + [c[0].split(".")[1][:24] for c in HARD])
+                         + [f"{c[0].split('.')[1][:24]}-{c[1]}" for c in HARD])
 def test_expert_succeeds(physics, task, init):
     env = physics.make_env(task, SEED_BASE["eval"] + init)
     obs = env.reset()

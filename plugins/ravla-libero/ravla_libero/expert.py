@@ -241,8 +241,8 @@ def side_by_side(s: Scene, obj: str, site: str, centre: np.ndarray, half: np.nda
 
 
 def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """The point of a large region (a stove's cook region) furthest from objects already on it, so a
-    second moka pot goes beside the first; the centre when the region is empty."""
+    """The point of a large region (a stove's cook region) furthest from objects already on it; the
+    centre when the region is empty."""
     R = s.site_mat(site)
     others = [s.pos(o) for o in s.rs.objects_dict
               if np.all(np.abs(R.T @ (s.pos(o) - centre))[:2] < half[:2]) and s.box(o).bottom < centre[2] + 0.1]

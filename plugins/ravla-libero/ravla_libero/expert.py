@@ -257,7 +257,7 @@ def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.n
 
 def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str,
                slot: tuple[int, int] = (0, 1)) -> Actions:
-    start_top, start_bottom = s.box(obj).top, s.box(obj).bottom
+    start = s.box(obj)
     for attempt in range(GRASP_TRIES):  # a light bowl's rim can slip out from between the pads: again
         grasp, axis = grasp_plan(s, obj)
         mo.set_axis(axis)
@@ -273,9 +273,9 @@ def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str,
         goal_xy, release_bottom = place_target(s, obj, target, relation, slot)
         # Carry high enough that the object clears its start and the target by 5 cm.
         hang = s.eef()[2] - s.box(obj).bottom
-        safe = max(start_top, release_bottom) + 0.05 + hang
+        safe = max(start.top, release_bottom) + 0.05 + hang
         yield from mo.go(np.array([*s.eef()[:2], safe]), tol=0.02, steps=40, max_speed=0.6)
-        if s.box(obj).bottom - start_bottom > 0.02 or attempt == GRASP_TRIES - 1:
+        if s.box(obj).bottom - start.bottom > 0.02 or attempt == GRASP_TRIES - 1:
             break
         log.info("%s did not come up with the hand (attempt %d): trying again", obj, attempt + 1)
         yield from mo.set_grip(OPEN, steps=8)

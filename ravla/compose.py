@@ -143,7 +143,13 @@ def _input_hash(spec: Spec, store: Store, stage: StageDef) -> dict[str, str]:
 
 
 def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str]) -> str:
-    payload = {"spec": spec.section_hash(*stage.sections), "inputs": inputs, "version": __version__}
+    payload: dict[str, Any] = {"spec": spec.section_hash(*stage.sections), "inputs": inputs, "version": __version__}
+    if "embodiment" in stage.sections:
+        from ravla.embodiment import data_version
+
+        version = data_version(spec.embodiment.kind)
+        if version is not None:  # absent for embodiments that set none: their hashes stay as they were
+            payload["embodiment_data_version"] = version
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 

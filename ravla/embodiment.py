@@ -9,6 +9,12 @@ Observation, one dict per control step::
     {"images": {camera: uint8 (H, W, 3)}, "state": float32 (state_dim,), "instruction": str}
 
 Action: float32 (action_dim,), in the embodiment's own units (e.g. end-effector delta + gripper).
+
+An embodiment class may set ``data_version`` (a string): the version of what its demonstrations
+and rollouts depend on beyond its options — its scripted experts, task layouts and episode
+limits. Bumping it changes the hashes of the stages that read the embodiment (collect, pretrain,
+evaluate), and a store collected under another version is refused by ``collect`` with the two
+versions named, rather than mixed with new episodes.
 """
 
 from __future__ import annotations
@@ -67,6 +73,8 @@ class Env(Protocol):
 
     Optional: ``step_blind(action) -> None``, the same step without producing an observation (no
     rendering); the evaluation uses it for the steps inside a chunk whose observation it never reads.
+    Optional: ``layout() -> float array (L,)``, privileged numbers that make this instance (object
+    and goal poses); ``ravla bench env`` matches demonstrations by it for its replay reference.
     """
 
     task: TaskInfo
@@ -116,3 +124,11 @@ def resolve_tasks(embodiment: Embodiment, names: list[str], *, where: str) -> li
             raise RavlaError(f"unknown task or group '{name}'; groups | tasks: {choices}", where=f"{where}[{i}]")
         out.extend(t for t in members if t not in out)
     return out
+
+
+def data_version(kind: str) -> str | None:
+    """The ``data_version`` of the installed embodiment ``kind`` (None when it sets none)."""
+    from ravla.registry import registry
+
+    version = getattr(registry().get("embodiments", kind, where="embodiment.kind"), "data_version", None)
+    return None if version is None else str(version)

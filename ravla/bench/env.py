@@ -7,7 +7,13 @@ For each task (any embodiment, built through the registry):
   cameras). Actions come from the task's expert, so contacts are those of real demonstrations;
   only ``env.step`` is timed.
 - expert success over ``--expert-seeds`` seeds (physics only: rendering does not change the
-  physics), with the mean episode length.
+  physics), with the mean, shortest and longest episode.
+- the ``replay`` reference: for each seed, the actions of the nearest other successful
+  demonstration of the same task, replayed open-loop from this seed's start. "Nearest" is by
+  initial state: the robot's state at step 0 and, when the environment offers it, its privileged
+  ``layout()`` (the poses that define the task instance), each dimension scaled by its spread
+  over the seeds. It says how far copying one demonstration gets on a new instance; a twin where
+  it gets as far as the expert cannot tell retrieval-guided policies from replay.
 - demonstrations per minute: successful rendered rollouts through the ``scripted`` source's
   rollout, building and resetting environments included.
 
@@ -24,6 +30,8 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
@@ -86,6 +94,75 @@ def _time_steps(emb: Any, task: str, steps: int, render: bool, seed0: int) -> tu
     return spent, cpu, done
 
 
+@dataclass
+class Demo:
+    seed: int
+    start: np.ndarray  # (S,) the robot's state at step 0, then the environment's layout() if it has one
+    actions: np.ndarray  # (T, action_dim) the expert's actions
+    success: bool
+
+
+def _start(env: Any, obs: dict[str, Any]) -> np.ndarray:
+    layout = getattr(env, "layout", None)
+    extra = np.asarray(layout(), dtype=np.float64).reshape(-1) if callable(layout) else np.zeros(0)
+    return np.concatenate([np.asarray(obs["state"], dtype=np.float64).reshape(-1), extra])
+
+
+def expert_demos(emb: Any, task: str, seeds: Iterable[int]) -> list[Demo]:
+    """The expert's physics-only rollout at each seed, with the start it began from."""
+    from ravla.data.scripted import rollout
+
+    out = []
+    for seed in seeds:
+        env = emb.make_env(task, seed, render=False)
+        try:
+            start = _start(env, env.reset())
+            data, success = rollout(env, emb.expert(env))
+        finally:
+            env.close()
+        out.append(Demo(seed, start, data["action"], bool(success)))
+    return out
+
+
+def nearest_other(demos: list[Demo]) -> list[int | None]:
+    """For each demo, the index of the nearest other successful one by start (each dimension
+    divided by its standard deviation over ``demos``), or None when there is none."""
+    if not demos:
+        return []
+    starts = np.stack([d.start for d in demos])
+    scale = starts.std(axis=0)
+    z = starts / np.where(scale > 1e-9, scale, 1.0)
+    dist = np.linalg.norm(z[:, None] - z[None], axis=-1)
+    ok = np.array([d.success for d in demos])
+    dist[:, ~ok] = np.inf
+    np.fill_diagonal(dist, np.inf)
+    return [int(j) if np.isfinite(dist[i, j]) else None for i, j in enumerate(dist.argmin(axis=1))]
+
+
+def replay(emb: Any, task: str, seed: int, actions: np.ndarray) -> bool:
+    """Whether ``actions`` (T, action_dim), sent open-loop from ``seed``'s start, reach success."""
+    env = emb.make_env(task, seed, render=False)
+    try:
+        env.reset()
+        for a in actions:
+            env.step(a)
+            if env.success():
+                return True
+        return False
+    finally:
+        env.close()
+
+
+def replay_reference(emb: Any, task: str, demos: list[Demo]) -> tuple[int, int]:
+    """(successes, trials) of replaying each seed's nearest other demonstration open-loop."""
+    wins, trials = 0, 0
+    for d, j in zip(demos, nearest_other(demos)):
+        if j is not None:
+            trials += 1
+            wins += replay(emb, task, d.seed, demos[j].actions)
+    return wins, trials
+
+
 def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int,
             seed_base: int = 0) -> dict[str, Any]:
     from ravla.data.scripted import rollout
@@ -97,18 +174,13 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
         r["steps_per_s_rendered"], r["steps_per_cpu_s_rendered"] = round(n / s, 1), round(n / c, 1)
         s, c, n = _time_steps(emb, task, steps, False, seed_base)
         r["steps_per_s_physics"], r["steps_per_cpu_s_physics"] = round(n / s, 1), round(n / c, 1)
-        ok, lengths = 0, []
-        for seed in range(seed_base, seed_base + expert_seeds):
-            env = emb.make_env(task, seed, render=False)
-            try:
-                data, success = rollout(env, emb.expert(env))
-            finally:
-                env.close()
-            ok += success
-            lengths.append(len(data["action"]))
-        r["expert_success"] = ok
+        runs = expert_demos(emb, task, range(seed_base, seed_base + expert_seeds))
+        lengths = [len(d.actions) for d in runs]
+        r["expert_success"] = sum(d.success for d in runs)
         r["expert_seeds"] = expert_seeds
         r["mean_steps"] = round(float(np.mean(lengths)), 1) if lengths else 0.0
+        r["min_steps"], r["max_steps"] = (min(lengths), max(lengths)) if lengths else (0, 0)
+        r["replay_success"], r["replay_trials"] = replay_reference(emb, task, runs)
         t0, c0, kept, seed = time.perf_counter(), time.process_time(), 0, seed_base
         while kept < demos and seed < seed_base + 3 * demos:
             env = emb.make_env(task, seed, render=True)
@@ -128,6 +200,7 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
                                        "steps_per_cpu_s_physics")}
     summary.update({
         "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
+        "replay_success_max": max((r["replay_success"] / max(r["replay_trials"], 1) for r in rows), default=0.0),
         "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
         "demos_per_cpu_min": round(float(np.mean([r["demos_per_cpu_min"] for r in rows])), 1) if rows else 0.0,
     })
@@ -163,17 +236,20 @@ def register(app: typer.Typer) -> None:
         table = Table(title=f"ravla bench env: {embodiment}, {len(spec.cameras)} cameras {h}x{w}, one core "
                             f"({pinned}, MUJOCO_GL={result['mujoco_gl']})")
         for col in ("task", "steps/s rendered (wall | cpu)", "steps/s physics (wall | cpu)", "expert success",
-                    "mean steps", "demos/min (wall | cpu)"):
+                    "steps mean (min-max)", "replay success", "demos/min (wall | cpu)"):
             table.add_column(col, justify="left" if col == "task" else "right")
         for r in result["tasks"]:
             table.add_row(r["task"], f"{r['steps_per_s_rendered']} | {r['steps_per_cpu_s_rendered']}",
                           f"{r['steps_per_s_physics']} | {r['steps_per_cpu_s_physics']}",
-                          f"{r['expert_success']}/{r['expert_seeds']}", str(r["mean_steps"]),
+                          f"{r['expert_success']}/{r['expert_seeds']}",
+                          f"{r['mean_steps']} ({r['min_steps']}-{r['max_steps']})",
+                          f"{r['replay_success']}/{r['replay_trials']}",
                           f"{r['demos_per_min']} | {r['demos_per_cpu_min']}")
         s = result["summary"]
         table.add_row("[bold]all", f"{s['steps_per_s_rendered']} | {s['steps_per_cpu_s_rendered']}",
                       f"{s['steps_per_s_physics']} | {s['steps_per_cpu_s_physics']}",
-                      f"min {s['expert_success_min']:.0%}", "", f"{s['demos_per_min']} | {s['demos_per_cpu_min']}")
+                      f"min {s['expert_success_min']:.0%}", "", f"max {s['replay_success_max']:.0%}",
+                      f"{s['demos_per_min']} | {s['demos_per_cpu_min']}")
         console = Console(width=132)
         console.print(table)
         typer.echo(json.dumps(result))

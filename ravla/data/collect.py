@@ -21,17 +21,39 @@ from typing import Any
 
 from ravla.compose import StageContext
 from ravla.data.normalize import compute_stats
-from ravla.embodiment import SEED_BASE
+from ravla.embodiment import SEED_BASE, data_version
 from ravla.errors import RavlaError
 from ravla.registry import registry
 
 log = logging.getLogger(__name__)
 
 
-def _origin(ctx: StageContext) -> str:
+def _origin(ctx: StageContext) -> tuple[str, str | None]:
+    """The hash of what made the episodes (embodiment options, its data version, the source kind),
+    and the embodiment's data version on its own."""
     spec = ctx.spec
-    d = {"embodiment": spec.embodiment.dump(), "source": spec.source.kind}
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+    version = data_version(spec.embodiment.kind)
+    d: dict[str, Any] = {"embodiment": spec.embodiment.dump(), "source": spec.source.kind}
+    if version is not None:
+        d["data_version"] = version
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16], version
+
+
+def _refuse_other_origin(ctx: StageContext, origin: str, version: str | None) -> None:
+    manifest = ctx.store.manifest()
+    if manifest.get("episodes_origin") in (None, origin):
+        return
+    where = f"embodiment / source (store {getattr(ctx.store, 'path', 'memory')})"
+    stored = manifest.get("episodes_data_version")
+    if stored != version:
+        kind = ctx.spec.embodiment.kind
+        raise RavlaError(
+            f"the stored episodes were made by {kind} data version {stored or 'none (older)'}, this {kind} is "
+            f"data version {version or 'none'} (its experts or tasks changed); collect into another spec name, "
+            "or move the store's episodes.zarr away first", where=where)
+    raise RavlaError(
+        "the stored episodes were collected with another embodiment or source; use another spec "
+        "name, or move the store's episodes.zarr away first", where=where)
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -42,15 +64,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
         raise RavlaError(f"held-out task(s) {', '.join(leaked)} also in the training tasks", where="tasks")
     if not train:
         raise RavlaError("no training tasks", where="tasks.train")
-    origin = _origin(ctx)
+    origin, version = _origin(ctx)
     eps = store.episodes
-    if len(eps) and store.manifest().get("episodes_origin") not in (None, origin):
-        raise RavlaError(
-            "the stored episodes were collected with another embodiment or source; use another spec "
-            "name, or move the store's episodes.zarr away first",
-            where=f"embodiment / source (store {getattr(store, 'path', 'memory')})",
-        )
-    store.update_manifest(episodes_origin=origin)
+    if len(eps):
+        _refuse_other_origin(ctx, origin, version)
+    store.update_manifest(episodes_origin=origin, episodes_data_version=version)
     source = registry().build("sources", spec.source, embodiment=ctx.embodiment())
     per_task = getattr(source.options, "demos_per_task", None)
     have = Counter((m.task, m.split) for m in eps.metas())

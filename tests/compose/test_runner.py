@@ -87,3 +87,23 @@ def test_a_held_out_task_in_training_data_is_refused(tmp_path):
     ctx = StageContext(load(tmp_path), ravla.open_store(load(tmp_path)), "pretrain")
     with pytest.raises(RavlaError, match="held-out task\\(s\\) close-drawer in the input of training stage 'pretrain'"):
         ctx.check_no_leak(["stack-box", "close-drawer"])
+
+
+def test_a_new_embodiment_data_version_reruns_collect_and_refuses_the_old_episodes(tmp_path, monkeypatch):
+    from ravla.compose import STAGES, _input_hash, _stage_hash
+    from ravla.registry import registry
+
+    spec = load(tmp_path, train="press-button", held="press-pedal", overrides=["source.render=false"])
+    ravla.compose(spec, until="collect")
+    store = ravla.open_store(spec)
+    before = {s.name: _stage_hash(spec, s, _input_hash(spec, store, s)) for s in STAGES}
+    n = len(store.episodes)
+    monkeypatch.setattr(registry().get("embodiments", "ur5e"), "data_version", "99")
+    after = {s.name: _stage_hash(spec, s, _input_hash(spec, store, s)) for s in STAGES}
+    # the stages that read the embodiment no longer match; the others only through their inputs
+    reading = {"collect", "pretrain", "evaluate"}
+    assert {k for k in reading if before[k] != after[k]} == reading
+    assert before["fit-retriever"] == after["fit-retriever"] and before["report"] == after["report"]
+    with pytest.raises(RavlaError, match="made by ur5e data version 2, this ur5e is data version 99"):
+        ravla.compose(spec, until="collect")
+    assert len(ravla.open_store(spec).episodes) == n  # nothing stored was touched

@@ -33,7 +33,7 @@ def expert_successes(emb, task, seeds, max_steps):
 def test_expert_replay_reaches_expert_rate_and_zeros_reach_none(tmp_path):
     reg = registry()
     emb = reg.build("embodiments", reg.options("embodiments", SECTION, where="embodiment"))
-    budget = 60
+    budget = 200  # the expert needs about 100 steps (teleoperation pace)
     want = {t: expert_successes(emb, t, SEEDS, budget) for t in TASKS}
     ev = EvaluateSpec(trials_per_task=len(SEEDS), workers=2, max_steps=budget, replan_every=8)
     out = evaluate_methods([("expert", ExpertPolicy, {"kind": "expert", "k": None}),

@@ -32,12 +32,20 @@ CAMERAS = ("agentview", "wrist")
 
 
 class UR5e:
+    # what demonstrations and rollouts depend on beyond the options (ravla.embodiment.data_version):
+    # 1 the first twin (10-35-step experts); 2 experts at teleoperation pace, wider layouts and start poses
+    data_version = "2"
+
     class Options(PluginOptions):
         backend: Literal["sim", "rtde"] = "sim"
         image_size: int = Field(96, ge=16, le=512)  # square images; 96 keeps the twin >= 100 steps/s on one core
         cameras: list[str] = Field(default_factory=lambda: list(CAMERAS))  # third-person "agentview", "wrist"
         # the twin's options (ignored by the rtde backend)
-        init_joint_noise: float = Field(0.06, ge=0, le=0.3)  # rad, std of the per-seed home-pose perturbation
+        init_joint_noise: float = Field(0.06, ge=0, le=0.3)  # rad, std of the per-seed start-pose perturbation
+        # the box the start TCP is drawn from (m, task frame) and the tool's yaw half-range (rad)
+        init_tcp_low: tuple[float, float, float] = (0.30, -0.20, 0.22)
+        init_tcp_high: tuple[float, float, float] = (0.50, 0.20, 0.40)
+        init_yaw: float = Field(0.5, ge=0, le=1.5)
         # the real arm's options are read by ravla_ur5e.rtde (robot address etc.)
         rtde: dict[str, Any] = Field(default_factory=dict)
 
@@ -86,9 +94,11 @@ class UR5e:
 
         if task not in TASKS:
             raise RavlaError(f"unknown ur5e task '{task}'; tasks: {', '.join(TASKS)}", where="tasks")
+        o = self.options
         e = sim_env.SimEnv(TASKS[task], seed, image_size=self.options.image_size,
                            cameras=tuple(self.options.cameras), render=render,
-                           init_joint_noise=self.options.init_joint_noise)
+                           init_joint_noise=self.options.init_joint_noise,
+                           init_tcp=(o.init_tcp_low, o.init_tcp_high, o.init_yaw))
         return e
 
     def expert(self, env: Env) -> Expert:

@@ -34,7 +34,7 @@ from ravla_ur5e.scene import SUBSTEPS, Scene
 import mujoco  # noqa: E402  (after ravla_ur5e.scene chose MUJOCO_GL)
 
 from ravla_ur5e.ik import TcpIK  # noqa: E402
-from ravla_ur5e.rotation import mat_to_rotvec, rotvec_to_mat  # noqa: E402
+from ravla_ur5e.rotation import mat_to_rotvec, rotvec_to_mat, yaw_mat  # noqa: E402
 
 if TYPE_CHECKING:
     from ravla_ur5e.tasks import TaskDef
@@ -46,6 +46,9 @@ MAX_DROT = 0.5  # rad per step
 FINGER_SPEED = 0.1  # m/s per finger set-point (the 2F-85 closes at 20-150 mm/s)
 FINGER_STEP = FINGER_SPEED / 10.0  # m per 10 Hz control step
 TRACK_TOL = 0.01  # m: within this of the last target, the next delta adds to that target
+# where a seed's episode starts: TCP box low, high (m, task frame) and the tool's yaw half-range (rad),
+# wide enough that one demonstration's actions replayed from another start miss (bench env's replay)
+INIT_TCP = ((0.30, -0.20, 0.22), (0.50, 0.20, 0.40), 0.5)
 # TCP target box, m (task frame); the lowest TCP puts the fingertips on the table
 WORKSPACE = np.array([[0.15, -0.55, 0.015], [0.9, 0.55, 0.6]])
 STATE_NAMES = (*(f"q_{j}" for j in robot.JOINT_NAMES), "tcp_x", "tcp_y", "tcp_z", "tcp_rx", "tcp_ry", "tcp_rz",
@@ -57,7 +60,8 @@ class SimEnv:
     """One (task, seed): the scene, objects and arm perturbation are fixed by the seed."""
 
     def __init__(self, task: "TaskDef", seed: int, *, image_size: int, cameras: tuple[str, ...],
-                 render: bool = True, init_joint_noise: float = 0.06):
+                 render: bool = True, init_joint_noise: float = 0.06,
+                 init_tcp: tuple[tuple[float, float, float], tuple[float, float, float], float] = INIT_TCP):
         self.taskdef = task
         self.task: TaskInfo = task.info
         self.seed = seed
@@ -65,8 +69,9 @@ class SimEnv:
         self.image_size = image_size
         rng = np.random.default_rng([seed, _task_number(task.info.id)])
         self.scene = Scene()
-        self.layout: dict[str, Any] = task.build(self.scene, rng)
-        self.q_init = np.asarray(robot.HOME) + rng.normal(0.0, init_joint_noise, 6)
+        self.built: dict[str, Any] = task.build(self.scene, rng)  # what the task's build returned
+        self.ik = TcpIK()
+        self.q_init = self._start_pose(rng, init_tcp, init_joint_noise)
         self.model = self.scene.compile(image_size)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -80,7 +85,6 @@ class SimEnv:
             g for g in range(m.ngeom)
             if m.body(m.geom_bodyid[g]).name in ("link4", "link5", "link6", "hand", "finger_l", "finger_r"))
         self.pad_geoms = (m.geom("pad_l").id, m.geom("pad_r").id)
-        self.ik = TcpIK()
         self._renderer = None
         if render:
             missing = [c for c in self.cameras if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0]
@@ -97,6 +101,18 @@ class SimEnv:
         self._geom_cache: dict[str, frozenset[int]] = {}
 
         self._reset_state()  # predicates are meaningful before the first reset too
+
+    def _start_pose(self, rng: np.random.Generator, init_tcp, noise: float) -> np.ndarray:
+        """Joint angles (6,) of this seed's start: the tool down at a TCP position drawn from the box
+        ``init_tcp[:2]`` turned by a yaw within +-``init_tcp[2]``, then every joint perturbed by
+        N(0, ``noise``) (which also tilts the tool a little)."""
+        low, high, yaw = init_tcp
+        pos = rng.uniform(low, high)
+        rot = yaw_mat(float(rng.uniform(-yaw, yaw))) @ robot.TOOL_DOWN
+        q = np.asarray(robot.HOME, dtype=float)
+        for _ in range(10):  # differential IK: a few calls converge from home across the start box
+            q = self.ik.solve(q, pos, rot)
+        return q + rng.normal(0.0, noise, 6)
 
     # -- the Env protocol ------------------------------------------------------------------------
     def reset(self) -> dict[str, Any]:
@@ -189,6 +205,12 @@ class SimEnv:
         return np.concatenate([self.data.qpos[self._arm_q], pos, r, [self.gripper_width()]]).astype(np.float32)
 
     # -- privileged state, for predicates and experts ---------------------------------------------
+    def layout(self) -> np.ndarray:
+        """float (4 per focus body): x, y, z and yaw of each body that makes this task instance (the
+        object and its goal, the drawer, the pedal can), as they are now; after ``reset`` the
+        instance's start. ``ravla bench env`` finds the nearest other demonstration by it."""
+        return np.array([v for b in self.taskdef.focus for v in (*self.body_pos(b), self.body_yaw(b))])
+
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         d = self.data
         return d.site_xpos[self._tcp].copy(), d.site_xmat[self._tcp].reshape(3, 3).copy()

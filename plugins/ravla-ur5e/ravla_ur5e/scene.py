@@ -110,13 +110,16 @@ class Scene:
             f'pos="0 0 0.0005" rgba="{COLOURS[colour]}" {VISUAL}/></body>')
 
     # -- articulated fixtures -------------------------------------------------------------------
-    def drawer(self, name: str, pos, opening: float, colour: str = "brown") -> None:
-        """A cabinet whose drawer slides out toward the robot (-x) by ``opening`` m (0..0.18).
+    def drawer(self, name: str, pos, opening: float, colour: str = "brown", base: float = 0.0) -> None:
+        """A cabinet whose drawer slides out toward the robot (-x) by ``opening`` m (0..0.18),
+        standing on a plinth ``base`` m high (0 for none).
 
         Joint ``<name>`` is the drawer's travel; the handle is a bar on top of the front plate.
         """
         c, d = COLOURS[colour], COLOURS["white"]
         hd, hw, hh = DRAWER_HALF
+        plinth = (f'<geom type="box" size="{hd} {hw} {base / 2:.4f}" pos="{pos[0]:.4f} {pos[1]:.4f} {base / 2:.4f}" '
+                  f'rgba="{COLOURS["grey"]}" {WORLD}/>') if base > 0 else ""
         cab = "".join([
             f'<geom type="box" size="{hd} {hw} 0.006" pos="0 0 {2 * hh - 0.006}" rgba="{c}" {WORLD}/>',
             f'<geom type="box" size="{hd} 0.006 {hh}" pos="0 {hw - 0.006} {hh}" rgba="{c}" {WORLD}/>',
@@ -134,7 +137,7 @@ class Scene:
             f'<geom name="{name}_handle" type="box" size="0.008 0.06 0.006" pos="{-hd + 0.008} 0 {HANDLE_Z}" rgba="{COLOURS["dark"]}" {FIXTURE}/>',
         ])
         self.bodies.append(
-            f'<body name="{name}_cabinet" pos="{pos[0]:.4f} {pos[1]:.4f} 0">{cab}'
+            f'{plinth}<body name="{name}_cabinet" pos="{pos[0]:.4f} {pos[1]:.4f} {base:.4f}">{cab}'
             f'<body name="{name}" pos="0 0 0"><inertial pos="0 0 0.04" mass="0.5" diaginertia="0.003 0.003 0.003"/>'
             f'<joint name="{name}" type="slide" axis="-1 0 0" range="0 0.18" damping="8" frictionloss="1" ref="0"/>'
             f"{tray}</body></body>")

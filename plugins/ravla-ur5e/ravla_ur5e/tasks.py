@@ -25,7 +25,8 @@ import numpy as np
 
 from ravla.embodiment import TaskInfo
 from ravla_ur5e.env import SimEnv
-from ravla_ur5e.expert import Phase, at, box_yaw, current_yaw, pick, place
+from ravla_ur5e.expert import (CONTACT, GRASP_HOLD, LIFT, NEAR, RELEASE_HOLD, STILL, Phase, at, box_yaw, current_yaw,
+                               pick, place)
 from ravla_ur5e.scene import DRAWER_FRONT_X, DRAWER_HALF, HANDLE_Z, Scene
 
 Build = Callable[[Scene, np.random.Generator], dict]
@@ -42,11 +43,12 @@ class TaskDef:
     plan: Plan  # the scripted expert's phases
     paper: bool = False  # one of the paper's four (table 2)
     retries: int = 2  # times the expert may start its plan again (a lost grasp, a block off the line)
+    focus: tuple[str, ...] = ()  # bodies whose start poses make the instance (SimEnv.layout)
 
 
 # -- layout ---------------------------------------------------------------------------------------
 FRONT = ((0.33, 0.56), (-0.26, 0.26))  # x, y ranges of free objects, m
-SLOTS = ((0.14, 0.26), (-0.26, -0.14))  # y ranges of the two back fixture slots
+SLOTS = ((0.10, 0.28), (-0.28, -0.10))  # y ranges of the two back fixture slots
 CLEARANCE = 0.035  # m kept free around a free object for the open fingers
 
 
@@ -78,23 +80,23 @@ class Layout:
         return [SLOTS[i] for i in self.rng.permutation(2)]
 
 
-def _fixture_drawer(scene: Scene, lay: Layout, name: str, yr, opening: float) -> dict:
-    x, y = lay.rng.uniform(0.66, 0.70), lay.rng.uniform(*yr)
+def _fixture_drawer(scene: Scene, lay: Layout, name: str, yr, opening: float, base: float = 0.0) -> dict:
+    x, y = lay.rng.uniform(0.60, 0.72), lay.rng.uniform(*yr)
     hd, hw, _ = DRAWER_HALF
-    scene.drawer(name, (x, y), opening)
+    scene.drawer(name, (x, y), opening, base=base)
     lay.reserve(x - hd - opening - 0.09, x + hd, y - hw - 0.02, y + hw + 0.02)
     return {"pos": (x, y)}
 
 
 def _fixture_can(scene: Scene, lay: Layout, name: str, yr) -> dict:
-    x, y = lay.rng.uniform(0.64, 0.69), lay.rng.uniform(*yr)
+    x, y = lay.rng.uniform(0.60, 0.74), lay.rng.uniform(*yr)
     scene.pedal_can(name, (x, y))
     lay.reserve(x - 0.24, x + 0.09, y - 0.09, y + 0.09)
     return {"pos": (x, y)}
 
 
 def _fixture_bin(scene: Scene, lay: Layout, name: str, yr, colour: str) -> dict:
-    x, y = lay.rng.uniform(0.6, 0.68), lay.rng.uniform(*yr)
+    x, y = lay.rng.uniform(0.56, 0.72), lay.rng.uniform(*yr)
     scene.bin(name, (x, y), 0.08, 0.1, colour)
     lay.reserve(x - 0.1, x + 0.1, y - 0.1, y + 0.1)
     return {"pos": (x, y)}
@@ -170,7 +172,7 @@ def in_bin(body: str, bin_name: str, half: float = 0.08, height: float = 0.1) ->
 
 # -- tasks --------------------------------------------------------------------------------------
 def _pick_place_task(tid: str, instruction: str, *, obj: tuple, goal: tuple, paper: bool = False,
-                     max_steps: int = 150, subgoal: str = "pick") -> TaskDef:
+                     max_steps: int = 300, subgoal: str = "pick") -> TaskDef:
     """Pick ``obj`` and put it on / into ``goal``.
 
     obj: (name, kind "box"|"cyl", colour, half (box half edge or cylinder radius), half height)
@@ -227,7 +229,7 @@ def _pick_place_task(tid: str, instruction: str, *, obj: tuple, goal: tuple, pap
         return pick(oname, grasp_z, yaw) + place(oname, goal_pos, carry_z=carry, lower=lower)
 
     info = TaskInfo(tid, instruction, max_steps, subgoal=f"{subgoal} {oname.replace('_', ' ')}")
-    return TaskDef(info, build, success, lifted(oname, ohz), plan, paper)
+    return TaskDef(info, build, success, lifted(oname, ohz), plan, paper, focus=(oname, gname))
 
 
 def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False) -> TaskDef:
@@ -236,8 +238,9 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
     def build(scene: Scene, rng: np.random.Generator) -> dict:
         lay = Layout(rng)
         slots = lay.slots()
-        opening = float(rng.uniform(0.12, 0.16)) if close else float(rng.uniform(0.0, 0.01))
-        _fixture_drawer(scene, lay, name, slots[0], opening)
+        opening = float(rng.uniform(0.06, 0.16)) if close else float(rng.uniform(0.0, 0.01))
+        # a plinth up to 8 cm: the front plate's height varies by more than the pads' margin on it
+        _fixture_drawer(scene, lay, name, slots[0], opening, base=float(rng.uniform(0.0, 0.08)))
         _distractor_fixture(scene, lay, {"drawer"}, slots[1])
         _distractors(scene, lay, set())
         return {}
@@ -245,7 +248,7 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
     def front(env: SimEnv) -> np.ndarray:
         """The front plate's centre in the task frame (the drawer slides along x)."""
         c = env.body_pos(f"{name}_cabinet")
-        return np.array([c[0] + DRAWER_FRONT_X - env.joint(name), c[1], 0.0])
+        return np.array([c[0] + DRAWER_FRONT_X - env.joint(name), c[1], c[2]])
 
     touching = lambda env: env.touching(env.geoms_of(name))  # noqa: E731
     if close:
@@ -255,12 +258,12 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
             z = 0.07  # pads across the front plate (0.012-0.108 m)
             start = lambda env: front(env) + [-0.06, 0, z]  # noqa: E731
             return [
-                Phase("approach", at(lambda env: start(env) + [0, 0, 0.1]), 1.0, speed=0.05, tol=0.02),
-                Phase("descend", at(start), 1.0, speed=0.03, tol=0.01),
-                Phase("push", at(lambda env: front(env) + [0.04, 0, z]), 1.0, speed=0.025, tol=0.005,
-                      until=success, max_steps=40),
+                Phase("approach", at(lambda env: start(env) + [0, 0, 0.1]), 1.0, tol=0.015),
+                Phase("descend", at(start), 1.0, speed=NEAR, tol=0.008, max_steps=80),
+                Phase("push", at(lambda env: front(env) + [0.04, 0, z]), 1.0, speed=CONTACT, tol=0.005,
+                      until=success, max_steps=150),
                 Phase("retreat", at(lambda env: env.tcp_pose()[0] * [1, 1, 0] + [-0.08, 0, 0.2]), -1.0,
-                      speed=0.04, tol=0.02, max_steps=10),
+                      speed=LIFT, tol=0.02, max_steps=30),
             ]
         sub = "touch drawer"
     else:
@@ -270,16 +273,17 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
             grip = lambda env: front(env) + [0, 0, HANDLE_Z - 0.002]  # noqa: E731
             half_pi = np.pi / 2  # fingers close along x, across the handle bar
             return [
-                Phase("approach", at(lambda env: grip(env) + [0, 0, 0.1], half_pi), -1.0, speed=0.05, tol=0.02),
-                Phase("descend", at(grip, half_pi), -1.0, speed=0.025, tol=0.006, max_steps=30),
-                Phase("close", at(grip, half_pi), 1.0, speed=0.01, tol=0.05, hold=4, max_steps=10),
-                Phase("pull", at(lambda env: grip(env) + [-0.05, 0, 0], half_pi), 1.0, speed=0.02, tol=0.005,
-                      until=lambda env: env.joint(name) > 0.13, max_steps=50),
-                Phase("release", lambda env: (env.tcp_pose()[0], current_yaw(env)), -1.0, tol=1.0, hold=2),
+                Phase("approach", at(lambda env: grip(env) + [0, 0, 0.1], half_pi), -1.0, tol=0.015),
+                Phase("descend", at(grip, half_pi), -1.0, speed=NEAR, tol=0.004, max_steps=80),
+                Phase("close", at(grip, half_pi), 1.0, speed=STILL, tol=0.05, hold=GRASP_HOLD, max_steps=15),
+                Phase("pull", at(lambda env: grip(env) + [-0.05, 0, 0], half_pi), 1.0, speed=CONTACT, tol=0.005,
+                      until=lambda env: env.joint(name) > 0.13, max_steps=150),
+                Phase("release", lambda env: (env.tcp_pose()[0], current_yaw(env)), -1.0, tol=1.0,
+                      hold=RELEASE_HOLD),
             ]
         sub = "touch drawer"
-    return TaskDef(TaskInfo(tid, instruction, 100 if close else 150, subgoal=sub), build, success, touching, plan,
-                   paper)
+    return TaskDef(TaskInfo(tid, instruction, 200 if close else 220, subgoal=sub), build, success, touching, plan,
+                   paper, focus=(name,))
 
 
 def _pedal_task() -> TaskDef:
@@ -302,15 +306,18 @@ def _pedal_task() -> TaskDef:
 
     def plan(env: SimEnv) -> list[Phase]:
         return [
-            Phase("approach", at(lambda env: press_point(env) + [0, 0, 0.15]), 1.0, speed=0.05, tol=0.02),
-            Phase("descend", at(lambda env: press_point(env) + [0, 0, 0.07]), 1.0, speed=0.03, tol=0.01),
-            Phase("press", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=0.015, tol=0.004,
-                  until=success, max_steps=30),
-            Phase("hold", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=0.015, tol=1.0, hold=2),
+            Phase("approach", at(lambda env: press_point(env) + [0, 0, 0.2]), 1.0, tol=0.015),  # over the can's lid
+            Phase("descend", at(lambda env: press_point(env) + [0, 0, 0.09]), 1.0, speed=NEAR, tol=0.006,
+                  hold=GRASP_HOLD, max_steps=80),  # a look that the fingers are over the pedal before pressing
+            # gently (3/4 of the contact pace): the lid swings up with the pedal
+            Phase("press", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=0.75 * CONTACT, tol=0.004,
+                  until=success, max_steps=150),
+            Phase("hold", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=CONTACT, tol=1.0,
+                  hold=RELEASE_HOLD),
         ]
 
-    info = TaskInfo("press-pedal", "press the pedal to open the trash can", 100, subgoal="touch pedal")
-    return TaskDef(info, build, success, touching, plan, paper=True)
+    info = TaskInfo("press-pedal", "press the pedal to open the trash can", 170, subgoal="touch pedal")
+    return TaskDef(info, build, success, touching, plan, paper=True, focus=(name,))
 
 
 def _button_task() -> TaskDef:
@@ -331,15 +338,15 @@ def _button_task() -> TaskDef:
 
     def plan(env: SimEnv) -> list[Phase]:
         return [
-            Phase("approach", at(lambda env: top(env) + [0, 0, 0.12]), 1.0, speed=0.05, tol=0.02),
-            Phase("descend", at(lambda env: top(env) + [0, 0, 0.03]), 1.0, speed=0.03, tol=0.01),
-            Phase("press", at(lambda env: top(env) - [0, 0, 0.02]), 1.0, speed=0.012, tol=0.004, until=success,
-                  max_steps=30),
+            Phase("approach", at(lambda env: top(env) + [0, 0, 0.12]), 1.0, tol=0.015),
+            Phase("descend", at(lambda env: top(env) + [0, 0, 0.03]), 1.0, speed=NEAR, tol=0.008, max_steps=80),
+            Phase("press", at(lambda env: top(env) - [0, 0, 0.02]), 1.0, speed=CONTACT, tol=0.004, until=success,
+                  max_steps=120),
             Phase("hold", at(lambda env: top(env) - [0, 0, 0.02]), 1.0, tol=1.0, hold=1),
         ]
 
-    return TaskDef(TaskInfo("press-button", "press the orange button", 100, subgoal="touch button"),
-                   build, success, touching, plan)
+    return TaskDef(TaskInfo("press-button", "press the orange button", 120, subgoal="touch button"),
+                   build, success, touching, plan, focus=(name,))
 
 
 def _push_task() -> TaskDef:
@@ -400,16 +407,16 @@ def _push_task() -> TaskDef:
         start = lambda env: behind(env, half + 0.045)  # noqa: E731
         # half-closed (gripper 0, 30 mm gap): the two pads press the face at two points
         return [
-            Phase("approach", at(lambda env: start(env) + [0, 0, 0.1], approach_yaw), 0.0, speed=0.05, tol=0.02),
-            Phase("descend", at(start, fixed_yaw), 0.0, speed=0.03, tol=0.008),
+            Phase("approach", at(lambda env: start(env) + [0, 0, 0.1], approach_yaw), 0.0, tol=0.015),
+            Phase("descend", at(start, fixed_yaw), 0.0, speed=NEAR, tol=0.006, max_steps=80),
             Phase("push", at(lambda env: behind(env, half + 0.005) + direction(env) * 0.02, fixed_yaw), 0.0,
-                  speed=0.012, tol=0.002, until=success, max_steps=60, abort=misaligned),
+                  speed=CONTACT, tol=0.002, until=success, max_steps=200, abort=misaligned),
             Phase("retreat", at(lambda env: env.tcp_pose()[0] - direction(env) * 0.03 * [1, 1, 0] + [0, 0, 0.03],
-                                fixed_yaw), 0.0, speed=0.03, tol=0.01, max_steps=3),
+                                fixed_yaw), 0.0, speed=LIFT, tol=0.01, max_steps=10),
         ]
 
-    return TaskDef(TaskInfo("push-to-mark", "push the cyan block to the green mark", 150, subgoal="touch block"),
-                   build, success, touching, plan, retries=4)
+    return TaskDef(TaskInfo("push-to-mark", "push the cyan block to the green mark", 300, subgoal="touch block"),
+                   build, success, touching, plan, retries=4, focus=(obj, mark))
 
 
 def _lift_task() -> TaskDef:
@@ -430,8 +437,8 @@ def _lift_task() -> TaskDef:
         yaw = lambda env: box_yaw(env, obj)  # noqa: E731
         return pick(obj, half, yaw, clear=0.15)
 
-    return TaskDef(TaskInfo("lift-block", "pick up the orange block", 80, subgoal="grasp block"), build, success,
-                   lambda env: env.held(obj), plan)
+    return TaskDef(TaskInfo("lift-block", "pick up the orange block", 170, subgoal="grasp block"), build, success,
+                   lambda env: env.held(obj), plan, focus=(obj,))
 
 
 def all_tasks() -> dict[str, TaskDef]:

@@ -105,7 +105,7 @@ def test_gripper_lifts_3_to_8_cm_objects(half):
         return {}
 
     lifted = lambda env: env.held("cube") and env.body_pos("cube")[2] > half + 0.1  # noqa: E731
-    task = TaskDef(TaskInfo("lift-test", "lift the cube", 60), build, lifted, lifted,
+    task = TaskDef(TaskInfo("lift-test", "lift the cube", 200), build, lifted, lifted,
                    lambda env: pick("cube", max(half, 0.018), lambda env: box_yaw(env, "cube"), clear=0.15))
     env = SimEnv(task, 0, image_size=32, cameras=(), render=False)
     _, ok = rollout(env, PhaseExpert(env, task.plan(env)))

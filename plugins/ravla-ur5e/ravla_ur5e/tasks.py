@@ -12,8 +12,11 @@ so a held-out paper task is unseen while its motions are not.
 
 Every task instance is fixed by its seed: object placement and yaw, 1-3 distractor objects, often
 one distractor fixture (a bin, a drawer cabinet or a pedal can not used by the task), and the
-perturbed initial arm pose (``UR5e.Options.init_joint_noise``). Layout: free objects in the front area
-(x 0.32-0.56 m), fixtures in two back slots (x 0.6-0.72 m, y on either side).
+arm's start pose (``SimEnv._start_pose``: a TCP drawn from a box, a tool yaw, joint noise). Layout:
+free objects in the front area (x 0.33-0.56 m), fixtures in two back slots (x 0.56-0.74 m,
+|y| 0.10-0.28 m, on either side). The ranges are wide enough that another seed's demonstration,
+replayed open-loop, mostly misses (``ravla bench env``'s replay reference); ``focus`` names the
+bodies whose poses make an instance (``SimEnv.layout``).
 """
 
 from __future__ import annotations

@@ -47,6 +47,8 @@ class CollectSpec(Section):
     # processes that roll out demonstrations, one task at a time each; the episodes are the same as
     # with 1 (per-task seeds, appended in task order), so this is not part of the stage's hash
     workers: int = Field(1, ge=1)
+    backend: Literal["local", "ray"] = "local"  # local processes, or Ray actors (ravla.pool; the ray extra)
+    address: str | None = None  # Ray: "auto", "ray://host:port", or None for a local Ray started for the run
 
 
 class SegmentsSpec(Section):
@@ -92,6 +94,8 @@ class EvaluateSpec(Section):
     trials_per_task: int = Field(50, ge=1)  # 50 on LIBERO, 12 on the UR5e (sec. 4.1)
     replan_every: int = Field(8, ge=1)  # actions of each 16-step chunk executed before re-planning
     workers: int = Field(1, ge=1)  # rollout processes; 1 runs in-process
+    backend: Literal["local", "ray"] = "local"  # local processes, or Ray actors (ravla.pool; the ray extra)
+    address: str | None = None  # Ray: "auto", "ray://host:port", or None for a local Ray started for the run
     sctx_samples: int = Field(1000, ge=1)  # S_ctx averaged over this many samples (table 3)
     videos: bool = True
     max_steps: int | None = Field(None, ge=1)  # overrides every task's step budget (None: the task's own)

@@ -5,8 +5,9 @@ Train tasks get the source's own count (``source.demos_per_task``); held-out tas
 evaluation (``SEED_BASE``). What is already stored is kept: a re-run only adds what is missing,
 and a store collected with another embodiment or source is refused rather than mixed.
 
-``collect.workers > 1`` rolls out several tasks at once in ``spawn`` processes (each builds its own
-embodiment and source from the spec); their episodes are appended in the serial order, task by
+``collect.workers > 1`` rolls out several tasks at once in worker processes — local ``spawn``
+processes, or Ray actors with ``collect.backend: ray`` (``ravla.pool``) — each building its own
+embodiment and source from the spec; their episodes are appended in the serial order, task by
 task, so the store is the same as with one worker. Resuming then works per task rather than per
 episode.
 """
@@ -23,6 +24,7 @@ from ravla.compose import StageContext
 from ravla.data.normalize import compute_stats
 from ravla.embodiment import SEED_BASE, data_version
 from ravla.errors import RavlaError
+from ravla.pool import WorkerPool
 from ravla.registry import registry
 
 log = logging.getLogger(__name__)
@@ -91,10 +93,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     workers = min(spec.collect.workers, len(jobs))
     worker_stats: dict[str, Any] = {}
     if workers > 1 and per_task is not None:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers, initializer=_init_worker,
-                                          initargs=(spec.embodiment.dump(), spec.source.dump())) as pool:
+        with WorkerPool(workers, _init_worker, (spec.embodiment.dump(), spec.source.dump()),
+                        backend=spec.collect.backend, address=spec.collect.address, where="collect.backend") as pool:
             results = pool.imap(_collect_task, jobs)  # in job order: appended as the serial loop would
             for (task, split, _, _), (episodes, stats) in ctx.progress(zip(jobs, results), total=len(jobs),
                                                                        desc=f"collect ({workers} workers)"):

@@ -186,8 +186,8 @@ def evaluate_methods(
     methods: dict[str, Any] = {}
     parallel = ev.workers > 1 and n_trials > 1 and any(_picklable(f) for _, f, _ in entries)
     with contextlib.ExitStack() as stack:
-        pool = stack.enter_context(RolloutPool(min(ev.workers, n_trials), embodiment_section, ev.threads)) \
-            if parallel else None
+        pool = stack.enter_context(RolloutPool(min(ev.workers, n_trials), embodiment_section, ev.threads,
+                                               backend=ev.backend, address=ev.address)) if parallel else None
         for name, factory, info in entries:
             methods[name] = _evaluate_one(name, factory, info, embodiment=embodiment,
                                           embodiment_section=embodiment_section, held=held, seeds=seeds,

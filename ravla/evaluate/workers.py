@@ -1,17 +1,16 @@
 """Rollouts of one method over many (task, seed) trials, in-process or in worker processes.
 
-``workers == 1`` runs in this process. Otherwise a ``spawn`` pool (fork is unsafe beside torch's
-and MuJoCo's threads) builds, once per process, the embodiment from its spec section and the
-policy from a picklable factory ``factory(embodiment) -> Policy``; each job then makes its env,
-rolls out and returns a :class:`RolloutResult`. Torch in each worker gets ``cores // workers``
-threads so the workers do not oversubscribe the machine.
+``workers == 1`` runs in this process. Otherwise a worker pool (``ravla.pool``: local ``spawn``
+processes, or Ray actors with ``evaluate.backend: ray``) builds, once per worker, the embodiment
+from its spec section and the policy from a picklable factory ``factory(embodiment) -> Policy``;
+each job then makes its env, rolls out and returns a :class:`RolloutResult`. Torch in each worker
+gets ``threads`` threads so the workers do not oversubscribe the machine. A trial's result
+depends on its (task, seed) only, so every backend gives the same results.
 """
 
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
-import os
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from typing import Any
 from ravla.embodiment import Embodiment
 from ravla.evaluate.policy import Policy
 from ravla.evaluate.rollout import RolloutResult, rollout
+from ravla.pool import Backend, WorkerPool
 
 log = logging.getLogger(__name__)
 
@@ -83,21 +83,21 @@ def _work(item: tuple[int, Job, str, PolicyFactory, RolloutSettings]) -> tuple[i
 
 
 class RolloutPool:
-    """Worker processes kept across methods (``with RolloutPool(...) as pool``), so each process
-    starts (imports torch and MuJoCo, builds the embodiment) once per evaluation, not per method."""
+    """Workers kept across methods (``with RolloutPool(...) as pool``), so each worker starts
+    (imports torch and MuJoCo, builds the embodiment) once per evaluation, not per method."""
 
-    def __init__(self, workers: int, embodiment_section: dict[str, Any], threads: int = 1):
+    def __init__(self, workers: int, embodiment_section: dict[str, Any], threads: int = 1, *,
+                 backend: Backend = "local", address: str | None = None):
         self.workers = workers
-        self._args = (embodiment_section, threads)
-        self._pool: Any = None
+        self._pool = WorkerPool(workers, _init, (embodiment_section, threads), backend=backend, address=address,
+                                where="evaluate.backend")
 
     def __enter__(self) -> "RolloutPool":
-        self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init, initargs=self._args)
+        self._pool.__enter__()
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self._pool.terminate() if exc[0] is not None else self._pool.close()
-        self._pool.join()
+        self._pool.__exit__(*exc)
 
     def imap(self, items: list[tuple[int, Job, str, PolicyFactory, RolloutSettings]]) -> Iterator[tuple[int, RolloutResult]]:
         return self._pool.imap_unordered(_work, items)
@@ -111,6 +111,8 @@ def run_trials(
     embodiment_section: dict[str, Any],
     embodiment: Embodiment | None = None,
     workers: int = 1,
+    backend: Backend = "local",
+    address: str | None = None,
     pool: RolloutPool | None = None,
     key: str = "policy",
     progress: Callable[..., Iterable[Any]] | None = None,
@@ -121,7 +123,8 @@ def run_trials(
     that pool workers build it once."""
     progress = progress or (lambda it, total=None, desc="": it)
     if pool is None and workers > 1 and len(jobs) > 1:
-        with RolloutPool(min(workers, len(jobs)), embodiment_section, settings.threads) as own:
+        with RolloutPool(min(workers, len(jobs)), embodiment_section, settings.threads, backend=backend,
+                         address=address) as own:
             return run_trials(jobs, factory, settings, embodiment_section=embodiment_section, pool=own, key=key,
                               progress=progress, desc=desc)
     if pool is None:

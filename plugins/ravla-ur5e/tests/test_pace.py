@@ -78,3 +78,13 @@ def test_replayed_demonstration_misses_where_the_expert_succeeds(emb):
     assert wins <= 3  # copying the nearest other demonstration open-loop mostly misses the pedal
     # and not because replay is broken: a demonstration replayed on its own instance succeeds
     assert replay(emb, "press-pedal", demos[0].seed, demos[0].actions)
+
+
+def test_bench_env_reports_lengths_and_the_replay_reference(emb):
+    from ravla.bench.env import measure
+
+    out = measure(emb, ["press-button"], steps=10, expert_seeds=3, demos=1)
+    (row,) = out["tasks"]
+    assert row["expert_success"] == 3 and row["replay_trials"] == 3 and 0 <= row["replay_success"] <= 3
+    assert row["min_steps"] <= row["mean_steps"] <= row["max_steps"] and row["min_steps"] > 20
+    assert out["summary"]["replay_success_max"] == row["replay_success"] / 3

@@ -32,6 +32,32 @@ out = Console()
 err = Console(stderr=True)
 
 OverrideOpt = typer.Option([], "-o", "--override", help="Override a spec field: -o a.b=value (value is YAML).")
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def _version(value: bool) -> None:
+    if value:
+        from ravla.version import __version__
+
+        typer.echo(f"ravla {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    verbose: bool = typer.Option(False, "-v", "--verbose", help="Log progress (INFO), e.g. evaluation every 10 %."),
+    log_level: Optional[str] = typer.Option(None, "--log-level", help="debug | info | warning | error."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    """Options that come before the command: ravla -v compose SPEC."""
+    level = (log_level or ("info" if verbose else "warning")).lower()
+    if level not in LOG_LEVELS:
+        raise RavlaError(f"unknown log level '{level}'; levels: {', '.join(LOG_LEVELS)}", where="--log-level")
+    root = logging.getLogger()
+    root.setLevel(level.upper())
+    if level == "info":  # ravla's and its plugins' progress; other libraries only when they warn
+        for handler in root.handlers:
+            handler.addFilter(lambda r: r.levelno >= logging.WARNING or r.name.startswith("ravla"))
 
 
 def _progress_factory(progress: Progress):
@@ -58,8 +84,19 @@ def validate(spec: Path, override: list[str] = OverrideOpt) -> None:
     from ravla.spec import load_spec
 
     s = load_spec(spec, override)
+    _check_tasks(s)
     # plain echo: a console that wraps lines would break the YAML
     typer.echo(yaml.safe_dump(s.resolved(), sort_keys=False, default_flow_style=None, width=110).rstrip())
+
+
+def _check_tasks(s: Any) -> None:
+    """Task and group names resolve in the embodiment (compose would refuse them at collect)."""
+    from ravla.embodiment import resolve_tasks
+    from ravla.registry import registry
+
+    emb = registry().build("embodiments", s.embodiment)
+    for which in ("train", "held_out"):
+        resolve_tasks(emb, getattr(s.tasks, which), where=f"tasks.{which}")
 
 
 @app.command()

@@ -129,10 +129,13 @@ def register(app: typer.Typer) -> None:
         for col in ("episodes", "segments", "image chunk / codec", "append ep/s", "append frames/s",
                     "256-seg batch ms (p50/p90)", "batches/s", "segments/s", "disk MB", "ratio"):
             table.add_column(col)
+        from ravla.store.zarr_store import ZarrStore
+
+        default = ZarrStore.Options()  # a row without store options is the store as it writes by default
         for r in rows:
             o = r["store_options"]
             table.add_row(str(r["episodes"]), str(r["segments"]),
-                          f"{o.get('image_chunk', 1)} / {o.get('image_codec', 'lz4')}",
+                          f"{o.get('image_chunk', default.image_chunk)} / {o.get('image_codec', default.image_codec)}",
                           str(r["append_episodes_per_s"]), str(r["append_frames_per_s"]),
                           f"{r['batch_read_median_ms']} / {r['batch_read_p90_ms']}", str(r["batches_per_s"]),
                           str(r["segments_per_s"]), str(r["disk_mb"]), str(r["compression_ratio"]))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 from abc import ABC, abstractmethod
+from collections.abc import Iterable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ravla.data.episode import Episode, EpisodeMeta
+from ravla.errors import RavlaError
 
 LAYOUT = "ravla/1"  # bumped when the on-disk layout changes; a store of another layout is refused
 
@@ -48,6 +50,10 @@ class EpisodeStore(ABC):
     @abstractmethod
     def append(self, episode: Episode) -> int:
         """Add one episode (validated, hashed), committed last; returns its index. Needs the lock."""
+
+    @abstractmethod
+    def extend(self, episodes: Iterable[Episode]) -> list[int]:
+        """Append episodes as one transaction: all become visible at once, or none. Needs the lock."""
 
     @abstractmethod
     def stored_hash(self, i: int) -> str:
@@ -159,10 +165,20 @@ class Store(ABC):
         """A directory for a stage's files (checkpoints, reports), created on demand."""
 
     def verify(self) -> list[str]:
-        """Every episode and segment whose content no longer matches its hash, named."""
+        """The episode index if it does not check out, else every episode and segment whose content no
+        longer matches its hash, named."""
         problems = []
-        for i in range(len(self.episodes)):
-            want = self.episodes.meta(i).sha256
+        try:
+            n = len(self.episodes)
+        except RavlaError as exc:  # the index itself: nothing past it can be trusted
+            problems.append(str(exc))
+            n = 0
+        for i in range(n):
+            try:
+                want = self.episodes.meta(i).sha256
+            except RavlaError as exc:
+                problems.append(f"episode {i}: {exc}")
+                continue
             try:
                 got = self.episodes.stored_hash(i)
             except Exception as exc:  # a corrupted chunk fails to decode

@@ -9,7 +9,7 @@ import tempfile
 import threading
 from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
@@ -49,6 +49,15 @@ class MemoryEpisodes(EpisodeStore):
 
     def stored_hash(self, i: int) -> str:
         return episode_hash(self.get(i).data)
+
+    def extend(self, episodes: Iterable[Episode]) -> list[int]:
+        saved = ({k: list(v) for k, v in self._data.items()}, list(self._ends), list(self._metas))
+        try:
+            return [self.append(ep) for ep in episodes]
+        except BaseException:
+            self._data, self._ends, self._metas = saved
+            self._joined.clear()
+            raise
 
     def append(self, episode: Episode) -> int:
         where = f"memory store (episode {len(self)}, task {episode.meta.task})"

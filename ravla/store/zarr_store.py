@@ -15,8 +15,10 @@ slower); low-dimensional arrays in chunks of ``lowdim_chunk`` rows, zstd.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
+from collections.abc import Iterable
 from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any, Literal
@@ -35,14 +37,15 @@ from ravla.store.manifest import check_manifest, new_manifest, read_json, write_
 
 
 class ZarrEpisodes(EpisodeStore):
-    def __init__(self, path: Path, options: Any, lock: WriterLock, on_write: Any = None):
+    def __init__(self, path: Path, options: Any, lock: WriterLock, store: "ZarrStore | None" = None):
         self.path = path
         self.options = options
-        self._on_write = on_write  # called before the first write (the store writes its manifest)
+        self._store = store  # holds the manifest: the independent index and the commit point
         self._lock = lock
         self._root: zarr.Group | None = None
         self._ends: np.ndarray | None = None
         self._meta_cache: dict[int, EpisodeMeta] = {}
+        self._raw_info: list[Any] | None = None
 
     # -- opening -----------------------------------------------------------------------------
 
@@ -65,16 +68,27 @@ class ZarrEpisodes(EpisodeStore):
 
     def refresh(self) -> None:
         """Re-read what other processes committed since this store was opened."""
-        self._root, self._ends = None, None
+        self._root, self._ends, self._raw_info = None, None, None
         self._meta_cache.clear()
+
+    def _index(self) -> dict[str, Any] | None:
+        return self._store.episode_index() if self._store is not None else None
 
     # -- reading -----------------------------------------------------------------------------
 
     @property
     def episode_ends(self) -> np.ndarray:
+        """The committed ends, checked against the data and the manifest's index (a RavlaError if they disagree)."""
         if self._ends is None:
+            index = self._index()
             root = self._group()
-            self._ends = np.zeros(0, np.int64) if root is None else _committed(root)
+            if root is None:
+                if index and int(index.get("count", 0)):
+                    raise RavlaError(f"manifest.json records {index['count']} episodes, but there is no "
+                                     "episode store", where=str(self.path))
+                self._ends = np.zeros(0, np.int64)
+            else:
+                self._ends = _committed(root, index, self.path)
         return self._ends
 
     def __len__(self) -> int:
@@ -88,12 +102,9 @@ class ZarrEpisodes(EpisodeStore):
         if not 0 <= i < len(self):
             raise IndexError(f"episode {i} out of range ({len(self)} episodes)")
         if i not in self._meta_cache:
-            if not self._meta_cache:  # first access: read every committed entry at once
-                infos = self._group()["meta/episode_info"][: len(self)]
-                for j, s in enumerate(infos):
-                    self._meta_cache[j] = EpisodeMeta.load(json.loads(str(s)))
-            else:
-                self._meta_cache[i] = EpisodeMeta.load(json.loads(str(self._group()["meta/episode_info"][i])))
+            if self._raw_info is None:  # first access: read every committed entry at once
+                self._raw_info = list(self._group()["meta/episode_info"][: len(self)])
+            self._meta_cache[i] = _load_meta(self._raw_info[i], i, self.path)
         return self._meta_cache[i]
 
     def read(self, key: str, frames: np.ndarray) -> np.ndarray:
@@ -117,45 +128,81 @@ class ZarrEpisodes(EpisodeStore):
     def stored_hash(self, i: int) -> str:
         return episode_hash(self.get(i).data)
 
+    def hashes(self) -> set[str]:
+        return {self.meta(i).sha256 for i in range(len(self))}
+
     # -- writing -----------------------------------------------------------------------------
 
     def append(self, episode: Episode) -> int:
-        where = f"{self.path} (episode {len(self)}, task {episode.meta.task})"
-        check_episode(episode, where=where)
+        return self.extend([episode])[0]
+
+    def extend(self, episodes: Iterable[Episode]) -> list[int]:
+        """Append episodes as one transaction: all of them become visible at once, or none.
+
+        Each episode's rows, then its metadata, then its ``episode_ends`` entry are written past the
+        last committed episode; the commit is the manifest's index (count, frames, hash of the
+        ends), written last and atomically. A crash before it leaves rows and entries that readers
+        ignore and the next writer overwrites; nothing a committed episode owns is touched.
+        """
         with self._lock.hold():
             self.refresh()  # another writer may have committed since we opened
-            if self._on_write:
-                self._on_write()
-            root = self._group(create=True)
-            data = root["data"]
-            n = len(self)
-            start = int(self.episode_ends[-1]) if n else 0
-            T = len(episode)
-            if n and sorted(data.array_keys()) != sorted(episode.data):
-                raise RavlaError(
-                    f"episode keys {sorted(episode.data)} differ from the store's {sorted(data.array_keys())}",
-                    where=where,
-                )
-            for key, value in episode.data.items():
-                arr = data[key] if key in data else self._create(data, key, value)
-                if arr.shape[1:] != value.shape[1:] or arr.dtype != value.dtype:
-                    raise RavlaError(
-                        f"'{key}' is {value.dtype} {value.shape[1:]} per step; the store holds "
-                        f"{arr.dtype} {arr.shape[1:]}", where=where,
-                    )
-                # rows past the last committed episode are a crashed append's leftovers: overwrite
-                arr.resize((start + T, *arr.shape[1:]))
-                arr[start:start + T] = value
-            meta = EpisodeMeta(**{**episode.meta.dump(), "sha256": episode_hash(episode.data)})
-            info = root["meta/episode_info"]
-            info.resize((n + 1,))
-            info[n] = json.dumps(meta.dump(), default=str)
-            ends = root["meta/episode_ends"]
-            ends.resize((n + 1,))
-            ends[n] = start + T  # the commit: only now is the episode visible
-            self._ends = np.concatenate([self.episode_ends, [start + T]]).astype(np.int64)
-            self._meta_cache[n] = meta
-            return n
+            committed = self.episode_ends  # a store whose index does not check out is refused here
+            added: list[int] = []
+            try:
+                ends = [int(e) for e in committed]
+                for episode in episodes:
+                    n = len(ends)
+                    where = f"{self.path} (episode {n}, task {episode.meta.task})"
+                    check_episode(episode, where=where)
+                    if self._store is not None:
+                        self._store._ensure_manifest()
+                    root = self._group(create=True)
+                    start = ends[-1] if ends else 0
+                    self._write_rows(root, episode, start, fresh=not ends, where=where)
+                    self._write_meta(root, episode, n)
+                    self._write_end(root, n, start + len(episode))
+                    ends.append(start + len(episode))
+                    added.append(n)
+                if added:
+                    self._commit(np.asarray(ends, dtype=np.int64))
+            finally:
+                self.refresh()
+            return added
+
+    def _write_rows(self, root: zarr.Group, episode: Episode, start: int, *, fresh: bool, where: str) -> None:
+        data = root["data"]
+        stored = sorted(data.array_keys())
+        if fresh:  # nothing committed: arrays left by a crashed first append hold nothing of value
+            for key in stored:
+                a, v = data[key], episode.data.get(key)
+                if v is None or a.shape[1:] != v.shape[1:] or a.dtype != v.dtype:
+                    del data[key]
+        elif stored != sorted(episode.data):
+            raise RavlaError(f"episode keys {sorted(episode.data)} differ from the store's {stored}", where=where)
+        for key, value in episode.data.items():
+            arr = data[key] if key in data else self._create(data, key, value)
+            if arr.shape[1:] != value.shape[1:] or arr.dtype != value.dtype:
+                raise RavlaError(f"'{key}' is {value.dtype} {value.shape[1:]} per step; the store holds "
+                                 f"{arr.dtype} {arr.shape[1:]}", where=where)
+            # rows past the last committed end are a crashed append's leftovers: overwrite them
+            arr.resize((start + len(episode), *arr.shape[1:]))
+            arr[start:] = value
+
+    def _write_meta(self, root: zarr.Group, episode: Episode, n: int) -> None:
+        meta = EpisodeMeta(**{**episode.meta.dump(), "sha256": episode_hash(episode.data)})
+        info = root["meta/episode_info"]
+        info.resize((n + 1,))
+        info[n] = json.dumps(meta.dump(), default=str)
+
+    def _write_end(self, root: zarr.Group, n: int, end: int) -> None:
+        ends = root["meta/episode_ends"]
+        ends.resize((n + 1,))
+        ends[n] = end
+
+    def _commit(self, ends: np.ndarray) -> None:
+        """Only now are the new episodes visible (the store's manifest is replaced atomically)."""
+        if self._store is not None:
+            self._store._write_index(index_entry(ends))
 
     def _create(self, data: zarr.Group, key: str, value: np.ndarray) -> zarr.Array:
         if key.startswith(IMAGE_PREFIX):
@@ -169,22 +216,80 @@ class ZarrEpisodes(EpisodeStore):
                                  compressors=codec)
 
 
-def _committed(root: zarr.Group) -> np.ndarray:
-    """The committed prefix of ``meta/episode_ends``.
+def index_entry(ends: np.ndarray) -> dict[str, Any]:
+    """The manifest's independent index of the committed episodes: count, frames, hash of the ends."""
+    ends = np.ascontiguousarray(ends, dtype="<i8")
+    return {"count": int(len(ends)), "frames": int(ends[-1]) if len(ends) else 0,
+            "ends_sha256": hashlib.sha256(ends.tobytes()).hexdigest()}
 
-    Growing the array and writing its new entry are two writes; a crash between them leaves a
-    trailing fill value (0), which is not past the previous end. Such an entry, and anything
-    the data arrays or the metadata do not cover, is an append that never committed.
+
+def _load_meta(raw: Any, i: int, path: Path) -> EpisodeMeta:
+    try:
+        return EpisodeMeta.load(json.loads(str(raw)))
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise RavlaError(f"meta/episode_info entry {i} is corrupted ({type(exc).__name__}); run `ravla buffer verify`",
+                         where=str(path)) from None
+
+
+def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Path) -> np.ndarray:
+    """The committed prefix of ``meta/episode_ends``, checked; a RavlaError names any disagreement.
+
+    With the manifest's index (every store written by this version) the committed episodes are the
+    index's ``count``; entries past it are a crashed append's leftovers. The committed ends must
+    match the index's frames and hash, rise strictly, have their metadata, and lie within every
+    data array. A store without the index (written before it existed) commits by ``episode_ends``
+    alone: only a trailing fill value (0, an entry grown but never written) is a leftover there.
+    Never is a disagreement read as leftovers: that would hide a committed episode and let the next
+    append overwrite its frames.
     """
-    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    where = str(path)
+    try:
+        ends_all = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+        n_info = int(root["meta/episode_info"].shape[0])
+        rows = {k: int(a.shape[0]) for k, a in root["data"].arrays()}
+    except Exception as exc:
+        raise RavlaError(f"unreadable episode index meta/episode_ends ({type(exc).__name__}: {exc}); "
+                         "run `ravla buffer verify`", where=where) from None
+    if index is not None:
+        n = int(index.get("count", -1))
+        if not 0 <= n <= len(ends_all):
+            raise RavlaError(f"manifest.json records {index.get('count')} episodes but meta/episode_ends has "
+                             f"{len(ends_all)} entries; the index is corrupted", where=where)
+    else:
+        n = len(ends_all)
+        if n and ends_all[-1] <= (ends_all[-2] if n > 1 else 0):
+            n -= 1  # grown, never written: a torn commit
+    ends = ends_all[:n]
     prev = np.concatenate([[0], ends[:-1]])
     bad = np.flatnonzero(ends <= prev)
-    n = int(bad[0]) if bad.size else len(ends)
-    n = min(n, root["meta/episode_info"].shape[0])
-    rows = min((a.shape[0] for _, a in root["data"].arrays()), default=0)
-    while n and ends[n - 1] > rows:
-        n -= 1
-    return ends[:n]
+    if bad.size:
+        i = int(bad[0])
+        raise RavlaError(f"meta/episode_ends entry {i} is {int(ends[i])}, not after the previous end "
+                         f"{int(prev[i])}; the episode index is corrupted (run `ravla buffer verify`)", where=where)
+    if n_info < n:
+        raise RavlaError(f"meta/episode_info has {n_info} entries for {n} committed episodes; the index is "
+                         "corrupted", where=where)
+    frames = int(ends[-1]) if n else 0
+    for key, r in sorted(rows.items()):
+        if r < frames:
+            i = int(np.searchsorted(ends, r, side="right"))
+            raise RavlaError(f"data/{key} holds {r} rows, but meta/episode_ends says episode {i} ends at "
+                             f"{int(ends[i])}; the index covers more rows than the data", where=where)
+    if index is not None:
+        want = index_entry(ends)
+        if int(index.get("frames", -1)) != frames or index.get("ends_sha256") != want["ends_sha256"]:
+            bad_i = _first_past(ends, index)
+            raise RavlaError(f"meta/episode_ends does not match manifest.json's index ({index.get('count')} "
+                             f"episodes, {index.get('frames')} frames){bad_i}; the index is corrupted "
+                             "(run `ravla buffer verify`)", where=where)
+    return ends
+
+
+def _first_past(ends: np.ndarray, index: dict[str, Any]) -> str:
+    frames = index.get("frames")
+    if isinstance(frames, int) and len(ends) and int(ends[-1]) != frames:
+        return f": the last end is {int(ends[-1])}, the manifest says {frames}"
+    return ""
 
 
 class ZarrStore(Store):
@@ -207,8 +312,7 @@ class ZarrStore(Store):
             check_manifest(self._manifest_raw(), str(self.path))
         elif not create:
             raise RavlaError("no ravla store here (no manifest.json)", where=str(self.path))
-        self.episodes = ZarrEpisodes(self.path / "episodes.zarr", options, self._lock,
-                                     self._ensure_manifest)
+        self.episodes = ZarrEpisodes(self.path / "episodes.zarr", options, self._lock, self)
 
     def _manifest_raw(self) -> dict[str, Any]:
         return read_json(self.path / "manifest.json")
@@ -221,6 +325,8 @@ class ZarrStore(Store):
         return self._manifest_raw() if p.is_file() else new_manifest("zarr")
 
     def update_manifest(self, **entries: Any) -> None:
+        if "episodes" in entries:
+            raise ValueError("the manifest's 'episodes' index is written by the episode store alone")
         with self._lock.hold():
             m = self.manifest()
             m.update(entries)
@@ -229,6 +335,22 @@ class ZarrStore(Store):
     def _ensure_manifest(self) -> None:
         if not (self.path / "manifest.json").is_file():
             write_json(self.path / "manifest.json", new_manifest("zarr"))
+
+    def episode_index(self) -> dict[str, Any] | None:
+        """The manifest's index of committed episodes (None for a store written before it existed)."""
+        if not (self.path / "manifest.json").is_file():
+            return None
+        index = self._manifest_raw().get("episodes")
+        if index is not None and not isinstance(index, dict):
+            raise RavlaError("manifest.json 'episodes' is not an index (count, frames, ends_sha256)",
+                             where=str(self.path))
+        return index
+
+    def _write_index(self, entry: dict[str, Any]) -> None:
+        with self._lock.hold():
+            m = self.manifest()
+            m["episodes"] = entry
+            write_json(self.path / "manifest.json", m)
 
     # -- buffers -----------------------------------------------------------------------------
 

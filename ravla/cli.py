@@ -234,8 +234,9 @@ def buffer_import(
     """Import a LeRobot v3 dataset or a LIBERO/robomimic hdf5 file into a store."""
     from ravla.data.interchange import import_episodes
 
-    n = import_episodes(source, store, format=format, task=task, split=split, wait=wait)
-    out.print(f"imported {n} episodes from {source} into {store}")
+    r = import_episodes(source, store, format=format, task=task, split=split, wait=wait)
+    skipped = f" ({r.skipped} already there, skipped)" if r.skipped else ""
+    out.print(f"imported {r.imported} episodes from {source} into {store}{skipped}")
 
 
 @buffer_app.command("export")

@@ -1,62 +1,154 @@
 """``ravla buffer import | export``: move episodes between a store and LeRobot v3 / LIBERO hdf5.
 
-An import validates every episode before it is appended (missing keys, ragged lengths, NaN/inf
-are refused with the file and episode named), so a bad file leaves the store as it was but for
-the episodes before the bad one, each of which was committed whole.
+An import is all-or-nothing and idempotent:
+
+- the whole dataset is read and validated before the first write: every episode (missing keys,
+  ragged lengths, NaN/inf, shapes against ``info.json``, the episode index's continuity and
+  uniqueness, a corrupt image or parquet file) and every episode against the others and against
+  the store (the same arrays, each of one dtype and per-step shape);
+- the episodes are written as one store transaction (``EpisodeStore.extend``): a kill, a full disk
+  or any error before its commit leaves the store as it was;
+- an episode whose content hash the store already holds is skipped, so re-running an import after
+  a crash, or twice, never doubles an episode.
 """
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+
+from ravla.data.episode import Episode, episode_hash
 from ravla.data.lerobot import read_lerobot, write_lerobot
 from ravla.data.libero_hdf5 import read_hdf5
 from ravla.errors import RavlaError
 from ravla.store.zarr_store import ZarrStore
 
 FORMATS = ("lerobot", "libero-hdf5")
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Imported:
+    imported: int  # episodes added
+    skipped: int  # episodes the store already held (same content hash)
 
 
 def _store(path: Path, *, create: bool) -> ZarrStore:
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise RavlaError("a store is a directory; this is a file", where=str(path))
+    if path.name == "episodes.zarr":
+        path = path.parent
     return ZarrStore(ZarrStore.Options(root=str(path.parent)), path=path, create=create)
 
 
+def _signature(ep: Episode) -> dict[str, tuple[str, tuple[int, ...]]]:
+    return {k: (str(v.dtype), tuple(v.shape[1:])) for k, v in ep.data.items()}
+
+
+def _store_signature(st: ZarrStore) -> dict[str, tuple[str, tuple[int, ...]]] | None:
+    if not len(st.episodes):
+        return None
+    first = {k: st.episodes.read(k, np.zeros(1, np.int64)) for k in st.episodes.keys()}
+    return {k: (str(v.dtype), tuple(v.shape[1:])) for k, v in first.items()}
+
+
+def _describe(sig: dict[str, tuple[str, tuple[int, ...]]]) -> str:
+    return ", ".join(f"{k} {d} {s}" for k, (d, s) in sorted(sig.items()))
+
+
 def import_episodes(source: Path, store: Path, *, format: str, task: str | None = None, split: str = "train",
-                    wait: bool = False) -> int:
+                    wait: bool = False) -> Imported:
     if format not in FORMATS:
         raise RavlaError(f"unknown format '{format}'; formats: {', '.join(FORMATS)}", where="--format")
     source = Path(source)
     if not source.exists():
         raise RavlaError("no such file or directory", where=str(source))
 
-    def episodes():
+    def episodes() -> Iterator[Episode]:
         if format == "lerobot":
-            yield from read_lerobot(source)
+            for ep in read_lerobot(source):
+                if task:
+                    ep.meta.task = task
+                ep.meta.split = split
+                yield ep
         else:
             files = sorted(source.glob("*.hdf5")) if source.is_dir() else [source]
             if not files:
                 raise RavlaError("no .hdf5 files", where=str(source))
             for f in files:
-                yield from read_hdf5(f, task=task)
+                for ep in read_hdf5(f, task=task):
+                    ep.meta.split = split
+                    yield ep
 
-    for _ in episodes():  # validate everything first: a bad file adds nothing
-        pass
     st = _store(store, create=True)
-    n = 0
+    existed = Path(store).exists()
+    try:
+        return _import(st, source, episodes, store, wait)
+    except BaseException:
+        if not existed:  # leave no empty store behind (only the lock file was made)
+            _remove_if_empty(Path(store))
+        raise
+
+
+def _remove_if_empty(path: Path) -> None:
+    if path.is_dir() and all(p.name == ".writer.lock" for p in path.iterdir()):
+        for p in path.iterdir():
+            p.unlink()
+        path.rmdir()
+
+
+def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool) -> Imported:
     with st.writer(wait=wait):
-        for ep in episodes():
-            if task and format == "lerobot":
-                ep.meta.task = task
-            ep.meta.split = split
-            st.episodes.append(ep)
-            n += 1
-    return n
+        have = st.episodes.hashes()  # the store's index checks out, or this is a RavlaError
+        want = _store_signature(st)
+        # validate everything first: a bad episode anywhere adds nothing
+        n_new, n_skip, seen = 0, 0, set(have)
+        for i, ep in enumerate(episodes()):
+            sig = _signature(ep)
+            if want is None:
+                want, first = sig, i
+            elif sig != want:
+                ref = "the store's" if len(st.episodes) else f"episode {first}'s"
+                raise RavlaError(f"episode {i} has arrays {_describe(sig)}; {ref} are {_describe(want)}",
+                                 where=str(source))
+            h = episode_hash(ep.data)
+            if h in seen:
+                n_skip += 1
+            else:
+                seen.add(h)
+                n_new += 1
+        if n_new:
+            def fresh() -> Iterator[Episode]:
+                taken = set(have)
+                for ep in episodes():
+                    h = episode_hash(ep.data)
+                    if h not in taken:
+                        taken.add(h)
+                        yield ep
+                if len(taken) - len(have) != n_new:  # raised inside the transaction: nothing commits
+                    raise RavlaError(f"the dataset changed while it was imported ({len(taken) - len(have)} new "
+                                     f"episodes, {n_new} validated)", where=str(source))
+            st.episodes.extend(fresh())
+    if n_skip:
+        log.info("%d episode(s) of %s already in %s: skipped", n_skip, source, store)
+    return Imported(imported=n_new, skipped=n_skip)
 
 
 def export_episodes(store: Path, dest: Path, *, format: str = "lerobot", split: str | None = None) -> int:
     if format != "lerobot":
         raise RavlaError(f"unknown export format '{format}'; formats: lerobot", where="--format")
+    dest = Path(dest)
+    if dest.exists() and not dest.is_dir():
+        raise RavlaError("the export destination is a file; give a new or empty directory", where=str(dest))
     st = _store(store, create=False)
     idx = st.episodes.select(split=split)
-    return write_lerobot([st.episodes.get(i) for i in idx], Path(dest))
+    try:
+        return write_lerobot([st.episodes.get(i) for i in idx], dest)
+    except OSError as exc:
+        raise RavlaError(f"cannot write the dataset ({exc.strerror or exc})", where=str(dest)) from None

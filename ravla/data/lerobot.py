@@ -132,17 +132,51 @@ def write_lerobot(episodes: list[Episode], dest: Path, *, fps: float = 10.0, rob
     return len(episodes)
 
 
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise RavlaError(f"not UTF-8 text (byte {exc.start})", where=str(path)) from None
+    except json.JSONDecodeError as exc:
+        raise RavlaError(f"corrupted JSON ({exc.msg} at line {exc.lineno})", where=str(path)) from None
+
+
+def _read_parquet(path: Path) -> pa.Table:
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise RavlaError(f"unreadable parquet file ({type(exc).__name__}: {exc})", where=str(path)) from None
+
+
+def _feature_shape(features: dict[str, Any], key: str, where: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(d) for d in features[key]["shape"])
+    except (KeyError, TypeError, ValueError):
+        raise RavlaError(f"feature '{key}' has no shape (a list of ints)", where=where) from None
+
+
+def _decode_png(raw: Any, where: str) -> np.ndarray:
+    try:
+        data = raw["bytes"]
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+    except Exception as exc:  # PIL raises several types for a corrupt image
+        raise RavlaError(f"corrupt image ({type(exc).__name__}: {exc})", where=where) from None
+
+
 def read_lerobot(root: Path) -> Iterator[Episode]:
-    """Episodes of a LeRobot v3 dataset in image mode; a missing key or a ragged episode is an error."""
+    """Episodes of a LeRobot v3 dataset in image mode; a missing key, a ragged or inconsistent episode,
+    shapes that disagree with ``info.json`` or an episode index with gaps or repeats are an error."""
     root = Path(root)
     info_path = root / "meta/info.json"
     if not info_path.is_file():
         raise RavlaError("not a LeRobot v3 dataset (no meta/info.json)", where=str(root))
-    info = json.loads(info_path.read_text())
+    info = _read_json(info_path)
     if not str(info.get("codebase_version", "")).startswith("v3"):
         raise RavlaError(f"LeRobot dataset version {info.get('codebase_version')!r}; ravla reads v3.x",
                          where=str(info_path))
     features = info.get("features", {})
+    if not isinstance(features, dict):
+        raise RavlaError("'features' is not a map", where=str(info_path))
     for key in ("observation.state", "action"):
         if key not in features:
             raise RavlaError(f"missing feature '{key}'", where=str(info_path))
@@ -151,34 +185,58 @@ def read_lerobot(root: Path) -> Iterator[Episode]:
     if video:
         raise RavlaError(f"camera(s) {', '.join(video)} are stored as video; ravla imports image mode only",
                          where=str(info_path))
+    shapes = {"state": _feature_shape(features, "observation.state", str(info_path)),
+              "action": _feature_shape(features, "action", str(info_path))}
+    for c in cams:
+        shapes[IMAGE_PREFIX + c] = _feature_shape(features, LE_IMAGE + c, str(info_path))
     ep_path = root / EPISODES_PATH
     if not ep_path.is_file():
         raise RavlaError("missing episodes table", where=str(ep_path))
-    eps = pq.read_table(ep_path).to_pylist()
+    eps = _read_parquet(ep_path).to_pylist()
     data_files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not data_files:
         raise RavlaError("no data parquet files", where=str(root / "data"))
-    table = pa.concat_tables([pq.read_table(p) for p in data_files])
+    tables = [_read_parquet(p) for p in data_files]
+    try:
+        table = pa.concat_tables(tables)
+    except pa.ArrowException as exc:
+        raise RavlaError(f"data files disagree in their columns ({exc})", where=str(root / "data")) from None
     need = ["observation.state", "action", "episode_index"] + [LE_IMAGE + c for c in cams]
     for key in need:
         if key not in table.column_names:
             raise RavlaError(f"data table has no column '{key}'", where=str(data_files[0]))
+    _check_episode_index(eps, table, info, ep_path)
     ep_index = np.asarray(table.column("episode_index").to_numpy())
+    frame_index = (np.asarray(table.column("frame_index").to_numpy()) if "frame_index" in table.column_names
+                   else None)
     for row in eps:
         e = int(row["episode_index"])
         sel = np.flatnonzero(ep_index == e)
         where = f"{root} (episode {e})"
         if len(sel) != int(row["length"]):
             raise RavlaError(f"episodes table says {row['length']} frames, data has {len(sel)}", where=where)
+        if len(sel) and sel[-1] - sel[0] + 1 != len(sel):
+            raise RavlaError("its frames are not contiguous in the data table (rows of other episodes between)",
+                             where=where)
+        if frame_index is not None and not np.array_equal(frame_index[sel], np.arange(len(sel))):
+            raise RavlaError("frame_index does not count 0, 1, 2, ... (frames missing, repeated or out of order)",
+                             where=where)
         part = table.take(pa.array(sel))
-        data = {
-            "state": np.asarray(part.column("observation.state").to_pylist(), dtype=np.float32),
-            "action": np.asarray(part.column("action").to_pylist(), dtype=np.float32),
-        }
+        try:
+            data = {
+                "state": np.asarray(part.column("observation.state").to_pylist(), dtype=np.float32),
+                "action": np.asarray(part.column("action").to_pylist(), dtype=np.float32),
+            }
+        except (ValueError, TypeError) as exc:  # ragged lists
+            raise RavlaError(f"state or action rows of different lengths ({exc})", where=where) from None
         for c in cams:
-            frames = [np.asarray(Image.open(io.BytesIO(x["bytes"])).convert("RGB")) for x in
-                      part.column(LE_IMAGE + c).to_pylist()]
-            data[IMAGE_PREFIX + c] = np.stack(frames).astype(np.uint8)
+            frames = [_decode_png(x, f"{where}, camera {c}, frame {t}")
+                      for t, x in enumerate(part.column(LE_IMAGE + c).to_pylist())]
+            data[IMAGE_PREFIX + c] = np.stack(frames).astype(np.uint8) if frames else np.zeros((0, 0, 0, 3), np.uint8)
+        for key, want in shapes.items():
+            got = tuple(data[key].shape[1:])
+            if got != want:
+                raise RavlaError(f"'{key}' is {got} per step, meta/info.json says {want}", where=where)
         instruction = (row.get("tasks") or [""])[0]
         meta = EpisodeMeta(
             task=row.get("ravla/task") or _slug(instruction), instruction=instruction,
@@ -189,6 +247,34 @@ def read_lerobot(root: Path) -> Iterator[Episode]:
         ep = Episode(data, meta)
         check_episode(ep, where=where)
         yield ep
+    if "total_frames" in info and info["total_frames"] != table.num_rows:
+        raise RavlaError(f"meta/info.json says total_frames {info['total_frames']}, the data holds {table.num_rows}",
+                         where=str(info_path))
+
+
+def _check_episode_index(eps: list[dict[str, Any]], table: pa.Table, info: dict[str, Any], where: Path) -> None:
+    """Episode indices 0..N-1, each once, in the episodes table and the data; totals as info.json says."""
+    index = [row.get("episode_index") for row in eps]
+    if any(not isinstance(i, int) for i in index):
+        raise RavlaError("an episode row has no integer episode_index", where=str(where))
+    seen: set[int] = set()
+    for i in index:
+        if i in seen:
+            raise RavlaError(f"episode {i} appears twice in the episodes table", where=str(where))
+        seen.add(i)
+    missing = sorted(set(range(len(index))) - seen)
+    if missing:
+        raise RavlaError(f"the episode index has a gap: episode {missing[0]} is missing "
+                         f"({len(index)} rows, indices {min(index)}..{max(index)})", where=str(where))
+    in_data = set(np.unique(np.asarray(table.column("episode_index").to_numpy())).tolist())
+    stray = sorted(in_data - seen)
+    if stray:
+        raise RavlaError(f"the data has frames of episode {stray[0]}, which the episodes table does not list",
+                         where=str(where))
+    for key, got in (("total_episodes", len(index)),):
+        if key in info and info[key] != got:
+            raise RavlaError(f"meta/info.json says {key} {info[key]}, the dataset holds {got}",
+                             where=str(where.parent.parent.parent / "info.json"))
 
 
 class LeRobotSource:

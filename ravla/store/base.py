@@ -72,6 +72,10 @@ class EpisodeStore(ABC):
     def episode_start(self, i: int) -> int:
         return 0 if i == 0 else int(self.episode_ends[i - 1])
 
+    def hashes(self) -> set[str]:
+        """The content hashes of the committed episodes (what an idempotent import skips)."""
+        return {self.meta(i).sha256 for i in range(len(self))}
+
     def metas(self) -> list[EpisodeMeta]:
         return [self.meta(i) for i in range(len(self))]
 

@@ -128,9 +128,6 @@ class ZarrEpisodes(EpisodeStore):
     def stored_hash(self, i: int) -> str:
         return episode_hash(self.get(i).data)
 
-    def hashes(self) -> set[str]:
-        return {self.meta(i).sha256 for i in range(len(self))}
-
     # -- writing -----------------------------------------------------------------------------
 
     def append(self, episode: Episode) -> int:

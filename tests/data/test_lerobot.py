@@ -37,7 +37,7 @@ def test_store_export_then_import(tmp_path, episode_factory):
         for i in range(2):
             src.episodes.append(episode_factory(T=9, seed=i))
     assert export_episodes(tmp_path / "src", tmp_path / "ds") == 2
-    assert import_episodes(tmp_path / "ds", tmp_path / "dst", format="lerobot") == 2
+    assert import_episodes(tmp_path / "ds", tmp_path / "dst", format="lerobot").imported == 2
     dst = ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="dst")
     assert [m.sha256 for m in dst.episodes.metas()] == [m.sha256 for m in src.episodes.metas()]
 

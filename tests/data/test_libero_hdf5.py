@@ -70,7 +70,7 @@ def test_ragged_and_nonfinite_demos_are_refused_without_touching_the_store(tmp_p
 def test_import_into_a_store(tmp_path):
     p = tmp_path / "task_demo.hdf5"
     write_libero(p, n_demos=3)
-    assert import_episodes(p, tmp_path / "st", format="libero-hdf5", split="context") == 3
+    assert import_episodes(p, tmp_path / "st", format="libero-hdf5", split="context").imported == 3
     st = ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="st")
     assert [m.split for m in st.episodes.metas()] == ["context"] * 3 and st.verify() == []
 

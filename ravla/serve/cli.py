@@ -45,20 +45,26 @@ def serve(
     token: Optional[str] = TokenOpt,
     buffer: str = typer.Option("context", help="The buffer retrieved from (split name or stored buffer)."),
     threads: Optional[int] = typer.Option(None, help="torch intra-op threads."),
-    max_request_mb: float = typer.Option(64.0, help="Largest request (an add_demo episode) in MiB."),
+    max_request_mb: Optional[float] = typer.Option(
+        None, help="Largest request (an add_demo episode) in MiB; default: sized to the observation spec."),
+    max_sigma: float = typer.Option(1e3, help="Refuse states and demos this many standard deviations from the "
+                                              "store's mean."),
 ) -> None:
     """Serve one composed policy over websockets (msgpack, openpi's array encoding)."""
-    from ravla.serve.server import PolicyServer, is_loopback
+    from ravla.serve.server import PolicyServer, check_port, is_loopback
 
-    if not is_loopback(host) and not token:  # before loading a model for nothing
+    check_port(port)  # these before loading a model for nothing
+    if not is_loopback(host) and not token:
         raise RavlaError(f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)",
                          where="--host")
+    if token is not None and len(token) < 8:
+        raise RavlaError("the token must be at least 8 characters", where="--token")
     from ravla.policy.load import load_policy
 
     _, store = _store_of(spec_or_store)
     policy = load_policy(store, method, buffer=buffer, threads=threads)
-    server = PolicyServer(policy, host=host, port=port, token=token, max_request_bytes=int(max_request_mb * 2**20),
-                          warmup=True)
+    server = PolicyServer(policy, host=host, port=port, token=token, warmup=True, max_sigma=max_sigma,
+                          max_request_bytes=None if max_request_mb is None else int(max_request_mb * 2**20))
     err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
     server.run()
 

@@ -29,9 +29,17 @@ import msgpack
 import numpy as np
 
 REQUESTS = ("infer", "reset", "metadata", "add_demo")
-# a request over this closes the connection (websocket close 1009); an add_demo episode of 300 steps
-# with two 96x96 cameras is about 17 MB, so the default leaves room for longer or larger ones
+# the most a request may ever be (websocket close 1009 past it); the server sizes its own limit to
+# the policy's observation spec below this: an add_demo episode of 300 steps with two 96x96
+# cameras is about 17 MB
 MAX_REQUEST_BYTES = 64 * 1024 * 1024
+# an instruction is a sentence: capped before anything tokenises it (a 34 MiB one took 30-40 s)
+MAX_INSTRUCTION_BYTES = 1024
+MAX_INSTRUCTION_WORDS = 128
+# a value this many standard deviations from the store's mean is garbage, not an observation: a
+# state of 3e38 gave all-NaN chunks; generous, so that no real reading is ever refused
+MAX_SIGMA = 1e3
+MAX_DEMO_STEPS = 2000  # the longest add_demo episode (its encoding runs where inferences wait)
 _DTYPES = {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
            "float16", "float32", "float64"}
 
@@ -104,15 +112,79 @@ def blank_observation(metadata: dict[str, Any]) -> dict[str, Any]:
             "state": np.zeros(int(metadata.get("state_dim") or 0), np.float32), "instruction": "warm up"}
 
 
-def check_observation(obs: Any, metadata: dict[str, Any]) -> dict[str, Any]:
+def check_instruction(text: Any, *, max_bytes: int = MAX_INSTRUCTION_BYTES,
+                      max_words: int = MAX_INSTRUCTION_WORDS, name: str = "obs.instruction") -> None:
+    """A string of at most ``max_bytes`` UTF-8 bytes and ``max_words`` words, checked before tokenising."""
+    if not isinstance(text, str):
+        raise ProtocolError(f"{name} must be a string")
+    huge = len(text) > 4 * max_bytes  # surely over: do not even encode it
+    n = len(text) if huge else len(text.encode("utf-8", "surrogatepass"))
+    if n > max_bytes:
+        raise ProtocolError(f"{name} is {'at least ' if huge else ''}{n} bytes; the limit is {max_bytes} "
+                            "(an instruction is a sentence)")
+    words = len(text.split())
+    if words > max_words:
+        raise ProtocolError(f"{name} has {words} words; the limit is {max_words}")
+
+
+def check_range(name: str, x: np.ndarray, stats: Any, max_sigma: float | None) -> None:
+    """Values of ``x`` (..., D) within ``max_sigma`` standard deviations of the store's mean, per dimension.
+
+    ``stats`` is the policy's ``normalization`` entry (``{"mean", "std", ...}``); a dimension with
+    (near) zero spread gets unit scale, as the normaliser gives it. Missing statistics check nothing.
+    """
+    if max_sigma is None or not isinstance(stats, dict) or "mean" not in stats or "std" not in stats:
+        return
+    mean, std = np.asarray(stats["mean"], np.float64), np.asarray(stats["std"], np.float64)
+    if mean.shape != x.shape[-1:] or std.shape != mean.shape:
+        return  # a shape mismatch is named by the shape checks
+    scale = np.where(std < 1e-6, 1.0, std)
+    z = np.abs((np.asarray(x, np.float64) - mean) / scale)
+    if (z > max_sigma).any():
+        where = tuple(int(i) for i in np.argwhere(z > max_sigma)[0])
+        d = where[-1]
+        raise ProtocolError(f"{name}{list(where)} = {float(np.asarray(x)[where]):.4g} is {float(z[where]):.3g} "
+                            f"standard deviations from the store's mean {float(mean[d]):.4g} (std {float(std[d]):.3g}); "
+                            f"the limit is {max_sigma:g} (server option max_sigma)")
+
+
+def check_finite_chunk(result: Any) -> Any:
+    """An inference result whose ``actions`` are all finite; a non-finite chunk is an error, never sent."""
+    actions = result.get("actions") if isinstance(result, dict) else None
+    if actions is None:
+        return result
+    a = np.asarray(actions)
+    if a.dtype.kind not in "iuf":
+        raise ProtocolError(f"the policy returned actions of dtype {a.dtype}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        bad = int((~np.isfinite(a)).sum())
+        raise ProtocolError(f"the policy returned a non-finite action chunk ({bad} of {a.size} values NaN/inf); "
+                            "refused rather than sent (is the observation far outside the training data?)")
+    return result
+
+
+def request_limits(metadata: dict[str, Any], *, add_demo: bool, max_demo_steps: int = MAX_DEMO_STEPS,
+                   max_instruction_bytes: int = MAX_INSTRUCTION_BYTES) -> tuple[int, int]:
+    """(infer, any request) limits in bytes, sized to the observation spec; MAX_REQUEST_BYTES without one."""
+    hw, cams = _image_hw(metadata), metadata.get("cameras")
+    if hw is None or cams is None or metadata.get("state_dim") is None:
+        return MAX_REQUEST_BYTES, MAX_REQUEST_BYTES
+    step = len(cams) * hw[0] * hw[1] * 3 + 8 * (int(metadata.get("state_dim") or 0) + int(metadata.get("action_dim") or 0))
+    infer = step + 4 * max_instruction_bytes + 64 * 1024  # msgpack framing, a few extra fields
+    demo = max_demo_steps * step + 64 * 1024 if add_demo else 0
+    return infer, min(max(infer, demo), MAX_REQUEST_BYTES)
+
+
+def check_observation(obs: Any, metadata: dict[str, Any], *, max_sigma: float | None = MAX_SIGMA,
+                      max_instruction_bytes: int = MAX_INSTRUCTION_BYTES,
+                      max_instruction_words: int = MAX_INSTRUCTION_WORDS) -> dict[str, Any]:
     """The observation with arrays of the policy's dtypes; ProtocolError naming the first problem."""
     if not isinstance(obs, dict):
         raise ProtocolError(f"'obs' must be a map, got {type(obs).__name__}")
     for key in ("images", "state", "instruction"):
         if key not in obs:
             raise ProtocolError(f"observation has no '{key}' (keys: {', '.join(map(str, obs))})")
-    if not isinstance(obs["instruction"], str):
-        raise ProtocolError("obs.instruction must be a string")
+    check_instruction(obs["instruction"], max_bytes=max_instruction_bytes, max_words=max_instruction_words)
     state = obs["state"]
     if not isinstance(state, np.ndarray) or state.dtype.kind not in "iuf":
         raise ProtocolError("obs.state must be a numeric array")
@@ -121,6 +193,7 @@ def check_observation(obs: Any, metadata: dict[str, Any]) -> dict[str, Any]:
         raise ProtocolError(f"obs.state has shape {state.shape}, the policy expects ({want},)")
     if not np.isfinite(state).all():
         raise ProtocolError("obs.state has NaN/inf")
+    check_range("obs.state", state, (metadata.get("normalization") or {}).get("state"), max_sigma)
     images = obs["images"]
     if not isinstance(images, dict):
         raise ProtocolError("obs.images must be a map camera -> uint8 (H, W, 3)")
@@ -141,14 +214,18 @@ def check_observation(obs: Any, metadata: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def check_episode(episode: Any, metadata: dict[str, Any]) -> dict[str, Any]:
-    """An add_demo episode {data, meta} checked against the metadata's dims and cameras."""
+def check_episode(episode: Any, metadata: dict[str, Any], *, max_sigma: float | None = MAX_SIGMA,
+                  max_steps: int = MAX_DEMO_STEPS) -> dict[str, Any]:
+    """An add_demo episode {data, meta} checked against the metadata: dims, cameras and keys exactly the
+    store's, at least one segment horizon of steps, values within ``max_sigma`` of the statistics."""
     if not isinstance(episode, dict) or not isinstance(episode.get("data"), dict) or not isinstance(episode.get("meta"), dict):
         raise ProtocolError("'episode' must be a map with 'data' (arrays) and 'meta' (task, instruction)")
     data, meta = episode["data"], episode["meta"]
     for key in ("task", "instruction"):
         if not isinstance(meta.get(key), str) or not meta[key]:
             raise ProtocolError(f"episode.meta.{key} must be a non-empty string")
+    check_instruction(meta["instruction"], name="episode.meta.instruction")
+    check_instruction(meta["task"], name="episode.meta.task")
     dims = {"action": metadata.get("action_dim"), "state": metadata.get("state_dim")}
     T = None
     for key, dim in dims.items():
@@ -162,12 +239,30 @@ def check_episode(episode: Any, metadata: dict[str, Any]) -> dict[str, Any]:
         T = a.shape[0] if T is None else T
         if a.shape[0] != T or T == 0:
             raise ProtocolError(f"episode.data.{key} has {a.shape[0]} steps, 'action' has {T}")
+    horizon = metadata.get("horizon")
+    if horizon is not None and T < int(horizon):
+        raise ProtocolError(f"the episode has {T} step(s); a demonstration needs at least one segment horizon "
+                            f"({int(horizon)} steps)")
+    if T > max_steps:
+        raise ProtocolError(f"the episode has {T} steps; the limit is {max_steps} (server option max_demo_steps)")
     cams, hw = metadata.get("cameras"), _image_hw(metadata)
+    if cams is not None:
+        want = sorted(["action", "state", *(f"image.{c}" for c in cams)])
+        if sorted(map(str, data)) != want:
+            extra = sorted(set(map(str, data)) - set(want))
+            missing = sorted(set(want) - set(map(str, data)))
+            what = "; ".join(p for p in (f"extra {', '.join(extra)}" if extra else "",
+                                         f"missing {', '.join(missing)}" if missing else "") if p)
+            raise ProtocolError(f"episode.data has keys {sorted(map(str, data))}, the store's episodes have "
+                                f"{want} ({what})")
     for cam in cams or []:
         img = data.get(f"image.{cam}")
         if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != T:
             raise ProtocolError(f"episode.data.image.{cam} must be uint8 ({T}, H, W, 3)")
         if hw is not None and img.shape[1:3] != hw:
             raise ProtocolError(f"episode.data.image.{cam} is {img.shape[1:3]}, the policy expects {hw}")
+    norm = metadata.get("normalization") or {}
+    for key in dims:
+        check_range(f"episode.data.{key}", data[key], norm.get(key), max_sigma)
     out = {k: (v.astype(np.float32) if k in dims else v) for k, v in data.items()}
     return {"data": out, "meta": dict(meta)}

@@ -49,6 +49,9 @@ def run_episode(env: Any, policy: Any, record: dict[str, list], *, max_steps: in
             t0 = time.perf_counter()
             chunk = np.asarray(policy.infer(obs)["actions"], dtype=np.float32)  # (h, A)
             latencies.append(time.perf_counter() - t0)
+            if not np.isfinite(chunk).all():  # never hand the robot NaN: stop here, naming the policy
+                raise RavlaError(f"the policy returned a non-finite action chunk at step "
+                                 f"{len(record.get('action', []))}; nothing of it was sent to the robot")
             used = 0
         a = chunk[used]
         used += 1

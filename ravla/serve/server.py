@@ -13,9 +13,17 @@
 - ``GET /healthz`` answers ``{"status": "ok", ...}`` without a websocket;
 - binds to loopback by default; any other address needs a token, sent by clients as
   ``Authorization: Bearer <token>`` (or ``?token=``), and a handshake without it gets 401;
-- a request over ``max_request_bytes`` closes that connection (1009); arrays are checked against
-  the metadata's shapes and dtypes; a malformed request gets an error answer and the connection,
-  and every other one, goes on.
+- bounded cost per request: a request over the limit sized to the observation spec (an
+  inference; an add_demo episode of ``max_demo_steps``) closes that connection (1009); an
+  instruction over 1 KiB or 128 words is refused before anything tokenises it; at most
+  ``max_connections`` connections at once (503 past it), so memory is bounded without a token too;
+- arrays are checked against the metadata's shapes and dtypes, and values against the store's
+  statistics (``max_sigma`` standard deviations); a chunk that is not finite is an error answer,
+  never ``ok``; a malformed request gets an error answer and the connection, and every other one,
+  goes on; a bug in the policy is an ``internal error`` answer and the server goes on;
+- an add_demo episode has the store's keys and cameras exactly and at least one segment horizon
+  of steps; one of a task the buffer has never held is added (that is test-time adaptation), and
+  the answer says so (``unknown_task``) and the server logs it.
 """
 
 from __future__ import annotations
@@ -56,14 +64,21 @@ def is_loopback(host: str) -> bool:
 
 class PolicyServer:
     def __init__(self, policy: Any, *, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
-                 max_request_bytes: int = protocol.MAX_REQUEST_BYTES, warmup: bool = False):
+                 max_request_bytes: int | None = None, warmup: bool = False, max_sigma: float | None = protocol.MAX_SIGMA,
+                 max_demo_steps: int = protocol.MAX_DEMO_STEPS, max_connections: int = 128):
         if not is_loopback(host) and not token:
             raise RavlaError(f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)",
                              where="--host")
         if token is not None and len(token) < 8:
             raise RavlaError("the token must be at least 8 characters", where="--token")
+        check_port(port)
         self.policy, self.host, self.port, self.token = policy, host, port, token
-        self.max_request_bytes = max_request_bytes
+        self.max_sigma, self.max_demo_steps, self.max_connections = max_sigma, max_demo_steps, max_connections
+        self._connections = 0
+        infer_limit, limit = protocol.request_limits(dict(policy.metadata()), max_demo_steps=max_demo_steps,
+                                                     add_demo=callable(getattr(policy, "add_episode", None)))
+        self.max_request_bytes = limit if max_request_bytes is None else int(max_request_bytes)
+        self.max_infer_bytes = min(infer_limit, self.max_request_bytes)
         self.warmup = warmup  # one inference before listening: the first client does not pay for lazy init
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ravla-policy")
         self._refresh_metadata()
@@ -79,7 +94,9 @@ class PolicyServer:
         meta["metadata_hash"] = protocol.metadata_hash(meta)
         meta["server"] = {"ravla": __version__, "requests": list(protocol.REQUESTS),
                           "add_demo": callable(getattr(self.policy, "add_episode", None)),
-                          "max_request_bytes": self.max_request_bytes}
+                          "max_request_bytes": self.max_request_bytes, "max_infer_bytes": self.max_infer_bytes,
+                          "max_instruction_bytes": protocol.MAX_INSTRUCTION_BYTES, "max_sigma": self.max_sigma,
+                          "max_demo_steps": self.max_demo_steps}
         self.metadata = meta
 
     # -- running ------------------------------------------------------------------------------
@@ -104,6 +121,8 @@ class PolicyServer:
             asyncio.run(self.serve())
         except KeyboardInterrupt:
             log.info("server stopped")
+        except OSError as exc:  # the address is taken or cannot be bound
+            raise RavlaError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}", where="--port") from None
         finally:
             self._executor.shutdown(wait=False, cancel_futures=True)
 
@@ -161,17 +180,25 @@ class PolicyServer:
         if not self._authorized(request):
             log.warning("refused a connection from %s: missing or wrong token", connection.remote_address)
             return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
+        if self._connections >= self.max_connections:
+            log.warning("refused a connection from %s: %d connections open", connection.remote_address,
+                        self._connections)
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"too many connections (limit {self.max_connections})\n")
         return None
 
     # -- the websocket ------------------------------------------------------------------------
     async def _handler(self, ws: ServerConnection) -> None:
-        await ws.send(protocol.pack({"type": "metadata", "metadata": self.metadata}))
+        self._connections += 1
         try:
+            await ws.send(protocol.pack({"type": "metadata", "metadata": self.metadata}))
             async for message in ws:
                 answer = await self._answer(message)
                 await ws.send(protocol.pack(answer))
         except ConnectionClosed:
             pass
+        finally:
+            self._connections -= 1
 
     async def _answer(self, message: bytes | str) -> dict[str, Any]:
         t0 = time.perf_counter()
@@ -186,6 +213,9 @@ class PolicyServer:
             kind = req.get("type")
             if kind not in protocol.REQUESTS:
                 raise protocol.ProtocolError(f"unknown request type {kind!r}; types: {', '.join(protocol.REQUESTS)}")
+            if kind != "add_demo" and len(message) > self.max_infer_bytes:
+                raise protocol.ProtocolError(f"a '{kind}' request of {len(message)} bytes; the limit for the "
+                                             f"policy's observation spec is {self.max_infer_bytes}")
             call = self._prepare(kind, req)
             queued = time.perf_counter()
             result, model_s, started = await asyncio.get_running_loop().run_in_executor(self._executor, _timed, call)
@@ -205,8 +235,8 @@ class PolicyServer:
     def _prepare(self, kind: str, req: dict[str, Any]) -> Any:
         """Validate on the event loop; return the call the executor runs."""
         if kind == "infer":
-            obs = protocol.check_observation(req.get("obs"), self.metadata)
-            return lambda: self.policy.infer(obs)
+            obs = protocol.check_observation(req.get("obs"), self.metadata, max_sigma=self.max_sigma)
+            return lambda: protocol.check_finite_chunk(self.policy.infer(obs))
         if kind == "reset":
             return lambda: (self.policy.reset(), {})[1]
         if kind == "metadata":
@@ -215,14 +245,46 @@ class PolicyServer:
         if not callable(add):
             raise RavlaError(f"policy '{self.metadata.get('method')}' cannot add demonstrations at test time "
                              "(it has no add_episode)")
-        ep = protocol.check_episode(req.get("episode"), self.metadata)
+        ep = protocol.check_episode(req.get("episode"), self.metadata, max_sigma=self.max_sigma,
+                                    max_steps=self.max_demo_steps)
         m = ep["meta"]
         meta = EpisodeMeta(task=m["task"], instruction=m["instruction"], source=str(m.get("source", "operator")),
                            split=str(m.get("split", "context")), success=bool(m.get("success", True)),
                            extra={"added_by": "add_demo"})
         episode = Episode(ep["data"], meta)
         check_episode(episode, where="add_demo.episode")
-        return lambda: dict(add(episode) or {})
+
+        def call() -> dict[str, Any]:
+            known = self._known_tasks()
+            result = dict(add(episode) or {})
+            if known is not None and meta.task not in known:
+                log.warning("add_demo: task '%s' is new to the buffer (it held %d task(s)); added for test-time "
+                            "adaptation", meta.task, len(known))
+                result.update(unknown_task=True, note=f"task '{meta.task}' was not in the buffer; its demonstration "
+                                                       "was added, and retrieval can now return it")
+            else:
+                result.setdefault("unknown_task", False)
+            return result
+        return call
+
+    def _known_tasks(self) -> set[str] | None:
+        """The tasks the policy's buffer holds, where the policy can tell (None: it cannot)."""
+        known = getattr(self.policy, "known_tasks", None)
+        if callable(known):
+            return {str(t) for t in known()}
+        if isinstance(self.metadata.get("tasks"), list):
+            return {str(t) for t in self.metadata["tasks"]}
+        table = getattr(self.policy, "table", None)
+        if table is not None and getattr(table, "task", None) is not None:
+            return {str(t) for t in table.task}
+        return None
+
+
+def check_port(port: Any, where: str = "--port") -> int:
+    """A TCP port (0: any free one); checked before a model is loaded for nothing."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise RavlaError(f"port {port!r} is not a TCP port (0-65535; 0 picks a free one)", where=where)
+    return port
 
 
 def _timed(call: Any) -> tuple[Any, float, float]:

@@ -31,11 +31,15 @@ class NearestPolicy:
         return {"method": "nearest", "horizon": H, "action_dim": ACTION_DIM, "state_dim": STATE_DIM,
                 "cameras": list(self.cameras), "image_size": list(self.image_size), "control_hz": 10.0,
                 "action_names": [f"a{i}" for i in range(ACTION_DIM)], "state_names": [f"s{i}" for i in range(STATE_DIM)],
-                "normalization": {"state": {"mean": [0.0] * STATE_DIM, "std": [1.0] * STATE_DIM}},
+                "normalization": {"state": {"mean": [0.0] * STATE_DIM, "std": [1.0] * STATE_DIM},
+                                  "action": {"mean": [0.0] * ACTION_DIM, "std": [1.0] * ACTION_DIM}},
                 "spec_hash": "test", "buffer_segments": len(self.keys)}
 
     def reset(self) -> None:
         self.resets += 1
+
+    def known_tasks(self) -> list[str]:
+        return sorted(set(self.tasks))
 
     def infer(self, obs: dict) -> dict:
         with self.lock:  # the server must never call the model concurrently

@@ -115,6 +115,9 @@ def test_malformed_requests_are_answered_while_another_client_is_served(server, 
                 assert re.search(why, answer["error"]), (why, answer["error"])
             good = _ask(ws, protocol.pack({"type": "infer", "id": 9, "obs": observation()}))
             assert good["ok"] and good["id"] == 9  # the same connection goes on
+        deadline = time.monotonic() + 10  # on a loaded machine the other client may only now be connected
+        while not served and time.monotonic() < deadline:
+            time.sleep(0.01)
     finally:
         stop.set()
         t.join(10)

@@ -21,7 +21,7 @@ import urllib.request
 from typing import Any
 from urllib.parse import urlsplit
 
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 from websockets.sync.client import connect
 
 from ravla.errors import RavlaError
@@ -32,6 +32,9 @@ class PolicyClient:
     def __init__(self, url: str = "ws://127.0.0.1:8000", *, token: str | None = None, timeout: float = 30.0,
                  max_answer_bytes: int = 64 * 1024 * 1024):
         self.url, self.token, self.timeout = url, token, timeout
+        scheme = urlsplit(url).scheme if isinstance(url, str) else ""
+        if scheme not in ("ws", "wss"):
+            raise RavlaError(f"a policy server URL is ws://host:port (or wss://), got {url!r}", where="--server")
         headers = {"Authorization": f"Bearer {token}"} if token else None
         try:
             # entered here, closed by close(): the client outlives any one block
@@ -43,7 +46,14 @@ class PolicyClient:
             raise RavlaError(f"policy server {url} refused the connection: {why}", where="--token" if code == 401 else None) from None
         except (OSError, TimeoutError) as exc:
             raise RavlaError(f"cannot reach policy server {url}: {exc}") from None
-        first = protocol.unpack(self._ws.recv(timeout=timeout))
+        except (InvalidURI, ValueError) as exc:
+            raise RavlaError(f"not a valid policy server URL ({exc})", where="--server") from None
+        except InvalidHandshake as exc:
+            raise RavlaError(f"{url} is not a websocket server ({type(exc).__name__}: {exc})") from None
+        try:
+            first = protocol.unpack(self._ws.recv(timeout=timeout))
+        except (ConnectionClosed, TimeoutError, protocol.ProtocolError) as exc:
+            raise RavlaError(f"{url} is not a ravla policy server (no metadata on connect: {exc})") from None
         if not isinstance(first, dict) or first.get("type") != "metadata":
             raise RavlaError(f"{url} is not a ravla policy server (first message was not metadata)")
         self._metadata: dict[str, Any] = first["metadata"]

@@ -23,6 +23,8 @@ def open_store(target: Any, *, create: bool = True) -> Store:
     path = Path(target)
     if not path.exists():
         raise RavlaError("store path does not exist", where=str(path))
+    if not path.is_dir():
+        raise RavlaError("a store is a directory (stores/<name>); this is a file", where=str(path))
     if path.name == "episodes.zarr":
         path = path.parent
     from ravla.store.zarr_store import ZarrStore

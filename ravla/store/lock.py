@@ -47,8 +47,12 @@ class WriterLock:
                     self._fd, self._owner = None, None
 
     def _acquire(self, *, wait: bool, timeout: float | None) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise RavlaError(f"cannot take the writer lock ({exc.strerror or exc}); a store that is written to "
+                             "must be a writable directory", where=str(self.path.parent)) from None
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:

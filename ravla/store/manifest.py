@@ -44,13 +44,28 @@ def check_manifest(m: dict[str, Any], where: str) -> None:
 
 def read_json(path: Path) -> dict[str, Any]:
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise RavlaError(f"corrupted JSON (not UTF-8 text, byte {exc.start})", where=str(path)) from None
     except json.JSONDecodeError as exc:
         raise RavlaError(f"corrupted JSON ({exc.msg} at line {exc.lineno})", where=str(path)) from None
+    except OSError as exc:
+        raise RavlaError(f"cannot read ({exc.strerror or exc})", where=str(path)) from None
+    if not isinstance(data, dict):
+        raise RavlaError(f"corrupted JSON (a {type(data).__name__}, not an object)", where=str(path))
+    return data
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise RavlaError(f"cannot write ({exc.strerror or exc}; is the store read-only or the disk full?)",
+                         where=str(path)) from None

@@ -162,6 +162,9 @@ class ZarrEpisodes(EpisodeStore):
                     added.append(n)
                 if added:
                     self._commit(np.asarray(ends, dtype=np.int64))
+            except OSError as exc:  # read-only, disk full: nothing was committed
+                raise RavlaError(f"cannot write the episode store ({exc.strerror or exc}); nothing of this "
+                                 "append was committed", where=str(self.path)) from None
             finally:
                 self.refresh()
             return added
@@ -304,6 +307,8 @@ class ZarrStore(Store):
             path = Path(options.root) / name
         self.options = options
         self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise RavlaError("a store is a directory (stores/<name>); this is a file", where=str(self.path))
         self._lock = WriterLock(self.path / ".writer.lock")
         if (self.path / "manifest.json").is_file():
             check_manifest(self._manifest_raw(), str(self.path))

@@ -51,9 +51,10 @@ class ContextTable:
     def extend(self, data: BufferData, normalize_state, normalize_action) -> None:
         """Append segments (a demonstration added at test time), normalised as the rest."""
         more = ContextTable(data, normalize_state, normalize_action)
-        if more.features.shape[1:] != self.features.shape[1:]:
-            raise ValueError(f"features {tuple(more.features.shape[1:])} differ from the buffer's "
-                             f"{tuple(self.features.shape[1:])}")
+        for name in ("keys", "features", "states", "chunks", "mask"):  # all checked before any is changed
+            if getattr(more, name).shape[1:] != getattr(self, name).shape[1:]:
+                raise ValueError(f"{name} {tuple(getattr(more, name).shape[1:])} differ from the buffer's "
+                                 f"{tuple(getattr(self, name).shape[1:])}")
         for name in ("keys", "features", "states", "chunks", "mask"):
             setattr(self, name, torch.cat([getattr(self, name), getattr(more, name)]))
         for name in ("episode", "task", "t"):

@@ -1,0 +1,83 @@
+"""ContextTable.extend refuses segments of other shapes and leaves the table as it was; checkpoint.load
+names a torn or foreign file instead of loading it."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from ravla.errors import RavlaError
+from ravla.policy import checkpoint
+from ravla.policy.context import ContextTable
+from ravla.store.base import BufferData
+
+N, KEY, T, D, S, H, A = 5, 8, 3, 4, 6, 4, 7
+
+
+def buffer(n: int = N, **shapes: tuple[int, ...]) -> BufferData:
+    rng = np.random.default_rng(n)
+    sh = {"keys": (n, KEY), "features": (n, T, D), "states": (n, S), "chunks": (n, H, A), **shapes}
+    return BufferData(keys=rng.normal(size=sh["keys"]).astype(np.float32),
+                      features=rng.normal(size=sh["features"]).astype(np.float32),
+                      states=rng.normal(size=sh["states"]).astype(np.float32),
+                      chunks=rng.normal(size=sh["chunks"]).astype(np.float32),
+                      mask=np.ones((n, sh["chunks"][1]), bool), episode=np.arange(n), t=np.zeros(n, np.int64),
+                      task=np.array(["a"] * n, dtype=object))
+
+
+def same(x):
+    return x
+
+
+def test_extend_appends_segments_of_the_buffers_shapes():
+    table = ContextTable(buffer(), same, same)
+    table.extend(buffer(2), same, same)
+    assert len(table) == N + 2 and table.features.shape == (N + 2, T, D) and len(table.task) == N + 2
+
+
+@pytest.mark.parametrize("name, shape", [("features", (2, T + 1, D)), ("keys", (2, KEY + 1)),
+                                         ("states", (2, S - 1)), ("chunks", (2, H, A + 1))])
+def test_extend_refuses_other_shapes_and_changes_nothing(name, shape):
+    table = ContextTable(buffer(), same, same)
+    before = {k: getattr(table, k).clone() for k in ("keys", "features", "states", "chunks", "mask")}
+    with pytest.raises(ValueError, match=f"{name} .* differ from the buffer's"):
+        table.extend(buffer(2, **{name: shape}), same, same)
+    assert len(table) == N and len(table.episode) == N and len(table.task) == N
+    for k, v in before.items():
+        assert torch.equal(getattr(table, k), v), k
+
+
+def test_checkpoint_load_names_a_torn_file(tmp_path):
+    path = tmp_path / "ra-vla.pt"
+    checkpoint.save(path, {"state": {"w": torch.arange(4096.0)}, "normalization": {}})
+    assert checkpoint.load(path)["format"] == checkpoint.FORMAT
+    data = path.read_bytes()
+    for cut in (0, 10, len(data) // 2, len(data) - 1):
+        path.write_bytes(data[:cut])
+        with pytest.raises(RavlaError, match="unreadable checkpoint"):
+            checkpoint.load(path)
+
+
+@pytest.mark.parametrize("content", ["a torch tensor", "a dict of another format", "a list", "text", "a pickle"])
+def test_checkpoint_load_refuses_a_foreign_file(tmp_path, content):
+    path = tmp_path / "backbone.pt"
+    if content == "a torch tensor":
+        torch.save(torch.zeros(3), path)
+    elif content == "a dict of another format":
+        torch.save({"format": "lerobot/2", "state": {}}, path)
+    elif content == "a list":
+        torch.save([checkpoint.FORMAT], path)
+    elif content == "text":
+        path.write_text("format: ravla-checkpoint/1\n")
+    else:
+        path.write_bytes(pickle.dumps({"state": {}}))
+    with pytest.raises(RavlaError, match=rf"{path}: (not a {checkpoint.FORMAT} file|unreadable checkpoint)"):
+        checkpoint.load(path)
+
+
+def test_checkpoint_load_of_a_missing_file_says_what_to_run(tmp_path):
+    with pytest.raises(RavlaError, match="checkpoint not found .*compose"):
+        checkpoint.load(tmp_path / "nope.pt")

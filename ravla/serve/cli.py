@@ -33,8 +33,11 @@ def _store_of(target: str) -> tuple[Any, Any]:
 
     if target.endswith((".yaml", ".yml")):
         spec = load_spec(Path(target))
-        return spec, open_store(spec)
-    return None, open_store(Path(target))
+        store = open_store(spec)
+    else:
+        spec, store = None, open_store(Path(target))
+    len(store.episodes)  # the cheap index check: a store whose index does not check out is refused here
+    return spec, store
 
 
 def serve(
@@ -98,6 +101,7 @@ def run(
         raise RavlaError("give either --server ws://... or --method M (in-process)", where="--server")
     s = load_spec(spec)
     store = open_store(s)
+    len(store.episodes)  # refuse a store whose index does not check out before anything moves
     reg = registry()
     emb_spec = s.embodiment
     if robot == "ur5e-rtde":

@@ -57,8 +57,9 @@ def test_last_end_past_the_data_is_named_by_verify_and_refused_by_readers_and_wr
     r = ravla("buffer", "verify", str(path))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "meta/episode_ends" in r.stderr and "ok:" not in r.stdout
-    info = ravla("buffer", "info", str(path))
-    assert info.returncode == 2 and "meta/episode_ends" in info.stderr and "Traceback" not in info.stderr
+    for args in (("buffer", "info", str(path)), ("serve", str(path), "--method", "ra-vla", "--port", "0")):
+        r = ravla(*args)  # serve refuses it before it loads anything (it reads no episode itself)
+        assert r.returncode == 2 and "meta/episode_ends" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
     st = reopen(path)
     assert any("meta/episode_ends" in p for p in st.verify())

@@ -142,3 +142,42 @@ def test_a_truncated_parquet_file_and_a_corrupt_png(tmp_path, episode_factory, d
                     "episode 0", "camera wrist, frame 2", "corrupt image")
     assert digest(path) == before
     assert json.loads((path / "manifest.json").read_text())["episodes"]["count"] == 2
+
+
+FULL_DISK = r"""
+import json, subprocess, sys
+sys.path.insert(0, sys.argv[3])
+from conftest import make_episode
+from pathlib import Path
+from ravla.store.zarr_store import ZarrStore
+root, ds = Path(sys.argv[1]), sys.argv[2]
+st = ZarrStore(ZarrStore.Options(root=str(root)), name="st")
+with st.writer():
+    for i in range(2):
+        st.episodes.append(make_episode(T=8, seed=i, image=32))
+r = subprocess.run([sys.executable, "-m", "ravla.cli", "buffer", "import", ds, "--store", str(root / "st"),
+                    "--format", "lerobot"], capture_output=True, text=True)
+after = ZarrStore(ZarrStore.Options(root=str(root)), name="st", create=False)
+print(json.dumps({"rc": r.returncode, "stderr": r.stderr, "n": len(after.episodes), "problems": after.verify()}))
+"""
+
+
+def test_a_full_disk_fails_the_import_with_one_line_and_the_store_as_it_was(tmp_path, episode_factory):
+    """A tmpfs of 1 MiB in a private mount namespace: the store fits, the import does not."""
+    if shutil.which("unshare") is None or subprocess.run(
+            ["unshare", "-m", "true"], capture_output=True).returncode != 0:
+        pytest.skip("no private mount namespace here (unshare -m)")
+    write_lerobot([episode_factory(T=30, seed=20 + i, image=32) for i in range(12)], tmp_path / "big")
+    mnt = tmp_path / "small-disk"
+    mnt.mkdir()
+    script = tmp_path / "full_disk.py"
+    script.write_text(FULL_DISK)
+    conftest_dir = str(Path(__file__).parents[1])
+    r = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t tmpfs -o size=1m tmpfs {mnt} && "
+                        f"{sys.executable} {script} {mnt} {tmp_path / 'big'} {conftest_dir}"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    child = subprocess.CompletedProcess([], res["rc"], "", res["stderr"])
+    assert_one_line(child, "No space left on device", "nothing of this append was committed")
+    assert res["n"] == 2 and res["problems"] == []

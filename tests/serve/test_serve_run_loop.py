@@ -15,6 +15,7 @@ import pytest
 from nearest_policy import NearestPolicy
 
 from ravla.embodiment import TaskInfo
+from ravla.errors import RavlaError
 from ravla.serve.client import PolicyClient
 from ravla.serve.run_loop import run_episodes
 from ravla.serve.server import PolicyServer
@@ -114,3 +115,21 @@ def test_run_loop_in_process_on_the_twin():
     ep = store.episodes.get(0)
     assert ep.data["image.wrist"].shape == (6, 16, 16, 3) and ep.meta.split == "other"
     assert ep.meta.success == env.success()
+
+
+def test_a_non_finite_chunk_stops_the_loop_before_the_robot_gets_it_and_names_the_policy():
+    from ravla.registry import registry
+    from ravla.store.memory import MemoryStore
+
+    cls = registry().get("embodiments", "ur5e")
+    emb = cls(cls.Options(image_size=16))
+    env = emb.make_env("close-drawer", 0)
+    policy = NearestPolicy(scale=0.005, cameras=CAMS, image_size=(16, 16))
+    policy.chunks[:] = np.nan  # what the real policy answered for a state of 3e38
+    stopped = []
+    store = MemoryStore(MemoryStore.Options())
+    with pytest.raises(RavlaError, match="the policy returned a non-finite action chunk at step 0"):
+        run_episodes(env, policy, store, max_steps=6, replan_every=4, split="other", source="rollout",
+                     on_stop=stopped.append)
+    assert stopped and "non-finite action chunk" in stopped[0]  # the robot was stopped, blaming the policy
+    assert len(store.episodes) == 0  # no step was taken, so there is nothing to record, and no NaN stored

@@ -75,39 +75,46 @@ def read_hdf5(path: Path, *, flip: bool = True, task: str | None = None) -> Iter
         instruction = _instruction(f, path)
         demos = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[-1]) if k.split("_")[-1].isdigit() else 0)
         for name in demos:
-            g = f["data"][name]
             where = f"{path}:data/{name}"
-            if "actions" not in g:
-                raise RavlaError("missing 'actions'", where=where)
-            if "obs" not in g:
-                raise RavlaError("missing 'obs'", where=where)
-            obs = g["obs"]
-            data: dict[str, np.ndarray] = {"action": np.asarray(g["actions"], dtype=np.float32)}
-            for keys in STATE:
-                if all(k in obs for k in keys):
-                    parts = [np.asarray(obs[k], dtype=np.float32) for k in keys]
-                    T = len(data["action"])
-                    for k, part in zip(keys, parts):
-                        if len(part) != T:
-                            raise RavlaError(f"'obs/{k}' has {len(part)} steps but 'actions' has {T}", where=where)
-                    if "robot0_eef_quat" in keys:  # robomimic: quaternion → axis-angle, as LIBERO's ee_states
-                        parts[1] = quat_to_axis_angle(parts[1])
-                    data["state"] = np.concatenate(parts, axis=1)
-                    break
-            else:
-                raise RavlaError(f"missing state keys (need {' + '.join(STATE[0])} or {' + '.join(STATE[1])})",
-                                 where=f"{where}/obs")
-            for cam, candidates in CAMERAS.items():
-                key = next((k for k in candidates if k in obs), None)
-                if key is None:
-                    raise RavlaError(f"missing camera '{cam}' (one of {', '.join(candidates)})", where=f"{where}/obs")
-                img = np.asarray(obs[key], dtype=np.uint8)
-                data[IMAGE_PREFIX + cam] = np.ascontiguousarray(img[:, ::-1, ::-1]) if flip else img
-            meta = EpisodeMeta(task=task or task_of(path), instruction=instruction, source="libero-hdf5",
-                               extra={"file": str(path), "demo": name})
-            ep = Episode(data, meta)
+            try:
+                ep = _demo(f["data"][name], where, path, instruction, flip, task)
+            except (OSError, KeyError, TypeError, ValueError) as exc:  # a corrupt chunk, a wrong object type
+                raise RavlaError(f"unreadable demo ({type(exc).__name__}: {exc})", where=where) from None
             check_episode(ep, where=where)
             yield ep
+
+
+def _demo(g: Any, where: str, path: Path, instruction: str, flip: bool, task: str | None) -> Episode:
+    """One demo group as an Episode (not yet checked)."""
+    if "actions" not in g:
+        raise RavlaError("missing 'actions'", where=where)
+    if "obs" not in g:
+        raise RavlaError("missing 'obs'", where=where)
+    obs = g["obs"]
+    data: dict[str, np.ndarray] = {"action": np.asarray(g["actions"], dtype=np.float32)}
+    for keys in STATE:
+        if all(k in obs for k in keys):
+            parts = [np.asarray(obs[k], dtype=np.float32) for k in keys]
+            T = len(data["action"])
+            for k, part in zip(keys, parts):
+                if len(part) != T:
+                    raise RavlaError(f"'obs/{k}' has {len(part)} steps but 'actions' has {T}", where=where)
+            if "robot0_eef_quat" in keys:  # robomimic: quaternion → axis-angle, as LIBERO's ee_states
+                parts[1] = quat_to_axis_angle(parts[1])
+            data["state"] = np.concatenate(parts, axis=1)
+            break
+    else:
+        raise RavlaError(f"missing state keys (need {' + '.join(STATE[0])} or {' + '.join(STATE[1])})",
+                         where=f"{where}/obs")
+    for cam, candidates in CAMERAS.items():
+        key = next((k for k in candidates if k in obs), None)
+        if key is None:
+            raise RavlaError(f"missing camera '{cam}' (one of {', '.join(candidates)})", where=f"{where}/obs")
+        img = np.asarray(obs[key], dtype=np.uint8)
+        data[IMAGE_PREFIX + cam] = np.ascontiguousarray(img[:, ::-1, ::-1]) if flip else img
+    meta = EpisodeMeta(task=task or task_of(path), instruction=instruction, source="libero-hdf5",
+                       extra={"file": str(path), "demo": g.name.rsplit("/", 1)[-1]})
+    return Episode(data, meta)
 
 
 class LiberoHdf5Source:

@@ -199,3 +199,22 @@ def test_sigkill_of_a_real_import_leaves_no_partial_import_and_a_rerun_completes
     assert r.returncode == 0 and "imported 0 episodes" in said and f"{n} already there" in said
     st = open_store(store)
     assert len(st.episodes) == n + 1 and len(st.episodes.hashes()) == n + 1 and st.verify() == []
+
+
+def test_a_corrupt_chunk_in_an_hdf5_demo_is_named_and_imports_nothing(tmp_path):
+    src = tmp_path / "demos"
+    src.mkdir()
+    path = _hdf5(src / "a_demo.hdf5", 3)
+    with h5py.File(path, "a") as f:  # demo_1's actions, compressed, so that a flipped chunk fails to decode
+        g = f["data/demo_1"]
+        a = g["actions"][:]
+        del g["actions"]
+        g.create_dataset("actions", data=a, chunks=a.shape, compression="gzip")
+        info = g["actions"].id.get_chunk_info(0)
+    raw = bytearray(path.read_bytes())
+    for i in range(info.byte_offset + 4, info.byte_offset + info.size - 4):
+        raw[i] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(RavlaError, match=r"a_demo.hdf5:data/demo_1: unreadable demo"):
+        import_episodes(src, tmp_path / "st", format="libero-hdf5")
+    assert not (tmp_path / "st").exists()

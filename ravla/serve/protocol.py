@@ -39,6 +39,7 @@ MAX_INSTRUCTION_WORDS = 128
 # a value this many standard deviations from the store's mean is garbage, not an observation: a
 # state of 3e38 gave all-NaN chunks; generous, so that no real reading is ever refused
 MAX_SIGMA = 1e3
+MIN_SCREEN_STD = 1e-2  # so a near-constant dimension may still move by MAX_SIGMA * 0.01 = 10 units
 MAX_DEMO_STEPS = 2000  # the longest add_demo episode (its encoding runs where inferences wait)
 _DTYPES = {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
            "float16", "float32", "float64"}
@@ -130,15 +131,17 @@ def check_instruction(text: Any, *, max_bytes: int = MAX_INSTRUCTION_BYTES,
 def check_range(name: str, x: np.ndarray, stats: Any, max_sigma: float | None) -> None:
     """Values of ``x`` (..., D) within ``max_sigma`` standard deviations of the store's mean, per dimension.
 
-    ``stats`` is the policy's ``normalization`` entry (``{"mean", "std", ...}``); a dimension with
-    (near) zero spread gets unit scale, as the normaliser gives it. Missing statistics check nothing.
+    ``stats`` is the policy's ``normalization`` entry (``{"mean", "std", ...}``). A standard deviation
+    counts as at least ``MIN_SCREEN_STD``: a dimension the training data barely moved (a gripper that
+    never closed in the train tasks) may move by ``max_sigma * MIN_SCREEN_STD`` units in a new task's
+    demonstration without being refused. Missing statistics check nothing.
     """
     if max_sigma is None or not isinstance(stats, dict) or "mean" not in stats or "std" not in stats:
         return
     mean, std = np.asarray(stats["mean"], np.float64), np.asarray(stats["std"], np.float64)
     if mean.shape != x.shape[-1:] or std.shape != mean.shape:
         return  # a shape mismatch is named by the shape checks
-    scale = np.where(std < 1e-6, 1.0, std)
+    scale = np.maximum(std, MIN_SCREEN_STD)
     z = np.abs((np.asarray(x, np.float64) - mean) / scale)
     if (z > max_sigma).any():
         where = tuple(int(i) for i in np.argwhere(z > max_sigma)[0])

@@ -139,3 +139,42 @@ def test_a_slow_inference_holds_another_client_up_by_at_most_one_inference():
         stop.set()
         busy.join(10)
     assert max(waits) <= delay * 1.5, waits  # queued behind at most the one inference under way
+
+
+def test_64_clients_sending_the_largest_requests_leave_a_good_client_served(policy):
+    """64 connections at once, each sending requests at the size limit (an add_demo-sized blob of
+    junk, then a too-large one): all are answered or closed, the server's memory stays bounded, and a
+    63rd-in-line good client is still served in time."""
+    import resource
+
+    with PolicyServer(policy, port=0) as s:
+        limit = s.max_request_bytes
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        stop, took = threading.Event(), []
+        good = threading.Thread(target=timed_client, args=(s.url, stop, took))
+        good.start()
+        outcomes: list[str] = []
+
+        def attacker(i: int) -> None:
+            with connect(s.url, max_size=None, compression=None) as ws:
+                ws.recv(timeout=30)
+                ws.send(b"\x81" + b"\0" * (limit - 1024))  # msgpack garbage just under the limit
+                outcomes.append("answered" if not protocol.unpack(ws.recv(timeout=60))["ok"] else "ok?!")
+                try:
+                    ws.send(b"\0" * (limit + 1))
+                    ws.recv(timeout=60)
+                    outcomes.append("not closed?!")
+                except ConnectionClosed as exc:
+                    outcomes.append("closed" if exc.rcvd is not None and exc.rcvd.code == 1009 else "closed?")
+
+        attackers = [threading.Thread(target=attacker, args=(i,)) for i in range(64)]
+        for t in attackers:
+            t.start()
+        for t in attackers:
+            t.join(120)
+        stop.set()
+        good.join(30)
+        grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+    assert sorted(set(outcomes)) == ["answered", "closed"] and len(outcomes) == 128, sorted(set(outcomes))
+    assert took and max(took) < 5.0, max(took)
+    assert grown_mb < 64 * limit * 3 / 2**20 + 200, grown_mb  # a few copies of each request at most

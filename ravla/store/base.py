@@ -12,6 +12,7 @@ at a time, readers never need a lock and never see a partial episode.
 from __future__ import annotations
 
 import hashlib
+import json
 from abc import ABC, abstractmethod
 from collections.abc import Iterable
 from contextlib import AbstractContextManager
@@ -195,13 +196,24 @@ class Store(ABC):
         return problems
 
 
-def buffer_problems(name: str, data: BufferData, stored: np.ndarray) -> list[str]:
-    """Name every segment of buffer ``name`` whose content no longer matches its stored hash."""
+def attrs_hash(attrs: dict[str, Any]) -> str:
+    """sha256 of a buffer's attrs (normalisation, segments, retriever) in their JSON form."""
+    plain = json.loads(json.dumps(attrs, default=str))  # as they read back from the store
+    return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()
+
+
+def buffer_problems(name: str, data: BufferData, stored: np.ndarray, stored_attrs: str | None = None) -> list[str]:
+    """Name every segment of buffer ``name`` whose content no longer matches its stored hash, and its
+    attrs if they no longer match theirs (``stored_attrs`` None: a buffer written before they had one)."""
     if len(stored) != len(data):
         return [f"buffer '{name}': {len(data)} segments but {len(stored)} hashes"]
+    problems = []
+    if stored_attrs is not None and attrs_hash(data.attrs) != stored_attrs:
+        problems.append(f"buffer '{name}': its attrs (normalisation, segments, retriever) changed since it "
+                        "was written: hash mismatch")
     got = data.segment_hashes()
     bad = np.flatnonzero(got != stored)
-    return [
+    return problems + [
         f"buffer '{name}' segment {i} (episode {int(data.episode[i])}, t {int(data.t[i])}, task {data.task[i]}): "
         "hash mismatch"
         for i in bad

@@ -6,6 +6,7 @@ Nothing outlives the process; stage files go to a temporary directory.
 from __future__ import annotations
 
 import tempfile
+from copy import deepcopy
 import threading
 from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
@@ -16,7 +17,7 @@ import numpy as np
 from ravla.data.episode import Episode, EpisodeMeta, check_episode, episode_hash
 from ravla.errors import RavlaError
 from ravla.registry import Options
-from ravla.store.base import BufferData, EpisodeStore, Store, buffer_problems
+from ravla.store.base import BufferData, EpisodeStore, Store, attrs_hash, buffer_problems
 from ravla.store.manifest import new_manifest
 
 
@@ -88,7 +89,7 @@ class MemoryStore(Store):
         self.name = name or "memory"
         self.episodes = MemoryEpisodes()
         self._manifest = new_manifest("memory")
-        self._buffers: dict[str, tuple[BufferData, np.ndarray]] = {}
+        self._buffers: dict[str, tuple[BufferData, np.ndarray, str]] = {}
         self._tmp = tempfile.TemporaryDirectory(prefix=f"ravla-{self.name}-")
         self._lock = threading.RLock()
 
@@ -113,24 +114,27 @@ class MemoryStore(Store):
 
     def write_buffer(self, name: str, data: BufferData) -> None:
         copy = data.subset(np.arange(len(data)))
-        self._buffers[name] = (copy, copy.segment_hashes())
+        copy.attrs = deepcopy(data.attrs)  # nothing the caller changes later reaches the stored buffer
+        self._buffers[name] = (copy, copy.segment_hashes(), attrs_hash(copy.attrs))
 
     def read_buffer(self, name: str, *, verify: bool = True) -> BufferData:
         if name not in self._buffers:
             raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}")
-        data, stored = self._buffers[name]
+        data, stored, attrs_sha = self._buffers[name]
         if verify:
-            problems = buffer_problems(name, data, stored)
+            problems = buffer_problems(name, data, stored, attrs_sha)
             if problems:
                 raise RavlaError(problems[0])
-        return data.subset(np.arange(len(data)))
+        out = data.subset(np.arange(len(data)))
+        out.attrs = deepcopy(data.attrs)
+        return out
 
     def buffers(self) -> list[str]:
         return sorted(self._buffers)
 
     def buffer_problems(self, name: str) -> list[str]:
-        data, stored = self._buffers[name]
-        return buffer_problems(name, data, stored)
+        data, stored, attrs_sha = self._buffers[name]
+        return buffer_problems(name, data, stored, attrs_sha)
 
     def stage_dir(self, stage: str) -> Path:
         d = Path(self._tmp.name) / stage

@@ -31,7 +31,7 @@ from zarr.codecs import BloscCodec, ZstdCodec
 from ravla.data.episode import IMAGE_PREFIX, Episode, EpisodeMeta, check_episode, episode_hash
 from ravla.errors import RavlaError
 from ravla.registry import Options
-from ravla.store.base import BufferData, EpisodeStore, Store, buffer_problems
+from ravla.store.base import BufferData, EpisodeStore, Store, attrs_hash, buffer_problems
 from ravla.store.lock import WriterLock
 from ravla.store.manifest import check_manifest, new_manifest, read_json, write_json
 
@@ -386,7 +386,7 @@ class ZarrStore(Store):
             h = g.create_array("sha256", shape=hashes.shape, dtype=str, chunks=(max(1, min(len(hashes), 4096)),))
             if len(hashes):
                 h[:] = hashes.astype(str)
-            g.attrs.update({"attrs": data.attrs, "n": len(data)})
+            g.attrs.update({"attrs": data.attrs, "n": len(data), "attrs_sha256": attrs_hash(data.attrs)})
             # swap in whole: a reader sees the old buffer or the new one
             old = final.with_name(f".{name}.zarr.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -395,7 +395,7 @@ class ZarrStore(Store):
             tmp.rename(final)
             shutil.rmtree(old, ignore_errors=True)
 
-    def _read_buffer_raw(self, name: str) -> tuple[BufferData, np.ndarray]:
+    def _read_buffer_raw(self, name: str) -> tuple[BufferData, np.ndarray, str | None]:
         p = self._buffer_path(name)
         if not p.is_dir():
             raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}",
@@ -406,16 +406,17 @@ class ZarrStore(Store):
             arrays["task"] = np.asarray(arrays["task"]).astype(object)
             stored = np.asarray(g["sha256"][:]).astype(object)
             attrs = dict(g.attrs.get("attrs", {}))
+            attrs_sha = g.attrs.get("attrs_sha256")
         except RavlaError:
             raise
         except Exception as exc:
             raise RavlaError(f"unreadable buffer '{name}' ({type(exc).__name__}: {exc})", where=str(p)) from None
-        return BufferData(**arrays, attrs=attrs), stored
+        return BufferData(**arrays, attrs=attrs), stored, attrs_sha
 
     def read_buffer(self, name: str, *, verify: bool = True) -> BufferData:
-        data, stored = self._read_buffer_raw(name)
+        data, stored, attrs_sha = self._read_buffer_raw(name)
         if verify:
-            problems = buffer_problems(name, data, stored)
+            problems = buffer_problems(name, data, stored, attrs_sha)
             if problems:
                 more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
                 raise RavlaError(f"{problems[0]}{more}; run `ravla buffer verify`", where=str(self._buffer_path(name)))
@@ -423,10 +424,10 @@ class ZarrStore(Store):
 
     def buffer_problems(self, name: str) -> list[str]:
         try:
-            data, stored = self._read_buffer_raw(name)
+            data, stored, attrs_sha = self._read_buffer_raw(name)
         except RavlaError as exc:
             return [str(exc)]
-        return buffer_problems(name, data, stored)
+        return buffer_problems(name, data, stored, attrs_sha)
 
     def stage_dir(self, stage: str) -> Path:
         d = self.path / stage

@@ -60,3 +60,28 @@ def test_rewriting_a_buffer_replaces_it_whole(tmp_path):
         st.write_buffer("b", make_buffer(n=12, seed=1))
     assert len(st.read_buffer("b")) == 12
     assert not list((tmp_path / "s/buffers").glob(".*"))  # no temporary leftovers
+
+
+@pytest.mark.parametrize("backend", ["zarr", "memory"])
+def test_changed_buffer_attrs_are_named_by_verify_and_refused(tmp_path, backend):
+    """A buffer's attrs (its normalisation, segments, retriever) are covered by a hash like its segments."""
+    import json
+
+    st = ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="s") if backend == "zarr" else MemoryStore()
+    data = make_buffer()
+    data.attrs = {"retriever": "action-aware", "normalization": {"state": {"mean": [0.5, 1.0], "std": [1.0, 2.0]}}}
+    with st.writer():
+        st.write_buffer("train", data)
+    assert st.verify() == [] and st.read_buffer("train").attrs == data.attrs
+    if backend == "zarr":
+        meta = tmp_path / "s/buffers/train.zarr/zarr.json"
+        doc = json.loads(meta.read_text())
+        doc["attributes"]["attrs"]["normalization"]["state"]["mean"][0] = 0.75  # edited behind ravla's back
+        meta.write_text(json.dumps(doc))
+    else:
+        st._buffers["train"][0].attrs["normalization"]["state"]["mean"][0] = 0.75
+    problems = st.verify()
+    assert len(problems) == 1 and "buffer 'train': its attrs" in problems[0]
+    with pytest.raises(RavlaError, match="its attrs .* changed"):
+        st.read_buffer("train")
+    assert st.read_buffer("train", verify=False).attrs["normalization"]["state"]["mean"][0] == 0.75

@@ -52,6 +52,8 @@ def serve(
         None, help="Largest request (an add_demo episode) in MiB; default: sized to the observation spec."),
     max_sigma: float = typer.Option(1e3, help="Refuse states and demos this many standard deviations from the "
                                               "store's mean."),
+    max_demo_steps: int = typer.Option(2000, min=1, help="Longest add_demo episode (its encoding holds the "
+                                                         "model thread)."),
 ) -> None:
     """Serve one composed policy over websockets (msgpack, openpi's array encoding)."""
     from ravla.serve.server import PolicyServer, check_port, is_loopback
@@ -67,6 +69,7 @@ def serve(
     _, store = _store_of(spec_or_store)
     policy = load_policy(store, method, buffer=buffer, threads=threads)
     server = PolicyServer(policy, host=host, port=port, token=token, warmup=True, max_sigma=max_sigma,
+                          max_demo_steps=max_demo_steps,
                           max_request_bytes=None if max_request_mb is None else int(max_request_mb * 2**20))
     err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
     server.run()

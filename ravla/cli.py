@@ -30,6 +30,7 @@ app.add_typer(bench_app, name="bench")
 
 out = Console()
 err = Console(stderr=True)
+log = logging.getLogger(__name__)
 
 OverrideOpt = typer.Option([], "-o", "--override", help="Override a spec field: -o a.b=value (value is YAML).")
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -96,7 +97,8 @@ def _check_tasks(s: Any) -> None:
 
     emb = registry().build("embodiments", s.embodiment)
     for which in ("train", "held_out"):
-        resolve_tasks(emb, getattr(s.tasks, which), where=f"tasks.{which}")
+        tasks = resolve_tasks(emb, getattr(s.tasks, which), where=f"tasks.{which}")
+        log.info("tasks.%s: %s", which, ", ".join(tasks))
 
 
 @app.command()

@@ -23,7 +23,7 @@ methods:
   - {name: vanilla, grounding: {kind: none}}
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}
-head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
+head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
 # one torch thread: on a busy 2-core machine two threads made a pretrain step 4-5x slower (spinning)
 pretrain: {steps: 300, batch_size: 32, threads: 1}
 fit_retriever: {steps: 200, batch_size: 64, lr: 1.0e-4, threads: 1}

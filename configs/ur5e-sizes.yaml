@@ -28,7 +28,7 @@ methods:                                     # K (table 4's second row); assignm
   - {name: ra-vla-k2, grounding: {kind: pairwise, k: 2}, adherence: {weight: 0.1, margin: 0.01}}
   - {name: ra-vla-k3, grounding: {kind: pairwise, k: 3}, adherence: {weight: 0.1, margin: 0.01}}
   - {name: ra-vla-k4, grounding: {kind: pairwise, k: 4}, adherence: {weight: 0.1, margin: 0.01}}
-head: {layers: 16, hidden: 256, heads: 8, horizon: 16, denoising_steps: 4, prior: retrieved-mean}
+head: {layers: 16, hidden: 256, heads: 8, horizon: 16, denoising_steps: 4}
 pretrain: {steps: 2000, batch_size: 64}
 fit_retriever: {steps: 1000, batch_size: 256, lr: 1.0e-4}
 fit_policy: {steps: 2000, batch_size: 64, lr: 1.0e-4}

@@ -80,6 +80,7 @@ class StageContext:
     store: Store
     stage: str
     progress: Progress = _no_progress  # progress(iterable, total=None, desc="") -> iterable
+    force: bool = False  # the stage was forced: parts it could keep (per-method checkpoints) are redone
     _embodiment: Any = field(default=None, repr=False)
 
     @property
@@ -193,7 +194,7 @@ def compose(
         if old and old.get("hash") == digest and stage.name not in force:
             result = StageResult(stage.name, "skipped", 0.0, old.get("summary", {}))
         else:
-            ctx = StageContext(spec, store, stage.name, progress)
+            ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force)
             t0 = time.perf_counter()
             with store.writer():
                 manifest_path(store, stage.name).unlink(missing_ok=True)

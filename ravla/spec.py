@@ -59,11 +59,42 @@ class AdherenceSpec(Section):
     margin: float = Field(0.01, ge=0)  # m (appendix E)
 
 
+class PriorSpec(Section):
+    """A^(0), where flow matching starts (sec. 3.3, remark)."""
+
+    # retrieved-mean: the mean chunk of the retrieved segments (RA-VLA); gaussian: N(0, I) (the baselines)
+    kind: Literal["retrieved-mean", "gaussian"] = "gaussian"
+    # std of noise added to the retrieved mean in training; 0 as the paper ("initialise A^(0) with the mean")
+    noise: float = Field(0.0, ge=0)
+
+
+# sampling-only options of a method: changing them re-evaluates it but does not re-fit it
+SAMPLING_OPTIONS = ("velocity_scale",)
+
+
 class MethodSpec(Section):
     name: str
     grounding: Plugin
     adherence: AdherenceSpec | None = None  # the contextual adherence loss; None trains with L_rel only
     retriever: Plugin | None = None  # overrides the spec's retriever for this method (table 1's rows)
+    # None: the grounding's default — retrieved-mean for pairwise (RA-VLA), N(0, I) for every baseline
+    prior: PriorSpec | None = None
+    # Euler step scale at inference (appendix E footnote: "reducing the update magnitude"); 1.0 as the main tables
+    velocity_scale: float = Field(1.0, gt=0)
+
+    @model_validator(mode="after")
+    def _default_prior(self) -> "MethodSpec":
+        if self.prior is None:
+            cls = registry().get("grounding", self.grounding.kind)
+            self.prior = PriorSpec(kind=getattr(cls, "default_prior", "gaussian"))
+        return self
+
+    def fit_dump(self) -> dict[str, Any]:
+        """What the method's head is trained from: everything but its name and the sampling options."""
+        d = self.model_dump(mode="json")
+        for key in ("name", *SAMPLING_OPTIONS):
+            d.pop(key, None)
+        return d
 
 
 class HeadSpec(Section):
@@ -72,11 +103,20 @@ class HeadSpec(Section):
     heads: int = Field(8, ge=1)
     horizon: int = Field(16, ge=1)  # action horizon (sec. 4.1)
     denoising_steps: int = Field(4, ge=1)  # Euler steps at inference (sec. 4.1)
-    prior: Literal["retrieved-mean", "gaussian"] = "retrieved-mean"  # A^(0) (sec. 3.3, remark)
-    prior_noise: float = Field(1.0, ge=0)  # std of the noise added to the retrieved-mean prior in training
     beta_alpha: float = 1.5  # flow time ~ Beta(alpha, beta), as GR00T N1.5
     beta_beta: float = 1.0
     dropout: float = Field(0.0, ge=0, lt=1)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            moved = [k for k in ("prior", "prior_noise") if k in data]
+            if moved:
+                raise ValueError(f"head.{moved[0]} is now a per-method option: write methods[i].prior: "
+                                 "{kind: retrieved-mean | gaussian, noise: 0.0} (the default: retrieved-mean "
+                                 "without noise for pairwise grounding, gaussian for every other method)")
+        return data
 
 
 class TrainSpec(Section):
@@ -86,6 +126,13 @@ class TrainSpec(Section):
     weight_decay: float = Field(1e-4, ge=0)
     threads: int = Field(2, ge=1)  # torch intra-op threads
     grad_clip: float = Field(1.0, gt=0)  # max gradient norm (GR00T N1.5's fine-tuning default)
+
+
+class FitPolicySpec(TrainSpec):
+    # training samples: segment starts of the train buffer (every stride-th frame), or every frame of
+    # the train episodes, each with its own features and retrieved context (encoded in fit-policy)
+    samples: Literal["segment-starts", "every-frame"] = "segment-starts"
+    log_every: int = Field(10, ge=1)  # steps averaged into one point of the loss / adherence curves
 
 
 class EvaluateSpec(Section):
@@ -124,7 +171,7 @@ class Spec(Section):
     head: HeadSpec = Field(default_factory=HeadSpec)
     pretrain: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=2000))
     fit_retriever: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=1000, batch_size=256, lr=1e-4))
-    fit_policy: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=2000, lr=1e-4))
+    fit_policy: FitPolicySpec = Field(default_factory=lambda: FitPolicySpec(steps=2000, lr=1e-4))
     evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
 
     @model_validator(mode="after")

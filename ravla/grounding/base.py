@@ -1,10 +1,17 @@
-"""How retrieved context reaches the action head (DESIGN.md §8).
+"""How retrieved context reaches the policy (sec. 3.1, appendix D; docs/model.md).
 
-The head encodes each of the K retrieved segments into memory tokens (its features H', state s'
-and action chunk A'; see ``ravla.policy.head``). A grounding scheme then decides what memory each
-of the DiT's cross-attention layers attends to, and whether the head's output is blended with the
-nearest segment's chunk (RICL). Padded or missing segments arrive with their mask False and stay
-masked inside attention.
+A grounding scheme decides
+
+* whether the retrieved segments enter the **backbone's** input sequence beside the current
+  observation, H_t = f_φ(V_t, L, D_ret) (``conditions_backbone``: RAEA and RICL, appendix D), or
+  reach the **head** only, each encoded into memory tokens (its features H', state s' and action
+  chunk A'; see ``ravla.policy.head``) that the scheme hands to the DiT's cross-attention layers
+  (``layer_memories``: pairwise grounding, RA-VLA);
+* the default A^(0) of a method using it (``default_prior``; the method's ``prior`` overrides it);
+* whether the head's output is blended with the nearest segment's chunk (``output`` / ``target``:
+  RICL), or replaced by it (``replay``).
+
+Padded or missing segments arrive with their mask False and stay masked inside attention.
 
 Built as ``Grounding(options)``.
 """
@@ -13,6 +20,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import torch
 from pydantic import Field
@@ -53,9 +61,20 @@ class GroundingOptions(_Options):
     k: int = Field(1, ge=1)  # retrieved segments K; one by default (sec. 4.1)
 
 
+class PromptOptions(GroundingOptions):
+    """Options of the schemes that put the retrieved segments in the backbone's prompt (appendix D)."""
+
+    # backbone: H_t = f_φ(V_t, L, D_ret), as appendix D. head: the segments are concatenated in the
+    # head's cross-attention memory instead, H_t = f_φ(V_t, L) (this project's earlier reading; at
+    # K = 1 that is pairwise grounding without its loss), kept for comparison
+    route: Literal["backbone", "head"] = "backbone"
+
+
 class Grounding(ABC):
     Options = GroundingOptions
     uses_context: bool = True  # False: the head never sees retrieved segments (vanilla)
+    default_prior: str = "gaussian"  # A^(0) unless methods[i].prior says otherwise: N(0, I) for the baselines
+    needs_head: bool = True  # False: the output is not the head's (replay)
 
     def __init__(self, options: _Options | None = None, **_: object):
         self.options = options or self.Options()
@@ -68,6 +87,43 @@ class Grounding(ABC):
     def layer_memories(self, obs: Memory, ctx: SegmentMemory | None, n_cross: int) -> list[Memory]:
         """obs (B, T, C) + ctx (B, K, Ls, C) → one Memory per cross-attention layer, lowest first."""
 
+    @property
+    def conditions_backbone(self) -> bool:
+        """True: the retrieved segments are part of the backbone's input sequence (appendix D)."""
+        return False
+
     def interpolation(self, distance: Tensor) -> Tensor | None:
         """distance (B,) to the nearest retrieved segment → weight w (B,) of its chunk, or None."""
         return None
+
+    # -- statistics fitted on the train buffer, saved with the method's checkpoint ---------------
+
+    def fit(self, distance: Tensor) -> None:
+        """distance (N,) of every training sample to its nearest retrieved segment."""
+
+    def state(self) -> dict[str, float]:
+        return {}
+
+    def load_state(self, state: dict[str, float]) -> None:
+        pass
+
+    # -- the chunk the policy executes ----------------------------------------------------------
+
+    def weight(self, ctx: Any) -> Tensor | None:
+        """Interpolation weight per sample (B, 1, 1), 0 where the first segment is missing; None: none."""
+        if ctx is None or not self.uses_context:
+            return None
+        w = self.interpolation(ctx.distance)
+        if w is None:
+            return None
+        return torch.where(ctx.valid[:, 0], w, torch.zeros_like(w))[:, None, None]
+
+    def output(self, pi: Tensor, ctx: Any) -> Tensor:
+        """The head's chunk π (B, h, A) → the executed chunk: w·A'_1 + (1 − w)·π, or π itself."""
+        w = self.weight(ctx)
+        return pi if w is None else w * ctx.chunks[:, 0] + (1 - w) * pi
+
+    def target(self, actions: Tensor, ctx: Any) -> Tensor:
+        """The chunk π must produce so that ``output`` gives ``actions``: (A − w·A'_1) / (1 − w)."""
+        w = self.weight(ctx)
+        return actions if w is None else (actions - w * ctx.chunks[:, 0]) / (1 - w)

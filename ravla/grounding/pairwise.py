@@ -47,6 +47,8 @@ def assignment(k: int, n_cross: int = 8) -> list[int]:
 
 
 class PairwiseGrounding(Grounding):
+    default_prior = "retrieved-mean"  # RA-VLA's informed prior (sec. 3.3, remark)
+
     def layer_memories(self, obs: Memory, ctx: SegmentMemory | None, n_cross: int) -> list[Memory]:
         if ctx is None:
             return [obs] * n_cross

@@ -21,6 +21,9 @@ class Context:
     chunk_mask: Tensor  # (B, K, h) bool, False past the episode's end
     valid: Tensor  # (B, K) bool, False for a missing (padded) segment
     distance: Tensor  # (B,) ℓ2 distance from the query key to the first segment's key (RICL's d)
+    # the segments' backbone input tokens, for schemes that prompt the backbone with them (appendix D)
+    tokens: Tensor | None = None  # (B, K, N, E), zero for a missing segment
+    token_mask: Tensor | None = None  # (B, K, N) bool
 
     @property
     def k(self) -> int:
@@ -28,8 +31,13 @@ class Context:
 
     def cat(self, other: "Context") -> "Context":
         """Stack two contexts along the batch (same K)."""
-        return Context(*(torch.cat([getattr(self, f), getattr(other, f)]) for f in
-                         ("features", "states", "chunks", "chunk_mask", "valid", "distance")))
+        def both(f: str) -> Tensor | None:
+            a, b = getattr(self, f), getattr(other, f)
+            return None if a is None or b is None else torch.cat([a, b])
+        return Context(*(both(f) for f in FIELDS))
+
+
+FIELDS = ("features", "states", "chunks", "chunk_mask", "valid", "distance", "tokens", "token_mask")
 
 
 class ContextTable:
@@ -44,13 +52,29 @@ class ContextTable:
         self.episode = np.asarray(data.episode, dtype=np.int64)
         self.task = np.asarray(data.task)
         self.t = np.asarray(data.t, dtype=np.int64)
+        self.tokens: Tensor | None = None  # (N, n_tok, E) backbone input tokens, see ``attach_tokens``
+        self.token_mask: Tensor | None = None  # (N, n_tok) bool
+
+    def attach_tokens(self, tokens: np.ndarray, mask: np.ndarray) -> None:
+        """The segments' backbone input tokens (N, n_tok, E) and mask (N, n_tok), row for row."""
+        if len(tokens) != len(self) or len(mask) != len(self):
+            raise ValueError(f"{len(tokens)} token rows for {len(self)} segments")
+        self.tokens = torch.as_tensor(np.asarray(tokens, dtype=np.float32))
+        self.token_mask = torch.as_tensor(np.asarray(mask, dtype=bool))
 
     def __len__(self) -> int:
         return int(self.keys.shape[0])
 
-    def extend(self, data: BufferData, normalize_state, normalize_action) -> None:
-        """Append segments (a demonstration added at test time), normalised as the rest."""
+    def extend(self, data: BufferData, normalize_state, normalize_action, tokens: Tensor | None = None,
+               token_mask: Tensor | None = None) -> None:
+        """Append segments (a demonstration added at test time), normalised as the rest; with their
+        input tokens (n, n_tok, E) when the table keeps tokens."""
         more = ContextTable(data, normalize_state, normalize_action)
+        if self.tokens is not None:
+            if tokens is None or token_mask is None:
+                raise ValueError("this table keeps backbone input tokens; extend it with theirs")
+            self.tokens = torch.cat([self.tokens, torch.as_tensor(tokens, dtype=torch.float32)])
+            self.token_mask = torch.cat([self.token_mask, torch.as_tensor(token_mask, dtype=torch.bool)])
         if more.features.shape[1:] != self.features.shape[1:]:
             raise ValueError(f"features {tuple(more.features.shape[1:])} differ from the buffer's "
                              f"{tuple(self.features.shape[1:])}")
@@ -70,4 +94,9 @@ class ContextTable:
         else:
             dist = (query.float() - self.keys[safe[:, 0]]).norm(dim=-1)
             dist = torch.where(valid[:, 0], dist, torch.full_like(dist, float("inf")))
-        return Context(feats, self.states[safe], self.chunks[safe], self.mask[safe] & valid[..., None], valid, dist)
+        tok = tmask = None
+        if self.tokens is not None:
+            tok = self.tokens[safe] * valid[..., None, None]
+            tmask = self.token_mask[safe] & valid[..., None]
+        return Context(feats, self.states[safe], self.chunks[safe], self.mask[safe] & valid[..., None], valid, dist,
+                       tok, tmask)

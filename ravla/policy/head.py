@@ -9,8 +9,9 @@ sec. 3.1, footnote). Padding (text padding in H, steps past an episode's end in 
 segments) is masked.
 
 Flow time embedding → AdaLN of every block. Output: the velocity F̂ (B, h, A). Inference: Euler
-from A^(0) in ``denoising_steps`` steps; A^(0) is the retrieved segments' mean chunk when
-``prior: retrieved-mean`` (sec. 3.3, remark) and context exists, else N(0, I).
+from A^(0) in ``denoising_steps`` steps, each step scaled by the method's ``velocity_scale``
+(1.0; appendix E's footnote); A^(0) is the method's ``prior``: the retrieved segments' mean chunk
+(``retrieved-mean``, sec. 3.3 remark; RA-VLA's default) when context exists, else N(0, I).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from ravla.backbones.base import feature_mask
 from ravla.grounding.base import Grounding, Memory, SegmentMemory
 from ravla.policy.context import Context
 from ravla.policy.dit import KV, DiT
-from ravla.spec import HeadSpec
+from ravla.spec import HeadSpec, PriorSpec
 
 
 def timestep_embedding(k: Tensor, dim: int) -> Tensor:
@@ -74,7 +75,9 @@ class ActionHead(nn.Module):
                      grounding: Grounding) -> list[KV]:
         """Keys/values of every cross-attention layer, computed once per chunk."""
         obs = self.obs_memory(features, mask)
-        seg = self.segment_memory(ctx) if (ctx is not None and grounding.uses_context) else None
+        # a scheme that prompts the backbone with the segments gives the head none of them directly
+        direct = ctx is not None and grounding.uses_context and not grounding.conditions_backbone
+        seg = self.segment_memory(ctx) if direct else None
         return self.dit.cache(grounding.layer_memories(obs, seg, self.dit.n_cross))
 
     # -- flow --------------------------------------------------------------------------------
@@ -92,59 +95,63 @@ class ActionHead(nn.Module):
         return self.velocity(x, k, state, self.memory_cache(features, mask, ctx, grounding))
 
     def prior_mean(self, ctx: Context | None) -> Tensor | None:
-        """Mean chunk of the valid retrieved segments (B, h, A), when the informed prior applies."""
-        if self.spec.prior != "retrieved-mean" or ctx is None or ctx.k == 0:
-            return None
-        w = ctx.valid.float()[..., None, None]  # (B, K, 1, 1)
-        return (ctx.chunks * w).sum(1) / w.sum(1).clamp_min(1.0)
+        """Mean chunk of the retrieved segments (B, h, A); None without context.
 
-    def initial(self, batch: int, ctx: Context | None, grounding: Grounding, *, train: bool,
-                generator: torch.Generator | None = None) -> Tensor:
-        """A^(0) (B, h, A): retrieved mean (+ prior_noise·ε in training) or ε ~ N(0, I)."""
+        Per step over the segments whose step is real: a missing segment and the padding past a
+        segment's episode end stay out of the mean; a step that no segment has keeps the first
+        valid segment's padding (its last action held).
+        """
+        if ctx is None or ctx.k == 0:
+            return None
+        w = (ctx.chunk_mask & ctx.valid[..., None]).float()[..., None]  # (B, K, h, 1)
+        n = w.sum(1)  # (B, h, 1)
+        mean = (ctx.chunks * w).sum(1) / n.clamp_min(1.0)
+        first = ctx.valid.float().argmax(1)  # (B,) first valid segment
+        held = ctx.chunks[torch.arange(ctx.chunks.shape[0]), first]  # (B, h, A)
+        return torch.where(n > 0, mean, held)
+
+    def initial(self, batch: int, ctx: Context | None, grounding: Grounding, prior: PriorSpec | None = None, *,
+                train: bool, generator: torch.Generator | None = None) -> Tensor:
+        """A^(0) (B, h, A): retrieved mean (+ prior.noise·ε in training) or ε ~ N(0, I).
+
+        prior None: the grounding's default (retrieved-mean for pairwise, N(0, I) otherwise)."""
+        prior = prior or PriorSpec(kind=grounding.default_prior)
         shape = (batch, self.horizon, self.action_dim)
         eps = torch.randn(shape, generator=generator)
-        mean = self.prior_mean(ctx) if grounding.uses_context else None
+        use_mean = prior.kind == "retrieved-mean" and grounding.uses_context
+        mean = self.prior_mean(ctx) if use_mean else None
         if mean is None:
             return eps
-        return mean + self.spec.prior_noise * eps if train else mean.clone()
+        return mean + prior.noise * eps if (train and prior.noise > 0) else mean.clone()
 
     @torch.no_grad()
     def sample(self, features: Tensor, mask: Tensor | None, state: Tensor, ctx: Context | None,
-               grounding: Grounding, *, steps: int | None = None, generator: torch.Generator | None = None,
+               grounding: Grounding, prior: PriorSpec | None = None, *, steps: int | None = None,
+               velocity_scale: float = 1.0, generator: torch.Generator | None = None,
                trajectory: list[Tensor] | None = None) -> Tensor:
         """An action chunk in normalised units (B, h, A). ``trajectory`` collects A^(0), …, A^(1)."""
-        steps = steps or self.spec.denoising_steps
         B = features.shape[0]
+        if not grounding.needs_head:  # replay: the retrieved chunk as it is
+            return grounding.output(torch.zeros(B, self.horizon, self.action_dim), ctx)
+        steps = steps or self.spec.denoising_steps
         cache = self.memory_cache(features, mask, ctx, grounding)  # K/V once for all steps
-        x = self.initial(B, ctx, grounding, train=False, generator=generator)
+        x = self.initial(B, ctx, grounding, prior, train=False, generator=generator)
         if trajectory is not None:
             trajectory.append(x.clone())
         dk = 1.0 / steps
         for i in range(steps):
             k = torch.full((B,), i * dk)
-            x = x + dk * self.velocity(x, k, state, cache)
+            x = x + dk * velocity_scale * self.velocity(x, k, state, cache)
             if trajectory is not None:
                 trajectory.append(x.clone())
         return blend(x, ctx, grounding)
 
 
-def _ricl_weight(ctx: Context | None, grounding: Grounding) -> Tensor | None:
-    """RICL's w(d) per sample, (B, 1, 1), 0 where the first segment is missing; None: no blending."""
-    if ctx is None or not grounding.uses_context:
-        return None
-    w = grounding.interpolation(ctx.distance)
-    if w is None:
-        return None
-    return torch.where(ctx.valid[:, 0], w, torch.zeros_like(w))[:, None, None]
-
-
 def blend(pi: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
-    """RICL's A = w·A'_1 + (1 − w)·π; identity for other schemes."""
-    w = _ricl_weight(ctx, grounding)
-    return pi if w is None else w * ctx.chunks[:, 0] + (1 - w) * pi
+    """The executed chunk: RICL's A = w·A'_1 + (1 − w)·π; identity for other schemes."""
+    return grounding.output(pi, ctx)
 
 
 def unblend_target(actions: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
     """The chunk π must produce so that ``blend`` gives ``actions``: (A − w·A'_1) / (1 − w)."""
-    w = _ricl_weight(ctx, grounding)
-    return actions if w is None else (actions - w * ctx.chunks[:, 0]) / (1 - w)
+    return grounding.target(actions, ctx)

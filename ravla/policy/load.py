@@ -14,7 +14,8 @@ from ravla.policy.head import ActionHead
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.policy.policy import Policy
 from ravla.registry import registry
-from ravla.spec import HeadSpec
+from ravla.policy.prompt import PromptEncoder
+from ravla.spec import HeadSpec, MethodSpec
 from ravla.store.base import Store
 from ravla.train.fit_retriever import buffer_name
 
@@ -58,6 +59,8 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     head.eval()
     reg = registry()
     grounding = reg.build("grounding", reg.options("grounding", ckpt["grounding"], where=f"{method}.grounding"))
+    grounding.load_state(ckpt.get("grounding_state") or {})
+    mspec = _method_spec(ckpt, method)
     table, rows, idx, name, table_attrs = None, None, None, None, {}
     if grounding.uses_context:
         # a split name picks the buffer keyed by this method's retriever; any other name is taken as is
@@ -70,6 +73,7 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
         if data.attrs.get("normalization") is not None:
             check_stats(ckpt["normalization"], data.attrs["normalization"], where=f"buffer {name}")
         rows = np.arange(len(data), dtype=np.int64)
+        n_full = len(data)
         if tasks is not None:
             known = set(data.task.astype(str).tolist())
             unknown = sorted(set(tasks) - known)
@@ -78,18 +82,62 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
                                  f"{', '.join(sorted(known))}", where="tasks")
             rows = np.flatnonzero(np.isin(data.task.astype(str), list(tasks))).astype(np.int64)
             data = data.subset(rows)
+        if grounding.conditions_backbone:
+            tok, tmask = _buffer_tokens(store, name, n_full)
+            if tasks is not None:
+                tok, tmask = tok[rows], tmask[rows]
+            data_tokens = (tok, tmask)
         idx_spec = reg.options("indexes", index or ckpt["index"], where="index")
         idx = reg.build("indexes", idx_spec, dim=int(data.keys.shape[1]))
         idx.add(np.asarray(data.keys, dtype=np.float32))
         table = ContextTable(data, Normalizer(stats["state"]), Normalizer(stats["action"]))
+        if grounding.conditions_backbone:
+            table.attach_tokens(*data_tokens)
+    prompt = None
+    if ckpt.get("prompt"):
+        prompt = PromptEncoder(ckpt["prompt"]["token_dim"], head.state_dim, head.action_dim, head.horizon)
+        prompt.load_state_dict(ckpt["prompt"]["state"])
+        prompt.eval()
     emb = ckpt["embodiment"]
     meta = {
         "method": method, "grounding": ckpt["grounding"], "k": grounding.k if grounding.uses_context else 0,
         "retriever": rid, "buffer": name, "buffer_segments": int(len(rows)) if rows is not None else 0,
         "horizon": head.horizon, "stride": int((table_attrs.get("segments") or {}).get("stride", 4)),
-        "denoising_steps": steps or head.spec.denoising_steps,
+        "denoising_steps": steps or head.spec.denoising_steps, "prior": mspec.prior.model_dump(),
+        "velocity_scale": mspec.velocity_scale, "grounding_state": grounding.state(),
         "action_dim": head.action_dim, "state_dim": head.state_dim, **emb,
         "normalization": ckpt["normalization"], "spec_hash": ckpt["spec_hash"],
     }
     return Policy(backbone=backbone, retriever=retriever, head=head, grounding=grounding, table=table, index=idx,
-                  normalization=ckpt["normalization"], meta=meta, rows=rows, seed=seed, steps=steps)
+                  normalization=ckpt["normalization"], meta=meta, rows=rows, seed=seed, steps=steps,
+                  prior=mspec.prior, velocity_scale=mspec.velocity_scale, prompt=prompt)
+
+
+def _method_spec(ckpt: dict[str, Any], method: str) -> MethodSpec:
+    """The method's options as trained (prior, velocity_scale), from its checkpoint."""
+    raw = dict(ckpt.get("method") or {"name": method})
+    raw["grounding"] = registry().options("grounding", ckpt["grounding"], where=f"{method}.grounding")
+    raw.pop("retriever", None)  # not needed here, and a plugin section to resolve
+    raw.pop("adherence", None)
+    try:
+        return MethodSpec.model_validate(raw)
+    except Exception as exc:  # a checkpoint from before prior became a method option
+        raise RavlaError(f"checkpoint of '{method}' predates per-method priors ({type(exc).__name__}); "
+                         "re-run fit-policy", where="method") from None
+
+
+def _buffer_tokens(store: Store, name: str, expect: int) -> tuple[np.ndarray, np.ndarray]:
+    """The backbone input tokens of a split buffer's rows, from the encode stage's cache."""
+    split = name.split("@", 1)[0]
+    path = store.stage_dir("encode") / split
+    if split not in ("train", "context") or not (path / "tokens.npy").is_file():
+        raise RavlaError(f"buffer '{name}' has no cached input tokens (the encode stage keeps them for the "
+                         "train and context splits); a method that prompts the backbone needs them", where="buffer")
+    from ravla.train.encode import load_split
+
+    arrays = load_split(path)
+    tok, mask = np.asarray(arrays["tokens"]), np.asarray(arrays["token_mask"])
+    if len(tok) != expect:
+        raise RavlaError(f"encode/{split} has {len(tok)} segments, buffer '{name}' {expect}; re-run compose",
+                         where="buffer")
+    return tok, mask

@@ -5,7 +5,10 @@
     L_adhere = max(0, m − (L_irrel − L_rel))
     L        = L_rel + λ·L_adhere                         m = 0.01, λ = 0.1 (appendix E)
 
-Squared errors are averaged over the valid (unpadded) steps of the target chunk.
+Squared errors are averaged over the valid (unpadded) steps of the target chunk. With adherence,
+``hinge`` is 1.0 when the hinge is active for the step (L_irrel − L_rel < m: the margin is not
+met and L_adhere pushes) and 0.0 when it is not; its mean over steps is the share that the
+fit-policy manifest and the report show.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from ravla.grounding.base import Grounding
 from ravla.policy.context import Context
 from ravla.policy.flow import interpolate, sample_time
 from ravla.policy.head import ActionHead, unblend_target
-from ravla.spec import AdherenceSpec
+from ravla.spec import AdherenceSpec, PriorSpec
 
 
 def flow_mse(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -42,15 +45,18 @@ class Batch:
     state: Tensor  # (B, S) s_t
     actions: Tensor  # (B, h, A) target chunk
     action_mask: Tensor  # (B, h) bool
+    # H_t under the random context, where H_t depends on the context (backbone-conditioned schemes)
+    features_irrel: Tensor | None = None  # (B, T', D)
+    mask_irrel: Tensor | None = None  # (B, T') bool
 
 
 def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context | None,
               rand_ctx: Context | None = None, adherence: AdherenceSpec | None = None,
-              generator: torch.Generator | None = None) -> dict[str, Tensor]:
-    """{"loss", "rel", and with adherence "irrel", "adhere"}; ``loss`` is what to minimise."""
+              generator: torch.Generator | None = None, prior: PriorSpec | None = None) -> dict[str, Tensor]:
+    """{"loss", "rel", and with adherence "irrel", "adhere", "hinge"}; ``loss`` is what to minimise."""
     B = batch.actions.shape[0]
     target = unblend_target(batch.actions, ctx, grounding)
-    a0 = head.initial(B, ctx, grounding, train=True, generator=generator)
+    a0 = head.initial(B, ctx, grounding, prior, train=True, generator=generator)
     k = sample_time(B, head.spec.beta_alpha, head.spec.beta_beta, generator)
     x = interpolate(a0, target, k)
     flow = target - a0  # F = A − A^(0)
@@ -59,12 +65,15 @@ def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context
         pred = head(x, k, batch.state, batch.features, batch.mask, ctx, grounding)
         rel = flow_mse(pred, flow, batch.action_mask)
         return {"loss": rel, "rel": rel.detach()}
-    # one forward for both contexts: H_t, A^(k), k and F are shared (the features are reused)
+    # one forward for both contexts: A^(k), k and F are shared, and so is H_t unless the context
+    # reaches the backbone (then the batch carries H_t under the random context too)
+    f_irrel = batch.features if batch.features_irrel is None else batch.features_irrel
+    m_irrel = batch.mask if batch.features_irrel is None else batch.mask_irrel
     pred = head(torch.cat([x, x]), torch.cat([k, k]), torch.cat([batch.state, batch.state]),
-                torch.cat([batch.features, batch.features]), torch.cat([batch.mask, batch.mask]),
+                torch.cat([batch.features, f_irrel]), torch.cat([batch.mask, m_irrel]),
                 ctx.cat(rand_ctx), grounding)
     rel = flow_mse(pred[:B], flow, batch.action_mask)
     irrel = flow_mse(pred[B:], flow, batch.action_mask)
     adhere = adherence_loss(rel, irrel, adherence.margin)
     return {"loss": rel + adherence.weight * adhere, "rel": rel.detach(), "irrel": irrel.detach(),
-            "adhere": adhere.detach()}
+            "adhere": adhere.detach(), "hinge": (adhere > 0).float().detach()}

@@ -7,6 +7,7 @@
     out["scores"]         # (K,) float32 their cosine similarity to the query key
     out["segment_tasks"], out["segment_episodes"], out["segment_t"]   # provenance of those rows
     out["distance"]       # ℓ2 distance to the nearest segment in retrieval space (RICL's d)
+    out["weight"]         # RICL's interpolation weight w(d) of that segment's chunk (NaN: no blending)
 
     policy.infer(obs, context=ids)                   # explicit context: buffer rows (K,), e.g.
     policy.infer(obs, context=policy.random_context(rng))   # random context, for S_ctx (table 3)
@@ -36,14 +37,22 @@ from ravla.grounding.base import Grounding
 from ravla.policy.context import ContextTable
 from ravla.policy.head import ActionHead
 from ravla.policy.normalize import Normalizer
+from ravla.policy.prompt import PromptEncoder, conditioned_features
+from ravla.spec import PriorSpec
 from ravla.store.base import BufferData
 
 
 class Policy:
     def __init__(self, *, backbone: Any, retriever: Any, head: ActionHead, grounding: Grounding,
                  table: ContextTable | None, index: Any, normalization: dict[str, Any], meta: dict[str, Any],
-                 rows: np.ndarray | None = None, seed: int = 0, steps: int | None = None):
+                 rows: np.ndarray | None = None, seed: int = 0, steps: int | None = None,
+                 prior: PriorSpec | None = None, velocity_scale: float = 1.0, prompt: PromptEncoder | None = None):
         self.backbone, self.retriever, self.head, self.grounding = backbone, retriever, head, grounding
+        self.prior = prior or PriorSpec(kind=grounding.default_prior)
+        self.velocity_scale, self.prompt = velocity_scale, prompt
+        if grounding.conditions_backbone and (prompt is None or table is None or table.tokens is None):
+            raise RavlaError(f"method '{meta.get('method')}' prompts the backbone with retrieved segments and "
+                             "needs their input tokens and its prompt encoder (re-run fit-policy)", where="method")
         self.table, self.index = table, index
         self.rows = rows if rows is not None else (np.arange(len(table)) if table is not None else np.zeros(0, np.int64))
         self.normalization = normalization
@@ -99,6 +108,7 @@ class Policy:
         seg = segments_of(scratch.episodes, [0], self.head.horizon, int(self._meta.get("stride", 4)))
         images = {c: torch.from_numpy(a) for c, a in read_images(scratch.episodes, seg, np.arange(len(seg))).items()}
         tok, h, _ = self.backbone(images, seg.instruction)
+        tokens = (tok.tokens, tok.mask) if self.table.tokens is not None else (None, None)
         z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (n, key_dim)
         n = len(seg)
         number = int(self.table.episode.max()) + 1 if len(self.table) else 0
@@ -106,7 +116,7 @@ class Policy:
                           chunks=seg.chunks, mask=seg.mask, episode=np.full(n, number, dtype=np.int64), t=seg.t,
                           task=seg.task)
         rows = np.arange(n, dtype=np.int64) + (int(self.rows.max()) + 1 if len(self.rows) else 0)
-        self.table.extend(data, self.norm_s, self.norm_a)
+        self.table.extend(data, self.norm_s, self.norm_a, *tokens)
         self.index.add(data.keys)
         self.rows = np.concatenate([self.rows, rows])
         self._meta["buffer_segments"] = int(len(self.rows))
@@ -125,7 +135,7 @@ class Policy:
         if state.shape[1] != self.head.state_dim:
             raise RavlaError(f"state has {state.shape[1]} dims, the policy expects {self.head.state_dim}",
                              where="obs.state")
-        tok, h, m = self.backbone(images, [str(obs["instruction"])])
+        tok = self.backbone.tokens(images, [str(obs["instruction"])])
         ctx, local, scores = None, np.zeros((1, 0), np.int64), np.zeros((1, 0), np.float32)
         t_ret = 0.0
         if self.k:
@@ -139,7 +149,12 @@ class Policy:
                 scores = np.where(local >= 0, (z @ self.table.keys[safe[0]].T).numpy(), -np.inf).astype(np.float32)
             t_ret = time.perf_counter() - t1
             ctx = self.table.gather(local, z)
-        a = self.head.sample(h, m, self.norm_s(state), ctx, self.grounding, steps=self.steps, generator=self._gen)
+        # H_t = f_φ(V_t, L, D_ret) for a scheme that prompts the backbone (appendix D), else f_φ(V_t, L)
+        h, m = conditioned_features(self.backbone, self.prompt if self.grounding.conditions_backbone else None,
+                                    tok, ctx)
+        a = self.head.sample(h, m, self.norm_s(state), ctx, self.grounding, self.prior, steps=self.steps,
+                             velocity_scale=self.velocity_scale, generator=self._gen)
+        w = self.grounding.weight(ctx)
         actions = self.norm_a.inverse(a)[0].numpy().astype(np.float32)  # (h, action_dim)
         valid = local[0] >= 0
         rows = np.where(valid, self.rows[np.maximum(local[0], 0)] if len(self.rows) else -1, -1).astype(np.int64)
@@ -148,6 +163,7 @@ class Policy:
             "segment_ids": rows,
             "scores": np.asarray(scores[0], dtype=np.float32),
             "distance": float(ctx.distance[0]) if ctx is not None else float("nan"),
+            "weight": float(w.reshape(-1)[0]) if w is not None else float("nan"),
             "timing": {"total_s": time.perf_counter() - t0, "retrieval_s": t_ret},
         }
         if self.table is not None and self.k:

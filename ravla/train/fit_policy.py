@@ -9,25 +9,42 @@ is not run):
   filtering), so the head learns to use context from *another* demonstration, as at test time;
 * L_irrel's context is K segments drawn uniformly from other demonstrations each step;
 * the loss is ``ravla.policy.losses.head_loss``: L_rel, plus λ·L_adhere when the method has
-  ``adherence``.
+  ``adherence``; A^(0) is the method's ``prior``;
+* a scheme that prompts the backbone with the retrieved segments (RAEA, RICL; appendix D) runs
+  the frozen backbone's fusion over [query tokens; segment tokens] every step, and trains a
+  prompt encoder (``ravla.policy.prompt``) with the head;
+* ``fit_policy.samples: every-frame`` trains on every frame of the train episodes instead of the
+  segment starts (their features and keys computed here with the frozen backbone and retriever);
+  context still comes from the train buffer.
 
 Heads start from the pretrained (context-free) head. A method with grounding ``none`` and no
-adherence *is* the Vanilla VLA: its head is the pretrained one, copied, not trained again.
+adherence *is* the Vanilla VLA: its head is the pretrained one, copied, not trained again; so is
+``replay``'s, which never runs.
 
-Writes ``fit-policy/<method>.pt``.
+Each method's checkpoint records its ``fit_hash``: what its head was trained from (the method's
+options but its name and sampling options, the seed / segments / index / head / fit_policy
+sections, the pretrain and encode manifests and the retriever's own fit hash). A method whose
+checkpoint has the hash it would get now is kept (unless the stage is forced): changing one
+method's prior re-fits that method only.
+
+Writes ``fit-policy/<method>.pt``; the summary has per method the loss and adherence curves
+(``curve``: loss, L_rel, L_irrel, L_adhere and the hinge's active share per ``log_every`` steps).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import re
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from ravla.backbones.base import feature_mask
-from ravla.compose import StageContext
+from ravla.backbones.base import TokenBatch, feature_mask
+from ravla.compose import StageContext, read_manifest
 from ravla.data.normalize import check_stats
 from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
@@ -36,10 +53,13 @@ from ravla.policy.context import ContextTable
 from ravla.policy.head import ActionHead
 from ravla.policy.losses import Batch, head_loss
 from ravla.policy.normalize import Normalizer, read_stats
+from ravla.policy.prompt import PromptEncoder
 from ravla.registry import PluginSpec, registry
 from ravla.spec import HeadSpec, MethodSpec
+from ravla.train.encode import load_backbone, load_split
 from ravla.train.fit_retriever import buffer_name, method_retriever
 from ravla.train.loop import train
+from ravla.version import __version__
 
 log = logging.getLogger(__name__)
 
@@ -73,12 +93,13 @@ def retrieve_excluding_own(index_spec: PluginSpec, keys: np.ndarray, episode: np
     return ids, scores
 
 
-def random_other(episode: np.ndarray, rows: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """(len(rows), k) random segment rows from demonstrations other than each row's own."""
+def random_other(episode: np.ndarray, own: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """(len(own), k) random rows of a buffer whose rows belong to demonstrations ``episode`` (n,),
+    each from a demonstration other than ``own`` (B,), the sample's own."""
     n = len(episode)
-    out = rng.integers(0, n, size=(len(rows), k))
+    out = rng.integers(0, n, size=(len(own), k))
     for _ in range(8):  # redraw the few that hit their own demonstration
-        bad = episode[out] == episode[rows][:, None]
+        bad = episode[out] == own[:, None]
         if not bad.any():
             break
         out[bad] = rng.integers(0, n, size=int(bad.sum()))
@@ -94,11 +115,118 @@ def load_head(ctx: StageContext) -> tuple[dict[str, Any], ActionHead]:
     return payload, head
 
 
+@dataclass
+class Samples:
+    """Training samples: features, keys, states, target chunks (normalised), and their input tokens."""
+
+    features: torch.Tensor  # (N, T, D) H_t
+    keys: torch.Tensor  # (N, key_dim) the retriever's key of each sample (query of its retrieval)
+    states: torch.Tensor  # (N, S)
+    chunks: torch.Tensor  # (N, h, A)
+    mask: torch.Tensor  # (N, h) bool
+    episode: np.ndarray  # (N,) int64 the sample's demonstration (excluded from its context)
+    tokens: torch.Tensor | None = None  # (N, n_tok, E) backbone input tokens
+    token_mask: torch.Tensor | None = None  # (N, n_tok) bool
+
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+
+def segment_samples(table: ContextTable) -> Samples:
+    """The train buffer's own segments (segment starts, every ``stride``-th frame) as samples."""
+    return Samples(table.features, table.keys, table.states, table.chunks, table.mask, table.episode,
+                   table.tokens, table.token_mask)
+
+
+def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Normalizer) -> Samples:
+    """Every frame of the train episodes, encoded by the frozen backbone and keyed by the retriever."""
+    from ravla.train.encode import encode_segments
+    from ravla.train.fit_retriever import tokens_of
+    from ravla.train.pretrain import train_episodes
+    from ravla.train.segments import segments_of
+
+    spec, eps = ctx.spec, ctx.store.episodes
+    backbone, _ = load_backbone(ctx)
+    seg = segments_of(eps, train_episodes(ctx), spec.segments.horizon, 1)
+    arrays = encode_segments(backbone, eps, seg, ctx.progress, desc="fit-policy encode frames")
+    r_payload = checkpoint.load(ctx.stage_dir("fit-retriever") / f"{rid}.pt")
+    retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
+    keys = []
+    with torch.no_grad():
+        for s in range(0, len(seg), QUERY_BLOCK):
+            ids = np.arange(s, min(s + QUERY_BLOCK, len(seg)))
+            imgs = None
+            if retriever.needs_images:
+                imgs = {c: torch.from_numpy(eps.read(f"image.{c}", seg.frame[ids])) for c in seg.cameras}
+            keys.append(retriever.embed(tokens_of(arrays, ids), imgs))
+    return Samples(torch.from_numpy(arrays["features"]), torch.cat(keys), norm_s(torch.from_numpy(seg.states)),
+                   norm_a(torch.from_numpy(seg.chunks)), torch.from_numpy(seg.mask), seg.episode,
+                   torch.from_numpy(arrays["tokens"]), torch.from_numpy(arrays["token_mask"]))
+
+
+def retrieve_for(index_spec: PluginSpec, table: ContextTable, samples: Samples, k: int) -> np.ndarray:
+    """Top-k train-buffer rows (N, k) for every sample, from demonstrations other than its own."""
+    if samples.keys is table.keys:
+        return retrieve_excluding_own(index_spec, table.keys.numpy(), table.episode, k)[0]
+    both = np.concatenate([table.keys.numpy(), samples.keys.numpy()])
+    episode = np.concatenate([table.episode, samples.episode])
+    n = len(table)
+    # rows of the buffer only: the samples enter the index below the buffer and are filtered out
+    index = registry().build("indexes", index_spec, dim=both.shape[1])
+    index.add(table.keys.numpy())
+    own_max = int(np.bincount(episode - episode.min()).max())
+    fetch = min(n, k + own_max)
+    ids = np.full((len(samples), k), -1, dtype=np.int64)
+    for s in range(0, len(samples), QUERY_BLOCK):
+        rows = np.arange(s, min(s + QUERY_BLOCK, len(samples)))
+        _, got = index.search(samples.keys[rows].numpy(), fetch)
+        for j, r in enumerate(rows):
+            ok = (got[j] >= 0) & (table.episode[np.maximum(got[j], 0)] != samples.episode[r])
+            sel = np.flatnonzero(ok)[:k]
+            ids[r, : len(sel)] = got[j, sel]
+    return ids
+
+
+def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str) -> str:
+    """What the method's head is trained from (module docstring); equal hash, equal head."""
+    spec = ctx.spec
+    r_ckpt = ctx.stage_dir("fit-retriever") / f"{rid}.pt"
+    try:
+        r_hash = checkpoint.load(r_ckpt).get("fit_hash") or checkpoint.file_sha256(r_ckpt)
+    except RavlaError:
+        r_hash = "missing"
+    payload = {"method": method.fit_dump(), "retriever": r_hash, "version": __version__,
+               "sections": spec.section_hash("seed", "segments", "index", "head", "fit_policy"),
+               "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")}}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def kept_checkpoint(ctx: StageContext, method: MethodSpec, digest: str) -> dict[str, Any] | None:
+    """A checkpoint of any method trained from the same inputs (``fit_hash``), unless forced."""
+    if ctx.force:
+        return None
+    own = ctx.dir / f"{method.name}.pt"
+    for path in [own] + sorted(p for p in ctx.dir.glob("*.pt") if p != own):
+        try:
+            payload = checkpoint.load(path)
+        except RavlaError:
+            continue
+        if payload.get("fit_hash") == digest:
+            return payload
+    return None
+
+
 def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, Any]:
     spec, store = ctx.spec, ctx.store
     if not NAME.match(method.name):
         raise RavlaError(f"method name '{method.name}' must match {NAME.pattern}", where=f"methods[{index}].name")
     rid, _ = method_retriever(spec, method)
+    digest = method_fit_hash(ctx, method, rid)
+    kept = kept_checkpoint(ctx, method, digest)
+    if kept is not None:
+        checkpoint.save(ctx.dir / f"{method.name}.pt", {**kept, "method": spec.resolved()["methods"][index],
+                                                         "spec_hash": checkpoint.spec_hash(spec)})
+        return {**kept.get("summary", {}), "kept": kept["method"]["name"]}
     buf = store.read_buffer(buffer_name("train", rid))
     ctx.check_no_leak(set(np.unique(buf.task.astype(str)).tolist()))
     stats = read_stats(store.manifest())
@@ -109,38 +237,72 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     grounding: Grounding = registry().build("grounding", method.grounding)
     head_ckpt, head = load_head(ctx)
     out: dict[str, Any] = {"grounding": method.grounding.kind, "k": grounding.k, "retriever": rid,
-                           "adherence": method.adherence is not None}
-    if not grounding.uses_context and method.adherence is None:
-        out["reused"] = "pretrain"  # the Vanilla VLA is the pretrained pair itself
+                           "adherence": method.adherence is not None, "prior": method.prior.model_dump()}
+    prompt = None
+    if (not grounding.uses_context and method.adherence is None) or not grounding.needs_head:
+        out["reused"] = "pretrain"  # the Vanilla VLA is the pretrained pair itself; replay runs no head
         summary: dict[str, Any] = {"steps": 0}
     else:
-        k = max(grounding.k, 1)
-        ids, scores = retrieve_excluding_own(spec.index, buf.keys, table.episode, k)
-        have = ids >= 0
-        out["context_found"] = float(have.all(axis=1).mean())
-        rng = np.random.default_rng(spec.seed + 1 + index)
-        query = table.keys
-
-        def step(rows: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
-            f = table.features[rows]
-            batch = Batch(f, feature_mask(f), table.states[rows], table.chunks[rows], table.mask[rows])
-            c = table.gather(ids[rows], query[rows]) if grounding.uses_context else None
-            rc = table.gather(random_other(table.episode, rows, k, rng), query[rows]) if method.adherence else None
-            return head_loss(head, grounding, batch, c, rc, method.adherence, generator=gen)
-
-        head.train()
-        summary = train(head.parameters(), spec.fit_policy, len(table), step, seed=spec.seed + index,
-                        progress=ctx.progress, desc=f"fit-policy {method.name}")
-        head.eval()
+        summary, prompt = train_method(ctx, method, index, grounding, head, table, rid, norm_s, norm_a, out)
+    out.update(summary)
     resolved = spec.resolved()["methods"][index]
     checkpoint.save(ctx.dir / f"{method.name}.pt", {
         "method": resolved, "grounding": method.grounding.dump(), "head": head_ckpt["head"], "dims": head_ckpt["dims"],
         "state": head.state_dict(), "retriever_id": rid, "index": spec.index.dump(),
         "normalization": stats, "embodiment": head_ckpt["embodiment"], "spec_hash": checkpoint.spec_hash(spec),
         "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),
-        "train_buffer": buffer_name("train", rid),
+        "train_buffer": buffer_name("train", rid), "fit_hash": digest, "grounding_state": grounding.state(),
+        "prompt": None if prompt is None else {"token_dim": prompt.token_dim, "state": prompt.state_dict()},
+        "summary": out,
     })
-    return {**out, **summary}
+    return out
+
+
+def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: Grounding, head: ActionHead,
+                 table: ContextTable, rid: str, norm_s: Normalizer, norm_a: Normalizer, out: dict[str, Any]
+                 ) -> tuple[dict[str, Any], PromptEncoder | None]:
+    """Train one method's head (and prompt encoder); returns its summary and the encoder."""
+    spec = ctx.spec
+    backbone = prompt = is_text = None
+    if grounding.conditions_backbone:
+        split = load_split(ctx.stage_dir("encode") / "train")
+        table.attach_tokens(split["tokens"], split["token_mask"])
+        is_text = torch.from_numpy(np.asarray(split["is_text"]))
+        backbone, _ = load_backbone(ctx)
+        backbone.eval().requires_grad_(False)  # frozen after pretrain, as for every method
+        prompt = PromptEncoder(backbone.token_dim, head.state_dim, head.action_dim, head.horizon)
+    samples = segment_samples(table) if spec.fit_policy.samples == "segment-starts" else \
+        frame_samples(ctx, rid, norm_s, norm_a)
+    k = max(grounding.k, 1)
+    ids = retrieve_for(spec.index, table, samples, k)
+    out["samples"], out["context_found"] = len(samples), float((ids >= 0).all(axis=1).mean())
+    nearest = table.gather(ids[:, :1], samples.keys).distance  # (N,) RICL's d of every training sample
+    grounding.fit(nearest)
+    out.update({f"grounding_{k_}": v for k_, v in grounding.state().items()})
+    rng = np.random.default_rng(spec.seed + 1 + index)
+
+    def features(rows: np.ndarray, c: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        if prompt is None:
+            f = samples.features[rows]
+            return f, feature_mask(f)
+        query = TokenBatch(samples.tokens[rows], samples.token_mask[rows], is_text)
+        return backbone.features(prompt(query, c))
+
+    def step(rows: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        c = table.gather(ids[rows], samples.keys[rows])
+        rc = table.gather(random_other(table.episode, samples.episode[rows], k, rng), samples.keys[rows]) \
+            if method.adherence else None
+        f, m = features(rows, c)
+        fi, mi = features(rows, rc) if (rc is not None and prompt is not None) else (None, None)
+        batch = Batch(f, m, samples.states[rows], samples.chunks[rows], samples.mask[rows], fi, mi)
+        return head_loss(head, grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior)
+
+    head.train()
+    params = list(head.parameters()) + (list(prompt.parameters()) if prompt is not None else [])
+    summary = train(params, spec.fit_policy, len(samples), step, seed=spec.seed + index,
+                    progress=ctx.progress, desc=f"fit-policy {method.name}")
+    head.eval()
+    return summary, prompt
 
 
 def run(ctx: StageContext) -> dict[str, Any]:

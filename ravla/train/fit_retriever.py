@@ -9,6 +9,11 @@
    ``store.write_buffer``: ``train`` and ``context`` for the spec's retriever, ``train@<id>`` and
    ``context@<id>`` for a method's own retriever (``methods[i].retriever``).
 
+A retriever whose checkpoint was made from the same inputs (its options, the seed, segments,
+fit_retriever, the encode stage's manifest and ravla's version: its ``fit_hash``) and whose
+buffers exist is kept as it is, so that a change to one method's other options (its prior, say)
+neither re-trains the retrievers nor, through them, re-fits the other methods.
+
 Its summary reports the retrieval alignment accuracy (DESIGN.md §9) on the held-out tasks'
 context demonstrations, for every retriever (and for a trainable one, before training too).
 """
@@ -24,7 +29,7 @@ import numpy as np
 import torch
 
 from ravla.backbones.base import TokenBatch
-from ravla.compose import StageContext
+from ravla.compose import StageContext, read_manifest
 from ravla.data.dtw import aligned_pairs
 from ravla.policy import checkpoint
 from ravla.registry import PluginSpec, registry
@@ -64,6 +69,30 @@ def retrievers(spec: Spec) -> dict[str, PluginSpec]:
         rid, rs = method_retriever(spec, m)
         out.setdefault(rid, rs)
     return out
+
+
+def fit_hash(spec: Spec, rs: PluginSpec, encode_hash: str) -> str:
+    """What a retriever's weights and keys are made from."""
+    from ravla.version import __version__
+
+    payload = {"retriever": rs.dump(), "sections": spec.section_hash("seed", "segments", "fit_retriever"),
+               "encode": encode_hash, "version": __version__}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> dict[str, Any] | None:
+    """The summary of retriever ``rid`` when its checkpoint and buffers are from the same inputs."""
+    path = ctx.dir / f"{rid}.pt"
+    if getattr(ctx, "force", False) or not path.is_file():
+        return None
+    try:
+        old = checkpoint.load(path)
+    except Exception:
+        return None
+    have = set(ctx.store.buffers())
+    if old.get("fit_hash") != digest or not all(buffer_name(s, rid) in have for s in splits):
+        return None
+    return {**(old.get("info") or {}), "reused": True}
 
 
 def tokens_of(split: dict[str, np.ndarray], ids: np.ndarray) -> TokenBatch:
@@ -186,7 +215,14 @@ def run(ctx: StageContext) -> dict[str, Any]:
     eps = store.episodes
     pairs = None
     summary: dict[str, Any] = {}
+    encode_hash = (read_manifest(store, "encode") or {}).get("hash", "missing")
+    splits = ["train"] + (["context"] if context_split is not None else [])
     for rid, rs in retrievers(spec).items():
+        digest = fit_hash(spec, rs, encode_hash)
+        kept = _reusable(ctx, rid, digest, splits)
+        if kept is not None:
+            summary[rid] = kept
+            continue
         retriever = registry().build("retrievers", rs, token_dim=token_dim, cameras=cameras)
         info: dict[str, Any] = {"kind": rs.kind}
         if retriever.trainable:
@@ -211,7 +247,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         checkpoint.save(ctx.dir / f"{rid}.pt", {**checkpoint.plugin_payload("retrievers", rs.kind, retriever),
                                                  "token_dim": token_dim, "cameras": cameras,
                                                  "normalization": store.manifest().get("normalization"),
-                                                 "spec_hash": checkpoint.spec_hash(spec)})
+                                                 "spec_hash": checkpoint.spec_hash(spec), "fit_hash": digest,
+                                                 "info": info})
         summary[rid] = info
     return summary
 

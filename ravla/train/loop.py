@@ -20,8 +20,9 @@ def train(params: Iterable[torch.nn.Parameter], spec: TrainSpec, n_samples: int,
           desc: str = "train") -> dict[str, Any]:
     """Run ``spec.steps`` steps; ``step(batch_ids, generator)`` returns losses with a ``"loss"`` to minimise.
 
-    Returns a summary: first / last loss (mean of the first and last 10 % of the steps) and the
-    last value of every other entry.
+    Returns a summary: first / last loss (mean of the first and last 10 % of the steps), the
+    last value of every other entry, and ``curve``: every entry averaged over windows of
+    ``spec.log_every`` steps (10 when the spec has no such field), one point per window.
     """
     params = [p for p in params if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
@@ -50,4 +51,19 @@ def train(params: Iterable[torch.nn.Parameter], spec: TrainSpec, n_samples: int,
     for k in history[-1]:
         if k != "loss":
             summary[f"{k}_last"] = float(np.mean([h[k] for h in history[-tenth:]]))
+    if "hinge" in history[-1]:
+        summary["hinge_share"] = float(np.mean([h["hinge"] for h in history]))
+    summary["curve"] = curve(history, int(getattr(spec, "log_every", 10)))
     return summary
+
+
+def curve(history: list[dict[str, float]], every: int) -> list[dict[str, float]]:
+    """Per window of ``every`` steps: {"step": last step of the window (1-based), entry: mean, ...}."""
+    out = []
+    for s in range(0, len(history), every):
+        window = history[s:s + every]
+        point = {"step": s + len(window)}
+        for k in window[0]:
+            point[k] = round(float(np.mean([h[k] for h in window])), 6)
+        out.append(point)
+    return out

@@ -11,7 +11,7 @@ from ravla.grounding.pairwise import PairwiseGrounding
 from ravla.grounding.ricl import RiclGrounding
 from ravla.policy.context import Context
 from ravla.policy.head import ActionHead, blend, timestep_embedding, unblend_target
-from ravla.spec import HeadSpec
+from ravla.spec import HeadSpec, PriorSpec
 
 torch.set_num_threads(1)
 T, D, S, A, H = 6, 16, 3, 2, 16
@@ -55,7 +55,7 @@ def test_pairwise_cost_per_layer_does_not_grow_with_k():
     h = head()
     assert h.dit.n_cross == 8
     pair = {k: per_layer_flops(h, PairwiseGrounding(PairwiseGrounding.Options(k=k)), k) for k in (1, 2, 4, 8)}
-    conc = {k: per_layer_flops(h, ConcatGrounding(ConcatGrounding.Options(k=k)), k) for k in (1, 2, 4, 8)}
+    conc = {k: per_layer_flops(h, ConcatGrounding(ConcatGrounding.Options(k=k, route="head")), k) for k in (1, 2, 4, 8)}
     for k in (2, 4, 8):
         assert pair[k] == pair[1]
     # concatenation grows: every layer attends to all K segments
@@ -70,7 +70,7 @@ def test_cached_kv_lengths():
     for k in (1, 8):
         kv = h.memory_cache(f, None, context(k), PairwiseGrounding())
         assert {c.length for c in kv} == {T + seg_len}
-        kv = h.memory_cache(f, None, context(k), ConcatGrounding())
+        kv = h.memory_cache(f, None, context(k), ConcatGrounding(ConcatGrounding.Options(route="head")))
         assert {c.length for c in kv} == {T + k * seg_len}
 
 
@@ -79,7 +79,7 @@ def test_masked_padding_is_ignored_and_mask_changes_output():
     f, s = obs()
     x = torch.randn(1, H, A)
     k = torch.tensor([0.3])
-    g = ConcatGrounding(ConcatGrounding.Options(k=2))
+    g = ConcatGrounding(ConcatGrounding.Options(k=2, route="head"))
     ctx = context(2)
     ctx.chunk_mask[0, 1, 8:] = False  # segment 2 cut by its episode's end at step 8
     base = h(x, k, s, f, None, ctx, g)
@@ -127,8 +127,8 @@ def test_informed_prior_starts_from_the_retrieved_mean():
     assert torch.equal(traj[-1], out)
     # the Gaussian prior does not
     traj_g = []
-    head(layers=4, prior="gaussian").sample(f, None, s, ctx, PairwiseGrounding(), trajectory=traj_g,
-                                            generator=torch.Generator().manual_seed(0))
+    h.sample(f, None, s, ctx, PairwiseGrounding(), PriorSpec(kind="gaussian"), trajectory=traj_g,
+             generator=torch.Generator().manual_seed(0))
     assert not torch.allclose(traj_g[0], ctx.chunks[:, :2].mean(1), atol=0.1)
 
 
@@ -144,7 +144,7 @@ def test_cached_sampling_equals_step_by_step_forward():
 
 
 def test_ricl_blend_and_its_training_target():
-    g = RiclGrounding(RiclGrounding.Options(lambda_w=0.2))
+    g = RiclGrounding(RiclGrounding.Options(lambda_w=0.2, max_weight=0.9))
     ctx = context(1, b=3)
     ctx.distance = torch.tensor([0.0, 1.0, 5.0])
     w = g.interpolation(ctx.distance)

@@ -58,7 +58,8 @@ def test_head_loss_total_is_rel_plus_lambda_adhere():
     head, batch, rel_ctx, rand_ctx = _setup()
     out = head_loss(head, PairwiseGrounding(), batch, rel_ctx, rand_ctx, AdherenceSpec(weight=0.1, margin=10.0),
                     generator=torch.Generator().manual_seed(0))
-    assert set(out) == {"loss", "rel", "irrel", "adhere"}
+    assert set(out) == {"loss", "rel", "irrel", "adhere", "hinge"}
+    assert float(out["hinge"]) == 1.0  # margin 10: the hinge is active
     assert abs(out["adhere"].item() - max(0.0, 10.0 - (out["irrel"].item() - out["rel"].item()))) < 1e-5
     assert abs(out["loss"].item() - (out["rel"].item() + 0.1 * out["adhere"].item())) < 1e-5
     out["loss"].backward()

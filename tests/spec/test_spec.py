@@ -32,7 +32,12 @@ def test_defaults_are_filled_in(tmp_path):
     assert r["retriever"]["kind"] == "action-aware"
     assert r["methods"][1]["grounding"]["kind"] == "pairwise" and r["methods"][1]["grounding"]["k"] == 1
     assert r["methods"][0]["adherence"] is None
-    assert r["head"]["denoising_steps"] == 4 and r["head"]["prior"] == "retrieved-mean"
+    assert r["head"]["denoising_steps"] == 4 and "prior" not in r["head"]
+    # the prior is a per-method setting: RA-VLA (pairwise) starts at the retrieved mean, the baselines at N(0, I)
+    assert [m["prior"] for m in r["methods"]] == [{"kind": "gaussian", "noise": 0.0},
+                                                  {"kind": "retrieved-mean", "noise": 0.0},
+                                                  {"kind": "gaussian", "noise": 0.0}]
+    assert all(m["velocity_scale"] == 1.0 for m in r["methods"])
     assert r["context"]["demos_per_task"] == 3
     assert "image_size" in r["embodiment"]  # the plugin's own defaults
 
@@ -70,3 +75,21 @@ def test_section_hash_changes_only_with_its_sections(tmp_path):
 def test_errors_name_the_field(tmp_path, override, match):
     with pytest.raises(RavlaError, match=match):
         load_spec(write(tmp_path), override)
+
+
+def test_old_head_prior_names_the_new_option(tmp_path):
+    for key in ("prior: retrieved-mean", "prior_noise: 1.0"):
+        text = BASE + f"head: {{layers: 4, {key}}}\n"
+        with pytest.raises(RavlaError, match=r"methods\[i\]\.prior"):
+            load_spec(write(tmp_path, text))
+
+
+def test_a_method_prior_and_velocity_scale_are_validated(tmp_path):
+    text = BASE.replace("{name: raea, grounding: {kind: concat}}",
+                        "{name: raea, grounding: {kind: concat}, prior: {kind: retrieved-mean, noise: 0.1}, "
+                        "velocity_scale: 0.5}")
+    m = load_spec(write(tmp_path, text)).method("raea")
+    assert (m.prior.kind, m.prior.noise, m.velocity_scale) == ("retrieved-mean", 0.1, 0.5)
+    assert "velocity_scale" not in m.fit_dump() and "name" not in m.fit_dump()  # sampling only: no re-fit
+    with pytest.raises(RavlaError, match="prior"):
+        load_spec(write(tmp_path, BASE.replace("{kind: concat}}", "{kind: concat}, prior: {kind: mean}}")))

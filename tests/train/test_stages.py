@@ -83,7 +83,7 @@ def test_context_excludes_the_samples_own_demonstration():
     sims = keys @ keys.T
     sims[episode[:, None] == episode[None]] = -np.inf
     assert np.array_equal(ids, np.argsort(-sims, axis=1)[:, :3])
-    rand = fit_policy.random_other(episode, np.arange(60), 4, rng)
+    rand = fit_policy.random_other(episode, episode, 4, rng)
     assert not (episode[rand] == episode[:, None]).any()
 
 

@@ -103,3 +103,13 @@ def summary_stats(values: Sequence[float]) -> dict[str, float | int]:
 
     return {"n": len(xs), "median": q(0.5), "mean": sum(xs) / len(xs), "p10": q(0.1), "p90": q(0.9),
             "min": xs[0], "max": xs[-1]}
+
+
+def weight_stats(weights: Sequence[float], cap: float | None) -> dict[str, Any]:
+    """RICL's interpolation weight w per query: summary_stats plus the share below 0.5 and at the cap."""
+    if not weights:
+        return {"n": 0}
+    w = [float(x) for x in weights]
+    out: dict[str, Any] = {**summary_stats(w), "below_half": sum(x < 0.5 for x in w) / len(w), "cap": cap}
+    out["at_cap"] = sum(x >= cap - 1e-6 for x in w) / len(w) if cap is not None else 0.0
+    return out

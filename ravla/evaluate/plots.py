@@ -2,7 +2,9 @@
 
 - success per task and method, with Wilson 95% intervals (tables 1 and 2 as bars);
 - latency per chunk vs retrieved segments K, one line per grounding scheme (figure 6);
-- S_ctx vs success rate, one point per method (table 3's trend).
+- S_ctx vs success rate, one point per method (table 3's trend);
+- fit-policy's training curves: the loss of every method, and for methods with the adherence
+  loss L_rel, L_irrel and the share of steps whose hinge is active.
 """
 
 from __future__ import annotations
@@ -96,6 +98,42 @@ def sctx_vs_success(evaluation: dict[str, Any], path: Path) -> Path:
     ax.set_ylabel("average success rate")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title("S_ctx vs success (table 3)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def training_curves(training: dict[str, Any], path: Path) -> Path | None:
+    """training: {method: {"curve": [{"step", "loss", "rel", ["irrel", "hinge"]}, ...]}} (fit-policy's summary)."""
+    curves = {n: t["curve"] for n, t in training.items() if t.get("curve")}
+    if not curves:
+        return None
+    adhere = {n: c for n, c in curves.items() if "hinge" in c[0]}
+    cols = 3 if adhere else 1
+    fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 3.2), dpi=120, squeeze=False)
+    ax = axes[0, 0]
+    for name, c in curves.items():
+        ax.plot([p["step"] for p in c], [p["loss"] for p in c], label=name)
+    ax.set_xlabel("fit-policy step")
+    ax.set_ylabel("training loss")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7)
+    if adhere:
+        ax_l, ax_h = axes[0, 1], axes[0, 2]
+        for name, c in adhere.items():
+            steps = [p["step"] for p in c]
+            line, = ax_l.plot(steps, [p["rel"] for p in c], label=f"{name} L_rel")
+            ax_l.plot(steps, [p["irrel"] for p in c], "--", color=line.get_color(), label=f"{name} L_irrel")
+            ax_h.plot(steps, [p["hinge"] for p in c], label=name)
+        ax_l.set_yscale("log")
+        ax_l.set_xlabel("fit-policy step")
+        ax_l.set_title("L_rel (solid) and L_irrel (dashed)", fontsize=9)
+        ax_l.legend(fontsize=6)
+        ax_h.set_ylim(-0.05, 1.05)
+        ax_h.set_xlabel("fit-policy step")
+        ax_h.set_title("share of steps with an active hinge", fontsize=9)
+        ax_h.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

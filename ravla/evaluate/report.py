@@ -6,7 +6,8 @@ Writes under ``stores/<name>/report/``:
 - ``report.md``: tables in the paper's layout (methods as rows, tasks as columns: table 2 with
   sub-goal and success per task, groups as table 1, S_ctx as table 3), trial counts and Wilson
   95% intervals, retrieval alignment, latency, the seeds;
-- ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``;
+- ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``, ``training.png`` (fit-policy's
+  loss and adherence curves, from its manifest);
 - ``videos/<method>__<task>__<success|failure>.gif``.
 
 Its summary carries the main table as text (``table``), which ``ravla compose`` prints last.
@@ -55,9 +56,20 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "versions": versions(),
         "stage_seconds": timings,
+        "training": training_record(read_manifest(ctx.store, "fit-policy")),
     }
     return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
                         evaluation_dir=ctx.stage_dir("evaluate"))
+
+
+def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
+    """Per method: fit-policy's curves and last values (loss, L_rel, L_irrel, hinge share)."""
+    out = {}
+    for name, m in ((manifest or {}).get("summary") or {}).items():
+        if isinstance(m, dict):
+            out[name] = {k: m.get(k) for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last",
+                                                "hinge_share", "prior", "samples") if m.get(k) is not None}
+    return out
 
 
 def _command() -> str | None:
@@ -107,6 +119,7 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
         "success_per_task": plots.success_per_task(evaluation, out_dir / "success_per_task.png"),
         "latency_vs_k": plots.latency_vs_k(evaluation, out_dir / "latency_vs_k.png"),
         "sctx_vs_success": plots.sctx_vs_success(evaluation, out_dir / "sctx_vs_success.png"),
+        "training": plots.training_curves(info.get("training") or {}, out_dir / "training.png"),
     }
     videos = []
     for old in (out_dir / "videos").glob("*.gif"):
@@ -222,6 +235,29 @@ def sctx_table(evaluation: dict[str, Any]) -> str:
     return _md(["Method", "S_ctx (mean)", "median", "samples", "Average success"], rows)
 
 
+def interpolation_table(evaluation: dict[str, Any]) -> str | None:
+    rows = []
+    for name, m in evaluation["methods"].items():
+        w = m.get("interpolation") or {}
+        if w.get("n"):
+            rows.append([name, _f(w.get("mean")), _f(w.get("p10")), _f(w.get("p90")), _f(w.get("below_half")),
+                         _f(w.get("cap"), 2), _f(w.get("at_cap")), str(w["n"])])
+    if not rows:
+        return None
+    return _md(["Method", "w mean", "p10", "p90", "share w < 0.5", "cap", "share at cap", "chunks"], rows)
+
+
+def training_table(training: dict[str, Any]) -> str | None:
+    rows = []
+    for name, t in training.items():
+        if t.get("steps"):
+            rows.append([name, str(t["steps"]), _f(t.get("loss_last"), 4), _f(t.get("rel_last"), 4),
+                         _f(t.get("irrel_last"), 4), _f(t.get("hinge_share"))])
+    if not rows:
+        return None
+    return _md(["Method", "steps", "loss (last 10 %)", "L_rel", "L_irrel", "hinge active (share of steps)"], rows)
+
+
 def retrieval_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
@@ -310,6 +346,23 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         sctx_table(evaluation),
         "",
+    ]
+    wt = interpolation_table(evaluation)
+    if wt:
+        parts += ["", "### RICL's interpolation weight", "",
+                  "w(d) = exp(−λ_w·d) of the nearest segment's chunk, per chunk of every rollout (RICL_G should "
+                  "sit mostly below 0.5, RICL_R mostly above); the share at the cap is where w was clipped.",
+                  "", wt]
+    tt = training_table(info.get("training") or {})
+    if tt:
+        parts += ["", "## Training (fit-policy)", "",
+                  "Loss and, for methods with the contextual adherence loss, L_rel, L_irrel and the share of "
+                  "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps; "
+                  "curves in `training.png`.", "", tt]
+        if figures.get("training"):
+            parts += ["", f"![training curves]({Path(figures['training']).name})"]
+    parts += [
+        "",
         "## Retrieval",
         "",
         "Alignment accuracy (DESIGN.md §9): for two context demonstrations of a held-out task, the share "
@@ -333,7 +386,7 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         "## Figures",
         "",
-        *[f"![{k}]({p.name})" for k, p in figures.items()],
+        *[f"![{k}]({p.name})" for k, p in figures.items() if p is not None and k != "training"],
     ]
     if videos:
         parts += ["", "## Rollout videos", ""]

@@ -35,6 +35,7 @@ class RolloutResult:
     observations: list[Observation] = field(default_factory=list)  # kept for S_ctx
     retrieved: int = 0  # retrieved segments seen, over all chunks
     retrieved_same_task: int = 0  # of those, from the task being run
+    weights: list[float] = field(default_factory=list)  # RICL's interpolation weight w per chunk
 
 
 def frame(obs: Observation) -> np.ndarray | None:
@@ -92,6 +93,9 @@ def rollout(
             names = list(out["segment_tasks"])
             result.retrieved += len(names)
             result.retrieved_same_task += sum(n == task.id for n in names)
+        w = out.get("weight")
+        if w is not None and np.isfinite(w):
+            result.weights.append(float(w))
         executed = actions[:replan_every]
         for i, a in enumerate(executed):
             needed = (blind is None or i == len(executed) - 1 or steps + 1 >= budget

@@ -31,7 +31,7 @@ from ravla.embodiment import SEED_BASE, Embodiment
 from ravla.errors import RavlaError
 from ravla.evaluate.alignment import buffer_alignment
 from ravla.evaluate.latency import latency_by_k
-from ravla.evaluate.metrics import rates, summary_stats
+from ravla.evaluate.metrics import rates, summary_stats, weight_stats
 from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
 from ravla.evaluate.scripted import ExpertPolicy
@@ -242,6 +242,9 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
         "latency_by_k": {},
         "alignment": None,
         "retrieval_same_task": _same_task(results),
+        # RICL's w(d) over every chunk of every rollout (mean, p10, p90, share below 0.5 and at the cap)
+        "interpolation": weight_stats([w for r in results for w in r.weights],
+                                      (info.get("grounding") or {}).get("max_weight")),
         "videos": _save_videos(name, results, video_dir) if ev.videos else [],
     }
     if context_hooks:

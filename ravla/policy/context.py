@@ -59,7 +59,7 @@ class ContextTable:
         """The segments' backbone input tokens (N, n_tok, E) and mask (N, n_tok), row for row."""
         if len(tokens) != len(self) or len(mask) != len(self):
             raise ValueError(f"{len(tokens)} token rows for {len(self)} segments")
-        self.tokens = torch.as_tensor(np.asarray(tokens, dtype=np.float32))
+        self.tokens = torch.from_numpy(np.array(tokens, dtype=np.float32))
         self.token_mask = torch.as_tensor(np.asarray(mask, dtype=bool))
 
     def __len__(self) -> int:

@@ -41,7 +41,7 @@ class PromptEncoder(nn.Module):
         E = self.token_dim = token_dim
         self.state = nn.Linear(state_dim, E)
         self.action = nn.Linear(action_dim, E)
-        self.type = nn.Parameter(torch.randn(3, E) * 0.02)  # V',L' / s' / A' tokens
+        self.kind = nn.Parameter(torch.randn(3, E) * 0.02)  # V',L' / s' / A' tokens
         self.step = nn.Parameter(torch.randn(1, 1, horizon, E) * 0.02)
         self.rank = nn.Linear(E, E)
 
@@ -51,9 +51,9 @@ class PromptEncoder(nn.Module):
             raise ValueError("this context carries no backbone input tokens (ContextTable.attach_tokens)")
         B, K, N, E = ctx.tokens.shape
         rank = self.rank(rank_code(K, E))[None, :, None]  # (1, K, 1, E)
-        obs = ctx.tokens + self.type[0] + rank  # (B, K, N, E)
-        s = (self.state(ctx.states) + self.type[1])[:, :, None] + rank  # (B, K, 1, E)
-        a = self.action(ctx.chunks) + self.step + self.type[2] + rank  # (B, K, h, E)
+        obs = ctx.tokens + self.kind[0] + rank  # (B, K, N, E)
+        s = (self.state(ctx.states) + self.kind[1])[:, :, None] + rank  # (B, K, 1, E)
+        a = self.action(ctx.chunks) + self.step + self.kind[2] + rank  # (B, K, h, E)
         mask = torch.cat([ctx.token_mask, ctx.valid[..., None], ctx.chunk_mask & ctx.valid[..., None]], dim=2)
         tokens = torch.cat([obs, s, a], dim=2) * mask[..., None]
         return tokens.reshape(B, -1, E), mask.reshape(B, -1)

@@ -187,15 +187,18 @@ def retrieve_for(index_spec: PluginSpec, table: ContextTable, samples: Samples, 
     return ids
 
 
-def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str) -> str:
-    """What the method's head is trained from (module docstring); equal hash, equal head."""
+def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any) -> str:
+    """What the method's head is trained from (module docstring, plus the train buffer's contents)."""
     spec = ctx.spec
     r_ckpt = ctx.stage_dir("fit-retriever") / f"{rid}.pt"
     try:
         r_hash = checkpoint.load(r_ckpt).get("fit_hash") or checkpoint.file_sha256(r_ckpt)
     except RavlaError:
         r_hash = "missing"
-    payload = {"method": method.fit_dump(), "retriever": r_hash, "version": __version__,
+    h = hashlib.sha256()
+    for a in (buf.keys, buf.chunks, buf.episode, buf.task.astype(str)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    payload = {"method": method.fit_dump(), "retriever": r_hash, "version": __version__, "buffer": h.hexdigest(),
                "sections": spec.section_hash("seed", "segments", "index", "head", "fit_policy"),
                "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")}}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
@@ -221,14 +224,14 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     if not NAME.match(method.name):
         raise RavlaError(f"method name '{method.name}' must match {NAME.pattern}", where=f"methods[{index}].name")
     rid, _ = method_retriever(spec, method)
-    digest = method_fit_hash(ctx, method, rid)
+    buf = store.read_buffer(buffer_name("train", rid))
+    ctx.check_no_leak(set(np.unique(buf.task.astype(str)).tolist()))
+    digest = method_fit_hash(ctx, method, rid, buf)
     kept = kept_checkpoint(ctx, method, digest)
     if kept is not None:
         checkpoint.save(ctx.dir / f"{method.name}.pt", {**kept, "method": spec.resolved()["methods"][index],
                                                          "spec_hash": checkpoint.spec_hash(spec)})
         return {**kept.get("summary", {}), "kept": kept["method"]["name"]}
-    buf = store.read_buffer(buffer_name("train", rid))
-    ctx.check_no_leak(set(np.unique(buf.task.astype(str)).tolist()))
     stats = read_stats(store.manifest())
     norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
     if buf.attrs.get("normalization") is not None:

@@ -52,9 +52,10 @@ class RiclGrounding(Grounding):
         return [mem] * n_cross
 
     def fit(self, distance: Tensor) -> None:
-        d = distance[torch.isfinite(distance)]
-        if self.options.distance_scale == "nn-median" and len(d) and float(d.median()) > 0:
-            self.scale = float(d.median())
+        d = distance[torch.isfinite(distance)].double()
+        median = float(torch.quantile(d, 0.5)) if len(d) else 0.0  # the mean of the middle two, as numpy's
+        if self.options.distance_scale == "nn-median" and median > 0:
+            self.scale = median
 
     def state(self) -> dict[str, float]:
         return {"distance_scale": self.scale}

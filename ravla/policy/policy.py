@@ -122,6 +122,12 @@ class Policy:
         self._meta["buffer_segments"] = int(len(self.rows))
         return {"segments_added": n, "rows": rows.tolist(), "buffer_segments": int(len(self.rows))}
 
+    def condition(self, tok: Any, ctx: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """H_t (B, T', D) and mask the head cross-attends to: f_φ(V_t, L, D_ret) for a scheme that
+        prompts the backbone with the retrieved segments (appendix D), else f_φ(V_t, L)."""
+        prompt = self.prompt if self.grounding.conditions_backbone else None
+        return conditioned_features(self.backbone, prompt, tok, ctx)
+
     @torch.no_grad()
     def infer(self, obs: dict[str, Any], *, context: Any = None) -> dict[str, Any]:
         t0 = time.perf_counter()
@@ -149,9 +155,7 @@ class Policy:
                 scores = np.where(local >= 0, (z @ self.table.keys[safe[0]].T).numpy(), -np.inf).astype(np.float32)
             t_ret = time.perf_counter() - t1
             ctx = self.table.gather(local, z)
-        # H_t = f_φ(V_t, L, D_ret) for a scheme that prompts the backbone (appendix D), else f_φ(V_t, L)
-        h, m = conditioned_features(self.backbone, self.prompt if self.grounding.conditions_backbone else None,
-                                    tok, ctx)
+        h, m = self.condition(tok, ctx)
         a = self.head.sample(h, m, self.norm_s(state), ctx, self.grounding, self.prior, steps=self.steps,
                              velocity_scale=self.velocity_scale, generator=self._gen)
         w = self.grounding.weight(ctx)

@@ -132,6 +132,16 @@ def test_informed_prior_starts_from_the_retrieved_mean():
     assert not torch.allclose(traj_g[0], ctx.chunks[:, :2].mean(1), atol=0.1)
 
 
+def test_padded_steps_stay_out_of_the_mean():
+    h = head(layers=4)
+    ctx = context(2)
+    ctx.chunk_mask[0, 1, 10:] = False  # segment 2 ends at step 10: its padding must not count
+    ctx.chunks[0, 1, 10:] = 100.0
+    mean = h.prior_mean(ctx)
+    assert torch.allclose(mean[0, :10], ctx.chunks[0, :, :10].mean(0))
+    assert torch.equal(mean[0, 10:], ctx.chunks[0, 0, 10:])
+
+
 def test_cached_sampling_equals_step_by_step_forward():
     h = head(layers=4)
     f, s = obs()

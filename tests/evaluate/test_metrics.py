@@ -67,3 +67,13 @@ def test_buffer_alignment_reports_accuracy_and_chance():
     out = buffer_alignment(buf, acts, ["x", "absent"])
     assert out["tasks"]["x"]["pairs"] == 2 and "absent" not in out["tasks"]
     assert out["accuracy"] > 0.8 and 0 < out["chance"] < 0.3
+
+
+def test_weight_stats_report_the_share_below_half_and_at_the_cap():
+    from ravla.evaluate.metrics import weight_stats
+
+    s = weight_stats([0.2, 0.3, 0.4, 0.95, 0.95], cap=0.95)
+    assert s["n"] == 5 and abs(s["mean"] - 0.56) < 1e-9
+    assert s["below_half"] == 0.6 and s["at_cap"] == 0.4 and s["cap"] == 0.95
+    assert weight_stats([], cap=0.95) == {"n": 0}
+    assert weight_stats([0.9], cap=None)["at_cap"] == 0.0

@@ -33,6 +33,8 @@ methods:                                     # the comparison matrix of the pape
   - {name: ricl-g, grounding: {kind: ricl, lambda_w: 1.0}}                                  # appendix E
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}  # appendix E
+  # reference: the nearest retrieved chunk executed as it is, no head (how far copying gets)
+  - {name: replay, grounding: {kind: replay}}
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
 pretrain: {steps: 1500, batch_size: 32, threads: 1}
 fit_retriever: {steps: 400, batch_size: 128, lr: 1.0e-4, threads: 1}

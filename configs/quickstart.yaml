@@ -22,7 +22,10 @@ index: {kind: exact}
 methods:
   - {name: vanilla, grounding: {kind: none}}
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}
+  # prior (methods[i].prior): RA-VLA starts at the retrieved mean chunk, no noise; the others at N(0, I)
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}
+  # reference: the nearest retrieved chunk executed as it is, no head (how far copying gets)
+  - {name: replay, grounding: {kind: replay}}
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
 # one torch thread: on a busy 2-core machine two threads made a pretrain step 4-5x slower (spinning)
 pretrain: {steps: 300, batch_size: 32, threads: 1}

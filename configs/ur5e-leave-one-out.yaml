@@ -38,6 +38,8 @@ methods:
   - {name: raea, grounding: {kind: concat, k: 1}}
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}  # appendix E
+  # reference: the nearest retrieved chunk executed as it is, no head (how far copying gets)
+  - {name: replay, grounding: {kind: replay}}
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
 # one torch thread per process: two threads on this 2-core machine spin and run several times slower
 pretrain: {steps: 2000, batch_size: 32, threads: 1}

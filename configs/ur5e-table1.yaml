@@ -34,6 +34,11 @@ methods:
   - {name: ricl-g, grounding: {kind: ricl, lambda_w: 1.0}}                                  # appendix E
   - {name: ricl-r, grounding: {kind: ricl, lambda_w: 0.2}}                                  # appendix E
   - {name: ra-vla, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}}
+  # reference: the nearest retrieved chunk executed as it is, no head (how far copying gets)
+  - {name: replay, grounding: {kind: replay}}
+  # ablation row, off in the main table (appendix E footnote: smaller Euler updates); it differs from
+  # ra-vla only in a sampling option, so fit-policy copies ra-vla's head instead of training another
+  # - {name: ra-vla-v0.5, grounding: {kind: pairwise, k: 1}, adherence: {weight: 0.1, margin: 0.01}, velocity_scale: 0.5}
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
 # one torch thread per process: two threads on this 2-core machine spin and run several times slower
 pretrain: {steps: 2000, batch_size: 32, threads: 1}

@@ -186,7 +186,7 @@ def main_table(evaluation: dict[str, Any]) -> str:
 
 def _best(evaluation: dict[str, Any]) -> dict[str, float]:
     out: dict[str, float] = {}
-    learned = {n: m for n, m in evaluation["methods"].items() if m.get("kind") != "expert"}
+    learned = {n: m for n, m in evaluation["methods"].items() if m.get("kind") != "expert" and not m.get("reference")}
     if len(learned) < 2:
         return out
     for t in evaluation["held_out"]:
@@ -325,7 +325,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "## Success on held-out tasks (paper table 2 layout)",
         "",
         "Sub-goal rate (italic column names) and success rate per task; Average is the mean of the "
-        "per-task success rates. Bold: best learned method.",
+        "per-task success rates. Bold: best learned method (the expert and replay, which executes the "
+        "retrieved chunk as it is, are references).",
         "",
         main,
         "",
@@ -365,7 +366,7 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         "## Retrieval",
         "",
-        "Alignment accuracy (DESIGN.md §9): for two context demonstrations of a held-out task, the share "
+        "Alignment accuracy: for two context demonstrations of a held-out task, the share "
         "of one's segments whose top-1 segment in the other is the DTW-aligned one, within ±1 stride; "
         "chance: the same for a top-1 drawn at random (short demonstrations make ±1 stride a wide window).",
         "",

@@ -5,7 +5,7 @@ For each held-out task the buffer holds the ``context.demos_per_task`` demonstra
 seeds are ``SEED_BASE["eval"] + i`` for i < ``evaluate.trials_per_task``, the same for every
 method, and are checked to be disjoint from every stored episode's seed. Per method it measures
 success and sub-goal rates (per task, per group, average; Wilson 95% intervals), latency per
-chunk, S_ctx (table 3) and retrieval alignment accuracy (DESIGN.md §9), and keeps one success and
+chunk, S_ctx (table 3) and retrieval alignment accuracy (docs/evaluation.md), and keeps one success and
 one failure per task for the report's videos.
 
 Writes ``evaluation.json`` and ``videos/*.npz`` under the stage directory; ``report`` renders them.
@@ -36,6 +36,7 @@ from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
 from ravla.evaluate.scripted import ExpertPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
+from ravla.registry import registry
 from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSettings, run_trials
 
 log = logging.getLogger(__name__)
@@ -128,8 +129,12 @@ def run(ctx: StageContext) -> dict[str, Any]:
         factory = partial(load_method, str(store_path) if store_path else None, m.name)
         if store_path is None:
             factory = partial(load_method, None, m.name, store=ctx.store)
+        # a scheme with no head (replay) is a reference row, like the expert: not a learned method
+        reference = not getattr(registry().get("grounding", m.grounding.kind), "needs_head", True)
         entries.append((m.name, factory, {"kind": "method", "grounding": m.grounding.dump(),
-                                          "retriever": (m.retriever or spec.retriever).dump(), "k": method_k(m)}))
+                                          "retriever": (m.retriever or spec.retriever).dump(), "k": method_k(m),
+                                          "prior": m.prior.model_dump(), "velocity_scale": m.velocity_scale,
+                                          "reference": reference}))
     if not entries:
         raise RavlaError("no methods to evaluate", where="methods")
     threads = _torch_threads(ev.threads)

@@ -14,7 +14,7 @@ fit_retriever, the encode stage's manifest and ravla's version: its ``fit_hash``
 buffers exist is kept as it is, so that a change to one method's other options (its prior, say)
 neither re-trains the retrievers nor, through them, re-fits the other methods.
 
-Its summary reports the retrieval alignment accuracy (DESIGN.md §9) on the held-out tasks'
+Its summary reports the retrieval alignment accuracy (docs/evaluation.md) on the held-out tasks'
 context demonstrations, for every retriever (and for a trainable one, before training too).
 """
 

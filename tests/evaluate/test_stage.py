@@ -76,7 +76,7 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     lines = r.stdout.splitlines()
     assert any(line.startswith("| Method | close-drawer: *touch drawer* | close-drawer: success") for line in lines)
-    for method in ("expert", "vanilla", "ricl-r", "ra-vla"):
+    for method in ("expert", "vanilla", "ricl-r", "ra-vla", "replay"):
         assert any(line.startswith(f"| {method} |") for line in lines), method
     report = tmp_path / "quickstart" / "report"
     results = json.loads((report / "results.json").read_text())
@@ -87,3 +87,12 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     assert ev["methods"]["ra-vla"]["alignment"]["segments"] > 0
     assert ev["methods"]["vanilla"]["sctx"] is None  # vanilla has no context to vary
     assert (report / "report.md").is_file() and list((report / "videos").glob("*.gif"))
+    # RICL's weight per chunk, and fit-policy's curves, reach results.json and the report
+    w = ev["methods"]["ricl-r"]["interpolation"]
+    assert w["n"] > 0 and 0 < w["mean"] < 1 and w["cap"] == 0.95 and 0 <= w["at_cap"] <= 1
+    assert ev["methods"]["ra-vla"]["interpolation"] == {"n": 0}
+    assert ev["methods"]["replay"]["reference"] is True
+    curve = results["training"]["ra-vla"]["curve"]
+    assert curve and {"rel", "irrel", "hinge"} <= set(curve[0])
+    text = (report / "report.md").read_text()
+    assert "RICL's interpolation weight" in text and "hinge active" in text and (report / "training.png").is_file()

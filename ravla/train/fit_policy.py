@@ -166,16 +166,12 @@ def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Norma
 
 def retrieve_for(index_spec: PluginSpec, table: ContextTable, samples: Samples, k: int) -> np.ndarray:
     """Top-k train-buffer rows (N, k) for every sample, from demonstrations other than its own."""
-    if samples.keys is table.keys:
+    if samples.keys is table.keys:  # the samples are the buffer's own segments
         return retrieve_excluding_own(index_spec, table.keys.numpy(), table.episode, k)[0]
-    both = np.concatenate([table.keys.numpy(), samples.keys.numpy()])
-    episode = np.concatenate([table.episode, samples.episode])
-    n = len(table)
-    # rows of the buffer only: the samples enter the index below the buffer and are filtered out
-    index = registry().build("indexes", index_spec, dim=both.shape[1])
+    index = registry().build("indexes", index_spec, dim=int(table.keys.shape[1]))
     index.add(table.keys.numpy())
-    own_max = int(np.bincount(episode - episode.min()).max())
-    fetch = min(n, k + own_max)
+    # over-fetch by the longest demonstration's segment count, then drop the sample's own
+    fetch = min(len(table), k + int(np.bincount(table.episode - table.episode.min()).max()))
     ids = np.full((len(samples), k), -1, dtype=np.int64)
     for s in range(0, len(samples), QUERY_BLOCK):
         rows = np.arange(s, min(s + QUERY_BLOCK, len(samples)))

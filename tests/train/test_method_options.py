@@ -125,6 +125,17 @@ def test_raea_and_ricl_backbones_see_the_retrieved_segments_pairwise_does_not(ru
     assert not torch.allclose(out_a, out_b, atol=1e-4)
 
 
+def test_a_demonstration_added_at_run_time_brings_its_tokens(run):
+    store = run[0]
+    p = load_policy(store, "raea")
+    n = len(p.table)
+    ep = store.episodes.get(store.episodes.select(split="context")[1])
+    added = p.add_episode(ep)
+    assert p.table.tokens.shape[0] == len(p.table) == n + added["segments_added"]
+    out = p.infer(observation(store), context=added["rows"][:2])  # the new rows prompt the backbone
+    assert out["actions"].shape == (16, 3) and np.isfinite(out["actions"]).all()
+
+
 def test_fit_policy_trains_the_prompt_encoder_of_backbone_conditioned_schemes(run):
     store = run[0]
     init = fit_policy.PromptEncoder

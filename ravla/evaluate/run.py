@@ -36,8 +36,8 @@ from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
 from ravla.evaluate.scripted import ExpertPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
-from ravla.registry import registry
 from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSettings, run_trials
+from ravla.registry import registry
 
 log = logging.getLogger(__name__)
 

@@ -42,6 +42,7 @@ from ravla.registry import registry
 log = logging.getLogger(__name__)
 
 EVALUATION = "evaluation.json"
+MAX_AT_CAP = 0.05  # share of chunks with RICL's w at its cap above which the evaluation warns
 MAX_SCTX_OBSERVATIONS = 250  # observations kept for S_ctx per method; each gets several random contexts
 
 
@@ -252,6 +253,10 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
                                       (info.get("grounding") or {}).get("max_weight")),
         "videos": _save_videos(name, results, video_dir) if ev.videos else [],
     }
+    w = record["interpolation"]
+    if w.get("n") and w.get("at_cap", 0) > MAX_AT_CAP:
+        log.warning("method %s: RICL's weight sat at its cap %.2f for %.0f %% of chunks (more than %.0f %%): the "
+                    "blend is a fixed mix there, not w(d)", name, w["cap"], 100 * w["at_cap"], 100 * MAX_AT_CAP)
     if context_hooks:
         obs = [o for r in results for o in r.observations]
         log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))

@@ -8,7 +8,8 @@
 Squared errors are averaged over the valid (unpadded) steps of the target chunk. With adherence,
 ``hinge`` is 1.0 when the hinge is active for the step (L_irrel − L_rel < m: the margin is not
 met and L_adhere pushes) and 0.0 when it is not; its mean over steps is the share that the
-fit-policy manifest and the report show.
+fit-policy manifest and the report show. For a blending scheme (RICL) ``executed`` is the error of
+the executed chunk's flow, (1 − w)·(F̂ − F): logged only, not optimised.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context
     if not use_adhere:
         pred = head(x, k, batch.state, batch.features, batch.mask, ctx, grounding)
         rel = flow_mse(pred, flow, batch.action_mask)
-        return {"loss": rel, "rel": rel.detach()}
+        return {"loss": rel, "rel": rel.detach(), **_executed(pred, flow, batch.action_mask, ctx, grounding)}
     # one forward for both contexts: A^(k), k and F are shared, and so is H_t unless the context
     # reaches the backbone (then the batch carries H_t under the random context too)
     f_irrel = batch.features if batch.features_irrel is None else batch.features_irrel
@@ -76,4 +77,14 @@ def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context
     irrel = flow_mse(pred[B:], flow, batch.action_mask)
     adhere = adherence_loss(rel, irrel, adherence.margin)
     return {"loss": rel + adherence.weight * adhere, "rel": rel.detach(), "irrel": irrel.detach(),
-            "adhere": adhere.detach(), "hinge": (adhere > 0).float().detach()}
+            "adhere": adhere.detach(), "hinge": (adhere > 0).float().detach(),
+            **_executed(pred[:B], flow, batch.action_mask, ctx, grounding)}
+
+
+def _executed(pred: Tensor, flow: Tensor, mask: Tensor, ctx: Context | None, grounding: Grounding) -> dict[str, Tensor]:
+    """For a blending scheme (RICL): the error of the *executed* chunk's flow, (1 − w)·(F̂ − F), whose
+    scale does not depend on w; π's own error is amplified by 1 / (1 − w) in the rearranged target."""
+    w = grounding.weight(ctx)
+    if w is None:
+        return {}
+    return {"executed": flow_mse((1 - w) * pred.detach(), (1 - w) * flow, mask)}

@@ -278,6 +278,12 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
     nearest = table.gather(ids[:, :1], samples.keys).distance  # (N,) RICL's d of every training sample
     grounding.fit(nearest)
     out.update({f"grounding_{k_}": v for k_, v in grounding.state().items()})
+    w = grounding.interpolation(nearest)
+    if w is not None:  # RICL's weight over the training samples, with the scale just fitted
+        from ravla.evaluate.metrics import weight_stats
+
+        cap = getattr(grounding.options, "max_weight", None)
+        out["interpolation"] = weight_stats(w[torch.isfinite(nearest)].tolist(), cap)
     rng = np.random.default_rng(spec.seed + 1 + index)
 
     def features(rows: np.ndarray, c: Any) -> tuple[torch.Tensor, torch.Tensor]:

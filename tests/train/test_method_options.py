@@ -156,6 +156,8 @@ def test_ricl_distance_scale_is_the_median_training_nearest_neighbour_distance(r
     p = load_policy(store, "ricl-r")
     assert p.grounding.scale == pytest.approx(float(np.median(d)), rel=1e-4)
     assert p.grounding.scale < 1.0  # unit-norm keys: raw distances are small
+    w = run[3]["fit-policy"]["ricl-r"]["interpolation"]  # the training samples' weights, in the manifest
+    assert w["n"] == len(d) and 0.5 < w["median"] < 0.95 and w["cap"] == 0.95
 
 
 # -- replay ---------------------------------------------------------------------------------------

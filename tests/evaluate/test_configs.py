@@ -30,5 +30,6 @@ def test_leave_one_out_folds_by_override():
         assert resolve_tasks(emb, spec.tasks.held_out, where="h") == [t]
         train = resolve_tasks(emb, spec.tasks.train, where="t")
         assert t not in train and len(train) >= 3 + 8
-        assert [m.name for m in spec.methods] == ["vanilla", "raea", "ricl-r", "ra-vla", "replay"]  # + the replay reference
+        # table 2's methods and the replay reference
+        assert [m.name for m in spec.methods] == ["vanilla", "raea", "ricl-r", "ra-vla", "replay"]
         assert spec.context.demos_per_task == 4 and spec.evaluate.trials_per_task >= 12

@@ -5,7 +5,7 @@ For each held-out task the buffer holds the ``context.demos_per_task`` demonstra
 seeds are ``SEED_BASE["eval"] + i`` for i < ``evaluate.trials_per_task``, the same for every
 method, and are checked to be disjoint from every stored episode's seed. Per method it measures
 success and sub-goal rates (per task, per group, average; Wilson 95% intervals), latency per
-chunk, S_ctx (table 3) and retrieval alignment accuracy (DESIGN.md §9), and keeps one success and
+chunk, S_ctx (table 3) and retrieval alignment accuracy (docs/evaluation.md), and keeps one success and
 one failure per task for the report's videos.
 
 Writes ``evaluation.json`` and ``videos/*.npz`` under the stage directory; ``report`` renders them.
@@ -31,16 +31,18 @@ from ravla.embodiment import SEED_BASE, Embodiment
 from ravla.errors import RavlaError
 from ravla.evaluate.alignment import buffer_alignment
 from ravla.evaluate.latency import latency_by_k
-from ravla.evaluate.metrics import rates, summary_stats
+from ravla.evaluate.metrics import rates, summary_stats, weight_stats
 from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
 from ravla.evaluate.scripted import ExpertPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
 from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSettings, run_trials
+from ravla.registry import registry
 
 log = logging.getLogger(__name__)
 
 EVALUATION = "evaluation.json"
+MAX_AT_CAP = 0.05  # share of chunks with RICL's w at its cap above which the evaluation warns
 MAX_SCTX_OBSERVATIONS = 250  # observations kept for S_ctx per method; each gets several random contexts
 
 
@@ -128,8 +130,12 @@ def run(ctx: StageContext) -> dict[str, Any]:
         factory = partial(load_method, str(store_path) if store_path else None, m.name)
         if store_path is None:
             factory = partial(load_method, None, m.name, store=ctx.store)
+        # a scheme with no head (replay) is a reference row, like the expert: not a learned method
+        reference = not getattr(registry().get("grounding", m.grounding.kind), "needs_head", True)
         entries.append((m.name, factory, {"kind": "method", "grounding": m.grounding.dump(),
-                                          "retriever": (m.retriever or spec.retriever).dump(), "k": method_k(m)}))
+                                          "retriever": (m.retriever or spec.retriever).dump(), "k": method_k(m),
+                                          "prior": m.prior.model_dump(), "velocity_scale": m.velocity_scale,
+                                          "reference": reference}))
     if not entries:
         raise RavlaError("no methods to evaluate", where="methods")
     threads = _torch_threads(ev.threads)
@@ -242,8 +248,15 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
         "latency_by_k": {},
         "alignment": None,
         "retrieval_same_task": _same_task(results),
+        # RICL's w(d) over every chunk of every rollout (mean, p10, p90, share below 0.5 and at the cap)
+        "interpolation": weight_stats([w for r in results for w in r.weights],
+                                      (info.get("grounding") or {}).get("max_weight")),
         "videos": _save_videos(name, results, video_dir) if ev.videos else [],
     }
+    w = record["interpolation"]
+    if w.get("n") and w.get("at_cap", 0) > MAX_AT_CAP:
+        log.warning("method %s: RICL's weight sat at its cap %.2f for %.0f %% of chunks (more than %.0f %%): the "
+                    "blend is a fixed mix there, not w(d)", name, w["cap"], 100 * w["at_cap"], 100 * MAX_AT_CAP)
     if context_hooks:
         obs = [o for r in results for o in r.observations]
         log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))

@@ -229,11 +229,12 @@ def buffer_import(
     source: Path,
     store: Path = typer.Option(..., help="Store directory (created if missing), e.g. stores/my-demos."),
     format: str = typer.Option(..., help="lerobot | libero-hdf5"),
-    task: Optional[str] = typer.Option(None, help="Task id for files that do not name one (hdf5)."),
-    split: str = typer.Option("train", help="train | context | eval | other"),
+    task: Optional[str] = typer.Option(None, help="Task id for episodes that carry none (hdf5; LeRobot data "
+                                                  "not written by ravla)."),
+    split: str = typer.Option("train", help="Split for episodes that carry none: train | context | eval | other."),
     wait: bool = typer.Option(False, help="Wait for another writer instead of failing."),
 ) -> None:
-    """Import a LeRobot v3 dataset or a LIBERO/robomimic hdf5 file into a store."""
+    """Import a LeRobot v3 dataset (image or video mode) or a LIBERO/robomimic hdf5 file into a store."""
     from ravla.data.interchange import import_episodes
 
     r = import_episodes(source, store, format=format, task=task, split=split, wait=wait)
@@ -247,12 +248,22 @@ def buffer_export(
     dest: Path,
     format: str = typer.Option("lerobot", help="lerobot"),
     split: Optional[str] = typer.Option(None, help="Only this split."),
+    mode: str = typer.Option("image", help="image (PNG frames, lossless) | video (MP4 per camera, as LeRobot)"),
+    video_codec: str = typer.Option("libsvtav1", help="Video mode encoder: libsvtav1 (AV1, LeRobot's default) | "
+                                                      "libx264 | libx265."),
+    crf: int = typer.Option(30, help="Video mode quality (LeRobot's default 30; lower is closer and larger)."),
+    fps: Optional[float] = typer.Option(None, help="Frames per second, for a store that records none."),
+    robot_type: Optional[str] = typer.Option(None, help="robot_type, for a store that records none."),
 ) -> None:
-    """Export a store's episodes as a LeRobotDataset v3 (image mode)."""
+    """Export a store's episodes as a LeRobotDataset v3, in image or video mode."""
     from ravla.data.interchange import export_episodes
+    from ravla.data.lerobot import VideoOptions
 
-    n = export_episodes(store, dest, format=format, split=split)
-    out.print(f"exported {n} episodes from {store} to {dest}")
+    if mode not in ("image", "video"):
+        raise RavlaError(f"unknown mode '{mode}'; modes: image, video", where="--mode")
+    video = VideoOptions(encoder=video_codec, crf=crf) if mode == "video" else None
+    n = export_episodes(store, dest, format=format, split=split, fps=fps, robot_type=robot_type, video=video)
+    out.print(f"exported {n} episodes from {store} to {dest} ({mode} mode)")
 
 
 # Commands contributed by the parts of ravla that own them: (module, function, group, the first

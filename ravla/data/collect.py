@@ -70,8 +70,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     eps = store.episodes
     if len(eps):
         _refuse_other_origin(ctx, origin, version)
-    store.update_manifest(episodes_origin=origin, episodes_data_version=version)
-    source = registry().build("sources", spec.source, embodiment=ctx.embodiment())
+    embodiment = ctx.embodiment()
+    store.update_manifest(episodes_origin=origin, episodes_data_version=version,
+                          embodiment=embodiment.spec().store_record(spec.embodiment.kind))
+    source = registry().build("sources", spec.source, embodiment=embodiment)
     per_task = getattr(source.options, "demos_per_task", None)
     have = Counter((m.task, m.split) for m in eps.metas())
     last_seed: dict[tuple[str, str], int] = {}

@@ -10,11 +10,18 @@ An import is all-or-nothing and idempotent:
   or any error before its commit leaves the store as it was;
 - an episode whose content hash the store already holds is skipped, so re-running an import after
   a crash, or twice, never doubles an episode.
+
+What a LeRobot dataset says of its robot (fps, robot_type, state and action names, cameras) is
+kept in the store's manifest (``embodiment``; collect writes the same from the embodiment's spec),
+a dataset whose fps or names disagree with the store's is refused, and an export writes them
+back. ``split`` and ``task`` only fill in episodes that carry none: a dataset ravla exported keeps
+its splits and task ids on the way back.
 """
 
 from __future__ import annotations
 
 import logging
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ravla.data.episode import Episode, episode_hash
-from ravla.data.lerobot import read_lerobot, write_lerobot
+from ravla.data.lerobot import VideoOptions, embodiment_of, read_info, read_lerobot, write_lerobot
 from ravla.data.libero_hdf5 import read_hdf5
 from ravla.errors import RavlaError
 from ravla.store.zarr_store import ZarrStore
@@ -70,13 +77,13 @@ def import_episodes(source: Path, store: Path, *, format: str, task: str | None 
     if not source.exists():
         raise RavlaError("no such file or directory", where=str(source))
 
+    record = None
+    if format == "lerobot":
+        record = embodiment_of(read_info(source))
+
     def episodes() -> Iterator[Episode]:
         if format == "lerobot":
-            for ep in read_lerobot(source):
-                if task:
-                    ep.meta.task = task
-                ep.meta.split = split
-                yield ep
+            yield from read_lerobot(source, split=split, task=task)
         else:
             files = sorted(source.glob("*.hdf5")) if source.is_dir() else [source]
             if not files:
@@ -89,7 +96,7 @@ def import_episodes(source: Path, store: Path, *, format: str, task: str | None 
     st = _store(store, create=True)
     existed = Path(store).exists()
     try:
-        return _import(st, source, episodes, store, wait)
+        return _import(st, source, episodes, store, wait, record)
     except BaseException:
         if not existed:  # leave no empty store behind (only the lock file was made)
             _remove_if_empty(Path(store))
@@ -103,9 +110,26 @@ def _remove_if_empty(path: Path) -> None:
         path.rmdir()
 
 
-def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool) -> Imported:
+def _check_embodiment(st: ZarrStore, record: dict[str, Any] | None, source: Path) -> dict[str, Any] | None:
+    """The store's embodiment record after this import; a dataset of another fps or names is refused."""
+    stored = st.manifest().get("embodiment") if len(st.episodes) else None
+    if record is None:
+        return None
+    if stored is None:
+        return record
+    for key in ("fps", "state_names", "action_names"):
+        a, b = stored.get(key), record.get(key)
+        if a is not None and b is not None and (float(a) != float(b) if key == "fps" else a != b):
+            raise RavlaError(f"the dataset's {key} is {b}, the store's episodes have {a}; import it into another "
+                             "store", where=str(source / "meta/info.json"))
+    return {k: stored.get(k) if stored.get(k) is not None else record.get(k) for k in record}
+
+
+def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool,
+            record: dict[str, Any] | None) -> Imported:
     with st.writer(wait=wait):
         have = st.episodes.hashes()  # the store's index checks out, or this is a RavlaError
+        record = _check_embodiment(st, record, source)
         want = _store_signature(st)
         # validate everything first: a bad episode anywhere adds nothing
         n_new, n_skip, seen = 0, 0, set(have)
@@ -135,20 +159,41 @@ def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool)
                     raise RavlaError(f"the dataset changed while it was imported ({len(taken) - len(have)} new "
                                      f"episodes, {n_new} validated)", where=str(source))
             st.episodes.extend(fresh())
+        if record is not None and (n_new or len(st.episodes)) and st.manifest().get("embodiment") != record:
+            st.update_manifest(embodiment=record)  # also on a re-run that found a crash left it out
     if n_skip:
         log.info("%d episode(s) of %s already in %s: skipped", n_skip, source, store)
     return Imported(imported=n_new, skipped=n_skip)
 
 
-def export_episodes(store: Path, dest: Path, *, format: str = "lerobot", split: str | None = None) -> int:
+def export_episodes(store: Path, dest: Path, *, format: str = "lerobot", split: str | None = None,
+                    fps: float | None = None, robot_type: str | None = None,
+                    video: VideoOptions | None = None) -> int:
+    """Write a store's episodes (of ``split``, or all) as a LeRobot v3 dataset; fps, robot type and
+    feature names come from the store's embodiment record, or ``fps``/``robot_type`` where given."""
     if format != "lerobot":
         raise RavlaError(f"unknown export format '{format}'; formats: lerobot", where="--format")
     dest = Path(dest)
     if dest.exists() and not dest.is_dir():
         raise RavlaError("the export destination is a file; give a new or empty directory", where=str(dest))
     st = _store(store, create=False)
+    record = st.manifest().get("embodiment") or {}
+    fps = fps or record.get("fps")
+    if not fps:
+        raise RavlaError("the store records no fps (it was collected before ravla recorded its embodiment); "
+                         "give it with --fps", where=str(store))
     idx = st.episodes.select(split=split)
+    if not idx:
+        raise RavlaError(f"no episodes{f' of split {split!r}' if split else ''} to export", where=str(store))
+    made = not dest.exists()
     try:
-        return write_lerobot([st.episodes.get(i) for i in idx], dest)
-    except OSError as exc:
-        raise RavlaError(f"cannot write the dataset ({exc.strerror or exc})", where=str(dest)) from None
+        return write_lerobot([st.episodes.get(i) for i in idx], dest, fps=float(fps),
+                             robot_type=robot_type or record.get("robot_type"),
+                             state_names=record.get("state_names"), action_names=record.get("action_names"),
+                             video=video)
+    except BaseException as exc:
+        if made:  # a failed export leaves no half-written dataset behind
+            shutil.rmtree(dest, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise RavlaError(f"cannot write the dataset ({exc.strerror or exc})", where=str(dest)) from None
+        raise

@@ -1,13 +1,17 @@
-"""LeRobotDataset v3 (image mode) read and written with pyarrow; no lerobot dependency.
+"""LeRobotDataset v3 read and written with pyarrow and PyAV; no lerobot dependency.
 
-    meta/info.json                              codebase_version v3.0, fps, features, paths
+    meta/info.json                              codebase_version v3.0, fps, robot_type, features, paths
+    meta/stats.json                             per feature mean, std, min, max, count, q01 … q99
     meta/tasks.parquet                          task (pandas index) → task_index
-    meta/episodes/chunk-000/file-000.parquet    one row per episode: index, tasks, length, from/to
-    data/chunk-000/file-000.parquet             one row per frame; images as PNG bytes (lossless)
+    meta/episodes/chunk-XXX/file-YYY.parquet    one row per episode: index, tasks, length, from/to rows,
+                                                per video camera its file and from/to timestamps
+    data/chunk-XXX/file-YYY.parquet             one row per frame; in image mode frames as PNG bytes
+    videos/<key>/chunk-XXX/file-YYY.mp4         video mode: a camera's episodes one after the other
 
-ravla's own per-episode metadata (task id, split, success, seed) rides in ``ravla/*`` columns of
+Image mode is lossless; video mode is as close as its codec (ravla.data.lerobot_video). ravla's own
+per-episode metadata (task id, split, success, seed, source, extra) rides in ``ravla/*`` columns of
 the episodes table, which LeRobot ignores; a dataset without them gets task ids from its
-instructions.
+instructions and the split the import is given.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import io
 import json
 import re
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,12 +30,16 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from ravla.data.episode import IMAGE_PREFIX, Episode, EpisodeMeta, check_episode
+from ravla.data.lerobot_video import VideoReader, VideoWriter
 from ravla.errors import RavlaError
 from ravla.registry import Options
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 LE_IMAGE = "observation.images."
+# ravla's own per-episode columns of the episodes table (LeRobot ignores them)
+RAVLA_COLUMNS = ("task", "split", "success", "seed", "source", "extra")
 
 
 def _png(img: np.ndarray) -> bytes:
@@ -52,53 +61,97 @@ def _pandas_meta(index: str, columns: list[tuple[str, str, str]]) -> bytes:
     }).encode()
 
 
-def write_lerobot(episodes: list[Episode], dest: Path, *, fps: float = 10.0, robot_type: str = "unknown",
-                  state_names: list[str] | None = None, action_names: list[str] | None = None) -> int:
-    """Write episodes as a LeRobot v3 dataset at ``dest`` (must not exist or be empty)."""
+@dataclass
+class VideoOptions:
+    """How ``write_lerobot`` encodes cameras as video (LeRobot's defaults: SVT-AV1, crf 30, g 2)."""
+
+    encoder: str = "libsvtav1"  # libsvtav1 | libx264 | libx265 (what the PyAV build has)
+    crf: int = 30  # LeRobot's default; lower is closer to the frames and larger
+    gop: int = 2  # keyframe interval, LeRobot's default: frames decode after a short seek
+    pix_fmt: str = "yuv420p"
+
+
+def _fps_value(fps: float) -> int | float:
+    return int(fps) if float(fps).is_integer() else float(fps)  # LeRobot's info.json has an integer fps
+
+
+def write_lerobot(episodes: list[Episode], dest: Path, *, fps: float, robot_type: str | None = None,
+                  state_names: Any = None, action_names: Any = None, video: VideoOptions | None = None) -> int:
+    """Write episodes as a LeRobot v3 dataset at ``dest`` (must not exist or be empty): frames as PNG
+    in the data parquet (``video=None``, lossless) or as one MP4 per camera (``video``)."""
     dest = Path(dest)
     if dest.exists() and any(dest.iterdir()):
         raise RavlaError("destination exists and is not empty", where=str(dest))
     if not episodes:
         raise RavlaError("no episodes to export")
+    if not fps or fps <= 0:
+        raise RavlaError(f"fps must be positive, got {fps}", where="--fps")
     first = episodes[0]
     cams = first.cameras
     tasks: dict[str, int] = {}
     cols: dict[str, list[Any]] = {k: [] for k in ("observation.state", "action", "timestamp", "frame_index",
                                                    "episode_index", "index", "task_index")}
-    for c in cams:
-        cols[LE_IMAGE + c] = []
-    ep_rows: dict[str, list[Any]] = {k: [] for k in (
-        "episode_index", "tasks", "length", "data/chunk_index", "data/file_index", "dataset_from_index",
-        "dataset_to_index", "meta/episodes/chunk_index", "meta/episodes/file_index",
-        "ravla/task", "ravla/split", "ravla/success", "ravla/seed", "ravla/source")}
-    index = 0
-    for e, ep in enumerate(episodes):
-        T = len(ep)
-        ti = tasks.setdefault(ep.meta.instruction, len(tasks))
-        cols["observation.state"].extend(ep.data["state"].astype(np.float32).tolist())
-        cols["action"].extend(ep.data["action"].astype(np.float32).tolist())
-        cols["timestamp"].extend((np.arange(T) / fps).astype(np.float32).tolist())
-        cols["frame_index"].extend(range(T))
-        cols["episode_index"].extend([e] * T)
-        cols["index"].extend(range(index, index + T))
-        cols["task_index"].extend([ti] * T)
+    if video is None:
         for c in cams:
-            cols[LE_IMAGE + c].extend({"bytes": _png(f), "path": None} for f in ep.image(c))
-        for k, v in (("episode_index", e), ("tasks", [ep.meta.instruction]), ("length", T),
-                     ("data/chunk_index", 0), ("data/file_index", 0), ("dataset_from_index", index),
-                     ("dataset_to_index", index + T), ("meta/episodes/chunk_index", 0),
-                     ("meta/episodes/file_index", 0), ("ravla/task", ep.meta.task), ("ravla/split", ep.meta.split),
-                     ("ravla/success", bool(ep.meta.success)), ("ravla/seed", ep.meta.seed),
-                     ("ravla/source", ep.meta.source)):
-            ep_rows[k].append(v)
-        index += T
+            cols[LE_IMAGE + c] = []
+    ep_keys = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index", "dataset_from_index",
+               "dataset_to_index"]
+    if video is not None:
+        for c in cams:
+            ep_keys += [f"videos/{LE_IMAGE + c}/{k}" for k in ("chunk_index", "file_index", "from_timestamp",
+                                                               "to_timestamp")]
+    ep_keys += ["meta/episodes/chunk_index", "meta/episodes/file_index"] + [f"ravla/{k}" for k in RAVLA_COLUMNS]
+    ep_rows: dict[str, list[Any]] = {k: [] for k in ep_keys}
+    writers: dict[str, VideoWriter] = {}
+    if video is not None:
+        for c in cams:
+            H, W = first.image(c).shape[1:3]
+            writers[c] = VideoWriter(dest / VIDEO_PATH.format(video_key=LE_IMAGE + c, chunk_index=0, file_index=0),
+                                     fps=fps, size=(H, W), encoder=video.encoder, crf=video.crf, gop=video.gop,
+                                     pix_fmt=video.pix_fmt)
+    stats = _Stats()
+    index = 0
+    try:
+        for e, ep in enumerate(episodes):
+            T = len(ep)
+            ti = tasks.setdefault(ep.meta.instruction, len(tasks))
+            cols["observation.state"].extend(ep.data["state"].astype(np.float32).tolist())
+            cols["action"].extend(ep.data["action"].astype(np.float32).tolist())
+            cols["timestamp"].extend((np.arange(T) / fps).astype(np.float32).tolist())
+            cols["frame_index"].extend(range(T))
+            cols["episode_index"].extend([e] * T)
+            cols["index"].extend(range(index, index + T))
+            cols["task_index"].extend([ti] * T)
+            row: dict[str, Any] = {"episode_index": e, "tasks": [ep.meta.instruction], "length": T,
+                                   "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": index,
+                                   "dataset_to_index": index + T, "meta/episodes/chunk_index": 0,
+                                   "meta/episodes/file_index": 0}
+            for c in cams:
+                if video is None:
+                    cols[LE_IMAGE + c].extend({"bytes": _png(f), "path": None} for f in ep.image(c))
+                else:
+                    a, b = writers[c].add(ep.image(c))
+                    key = f"videos/{LE_IMAGE + c}"
+                    row.update({f"{key}/chunk_index": 0, f"{key}/file_index": 0,
+                                f"{key}/from_timestamp": a / fps, f"{key}/to_timestamp": b / fps})
+                stats.add_images(LE_IMAGE + c, ep.image(c))
+            m = ep.meta
+            row.update({"ravla/task": m.task, "ravla/split": m.split, "ravla/success": bool(m.success),
+                        "ravla/seed": m.seed, "ravla/source": m.source,
+                        "ravla/extra": json.dumps(m.extra, sort_keys=True, default=str)})
+            for k in ep_keys:
+                ep_rows[k].append(row[k])
+            index += T
+    finally:
+        for w in writers.values():
+            w.close()
     S, A = first.data["state"].shape[1], first.data["action"].shape[1]
     image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
     fields = [
         pa.field("observation.state", pa.list_(pa.float32(), S)), pa.field("action", pa.list_(pa.float32(), A)),
         pa.field("timestamp", pa.float32()), pa.field("frame_index", pa.int64()),
         pa.field("episode_index", pa.int64()), pa.field("index", pa.int64()), pa.field("task_index", pa.int64()),
-    ] + [pa.field(LE_IMAGE + c, image_type) for c in cams]
+    ] + ([pa.field(LE_IMAGE + c, image_type) for c in cams] if video is None else [])
     table = pa.table({f.name: pa.array(cols[f.name], type=f.type) for f in fields}, schema=pa.schema(fields))
     (dest / "data/chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(table, dest / DATA_PATH.format(chunk_index=0, file_index=0))
@@ -110,7 +163,6 @@ def write_lerobot(episodes: list[Episode], dest: Path, *, fps: float = 10.0, rob
     task_table = task_table.replace_schema_metadata(
         {b"pandas": _pandas_meta("task", [("task_index", "int64", "int64"), ("task", "unicode", "object")])})
     pq.write_table(task_table, dest / "meta/tasks.parquet")
-    H, W = first.image(cams[0]).shape[1:3] if cams else (0, 0)
     features: dict[str, Any] = {
         "observation.state": {"dtype": "float32", "shape": [S], "names": state_names},
         "action": {"dtype": "float32", "shape": [A], "names": action_names},
@@ -121,15 +173,56 @@ def write_lerobot(episodes: list[Episode], dest: Path, *, fps: float = 10.0, rob
         "task_index": {"dtype": "int64", "shape": [1], "names": None},
     }
     for c in cams:
-        features[LE_IMAGE + c] = {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
+        H, W = first.image(c).shape[1:3]
+        features[LE_IMAGE + c] = {"dtype": "image" if video is None else "video", "shape": [H, W, 3],
+                                  "names": ["height", "width", "channels"]}
+        if video is not None:
+            features[LE_IMAGE + c]["info"] = writers[c].info()
     info = {
         "codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": len(episodes),
         "total_frames": index, "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 500, "fps": fps, "splits": {"train": f"0:{len(episodes)}"},
-        "data_path": DATA_PATH, "video_path": None, "features": features,
+        "video_files_size_in_mb": 200, "fps": _fps_value(fps), "splits": {"train": f"0:{len(episodes)}"},
+        "data_path": DATA_PATH, "video_path": VIDEO_PATH if video is not None else None, "features": features,
     }
     (dest / "meta/info.json").write_text(json.dumps(info, indent=2))
+    for key in ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"):
+        stats.add(key, np.asarray(cols[key], dtype=np.float64))
+    (dest / "meta/stats.json").write_text(json.dumps(stats.result(), indent=2))
     return len(episodes)
+
+
+class _Stats:
+    """meta/stats.json as LeRobot writes it: per feature mean, std, min, max, count and the quantiles
+    q01 … q99; images per channel, scaled to [0, 1], shaped (3, 1, 1)."""
+
+    QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+    IMAGE_FRAMES = 64  # frames sampled per episode and camera for the image statistics
+
+    def __init__(self) -> None:
+        self._images: dict[str, list[np.ndarray]] = {}
+        self._out: dict[str, dict[str, Any]] = {}
+
+    def add_images(self, key: str, frames: np.ndarray) -> None:  # frames uint8 (T, H, W, 3)
+        pick = np.linspace(0, len(frames) - 1, min(len(frames), self.IMAGE_FRAMES)).round().astype(int)
+        self._images.setdefault(key, []).append(frames[pick].reshape(-1, 3))
+
+    def add(self, key: str, x: np.ndarray) -> None:  # (N, D) or (N,)
+        x = x.reshape(len(x), -1)
+        self._out[key] = self._summary(x, len(x), lambda v: v.tolist())
+
+    def _summary(self, x: np.ndarray, count: int, shape: Any) -> dict[str, Any]:
+        d = {"mean": shape(x.mean(0)), "std": shape(x.std(0)), "min": shape(x.min(0)), "max": shape(x.max(0)),
+             "count": [int(count)]}
+        for q in self.QUANTILES:
+            d[f"q{int(round(q * 100)):02d}"] = shape(np.quantile(x, q, axis=0))
+        return d
+
+    def result(self) -> dict[str, Any]:
+        out = dict(self._out)
+        for key, parts in self._images.items():
+            x = np.concatenate(parts).astype(np.float64) / 255.0
+            out[key] = self._summary(x, len(x), lambda v: v.reshape(3, 1, 1).tolist())
+        return out
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -163,9 +256,8 @@ def _decode_png(raw: Any, where: str) -> np.ndarray:
         raise RavlaError(f"corrupt image ({type(exc).__name__}: {exc})", where=where) from None
 
 
-def read_lerobot(root: Path) -> Iterator[Episode]:
-    """Episodes of a LeRobot v3 dataset in image mode; a missing key, a ragged or inconsistent episode,
-    shapes that disagree with ``info.json`` or an episode index with gaps or repeats are an error."""
+def read_info(root: Path) -> dict[str, Any]:
+    """``meta/info.json`` of a LeRobot v3 dataset, checked: its version, features, state and action."""
     root = Path(root)
     info_path = root / "meta/info.json"
     if not info_path.is_file():
@@ -180,19 +272,40 @@ def read_lerobot(root: Path) -> Iterator[Episode]:
     for key in ("observation.state", "action"):
         if key not in features:
             raise RavlaError(f"missing feature '{key}'", where=str(info_path))
-    cams = [k[len(LE_IMAGE):] for k, f in features.items() if k.startswith(LE_IMAGE)]
-    video = [k for k in cams if features[LE_IMAGE + k].get("dtype") == "video"]
-    if video:
-        raise RavlaError(f"camera(s) {', '.join(video)} are stored as video; ravla imports image mode only",
+    return info
+
+
+def embodiment_of(info: dict[str, Any]) -> dict[str, Any]:
+    """What a dataset says of its robot, as a store records it (``manifest.json`` ``embodiment``)."""
+    f = info["features"]
+    return {"robot_type": info.get("robot_type"), "fps": info.get("fps"),
+            "state_names": f["observation.state"].get("names"), "action_names": f["action"].get("names"),
+            "cameras": sorted(k[len(LE_IMAGE):] for k in f if k.startswith(LE_IMAGE))}
+
+
+def read_lerobot(root: Path, *, split: str = "train", task: str | None = None) -> Iterator[Episode]:
+    """Episodes of a LeRobot v3 dataset, image or video mode; a missing key, a ragged or inconsistent
+    episode, shapes that disagree with ``info.json``, an episode index with gaps or repeats, a video
+    frame missing or undecodable are an error. ``split`` and ``task`` fill in episodes that carry no
+    ravla split or task id (a dataset not written by ravla); ravla's own columns win."""
+    root = Path(root)
+    info = read_info(root)
+    info_path = root / "meta/info.json"
+    features = info["features"]
+    cams = [k[len(LE_IMAGE):] for k in features if k.startswith(LE_IMAGE)]
+    video = [c for c in cams if features[LE_IMAGE + c].get("dtype") == "video"]
+    if video and not isinstance(info.get("video_path"), str):
+        raise RavlaError(f"camera(s) {', '.join(video)} are video but there is no 'video_path' template",
                          where=str(info_path))
     shapes = {"state": _feature_shape(features, "observation.state", str(info_path)),
               "action": _feature_shape(features, "action", str(info_path))}
     for c in cams:
         shapes[IMAGE_PREFIX + c] = _feature_shape(features, LE_IMAGE + c, str(info_path))
-    ep_path = root / EPISODES_PATH
-    if not ep_path.is_file():
-        raise RavlaError("missing episodes table", where=str(ep_path))
-    eps = _read_parquet(ep_path).to_pylist()
+    ep_files = sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet"))
+    if not ep_files:
+        raise RavlaError("missing episodes table", where=str(root / EPISODES_PATH))
+    ep_path = ep_files[0]
+    eps = [row for p in ep_files for row in _read_parquet(p).to_pylist()]
     data_files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not data_files:
         raise RavlaError("no data parquet files", where=str(root / "data"))
@@ -201,58 +314,114 @@ def read_lerobot(root: Path) -> Iterator[Episode]:
         table = pa.concat_tables(tables)
     except pa.ArrowException as exc:
         raise RavlaError(f"data files disagree in their columns ({exc})", where=str(root / "data")) from None
-    need = ["observation.state", "action", "episode_index"] + [LE_IMAGE + c for c in cams]
+    need = ["observation.state", "action", "episode_index"] + [LE_IMAGE + c for c in cams if c not in video]
+    need += ["timestamp"] if video else []
     for key in need:
         if key not in table.column_names:
             raise RavlaError(f"data table has no column '{key}'", where=str(data_files[0]))
-    _check_episode_index(eps, table, info, ep_path)
+    for c in video:
+        for k in ("chunk_index", "file_index", "from_timestamp"):
+            col = f"videos/{LE_IMAGE + c}/{k}"
+            if eps and col not in eps[0]:
+                raise RavlaError(f"episodes table has no column '{col}' (camera {c} is video)", where=str(ep_path))
+    _check_episode_index(eps, table, info, ep_path, info_path)
+    eps.sort(key=lambda r: int(r["episode_index"]))
     ep_index = np.asarray(table.column("episode_index").to_numpy())
     frame_index = (np.asarray(table.column("frame_index").to_numpy()) if "frame_index" in table.column_names
                    else None)
-    for row in eps:
-        e = int(row["episode_index"])
-        sel = np.flatnonzero(ep_index == e)
-        where = f"{root} (episode {e})"
-        if len(sel) != int(row["length"]):
-            raise RavlaError(f"episodes table says {row['length']} frames, data has {len(sel)}", where=where)
-        if len(sel) and sel[-1] - sel[0] + 1 != len(sel):
-            raise RavlaError("its frames are not contiguous in the data table (rows of other episodes between)",
-                             where=where)
-        if frame_index is not None and not np.array_equal(frame_index[sel], np.arange(len(sel))):
-            raise RavlaError("frame_index does not count 0, 1, 2, ... (frames missing, repeated or out of order)",
-                             where=where)
-        part = table.take(pa.array(sel))
-        try:
-            data = {
-                "state": np.asarray(part.column("observation.state").to_pylist(), dtype=np.float32),
-                "action": np.asarray(part.column("action").to_pylist(), dtype=np.float32),
-            }
-        except (ValueError, TypeError) as exc:  # ragged lists
-            raise RavlaError(f"state or action rows of different lengths ({exc})", where=where) from None
-        for c in cams:
-            frames = [_decode_png(x, f"{where}, camera {c}, frame {t}")
-                      for t, x in enumerate(part.column(LE_IMAGE + c).to_pylist())]
-            data[IMAGE_PREFIX + c] = np.stack(frames).astype(np.uint8) if frames else np.zeros((0, 0, 0, 3), np.uint8)
-        for key, want in shapes.items():
-            got = tuple(data[key].shape[1:])
-            if got != want:
-                raise RavlaError(f"'{key}' is {got} per step, meta/info.json says {want}", where=where)
-        instruction = (row.get("tasks") or [""])[0]
-        meta = EpisodeMeta(
-            task=row.get("ravla/task") or _slug(instruction), instruction=instruction,
-            source=row.get("ravla/source") or "lerobot", split=row.get("ravla/split") or "train",
-            success=bool(row["ravla/success"]) if row.get("ravla/success") is not None else True,
-            seed=row.get("ravla/seed"), extra={"lerobot_episode": e},
-        )
-        ep = Episode(data, meta)
-        check_episode(ep, where=where)
-        yield ep
+    readers: dict[str, VideoReader] = {}  # one open file per camera: episodes are read in file order
+    try:
+        for row in eps:
+            yield _episode(root, row, info, table, ep_index, frame_index, cams, video, shapes, readers,
+                           split=split, task=task)
+    finally:
+        for r in readers.values():
+            r.close()
     if "total_frames" in info and info["total_frames"] != table.num_rows:
         raise RavlaError(f"meta/info.json says total_frames {info['total_frames']}, the data holds {table.num_rows}",
                          where=str(info_path))
 
 
-def _check_episode_index(eps: list[dict[str, Any]], table: pa.Table, info: dict[str, Any], where: Path) -> None:
+def _episode(root: Path, row: dict[str, Any], info: dict[str, Any], table: pa.Table, ep_index: np.ndarray,
+             frame_index: np.ndarray | None, cams: list[str], video: list[str], shapes: dict[str, tuple[int, ...]],
+             readers: dict[str, VideoReader], *, split: str, task: str | None) -> Episode:
+    e = int(row["episode_index"])
+    sel = np.flatnonzero(ep_index == e)
+    where = f"{root} (episode {e})"
+    if len(sel) != int(row["length"]):
+        raise RavlaError(f"episodes table says {row['length']} frames, data has {len(sel)}", where=where)
+    if len(sel) and sel[-1] - sel[0] + 1 != len(sel):
+        raise RavlaError("its frames are not contiguous in the data table (rows of other episodes between)",
+                         where=where)
+    if frame_index is not None and not np.array_equal(frame_index[sel], np.arange(len(sel))):
+        raise RavlaError("frame_index does not count 0, 1, 2, ... (frames missing, repeated or out of order)",
+                         where=where)
+    part = table.take(pa.array(sel))
+    try:
+        data = {
+            "state": np.asarray(part.column("observation.state").to_pylist(), dtype=np.float32),
+            "action": np.asarray(part.column("action").to_pylist(), dtype=np.float32),
+        }
+    except (ValueError, TypeError) as exc:  # ragged lists
+        raise RavlaError(f"state or action rows of different lengths ({exc})", where=where) from None
+    for c in cams:
+        if c in video:
+            data[IMAGE_PREFIX + c] = _video_frames(root, row, info, c, part, readers, shapes[IMAGE_PREFIX + c])
+            continue
+        frames = [_decode_png(x, f"{where}, camera {c}, frame {t}")
+                  for t, x in enumerate(part.column(LE_IMAGE + c).to_pylist())]
+        data[IMAGE_PREFIX + c] = np.stack(frames).astype(np.uint8) if frames else np.zeros((0, 0, 0, 3), np.uint8)
+    for key, want in shapes.items():
+        got = tuple(data[key].shape[1:])
+        if got != want:
+            raise RavlaError(f"'{key}' is {got} per step, meta/info.json says {want}", where=where)
+    instruction = (row.get("tasks") or [""])[0]
+    extra = {"lerobot_episode": e}
+    if row.get("ravla/extra"):
+        try:
+            extra = json.loads(row["ravla/extra"])
+        except json.JSONDecodeError:
+            raise RavlaError("its ravla/extra column is not JSON", where=where) from None
+    meta = EpisodeMeta(
+        task=row.get("ravla/task") or task or _slug(instruction), instruction=instruction,
+        source=row.get("ravla/source") or "lerobot", split=row.get("ravla/split") or split,
+        success=bool(row["ravla/success"]) if row.get("ravla/success") is not None else True,
+        seed=row.get("ravla/seed"), extra=extra,
+    )
+    ep = Episode(data, meta)
+    check_episode(ep, where=where)
+    return ep
+
+
+def _video_frames(root: Path, row: dict[str, Any], info: dict[str, Any], cam: str, part: pa.Table,
+                  readers: dict[str, VideoReader], shape: tuple[int, ...]) -> np.ndarray:
+    """The episode's frames of camera ``cam``: those at from_timestamp + timestamp of its data rows."""
+    key = LE_IMAGE + cam
+    e = int(row["episode_index"])
+    try:
+        chunk, file = int(row[f"videos/{key}/chunk_index"]), int(row[f"videos/{key}/file_index"])
+        start = float(row[f"videos/{key}/from_timestamp"])
+        rel = info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
+    except (TypeError, ValueError, KeyError, IndexError) as exc:
+        raise RavlaError(f"camera {cam}: no video file for it ({type(exc).__name__}: {exc})",
+                         where=f"{root} (episode {e})") from None
+    path = root / rel
+    reader = readers.get(cam)
+    if reader is None or reader.path != path:
+        if reader is not None:
+            reader.close()
+        codec = (info["features"][key].get("info") or {}).get("video.codec")
+        reader = readers[cam] = VideoReader(path, codec_hint=codec)
+    times = start + np.asarray(part.column("timestamp").to_numpy(), dtype=np.float64)
+    try:
+        return reader.frames(times, size=tuple(shape[:2]))
+    except RavlaError as exc:  # name the episode and camera beside the file
+        said = str(exc)[len(exc.where) + 2:] if exc.where else str(exc)
+        raise RavlaError(f"episode {e}, camera {cam}: {said}", where=exc.where) from None
+
+
+def _check_episode_index(eps: list[dict[str, Any]], table: pa.Table, info: dict[str, Any], where: Path,
+                         info_path: Path) -> None:
     """Episode indices 0..N-1, each once, in the episodes table and the data; totals as info.json says."""
     index = [row.get("episode_index") for row in eps]
     if any(not isinstance(i, int) for i in index):
@@ -274,11 +443,11 @@ def _check_episode_index(eps: list[dict[str, Any]], table: pa.Table, info: dict[
     for key, got in (("total_episodes", len(index)),):
         if key in info and info[key] != got:
             raise RavlaError(f"meta/info.json says {key} {info[key]}, the dataset holds {got}",
-                             where=str(where.parent.parent.parent / "info.json"))
+                             where=str(info_path))
 
 
 class LeRobotSource:
-    """``source: {kind: lerobot, path: DIR}``: episodes from a LeRobot v3 dataset (image mode)."""
+    """``source: {kind: lerobot, path: DIR}``: episodes from a LeRobot v3 dataset (image or video mode)."""
 
     class Options(Options):
         path: str  # dataset root (with meta/info.json)

@@ -34,7 +34,8 @@ def tree_digest(path: Path) -> dict[str, str]:
 
 
 def dataset(tmp_path: Path, episode_factory, n: int = 3, T: int = 8, name: str = "ds") -> Path:
-    write_lerobot([episode_factory(T=T, seed=i, task=["lift", "stack"][i % 2]) for i in range(n)], tmp_path / name)
+    write_lerobot([episode_factory(T=T, seed=i, task=["lift", "stack"][i % 2]) for i in range(n)], tmp_path / name,
+                  fps=10)
     return tmp_path / name
 
 
@@ -73,7 +74,7 @@ def test_state_dimension_changing_between_episodes_imports_nothing(tmp_path, epi
 
 def test_an_episode_of_other_shapes_than_the_store_imports_nothing(tmp_path, episode_factory):
     ds = tmp_path / "ds"
-    write_lerobot([episode_factory(T=8, seed=i, image=24) for i in range(2)], ds)  # the store has 16x16 images
+    write_lerobot([episode_factory(T=8, seed=i, image=24) for i in range(2)], ds, fps=10)  # the store has 16x16 images
     refused(ds, existing_store(tmp_path, episode_factory), "the store's are")
 
 
@@ -172,7 +173,7 @@ def test_sigkill_of_a_real_import_leaves_no_partial_import_and_a_rerun_completes
     one transaction); the re-run imports every episode once, and a third run adds nothing."""
     n = 12
     ds = tmp_path / "ds"
-    write_lerobot([episode_factory(T=30, seed=i, image=32) for i in range(n)], ds)
+    write_lerobot([episode_factory(T=30, seed=i, image=32) for i in range(n)], ds, fps=10)
     store = existing_store(tmp_path, episode_factory, image=32)
     cmd = [sys.executable, "-m", "ravla.cli", "buffer", "import", str(ds), "--store", str(store),
            "--format", "lerobot"]

@@ -36,7 +36,7 @@ def test_store_export_then_import(tmp_path, episode_factory):
     with src.writer():
         for i in range(2):
             src.episodes.append(episode_factory(T=9, seed=i))
-    assert export_episodes(tmp_path / "src", tmp_path / "ds") == 2
+    assert export_episodes(tmp_path / "src", tmp_path / "ds", fps=10) == 2
     assert import_episodes(tmp_path / "ds", tmp_path / "dst", format="lerobot").imported == 2
     dst = ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="dst")
     assert [m.sha256 for m in dst.episodes.metas()] == [m.sha256 for m in src.episodes.metas()]
@@ -48,14 +48,14 @@ def _rewrite_data(root, fn):
 
 
 def test_missing_column_is_named(tmp_path, episode_factory):
-    write_lerobot([episode_factory(T=8)], tmp_path / "ds")
+    write_lerobot([episode_factory(T=8)], tmp_path / "ds", fps=10)
     _rewrite_data(tmp_path / "ds", lambda t: t.drop_columns(["action"]))
     with pytest.raises(RavlaError, match="data table has no column 'action'"):
         list(read_lerobot(tmp_path / "ds"))
 
 
 def test_mismatched_lengths_are_refused_and_the_store_is_untouched(tmp_path, episode_factory):
-    write_lerobot([episode_factory(T=8, seed=0), episode_factory(T=8, seed=1)], tmp_path / "ds")
+    write_lerobot([episode_factory(T=8, seed=0), episode_factory(T=8, seed=1)], tmp_path / "ds", fps=10)
     _rewrite_data(tmp_path / "ds", lambda t: t.slice(0, 13))  # the second episode loses 3 frames
     st = ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="dst")
     with st.writer():
@@ -67,7 +67,7 @@ def test_mismatched_lengths_are_refused_and_the_store_is_untouched(tmp_path, epi
 
 
 def test_nan_state_is_refused(tmp_path, episode_factory):
-    write_lerobot([episode_factory(T=8)], tmp_path / "ds")
+    write_lerobot([episode_factory(T=8)], tmp_path / "ds", fps=10)
 
     def poison(t):
         states = t.column("observation.state").to_pylist()

@@ -406,14 +406,15 @@ def _video_frames(root: Path, row: dict[str, Any], info: dict[str, Any], cam: st
         raise RavlaError(f"camera {cam}: no video file for it ({type(exc).__name__}: {exc})",
                          where=f"{root} (episode {e})") from None
     path = root / rel
-    reader = readers.get(cam)
-    if reader is None or reader.path != path:
-        if reader is not None:
-            reader.close()
-        codec = (info["features"][key].get("info") or {}).get("video.codec")
-        reader = readers[cam] = VideoReader(path, codec_hint=codec)
     times = start + np.asarray(part.column("timestamp").to_numpy(), dtype=np.float64)
     try:
+        reader = readers.get(cam)
+        if reader is None or reader.path != path:
+            if reader is not None:
+                reader.close()
+                del readers[cam]
+            codec = (info["features"][key].get("info") or {}).get("video.codec")
+            reader = readers[cam] = VideoReader(path, codec_hint=codec)
         return reader.frames(times, size=tuple(shape[:2]))
     except RavlaError as exc:  # name the episode and camera beside the file
         said = str(exc)[len(exc.where) + 2:] if exc.where else str(exc)

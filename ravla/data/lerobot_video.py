@@ -73,12 +73,16 @@ class VideoReader:
         found = self.stream.codec_context
         # the codec's own name ("av1", "h264"), not that of the decoder FFmpeg picked
         self.codec = found.codec.canonical_name if found is not None else (codec_hint or "unknown")
+        if found is None:
+            self.container.close()
+            raise RavlaError(f"no decoder for this video's codec ('{self.codec}' says meta/info.json): FFmpeg in "
+                             "this PyAV build does not know it", where=str(self.path))
         names = [d for d in DECODERS.get(self.codec, (self.codec,)) if has_codec(d, "r")]
-        if found is None or not names:
+        if not names:
             self.container.close()
             want = " or ".join(DECODERS.get(self.codec, (self.codec,)))
-            raise RavlaError(f"no decoder for codec '{self.codec}' in this PyAV build (needs {want}); "
-                             "install an av wheel built with it", where=str(self.path))
+            raise RavlaError(f"no decoder for codec '{self.codec}' in this PyAV build (it needs {want}); "
+                             "install an av wheel built with one", where=str(self.path))
         self.decoder_name = names[0]
         self.ctx = av.codec.CodecContext.create(self.decoder_name, "r")
         if found.extradata:

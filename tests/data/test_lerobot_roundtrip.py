@@ -151,3 +151,36 @@ def test_a_dataset_of_another_fps_than_the_store_is_refused(tmp_path, episode_fa
     with pytest.raises(RavlaError, match="the dataset's fps is 30, the store's episodes have 20"):
         import_episodes(tmp_path / "ds", src, format="lerobot")
     assert len(open_store(src).episodes) == 5
+
+
+SPEC = """
+name: lerobot-rt
+store: {{kind: zarr, root: {root}}}
+embodiment: {{kind: ur5e, image_size: 32}}
+tasks: {{train: [press-button], held_out: [close-drawer]}}
+source: {{kind: scripted, demos_per_task: 1}}
+context: {{demos_per_task: 1}}
+"""
+
+
+@pytest.mark.slow
+def test_a_collected_store_exports_its_embodiments_fps_names_and_splits(tmp_path):
+    """collect records the embodiment's spec; the export writes it: the twin's 10 Hz, not a guess."""
+    import ravla
+    from ravla_ur5e.env import ACTION_NAMES, STATE_NAMES
+
+    p = tmp_path / "spec.yaml"
+    p.write_text(SPEC.format(root=tmp_path / "stores"))
+    spec = ravla.load_spec(p, [])
+    ravla.compose(spec, until="collect")
+    store = tmp_path / "stores/lerobot-rt"
+    export_episodes(store, tmp_path / "ds", video=VideoOptions(encoder=available_encoders()[0], crf=20))
+    info = json.loads((tmp_path / "ds/meta/info.json").read_text())
+    assert (info["fps"], info["robot_type"]) == (10, "ur5e")
+    assert info["features"]["action"]["names"] == list(ACTION_NAMES)
+    assert info["features"]["observation.state"]["names"] == list(STATE_NAMES)
+    import_episodes(tmp_path / "ds", tmp_path / "back", format="lerobot")
+    a, b = open_store(store), open_store(tmp_path / "back")
+    assert sorted(m.split for m in b.episodes.metas()) == ["context", "train"]
+    assert_same_metas(a, b)
+    assert b.manifest()["embodiment"] == a.manifest()["embodiment"]

@@ -193,36 +193,55 @@ def write_lerobot(episodes: list[Episode], dest: Path, *, fps: float, robot_type
 
 class _Stats:
     """meta/stats.json as LeRobot writes it: per feature mean, std, min, max, count and the quantiles
-    q01 … q99; images per channel, scaled to [0, 1], shaped (3, 1, 1)."""
+    q01 … q99; images per channel, scaled to [0, 1], shaped (3, 1, 1). Image statistics come from
+    per-channel histograms of every frame (uint8: 256 bins hold them exactly, quantiles included)."""
 
     QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-    IMAGE_FRAMES = 64  # frames sampled per episode and camera for the image statistics
 
     def __init__(self) -> None:
-        self._images: dict[str, list[np.ndarray]] = {}
+        self._hist: dict[str, np.ndarray] = {}  # (3, 256) counts
         self._out: dict[str, dict[str, Any]] = {}
 
     def add_images(self, key: str, frames: np.ndarray) -> None:  # frames uint8 (T, H, W, 3)
-        pick = np.linspace(0, len(frames) - 1, min(len(frames), self.IMAGE_FRAMES)).round().astype(int)
-        self._images.setdefault(key, []).append(frames[pick].reshape(-1, 3))
+        h = self._hist.setdefault(key, np.zeros((3, 256), np.int64))
+        for c in range(3):
+            h[c] += np.bincount(frames[..., c].ravel(), minlength=256)
 
     def add(self, key: str, x: np.ndarray) -> None:  # (N, D) or (N,)
         x = x.reshape(len(x), -1)
-        self._out[key] = self._summary(x, len(x), lambda v: v.tolist())
-
-    def _summary(self, x: np.ndarray, count: int, shape: Any) -> dict[str, Any]:
-        d = {"mean": shape(x.mean(0)), "std": shape(x.std(0)), "min": shape(x.min(0)), "max": shape(x.max(0)),
-             "count": [int(count)]}
+        d = {"mean": x.mean(0).tolist(), "std": x.std(0).tolist(), "min": x.min(0).tolist(),
+             "max": x.max(0).tolist(), "count": [len(x)]}
         for q in self.QUANTILES:
-            d[f"q{int(round(q * 100)):02d}"] = shape(np.quantile(x, q, axis=0))
-        return d
+            d[self._qkey(q)] = np.quantile(x, q, axis=0).tolist()
+        self._out[key] = d
+
+    @staticmethod
+    def _qkey(q: float) -> str:
+        return f"q{int(round(q * 100)):02d}"
+
+    def _from_hist(self, h: np.ndarray) -> dict[str, Any]:
+        v = np.arange(256) / 255.0
+        n = h.sum(1)  # (3,)
+        mean = (h * v).sum(1) / n
+        std = np.sqrt(np.maximum((h * v ** 2).sum(1) / n - mean ** 2, 0))
+        cdf = np.cumsum(h, 1)
+        d: dict[str, Any] = {"mean": mean, "std": std,
+                             "min": np.array([v[np.flatnonzero(r)[0]] for r in h]),
+                             "max": np.array([v[np.flatnonzero(r)[-1]] for r in h])}
+        for q in self.QUANTILES:  # as np.quantile's linear interpolation over the sorted values
+            out = []
+            for c in range(3):
+                pos = q * (n[c] - 1)
+                lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+                a, b = v[np.searchsorted(cdf[c], lo, side="right")], v[np.searchsorted(cdf[c], hi, side="right")]
+                out.append(a + (b - a) * (pos - lo))
+            d[self._qkey(q)] = np.array(out)
+        res = {k: a.reshape(3, 1, 1).tolist() for k, a in d.items()}
+        res["count"] = [int(n[0])]
+        return res
 
     def result(self) -> dict[str, Any]:
-        out = dict(self._out)
-        for key, parts in self._images.items():
-            x = np.concatenate(parts).astype(np.float64) / 255.0
-            out[key] = self._summary(x, len(x), lambda v: v.reshape(3, 1, 1).tolist())
-        return out
+        return {**self._out, **{key: self._from_hist(h) for key, h in self._hist.items()}}
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -188,5 +188,6 @@ class VideoWriter:
         """The feature's ``info`` block, with LeRobot's keys."""
         return {"video.height": self.size[0], "video.width": self.size[1],
                 "video.codec": ENCODERS[self.encoder], "video.pix_fmt": self.pix_fmt,
-                "video.is_depth_map": False, "video.fps": self.fps,
+                "video.is_depth_map": False,
+                "video.fps": int(self.fps) if float(self.fps).is_integer() else self.fps,
                 "video.channels": 3, "has_audio": False, "video.g": self.gop, "video.crf": self.crf}

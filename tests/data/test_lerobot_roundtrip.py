@@ -85,8 +85,12 @@ def test_stats_json_holds_lerobots_statistics_of_the_data(tmp_path, episode_fact
     assert s["min"] == pytest.approx(actions.min(0).tolist()) and s["max"] == pytest.approx(actions.max(0).tolist())
     img = stats["observation.images.wrist"]  # per channel in [0, 1], shaped (3, 1, 1) as LeRobot's
     assert np.asarray(img["mean"]).shape == (3, 1, 1) and 0 <= np.min(img["min"]) <= np.max(img["max"]) <= 1
-    frames = np.concatenate([st.episodes.get(i).data["image.wrist"] for i in range(5)]) / 255.0
-    np.testing.assert_allclose(np.asarray(img["mean"]).ravel(), frames.reshape(-1, 3).mean(0), rtol=1e-6)
+    pixels = np.concatenate([st.episodes.get(i).data["image.wrist"] for i in range(5)]).reshape(-1, 3) / 255.0
+    assert img["count"] == [len(pixels)]
+    for stat, want in (("mean", pixels.mean(0)), ("std", pixels.std(0)), ("min", pixels.min(0)),
+                       ("max", pixels.max(0)), *((q, np.quantile(pixels, float(q[1:]) / 100, axis=0))
+                                                 for q in ("q01", "q10", "q50", "q90", "q99"))):
+        np.testing.assert_allclose(np.asarray(img[stat]).ravel(), want, rtol=1e-9, atol=1e-9, err_msg=stat)
 
 
 VIDEO_ENCODERS = ["libsvtav1", "libx264", "libx265"]

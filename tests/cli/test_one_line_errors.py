@@ -53,7 +53,7 @@ def store(tmp_path: Path, episode_factory, name: str = "st") -> Path:
 
 @pytest.fixture
 def dataset(tmp_path, episode_factory) -> Path:
-    write_lerobot([episode_factory(T=8, seed=10 + i) for i in range(2)], tmp_path / "ds")
+    write_lerobot([episode_factory(T=8, seed=10 + i) for i in range(2)], tmp_path / "ds", fps=10)
     return tmp_path / "ds"
 
 
@@ -167,7 +167,7 @@ def test_a_full_disk_fails_the_import_with_one_line_and_the_store_as_it_was(tmp_
     if shutil.which("unshare") is None or subprocess.run(
             ["unshare", "-m", "true"], capture_output=True).returncode != 0:
         pytest.skip("no private mount namespace here (unshare -m)")
-    write_lerobot([episode_factory(T=30, seed=20 + i, image=32) for i in range(12)], tmp_path / "big")
+    write_lerobot([episode_factory(T=30, seed=20 + i, image=32) for i in range(12)], tmp_path / "big", fps=10)
     mnt = tmp_path / "small-disk"
     mnt.mkdir()
     script = tmp_path / "full_disk.py"

@@ -70,7 +70,7 @@ def test_last_end_past_the_data_is_named_by_verify_and_refused_by_readers_and_wr
     with st.writer(), pytest.raises(RavlaError, match="episode_ends"):
         st.episodes.append(episode_factory(T=T, seed=99))
     ds = tmp_path / "ds"
-    write_lerobot([episode_factory(T=T, seed=50 + i) for i in range(2)], ds)
+    write_lerobot([episode_factory(T=T, seed=50 + i) for i in range(2)], ds, fps=10)
     with pytest.raises(RavlaError, match="episode_ends"):
         import_episodes(ds, path, format="lerobot")
     assert tree_digest(path) == before  # nothing overwritten, nothing "repaired"

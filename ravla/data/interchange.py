@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -166,6 +166,19 @@ def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool,
     return Imported(imported=n_new, skipped=n_skip)
 
 
+class _Episodes(Sequence[Episode]):
+    """A store's episodes read one at a time as the export reaches them, not all held at once."""
+
+    def __init__(self, st: ZarrStore, idx: list[int]):
+        self.st, self.idx = st, idx
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def __getitem__(self, i: int) -> Episode:  # type: ignore[override]
+        return self.st.episodes.get(self.idx[i])
+
+
 def export_episodes(store: Path, dest: Path, *, format: str = "lerobot", split: str | None = None,
                     fps: float | None = None, robot_type: str | None = None,
                     video: VideoOptions | None = None) -> int:
@@ -187,7 +200,7 @@ def export_episodes(store: Path, dest: Path, *, format: str = "lerobot", split: 
         raise RavlaError(f"no episodes{f' of split {split!r}' if split else ''} to export", where=str(store))
     made = not dest.exists()
     try:
-        return write_lerobot([st.episodes.get(i) for i in idx], dest, fps=float(fps),
+        return write_lerobot(_Episodes(st, idx), dest, fps=float(fps),
                              robot_type=robot_type or record.get("robot_type"),
                              state_names=record.get("state_names"), action_names=record.get("action_names"),
                              video=video)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import io
 import json
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,7 +75,7 @@ def _fps_value(fps: float) -> int | float:
     return int(fps) if float(fps).is_integer() else float(fps)  # LeRobot's info.json has an integer fps
 
 
-def write_lerobot(episodes: list[Episode], dest: Path, *, fps: float, robot_type: str | None = None,
+def write_lerobot(episodes: Sequence[Episode], dest: Path, *, fps: float, robot_type: str | None = None,
                   state_names: Any = None, action_names: Any = None, video: VideoOptions | None = None) -> int:
     """Write episodes as a LeRobot v3 dataset at ``dest`` (must not exist or be empty): frames as PNG
     in the data parquet (``video=None``, lossless) or as one MP4 per camera (``video``)."""

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up ravla on a fresh machine: system libraries for MuJoCo's offscreen rendering on CPU, a
-# virtualenv in .venv, ravla and its plugins installed editable. `--test` adds the test tools and
-# the LIBERO plugin (whose tests run in CI). Safe to run again: it only installs what is missing.
+# virtualenv in .venv, ravla-client, ravla and its plugins installed editable. `--test` adds the
+# test tools and the LIBERO plugin (whose tests run in CI). Safe to run again: it only installs
+# what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 want_tests=0
@@ -21,6 +22,9 @@ command -v "$PY" >/dev/null || PY=python3
 python -m pip install -q --upgrade pip
 # torch is pinned to the CPU build (an unpinned torch pulls a multi-GB CUDA build)
 python -m pip install -q "torch==2.13.0"
+# ravla depends on ravla-client, which is not on PyPI: install it from the checkout first, so that
+# pip never looks for it on an index
+python -m pip install -q -e packages/ravla-client
 if [ "$want_tests" = 1 ]; then
   python -m pip install -q -e ".[test]" -e "plugins/ravla-ur5e[rtde]"
 else

@@ -1,38 +1,26 @@
-"""The policy server's wire format: msgpack messages over a websocket, numpy arrays as openpi sends them.
+"""The server's side of the wire: the screening of requests against the policy's metadata.
 
-An array travels as a map ``{"__ndarray__": True, "data": bytes, "dtype": str, "shape": [..]}``
-(openpi-client's ``msgpack_numpy``); numpy scalars as ``{"__npgeneric__": True, ...}``. Only plain
-dtypes (bool, ints, floats) are accepted back: no object arrays, nothing pickled.
-
-Messages, client → server (``id`` is echoed back)::
-
-    {"type": "infer", "id": 1, "obs": {"images": {cam: uint8 (H, W, 3)}, "state": float32 (S,), "instruction": str}}
-    {"type": "reset", "id": 2}
-    {"type": "metadata", "id": 3}
-    {"type": "add_demo", "id": 4, "episode": {"data": {"action": (T, A), "state": (T, S), "image.<cam>": (T, H, W, 3)},
-                                           "meta": {"task": str, "instruction": str, ...}}}
-
-server → client: on connect ``{"type": "metadata", "metadata": {...}}``; then one answer per
-request, ``{"id", "ok": true, "result": ..., "timing": {"server_s", "queue_s", "model_s"}}`` or
-``{"id", "ok": false, "error": "one line naming what to fix"}``.
-
-This module needs numpy and msgpack only: the robot-side client imports it.
+The wire itself -- msgpack frames, openpi's numpy encoding, openpi's bare form and ravla's
+envelope, the metadata frame on connect -- is ``ravla_client.protocol`` (numpy and msgpack only,
+what a robot computer installs); its names are re-exported here, so ``ravla.serve.protocol.pack``
+and the rest go on working. What is below checks a decoded request before the model sees it:
+shapes and dtypes against the metadata, values against the store's statistics, the instruction's
+size, the chunk's finiteness, and the request sizes an observation spec allows.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 from typing import Any
 
-import msgpack
 import numpy as np
 
-REQUESTS = ("infer", "reset", "metadata", "add_demo")
-# the most a request may ever be (websocket close 1009 past it); the server sizes its own limit to
-# the policy's observation spec below this: an add_demo episode of 300 steps with two 96x96
-# cameras is about 17 MB
-MAX_REQUEST_BYTES = 64 * 1024 * 1024
+from ravla_client.protocol import (MAX_REQUEST_BYTES, REQUESTS, ProtocolError, blank_observation, image_hw,
+                                   is_envelope, metadata_hash, pack, unpack)
+
+__all__ = ["MAX_REQUEST_BYTES", "REQUESTS", "ProtocolError", "blank_observation", "is_envelope", "metadata_hash",
+           "pack", "unpack", "check_instruction", "check_range", "check_finite_chunk", "request_limits",
+           "check_observation", "check_episode"]
+
 # an instruction is a sentence: capped before anything tokenises it (a 34 MiB one took 30-40 s)
 MAX_INSTRUCTION_BYTES = 1024
 MAX_INSTRUCTION_WORDS = 128
@@ -41,77 +29,9 @@ MAX_INSTRUCTION_WORDS = 128
 MAX_SIGMA = 1e3
 MIN_SCREEN_STD = 1e-2  # so a near-constant dimension may still move by MAX_SIGMA * 0.01 = 10 units
 MAX_DEMO_STEPS = 2000  # the longest add_demo episode (its encoding runs where inferences wait)
-_DTYPES = {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
-           "float16", "float32", "float64"}
-
-
-class ProtocolError(ValueError):
-    """A request that does not follow the protocol or the policy's metadata."""
-
-
-def _encode(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind not in "biuf":
-            raise ProtocolError(f"cannot send an array of dtype {obj.dtype}")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}
-    if isinstance(obj, np.generic):
-        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
-    return obj
-
-
-def _decode(obj: dict) -> Any:
-    if b"__ndarray__" in obj or "__ndarray__" in obj:
-        get = (lambda k: obj[k.encode()]) if b"__ndarray__" in obj else (lambda k: obj[k])
-        dtype = np.dtype(get("dtype"))
-        if dtype.name not in _DTYPES:
-            raise ProtocolError(f"array dtype {dtype} is not accepted")
-        shape = tuple(int(s) for s in get("shape"))
-        data = get("data")
-        if len(data) != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize:
-            raise ProtocolError(f"array of shape {shape} {dtype} has {len(data)} bytes")
-        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()  # writable, owned by the receiver
-    if b"__npgeneric__" in obj:
-        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
-    return obj
-
-
-def pack(obj: Any) -> bytes:
-    return msgpack.packb(obj, default=_encode, use_bin_type=True)
-
-
-def unpack(data: bytes) -> Any:
-    try:
-        return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=False)
-    except ProtocolError:
-        raise
-    except Exception as exc:  # msgpack raises several types for garbage
-        raise ProtocolError(f"not a msgpack message ({type(exc).__name__})") from None
-
-
-def metadata_hash(metadata: dict[str, Any]) -> str:
-    """sha256 of the metadata's JSON form, so a client can tell two servers' policies apart."""
-    def plain(o: Any) -> Any:
-        return o.tolist() if hasattr(o, "tolist") else str(o)
-
-    return hashlib.sha256(json.dumps(metadata, sort_keys=True, default=plain).encode()).hexdigest()
 
 
 # -- validation against the policy's metadata --------------------------------------------------------
-
-def _image_hw(metadata: dict[str, Any]) -> tuple[int, int] | None:
-    size = metadata.get("image_size")
-    if size is None:
-        return None
-    return (int(size), int(size)) if isinstance(size, (int, float)) else (int(size[0]), int(size[1]))
-
-
-def blank_observation(metadata: dict[str, Any]) -> dict[str, Any]:
-    """An observation of the metadata's shapes (black frames, zero state), e.g. to warm a model up."""
-    hw = _image_hw(metadata) or (96, 96)
-    return {"images": {c: np.zeros((*hw, 3), np.uint8) for c in metadata.get("cameras") or []},
-            "state": np.zeros(int(metadata.get("state_dim") or 0), np.float32), "instruction": "warm up"}
-
 
 def check_instruction(text: Any, *, max_bytes: int = MAX_INSTRUCTION_BYTES,
                       max_words: int = MAX_INSTRUCTION_WORDS, name: str = "obs.instruction") -> None:
@@ -169,7 +89,7 @@ def check_finite_chunk(result: Any) -> Any:
 def request_limits(metadata: dict[str, Any], *, add_demo: bool, max_demo_steps: int = MAX_DEMO_STEPS,
                    max_instruction_bytes: int = MAX_INSTRUCTION_BYTES) -> tuple[int, int]:
     """(infer, any request) limits in bytes, sized to the observation spec; MAX_REQUEST_BYTES without one."""
-    hw, cams = _image_hw(metadata), metadata.get("cameras")
+    hw, cams = image_hw(metadata), metadata.get("cameras")
     if hw is None or cams is None or metadata.get("state_dim") is None:
         return MAX_REQUEST_BYTES, MAX_REQUEST_BYTES
     step = len(cams) * hw[0] * hw[1] * 3 + 8 * (int(metadata.get("state_dim") or 0) + int(metadata.get("action_dim") or 0))
@@ -200,7 +120,7 @@ def check_observation(obs: Any, metadata: dict[str, Any], *, max_sigma: float | 
     images = obs["images"]
     if not isinstance(images, dict):
         raise ProtocolError("obs.images must be a map camera -> uint8 (H, W, 3)")
-    cams, hw = metadata.get("cameras"), _image_hw(metadata)
+    cams, hw = metadata.get("cameras"), image_hw(metadata)
     if cams is not None:
         missing = [c for c in cams if c not in images]
         extra = [c for c in images if c not in cams]
@@ -248,7 +168,7 @@ def check_episode(episode: Any, metadata: dict[str, Any], *, max_sigma: float | 
                             f"({int(horizon)} steps)")
     if T > max_steps:
         raise ProtocolError(f"the episode has {T} steps; the limit is {max_steps} (server option max_demo_steps)")
-    cams, hw = metadata.get("cameras"), _image_hw(metadata)
+    cams, hw = metadata.get("cameras"), image_hw(metadata)
     if cams is not None:
         want = sorted(["action", "state", *(f"image.{c}" for c in cams)])
         if sorted(map(str, data)) != want:

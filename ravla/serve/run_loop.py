@@ -14,10 +14,10 @@ error (e.g. the watchdog stopped the arm), with ``extra.error``.
 from __future__ import annotations
 
 import logging
-import time
 from typing import Any, Callable
 
 import numpy as np
+from ravla_client import loop as robot_loop
 
 from ravla.data.episode import IMAGE_PREFIX, Episode, EpisodeMeta
 from ravla.errors import RavlaError
@@ -39,32 +39,15 @@ def check_compatible(metadata: dict[str, Any], action_dim: int, state_dim: int, 
 def run_episode(env: Any, policy: Any, record: dict[str, list], *, max_steps: int, replan_every: int,
                 stop: Callable[[], bool] | None = None) -> dict[str, Any]:
     """One episode, appending each step's action, state and images to ``record`` as it goes (so an
-    interrupted episode keeps what it saw); returns stats. ``stop()`` true ends it early."""
-    obs = env.reset()
-    policy.reset()
-    latencies: list[float] = []
-    chunk, used = None, 0
-    for _ in range(max_steps):
-        if chunk is None or used >= min(replan_every, len(chunk)):
-            t0 = time.perf_counter()
-            chunk = np.asarray(policy.infer(obs)["actions"], dtype=np.float32)  # (h, A)
-            latencies.append(time.perf_counter() - t0)
-            if not np.isfinite(chunk).all():  # never hand the robot NaN: stop here, naming the policy
-                raise RavlaError(f"the policy returned a non-finite action chunk at step "
-                                 f"{len(record.get('action', []))}; nothing of it was sent to the robot")
-            used = 0
-        a = chunk[used]
-        used += 1
+    interrupted episode keeps what it saw); returns stats. ``stop()`` true ends it early. The loop
+    is ``ravla_client.run_episode``, the one a robot computer runs without ravla."""
+    def keep(obs: dict[str, Any], action: np.ndarray) -> None:
         record.setdefault("state", []).append(np.asarray(obs["state"], dtype=np.float32))
         for cam, img in obs.get("images", {}).items():
             record.setdefault(IMAGE_PREFIX + cam, []).append(np.asarray(img, dtype=np.uint8))
-        record.setdefault("action", []).append(a)
-        obs = env.step(a)
-        if stop is not None and stop():
-            break
-    lat = np.array(latencies) if latencies else np.zeros(1)
-    return {"infer_calls": len(latencies), "infer_median_s": float(np.median(lat)),
-            "infer_p99_s": float(np.quantile(lat, 0.99))}
+        record.setdefault("action", []).append(action)
+
+    return robot_loop.run_episode(env, policy, max_steps=max_steps, replan_every=replan_every, on_step=keep, stop=stop)
 
 
 def _stack(record: dict[str, list]) -> dict[str, np.ndarray] | None:

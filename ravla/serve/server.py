@@ -3,8 +3,15 @@
     server = PolicyServer(ravla.load_policy(store, "ra-vla"), host="127.0.0.1", port=8000)
     server.run()                     # until Ctrl-C; or start() / stop() around other work
 
-- metadata on connect (the policy's ``metadata()``: action/observation spec, normalisation,
-  horizon, spec hash, plus ``metadata_hash``), server-side timing with every answer;
+- metadata on connect: one frame holding the policy's ``metadata()`` map itself (action/observation
+  spec, normalisation, horizon, spec hash, plus ``metadata_hash`` and ``server``), as openpi's
+  server sends it;
+- two forms of request on one port, told apart per frame (``ravla_client.protocol``): a map
+  without a ``type`` key is openpi's bare observation, answered with the result map (``actions``
+  (h, A), ``server_timing`` in openpi's ``infer_ms``) or, for an error, a text frame; a map with
+  ``type`` is ravla's envelope (ids, ``ok``/``error`` answers, server-side timing), which also
+  carries the extensions: ``reset``, ``metadata``, ``add_demo``. So openpi's
+  ``WebsocketClientPolicy`` and ravla's ``PolicyClient`` both work against a default server;
 - ``infer``, ``reset``, ``metadata`` and ``add_demo`` requests (``protocol.py``); ``add_demo``
   hands an episode to the policy's ``add_episode`` so the next retrieval can return it: the buffer
   grows at test time, with no restart and no retraining;
@@ -12,7 +19,8 @@
   handshakes and malformed requests while it computes, and requests reach the model in order;
 - ``GET /healthz`` answers ``{"status": "ok", ...}`` without a websocket;
 - binds to loopback by default; any other address needs a token, sent by clients as
-  ``Authorization: Bearer <token>`` (or ``?token=``), and a handshake without it gets 401;
+  ``Authorization: Bearer <token>``, ``Authorization: Api-Key <token>`` (openpi's client) or
+  ``?token=``, and a handshake without it gets 401;
 - bounded cost per request: a request over the limit sized to the observation spec (an
   inference; an add_demo episode of ``max_demo_steps``) closes that connection (1009); an
   instruction over 1 KiB or 128 words is refused before anything tokenises it; at most
@@ -92,7 +100,7 @@ class PolicyServer:
     def _refresh_metadata(self) -> None:
         meta = dict(self.policy.metadata())
         meta["metadata_hash"] = protocol.metadata_hash(meta)
-        meta["server"] = {"ravla": __version__, "requests": list(protocol.REQUESTS),
+        meta["server"] = {"ravla": __version__, "requests": list(protocol.REQUESTS), "openpi": True,
                           "add_demo": callable(getattr(self.policy, "add_episode", None)),
                           "max_request_bytes": self.max_request_bytes, "max_infer_bytes": self.max_infer_bytes,
                           "max_instruction_bytes": protocol.MAX_INSTRUCTION_BYTES, "max_sigma": self.max_sigma,
@@ -163,7 +171,9 @@ class PolicyServer:
         if self.token is None:
             return True
         auth = request.headers.get("Authorization", "")
-        given = auth[len("Bearer "):] if auth.startswith("Bearer ") else ""
+        scheme, _, given = auth.partition(" ")
+        if scheme not in ("Bearer", "Api-Key"):  # Api-Key: what openpi's client sends
+            given = ""
         if not given:
             given = (parse_qs(urlsplit(request.path).query).get("token") or [""])[0]
         return hmac.compare_digest(given.encode(), self.token.encode())
@@ -190,27 +200,35 @@ class PolicyServer:
     # -- the websocket ------------------------------------------------------------------------
     async def _handler(self, ws: ServerConnection) -> None:
         self._connections += 1
+        prev_total: float | None = None  # the previous request's receipt-to-sent time (openpi's prev_total_ms)
         try:
-            await ws.send(protocol.pack({"type": "metadata", "metadata": self.metadata}))
+            await ws.send(protocol.pack(self.metadata))
             async for message in ws:
-                answer = await self._answer(message)
-                await ws.send(protocol.pack(answer))
+                t0 = time.perf_counter()
+                await ws.send(await self._answer(message, t0, prev_total))
+                prev_total = time.perf_counter() - t0
         except ConnectionClosed:
             pass
         finally:
             self._connections -= 1
 
-    async def _answer(self, message: bytes | str) -> dict[str, Any]:
-        t0 = time.perf_counter()
-        rid = None
+    async def _answer(self, message: bytes | str, t0: float, prev_total: float | None) -> bytes | str:
+        """The frame that answers ``message``: in the envelope form, or in openpi's for a bare observation."""
+        rid, bare = None, False
         try:
             if isinstance(message, str):
                 raise protocol.ProtocolError("requests are binary msgpack, got a text frame")
             req = protocol.unpack(message)
             if not isinstance(req, dict):
                 raise protocol.ProtocolError(f"a request is a map, got {type(req).__name__}")
-            rid = req.get("id")
-            kind = req.get("type")
+            bare = not protocol.is_envelope(req)
+            if bare:  # openpi's form: the frame is the observation
+                kind = "infer"
+                if "instruction" not in req and "prompt" in req:  # openpi's name for it
+                    req["instruction"] = req["prompt"]
+                req = {"obs": req}
+            else:
+                rid, kind = req.get("id"), req.get("type")
             if kind not in protocol.REQUESTS:
                 raise protocol.ProtocolError(f"unknown request type {kind!r}; types: {', '.join(protocol.REQUESTS)}")
             if kind != "add_demo" and len(message) > self.max_infer_bytes:
@@ -223,14 +241,21 @@ class PolicyServer:
             if kind == "add_demo":
                 self._refresh_metadata()
                 result = {**result, "metadata": self.metadata}
-            timing = {"server_s": time.perf_counter() - t0, "queue_s": started - queued, "model_s": model_s}
-            return {"id": rid, "ok": True, "result": result, "timing": timing}
+            server_s, queue_s = time.perf_counter() - t0, started - queued
+            if bare:
+                timing = {"infer_ms": model_s * 1e3, "queue_ms": queue_s * 1e3, "server_ms": server_s * 1e3}
+                if prev_total is not None:
+                    timing["prev_total_ms"] = prev_total * 1e3
+                return protocol.pack({**result, "server_timing": timing})
+            timing = {"server_s": server_s, "queue_s": queue_s, "model_s": model_s}
+            return protocol.pack({"id": rid, "ok": True, "result": result, "timing": timing})
         except (protocol.ProtocolError, RavlaError) as exc:
             log.info("request %s refused: %s", rid, exc)
-            return {"id": rid, "ok": False, "error": str(exc)}
+            error = str(exc)
         except Exception as exc:  # a bug in the policy must not take the server down
             log.exception("request %s failed", rid)
-            return {"id": rid, "ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
+            error = f"internal error: {type(exc).__name__}: {exc}"
+        return error if bare else protocol.pack({"id": rid, "ok": False, "error": error})
 
     def _prepare(self, kind: str, req: dict[str, Any]) -> Any:
         """Validate on the event loop; return the call the executor runs."""

@@ -65,7 +65,7 @@ def test_requests_without_the_token_are_refused(policy):
             assert c.infer(observation())["actions"].shape == (H, ACTION_DIM)
             assert c.health()["method"] == "nearest"
         with connect(s.url + f"/?token={token}") as ws:  # the query form works too
-            assert protocol.unpack(ws.recv(timeout=5))["type"] == "metadata"
+            assert protocol.unpack(ws.recv(timeout=5))["method"] == "nearest"  # the metadata frame
         # the health check answers without the token, and says nothing about the policy then
         with urllib.request.urlopen(f"http://127.0.0.1:{s.port}/healthz", timeout=5) as r:
             body = json.loads(r.read())
@@ -108,7 +108,7 @@ def test_malformed_requests_are_answered_while_another_client_is_served(server, 
             (protocol.pack({"type": "infer", "id": 7, "obs": {**observation(), "state": {"__ndarray__": True, "data": b"\0" * 3, "dtype": "<f4", "shape": [13]}}}), "has 3 bytes"),
         ]
         with connect(server.url) as ws:
-            assert protocol.unpack(ws.recv(timeout=5))["type"] == "metadata"
+            assert protocol.unpack(ws.recv(timeout=5))["method"] == "nearest"  # the metadata frame
             for message, why in cases:
                 answer = _ask(ws, message)
                 assert answer["ok"] is False, message

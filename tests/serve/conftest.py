@@ -1,4 +1,5 @@
-"""Fixtures: the numpy NearestPolicy and a policy server around it on a free loopback port."""
+"""Fixtures: the numpy NearestPolicy and a policy server around it on a free loopback port; the real
+policy trained a few steps on the toy world."""
 
 from __future__ import annotations
 
@@ -45,3 +46,29 @@ def loopback_controller(tmp_path):
     finally:
         proc.kill()
         proc.wait(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A MemoryStore whose ra-vla (tiny backbone, DiT head) is trained 2 steps per stage on the toy world."""
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "train"))
+    import toy_world as tw  # small structured demonstrations, no simulator
+
+    import ravla.train.encode as encode
+    import ravla.train.fit_policy as fit_policy
+    import ravla.train.fit_retriever as fit_retriever
+    import ravla.train.pretrain as pretrain
+    from ravla.compose import StageContext
+
+    torch.set_num_threads(1)
+    train, held = ["reach-left", "reach-right"], ["visit-two"]
+    store = tw.make_store(train, held, demos=2, context_demos=2)
+    spec = tw.make_spec(train, held, steps=(2, 2, 2),
+                        methods=[{"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}])
+    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
+                      ("fit-policy", fit_policy)):
+        mod.run(StageContext(spec, store, name, _embodiment=tw.ToyEmbodiment()))
+    return store
+

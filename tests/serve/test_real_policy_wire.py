@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "train"))
 import toy_world as tw  # noqa: E402  (small structured demonstrations, no simulator)
@@ -18,25 +17,6 @@ from ravla.serve.client import PolicyClient  # noqa: E402
 from ravla.serve.server import PolicyServer  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
-TRAIN, HELD = ["reach-left", "reach-right"], ["visit-two"]
-
-
-@pytest.fixture(scope="module")
-def trained():
-    import ravla.train.encode as encode
-    import ravla.train.fit_policy as fit_policy
-    import ravla.train.fit_retriever as fit_retriever
-    import ravla.train.pretrain as pretrain
-    from ravla.compose import StageContext
-
-    torch.set_num_threads(1)
-    store = tw.make_store(TRAIN, HELD, demos=2, context_demos=2)
-    spec = tw.make_spec(TRAIN, HELD, steps=(2, 2, 2),
-                        methods=[{"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}])
-    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
-                      ("fit-policy", fit_policy)):
-        mod.run(StageContext(spec, store, name, _embodiment=tw.ToyEmbodiment()))
-    return store
 
 
 def obs_of(ep, t: int = 0) -> dict:

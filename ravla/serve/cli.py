@@ -55,7 +55,7 @@ def serve(
     max_demo_steps: int = typer.Option(2000, min=1, help="Longest add_demo episode (its encoding holds the "
                                                          "model thread)."),
 ) -> None:
-    """Serve one composed policy over websockets (msgpack, openpi's array encoding)."""
+    """Serve one composed policy over websockets: openpi's protocol, with ravla's requests as extensions."""
     from ravla.serve.server import PolicyServer, check_port, is_loopback
 
     check_port(port)  # these before loading a model for nothing

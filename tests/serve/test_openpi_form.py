@@ -50,13 +50,16 @@ def test_openpi_prompt_is_the_instruction(server):
 
 
 def test_a_bad_bare_observation_gets_a_text_frame_and_the_connection_goes_on(server, policy):
+    assert server.max_infer_bytes < server.max_request_bytes  # so the padded one below is refused, not closed
     bad_state = {**observation(), "state": np.zeros(5, np.float32)}
     far = {**observation(), "state": np.full(13, 3e38, np.float32)}
     with connect(server.url) as ws:
         ws.recv(timeout=5)
         for obs, why in ((bad_state, "obs.state has shape (5,), the policy expects (13,)"),
                          ({"image": 1}, "observation has no 'images'"),
-                         (far, "standard deviations from the store's mean")):
+                         (far, "standard deviations from the store's mean"),
+                         ({**observation(), "pad": b"\0" * server.max_infer_bytes},
+                          "the limit for the policy's observation spec")):
             ws.send(protocol.pack(obs))
             answer = ws.recv(timeout=5)
             assert isinstance(answer, str) and why in answer, answer

@@ -7,6 +7,11 @@ manifests, and ravla's version. A stage whose manifest matches is skipped; ``for
 
 A stage is a function ``run(ctx: StageContext) -> dict`` (its summary, stored in the manifest).
 Stages not yet available in this installation are reported as such and stop the run there.
+
+Under torchrun (``ravla.distributed``) every process runs the training stages (pretrain,
+fit-retriever, fit-policy) together, with DDP; rank 0 alone decides what to skip, writes stage
+outputs and manifests, while the others compute and write nothing. collect, encode, evaluate and
+report run on rank 0 only; the other processes wait at a barrier and then read what it wrote.
 """
 
 from __future__ import annotations
@@ -56,6 +61,10 @@ STAGES: tuple[StageDef, ...] = (
     StageDef("report", "ravla.evaluate.report:run", ("evaluate",), ("evaluate",)),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
+# stages every torchrun process runs together (DDP); the others run on rank 0 alone
+DISTRIBUTED_STAGES = ("pretrain", "fit-retriever", "fit-policy")
+# stages whose numbers depend on the spec's precision (its hash enters theirs when it is not fp32)
+PRECISION_STAGES = ("pretrain", "encode", "fit-retriever", "fit-policy", "evaluate")
 
 
 def _stage(name: str) -> StageDef:
@@ -81,7 +90,21 @@ class StageContext:
     stage: str
     progress: Progress = _no_progress  # progress(iterable, total=None, desc="") -> iterable
     force: bool = False  # the stage was forced: parts it could keep (per-method checkpoints) are redone
+    device: Any = None  # torch.device the stage computes on (None: the spec's device, resolved)
     _embodiment: Any = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.device is None:
+            from ravla.device import resolve
+
+            self.device = resolve(self.spec.device)
+
+    @property
+    def main(self) -> bool:
+        """This process writes the stage's outputs (rank 0 under torchrun; always in one process)."""
+        from ravla import distributed
+
+        return distributed.is_main()
 
     @property
     def dir(self) -> Path:
@@ -145,6 +168,8 @@ def _input_hash(spec: Spec, store: Store, stage: StageDef) -> dict[str, str]:
 
 def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str]) -> str:
     payload: dict[str, Any] = {"spec": spec.section_hash(*stage.sections), "inputs": inputs, "version": __version__}
+    if spec.precision != "fp32" and stage.name in PRECISION_STAGES:  # fp32 hashes stay as they were
+        payload["precision"] = spec.precision
     if "embodiment" in stage.sections:
         from ravla.embodiment import data_version
 
@@ -174,7 +199,11 @@ def compose(
     progress: Progress = _no_progress,
     on_stage: Callable[[StageResult], None] | None = None,
 ) -> list[StageResult]:
-    """Run the stages in order, skipping those whose manifest matches; returns one result each."""
+    """Run the stages in order, skipping those whose manifest matches; returns one result each.
+
+    Under torchrun, joins the process group first (``ravla.distributed``); see the module docstring."""
+    from ravla import distributed
+    from ravla.device import check_precision, resolve
     from ravla.store import open_store
 
     force = set(force)
@@ -183,13 +212,31 @@ def compose(
     for f in force:
         _stage(f)
     last = _stage(until).name if until else STAGE_NAMES[-1]
+    device = resolve(spec.device)
+    check_precision(spec.precision, device)
+    distributed.init(device)
+    device = distributed.local_device(device)
+    world, main = distributed.world_size(), distributed.is_main()
     store = store or open_store(spec)
     results: list[StageResult] = []
     for stage in STAGES:
+        if not main:
+            store = open_store(spec) if spec.store.kind != "memory" else store  # what rank 0 wrote since
         inputs = _input_hash(spec, store, stage)
         digest = _stage_hash(spec, stage, inputs)
         old = read_manifest(store, stage.name)
         fn = _load(stage)
+        if world > 1:  # rank 0's view decides, so every process runs (or skips) the same stages
+            skip = distributed.broadcast(bool(old and old.get("hash") == digest and stage.name not in force))
+            if not main and stage.name not in DISTRIBUTED_STAGES and fn is not None:
+                distributed.barrier()  # rank 0 runs it and writes; then read its manifest
+                m = read_manifest(open_store(spec) if spec.store.kind != "memory" else store, stage.name) or {}
+                result = StageResult(stage.name, "skipped" if skip else "ran", float(m.get("seconds", 0.0)),
+                                     m.get("summary", {}))
+                results.append(result)
+                if stage.name == last:
+                    break
+                continue
         if fn is None:
             result = StageResult(stage.name, "unavailable")
             results.append(result)
@@ -197,10 +244,17 @@ def compose(
                 on_stage(result)
             log.warning("stage %s is not available in this installation; stopping here", stage.name)
             break
-        if old and old.get("hash") == digest and stage.name not in force:
+        if world > 1 and skip:
+            result = StageResult(stage.name, "skipped", 0.0, (old or {}).get("summary", {}))
+        elif world == 1 and old and old.get("hash") == digest and stage.name not in force:
             result = StageResult(stage.name, "skipped", 0.0, old.get("summary", {}))
+        elif not main:  # a training stage: compute with rank 0, write nothing
+            ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force, device=device)
+            t0 = time.perf_counter()
+            summary = fn(ctx) or {}
+            result = StageResult(stage.name, "ran", time.perf_counter() - t0, summary)
         else:
-            ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force)
+            ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force, device=device)
             t0 = time.perf_counter()
             with store.writer():
                 manifest_path(store, stage.name).unlink(missing_ok=True)
@@ -208,10 +262,13 @@ def compose(
                 seconds = time.perf_counter() - t0
                 manifest = {
                     "stage": stage.name, "hash": digest, "inputs": inputs, "version": __version__,
-                    "sections": list(stage.sections), "seconds": round(seconds, 3), "summary": summary,
+                    "sections": list(stage.sections), "seconds": round(seconds, 3), "world_size": world,
+                    "summary": summary,
                 }
                 _atomic_write(manifest_path(store, stage.name), json.dumps(manifest, indent=2, default=str))
             result = StageResult(stage.name, "ran", seconds, summary)
+        if world > 1:
+            distributed.barrier()  # rank 0's outputs are written before any process reads them
         results.append(result)
         if on_stage:
             on_stage(result)

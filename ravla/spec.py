@@ -15,8 +15,10 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, ValidationError, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, ValidationError, field_validator,
+                      model_validator)
 
+from ravla.device import check_name
 from ravla.errors import RavlaError
 from ravla.registry import PluginSpec, first_error, registry
 
@@ -161,6 +163,12 @@ class EvaluateSpec(Section):
 class Spec(Section):
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     seed: int = 0
+    # where every stage computes: auto (CUDA when present, else CPU) | cpu | cuda | cuda:N | mps;
+    # not part of any stage's hash (the numbers are the same model's), `-o device=cpu` overrides
+    device: str = "auto"
+    # autocast dtype of the forward passes (weights stay fp32); part of the training stages' hashes
+    # when not fp32, since it changes what they learn
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
     store: Plugin
     embodiment: Plugin
     tasks: TasksSpec = Field(default_factory=TasksSpec)
@@ -177,6 +185,11 @@ class Spec(Section):
     fit_retriever: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=1000, batch_size=256, lr=1e-4))
     fit_policy: FitPolicySpec = Field(default_factory=lambda: FitPolicySpec(steps=2000, lr=1e-4))
     evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        return check_name(v)
 
     @model_validator(mode="after")
     def _consistent(self) -> "Spec":

@@ -89,14 +89,15 @@ class TinyBackbone(Backbone):
             raise RavlaError(f"observation lacks camera(s) {', '.join(missing)}; has {', '.join(images) or 'none'}")
         patches = []
         for c, cam in enumerate(self.cameras):
-            x = torch.as_tensor(images[cam]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
+            x = torch.as_tensor(images[cam], device=self.cam_emb.device).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
             x = F.interpolate(x, size=(o.resize, o.resize), mode="bilinear", align_corners=False, antialias=True)
             f = F.adaptive_avg_pool2d(self.stem(x * 2.0 - 1.0), o.grid)  # (B, E, g, g)
             patches.append(f.flatten(2).transpose(1, 2) + self.patch_pos + self.cam_emb[c])  # (B, g², E)
         img = torch.cat(patches, dim=1)  # (B, cams·g², E)
         text, tmask = self._text(list(instructions))
+        text, tmask = text.to(img.device), tmask.to(img.device)
         txt = self.text_proj(text.to(img.dtype)) + self.text_pos  # (B, text_tokens, E)
-        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.bool), tmask], dim=1)
+        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.bool, device=img.device), tmask], dim=1)
         tokens = torch.cat([img, txt], dim=1) * mask[..., None]
         return TokenBatch(tokens, mask, self._is_text)
 

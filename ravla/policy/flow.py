@@ -9,13 +9,17 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ravla.distributed import Shard
+
 NOISE_S = 0.999  # GR00T N1.5's ``noise_s``
 
 
-def sample_time(n: int, alpha: float, beta: float, generator: torch.Generator | None = None) -> Tensor:
-    """(n,) flow times in [0, 1)."""
+def sample_time(n: int, alpha: float, beta: float, generator: torch.Generator | None = None,
+                rows: Shard | None = None) -> Tensor:
+    """(n,) flow times in [0, 1); with ``rows``, this process's rows of the global batch's draw."""
     # torch's Beta has no generator argument: draw it from two Gammas via the generator's uniforms
-    u = _beta(n, alpha, beta, generator)
+    u = _beta(rows.total if rows is not None else n, alpha, beta, generator)
+    u = rows.take(u) if rows is not None else u
     return ((NOISE_S - u) / NOISE_S).clamp(0.0, 1.0)
 
 

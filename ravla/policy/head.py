@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from ravla.backbones.base import feature_mask
+from ravla.distributed import Shard
 from ravla.grounding.base import Grounding, Memory, SegmentMemory
 from ravla.policy.context import Context
 from ravla.policy.dit import KV, DiT
@@ -31,7 +32,7 @@ from ravla.spec import HeadSpec, PriorSpec
 def timestep_embedding(k: Tensor, dim: int) -> Tensor:
     """k (B,) in [0, 1] → (B, dim) sinusoidal features of 1000·k (GR00T's 1000 time buckets)."""
     half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=k.device) / half)
     a = 1000.0 * k.float()[:, None] * freqs[None]
     return torch.cat([torch.cos(a), torch.sin(a)], dim=-1)
 
@@ -111,13 +112,16 @@ class ActionHead(nn.Module):
         return torch.where(n > 0, mean, held)
 
     def initial(self, batch: int, ctx: Context | None, grounding: Grounding, prior: PriorSpec | None = None, *,
-                train: bool, generator: torch.Generator | None = None) -> Tensor:
+                train: bool, generator: torch.Generator | None = None, rows: Shard | None = None) -> Tensor:
         """A^(0) (B, h, A): retrieved mean (+ prior.noise·ε in training) or ε ~ N(0, I).
 
-        prior None: the grounding's default (retrieved-mean for pairwise, N(0, I) otherwise)."""
+        prior None: the grounding's default (retrieved-mean for pairwise, N(0, I) otherwise).
+        ε is drawn on the CPU generator (the same numbers on every device); with ``rows``, as this
+        process's rows of the global batch's draw (torchrun)."""
         prior = prior or PriorSpec(kind=grounding.default_prior)
-        shape = (batch, self.horizon, self.action_dim)
+        shape = (rows.total if rows is not None else batch, self.horizon, self.action_dim)
         eps = torch.randn(shape, generator=generator)
+        eps = (rows.take(eps) if rows is not None else eps).to(self.action_pos.device)
         use_mean = prior.kind == "retrieved-mean" and grounding.uses_context
         mean = self.prior_mean(ctx) if use_mean else None
         if mean is None:
@@ -132,7 +136,7 @@ class ActionHead(nn.Module):
         """An action chunk in normalised units (B, h, A). ``trajectory`` collects A^(0), …, A^(1)."""
         B = features.shape[0]
         if not grounding.needs_head:  # replay: the retrieved chunk as it is
-            return grounding.output(torch.zeros(B, self.horizon, self.action_dim), ctx)
+            return grounding.output(torch.zeros(B, self.horizon, self.action_dim, device=features.device), ctx)
         steps = steps or self.spec.denoising_steps
         cache = self.memory_cache(features, mask, ctx, grounding)  # K/V once for all steps
         x = self.initial(B, ctx, grounding, prior, train=False, generator=generator)
@@ -140,7 +144,7 @@ class ActionHead(nn.Module):
             trajectory.append(x.clone())
         dk = 1.0 / steps
         for i in range(steps):
-            k = torch.full((B,), i * dk)
+            k = torch.full((B,), i * dk, device=x.device)
             x = x + dk * velocity_scale * self.velocity(x, k, state, cache)
             if trajectory is not None:
                 trajectory.append(x.clone())

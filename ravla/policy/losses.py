@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ravla.distributed import Shard
 from ravla.grounding.base import Grounding
 from ravla.policy.context import Context
 from ravla.policy.flow import interpolate, sample_time
@@ -26,10 +27,14 @@ from ravla.policy.head import ActionHead, unblend_target
 from ravla.spec import AdherenceSpec, PriorSpec
 
 
-def flow_mse(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
-    """pred, target (B, h, A), mask (B, h) bool → scalar mean over valid steps and dimensions."""
+def flow_mse(pred: Tensor, target: Tensor, mask: Tensor, shard: Shard | None = None) -> Tensor:
+    """pred, target (B, h, A), mask (B, h) bool → scalar mean over valid steps and dimensions
+    (of the global batch, when ``shard`` is this process's part of one)."""
     w = mask.to(pred.dtype)[..., None]
-    return ((pred - target) ** 2 * w).sum() / (w.sum() * pred.shape[-1]).clamp_min(1.0)
+    num, den = ((pred - target) ** 2 * w).sum(), w.sum() * pred.shape[-1]
+    if shard is not None:
+        num, den = shard.sum(num), shard.sum(den)
+    return num / den.clamp_min(1.0)
 
 
 def adherence_loss(l_rel: Tensor, l_irrel: Tensor, margin: float) -> Tensor:
@@ -53,19 +58,24 @@ class Batch:
 
 def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context | None,
               rand_ctx: Context | None = None, adherence: AdherenceSpec | None = None,
-              generator: torch.Generator | None = None, prior: PriorSpec | None = None) -> dict[str, Tensor]:
-    """{"loss", "rel", and with adherence "irrel", "adhere", "hinge"}; ``loss`` is what to minimise."""
+              generator: torch.Generator | None = None, prior: PriorSpec | None = None,
+              shard: Shard | None = None) -> dict[str, Tensor]:
+    """{"loss", "rel", and with adherence "irrel", "adhere", "hinge"}; ``loss`` is what to minimise.
+
+    ``shard``: the batch is this process's rows of a global batch (torchrun); random draws and
+    the losses are then those of the global batch (``ravla.distributed``)."""
     B = batch.actions.shape[0]
     target = unblend_target(batch.actions, ctx, grounding)
-    a0 = head.initial(B, ctx, grounding, prior, train=True, generator=generator)
-    k = sample_time(B, head.spec.beta_alpha, head.spec.beta_beta, generator)
+    rows = {"rows": shard} if shard is not None and shard.world > 1 else {}  # a head of one process need not take it
+    a0 = head.initial(B, ctx, grounding, prior, train=True, generator=generator, **rows)
+    k = sample_time(B, head.spec.beta_alpha, head.spec.beta_beta, generator, **rows).to(target.device)
     x = interpolate(a0, target, k)
     flow = target - a0  # F = A − A^(0)
     use_adhere = adherence is not None and rand_ctx is not None and grounding.uses_context
     if not use_adhere:
         pred = head(x, k, batch.state, batch.features, batch.mask, ctx, grounding)
-        rel = flow_mse(pred, flow, batch.action_mask)
-        return {"loss": rel, "rel": rel.detach(), **_executed(pred, flow, batch.action_mask, ctx, grounding)}
+        rel = flow_mse(pred, flow, batch.action_mask, shard)
+        return {"loss": rel, "rel": rel.detach(), **_executed(pred, flow, batch.action_mask, ctx, grounding, shard)}
     # one forward for both contexts: A^(k), k and F are shared, and so is H_t unless the context
     # reaches the backbone (then the batch carries H_t under the random context too)
     f_irrel = batch.features if batch.features_irrel is None else batch.features_irrel
@@ -73,18 +83,19 @@ def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context
     pred = head(torch.cat([x, x]), torch.cat([k, k]), torch.cat([batch.state, batch.state]),
                 torch.cat([batch.features, f_irrel]), torch.cat([batch.mask, m_irrel]),
                 ctx.cat(rand_ctx), grounding)
-    rel = flow_mse(pred[:B], flow, batch.action_mask)
-    irrel = flow_mse(pred[B:], flow, batch.action_mask)
+    rel = flow_mse(pred[:B], flow, batch.action_mask, shard)
+    irrel = flow_mse(pred[B:], flow, batch.action_mask, shard)
     adhere = adherence_loss(rel, irrel, adherence.margin)
     return {"loss": rel + adherence.weight * adhere, "rel": rel.detach(), "irrel": irrel.detach(),
             "adhere": adhere.detach(), "hinge": (adhere > 0).float().detach(),
-            **_executed(pred[:B], flow, batch.action_mask, ctx, grounding)}
+            **_executed(pred[:B], flow, batch.action_mask, ctx, grounding, shard)}
 
 
-def _executed(pred: Tensor, flow: Tensor, mask: Tensor, ctx: Context | None, grounding: Grounding) -> dict[str, Tensor]:
+def _executed(pred: Tensor, flow: Tensor, mask: Tensor, ctx: Context | None, grounding: Grounding,
+              shard: Shard | None = None) -> dict[str, Tensor]:
     """For a blending scheme (RICL): the error of the *executed* chunk's flow, (1 − w)·(F̂ − F), whose
     scale does not depend on w; π's own error is amplified by 1 / (1 − w) in the rearranged target."""
     w = grounding.weight(ctx)
     if w is None:
         return {}
-    return {"executed": flow_mse((1 - w) * pred.detach(), (1 - w) * flow, mask)}
+    return {"executed": flow_mse((1 - w) * pred.detach(), (1 - w) * flow, mask, shard)}

@@ -50,7 +50,7 @@ class PromptEncoder(nn.Module):
         if ctx.tokens is None or ctx.token_mask is None:
             raise ValueError("this context carries no backbone input tokens (ContextTable.attach_tokens)")
         B, K, N, E = ctx.tokens.shape
-        rank = self.rank(rank_code(K, E))[None, :, None]  # (1, K, 1, E)
+        rank = self.rank(rank_code(K, E).to(self.kind.device))[None, :, None]  # (1, K, 1, E)
         obs = ctx.tokens + self.kind[0] + rank  # (B, K, N, E)
         s = (self.state(ctx.states) + self.kind[1])[:, :, None] + rank  # (B, K, 1, E)
         a = self.action(ctx.chunks) + self.step + self.kind[2] + rank  # (B, K, h, E)
@@ -62,7 +62,7 @@ class PromptEncoder(nn.Module):
         """The query's tokens (B, N, E) followed by the retrieved segments': TokenBatch (B, N + K·(N+1+h), E)."""
         tokens, mask = self.segments(ctx)
         K, h = ctx.k, ctx.chunks.shape[2]
-        seg_text = torch.cat([query.is_text, torch.zeros(1 + h, dtype=torch.bool)])
+        seg_text = torch.cat([query.is_text, torch.zeros(1 + h, dtype=torch.bool, device=query.is_text.device)])
         is_text = torch.cat([query.is_text, seg_text.repeat(K)])
         return TokenBatch(torch.cat([query.tokens, tokens.to(query.tokens.dtype)], dim=1),
                           torch.cat([query.mask, mask], dim=1), is_text)

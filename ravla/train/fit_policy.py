@@ -43,8 +43,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from ravla import distributed
 from ravla.backbones.base import TokenBatch, feature_mask
 from ravla.compose import StageContext, read_manifest
+from ravla.device import to as to_device
+from ravla.distributed import Shard
 from ravla.data.normalize import check_stats
 from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
@@ -58,7 +61,7 @@ from ravla.registry import PluginSpec, registry
 from ravla.spec import HeadSpec, MethodSpec
 from ravla.train.encode import load_backbone, load_split
 from ravla.train.fit_retriever import buffer_name, method_retriever
-from ravla.train.loop import train
+from ravla.train.loop import Step, train
 from ravla.version import __version__
 
 log = logging.getLogger(__name__)
@@ -223,8 +226,10 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     buf = store.read_buffer(buffer_name("train", rid))
     ctx.check_no_leak(set(np.unique(buf.task.astype(str)).tolist()))
     digest = method_fit_hash(ctx, method, rid, buf)
-    kept = kept_checkpoint(ctx, method, digest)
-    if kept is not None:
+    kept = kept_checkpoint(ctx, method, digest) if ctx.main else None
+    if distributed.broadcast(kept is not None):  # every process keeps (or trains) the same methods
+        if not ctx.main:
+            return {}
         checkpoint.save(ctx.dir / f"{method.name}.pt", {**kept, "method": spec.resolved()["methods"][index],
                                                          "spec_hash": checkpoint.spec_hash(spec)})
         return {**kept.get("summary", {}), "kept": kept["method"]["name"]}
@@ -244,6 +249,8 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     else:
         summary, prompt = train_method(ctx, method, index, grounding, head, table, rid, norm_s, norm_a, out)
     out.update(summary)
+    if not ctx.main:
+        return out
     resolved = spec.resolved()["methods"][index]
     checkpoint.save(ctx.dir / f"{method.name}.pt", {
         "method": resolved, "grounding": method.grounding.dump(), "head": head_ckpt["head"], "dims": head_ckpt["dims"],
@@ -261,7 +268,7 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
                  table: ContextTable, rid: str, norm_s: Normalizer, norm_a: Normalizer, out: dict[str, Any]
                  ) -> tuple[dict[str, Any], PromptEncoder | None]:
     """Train one method's head (and prompt encoder); returns its summary and the encoder."""
-    spec = ctx.spec
+    spec, dev = ctx.spec, ctx.device
     backbone = prompt = is_text = None
     if grounding.conditions_backbone:
         split = load_split(ctx.stage_dir("encode") / "train")
@@ -269,7 +276,9 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
         is_text = torch.from_numpy(np.asarray(split["is_text"]))
         backbone, _ = load_backbone(ctx)
         backbone.eval().requires_grad_(False)  # frozen after pretrain, as for every method
-        prompt = PromptEncoder(backbone.token_dim, head.state_dim, head.action_dim, head.horizon)
+        prompt = PromptEncoder(backbone.token_dim, head.state_dim, head.action_dim, head.horizon).to(dev)
+        backbone.to(dev)
+        is_text = is_text.to(dev)
     samples = segment_samples(table) if spec.fit_policy.samples == "segment-starts" else \
         frame_samples(ctx, rid, norm_s, norm_a)
     k = max(grounding.k, 1)
@@ -288,25 +297,30 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
 
     def features(rows: np.ndarray, c: Any) -> tuple[torch.Tensor, torch.Tensor]:
         if prompt is None:
-            f = samples.features[rows]
+            f = samples.features[rows].to(dev)
             return f, feature_mask(f)
-        query = TokenBatch(samples.tokens[rows], samples.token_mask[rows], is_text)
+        query = TokenBatch(samples.tokens[rows].to(dev), samples.token_mask[rows].to(dev), is_text)
         return backbone.features(prompt(query, c))
 
-    def step(rows: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
-        c = table.gather(ids[rows], samples.keys[rows])
-        rc = table.gather(random_other(table.episode, samples.episode[rows], k, rng), samples.keys[rows]) \
-            if method.adherence else None
+    def step(batch_ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
+        rows = shard.take(batch_ids)  # this process's samples (all of them in one process)
+        c = to_device(table.gather(ids[rows], samples.keys[rows]), dev)
+        rc = None
+        if method.adherence:  # drawn for the whole batch, as in one process, then this process's rows
+            other = shard.take(random_other(table.episode, samples.episode[batch_ids], k, rng))
+            rc = to_device(table.gather(other, samples.keys[rows]), dev)
         f, m = features(rows, c)
         fi, mi = features(rows, rc) if (rc is not None and prompt is not None) else (None, None)
-        batch = Batch(f, m, samples.states[rows], samples.chunks[rows], samples.mask[rows], fi, mi)
-        return head_loss(head, grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior)
+        batch = to_device(Batch(f, m, samples.states[rows], samples.chunks[rows], samples.mask[rows], fi, mi), dev)
+        return head_loss(head, grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior,
+                         shard=shard)
 
-    head.train()
-    params = list(head.parameters()) + (list(prompt.parameters()) if prompt is not None else [])
-    summary = train(params, spec.fit_policy, len(samples), step, seed=spec.seed + index,
-                    progress=ctx.progress, desc=f"fit-policy {method.name}")
-    head.eval()
+    head.to(dev).train()
+    summary = train(Step(step, head=head, prompt=prompt), spec.fit_policy, len(samples), seed=spec.seed + index,
+                    progress=ctx.progress, desc=f"fit-policy {method.name}", device=dev, precision=spec.precision)
+    head.cpu().eval()  # checkpoints are written from the CPU; they load onto any device
+    if prompt is not None:
+        prompt.cpu()
     return summary, prompt
 
 

@@ -28,16 +28,19 @@ from typing import Any
 import numpy as np
 import torch
 
+from ravla import distributed
 from ravla.backbones.base import TokenBatch
 from ravla.compose import StageContext, read_manifest
 from ravla.data.dtw import aligned_pairs
+from ravla.device import to as to_device
+from ravla.distributed import Shard
 from ravla.policy import checkpoint
 from ravla.registry import PluginSpec, registry
 from ravla.retrievers.alignment import alignment_accuracy, info_nce
 from ravla.spec import MethodSpec, Spec
 from ravla.store.base import BufferData
 from ravla.train.encode import load_split
-from ravla.train.loop import train
+from ravla.train.loop import Step, train
 from ravla.train.segments import episode_actions
 
 log = logging.getLogger(__name__)
@@ -165,13 +168,17 @@ def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarra
 
 
 def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.ndarray, spec: Any, *, seed: int,
-        progress: Any = None) -> dict[str, Any]:
-    """Train a retriever with InfoNCE on positive pairs (P, 2) of rows of ``split``."""
+        progress: Any = None, device: torch.device | None = None, precision: str = "fp32") -> dict[str, Any]:
+    """Train a retriever with InfoNCE on positive pairs (P, 2) of rows of ``split``.
+
+    Under torchrun each process embeds its share of the batch's pairs and InfoNCE sees every
+    process's embeddings (``Shard.gather``), so the negatives are the whole batch's, as in one process."""
     tau = float(getattr(retriever.options, "tau", 0.01))
     cameras = getattr(retriever, "cameras", [])
-    retriever.train()
+    dev = device or torch.device("cpu")
+    retriever.to(dev).train()
 
-    def step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         # a segment twice in one batch would be its own negative: keep each segment once
         seen: set[int] = set()
         keep = []
@@ -180,15 +187,16 @@ def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.n
             if a not in seen and b not in seen and a != b:
                 seen.update((a, b))
                 keep.append((a, b))
-        p = np.asarray(keep, dtype=np.int64)
+        mine = shard.sub(len(keep))  # the kept pairs, split over the processes
+        p = mine.take(np.asarray(keep, dtype=np.int64))
         rows = np.concatenate([p[:, 0], p[:, 1]])
         imgs = images_of(episodes, split, rows, cameras) if retriever.needs_images else None
-        z = retriever.embed(tokens_of(split, rows), imgs)
-        return {"loss": info_nce(z[: len(p)], z[len(p):], tau)}
+        z = retriever.embed(to_device(tokens_of(split, rows), dev), to_device(imgs, dev))
+        return {"loss": info_nce(mine.gather(z[: len(p)]), mine.gather(z[len(p):]), tau)}
 
-    summary = train(retriever.parameters(), spec, len(pairs), step, seed=seed, progress=progress,
-                    desc="fit-retriever")
-    retriever.eval()
+    summary = train(Step(step, retriever=retriever), spec, len(pairs), seed=seed, progress=progress,
+                    desc="fit-retriever", device=dev, precision=precision)
+    retriever.cpu().eval()  # keys are embedded, and the checkpoint written, from the CPU
     return summary
 
 
@@ -219,8 +227,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     splits = ["train"] + (["context"] if context_split is not None else [])
     for rid, rs in retrievers(spec).items():
         digest = fit_hash(spec, rs, encode_hash)
-        kept = _reusable(ctx, rid, digest, splits)
-        if kept is not None:
+        kept = _reusable(ctx, rid, digest, splits) if ctx.main else None
+        if distributed.broadcast(kept is not None):  # every process skips (or trains) the same retrievers
             summary[rid] = kept
             continue
         retriever = registry().build("retrievers", rs, token_dim=token_dim, cameras=cameras)
@@ -233,7 +241,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
             info["alignment_untrained"] = held_out_alignment(retriever, eps, context_split, cameras)
             if len(pairs):
                 info.update(fit(retriever, eps, train_split, pairs, spec.fit_retriever, seed=spec.seed,
-                                progress=ctx.progress))
+                                progress=ctx.progress, device=ctx.device, precision=spec.precision))
+        if not ctx.main:  # rank 0 alone embeds the buffers and writes them
+            continue
         attrs = {"retriever": rs.dump(), "retriever_id": rid, "spec_hash": checkpoint.spec_hash(spec),
                  "normalization": store.manifest().get("normalization"), "segments": spec.segments.model_dump()}
         for split_name, split in (("train", train_split), ("context", context_split)):

@@ -1,4 +1,12 @@
-"""The optimisation loop the training stages share: AdamW, gradient clipping, seeded batches."""
+"""The optimisation loop the training stages share: AdamW, gradient clipping, seeded batches.
+
+A stage hands :func:`train` its step as a small module (:class:`Step`): its submodules are what is
+trained, its ``forward(ids, generator, shard)`` returns the losses of one batch. Under torchrun the
+loop wraps that module in DistributedDataParallel, so the forward goes through the wrapper and DDP
+averages the gradients; every process draws the same global batch ids and gets its ``shard`` of
+them (``ravla.distributed``). The forward runs under autocast for ``precision`` bf16 / fp16 on
+fp32 weights; fp16 on CUDA scales the loss.
+"""
 
 from __future__ import annotations
 
@@ -8,24 +16,61 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
+from ravla import distributed
+from ravla.device import autocast, grad_scaler
+from ravla.distributed import Shard
 from ravla.spec import TrainSpec
 
 log = logging.getLogger(__name__)
 
+StepFn = Callable[[np.ndarray, torch.Generator, Shard], dict[str, Tensor]]
 
-def train(params: Iterable[torch.nn.Parameter], spec: TrainSpec, n_samples: int,
-          step: Callable[[np.ndarray, torch.Generator], dict[str, Tensor]], *, seed: int, progress: Any = None,
-          desc: str = "train") -> dict[str, Any]:
-    """Run ``spec.steps`` steps; ``step(batch_ids, generator)`` returns losses with a ``"loss"`` to minimise.
+
+class Step(nn.Module):
+    """A stage's training step as a module: ``Step(fn, head=head, ...)`` trains the named modules'
+    parameters (those that require grad); ``forward(ids, gen, shard)`` is ``fn(ids, gen, shard)``."""
+
+    def __init__(self, fn: StepFn, **modules: nn.Module):
+        super().__init__()
+        self.fn = fn
+        for name, m in modules.items():
+            if m is not None:
+                self.add_module(name, m)
+
+    def forward(self, ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, Tensor]:
+        return self.fn(ids, gen, shard)
+
+
+def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples: int,
+          step: Callable[[np.ndarray, torch.Generator], dict[str, Tensor]] | None = None, *, seed: int,
+          progress: Any = None, desc: str = "train", device: torch.device | None = None,
+          precision: str = "fp32") -> dict[str, Any]:
+    """Run ``spec.steps`` steps of ``model`` (a :class:`Step`); its forward returns losses with a
+    ``"loss"`` to minimise. (``train(params, spec, n, step)`` with ``step(ids, gen)`` is the same in
+    one process.)
 
     Returns a summary: first / last loss (mean of the first and last 10 % of the steps), the
     last value of every other entry, and ``curve``: every entry averaged over windows of
     ``spec.log_every`` steps (10 when the spec has no such field), one point per window.
     """
-    params = [p for p in params if p.requires_grad]
+    if not isinstance(model, nn.Module):
+        if distributed.world_size() > 1:
+            raise TypeError("train(params, ..., step) runs in one process; hand train a Step module under torchrun")
+        plain = step
+        model = Step(lambda ids, gen, shard: plain(ids, gen), params=nn.ParameterList(list(model)))
+    device = device or torch.device("cpu")
+    params = [p for p in model.parameters() if p.requires_grad]
+    world = distributed.world_size()
+    forward: nn.Module = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        forward = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                          find_unused_parameters=True)
     opt = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
+    scaler = grad_scaler(device, precision)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     history: list[dict[str, float]] = []
@@ -33,11 +78,20 @@ def train(params: Iterable[torch.nn.Parameter], spec: TrainSpec, n_samples: int,
     it = progress(steps, total=spec.steps, desc=desc) if progress else steps
     for i in it:
         ids = rng.choice(n_samples, size=min(spec.batch_size, n_samples), replace=False)
-        out = step(ids, gen)
+        shard = Shard.of(len(ids)) if world > 1 else Shard(0, len(ids), len(ids))
+        with autocast(device, precision):
+            out = forward(ids, gen, shard)
         opt.zero_grad(set_to_none=True)
-        out["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(params, spec.grad_clip)
-        opt.step()
+        if scaler is None:
+            out["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(params, spec.grad_clip)
+            opt.step()
+        else:
+            scaler.scale(out["loss"]).backward()
+            scaler.unscale_(opt)
+            torch.nn.utils.clip_grad_norm_(params, spec.grad_clip)
+            scaler.step(opt)
+            scaler.update()
         history.append({k: float(v.detach()) for k, v in out.items()})
         if i % max(1, spec.steps // 10) == 0:
             log.info("%s step %d/%d: %s", desc, i, spec.steps,
@@ -54,6 +108,8 @@ def train(params: Iterable[torch.nn.Parameter], spec: TrainSpec, n_samples: int,
     if "hinge" in history[-1]:
         summary["hinge_share"] = float(np.mean([h["hinge"] for h in history]))
     summary["curve"] = curve(history, int(getattr(spec, "log_every", 10)))
+    if world > 1:
+        summary["world_size"] = world
     return summary
 
 

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 
 from ravla.compose import StageContext
+from ravla.device import to as to_device
+from ravla.distributed import Shard
 from ravla.errors import RavlaError
 from ravla.grounding.none import NoGrounding
 from ravla.policy import checkpoint
@@ -23,7 +25,7 @@ from ravla.policy.head import ActionHead
 from ravla.policy.losses import Batch, head_loss
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.registry import registry
-from ravla.train.loop import train
+from ravla.train.loop import Step, train
 from ravla.train.segments import read_images, segments_of
 
 log = logging.getLogger(__name__)
@@ -64,16 +66,22 @@ def run(ctx: StageContext) -> dict[str, Any]:
     head = ActionHead(spec.head, feature_dim=backbone.feature_dim, state_dim=seg.states.shape[1],
                       action_dim=seg.chunks.shape[2])
     grounding = NoGrounding()
-    backbone.train(), head.train()
+    dev = ctx.device
+    backbone.to(dev).train(), head.to(dev).train()
 
-    def step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
-        imgs = {c: images[c][ids] for c in seg.cameras} if images is not None else read_images(eps, seg, ids)
-        _, h, m = backbone({c: torch.from_numpy(a) for c, a in imgs.items()}, [seg.instruction[i] for i in ids])
-        batch = Batch(h, m, states[ids], chunks[ids], masks[ids])
-        return head_loss(head, grounding, batch, None, generator=gen)
+    def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
+        own = shard.take(ids)  # this process's rows of the batch (all of them in one process)
+        imgs = {c: images[c][own] for c in seg.cameras} if images is not None else read_images(eps, seg, own)
+        _, h, m = backbone({c: torch.from_numpy(a).to(dev) for c, a in imgs.items()},
+                           [seg.instruction[i] for i in own])
+        batch = to_device(Batch(h, m, states[own], chunks[own], masks[own]), dev)
+        return head_loss(head, grounding, batch, None, generator=gen, shard=shard)
 
-    summary = train(list(backbone.parameters()) + list(head.parameters()), spec.pretrain, len(seg), step,
-                    seed=spec.seed, progress=ctx.progress, desc="pretrain")
+    summary = train(Step(step, backbone=backbone, head=head), spec.pretrain, len(seg), seed=spec.seed,
+                    progress=ctx.progress, desc="pretrain", device=dev, precision=spec.precision)
+    backbone.cpu(), head.cpu()  # checkpoints are written from the CPU; they load onto any device
+    if not ctx.main:
+        return summary
     common = {"normalization": stats, "spec_hash": checkpoint.spec_hash(spec),
               "stage_hash": spec.section_hash("seed", "embodiment", "segments", "backbone", "head", "pretrain"),
               "embodiment": emb.dump()}

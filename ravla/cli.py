@@ -119,6 +119,12 @@ def compose(
             err.print(f"  {r.name:<14} {mark} {r.seconds:8.1f}s")
 
         results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
+    from ravla import distributed
+
+    main = distributed.is_main()
+    distributed.close()
+    if not main:  # under torchrun rank 0 alone reports
+        return
     table = Table(title=f"ravla compose {s.name}")
     for col in ("stage", "status", "seconds", "summary"):
         table.add_column(col)

@@ -270,7 +270,7 @@ def compose(
         if world > 1:
             distributed.barrier()  # rank 0's outputs are written before any process reads them
         results.append(result)
-        if on_stage:
+        if on_stage and main:
             on_stage(result)
         if stage.name == last:
             break

@@ -65,6 +65,12 @@ def local_device(device: torch.device) -> torch.device:
     return device
 
 
+def close() -> None:
+    """Leave the process group (at the end of a torchrun command)."""
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def barrier() -> None:
     if world_size() > 1:
         dist.barrier()

@@ -102,14 +102,16 @@ def method_k(method: Any) -> int:
     return int(getattr(g.options, "k", 1) or 1)
 
 
-def load_method(store_path: str | None, method: str, embodiment: Embodiment, *, store: Any = None) -> Policy:
-    """A trained method's policy, adapted to the evaluation protocol (picklable as a partial)."""
+def load_method(store_path: str | None, method: str, embodiment: Embodiment, *, store: Any = None,
+                device: str = "cpu", precision: str = "fp32") -> Policy:
+    """A trained method's policy, adapted to the evaluation protocol (picklable as a partial);
+    ``device`` / ``precision``: the spec's (the device resolved)."""
     from ravla.evaluate.adapter import adapt
     from ravla.policy.load import load_policy
     from ravla.store import open_store
 
     store = store if store is not None else open_store(store_path)
-    return adapt(load_policy(store, method))
+    return adapt(load_policy(store, method, device=device, precision=precision))
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -127,9 +129,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     if ev.expert_reference:
         entries.append(("expert", ExpertPolicy, {"kind": "expert", "k": None}))
     for m in spec.methods:
-        factory = partial(load_method, str(store_path) if store_path else None, m.name)
+        where = {"device": str(ctx.device), "precision": spec.precision}
+        factory = partial(load_method, str(store_path) if store_path else None, m.name, **where)
         if store_path is None:
-            factory = partial(load_method, None, m.name, store=ctx.store)
+            factory = partial(load_method, None, m.name, store=ctx.store, **where)
         # a scheme with no head (replay) is a reference row, like the expert: not a learned method
         reference = not getattr(registry().get("grounding", m.grounding.kind), "needs_head", True)
         entries.append((m.name, factory, {"kind": "method", "grounding": m.grounding.dump(),

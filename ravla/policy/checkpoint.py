@@ -31,11 +31,11 @@ def save(path: Path, payload: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def load(path: Path) -> dict[str, Any]:
+def load(path: Path, map_location: Any = "cpu") -> dict[str, Any]:
     if not path.is_file():
         raise RavlaError("checkpoint not found (run ravla compose first)", where=str(path))
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as exc:  # a torn or foreign file
         raise RavlaError(f"unreadable checkpoint ({type(exc).__name__})", where=str(path)) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:

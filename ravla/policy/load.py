@@ -22,18 +22,25 @@ from ravla.train.fit_retriever import buffer_name
 
 def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: list[str] | None = None,
                 index: dict[str, Any] | None = None, steps: int | None = None, seed: int = 0,
-                threads: int | None = None) -> Policy:
+                threads: int | None = None, device: str | Any = "auto", precision: str = "fp32") -> Policy:
     """The policy of ``method``, retrieving from ``buffer`` (``context``: the held-out tasks' demos).
 
     buffer: split name (``context``/``train``; the method's retriever picks the stored buffer) or
     a stored buffer's exact name. tasks: keep only these tasks' segments. index: ``{kind, ...}``
     overriding the spec's index. steps: denoising steps (default: the head's, 4).
-    The store's normalisation statistics must equal the checkpoint's (else RavlaError).
+    device: where the models run (``auto``: CUDA when present, else the CPU; a torch.device or a
+    name as the spec's ``device``); checkpoints load straight onto it. precision: the autocast
+    dtype of inference (fp32, bf16, fp16). The store's normalisation statistics must equal the
+    checkpoint's (else RavlaError).
     """
     import torch
 
     from ravla.store import open_store
 
+    from ravla.device import check_precision, resolve
+
+    dev = device if isinstance(device, torch.device) else resolve(str(device))
+    check_precision(precision, dev)
     store = open_store(store)
     if threads:
         torch.set_num_threads(threads)
@@ -42,21 +49,22 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
         have = sorted(p.stem for p in store.stage_dir("fit-policy").glob("*.pt"))
         raise RavlaError(f"no trained method '{method}'; trained: {', '.join(have) or 'none (run fit-policy)'}",
                          where="method")
-    ckpt = checkpoint.load(path)
+    ckpt = checkpoint.load(path, map_location=dev)
     stats = read_stats(store.manifest())
     check_stats(ckpt["normalization"], stats, where=str(path))
-    bb_payload = checkpoint.load(store.stage_dir("pretrain") / "backbone.pt")
+    bb_payload = checkpoint.load(store.stage_dir("pretrain") / "backbone.pt", map_location=dev)
     check_stats(bb_payload["normalization"], stats, where="pretrain/backbone.pt")
     backbone = checkpoint.build_plugin(bb_payload, cameras=bb_payload["cameras"], image_size=tuple(bb_payload["image_size"]))
-    backbone.prepare()
+    backbone.to(dev).prepare()
     rid = ckpt["retriever_id"]
-    r_payload = checkpoint.load(store.stage_dir("fit-retriever") / f"{rid}.pt")
+    r_payload = checkpoint.load(store.stage_dir("fit-retriever") / f"{rid}.pt", map_location=dev)
     retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
     dims = ckpt["dims"]
     head = ActionHead(HeadSpec.model_validate(ckpt["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
                       action_dim=dims["action"])
     head.load_state_dict(ckpt["state"])
-    head.eval()
+    head.to(dev).eval()
+    retriever.to(dev)
     reg = registry()
     grounding = reg.build("grounding", reg.options("grounding", ckpt["grounding"], where=f"{method}.grounding"))
     grounding.load_state(ckpt.get("grounding_state") or {})
@@ -97,7 +105,7 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     if ckpt.get("prompt"):
         prompt = PromptEncoder(ckpt["prompt"]["token_dim"], head.state_dim, head.action_dim, head.horizon)
         prompt.load_state_dict(ckpt["prompt"]["state"])
-        prompt.eval()
+        prompt.to(dev).eval()
     emb = ckpt["embodiment"]
     meta = {
         "method": method, "grounding": ckpt["grounding"], "k": grounding.k if grounding.uses_context else 0,
@@ -110,7 +118,8 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     }
     return Policy(backbone=backbone, retriever=retriever, head=head, grounding=grounding, table=table, index=idx,
                   normalization=ckpt["normalization"], meta=meta, rows=rows, seed=seed, steps=steps,
-                  prior=mspec.prior, velocity_scale=mspec.velocity_scale, prompt=prompt)
+                  prior=mspec.prior, velocity_scale=mspec.velocity_scale, prompt=prompt,
+                  device=dev, precision=precision)
 
 
 def _method_spec(ckpt: dict[str, Any], method: str) -> MethodSpec:

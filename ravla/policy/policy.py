@@ -32,6 +32,8 @@ import numpy as np
 import torch
 
 from ravla.data.episode import Episode
+from ravla.device import autocast
+from ravla.device import to as to_device
 from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
 from ravla.policy.context import ContextTable
@@ -41,12 +43,17 @@ from ravla.policy.prompt import PromptEncoder, conditioned_features
 from ravla.spec import PriorSpec
 from ravla.store.base import BufferData
 
+CPU = torch.device("cpu")
+
 
 class Policy:
     def __init__(self, *, backbone: Any, retriever: Any, head: ActionHead, grounding: Grounding,
                  table: ContextTable | None, index: Any, normalization: dict[str, Any], meta: dict[str, Any],
                  rows: np.ndarray | None = None, seed: int = 0, steps: int | None = None,
-                 prior: PriorSpec | None = None, velocity_scale: float = 1.0, prompt: PromptEncoder | None = None):
+                 prior: PriorSpec | None = None, velocity_scale: float = 1.0, prompt: PromptEncoder | None = None,
+                 device: torch.device | None = None, precision: str = "fp32"):
+        # the models on ``device`` (load_policy puts them there); the buffer table and index stay on the CPU
+        self.device, self.precision = device or torch.device("cpu"), precision
         self.backbone, self.retriever, self.head, self.grounding = backbone, retriever, head, grounding
         self.prior = prior or PriorSpec(kind=grounding.default_prior)
         self.velocity_scale, self.prompt = velocity_scale, prompt
@@ -106,10 +113,13 @@ class Policy:
         with scratch.writer():
             scratch.episodes.append(episode)  # validated: keys, lengths, NaN/inf
         seg = segments_of(scratch.episodes, [0], self.head.horizon, int(self._meta.get("stride", 4)))
-        images = {c: torch.from_numpy(a) for c, a in read_images(scratch.episodes, seg, np.arange(len(seg))).items()}
-        tok, h, _ = self.backbone(images, seg.instruction)
-        tokens = (tok.tokens, tok.mask) if self.table.tokens is not None else (None, None)
-        z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (n, key_dim)
+        images = {c: torch.from_numpy(a).to(self.device)
+                  for c, a in read_images(scratch.episodes, seg, np.arange(len(seg))).items()}
+        with autocast(self.device, self.precision):
+            tok, h, _ = self.backbone(images, seg.instruction)
+            z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (n, key_dim)
+        tok, h, z = to_device(tok, CPU), h.float().cpu(), z.float().cpu()
+        tokens = (tok.tokens.float(), tok.mask) if self.table.tokens is not None else (None, None)
         n = len(seg)
         number = int(self.table.episode.max()) + 1 if len(self.table) else 0
         data = BufferData(keys=z.numpy().astype(np.float32), features=h.numpy().astype(np.float32), states=seg.states,
@@ -136,30 +146,15 @@ class Policy:
                 raise RavlaError(f"observation has no '{key}' (keys: {', '.join(obs)})", where="obs")
         if context is None and obs.get("context_ids") is not None:
             context = obs["context_ids"]
-        images = {c: torch.as_tensor(np.asarray(v))[None] for c, v in obs["images"].items()}
+        images = {c: torch.as_tensor(np.asarray(v))[None].to(self.device) for c, v in obs["images"].items()}
         state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)).reshape(1, -1)
         if state.shape[1] != self.head.state_dim:
             raise RavlaError(f"state has {state.shape[1]} dims, the policy expects {self.head.state_dim}",
                              where="obs.state")
-        tok = self.backbone.tokens(images, [str(obs["instruction"])])
-        ctx, local, scores = None, np.zeros((1, 0), np.int64), np.zeros((1, 0), np.float32)
-        t_ret = 0.0
-        if self.k:
-            t1 = time.perf_counter()
-            z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (1, key_dim)
-            if context is None:
-                scores, local = self.index.search(z.numpy(), self.k)
-            else:
-                local = self._local(context)[None]
-                safe = np.maximum(local, 0)
-                scores = np.where(local >= 0, (z @ self.table.keys[safe[0]].T).numpy(), -np.inf).astype(np.float32)
-            t_ret = time.perf_counter() - t1
-            ctx = self.table.gather(local, z)
-        h, m = self.condition(tok, ctx)
-        a = self.head.sample(h, m, self.norm_s(state), ctx, self.grounding, self.prior, steps=self.steps,
-                             velocity_scale=self.velocity_scale, generator=self._gen)
+        with autocast(self.device, self.precision):
+            a, ctx, local, scores, t_ret = self._chunk(images, state, str(obs["instruction"]), context)
         w = self.grounding.weight(ctx)
-        actions = self.norm_a.inverse(a)[0].numpy().astype(np.float32)  # (h, action_dim)
+        actions = self.norm_a.inverse(a.float().cpu())[0].numpy().astype(np.float32)  # (h, action_dim)
         valid = local[0] >= 0
         rows = np.where(valid, self.rows[np.maximum(local[0], 0)] if len(self.rows) else -1, -1).astype(np.int64)
         out: dict[str, Any] = {
@@ -176,3 +171,26 @@ class Policy:
             out["segment_episodes"] = np.where(valid, self.table.episode[safe], -1)
             out["segment_t"] = np.where(valid, self.table.t[safe], -1)
         return out
+
+    def _chunk(self, images: dict[str, torch.Tensor], state: torch.Tensor, instruction: str, context: Any) -> tuple:
+        """One chunk (normalised, on the device), its context, the local ids and scores, retrieval time."""
+        tok = self.backbone.tokens(images, [instruction])
+        ctx, local, scores = None, np.zeros((1, 0), np.int64), np.zeros((1, 0), np.float32)
+        t_ret = 0.0
+        if self.k:
+            t1 = time.perf_counter()
+            z = self.retriever.embed(tok, images if self.retriever.needs_images else None).float().cpu()  # (1, key_dim)
+            with torch.autocast("cpu", enabled=False):  # the search and the table are fp32, on the CPU
+                if context is None:
+                    scores, local = self.index.search(z.numpy(), self.k)
+                else:
+                    local = self._local(context)[None]
+                    safe = np.maximum(local, 0)
+                    scores = np.where(local >= 0, (z @ self.table.keys[safe[0]].T).numpy(), -np.inf).astype(np.float32)
+                ctx = self.table.gather(local, z)
+            t_ret = time.perf_counter() - t1
+            ctx = to_device(ctx, self.device)
+        h, m = self.condition(tok, ctx)
+        a = self.head.sample(h, m, self.norm_s(state).to(self.device), ctx, self.grounding, self.prior,
+                             steps=self.steps, velocity_scale=self.velocity_scale, generator=self._gen)
+        return a, ctx, local, scores, t_ret

@@ -24,20 +24,37 @@ log = logging.getLogger(__name__)
 
 TokenOpt = typer.Option(None, "--token", envvar="RAVLA_TOKEN", help="Shared secret; required off loopback.")
 ROBOTS = ("ur5e-rtde", "sim")
+OverrideOpt = typer.Option([], "-o", "--override",
+                           help="Override a spec field: -o device=cpu, -o precision=bf16 (a store directory "
+                                "takes only these two).")
 
 
-def _store_of(target: str) -> tuple[Any, Any]:
+def _store_of(target: str, overrides: list[str] = ()) -> tuple[Any, Any]:
     """(spec or None, store) from a spec YAML or a store directory."""
     from ravla.spec import load_spec
     from ravla.store import open_store
 
     if target.endswith((".yaml", ".yml")):
-        spec = load_spec(Path(target))
+        spec = load_spec(Path(target), overrides)
         store = open_store(spec)
     else:
         spec, store = None, open_store(Path(target))
     len(store.episodes)  # the cheap index check: a store whose index does not check out is refused here
     return spec, store
+
+
+def _device_of(spec: Any, overrides: list[str]) -> dict[str, str]:
+    """load_policy's device and precision: the spec's (overrides applied), else ``-o device=…`` /
+    ``-o precision=…`` over auto / fp32 for a store directory."""
+    if spec is not None:
+        return {"device": spec.device, "precision": spec.precision}
+    out_ = {"device": "auto", "precision": "fp32"}
+    for o in overrides:
+        key, _, value = o.partition("=")
+        if key.strip() not in out_:
+            raise RavlaError(f"a store directory takes only -o device=… and -o precision=…, not '{o}'", where="-o")
+        out_[key.strip()] = value.strip()
+    return out_
 
 
 def serve(
@@ -54,6 +71,7 @@ def serve(
                                               "store's mean."),
     max_demo_steps: int = typer.Option(2000, min=1, help="Longest add_demo episode (its encoding holds the "
                                                          "model thread)."),
+    override: list[str] = OverrideOpt,
 ) -> None:
     """Serve one composed policy over websockets: openpi's protocol, with ravla's requests as extensions."""
     from ravla.serve.server import PolicyServer, check_port, is_loopback
@@ -66,8 +84,8 @@ def serve(
         raise RavlaError("the token must be at least 8 characters", where="--token")
     from ravla.policy.load import load_policy
 
-    _, store = _store_of(spec_or_store)
-    policy = load_policy(store, method, buffer=buffer, threads=threads)
+    spec, store = _store_of(spec_or_store, override)
+    policy = load_policy(store, method, buffer=buffer, threads=threads, **_device_of(spec, override))
     server = PolicyServer(policy, host=host, port=port, token=token, warmup=True, max_sigma=max_sigma,
                           max_demo_steps=max_demo_steps,
                           max_request_bytes=None if max_request_mb is None else int(max_request_mb * 2**20))
@@ -90,6 +108,7 @@ def run(
     source: str = typer.Option("rollout", help="Source tag of the recorded episodes."),
     seed: int = typer.Option(0),
     ask: Optional[bool] = typer.Option(None, "--ask/--no-ask", help="Ask the operator for success (default on a tty)."),
+    override: list[str] = OverrideOpt,
 ) -> None:
     """Control loop robot → policy → robot, recording every episode into the store."""
     from ravla.embodiment import resolve_tasks
@@ -102,7 +121,7 @@ def run(
         raise RavlaError(f"unknown robot '{robot}'; robots: {', '.join(ROBOTS)}", where="--robot")
     if (server is None) == (method is None):
         raise RavlaError("give either --server ws://... or --method M (in-process)", where="--server")
-    s = load_spec(spec)
+    s = load_spec(spec, override)
     store = open_store(s)
     len(store.episodes)  # refuse a store whose index does not check out before anything moves
     reg = registry()
@@ -129,7 +148,7 @@ def run(
     else:
         from ravla.policy.load import load_policy
 
-        policy = load_policy(store, method)
+        policy = load_policy(store, method, **_device_of(s, override))
     check_compatible(policy.metadata(), es.action_dim, es.state_dim, es.cameras)
     from ravla.serve.protocol import blank_observation
 

@@ -150,3 +150,22 @@ def test_a_method_with_its_own_retriever_loads_the_buffer_that_retriever_keyed(r
     assert load_policy(store, "ra-vla").metadata()["buffer"] == "context"
     with pytest.raises(RavlaError, match="keyed by retriever"):
         load_policy(store, "ra-vla", buffer=f"context@{rid}")  # an explicit name is taken as is, and checked
+
+
+def test_load_policy_puts_every_parameter_on_the_device_asked_for(run, monkeypatch):
+    from ravla.policy.load import load_policy
+
+    store = run[0]
+    ep = store.episodes.get(store.episodes.select(split="context")[0])
+    obs = {"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0],
+           "instruction": ep.meta.instruction}
+    default = load_policy(store, "ra-vla").infer(obs)["actions"]
+    p = load_policy(store, "ra-vla", device="cpu")
+    modules = [p.backbone, p.retriever, p.head] + ([p.prompt] if p.prompt is not None else [])
+    assert all(t.device == torch.device("cpu") for m in modules for t in [*m.parameters(), *m.buffers()])
+    np.testing.assert_array_equal(p.infer(obs)["actions"], default)  # CPU fp32: the same numbers
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(RavlaError, match=r"^device: cuda:1 requested, 0 CUDA device\(s\) present$"):
+        load_policy(store, "ra-vla", device="cuda:1")
+    bf16 = load_policy(store, "ra-vla", device="cpu", precision="bf16").infer(obs)["actions"]
+    assert np.isfinite(bf16).all() and bf16.shape == default.shape

@@ -3,11 +3,16 @@
 IVF needs training data: it is (re)built from all keys on the first search after an ``add``;
 with fewer than 39·nlist keys, nlist shrinks so each list has about 39 training points (faiss's
 own minimum). ``flat`` is faiss's exact scan.
+
+``device: cuda`` (or ``cuda:N``) moves ``flat`` and ``ivf`` onto a GPU with faiss's GPU build
+(``faiss-gpu``); where it has no GPU support, sees no GPU, or the type has no GPU version (HNSW),
+the index stays on the CPU with a one-line logged notice.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+import logging
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -15,6 +20,8 @@ from pydantic import Field
 from ravla.errors import RavlaError
 from ravla.index.base import Index, pad_results
 from ravla.registry import Options as _Options
+
+log = logging.getLogger(__name__)
 
 
 class FaissIndex(Index):
@@ -26,6 +33,7 @@ class FaissIndex(Index):
         ef_search: int = Field(128, ge=1)
         ef_construction: int = Field(40, ge=1)  # faiss's default
         threads: int | None = None  # faiss OpenMP threads; None leaves faiss's default
+        device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")  # cuda: a GPU where faiss has one, else the CPU
 
     def __init__(self, options: "FaissIndex.Options | None" = None, *, dim: int, **_: object):
         try:
@@ -40,11 +48,34 @@ class FaissIndex(Index):
         self._keys: list[np.ndarray] = []
         self._n = 0
         self._index = None
+        self._gpu = self._gpu_resources()  # None: search on the CPU
         if self.options.type == "hnsw":
             self._index = faiss.IndexHNSWFlat(dim, self.options.hnsw_m, faiss.METRIC_INNER_PRODUCT)
             self._index.hnsw.efConstruction = self.options.ef_construction
         elif self.options.type == "flat":
-            self._index = faiss.IndexFlatIP(dim)
+            self._index = self._place(faiss.IndexFlatIP(dim))
+
+    def _gpu_resources(self) -> Any:
+        """faiss GPU resources for ``device: cuda``, or None with a one-line notice why not."""
+        if self.options.device == "cpu":
+            return None
+        faiss, why = self.faiss, None
+        if self.options.type == "hnsw":
+            why = "faiss has no GPU HNSW"
+        elif not hasattr(faiss, "StandardGpuResources"):
+            why = "this faiss has no GPU support (faiss-cpu; install faiss-gpu)"
+        elif faiss.get_num_gpus() <= self._gpu_id():
+            why = f"faiss sees {faiss.get_num_gpus()} GPU(s)"
+        if why:
+            log.warning("index.device: %s requested, %s; searching on the CPU", self.options.device, why)
+            return None
+        return faiss.StandardGpuResources()
+
+    def _gpu_id(self) -> int:
+        return int(self.options.device.split(":")[1]) if ":" in self.options.device else 0
+
+    def _place(self, index: Any) -> Any:
+        return index if self._gpu is None else self.faiss.index_cpu_to_gpu(self._gpu, self._gpu_id(), index)
 
     def add(self, keys: np.ndarray) -> None:
         k = np.ascontiguousarray(keys, dtype=np.float32).reshape(-1, self.dim)
@@ -67,7 +98,7 @@ class FaissIndex(Index):
             index.add(keys)
         index.nprobe = min(self.options.nprobe, nlist)
         self._quantizer = quantizer  # keep alive beside the index
-        self._index = index
+        self._index = self._place(index)
 
     def build(self) -> None:
         """Train/finish the index now (otherwise done lazily by the first search)."""

@@ -61,3 +61,35 @@ def test_faiss_ivf_small_buffers_shrink_nlist():
     idx.add(unit(50, 8, 0))
     s, i = idx.search(unit(2, 8, 1), 3)
     assert (i >= 0).all() and i.shape == (2, 3)
+
+
+def test_faiss_on_cuda_falls_back_to_the_cpu_with_one_notice_where_faiss_has_no_gpu(caplog):
+    keys = np.random.default_rng(0).standard_normal((200, 8)).astype(np.float32)
+    results = []
+    for device in ("cpu", "cuda"):
+        idx = FaissIndex(FaissIndex.Options(type="flat", device=device), dim=8)
+        idx.add(keys)
+        results.append(idx.search(keys[:5], 3))
+    notices = [r.getMessage() for r in caplog.records if "index.device" in r.getMessage()]
+    assert len(notices) == 1 and notices[0].startswith("index.device: cuda requested, ")
+    assert notices[0].endswith("; searching on the CPU")
+    np.testing.assert_array_equal(results[0][1], results[1][1])
+
+
+def test_faiss_on_cuda_moves_the_index_to_the_gpu_where_faiss_has_one(monkeypatch):
+    import faiss
+
+    moved = []
+    monkeypatch.setattr(faiss, "StandardGpuResources", lambda: "res", raising=False)
+    monkeypatch.setattr(faiss, "get_num_gpus", lambda: 2, raising=False)
+    monkeypatch.setattr(faiss, "index_cpu_to_gpu", lambda res, i, index: moved.append((res, i)) or index,
+                        raising=False)
+    keys = np.random.default_rng(1).standard_normal((400, 8)).astype(np.float32)
+    keys /= np.linalg.norm(keys, axis=1, keepdims=True)  # unit keys: each its own nearest
+    for kind in ("flat", "ivf"):
+        idx = FaissIndex(FaissIndex.Options(type=kind, nlist=4, device="cuda:1"), dim=8)
+        idx.add(keys)
+        assert idx.search(keys[:2], 1)[1][:, 0].tolist() == [0, 1]
+    assert moved == [("res", 1), ("res", 1)]
+    with pytest.raises(Exception):
+        FaissIndex.Options(device="gpu")

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 
 from ravla.compose import StageContext
+from ravla.device import autocast
+from ravla.device import of as device_of
 from ravla.policy import checkpoint
 from ravla.train.pretrain import train_episodes
 from ravla.train.segments import Segments, read_images, segments_of
@@ -35,20 +37,23 @@ def load_backbone(ctx_or_dir: Any) -> tuple[Any, dict[str, Any]]:
 
 
 @torch.no_grad()
-def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode"
-                    ) -> dict[str, np.ndarray]:
+def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode",
+                    precision: str = "fp32") -> dict[str, np.ndarray]:
+    """The backbone's tokens and features of every segment, batch by batch on the backbone's device."""
+    dev = device_of(backbone)
     tokens, tmask, feats = [], [], []
     starts = range(0, len(seg), BATCH)
     it = progress(starts, total=len(starts), desc=desc) if progress else starts
     is_text = None
     for s in it:
         ids = np.arange(s, min(s + BATCH, len(seg)))
-        imgs = {c: torch.from_numpy(a) for c, a in read_images(episodes, seg, ids).items()}
-        tok, h, _ = backbone(imgs, [seg.instruction[i] for i in ids])
-        tokens.append(tok.tokens.numpy())
-        tmask.append(tok.mask.numpy())
-        feats.append(h.numpy())
-        is_text = tok.is_text.numpy()
+        imgs = {c: torch.from_numpy(a).to(dev) for c, a in read_images(episodes, seg, ids).items()}
+        with autocast(dev, precision):
+            tok, h, _ = backbone(imgs, [seg.instruction[i] for i in ids])
+        tokens.append(tok.tokens.float().cpu().numpy())
+        tmask.append(tok.mask.cpu().numpy())
+        feats.append(h.float().cpu().numpy())
+        is_text = tok.is_text.cpu().numpy()
     return {"tokens": np.concatenate(tokens).astype(np.float32), "token_mask": np.concatenate(tmask),
             "is_text": is_text, "features": np.concatenate(feats).astype(np.float32), "states": seg.states,
             "chunks": seg.chunks, "mask": seg.mask, "episode": seg.episode, "t": seg.t,
@@ -81,6 +86,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     spec, store = ctx.spec, ctx.store
     torch.set_num_threads(spec.pretrain.threads)
     backbone, _ = load_backbone(ctx)
+    backbone.to(ctx.device)
     eps = store.episodes
     train_idx = train_episodes(ctx)
     splits = {"train": train_idx, "context": [i for idx in context_episodes(ctx).values() for i in idx]}
@@ -95,7 +101,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
                     f.unlink()
             continue
         seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
-        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}")
+        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}",
+                                 precision=spec.precision)
         save_split(d, arrays, seg.instruction)
         summary[split] = {"segments": len(seg), "episodes": len(idx),
                           "features": list(arrays["features"].shape[1:]), "tokens": list(arrays["tokens"].shape[1:])}

@@ -78,7 +78,8 @@ def _train_head(precision: str) -> list[float]:
 
     g = torch.Generator().manual_seed(3)
     n, T, D, S, A, h = 32, 6, 16, 3, 2, 8
-    feats, states, chunks = torch.randn(n, T, D, generator=g), torch.randn(n, S, generator=g), torch.randn(n, h, A, generator=g)
+    feats, states = torch.randn(n, T, D, generator=g), torch.randn(n, S, generator=g)
+    chunks = torch.randn(n, h, A, generator=g)
     torch.manual_seed(0)
     head = ActionHead(HeadSpec(layers=2, hidden=32, heads=2, horizon=h), feature_dim=D, state_dim=S, action_dim=A)
 

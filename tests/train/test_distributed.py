@@ -107,3 +107,50 @@ def test_a_shard_splits_a_batch_into_contiguous_rows():
     assert one.take(x) is x
     with pytest.raises(Exception, match="batch_size"):
         Shard.of(1, 2, 0)
+
+
+def _compose(root: Path, name: str, *args: str, nproc: int = 1, until: str = "fit-policy") -> None:
+    import subprocess
+    import sys
+
+    small = ["-o", f"name={name}", "-o", f"store.root={root}", "-o", "tasks.train=[open-drawer, press-button]",
+             "-o", "source.demos_per_task=2", "-o", "context.demos_per_task=2", "-o", "pretrain.steps=6",
+             "-o", "pretrain.batch_size=8", "-o", "fit_retriever.steps=4", "-o", "fit_policy.steps=6",
+             "-o", "fit_policy.batch_size=8", "-o", "fit_policy.log_every=1", "-o", "head.layers=2",
+             "-o", "head.hidden=32", "-o", "embodiment.image_size=64"]
+    cmd = [sys.executable, "-m", "ravla", "compose", "configs/quickstart.yaml", *small, *args, "--until", until]
+    if nproc > 1:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
+               "-m", "ravla", "compose", *cmd[4:]]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(cmd, cwd=Path(__file__).parents[2], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+
+
+@pytest.mark.slow  # a few minutes on 2 cores: collect on the UR5e twin, then the training stages twice
+@pytest.mark.timeout(1200)
+def test_torchrun_compose_with_two_gloo_processes_writes_one_set_of_outputs_that_follow_one_process(tmp_path):
+    import shutil
+
+    _compose(tmp_path, "one", until="collect")
+    shutil.copytree(tmp_path / "one", tmp_path / "two")  # the same demonstrations for both runs
+    _compose(tmp_path, "two", nproc=2)
+    _compose(tmp_path, "one")
+    for stage in ("pretrain", "fit-retriever", "fit-policy"):
+        one = json.loads((tmp_path / "one" / stage / "manifest.json").read_text())
+        two = json.loads((tmp_path / "two" / stage / "manifest.json").read_text())
+        assert (one["world_size"], two["world_size"]) == (1, 2)
+        assert one["hash"] == two["hash"]  # the same stage: world_size is not part of what it computes
+        if stage == "pretrain":
+            a, b = one["summary"]["curve"], two["summary"]["curve"]
+            np.testing.assert_allclose([p["loss"] for p in b], [p["loss"] for p in a], rtol=1e-4)
+        if stage == "fit-policy":
+            for m in ("ricl-r", "ra-vla"):
+                a, b = one["summary"][m]["curve"], two["summary"][m]["curve"]
+                assert len(a) == 6
+                # the first steps to float tolerance (later ones drift with the rounding Adam magnifies)
+                np.testing.assert_allclose([p["loss"] for p in b[:3]], [p["loss"] for p in a[:3]], rtol=1e-3)
+    two = tmp_path / "two"
+    assert sorted(p.name for p in (two / "fit-policy").iterdir()) == sorted(
+        p.name for p in (tmp_path / "one" / "fit-policy").iterdir())
+    assert not list(two.rglob("*.tmp"))

@@ -101,3 +101,17 @@ def test_bf16_autocast_on_the_cpu_gives_finite_losses_close_to_fp32():
     assert bf16 != fp32  # autocast did run in bf16
     with autocast(torch.device("cpu"), "bf16"):
         assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16
+
+
+def test_serve_and_run_take_device_and_precision_as_overrides(tmp_path):
+    from ravla.serve.cli import _device_of
+    from ravla.spec import load_spec
+
+    p = tmp_path / "s.yaml"
+    p.write_text("name: s\ndevice: cuda\n")
+    assert _device_of(load_spec(p, ["device=cpu"]), ["device=cpu"]) == {"device": "cpu", "precision": "fp32"}
+    # a store directory has no spec: only these two overrides mean anything there
+    assert _device_of(None, ["device=cpu", "precision=bf16"]) == {"device": "cpu", "precision": "bf16"}
+    assert _device_of(None, []) == {"device": "auto", "precision": "fp32"}
+    with pytest.raises(RavlaError, match="^-o: a store directory takes only -o device=… and -o precision=…"):
+        _device_of(None, ["seed=3"])

@@ -18,7 +18,7 @@ import yaml
 from pydantic import (BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, ValidationError, field_validator,
                       model_validator)
 
-from ravla.device import check_name
+from ravla.device import Precision, check_name
 from ravla.errors import RavlaError
 from ravla.registry import PluginSpec, first_error, registry
 
@@ -168,7 +168,7 @@ class Spec(Section):
     device: str = "auto"
     # autocast dtype of the forward passes (weights stay fp32); part of the training stages' hashes
     # when not fp32, since it changes what they learn
-    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
+    precision: Precision = "fp32"
     store: Plugin
     embodiment: Plugin
     tasks: TasksSpec = Field(default_factory=TasksSpec)

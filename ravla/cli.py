@@ -185,7 +185,7 @@ def _default(field: Any) -> str:
 
 
 @buffer_app.command("info")
-def buffer_info(store: Path) -> None:
+def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s3://bucket/prefix/name).")) -> None:
     """Episodes per task and split, frames, arrays, buffers and the manifest of a store."""
     from collections import Counter
 
@@ -213,7 +213,7 @@ def buffer_info(store: Path) -> None:
 
 
 @buffer_app.command("verify")
-def buffer_verify(store: Path) -> None:
+def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL (s3://bucket/prefix/name).")) -> None:
     """Recompute every episode and segment hash; name what changed (exit 2 if anything did)."""
     from ravla.store import open_store
 

@@ -266,6 +266,7 @@ def compose(
                     "summary": summary,
                 }
                 _atomic_write(manifest_path(store, stage.name), json.dumps(manifest, indent=2, default=str))
+                store.publish_stage(stage.name)  # an object store: the staging copy goes up, manifest last
             result = StageResult(stage.name, "ran", seconds, summary)
         if world > 1:
             distributed.barrier()  # rank 0's outputs are written before any process reads them

@@ -173,6 +173,7 @@ def diagnose_store(store_path: Path, *, methods: list[str] | None = None, seed: 
     report.mkdir(parents=True, exist_ok=True)
     (report / "diagnosis.json").write_text(json.dumps(out, indent=1))
     (report / "diagnosis.md").write_text(render(out))
+    store.publish_stage("report")
     return out
 
 

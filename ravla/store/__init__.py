@@ -12,7 +12,8 @@ __all__ = ["BufferData", "EpisodeStore", "Store", "open_store"]
 
 
 def open_store(target: Any, *, create: bool = True) -> Store:
-    """The store of a Spec (built from its ``store`` section), or of a store directory."""
+    """The store of a Spec (built from its ``store`` section), of a store directory, or of a store URL
+    (``s3://bucket/prefix/name``)."""
     from ravla.registry import registry
     from ravla.spec import Spec
 
@@ -20,6 +21,16 @@ def open_store(target: Any, *, create: bool = True) -> Store:
         return target
     if isinstance(target, Spec):
         return registry().build("stores", target.store, name=target.name)
+    from ravla.store.location import is_url
+
+    if is_url(target) and not str(target).startswith("file://"):
+        from ravla.store.zarr_store import ZarrStore
+
+        # storage options of a bare URL come from the environment (AWS_ENDPOINT_URL, AWS_PROFILE, …)
+        return ZarrStore(ZarrStore.Options(root=str(target).rstrip("/").rsplit("/", 1)[0]),
+                         path=str(target).rstrip("/"), create=False)
+    if is_url(target):
+        target = str(target)[len("file://"):]
     path = Path(target)
     if not path.exists():
         raise RavlaError("store path does not exist", where=str(path))

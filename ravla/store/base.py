@@ -169,6 +169,12 @@ class Store(ABC):
     def stage_dir(self, stage: str) -> Path:
         """A directory for a stage's files (checkpoints, reports), created on demand."""
 
+    def publish_stage(self, stage: str) -> None:
+        """Make what a stage wrote under ``stage_dir(stage)`` part of the store, its manifest.json last.
+
+        A no-op where ``stage_dir`` is the store itself (a local directory, memory); on an object
+        store it puts the local staging copy back (``ravla.store.staging``)."""
+
     def verify(self) -> list[str]:
         """The episode index if it does not check out, else every episode and segment whose content no
         longer matches its hash, named."""

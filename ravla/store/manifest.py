@@ -1,18 +1,18 @@
 """The store manifest: layout, the ravla version that wrote it, normalisation statistics.
 
-Written atomically (temporary file + rename), so a crash leaves the old or the new manifest,
-never half of one.
+Written atomically (temporary file + rename on a local disk, one PUT on an object store), so a
+crash leaves the old or the new manifest, never half of one.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from ravla.errors import RavlaError
 from ravla.store.base import LAYOUT
+from ravla.store.location import Local, Remote
 from ravla.version import __version__
 
 
@@ -42,7 +42,8 @@ def check_manifest(m: dict[str, Any], where: str) -> None:
         )
 
 
-def read_json(path: Path) -> dict[str, Any]:
+def read_json(path: Path | Local | Remote) -> dict[str, Any]:
+    path = Local(path) if isinstance(path, Path) else path
     try:
         data = json.loads(path.read_bytes().decode("utf-8"))
     except UnicodeDecodeError as exc:
@@ -56,16 +57,10 @@ def read_json(path: Path) -> dict[str, Any]:
     return data
 
 
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+def write_json(path: Path | Local | Remote, data: dict[str, Any]) -> None:
+    path = Local(path) if isinstance(path, Path) else path
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
-        os.replace(tmp, path)
+        path.write_bytes(json.dumps(data, indent=2, sort_keys=True, default=str).encode())
     except OSError as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
         raise RavlaError(f"cannot write ({exc.strerror or exc}; is the store read-only or the disk full?)",
                          where=str(path)) from None

@@ -1,11 +1,13 @@
-"""The zarr backend: the embedded default, a directory per spec under ``stores/``.
+"""The zarr backend: the embedded default, a directory per spec under ``stores/``, or a prefix on an
+object store (``root: s3://bucket/prefix``, any fsspec URL; ``ravla.store.location``).
 
     stores/<name>/
       manifest.json          layout, ravla version, normalisation statistics
-      .writer.lock           the exclusive writer lock (flock)
+      .writer.lock           the exclusive writer lock (flock); on an object store .writer.lease
       episodes.zarr/         data/<key> (all episodes along time), meta/episode_ends, meta/episode_info
       buffers/<buf>.zarr/    a context buffer: keys, features, states, chunks, mask, episode, t, task, sha256
-      <stage>/               each stage's files and its manifest.json
+      <stage>/               each stage's files and its manifest.json (on an object store: synced from a
+                             local staging directory, ``ravla.store.staging``)
 
 Chunking and compression (measured with ``ravla bench store``, docs/benchmarks/store.md): images
 one frame per chunk, zstd, which gave the fastest random reads of segment frames (16-frame chunks
@@ -18,10 +20,11 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import logging
 from collections.abc import Iterable
 from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Union
 
 import numpy as np
 import zarr
@@ -32,13 +35,19 @@ from ravla.data.episode import IMAGE_PREFIX, Episode, EpisodeMeta, check_episode
 from ravla.errors import RavlaError
 from ravla.registry import Options
 from ravla.store.base import BufferData, EpisodeStore, Store, attrs_hash, buffer_problems
-from ravla.store.lock import WriterLock
+from ravla.store.location import Local, Remote, join, location
+from ravla.store.lock import LeaseLock, WriterLock
 from ravla.store.manifest import check_manifest, new_manifest, read_json, write_json
+from ravla.store.staging import StageMirror, default_staging
+
+Location = Union[Local, Remote]
+log = logging.getLogger(__name__)
 
 
 class ZarrEpisodes(EpisodeStore):
-    def __init__(self, path: Path, options: Any, lock: WriterLock, store: "ZarrStore | None" = None):
-        self.path = path
+    def __init__(self, path: Location, options: Any, lock: WriterLock | LeaseLock,
+                 store: "ZarrStore | None" = None):
+        self.path = path  # a Local or Remote location
         self.options = options
         self._store = store  # holds the manifest: the independent index and the commit point
         self._lock = lock
@@ -53,12 +62,12 @@ class ZarrEpisodes(EpisodeStore):
         if self._root is None:
             if (self.path / "zarr.json").is_file():
                 try:
-                    self._root = zarr.open_group(self.path, mode="r+")
+                    self._root = zarr.open_group(self.path.zarr(), mode="r+")
                 except Exception as exc:
                     raise RavlaError(f"unreadable episode store ({type(exc).__name__}: {exc})",
                                      where=str(self.path)) from None
             elif create:
-                root = zarr.open_group(self.path, mode="w")
+                root = zarr.open_group(self.path.zarr(), mode="w")
                 root.create_group("data")
                 meta = root.create_group("meta")
                 meta.create_array("episode_ends", shape=(0,), dtype="int64", chunks=(4096,))
@@ -223,7 +232,7 @@ def index_entry(ends: np.ndarray) -> dict[str, Any]:
             "ends_sha256": hashlib.sha256(ends.tobytes()).hexdigest()}
 
 
-def _load_meta(raw: Any, i: int, path: Path) -> EpisodeMeta:
+def _load_meta(raw: Any, i: int, path: Location) -> EpisodeMeta:
     try:
         return EpisodeMeta.load(json.loads(str(raw)))
     except (json.JSONDecodeError, TypeError) as exc:
@@ -231,7 +240,7 @@ def _load_meta(raw: Any, i: int, path: Path) -> EpisodeMeta:
                          where=str(path)) from None
 
 
-def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Path) -> np.ndarray:
+def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Location) -> np.ndarray:
     """The committed prefix of ``meta/episode_ends``, checked; a RavlaError names any disagreement.
 
     With the manifest's index (every store written by this version) the committed episodes are the
@@ -294,7 +303,10 @@ def _first_past(ends: np.ndarray, index: dict[str, Any]) -> str:
 
 class ZarrStore(Store):
     class Options(Options):
-        root: str = "stores"  # parent directory; the store is <root>/<spec name>
+        root: str = "stores"  # parent directory or fsspec URL (s3://bucket/prefix); the store is <root>/<spec name>
+        storage_options: dict[str, Any] = {}  # passed to fsspec for a URL root (endpoint_url, key, secret, …)
+        lease_seconds: float = Field(60.0, gt=0)  # object stores: a writer's lease lapses this long after its last renewal
+        staging: str | None = None  # object stores: local copy of stage outputs (default ~/.cache/ravla/stage/…)
         lowdim_chunk: int = Field(512, ge=1)  # rows per chunk of actions/states
         image_chunk: int = Field(1, ge=1)  # frames per image chunk; 1 read fastest (ravla bench store)
         image_codec: Literal["lz4", "zstd"] = "zstd"  # zstd read faster and packed 2x smaller (ravla bench store)
@@ -304,26 +316,39 @@ class ZarrStore(Store):
         if path is None:
             if name is None:
                 raise ValueError("ZarrStore needs a spec name or a path")
-            path = Path(options.root) / name
+            path = join(options.root, name)
         self.options = options
-        self.path = Path(path)
-        if self.path.exists() and not self.path.is_dir():
+        self.loc: Location = location(path, {"use_listings_cache": False, **options.storage_options})
+        self.url = str(self.loc)  # the store's directory or URL, for messages
+        self.path: Path | None = None if self.loc.remote else self.loc.path  # None on an object store
+        if self.path is not None and self.path.exists() and not self.path.is_dir():
             raise RavlaError("a store is a directory (stores/<name>); this is a file", where=str(self.path))
-        self._lock = WriterLock(self.path / ".writer.lock")
-        if (self.path / "manifest.json").is_file():
-            check_manifest(self._manifest_raw(), str(self.path))
+        if self.loc.remote:
+            self._lock: WriterLock | LeaseLock = LeaseLock(self.loc / ".writer.lease", self.url,
+                                                           options.lease_seconds)
+            self._mirror = StageMirror(self.loc, Path(options.staging) if options.staging
+                                       else default_staging(self.url))
+        else:
+            self._lock = WriterLock(self.loc.path / ".writer.lock")
+        self._pulled: dict[str, bool] = {}  # stage -> pulled by the writer (pruned)
+        if (self.loc / "manifest.json").is_file():
+            check_manifest(self._manifest_raw(), self.url)
         elif not create:
-            raise RavlaError("no ravla store here (no manifest.json)", where=str(self.path))
-        self.episodes = ZarrEpisodes(self.path / "episodes.zarr", options, self._lock, self)
+            raise RavlaError("no ravla store here (no manifest.json)", where=self.url)
+        self.episodes = ZarrEpisodes(self.loc / "episodes.zarr", options, self._lock, self)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # a store crosses into worker processes by where it is, and opens there again
+        return _reopen, (type(self), self.options, self.url)
 
     def _manifest_raw(self) -> dict[str, Any]:
-        return read_json(self.path / "manifest.json")
+        return read_json(self.loc / "manifest.json")
 
     def writer(self, *, wait: bool = False, timeout: float | None = None) -> AbstractContextManager[None]:
         return self._lock.hold(wait=wait, timeout=timeout)
 
     def manifest(self) -> dict[str, Any]:
-        p = self.path / "manifest.json"
+        p = self.loc / "manifest.json"
         return self._manifest_raw() if p.is_file() else new_manifest("zarr")
 
     def update_manifest(self, **entries: Any) -> None:
@@ -332,76 +357,75 @@ class ZarrStore(Store):
         with self._lock.hold():
             m = self.manifest()
             m.update(entries)
-            write_json(self.path / "manifest.json", m)
+            self._lock.check()
+            write_json(self.loc / "manifest.json", m)
 
     def _ensure_manifest(self) -> None:
-        if not (self.path / "manifest.json").is_file():
-            write_json(self.path / "manifest.json", new_manifest("zarr"))
+        if not (self.loc / "manifest.json").is_file():
+            write_json(self.loc / "manifest.json", new_manifest("zarr"))
 
     def episode_index(self) -> dict[str, Any] | None:
         """The manifest's index of committed episodes (None for a store written before it existed)."""
-        if not (self.path / "manifest.json").is_file():
+        if not (self.loc / "manifest.json").is_file():
             return None
         index = self._manifest_raw().get("episodes")
         if index is not None and not isinstance(index, dict):
             raise RavlaError("manifest.json 'episodes' is not an index (count, frames, ends_sha256)",
-                             where=str(self.path))
+                             where=self.url)
         return index
 
     def _write_index(self, entry: dict[str, Any]) -> None:
         with self._lock.hold():
             m = self.manifest()
             m["episodes"] = entry
-            write_json(self.path / "manifest.json", m)
+            self._lock.check()  # on an object store: the lease is still ours, so this commit is the writer's
+            write_json(self.loc / "manifest.json", m)
 
     # -- buffers -----------------------------------------------------------------------------
 
-    def _buffer_path(self, name: str) -> Path:
-        return self.path / "buffers" / f"{name}.zarr"
+    def _buffer_path(self, name: str) -> Location:
+        return self.loc / "buffers" / f"{name}.zarr"
 
     def buffers(self) -> list[str]:
-        d = self.path / "buffers"
-        return sorted(p.name[: -len(".zarr")] for p in d.glob("*.zarr")) if d.is_dir() else []
+        return [n[: -len(".zarr")] for n in (self.loc / "buffers").dirs(".zarr")]
 
     def write_buffer(self, name: str, data: BufferData) -> None:
         with self._lock.hold():
             self._ensure_manifest()
             final = self._buffer_path(name)
-            tmp = final.with_name(f".{name}.zarr.tmp")
+            if isinstance(final, Remote):
+                # no rename on an object store: the old buffer goes, the new one is written in place and
+                # its group attrs (n, attrs hash) are put last: until then a reader finds it incomplete
+                final.rmtree()
+                g = zarr.open_group(final.zarr(), mode="w")
+                _fill_buffer(g, data)
+                self._lock.check()
+                g.attrs.update(_buffer_attrs(data))
+                return
+            final_p = final.path
+            tmp = final_p.with_name(f".{name}.zarr.tmp")
             shutil.rmtree(tmp, ignore_errors=True)
             g = zarr.open_group(tmp, mode="w")
-            for field in BufferData.ARRAYS:
-                a = np.asarray(getattr(data, field))
-                if field == "task":
-                    arr = g.create_array(field, shape=a.shape, dtype=str, chunks=(max(1, min(len(a), 4096)),))
-                    if len(a):
-                        arr[:] = a.astype(str)
-                    continue
-                chunks = (max(1, min(len(a), 256)), *a.shape[1:])
-                arr = g.create_array(field, shape=a.shape, dtype=a.dtype, chunks=chunks,
-                                     compressors=ZstdCodec(level=3))
-                if len(a):
-                    arr[:] = a
-            hashes = data.segment_hashes()
-            h = g.create_array("sha256", shape=hashes.shape, dtype=str, chunks=(max(1, min(len(hashes), 4096)),))
-            if len(hashes):
-                h[:] = hashes.astype(str)
-            g.attrs.update({"attrs": data.attrs, "n": len(data), "attrs_sha256": attrs_hash(data.attrs)})
+            _fill_buffer(g, data)
+            g.attrs.update(_buffer_attrs(data))
             # swap in whole: a reader sees the old buffer or the new one
-            old = final.with_name(f".{name}.zarr.old")
+            old = final_p.with_name(f".{name}.zarr.old")
             shutil.rmtree(old, ignore_errors=True)
-            if final.exists():
-                final.rename(old)
-            tmp.rename(final)
+            if final_p.exists():
+                final_p.rename(old)
+            tmp.rename(final_p)
             shutil.rmtree(old, ignore_errors=True)
 
     def _read_buffer_raw(self, name: str) -> tuple[BufferData, np.ndarray, str | None]:
         p = self._buffer_path(name)
         if not p.is_dir():
             raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}",
-                             where=str(self.path))
+                             where=self.url)
         try:
-            g = zarr.open_group(p, mode="r")
+            g = zarr.open_group(p.zarr(), mode="r")
+            if "n" not in g.attrs:
+                raise RavlaError(f"buffer '{name}' is incomplete (its write did not finish); run the stage "
+                                 "that writes it again (ravla compose)", where=str(p))
             arrays = {f: g[f][:] for f in BufferData.ARRAYS}
             arrays["task"] = np.asarray(arrays["task"]).astype(object)
             stored = np.asarray(g["sha256"][:]).astype(object)
@@ -429,7 +453,60 @@ class ZarrStore(Store):
             return [str(exc)]
         return buffer_problems(name, data, stored, attrs_sha)
 
+    # -- stage outputs -----------------------------------------------------------------------
+
     def stage_dir(self, stage: str) -> Path:
-        d = self.path / stage
-        d.mkdir(parents=True, exist_ok=True)
-        return d
+        """The stage's directory; on an object store a local copy, pulled on first use (``publish_stage``
+        puts it back). The writer's first use prunes local files the object store does not have."""
+        if not self.loc.remote:
+            d = self.loc.path / stage
+            d.mkdir(parents=True, exist_ok=True)
+            return d
+        writer = self._lock.held()
+        if stage not in self._pulled or (writer and not self._pulled[stage]):
+            try:
+                self._mirror.pull(stage, prune=writer)
+            except OSError as exc:
+                raise RavlaError(f"cannot copy stage '{stage}' from the object store ({type(exc).__name__}: {exc})",
+                                 where=f"{self.url}/{stage}") from None
+            self._pulled[stage] = writer
+        return self._mirror.local / stage
+
+    def publish_stage(self, stage: str) -> None:
+        if not self.loc.remote:
+            return
+        with self._lock.hold():
+            self._lock.check()
+            try:
+                put = self._mirror.publish(stage)
+            except OSError as exc:
+                raise RavlaError(f"cannot put stage '{stage}' on the object store ({type(exc).__name__}: {exc}); "
+                                 "its manifest was not written, so the stage runs again next time",
+                                 where=f"{self.url}/{stage}") from None
+        log.info("%s/%s: put %d file(s), manifest.json last", self.url, stage, len(put))
+
+
+def _reopen(cls: type, options: Any, where: str) -> "ZarrStore":
+    return cls(options, path=where)
+
+
+def _fill_buffer(g: zarr.Group, data: BufferData) -> None:
+    for field in BufferData.ARRAYS:
+        a = np.asarray(getattr(data, field))
+        if field == "task":
+            arr = g.create_array(field, shape=a.shape, dtype=str, chunks=(max(1, min(len(a), 4096)),))
+            if len(a):
+                arr[:] = a.astype(str)
+            continue
+        chunks = (max(1, min(len(a), 256)), *a.shape[1:])
+        arr = g.create_array(field, shape=a.shape, dtype=a.dtype, chunks=chunks, compressors=ZstdCodec(level=3))
+        if len(a):
+            arr[:] = a
+    hashes = data.segment_hashes()
+    h = g.create_array("sha256", shape=hashes.shape, dtype=str, chunks=(max(1, min(len(hashes), 4096)),))
+    if len(hashes):
+        h[:] = hashes.astype(str)
+
+
+def _buffer_attrs(data: BufferData) -> dict[str, Any]:
+    return {"attrs": data.attrs, "n": len(data), "attrs_sha256": attrs_hash(data.attrs)}

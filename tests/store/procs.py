@@ -22,8 +22,14 @@ def episode(i: int, T: int, image: int) -> Episode:
 
 
 def open_store(path: str) -> ZarrStore:
+    """A local store directory, or a store URL (s3://…: endpoint and credentials from AWS_* variables,
+    the writer lease's length from RAVLA_TEST_LEASE_SECONDS)."""
+    import os
     from pathlib import Path
 
+    if "://" in path:
+        lease = float(os.environ.get("RAVLA_TEST_LEASE_SECONDS", "60"))
+        return ZarrStore(ZarrStore.Options(root=path.rsplit("/", 1)[0], lease_seconds=lease), path=path)
     p = Path(path)
     return ZarrStore(ZarrStore.Options(root=str(p.parent)), path=p)
 

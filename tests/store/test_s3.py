@@ -385,3 +385,42 @@ def test_stage_outputs_go_up_manifest_last_and_a_crash_mid_put_leaves_the_stage_
             st.publish_stage("pretrain")
     fresh = s3_store(bucket, "stages", staging=str(tmp_path / "c"))
     assert read_manifest(fresh, "pretrain") is None
+
+
+@pytest.mark.slow
+def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_every_stage_done(bucket, endpoint,
+                                                                                             tmp_path):
+    """`ravla compose configs/quickstart.yaml -o store.root=s3://…` end to end (the full-size run is
+    scripts/quickstart-s3.py), with two evaluation workers that reopen the store from its URL; then the
+    same command from another staging directory (another machine) skips every stage."""
+    repo = Path(__file__).resolve().parents[2]
+    overrides = [
+        f"store.root={bucket}/runs", "tasks.train=[open-drawer, press-button]", "source.demos_per_task=2",
+        "context.demos_per_task=2", "pretrain.steps=2", "fit_retriever.steps=2", "fit_policy.steps=2",
+        "evaluate.trials_per_task=2", "evaluate.workers=2", "evaluate.sctx_samples=8", "evaluate.latency_runs=1",
+        "evaluate.latency_ks=[1, 2]", "evaluate.max_steps=24",
+    ]
+    args = [sys.executable, "-m", "ravla.cli", "compose", "configs/quickstart.yaml"]
+    for o in overrides:
+        args += ["-o", o]
+
+    def compose(cache: str) -> subprocess.CompletedProcess:
+        env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / cache)}
+        return subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=repo, env=env)
+
+    r = compose("machine-a")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert any(line.startswith("| ra-vla |") for line in r.stdout.splitlines())
+    assert not (repo / "s3:").exists()  # nothing wrote a local directory named after the URL
+    fs = s3fs_(endpoint)
+    store = f"{bucket[5:]}/runs/quickstart"
+    for stage in ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report"):
+        assert fs.exists(f"{store}/{stage}/manifest.json"), stage
+    assert fs.exists(f"{store}/fit-policy/ra-vla.pt") and fs.exists(f"{store}/report/report.md")
+    v = ravla("buffer", "verify", f"{bucket}/runs/quickstart")
+    assert v.returncode == 0 and v.stdout.startswith("ok: "), v.stderr
+    again = compose("machine-b")
+    assert again.returncode == 0, again.stderr[-3000:]
+    stage_lines = [line.split() for line in again.stdout.splitlines() if line.split()[:1] and line.split()[0] in
+                   ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report")]
+    assert stage_lines and all(parts[1] == "skipped" for parts in stage_lines), again.stdout

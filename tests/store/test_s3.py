@@ -421,6 +421,7 @@ def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_eve
     assert v.returncode == 0 and v.stdout.startswith("ok: "), v.stderr
     again = compose("machine-b")
     assert again.returncode == 0, again.stderr[-3000:]
-    stage_lines = [line.split() for line in again.stdout.splitlines() if line.split()[:1] and line.split()[0] in
-                   ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report")]
-    assert stage_lines and all(parts[1] == "skipped" for parts in stage_lines), again.stdout
+    rows = [[c.strip() for c in line.split("│")[1:3]] for line in again.stdout.splitlines() if "│" in line]
+    status = {stage: st for stage, st in rows if stage}  # the summary table: stage │ status │ …
+    assert status == dict.fromkeys(("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate",
+                                    "report"), "skipped"), again.stdout

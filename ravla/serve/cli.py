@@ -30,7 +30,7 @@ OverrideOpt = typer.Option([], "-o", "--override",
 
 
 def _store_of(target: str, overrides: list[str] = ()) -> tuple[Any, Any]:
-    """(spec or None, store) from a spec YAML or a store directory."""
+    """(spec or None, store) from a spec YAML, a store directory or a store URL."""
     from ravla.spec import load_spec
     from ravla.store import open_store
 
@@ -38,7 +38,7 @@ def _store_of(target: str, overrides: list[str] = ()) -> tuple[Any, Any]:
         spec = load_spec(Path(target), overrides)
         store = open_store(spec)
     else:
-        spec, store = None, open_store(Path(target))
+        spec, store = None, open_store(target)  # a directory or a store URL (s3://bucket/prefix/name)
     len(store.episodes)  # the cheap index check: a store whose index does not check out is refused here
     return spec, store
 

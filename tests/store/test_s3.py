@@ -136,6 +136,9 @@ def test_append_read_verify_on_s3_equal_the_local_store(tmp_path, bucket, episod
         np.testing.assert_array_equal(getattr(ba, f), getattr(bb, f))
     assert ba.attrs == bb.attrs and a.buffers() == b.buffers() == ["context"]
     assert a.verify() == [] and b.verify() == []
+    from ravla.serve.cli import _store_of
+
+    assert _store_of(f"{bucket}/st")[1].url == f"{bucket}/st"  # `ravla serve s3://…` opens it by URL
     r = ravla("buffer", "verify", f"{bucket}/st")
     assert r.returncode == 0, r.stderr
     assert "ok: 4 episodes and 5 segments in 1 buffer(s) match their hashes" in r.stdout

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import logging
+import shutil
 from collections.abc import Iterable
 from contextlib import AbstractContextManager
 from pathlib import Path
@@ -305,7 +305,7 @@ class ZarrStore(Store):
     class Options(Options):
         root: str = "stores"  # parent directory or fsspec URL (s3://bucket/prefix); the store is <root>/<spec name>
         storage_options: dict[str, Any] = {}  # passed to fsspec for a URL root (endpoint_url, key, secret, …)
-        lease_seconds: float = Field(60.0, gt=0)  # object stores: a writer's lease lapses this long after its last renewal
+        lease_seconds: float = Field(60.0, gt=0)  # object stores: a writer's lease lapses this long unrenewed
         staging: str | None = None  # object stores: local copy of stage outputs (default ~/.cache/ravla/stage/…)
         lowdim_chunk: int = Field(512, ge=1)  # rows per chunk of actions/states
         image_chunk: int = Field(1, ge=1)  # frames per image chunk; 1 read fastest (ravla bench store)

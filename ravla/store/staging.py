@@ -56,6 +56,15 @@ class StageMirror:
             return {}
         return {name[len(root) + 1:]: info for name, info in found.items() if info.get("type") == "file"}
 
+    def manifest_tag(self, stage: str) -> str | None:
+        """The ETag of the stage's remote manifest.json (None: the stage has none): one HEAD."""
+        path = f"{self.remote.path}/{stage}/{MANIFEST}"
+        self.remote.fs.invalidate_cache(path)
+        try:
+            return self.remote.fs.info(path).get("ETag") or "?"
+        except FileNotFoundError:
+            return None
+
     def pull(self, stage: str, *, prune: bool) -> Path:
         """The local directory of ``stage``, brought up to date with the object store.
 

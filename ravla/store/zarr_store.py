@@ -330,7 +330,7 @@ class ZarrStore(Store):
                                        else default_staging(self.url))
         else:
             self._lock = WriterLock(self.loc.path / ".writer.lock")
-        self._pulled: dict[str, bool] = {}  # stage -> pulled by the writer (pruned)
+        self._pulled: dict[str, tuple[bool, str | None]] = {}  # stage -> (pulled by the writer, manifest ETag)
         if (self.loc / "manifest.json").is_file():
             check_manifest(self._manifest_raw(), self.url)
         elif not create:
@@ -456,20 +456,25 @@ class ZarrStore(Store):
     # -- stage outputs -----------------------------------------------------------------------
 
     def stage_dir(self, stage: str) -> Path:
-        """The stage's directory; on an object store a local copy, pulled on first use (``publish_stage``
-        puts it back). The writer's first use prunes local files the object store does not have."""
+        """The stage's directory; on an object store a local copy, pulled on first use and again when the
+        stage's remote manifest changed (another process finished it); ``publish_stage`` puts it back.
+        The writer's first use prunes local files the object store does not have."""
         if not self.loc.remote:
             d = self.loc.path / stage
             d.mkdir(parents=True, exist_ok=True)
             return d
         writer = self._lock.held()
-        if stage not in self._pulled or (writer and not self._pulled[stage]):
-            try:
+        try:
+            last = self._pulled.get(stage)  # (pulled by the writer, the manifest's ETag then)
+            if writer and last is not None and last[0]:
+                return self._mirror.local / stage  # the writer's copy is what it is writing
+            tag = self._mirror.manifest_tag(stage)
+            if last is None or writer or tag != last[1]:  # first use, or another process finished the stage
                 self._mirror.pull(stage, prune=writer)
-            except OSError as exc:
-                raise RavlaError(f"cannot copy stage '{stage}' from the object store ({type(exc).__name__}: {exc})",
-                                 where=f"{self.url}/{stage}") from None
-            self._pulled[stage] = writer
+            self._pulled[stage] = (writer, tag)
+        except OSError as exc:
+            raise RavlaError(f"cannot copy stage '{stage}' from the object store ({type(exc).__name__}: {exc})",
+                             where=f"{self.url}/{stage}") from None
         return self._mirror.local / stage
 
     def publish_stage(self, stage: str) -> None:

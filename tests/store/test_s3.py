@@ -373,6 +373,9 @@ def test_stage_outputs_go_up_manifest_last_and_a_crash_mid_put_leaves_the_stage_
     assert order == ["backbone.pt", "manifest.json"]
     remote = sorted(p.rsplit("/", 1)[-1] for p in fs.find(f"{bucket[5:]}/stages/pretrain"))
     assert remote == ["backbone.pt", "manifest.json"]
+    # the other machine, which looked before, sees the new run (its manifest changed up there)
+    assert read_manifest(other, "pretrain") == {"stage": "pretrain", "hash": "h2"}
+    assert (e / "backbone.pt").read_bytes() == b"new weights"
 
     # a crash after the first put: the stage has no manifest up there, so compose runs it again
     def failing_put(lpath, rpath, *a, **kw):

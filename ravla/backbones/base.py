@@ -1,4 +1,4 @@
-"""The frozen backbone f_φ: observation → input tokens → features H (DESIGN.md §8).
+"""The frozen backbone f_φ: observation → input tokens → features H (docs/model.md).
 
 A backbone has two halves, both exposed because two parts of the model read them:
 

@@ -1,4 +1,4 @@
-"""Retrieval alignment accuracy (DESIGN.md §9; figure 5 of the paper made quantitative).
+"""Retrieval alignment accuracy (docs/evaluation.md; figure 5 of the paper made quantitative).
 
 For two demonstrations a, b of one held-out task: for every segment of a, retrieve the top-1
 segment of b by cosine similarity of the retrieval keys; it counts as aligned when it lies within

@@ -1,4 +1,4 @@
-"""``faiss``: approximate search for large buffers (DESIGN.md §10) — IVF-Flat or HNSW, inner product.
+"""``faiss``: approximate search for large buffers (docs/scale.md) — IVF-Flat or HNSW, inner product.
 
 IVF needs training data: it is (re)built from all keys on the first search after an ``add``;
 with fewer than 39·nlist keys, nlist shrinks so each list has about 39 training points (faiss's
@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 class FaissIndex(Index):
     class Options(_Options):
         type: Literal["ivf", "hnsw", "flat"] = "ivf"
-        nlist: int = Field(1024, ge=1)  # IVF lists (DESIGN.md §11: nlist 1024, nprobe 8 → recall@8 ≈ 0.998)
+        nlist: int = Field(1024, ge=1)  # IVF lists (nlist 1024, nprobe 8 → recall@8 ≈ 0.998 on 10^6 keys, docs/benchmarks/retrieval.md)
         nprobe: int = Field(8, ge=1)
         hnsw_m: int = Field(32, ge=2)  # HNSW32
         ef_search: int = Field(128, ge=1)

@@ -1,4 +1,4 @@
-"""Normalisation of states and actions with the store's statistics (DESIGN.md §7).
+"""Normalisation of states and actions with the store's statistics (docs/stores.md).
 
 Statistics come from ``store.manifest()["normalization"]``: ``{"state": {"mean", "std", "min",
 "max"}, "action": {...}}``, computed on the train split by ``collect``. The model works in z-scored

@@ -1,4 +1,4 @@
-"""The behavioural alignment loss (sec. 3.2) and the retrieval alignment accuracy (DESIGN.md §9)."""
+"""The behavioural alignment loss (sec. 3.2) and the retrieval alignment accuracy (docs/evaluation.md)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def alignment_accuracy(query: np.ndarray | Tensor, keys: np.ndarray | Tensor, al
 
     query: (n_a, C) keys of demonstration a's segments; keys: (n_b, C) of demonstration b's;
     aligned: (n_a, 2) int (seg_a, seg_b) from ``ravla.data.dtw.aligned_pairs``. One stride of
-    tolerance = one segment index (DESIGN.md §9).
+    tolerance = one segment index (docs/evaluation.md).
     """
     q = torch.as_tensor(np.asarray(query), dtype=torch.float32)
     k = torch.as_tensor(np.asarray(keys), dtype=torch.float32)

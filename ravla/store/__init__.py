@@ -1,4 +1,4 @@
-"""Stores: the episode store and context buffers behind one small interface (DESIGN.md §7)."""
+"""Stores: the episode store and context buffers behind one small interface (docs/stores.md)."""
 
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ object store (``root: s3://bucket/prefix``, any fsspec URL; ``ravla.store.locati
 
 Chunking and compression (measured with ``ravla bench store``, docs/benchmarks/store.md): images
 one frame per chunk, zstd, which gave the fastest random reads of segment frames (16-frame chunks
-append 3x faster but read slower; DESIGN.md §11: zarr sharding read through ``oindex`` was 8x
+append 3x faster but read slower; measured here: zarr sharding read through ``oindex`` was 8x
 slower); low-dimensional arrays in chunks of ``lowdim_chunk`` rows, zstd.
 """
 

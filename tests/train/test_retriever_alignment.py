@@ -1,6 +1,6 @@
 """The behavioural alignment loss works: on *unseen* demonstrations of the train tasks (UR5e twin,
 in no stage's input), the trained action-aware retriever finds the DTW-aligned segment (±1 stride,
-DESIGN.md §9) more often than the same retriever untrained — over every ordered pair of
+docs/evaluation.md) more often than the same retriever untrained — over every ordered pair of
 demonstrations of a task, against the best of three untrained initialisations."""
 
 import numpy as np

@@ -4,7 +4,7 @@ Kinematics: Universal Robots' standard DH parameters for the UR5e (d1 = 0.1625, 
 a3 = -0.3922, d4 = 0.1333, d5 = 0.0997, d6 = 0.0996 m; alpha = pi/2, 0, 0, pi/2, -pi/2, 0). Each
 DH row becomes one body: joint i turns about the local z axis of body i, and body i+1 sits at
 ``(a_i, 0, d_i)`` rotated by ``alpha_i`` about x. Geometry is primitive (capsules, cylinders,
-boxes) because mesh models render 10-20x slower on CPU (DESIGN.md section 11). Link masses are the
+boxes) because mesh models render 10-20x slower on CPU (measured with llvmpipe). Link masses are the
 UR5e's published ones (base 4.0, shoulder 3.761, upper arm 8.058, forearm 2.846, wrists 1.37,
 1.3, 0.365 kg).
 

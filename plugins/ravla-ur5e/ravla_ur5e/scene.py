@@ -4,7 +4,7 @@ The table top is the plane z = 0 of the task frame; the arm's base sits on it at
 reaches toward +x. Physics and rendering settings are chosen for one CPU core:
 
 - ``timestep`` 5 ms with the ``implicitfast`` integrator, 20 substeps per 10 Hz control step.
-  Halving the timestep doubles the physics cost (the main cost, DESIGN.md section 11); at 5 ms
+  Halving the timestep doubles the physics cost (the main cost, measured with ravla bench env); at 5 ms
   grasps of 3-8 cm objects hold with the finger servo force below.
 - collision groups: only the wrist, hand and fingers collide, with the world and the objects;
   static parts never test against each other, and arm links never against each other.

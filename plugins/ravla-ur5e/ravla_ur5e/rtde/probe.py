@@ -1,7 +1,7 @@
 """A pre-flight check of a UR controller, in Python, with a timeout on every step.
 
 ``ur_rtde``'s constructors hold the GIL and block forever on a peer that accepts a connection and
-never answers (DESIGN.md section 11), so no thread can time them out. Before one is built, this
+never answers (measured with ur_rtde 1.6.5), so no thread can time them out. Before one is built, this
 probe walks the same handshake they do -- the dashboard's greeting and PolyScope version, then
 RTDE protocol version, controller version, an output recipe, start, one data package, pause --
 and turns a silent or wrong peer into a RavlaError naming the port and the step.

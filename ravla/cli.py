@@ -1,4 +1,4 @@
-"""``ravla compose | validate | plugins | buffer | bench | serve``: a thin layer over the Python API.
+"""``ravla compose | validate | plugins | export | buffer | bench | serve``: a thin layer over the Python API.
 
 A ``RavlaError`` (a user mistake) is printed as one line on stderr with exit status 2; anything
 else is a bug and keeps its traceback.
@@ -182,6 +182,29 @@ def _default(field: Any) -> str:
         except TypeError:
             return "…"
     return "(required)"
+
+
+@app.command()
+def export(
+    store: Path = typer.Argument(..., help="A store directory (stores/<name>) with the trained method."),
+    method: str = typer.Option(..., "--method", "-m", help="The trained method to export, e.g. ra-vla."),
+    out_dir: Path = typer.Option(..., "--out", help="A new or empty directory for the bundle."),
+    no_buffer: bool = typer.Option(False, "--no-buffer", help="Leave the context buffer out (an empty one)."),
+    buffer: str = typer.Option("context", help="The buffer to bundle (split name or stored buffer)."),
+    push_to_hub: Optional[str] = typer.Option(None, "--push-to-hub", help="Then upload it as this Hub model repo."),
+) -> None:
+    """Write a trained method as a self-contained policy bundle (safetensors + JSON, hashed)."""
+    from ravla.policy.bundle import export_bundle, upload_folder
+    from ravla.store import open_store
+
+    st = open_store(store, create=False)
+    d = export_bundle(st, method, out_dir, buffer=buffer, include_buffer=not no_buffer)
+    files = sorted(p.name for p in d.iterdir())
+    size = sum(p.stat().st_size for p in d.iterdir()) / 2**20
+    out.print(f"exported {method} to {d}: {len(files)} files, {size:.1f} MiB ({', '.join(files)})")
+    if push_to_hub:
+        url = upload_folder(d, push_to_hub)
+        out.print(f"pushed to {url}")
 
 
 @buffer_app.command("info")

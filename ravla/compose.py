@@ -1,9 +1,15 @@
 """The stages of ``ravla compose``, their manifests, and skip / force.
 
 Each stage reads what earlier stages wrote to the store and writes under ``stage_dir(name)`` a
-``manifest.json``: the hash of the spec sections it depends on, the hashes of its input stages'
-manifests, and ravla's version. A stage whose manifest matches is skipped; ``force`` re-runs it
-(and so invalidates the stages after it, whose input hash changes).
+``manifest.json``: the hash of the spec sections it depends on, its input stages' manifest hashes
+and output digests, ravla's version, and what it wrote and read: ``files`` (every output's sha256
+and size), ``episodes`` (the ids and a hash of the content hashes of the episodes it read) and
+``normalization_sha256``. A stage whose manifest matches is skipped; ``force`` re-runs it (and so
+invalidates the stages after it, whose inputs' digest changes when its outputs do).
+
+A stage writes into a fresh directory beside its own (``.<stage>.partial``); only when it has
+finished is its manifest written there and the directory swapped in, so a stage killed half way
+leaves the previous outputs, with their manifest, as they were.
 
 A stage is a function ``run(ctx: StageContext) -> dict`` (its summary, stored in the manifest).
 Stages not yet available in this installation are reported as such and stop the run there.
@@ -20,6 +26,7 @@ import hashlib
 import importlib
 import json
 import logging
+import shutil
 import sys
 import time
 import types
@@ -92,6 +99,8 @@ class StageContext:
     force: bool = False  # the stage was forced: parts it could keep (per-method checkpoints) are redone
     device: Any = None  # torch.device the stage computes on (None: the spec's device, resolved)
     _embodiment: Any = field(default=None, repr=False)
+    out_dir: Path | None = None  # where this run writes (compose: a fresh directory swapped in at the end)
+    episodes_read: set[int] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         if self.device is None:
@@ -108,7 +117,38 @@ class StageContext:
 
     @property
     def dir(self) -> Path:
+        """Where the stage writes its outputs."""
+        return self.out_dir if self.out_dir is not None else self.store.stage_dir(self.stage)
+
+    @property
+    def previous(self) -> Path:
+        """The stage's outputs of its last finished run (what it may keep); ``dir`` outside compose."""
         return self.store.stage_dir(self.stage)
+
+    def read_episodes(self, idx: Iterable[int], *, verify: bool = False) -> list[int]:
+        """Record the episodes this stage reads (its manifest and checkpoints name them); with
+        ``verify``, refuse any whose stored content no longer matches its hash."""
+        idx = [int(i) for i in idx]
+        if verify:
+            eps = self.store.episodes
+            for i in idx:
+                meta = eps.meta(i)
+                try:
+                    ok = eps.stored_hash(i) == meta.sha256
+                except Exception as exc:  # a corrupted chunk fails to decode
+                    raise RavlaError(f"episode {i} ({meta.task}) is unreadable ({type(exc).__name__}); stage "
+                                     f"'{self.stage}' refuses it: run ravla buffer verify", where="episodes") from None
+                if not ok:
+                    raise RavlaError(f"episode {i} ({meta.task}): its stored content does not match its hash; stage "
+                                     f"'{self.stage}' refuses it: run ravla buffer verify", where="episodes")
+        self.episodes_read.update(idx)
+        return idx
+
+    def episodes_record(self, idx: Iterable[int] | None = None) -> dict[str, Any]:
+        """ids + hash of the episodes read so far (or of ``idx``), for a checkpoint's ``inputs``."""
+        from ravla.store.artifacts import episodes_record
+
+        return episodes_record(self.store.episodes, sorted(self.episodes_read if idx is None else idx))
 
     def stage_dir(self, name: str) -> Path:
         return self.store.stage_dir(name)
@@ -159,10 +199,12 @@ def read_manifest(store: Store, stage: str) -> dict[str, Any] | None:
 
 
 def _input_hash(spec: Spec, store: Store, stage: StageDef) -> dict[str, str]:
+    """Per input stage: its manifest's hash and, so that a re-run that wrote other bytes counts as
+    a change, the digest of its outputs."""
     inputs = {}
     for name in stage.inputs:
         m = read_manifest(store, name)
-        inputs[name] = m["hash"] if m else "missing"
+        inputs[name] = f"{m['hash']}:{m.get('outputs', '')}" if m else "missing"
     return inputs
 
 
@@ -218,6 +260,9 @@ def compose(
     device = distributed.local_device(device)
     world, main = distributed.world_size(), distributed.is_main()
     store = store or open_store(spec)
+    if main:
+        with store.writer():
+            _recover(store)
     results: list[StageResult] = []
     for stage in STAGES:
         if not main:
@@ -227,7 +272,8 @@ def compose(
         old = read_manifest(store, stage.name)
         fn = _load(stage)
         if world > 1:  # rank 0's view decides, so every process runs (or skips) the same stages
-            skip = distributed.broadcast(bool(old and old.get("hash") == digest and stage.name not in force))
+            skip = distributed.broadcast(bool(old and old.get("hash") == digest and "files" in old
+                                              and stage.name not in force))
             if not main and stage.name not in DISTRIBUTED_STAGES and fn is not None:
                 distributed.barrier()  # rank 0 runs it and writes; then read its manifest
                 m = read_manifest(open_store(spec) if spec.store.kind != "memory" else store, stage.name) or {}
@@ -246,7 +292,7 @@ def compose(
             break
         if world > 1 and skip:
             result = StageResult(stage.name, "skipped", 0.0, (old or {}).get("summary", {}))
-        elif world == 1 and old and old.get("hash") == digest and stage.name not in force:
+        elif world == 1 and old and old.get("hash") == digest and "files" in old and stage.name not in force:
             result = StageResult(stage.name, "skipped", 0.0, old.get("summary", {}))
         elif not main:  # a training stage: compute with rank 0, write nothing
             ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force, device=device)
@@ -254,19 +300,11 @@ def compose(
             summary = fn(ctx) or {}
             result = StageResult(stage.name, "ran", time.perf_counter() - t0, summary)
         else:
-            ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force, device=device)
             t0 = time.perf_counter()
             with store.writer():
-                manifest_path(store, stage.name).unlink(missing_ok=True)
-                summary = fn(ctx) or {}
-                seconds = time.perf_counter() - t0
-                manifest = {
-                    "stage": stage.name, "hash": digest, "inputs": inputs, "version": __version__,
-                    "sections": list(stage.sections), "seconds": round(seconds, 3), "world_size": world,
-                    "summary": summary,
-                }
-                _atomic_write(manifest_path(store, stage.name), json.dumps(manifest, indent=2, default=str))
-            result = StageResult(stage.name, "ran", seconds, summary)
+                summary = _run_stage(spec, store, stage, fn, digest, inputs, progress, t0, stage.name in force,
+                                     device=device, world=world)
+            result = StageResult(stage.name, "ran", time.perf_counter() - t0, summary)
         if world > 1:
             distributed.barrier()  # rank 0's outputs are written before any process reads them
         results.append(result)
@@ -275,6 +313,56 @@ def compose(
         if stage.name == last:
             break
     return results
+
+
+def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageContext], dict[str, Any]],
+               digest: str, inputs: dict[str, str], progress: Progress, t0: float, forced: bool,
+               device: Any = None, world: int = 1) -> dict[str, Any]:
+    """Run one stage into a fresh directory, write its manifest there, swap it in; its summary."""
+    from ravla.store.artifacts import episodes_record, files_record, outputs_digest, stats_sha256
+
+    live = store.stage_dir(stage.name)
+    partial, old = live.with_name(f".{stage.name}.partial"), live.with_name(f".{stage.name}.old")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    ctx = StageContext(spec, store, stage.name, progress, force=forced, device=device, out_dir=partial)
+    try:
+        summary = fn(ctx) or {}
+        # a stage may name its outputs by path: name them where they will be
+        summary = json.loads(json.dumps(summary, default=str).replace(str(partial), str(live)))
+        files = files_record(partial)
+        stats = store.manifest().get("normalization")
+        manifest = {
+            "stage": stage.name, "hash": digest, "inputs": inputs, "version": __version__,
+            "sections": list(stage.sections), "seconds": round(time.perf_counter() - t0, 3), "world_size": world,
+            "summary": summary,
+            "files": files, "outputs": outputs_digest(files),
+            "episodes": episodes_record(store.episodes, sorted(ctx.episodes_read)),
+            "normalization_sha256": stats_sha256(stats) if stats is not None else None,
+        }
+        _atomic_write(partial / "manifest.json", json.dumps(manifest, indent=2, default=str))
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    # swap in: a crash between the two renames leaves .<stage>.old, put back by the next run
+    shutil.rmtree(old, ignore_errors=True)
+    if live.exists():
+        live.rename(old)
+    partial.rename(live)
+    shutil.rmtree(old, ignore_errors=True)
+    return summary
+
+
+def _recover(store: Store) -> None:
+    """Put back a stage directory whose swap was interrupted (under the writer lock)."""
+    root = store.stage_root()
+    if root is None:
+        return
+    for name in STAGE_NAMES:
+        live, old = Path(root) / name, Path(root) / f".{name}.old"
+        if old.is_dir() and not (live / "manifest.json").is_file():
+            shutil.rmtree(live, ignore_errors=True)
+            old.rename(live)
 
 
 def _atomic_write(path: Path, text: str) -> None:

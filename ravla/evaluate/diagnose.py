@@ -158,7 +158,7 @@ def diagnose_store(store_path: Path, *, methods: list[str] | None = None, seed: 
     if "context" not in store.buffers():
         raise RavlaError("the store has no context buffer (run the stages up to fit-retriever)", where=str(store_path))
     queries = store.read_buffer("context")
-    trained = sorted(p.stem for p in store.stage_dir("fit-policy").glob("*.pt"))
+    trained = sorted(p.stem for p in store.stage_dir("fit-policy").glob("*.safetensors"))
     names = methods or trained
     unknown = [m for m in names if m not in trained]
     if unknown:

@@ -1,7 +1,10 @@
-"""``load_policy(store, method)``: rebuild a trained method from its checkpoints and a buffer."""
+"""``load_policy(store, method)``: rebuild a trained method from its checkpoints and a buffer, or from a
+bundle (``load_policy(bundle_dir)``, ``ravla.policy.bundle``)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,48 +19,123 @@ from ravla.policy.policy import Policy
 from ravla.registry import registry
 from ravla.policy.prompt import PromptEncoder
 from ravla.spec import HeadSpec, MethodSpec
-from ravla.store.base import Store
+from ravla.store import artifacts
+from ravla.store.base import BufferData, Store
 from ravla.train.fit_retriever import buffer_name
 
 
-def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: list[str] | None = None,
-                index: dict[str, Any] | None = None, steps: int | None = None, seed: int = 0,
-                threads: int | None = None, device: str | Any = "auto", precision: str = "fp32") -> Policy:
+@dataclass
+class Parts:
+    """What a policy is built from, read and checked from a store or a bundle."""
+
+    ckpt: dict[str, Any]  # the method's checkpoint (head, grounding, prompt encoder)
+    backbone: dict[str, Any]
+    retriever: dict[str, Any]
+    stats: dict[str, Any]  # the normalisation statistics the parts must all agree with
+    buffer: BufferData | None = None  # the context buffer (None: the method retrieves none)
+    buffer_name: str | None = None
+    tokens: tuple[np.ndarray, np.ndarray] | None = None  # the buffer rows' backbone input tokens, mask
+    where: dict[str, str] = field(default_factory=dict)  # part -> file, for messages
+
+
+def load_policy(store: Store | str | Path, method: str | None = None, *, buffer: str = "context",
+                tasks: list[str] | None = None, index: dict[str, Any] | None = None, steps: int | None = None,
+                seed: int = 0, threads: int | None = None, device: str | Any = "auto",
+                precision: str = "fp32") -> Policy:
     """The policy of ``method``, retrieving from ``buffer`` (``context``: the held-out tasks' demos).
 
-    buffer: split name (``context``/``train``; the method's retriever picks the stored buffer) or
-    a stored buffer's exact name. tasks: keep only these tasks' segments. index: ``{kind, ...}``
-    overriding the spec's index. steps: denoising steps (default: the head's, 4).
-    device: where the models run (``auto``: CUDA when present, else the CPU; a torch.device or a
-    name as the spec's ``device``); checkpoints load straight onto it. precision: the autocast
-    dtype of inference (fp32, bf16, fp16). The store's normalisation statistics must equal the
-    checkpoint's (else RavlaError).
+    store: a store (or its directory), or a policy bundle written by ``ravla export`` (its method
+    is the bundle's; ``method`` may name it). buffer: split name (``context``/``train``; the
+    method's retriever picks the stored buffer) or a stored buffer's exact name. tasks: keep only
+    these tasks' segments. index: ``{kind, ...}`` overriding the spec's index. steps: denoising
+    steps (default: the head's, 4). Every checkpoint is checked against its own hash, its stage's
+    manifest and the files and buffer it was made from; the store's normalisation statistics must
+    equal the checkpoints' (else RavlaError, naming the file). device: where the models run
+    (``auto``: CUDA when present, else the CPU; a torch.device or a name as the spec's ``device``);
+    checkpoints load straight onto it. precision: the autocast dtype of inference (fp32, bf16, fp16).
     """
     import torch
 
-    from ravla.store import open_store
-
     from ravla.device import check_precision, resolve
+
+    from ravla.policy import bundle
+    from ravla.store import open_store
 
     dev = device if isinstance(device, torch.device) else resolve(str(device))
     check_precision(precision, dev)
-    store = open_store(store)
     if threads:
         torch.set_num_threads(threads)
-    path = store.stage_dir("fit-policy") / f"{method}.pt"
+    if not isinstance(store, Store) and bundle.is_bundle(Path(store)):
+        parts = bundle.read_parts(Path(store), method, buffer=buffer, map_location=dev)
+    else:
+        if method is None:
+            raise RavlaError("which method? load_policy(store, method)", where="method")
+        parts = store_parts(open_store(store), method, buffer=buffer, map_location=dev)
+    return assemble(parts, method or parts.ckpt["method"]["name"], tasks=tasks, index=index, steps=steps, seed=seed,
+                    device=dev, precision=precision)
+
+
+def store_parts(store: Store, method: str, *, buffer: str = "context", map_location: Any = "cpu") -> Parts:
+    """A trained method's checkpoints and buffer from a store, each checked (see :func:`load_policy`)."""
+    fp = store.stage_dir("fit-policy")
+    path = checkpoint.path(fp, method)
     if not path.is_file():
-        have = sorted(p.stem for p in store.stage_dir("fit-policy").glob("*.pt"))
+        if (fp / f"{method}.pt").is_file():
+            raise artifacts.old_format_error(fp / f"{method}.pt")
+        have = sorted(p.name[: -len(checkpoint.EXT)] for p in fp.glob(f"*{checkpoint.EXT}"))
         raise RavlaError(f"no trained method '{method}'; trained: {', '.join(have) or 'none (run fit-policy)'}",
                          where="method")
-    ckpt = checkpoint.load(path, map_location=dev)
+    ckpt = checkpoint.read_checked(path, map_location).payload
+    made_from = ckpt.get("inputs") or {}
     stats = read_stats(store.manifest())
     check_stats(ckpt["normalization"], stats, where=str(path))
-    bb_payload = checkpoint.load(store.stage_dir("pretrain") / "backbone.pt", map_location=dev)
-    check_stats(bb_payload["normalization"], stats, where="pretrain/backbone.pt")
+    parts: dict[str, dict[str, Any]] = {}
+    rid = ckpt["retriever_id"]
+    for part, f in (("backbone", checkpoint.path(store.stage_dir("pretrain"), "backbone")),
+                    ("retriever", checkpoint.path(store.stage_dir("fit-retriever"), rid))):
+        loaded = checkpoint.read_checked(f, map_location)
+        artifacts.check_input(path, made_from, checkpoint.input_key(f), loaded.sha256, f)
+        parts[part] = loaded.payload
+    check_stats(parts["backbone"]["normalization"], stats, where=str(checkpoint.path(store.stage_dir("pretrain"), "backbone")))
+    for part, payload in parts.items():  # the episodes they were made from are still the store's
+        why = artifacts.episodes_problem(store.episodes, (payload.get("inputs") or {}).get("episodes"))
+        if why:
+            raise RavlaError(f"{part}: {why}; re-run ravla compose", where=str(store.stage_dir(
+                "pretrain" if part == "backbone" else "fit-retriever")))
+    out = Parts(ckpt, parts["backbone"], parts["retriever"], stats, where={"method": str(path)})
+    grounding = _grounding(ckpt, method)
+    if grounding.uses_context:
+        # a split name picks the buffer keyed by this method's retriever; any other name is taken as is
+        name = buffer_name(buffer, rid) if buffer in ("context", "train") else buffer
+        data = store.read_buffer(name)
+        made = parts["retriever"].get("outputs") or {}
+        if f"buffer:{name}" in made and made[f"buffer:{name}"] != store.buffer_digest(name):
+            raise RavlaError(f"buffer '{name}' is not the one fit-retriever keyed with this retriever (rewritten by a "
+                             "later run?); re-run ravla compose", where=str(checkpoint.path(store.stage_dir("fit-retriever"), rid)))
+        out.buffer, out.buffer_name = data, name
+        if grounding.conditions_backbone:
+            out.tokens = _buffer_tokens(store, name, len(data), parts["retriever"].get("inputs") or {})
+    return out
+
+
+def _grounding(ckpt: dict[str, Any], method: str) -> Any:
+    reg = registry()
+    grounding = reg.build("grounding", reg.options("grounding", ckpt["grounding"], where=f"{method}.grounding"))
+    grounding.load_state(ckpt.get("grounding_state") or {})
+    return grounding
+
+
+def assemble(parts: Parts, method: str, *, tasks: list[str] | None = None, index: dict[str, Any] | None = None,
+             steps: int | None = None, seed: int = 0, device: Any = "cpu", precision: str = "fp32") -> Policy:
+    """The policy from its checked parts, on ``device``."""
+    import torch
+
+    dev = torch.device(device)
+    ckpt, stats = parts.ckpt, parts.stats
+    bb_payload, r_payload = parts.backbone, parts.retriever
     backbone = checkpoint.build_plugin(bb_payload, cameras=bb_payload["cameras"], image_size=tuple(bb_payload["image_size"]))
     backbone.to(dev).prepare()
     rid = ckpt["retriever_id"]
-    r_payload = checkpoint.load(store.stage_dir("fit-retriever") / f"{rid}.pt", map_location=dev)
     retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
     dims = ckpt["dims"]
     head = ActionHead(HeadSpec.model_validate(ckpt["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
@@ -66,14 +144,11 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
     head.to(dev).eval()
     retriever.to(dev)
     reg = registry()
-    grounding = reg.build("grounding", reg.options("grounding", ckpt["grounding"], where=f"{method}.grounding"))
-    grounding.load_state(ckpt.get("grounding_state") or {})
+    grounding = _grounding(ckpt, method)
     mspec = _method_spec(ckpt, method)
     table, rows, idx, name, table_attrs = None, None, None, None, {}
     if grounding.uses_context:
-        # a split name picks the buffer keyed by this method's retriever; any other name is taken as is
-        name = buffer_name(buffer, rid) if buffer in ("context", "train") else buffer
-        data = store.read_buffer(name)
+        data, name = parts.buffer, parts.buffer_name
         table_attrs = data.attrs
         if data.attrs.get("retriever_id") not in (None, rid):
             raise RavlaError(f"buffer '{name}' was keyed by retriever '{data.attrs['retriever_id']}', "
@@ -81,7 +156,6 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
         if data.attrs.get("normalization") is not None:
             check_stats(ckpt["normalization"], data.attrs["normalization"], where=f"buffer {name}")
         rows = np.arange(len(data), dtype=np.int64)
-        n_full = len(data)
         if tasks is not None:
             known = set(data.task.astype(str).tolist())
             unknown = sorted(set(tasks) - known)
@@ -90,16 +164,18 @@ def load_policy(store: Store, method: str, *, buffer: str = "context", tasks: li
                                  f"{', '.join(sorted(known))}", where="tasks")
             rows = np.flatnonzero(np.isin(data.task.astype(str), list(tasks))).astype(np.int64)
             data = data.subset(rows)
+        data_tokens = None
         if grounding.conditions_backbone:
-            tok, tmask = _buffer_tokens(store, name, n_full)
-            if tasks is not None:
-                tok, tmask = tok[rows], tmask[rows]
-            data_tokens = (tok, tmask)
+            if parts.tokens is None:
+                raise RavlaError(f"buffer '{name}' has no cached input tokens; a method that prompts the backbone "
+                                 "needs them", where="buffer")
+            tok, tmask = parts.tokens
+            data_tokens = (tok[rows], tmask[rows]) if tasks is not None else (tok, tmask)
         idx_spec = reg.options("indexes", index or ckpt["index"], where="index")
         idx = reg.build("indexes", idx_spec, dim=int(data.keys.shape[1]))
         idx.add(np.asarray(data.keys, dtype=np.float32))
         table = ContextTable(data, Normalizer(stats["state"]), Normalizer(stats["action"]))
-        if grounding.conditions_backbone:
+        if data_tokens is not None:
             table.attach_tokens(*data_tokens)
     prompt = None
     if ckpt.get("prompt"):
@@ -135,8 +211,9 @@ def _method_spec(ckpt: dict[str, Any], method: str) -> MethodSpec:
                          "re-run fit-policy", where="method") from None
 
 
-def _buffer_tokens(store: Store, name: str, expect: int) -> tuple[np.ndarray, np.ndarray]:
-    """The backbone input tokens of a split buffer's rows, from the encode stage's cache."""
+def _buffer_tokens(store: Store, name: str, expect: int, made_from: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The backbone input tokens of a split buffer's rows, from the encode stage's cache (the files
+    the buffer's retriever was made with, ``made_from``)."""
     split = name.split("@", 1)[0]
     path = store.stage_dir("encode") / split
     if split not in ("train", "context") or not (path / "tokens.npy").is_file():
@@ -144,6 +221,11 @@ def _buffer_tokens(store: Store, name: str, expect: int) -> tuple[np.ndarray, np
                          "train and context splits); a method that prompts the backbone needs them", where="buffer")
     from ravla.train.encode import load_split
 
+    for f in ("tokens.npy", "token_mask.npy"):
+        key = f"encode/{split}/{f}"
+        if key in made_from and made_from[key] != checkpoint.file_sha256(path / f):
+            raise RavlaError(f"is not the {key} the buffer '{name}' was keyed from (changed since fit-retriever); "
+                             "re-run ravla compose", where=str(path / f))
     arrays = load_split(path)
     tok, mask = np.asarray(arrays["tokens"]), np.asarray(arrays["token_mask"])
     if len(tok) != expect:

@@ -58,8 +58,10 @@ def _device_of(spec: Any, overrides: list[str]) -> dict[str, str]:
 
 
 def serve(
-    spec_or_store: str = typer.Argument(..., help="A spec YAML, or a store directory (stores/<name>)."),
-    method: str = typer.Option(..., "--method", "-m", help="The trained method to serve, e.g. ra-vla."),
+    spec_or_store: str = typer.Argument(..., help="A spec YAML, a store directory (stores/<name>), or a bundle "
+                                                  "(ravla export)."),
+    method: Optional[str] = typer.Option(None, "--method", "-m", help="The trained method to serve, e.g. ra-vla "
+                                                                       "(a bundle's own by default)."),
     host: str = typer.Option("127.0.0.1", help="Address to bind; anything but loopback needs --token."),
     port: int = typer.Option(8000, help="TCP port."),
     token: Optional[str] = TokenOpt,
@@ -82,10 +84,18 @@ def serve(
                          where="--host")
     if token is not None and len(token) < 8:
         raise RavlaError("the token must be at least 8 characters", where="--token")
+    from ravla.policy.bundle import is_bundle
     from ravla.policy.load import load_policy
 
-    spec, store = _store_of(spec_or_store, override)
-    policy = load_policy(store, method, buffer=buffer, threads=threads, **_device_of(spec, override))
+    if is_bundle(Path(spec_or_store)):
+        policy = load_policy(Path(spec_or_store), method, buffer=buffer, threads=threads,
+                             **_device_of(None, override))
+        method = policy.metadata()["method"]
+    else:
+        if method is None:
+            raise RavlaError("serving from a store needs --method (one of its trained methods)", where="--method")
+        spec, store = _store_of(spec_or_store, override)
+        policy = load_policy(store, method, buffer=buffer, threads=threads, **_device_of(spec, override))
     server = PolicyServer(policy, host=host, port=port, token=token, warmup=True, max_sigma=max_sigma,
                           max_demo_steps=max_demo_steps,
                           max_request_bytes=None if max_request_mb is None else int(max_request_mb * 2**20))

@@ -169,9 +169,19 @@ class Store(ABC):
     def stage_dir(self, stage: str) -> Path:
         """A directory for a stage's files (checkpoints, reports), created on demand."""
 
+    def stage_root(self) -> Path | None:
+        """The directory holding the stage directories (None: a backend without them)."""
+        return None
+
+    def buffer_digest(self, name: str) -> str:
+        """One hash for a buffer as stored: its segments' hashes and its attrs' (what checkpoints record)."""
+        data = self.read_buffer(name)
+        return buffer_digest(data.segment_hashes(), attrs_hash(data.attrs))
+
     def verify(self) -> list[str]:
         """The episode index if it does not check out, else every episode and segment whose content no
-        longer matches its hash, named."""
+        longer matches its hash, and every stage output (checkpoints, cached features) whose bytes,
+        own hash or inputs do not check out, named."""
         problems = []
         try:
             n = len(self.episodes)
@@ -193,7 +203,18 @@ class Store(ABC):
                 problems.append(f"episode {i} ({self.episodes.meta(i).task}): hash mismatch")
         for name in self.buffers():
             problems.extend(self.buffer_problems(name))
+        from ravla.store.artifacts import stage_problems
+
+        problems.extend(stage_problems(self))
         return problems
+
+
+def buffer_digest(segment_hashes: Any, attrs_sha: str | None) -> str:
+    h = hashlib.sha256()
+    for s in segment_hashes:
+        h.update(f"{s}\n".encode())
+    h.update(str(attrs_sha).encode())
+    return h.hexdigest()
 
 
 def attrs_hash(attrs: dict[str, Any]) -> str:

@@ -17,7 +17,7 @@ import numpy as np
 from ravla.data.episode import Episode, EpisodeMeta, check_episode, episode_hash
 from ravla.errors import RavlaError
 from ravla.registry import Options
-from ravla.store.base import BufferData, EpisodeStore, Store, attrs_hash, buffer_problems
+from ravla.store.base import BufferData, EpisodeStore, Store, attrs_hash, buffer_digest, buffer_problems
 from ravla.store.manifest import new_manifest
 
 
@@ -135,6 +135,13 @@ class MemoryStore(Store):
     def buffer_problems(self, name: str) -> list[str]:
         data, stored, attrs_sha = self._buffers[name]
         return buffer_problems(name, data, stored, attrs_sha)
+
+    def buffer_digest(self, name: str) -> str:
+        _, stored, attrs_sha = self._buffers[name]
+        return buffer_digest(stored, attrs_sha)
+
+    def stage_root(self) -> Path:
+        return Path(self._tmp.name)
 
     def stage_dir(self, stage: str) -> Path:
         d = Path(self._tmp.name) / stage

@@ -31,7 +31,7 @@ from zarr.codecs import BloscCodec, ZstdCodec
 from ravla.data.episode import IMAGE_PREFIX, Episode, EpisodeMeta, check_episode, episode_hash
 from ravla.errors import RavlaError
 from ravla.registry import Options
-from ravla.store.base import BufferData, EpisodeStore, Store, attrs_hash, buffer_problems
+from ravla.store.base import BufferData, EpisodeStore, Store, attrs_hash, buffer_digest, buffer_problems
 from ravla.store.lock import WriterLock
 from ravla.store.manifest import check_manifest, new_manifest, read_json, write_json
 
@@ -428,6 +428,21 @@ class ZarrStore(Store):
         except RavlaError as exc:
             return [str(exc)]
         return buffer_problems(name, data, stored, attrs_sha)
+
+    def buffer_digest(self, name: str) -> str:
+        p = self._buffer_path(name)
+        if not p.is_dir():
+            raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}",
+                             where=str(self.path))
+        try:  # the stored hashes only: read_buffer checks them against the content
+            g = zarr.open_group(p, mode="r")
+            stored, attrs_sha = np.asarray(g["sha256"][:]).astype(object), g.attrs.get("attrs_sha256")
+        except Exception as exc:
+            raise RavlaError(f"unreadable buffer '{name}' ({type(exc).__name__}: {exc})", where=str(p)) from None
+        return buffer_digest(stored, attrs_sha)
+
+    def stage_root(self) -> Path:
+        return self.path
 
     def stage_dir(self, stage: str) -> Path:
         d = self.path / stage

@@ -32,7 +32,7 @@ ARRAYS = ("tokens", "token_mask", "is_text", "features", "states", "chunks", "ma
 
 def load_backbone(ctx_or_dir: Any) -> tuple[Any, dict[str, Any]]:
     d = ctx_or_dir.stage_dir("pretrain") if hasattr(ctx_or_dir, "stage_dir") else Path(ctx_or_dir)
-    payload = checkpoint.load(d / "backbone.pt")
+    payload = checkpoint.read_checked(checkpoint.path(d, "backbone")).payload
     return checkpoint.build_plugin(payload, cameras=payload["cameras"], image_size=tuple(payload["image_size"])), payload
 
 
@@ -90,6 +90,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     eps = store.episodes
     train_idx = train_episodes(ctx)
     splits = {"train": train_idx, "context": [i for idx in context_episodes(ctx).values() for i in idx]}
+    for idx in splits.values():  # a tampered episode is refused, never cached into a buffer that then verifies
+        ctx.read_episodes(idx, verify=True)
     summary: dict[str, Any] = {}
     for split, idx in splits.items():
         d = ctx.dir / split

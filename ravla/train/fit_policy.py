@@ -27,7 +27,11 @@ sections, the pretrain and encode manifests and the retriever's own fit hash). A
 checkpoint has the hash it would get now is kept (unless the stage is forced): changing one
 method's prior re-fits that method only.
 
-Writes ``fit-policy/<method>.pt``; the summary has per method the loss and adherence curves
+Each checkpoint records in ``inputs`` the hashes of the files and the buffer it was made from
+(``pretrain/head``, ``pretrain/backbone``, ``fit-retriever/<id>``, the train buffer, the cached
+tokens it read); ``load_policy`` refuses it when the store holds other ones (a stale checkpoint).
+
+Writes ``fit-policy/<method>.safetensors``; the summary has per method the loss and adherence curves
 (``curve``: loss, L_rel, L_irrel, L_adhere and the hinge's active share per ``log_every`` steps).
 """
 
@@ -110,7 +114,7 @@ def random_other(episode: np.ndarray, own: np.ndarray, k: int, rng: np.random.Ge
 
 
 def load_head(ctx: StageContext) -> tuple[dict[str, Any], ActionHead]:
-    payload = checkpoint.load(ctx.stage_dir("pretrain") / "head.pt")
+    payload = checkpoint.read_checked(checkpoint.path(ctx.stage_dir("pretrain"), "head")).payload
     dims = payload["dims"]
     head = ActionHead(HeadSpec.model_validate(payload["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
                       action_dim=dims["action"])
@@ -150,9 +154,9 @@ def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Norma
 
     spec, eps = ctx.spec, ctx.store.episodes
     backbone, _ = load_backbone(ctx)
-    seg = segments_of(eps, train_episodes(ctx), spec.segments.horizon, 1)
+    seg = segments_of(eps, ctx.read_episodes(train_episodes(ctx)), spec.segments.horizon, 1)
     arrays = encode_segments(backbone, eps, seg, ctx.progress, desc="fit-policy encode frames")
-    r_payload = checkpoint.load(ctx.stage_dir("fit-retriever") / f"{rid}.pt")
+    r_payload = checkpoint.read_checked(checkpoint.path(ctx.stage_dir("fit-retriever"), rid)).payload
     retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
     keys = []
     with torch.no_grad():
@@ -186,10 +190,31 @@ def retrieve_for(index_spec: PluginSpec, table: ContextTable, samples: Samples, 
     return ids
 
 
-def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any) -> str:
-    """What the method's head is trained from (module docstring, plus the train buffer's contents)."""
+def method_inputs(ctx: StageContext, rid: str, train_buffer: str, grounding: Grounding) -> dict[str, Any]:
+    """The hashes of what the method's checkpoint is made from (files, buffer, tokens)."""
+    pre, fr = ctx.stage_dir("pretrain"), ctx.stage_dir("fit-retriever")
+    files = [checkpoint.path(pre, "head"), checkpoint.path(pre, "backbone"), checkpoint.path(fr, rid)]
+    out: dict[str, Any] = {}
+    for f in files:
+        out[checkpoint.input_key(f)] = checkpoint.file_sha256(f) if f.is_file() else "missing"
+    out[f"buffer:{train_buffer}"] = ctx.store.buffer_digest(train_buffer)
+    if grounding.conditions_backbone:
+        for name in ("tokens.npy", "token_mask.npy", "is_text.npy"):
+            f = ctx.stage_dir("encode") / "train" / name
+            out[f"encode/train/{name}"] = checkpoint.file_sha256(f) if f.is_file() else "missing"
+    if ctx.spec.fit_policy.samples != "segment-starts":  # every frame: read from the episodes themselves
+        from ravla.train.pretrain import train_episodes
+
+        out["episodes"] = ctx.episodes_record(train_episodes(ctx))
+    return out
+
+
+def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any,
+                    inputs: dict[str, Any] | None = None) -> str:
+    """What the method's head is trained from (module docstring, plus the train buffer's contents
+    and ``inputs``, the hashes of the files it is made from)."""
     spec = ctx.spec
-    r_ckpt = ctx.stage_dir("fit-retriever") / f"{rid}.pt"
+    r_ckpt = checkpoint.path(ctx.stage_dir("fit-retriever"), rid)
     try:
         r_hash = checkpoint.load(r_ckpt).get("fit_hash") or checkpoint.file_sha256(r_ckpt)
     except RavlaError:
@@ -199,18 +224,21 @@ def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any) -
         h.update(np.ascontiguousarray(a).tobytes())
     payload = {"method": method.fit_dump(), "retriever": r_hash, "version": __version__, "buffer": h.hexdigest(),
                "sections": spec.section_hash("seed", "segments", "index", "head", "fit_policy"),
-               "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")}}
+               "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")},
+               "files": inputs or {}}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
 def kept_checkpoint(ctx: StageContext, method: MethodSpec, digest: str) -> dict[str, Any] | None:
-    """A checkpoint of any method trained from the same inputs (``fit_hash``), unless forced."""
+    """A checkpoint of any method trained from the same inputs (``fit_hash``), unless forced: from
+    the stage's last finished run, or from this run (another method of the same options)."""
     if ctx.force:
         return None
-    own = ctx.dir / f"{method.name}.pt"
-    for path in [own] + sorted(p for p in ctx.dir.glob("*.pt") if p != own):
+    own = checkpoint.path(ctx.previous, method.name)
+    dirs = [ctx.previous] + ([ctx.dir] if ctx.dir != ctx.previous else [])
+    for path in [own] + sorted(p for d in dirs for p in d.glob(f"*{checkpoint.EXT}") if p != own):
         try:
-            payload = checkpoint.load(path)
+            payload = checkpoint.read_checked(path).payload
         except RavlaError:
             continue
         if payload.get("fit_hash") == digest:
@@ -225,20 +253,22 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     rid, _ = method_retriever(spec, method)
     buf = store.read_buffer(buffer_name("train", rid))
     ctx.check_no_leak(set(np.unique(buf.task.astype(str)).tolist()))
-    digest = method_fit_hash(ctx, method, rid, buf)
+    grounding: Grounding = registry().build("grounding", method.grounding)
+    inputs = method_inputs(ctx, rid, buffer_name("train", rid), grounding)
+    digest = method_fit_hash(ctx, method, rid, buf, inputs)
     kept = kept_checkpoint(ctx, method, digest) if ctx.main else None
     if distributed.broadcast(kept is not None):  # every process keeps (or trains) the same methods
         if not ctx.main:
             return {}
-        checkpoint.save(ctx.dir / f"{method.name}.pt", {**kept, "method": spec.resolved()["methods"][index],
-                                                         "spec_hash": checkpoint.spec_hash(spec)})
+        checkpoint.save(checkpoint.path(ctx.dir, method.name), {**kept, "method": spec.resolved()["methods"][index],
+                                                         "spec_hash": checkpoint.spec_hash(spec),
+                                                         "spec": spec.resolved()})
         return {**kept.get("summary", {}), "kept": kept["method"]["name"]}
     stats = read_stats(store.manifest())
     norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
     if buf.attrs.get("normalization") is not None:
         check_stats(stats, buf.attrs["normalization"], where=f"buffer {buffer_name('train', rid)}")
     table = ContextTable(buf, norm_s, norm_a)
-    grounding: Grounding = registry().build("grounding", method.grounding)
     head_ckpt, head = load_head(ctx)
     out: dict[str, Any] = {"grounding": method.grounding.kind, "k": grounding.k, "retriever": rid,
                            "adherence": method.adherence is not None, "prior": method.prior.model_dump()}
@@ -252,8 +282,8 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     if not ctx.main:
         return out
     resolved = spec.resolved()["methods"][index]
-    checkpoint.save(ctx.dir / f"{method.name}.pt", {
-        "method": resolved, "grounding": method.grounding.dump(), "head": head_ckpt["head"], "dims": head_ckpt["dims"],
+    checkpoint.save(checkpoint.path(ctx.dir, method.name), {
+        "method": resolved, "inputs": inputs, "spec": spec.resolved(), "grounding": method.grounding.dump(), "head": head_ckpt["head"], "dims": head_ckpt["dims"],
         "state": head.state_dict(), "retriever_id": rid, "index": spec.index.dump(),
         "normalization": stats, "embodiment": head_ckpt["embodiment"], "spec_hash": checkpoint.spec_hash(spec),
         "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,7 @@ from ravla.compose import StageContext, read_manifest
 from ravla.data.dtw import aligned_pairs
 from ravla.device import to as to_device
 from ravla.distributed import Shard
+from ravla.errors import RavlaError
 from ravla.policy import checkpoint
 from ravla.registry import PluginSpec, registry
 from ravla.retrievers.alignment import alignment_accuracy, info_nce
@@ -74,27 +76,34 @@ def retrievers(spec: Spec) -> dict[str, PluginSpec]:
     return out
 
 
-def fit_hash(spec: Spec, rs: PluginSpec, encode_hash: str) -> str:
-    """What a retriever's weights and keys are made from."""
+def fit_hash(spec: Spec, rs: PluginSpec, encode_hash: str, inputs: dict[str, Any] | None = None) -> str:
+    """What a retriever's weights and keys are made from (``inputs``: the files' and episodes' hashes)."""
     from ravla.version import __version__
 
     payload = {"retriever": rs.dump(), "sections": spec.section_hash("seed", "segments", "fit_retriever"),
-               "encode": encode_hash, "version": __version__}
+               "encode": encode_hash, "version": __version__, "inputs": inputs or {}}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
 def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> dict[str, Any] | None:
-    """The summary of retriever ``rid`` when its checkpoint and buffers are from the same inputs."""
-    path = ctx.dir / f"{rid}.pt"
+    """The summary of retriever ``rid`` when its checkpoint and buffers are from the same inputs (the
+    buffers those the checkpoint records); the checkpoint is then carried into this run's outputs."""
+    path = checkpoint.path(ctx.previous, rid)
     if getattr(ctx, "force", False) or not path.is_file():
         return None
     try:
-        old = checkpoint.load(path)
-    except Exception:
+        old = checkpoint.read_checked(path).payload
+        have = set(ctx.store.buffers())
+        if old.get("fit_hash") != digest or not all(buffer_name(s, rid) in have for s in splits):
+            return None
+        made = old.get("outputs") or {}
+        if any(made.get(f"buffer:{buffer_name(s, rid)}") != ctx.store.buffer_digest(buffer_name(s, rid))
+               for s in splits):
+            return None
+    except RavlaError:
         return None
-    have = set(ctx.store.buffers())
-    if old.get("fit_hash") != digest or not all(buffer_name(s, rid) in have for s in splits):
-        return None
+    if path.parent != ctx.dir:
+        shutil.copy2(path, checkpoint.path(ctx.dir, rid))
     return {**(old.get("info") or {}), "reused": True}
 
 
@@ -216,8 +225,17 @@ def run(ctx: StageContext) -> dict[str, Any]:
     context_split = load_split(enc / "context") if (enc / "context" / "episode.npy").is_file() else None
     if context_split is not None and len(context_split["episode"]) == 0:
         context_split = None
-    backbone_ckpt = checkpoint.load(ctx.stage_dir("pretrain") / "backbone.pt")
+    bb_path = checkpoint.path(ctx.stage_dir("pretrain"), "backbone")
+    backbone_ckpt, bb_sha = checkpoint.read_checked(bb_path)
     cameras = list(backbone_ckpt["cameras"])
+    # what every retriever here is made from: the backbone, the cached tokens, the episodes (DTW)
+    ctx.read_episodes(np.unique(train_split["episode"]).tolist())
+    if context_split is not None:
+        ctx.read_episodes(np.unique(context_split["episode"]).tolist())
+    inputs: dict[str, Any] = {checkpoint.input_key(bb_path): bb_sha, "episodes": ctx.episodes_record()}
+    for split_dir in (enc / "train", enc / "context"):
+        for f in sorted(split_dir.glob("*")) if split_dir.is_dir() else []:
+            inputs[f"encode/{split_dir.name}/{f.name}"] = checkpoint.file_sha256(f)
     token_dim = int(train_split["tokens"].shape[-1])
     rng = np.random.default_rng(spec.seed)
     eps = store.episodes
@@ -226,13 +244,14 @@ def run(ctx: StageContext) -> dict[str, Any]:
     encode_hash = (read_manifest(store, "encode") or {}).get("hash", "missing")
     splits = ["train"] + (["context"] if context_split is not None else [])
     for rid, rs in retrievers(spec).items():
-        digest = fit_hash(spec, rs, encode_hash)
+        digest = fit_hash(spec, rs, encode_hash, inputs)
         kept = _reusable(ctx, rid, digest, splits) if ctx.main else None
         if distributed.broadcast(kept is not None):  # every process skips (or trains) the same retrievers
             summary[rid] = kept
             continue
         retriever = registry().build("retrievers", rs, token_dim=token_dim, cameras=cameras)
         info: dict[str, Any] = {"kind": rs.kind}
+        outputs: dict[str, str] = {}  # the buffers it keyed, by digest: a reader checks it gets these
         if retriever.trainable:
             if pairs is None:
                 pairs = dtw_pairs(eps, train_split, rng)
@@ -254,11 +273,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
             if split_name == "context":
                 info["alignment"] = held_out_alignment(retriever, eps, split, cameras, keys)
             info[f"{split_name}_segments"] = int(len(keys))
-        checkpoint.save(ctx.dir / f"{rid}.pt", {**checkpoint.plugin_payload("retrievers", rs.kind, retriever),
-                                                 "token_dim": token_dim, "cameras": cameras,
-                                                 "normalization": store.manifest().get("normalization"),
-                                                 "spec_hash": checkpoint.spec_hash(spec), "fit_hash": digest,
-                                                 "info": info})
+            outputs[f"buffer:{buffer_name(split_name, rid)}"] = store.buffer_digest(buffer_name(split_name, rid))
+        checkpoint.save(checkpoint.path(ctx.dir, rid), {
+            **checkpoint.plugin_payload("retrievers", rs.kind, retriever), "token_dim": token_dim, "cameras": cameras,
+            "normalization": store.manifest().get("normalization"), "spec_hash": checkpoint.spec_hash(spec),
+            "fit_hash": digest, "info": info, "inputs": inputs, "outputs": outputs})
         summary[rid] = info
     return summary
 

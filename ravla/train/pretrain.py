@@ -4,7 +4,8 @@ That pair is the **Vanilla VLA** baseline; afterwards the backbone is frozen for
 caches its features, ``fit-policy`` never touches it). The head's weights initialise every
 method's head in ``fit-policy``.
 
-Writes ``pretrain/backbone.pt`` and ``pretrain/head.pt``.
+Writes ``pretrain/backbone.safetensors`` and ``pretrain/head.safetensors``; both record the train
+episodes they were made from (``inputs.episodes``), which this stage verifies before reading.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     spec, store = ctx.spec, ctx.store
     torch.set_num_threads(spec.pretrain.threads)
     torch.manual_seed(spec.seed)
-    idx = train_episodes(ctx)
+    idx = ctx.read_episodes(train_episodes(ctx), verify=True)
     eps = store.episodes
     seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
     stats = read_stats(store.manifest())
@@ -84,11 +85,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
         return summary
     common = {"normalization": stats, "spec_hash": checkpoint.spec_hash(spec),
               "stage_hash": spec.section_hash("seed", "embodiment", "segments", "backbone", "head", "pretrain"),
-              "embodiment": emb.dump()}
-    checkpoint.save(ctx.dir / "backbone.pt",
+              "embodiment": emb.dump(), "inputs": {"episodes": ctx.episodes_record(idx)}}
+    checkpoint.save(checkpoint.path(ctx.dir, "backbone"),
                     {**checkpoint.plugin_payload("backbones", spec.backbone.kind, backbone, cameras=seg.cameras,
                                                  image_size=list(emb.image_size)), **common})
-    checkpoint.save(ctx.dir / "head.pt", {"head": spec.head.model_dump(mode="json"), "state": head.state_dict(),
+    checkpoint.save(checkpoint.path(ctx.dir, "head"), {"head": spec.head.model_dump(mode="json"), "state": head.state_dict(),
                                           "dims": {"feature": backbone.feature_dim, "state": seg.states.shape[1],
                                                    "action": seg.chunks.shape[2]}, **common})
     return {**summary, "segments": len(seg), "episodes": len(idx),

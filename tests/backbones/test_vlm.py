@@ -106,7 +106,7 @@ def test_encode_fit_policy_and_one_chunk_through_the_vlm(tmp_path):
     results = ravla.compose(spec, until="fit-policy")
     assert [r.status for r in results] == ["ran"] * 5
     store = ravla.open_store(spec)
-    backbone_file = store.stage_dir("pretrain") / "backbone.pt"
+    backbone_file = store.stage_dir("pretrain") / "backbone.safetensors"
     assert backbone_file.stat().st_size < 200_000  # options and no VLM weights (the LM alone is ~2.5 MB)
     policy = load_policy(store, "ra-vla")
     ep = store.episodes.get(store.episodes.select(split="context")[0])

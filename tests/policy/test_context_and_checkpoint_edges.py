@@ -1,5 +1,5 @@
 """ContextTable.extend refuses segments of other shapes and leaves the table as it was; checkpoint.load
-names a torn or foreign file instead of loading it."""
+names a torn, foreign or pickled (old-format) file instead of loading it."""
 
 from __future__ import annotations
 
@@ -51,33 +51,58 @@ def test_extend_refuses_other_shapes_and_changes_nothing(name, shape):
 
 
 def test_checkpoint_load_names_a_torn_file(tmp_path):
-    path = tmp_path / "ra-vla.pt"
+    path = tmp_path / "ra-vla.safetensors"
     checkpoint.save(path, {"state": {"w": torch.arange(4096.0)}, "normalization": {}})
     assert checkpoint.load(path)["format"] == checkpoint.FORMAT
     data = path.read_bytes()
     for cut in (0, 10, len(data) // 2, len(data) - 1):
         path.write_bytes(data[:cut])
-        with pytest.raises(RavlaError, match="unreadable checkpoint"):
+        with pytest.raises(RavlaError, match="unreadable checkpoint|does not match its hash"):
             checkpoint.load(path)
 
 
-@pytest.mark.parametrize("content", ["a torch tensor", "a dict of another format", "a list", "text", "a pickle"])
-def test_checkpoint_load_refuses_a_foreign_file(tmp_path, content):
-    path = tmp_path / "backbone.pt"
+def test_checkpoint_round_trip_keeps_nested_tensors_and_json(tmp_path):
+    path = tmp_path / "head.safetensors"
+    state = {"w": torch.randn(3, 4), "b": torch.zeros(2, dtype=torch.bool)}
+    checkpoint.save(path, {"state": state, "prompt": {"state": {"x": torch.arange(5)}}, "dims": {"feature": 8},
+                           "image_size": (32, 32), "stat": np.float32(0.5)})
+    got = checkpoint.load(path)
+    assert torch.equal(got["state"]["w"], state["w"]) and got["state"]["b"].dtype == torch.bool
+    assert torch.equal(got["prompt"]["state"]["x"], torch.arange(5))
+    assert got["dims"] == {"feature": 8} and got["image_size"] == [32, 32] and got["stat"] == 0.5
+    assert not path.read_bytes().startswith((b"PK", b"\x80"))  # no zip, no pickle
+
+
+@pytest.mark.parametrize("content", ["a torch tensor", "a torch dict", "a pickle"])
+def test_checkpoint_load_refuses_a_pickled_file_and_names_the_stage(tmp_path, content):
+    path = tmp_path / "pretrain" / "backbone.pt"
+    path.parent.mkdir()
     if content == "a torch tensor":
         torch.save(torch.zeros(3), path)
-    elif content == "a dict of another format":
-        torch.save({"format": "lerobot/2", "state": {}}, path)
-    elif content == "a list":
-        torch.save([checkpoint.FORMAT], path)
-    elif content == "text":
-        path.write_text("format: ravla-checkpoint/1\n")
+    elif content == "a torch dict":
+        torch.save({"format": "ravla-checkpoint/1", "state": {}}, path)
     else:
         path.write_bytes(pickle.dumps({"state": {}}))
+    for target in (path, path.with_suffix(".safetensors")):  # the file itself, or the new name beside it
+        with pytest.raises(RavlaError, match=r"old pickled format.*ravla compose --force pretrain SPEC"):
+            checkpoint.load(target)
+
+
+@pytest.mark.parametrize("content", ["another safetensors file", "text", "empty"])
+def test_checkpoint_load_refuses_a_foreign_file(tmp_path, content):
+    from safetensors.torch import save_file
+
+    path = tmp_path / "backbone.safetensors"
+    if content == "another safetensors file":
+        save_file({"w": torch.zeros(3)}, str(path), metadata={"format": "lerobot/2"})
+    elif content == "text":
+        path.write_text("format: ravla-checkpoint/2\n")
+    else:
+        path.write_bytes(b"")
     with pytest.raises(RavlaError, match=rf"{path}: (not a {checkpoint.FORMAT} file|unreadable checkpoint)"):
         checkpoint.load(path)
 
 
 def test_checkpoint_load_of_a_missing_file_says_what_to_run(tmp_path):
     with pytest.raises(RavlaError, match="checkpoint not found .*compose"):
-        checkpoint.load(tmp_path / "nope.pt")
+        checkpoint.load(tmp_path / "nope.safetensors")

@@ -12,6 +12,7 @@ import ravla.train.fit_policy as fit_policy
 import ravla.train.fit_retriever as fit_retriever
 import ravla.train.pretrain as pretrain
 from ravla.compose import STAGES, StageContext
+from ravla.policy import checkpoint
 from ravla.policy.load import load_policy
 from ravla.registry import registry
 from ravla.spec import PriorSpec
@@ -139,11 +140,11 @@ def test_a_demonstration_added_at_run_time_brings_its_tokens(run):
 def test_fit_policy_trains_the_prompt_encoder_of_backbone_conditioned_schemes(run):
     store = run[0]
     init = fit_policy.PromptEncoder
-    ckpt = torch.load(store.stage_dir("fit-policy") / "raea.pt", weights_only=False)
+    ckpt = checkpoint.load(store.stage_dir("fit-policy") / "raea.safetensors")
     assert ckpt["prompt"] is not None and ckpt["summary"]["steps"] == 6
     fresh = init(ckpt["prompt"]["token_dim"], 3, 3, 16).state_dict()
     assert set(fresh) == set(ckpt["prompt"]["state"])
-    assert torch.load(store.stage_dir("fit-policy") / "ra-vla.pt", weights_only=False)["prompt"] is None
+    assert checkpoint.load(store.stage_dir("fit-policy") / "ra-vla.safetensors")["prompt"] is None
 
 
 # -- RICL's distance scale, fitted in fit-policy ---------------------------------------------------

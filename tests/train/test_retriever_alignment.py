@@ -39,7 +39,7 @@ def test_trained_retriever_aligns_better_than_untrained(ur5e_run):
     backbone, payload = load_backbone(store)
     cams = payload["cameras"]
     probe = encode_segments(backbone, store.episodes, segments_of(store.episodes, ur5e_run["probe"], 16, 4))
-    r_ckpt = checkpoint.load(store.stage_dir("fit-retriever") / "default.pt")
+    r_ckpt = checkpoint.load(store.stage_dir("fit-retriever") / "default.safetensors")
     trained = checkpoint.build_plugin(r_ckpt, token_dim=r_ckpt["token_dim"], cameras=cams)
     untrained = []
     for seed in (0, 1, 2):

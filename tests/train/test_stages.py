@@ -37,8 +37,8 @@ def run():
 
 def test_stage_outputs(run):
     store, spec, _, out = run
-    assert (store.stage_dir("pretrain") / "backbone.pt").is_file()
-    assert (store.stage_dir("pretrain") / "head.pt").is_file()
+    assert (store.stage_dir("pretrain") / "backbone.safetensors").is_file()
+    assert (store.stage_dir("pretrain") / "head.safetensors").is_file()
     n_train = out["encode"]["train"]["segments"]
     assert n_train == sum(len(range(0, n, 4)) for n in store.episodes.episode_lengths()[:9])
     rid = [k for k in out["fit-retriever"] if k != "default"][0]
@@ -51,7 +51,7 @@ def test_stage_outputs(run):
     assert set(store.read_buffer("context").task) == set(HELD)
     assert store.read_buffer(f"train@{rid}").keys.shape[1] == 32  # visual: pooled token width
     for m in ("vanilla", "ra-vla", "raea-visual"):
-        assert (store.stage_dir("fit-policy") / f"{m}.pt").is_file()
+        assert (store.stage_dir("fit-policy") / f"{m}.safetensors").is_file()
     assert out["fit-policy"]["raea-visual"]["retriever"] == rid
 
 

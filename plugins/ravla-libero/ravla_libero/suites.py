@@ -88,7 +88,12 @@ def suite_tasks(suite: str) -> tuple[LiberoTask, ...]:
 
 @lru_cache(maxsize=None)
 def init_states(path: Path) -> np.ndarray:
-    """Upstream's fixed init states (n, state_dim); the files are torch pickles of numpy arrays."""
+    """Upstream's fixed init states (n, state_dim); the files are torch pickles of numpy arrays, read
+    with ``weights_only=True`` and only numpy's array reconstruction allowed (nothing else runs)."""
     import torch
+    from numpy._core.multiarray import _reconstruct
 
-    return np.asarray(torch.load(path, weights_only=False))  # new torch defaults to weights_only=True
+    allowed = [(_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype,
+               type(np.dtype(np.float64))]
+    with torch.serialization.safe_globals(allowed):
+        return np.asarray(torch.load(path, weights_only=True))

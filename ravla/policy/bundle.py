@@ -1,0 +1,269 @@
+"""A policy bundle: one trained method as a self-contained directory, to hand to someone else.
+
+    ravla export stores/quickstart --method ra-vla --out bundles/ra-vla
+    policy = ravla.load_policy("bundles/ra-vla")          # or: ravla serve bundles/ra-vla
+
+Files (nothing pickled; weights safetensors, the rest JSON / YAML / Markdown):
+
+    head.safetensors        the method's checkpoint as fit-policy wrote it (head, prompt encoder, grounding state)
+    backbone.safetensors    pretrain's backbone
+    retriever.safetensors   fit-retriever's retriever
+    buffer.safetensors      the context buffer's segments (and their input tokens); no rows with --no-buffer
+    spec.yaml               the resolved spec the method was trained with
+    normalization.json      the store's normalisation statistics
+    ravla-bundle.json       format, method, where it came from
+    README.md               the model card: method, training data, results if evaluated
+    hashes.json             sha256 of every file above
+
+The checkpoints are byte copies of the store's, so each still checks itself and names the files
+it was made from by hash; loading a bundle checks every file against ``hashes.json``, the
+checkpoints against each other, and the buffer against the digest its retriever recorded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from ravla.data.normalize import check_stats
+from ravla.errors import RavlaError
+from ravla.policy import checkpoint
+from ravla.store import artifacts
+from ravla.store.base import BufferData, attrs_hash, buffer_digest
+from ravla.version import __version__
+
+FORMAT = "ravla-bundle/1"
+BUFFER_FORMAT = "ravla-buffer/1"
+INFO, HASHES = "ravla-bundle.json", "hashes.json"
+HEAD, BACKBONE, RETRIEVER, BUFFER = "head.safetensors", "backbone.safetensors", "retriever.safetensors", "buffer.safetensors"
+SPEC, NORMALIZATION, CARD = "spec.yaml", "normalization.json", "README.md"
+REQUIRED = (INFO, HEAD, BACKBONE, RETRIEVER, SPEC, NORMALIZATION, CARD)
+
+
+def is_bundle(path: Path) -> bool:
+    return Path(path).is_dir() and (Path(path) / INFO).is_file()
+
+
+def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context", include_buffer: bool = True) -> Path:
+    """Write ``method`` of ``store`` as a bundle at ``out`` (a new or empty directory); returns ``out``.
+
+    Every part is checked as ``load_policy`` checks it before anything is written; the bundle
+    appears whole (written beside ``out``, then renamed) or not at all.
+    """
+    from ravla.policy.load import store_parts
+    from ravla.store import open_store
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RavlaError("the export destination is a file; give a new or empty directory", where=str(out))
+    if out.is_dir() and any(out.iterdir()):
+        raise RavlaError("the export destination is not empty; give a new or empty directory", where=str(out))
+    store = open_store(store, create=False) if not hasattr(store, "episodes") else store
+    parts = store_parts(store, method, buffer=buffer)
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        tmp.mkdir(parents=True)
+        fp, pre, fr = store.stage_dir("fit-policy"), store.stage_dir("pretrain"), store.stage_dir("fit-retriever")
+        rid = parts.ckpt["retriever_id"]
+        for src, dst in ((checkpoint.path(fp, method), HEAD), (checkpoint.path(pre, "backbone"), BACKBONE),
+                         (checkpoint.path(fr, rid), RETRIEVER)):
+            shutil.copyfile(src, tmp / dst)
+        checkpoint.read(tmp / HEAD)  # the copies check themselves (a file changed while copying is refused)
+        if parts.buffer is not None:
+            data = parts.buffer if include_buffer else parts.buffer.subset(np.zeros(0, np.int64))
+            tokens = parts.tokens
+            if tokens is not None and not include_buffer:
+                tokens = (tokens[0][:0], tokens[1][:0])
+            (tmp / BUFFER).write_bytes(encode_buffer(data, parts.buffer_name, tokens,
+                                                     digest=store.buffer_digest(parts.buffer_name) if include_buffer else None))
+        spec = parts.ckpt.get("spec") or {}
+        (tmp / SPEC).write_text(yaml.safe_dump(spec, sort_keys=False, default_flow_style=None, width=110))
+        (tmp / NORMALIZATION).write_text(json.dumps(parts.stats, indent=1))
+        info = {"format": FORMAT, "method": method, "ravla_version": __version__, "retriever_id": rid,
+                "buffer": parts.buffer_name if parts.buffer is not None and include_buffer else None,
+                "buffer_segments": int(len(parts.buffer)) if parts.buffer is not None and include_buffer else 0,
+                "grounding": parts.ckpt["grounding"], "spec_hash": parts.ckpt.get("spec_hash"),
+                "source": {"store": str(getattr(store, "path", "")), "spec": spec.get("name")}}
+        (tmp / INFO).write_text(json.dumps(info, indent=1))
+        (tmp / CARD).write_text(model_card(store, parts, info))
+        hashes = {p.name: artifacts.file_sha256(p) for p in sorted(tmp.iterdir()) if p.is_file()}
+        (tmp / HASHES).write_text(json.dumps({"format": FORMAT, "sha256": hashes}, indent=1))
+        if out.is_dir():
+            out.rmdir()
+        tmp.rename(out)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise RavlaError(f"cannot write the bundle ({exc.strerror or exc})", where=str(out)) from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def encode_buffer(data: BufferData, name: str | None, tokens: tuple[np.ndarray, np.ndarray] | None,
+                  digest: str | None) -> bytes:
+    """A buffer's segments as safetensors; task names, attrs and the store's digest as JSON metadata."""
+    from safetensors.numpy import save
+
+    arrays = {f: np.ascontiguousarray(getattr(data, f)) for f in BufferData.ARRAYS if f != "task"}
+    if tokens is not None:
+        arrays["tokens"] = np.ascontiguousarray(tokens[0], dtype=np.float32)
+        arrays["token_mask"] = np.ascontiguousarray(tokens[1])
+    meta = {"format": BUFFER_FORMAT, "name": name or "", "task": json.dumps([str(t) for t in data.task]),
+            "attrs": json.dumps(data.attrs, default=str), "digest": digest or ""}
+    return save(arrays, metadata=meta)
+
+
+def decode_buffer(path: Path) -> tuple[BufferData, tuple[np.ndarray, np.ndarray] | None, dict[str, str]]:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+            arrays = {k: f.get_tensor(k) for k in f.keys()}
+        if meta.get("format") != BUFFER_FORMAT:
+            raise ValueError("format")
+        task = np.array(json.loads(meta["task"]), dtype=object)
+        data = BufferData(**{k: arrays[k] for k in BufferData.ARRAYS if k != "task"}, task=task,
+                          attrs=json.loads(meta["attrs"]))
+    except Exception as exc:
+        raise RavlaError(f"unreadable bundle buffer ({type(exc).__name__})", where=str(path)) from None
+    tokens = (arrays["tokens"], arrays["token_mask"]) if "tokens" in arrays else None
+    return data, tokens, meta
+
+
+def verify_bundle(d: Path) -> dict[str, Any]:
+    """Every file of ``hashes.json`` present and matching; returns the bundle's info."""
+    d = Path(d)
+    try:
+        listed = json.loads((d / HASHES).read_text())["sha256"]
+    except FileNotFoundError:
+        raise RavlaError(f"not a ravla bundle (no {HASHES})", where=str(d)) from None
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise RavlaError("corrupted bundle hashes", where=str(d / HASHES)) from None
+    missing = [f for f in REQUIRED if f not in listed]
+    if missing:
+        raise RavlaError(f"bundle hashes list no {', '.join(missing)}", where=str(d / HASHES))
+    for name, want in sorted(listed.items()):
+        p = d / name
+        if Path(name).name != name or not p.is_file():
+            raise RavlaError("listed in the bundle's hashes but missing", where=str(p))
+        if artifacts.file_sha256(p) != want:
+            raise RavlaError(f"hash mismatch: the file changed since the bundle was exported (sha256 "
+                             f"{artifacts.file_sha256(p)[:12]}…, {HASHES} says {str(want)[:12]}…)", where=str(p))
+    info = json.loads((d / INFO).read_text())
+    if info.get("format") != FORMAT:
+        raise RavlaError(f"not a {FORMAT} bundle", where=str(d / INFO))
+    return info
+
+
+def read_parts(d: Path, method: str | None, *, buffer: str = "context", map_location: Any = "cpu") -> Any:
+    """A bundle's checked parts, for ``ravla.policy.load.assemble``."""
+    from ravla.policy.load import Parts, _grounding
+
+    info = verify_bundle(d)
+    if method is not None and method != info["method"]:
+        raise RavlaError(f"the bundle holds method '{info['method']}', not '{method}'", where=str(d))
+    if buffer not in ("context", info.get("buffer") or "context"):
+        raise RavlaError(f"a bundle retrieves from the buffer it carries ('{info.get('buffer')}'), not '{buffer}'",
+                         where="buffer")
+    head = checkpoint.read(d / HEAD, map_location)
+    made_from = head.payload.get("inputs") or {}
+    got: dict[str, dict[str, Any]] = {}
+    for part, name, key in (("backbone", BACKBONE, "pretrain/backbone.safetensors"),
+                            ("retriever", RETRIEVER, f"fit-retriever/{head.payload['retriever_id']}.safetensors")):
+        loaded = checkpoint.read(d / name, map_location)
+        artifacts.check_input(d / HEAD, made_from, key, loaded.sha256, d / name)
+        got[part] = loaded.payload
+    stats = json.loads((d / NORMALIZATION).read_text())
+    for f, payload in ((HEAD, head.payload), (BACKBONE, got["backbone"])):
+        check_stats(payload["normalization"], stats, where=str(d / f))
+    parts = Parts(head.payload, got["backbone"], got["retriever"], stats, where={"method": str(d / HEAD)})
+    grounding = _grounding(head.payload, info["method"])
+    if grounding.uses_context:
+        if not (d / BUFFER).is_file():
+            raise RavlaError("the bundle has no context buffer", where=str(d))
+        data, tokens, meta = decode_buffer(d / BUFFER)
+        if meta.get("digest"):  # the buffer fit-retriever keyed with this retriever, as stored
+            digest = buffer_digest(data.segment_hashes(), attrs_hash(data.attrs))
+            want = (got["retriever"].get("outputs") or {}).get(f"buffer:{meta['name']}", meta["digest"])
+            if digest != meta["digest"] or digest != want:
+                raise RavlaError("the bundle's buffer is not the one its retriever keyed", where=str(d / BUFFER))
+        elif len(data):
+            raise RavlaError("the bundle's buffer carries no digest", where=str(d / BUFFER))
+        parts.buffer, parts.buffer_name, parts.tokens = data, meta.get("name") or "context", tokens
+    return parts
+
+
+def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
+    """README.md: what the method is, what it was trained on, how it did (when evaluated)."""
+    spec = parts.ckpt.get("spec") or {}
+    method = info["method"]
+    tasks = spec.get("tasks") or {}
+    episodes = (parts.backbone.get("inputs") or {}).get("episodes") or {}
+    lines = [f"# {method} — a ravla policy", "",
+             f"Exported by ravla {__version__} from store `{info['source']['store']}` (spec `{spec.get('name')}`).", "",
+             "## Method", "",
+             f"- grounding: `{json.dumps(parts.ckpt['grounding'])}`",
+             f"- retriever: `{json.dumps(parts.retriever.get('kind'))}` (id `{parts.ckpt['retriever_id']}`)",
+             f"- backbone: `{parts.backbone.get('kind')}`; action head: `{json.dumps(parts.ckpt['head'])}`",
+             f"- embodiment: `{json.dumps(parts.ckpt.get('embodiment', {}).get('name', spec.get('embodiment', {}).get('kind')))}`",
+             "", "## Training data", "",
+             f"- train tasks: {', '.join(map(str, tasks.get('train') or [])) or '—'}",
+             f"- held-out tasks (never trained on; their demonstrations only in the buffer): "
+             f"{', '.join(map(str, tasks.get('held_out') or [])) or '—'}",
+             f"- train episodes: {len(episodes.get('ids') or [])}",
+             f"- context buffer: {info['buffer_segments']} segments"
+             + (f" (`{info['buffer']}`)" if info.get("buffer") else " (left out: add demonstrations at run time)"),
+             "", "## Results", ""]
+    ev = Path(str(getattr(store, "path", ""))) / "evaluate" / "evaluation.json"
+    res = None
+    if ev.is_file():
+        try:
+            res = json.loads(ev.read_text()).get("methods", {}).get(method)
+        except (OSError, ValueError):
+            res = None
+    if res:
+        rate = res.get("rates", {}).get("average", {}).get("success", {})
+        lines.append(f"- success rate on the held-out tasks: {rate.get('rate')} (n = {rate.get('n', '?')})")
+        if (res.get("sctx") or {}).get("mean") is not None:
+            lines.append(f"- S_ctx (context sensitivity): {res['sctx']['mean']:.3f}")
+        if res.get("latency"):
+            lines.append(f"- latency: {json.dumps(res['latency'])}")
+    else:
+        lines.append("Not evaluated (the store has no evaluation of this method).")
+    lines += ["", "## Use", "", "```python", "import ravla", "policy = ravla.load_policy(\"<this directory>\")",
+              "chunk = policy.infer({\"images\": {...}, \"state\": state, \"instruction\": \"...\"})[\"actions\"]",
+              "```", "", "or `ravla serve <this directory>`. `hashes.json` holds every file's sha256; loading checks them.",
+              ""]
+    return "\n".join(lines)
+
+
+def upload_folder(folder: Path, repo: str) -> str:
+    """Upload a bundle directory to the Hugging Face Hub as model repo ``repo``; returns its URL."""
+    try:
+        from huggingface_hub import HfApi, constants
+    except ImportError:
+        raise RavlaError("--push-to-hub needs huggingface_hub (pip install huggingface_hub)",
+                         where="--push-to-hub") from None
+    if constants.HF_HUB_OFFLINE:
+        raise RavlaError(f"cannot push while HF_HUB_OFFLINE is set; the bundle is in {folder}, push it later "
+                         f"(hf upload {repo} {folder})", where="--push-to-hub")
+    verify_bundle(folder)
+    try:
+        api = HfApi()
+        api.create_repo(repo, repo_type="model", exist_ok=True)
+        info = api.upload_folder(folder_path=str(folder), repo_id=repo, repo_type="model",
+                                 commit_message=f"ravla bundle ({__version__})")
+    except Exception as exc:  # network, auth, a repo name the hub refuses: one line, the bundle stays
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise RavlaError(f"push to {repo} failed ({type(exc).__name__}: {first}); the bundle is in {folder}",
+                         where="--push-to-hub") from None
+    return str(getattr(info, "commit_url", repo))

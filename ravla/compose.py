@@ -208,14 +208,14 @@ def _input_hash(spec: Spec, store: Store, stage: StageDef) -> dict[str, str]:
     return inputs
 
 
-def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str]) -> str:
+def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str], embodiment: Any = None) -> str:
     payload: dict[str, Any] = {"spec": spec.section_hash(*stage.sections), "inputs": inputs, "version": __version__}
     if spec.precision != "fp32" and stage.name in PRECISION_STAGES:  # fp32 hashes stay as they were
         payload["precision"] = spec.precision
     if "embodiment" in stage.sections:
         from ravla.embodiment import data_version
 
-        version = data_version(spec.embodiment.kind)
+        version = data_version(spec.embodiment.kind) if embodiment is None else getattr(embodiment, "data_version", None)
         if version is not None:  # absent for embodiments that set none: their hashes stay as they were
             payload["embodiment_data_version"] = version
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
@@ -240,10 +240,12 @@ def compose(
     store: Store | None = None,
     progress: Progress = _no_progress,
     on_stage: Callable[[StageResult], None] | None = None,
+    embodiment: Any = None,
 ) -> list[StageResult]:
     """Run the stages in order, skipping those whose manifest matches; returns one result each.
 
-    Under torchrun, joins the process group first (``ravla.distributed``); see the module docstring."""
+    Under torchrun, joins the process group first (``ravla.distributed``); see the module docstring.
+    embodiment: an embodiment object to use instead of building the spec's (an in-process one)."""
     from ravla import distributed
     from ravla.device import check_precision, resolve
     from ravla.store import open_store
@@ -268,7 +270,7 @@ def compose(
         if not main:
             store = open_store(spec) if spec.store.kind != "memory" else store  # what rank 0 wrote since
         inputs = _input_hash(spec, store, stage)
-        digest = _stage_hash(spec, stage, inputs)
+        digest = _stage_hash(spec, stage, inputs, embodiment)
         old = read_manifest(store, stage.name)
         fn = _load(stage)
         if world > 1:  # rank 0's view decides, so every process runs (or skips) the same stages
@@ -303,7 +305,7 @@ def compose(
             t0 = time.perf_counter()
             with store.writer():
                 summary = _run_stage(spec, store, stage, fn, digest, inputs, progress, t0, stage.name in force,
-                                     device=device, world=world)
+                                     device=device, world=world, embodiment=embodiment)
             result = StageResult(stage.name, "ran", time.perf_counter() - t0, summary)
         if world > 1:
             distributed.barrier()  # rank 0's outputs are written before any process reads them
@@ -315,9 +317,26 @@ def compose(
     return results
 
 
+def run_stage(spec: Spec, store: Store, name: str, *, force: bool = False, progress: Progress = _no_progress,
+              embodiment: Any = None) -> dict[str, Any]:
+    """Run one stage as compose runs it (fresh directory, manifest, swap), whatever its manifest says;
+    its summary. For a stage whose inputs come from elsewhere than ``collect`` (tests, notebooks)."""
+    stage = _stage(name)
+    fn = _load(stage)
+    if fn is None:
+        raise RavlaError(f"stage {name} is not available in this installation")
+    from ravla.device import resolve
+
+    inputs = _input_hash(spec, store, stage)
+    with store.writer():
+        _recover(store)
+        return _run_stage(spec, store, stage, fn, _stage_hash(spec, stage, inputs, embodiment), inputs, progress,
+                          time.perf_counter(), force, device=resolve(spec.device), embodiment=embodiment)
+
+
 def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageContext], dict[str, Any]],
                digest: str, inputs: dict[str, str], progress: Progress, t0: float, forced: bool,
-               device: Any = None, world: int = 1) -> dict[str, Any]:
+               device: Any = None, world: int = 1, embodiment: Any = None) -> dict[str, Any]:
     """Run one stage into a fresh directory, write its manifest there, swap it in; its summary."""
     from ravla.store.artifacts import episodes_record, files_record, outputs_digest, stats_sha256
 
@@ -325,7 +344,8 @@ def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageCon
     partial, old = live.with_name(f".{stage.name}.partial"), live.with_name(f".{stage.name}.old")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
-    ctx = StageContext(spec, store, stage.name, progress, force=forced, device=device, out_dir=partial)
+    ctx = StageContext(spec, store, stage.name, progress, force=forced, device=device, _embodiment=embodiment,
+                       out_dir=partial)
     try:
         summary = fn(ctx) or {}
         # a stage may name its outputs by path: name them where they will be

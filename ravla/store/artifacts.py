@@ -252,7 +252,7 @@ def stage_problems(store: Any) -> list[str]:
                 check_stats(payload["normalization"], stats, where=label)
             except RavlaError as exc:
                 problems.append(f"{label}: its normalisation statistics differ from the store manifest's ({exc})")
-        for key, want in sorted((payload.get("inputs") or {}).items()):
+        for key, want in sorted({**(payload.get("outputs") or {}), **(payload.get("inputs") or {})}.items()):
             if key == "episodes":
                 why = episodes_problem(store.episodes, want)
                 if why:

@@ -1,0 +1,171 @@
+"""``ravla export``: a self-contained, hashed policy bundle that load_policy and ravla serve load, giving the
+store's actions; bad destinations and a push to the hub while offline are one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+import artifact_world as aw  # noqa: E402
+
+from ravla.errors import RavlaError  # noqa: E402
+from ravla.policy import bundle  # noqa: E402
+from ravla.policy.load import load_policy  # noqa: E402
+from ravla.store import open_store  # noqa: E402
+
+torch.set_num_threads(1)
+pytestmark = pytest.mark.timeout(300)
+RAVLA = [sys.executable, "-m", "ravla.cli"]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bundle")
+    store = aw.make_store(root)
+    aw.run(store, aw.spec())
+    return root / "toy"
+
+
+def ravla_cli(*args, env=None):
+    return subprocess.run(RAVLA + [str(a) for a in args], capture_output=True, text=True, timeout=240,
+                          env={**ENV, **(env or {})})
+
+
+@pytest.mark.parametrize("method", ["ra-vla", "raea", "vanilla"])
+def test_export_then_load_policy_of_the_bundle_gives_the_stores_actions(trained, tmp_path, method):
+    r = ravla_cli("export", trained, "--method", method, "--out", tmp_path / "b")
+    assert r.returncode == 0, r.stderr
+    assert f"exported {method} to" in r.stdout
+    d = tmp_path / "b"
+    files = {p.name for p in d.iterdir()}
+    assert set(bundle.REQUIRED) | {bundle.HASHES} <= files
+    assert not any(p.suffix in (".pt", ".pkl", ".pickle") for p in d.iterdir())
+    hashes = json.loads((d / bundle.HASHES).read_text())["sha256"]
+    assert set(hashes) == files - {bundle.HASHES}
+    store = open_store(trained)
+    a, b = load_policy(store, method), load_policy(d)
+    assert b.metadata()["method"] == method and b.metadata()["buffer_segments"] == a.metadata()["buffer_segments"]
+    for t in (0, 3, 7):
+        obs = aw.obs_of(store, t)
+        x, y = a.infer(obs), b.infer(obs)
+        assert np.array_equal(x["actions"], y["actions"])
+        assert np.array_equal(x["segment_ids"], y["segment_ids"])
+    card = (d / "README.md").read_text()
+    assert f"# {method}" in card and "reach-left" in card and "visit-two" in card and "train episodes: 4" in card
+
+
+def test_a_bundle_file_changed_after_export_is_refused_naming_it(trained, tmp_path):
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    load_policy(d)
+    for name in ("head.safetensors", "buffer.safetensors", "normalization.json"):
+        data = (d / name).read_bytes()
+        aw.flip(d / name, -3)
+        with pytest.raises(RavlaError, match=rf"{name}: hash mismatch"):
+            load_policy(d)
+        (d / name).write_bytes(data)
+    load_policy(d)
+    (d / "retriever.safetensors").unlink()
+    with pytest.raises(RavlaError, match="retriever.safetensors: listed in the bundle's hashes but missing"):
+        load_policy(d)
+
+
+def test_a_bundle_checks_its_parts_against_each_other_even_with_fresh_hashes(trained, tmp_path):
+    """Swap in another store's backbone and re-hash the bundle: the head names the backbone it was made from."""
+    other = aw.copy(trained, tmp_path / "other")
+    aw.run(other, aw.spec(pretrain_steps=3), stages=("pretrain",))
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    (d / "backbone.safetensors").write_bytes((other.stage_dir("pretrain") / "backbone.safetensors").read_bytes())
+    hashes = json.loads((d / bundle.HASHES).read_text())
+    hashes["sha256"]["backbone.safetensors"] = bundle.artifacts.file_sha256(d / "backbone.safetensors")
+    (d / bundle.HASHES).write_text(json.dumps(hashes))
+    with pytest.raises(RavlaError, match=r"head.safetensors: was made from another pretrain/backbone.safetensors"):
+        load_policy(d)
+
+
+def test_export_without_the_buffer_leaves_it_out(trained, tmp_path):
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b", include_buffer=False)
+    info = json.loads((d / bundle.INFO).read_text())
+    assert info["buffer"] is None and info["buffer_segments"] == 0
+    data, _, _ = bundle.decode_buffer(d / bundle.BUFFER)
+    assert len(data) == 0 and data.features.shape[1:] == open_store(trained).read_buffer("context").features.shape[1:]
+    with pytest.raises(RavlaError, match="needs a context buffer, and its buffer is empty"):
+        load_policy(d)
+    assert load_policy(bundle.export_bundle(trained, "vanilla", tmp_path / "v", include_buffer=False)).k == 0
+
+
+@pytest.mark.parametrize("case", ["file", "not empty", "unknown method"])
+def test_export_refuses_bad_input_with_one_line_and_writes_nothing(trained, tmp_path, case):
+    out, method = tmp_path / "b", "ra-vla"
+    if case == "file":
+        out.write_text("x")
+    elif case == "not empty":
+        out.mkdir()
+        (out / "notes.txt").write_text("mine")
+    else:
+        method = "nope"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    r = ravla_cli("export", trained, "--method", method, "--out", out)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    want = {"file": "is a file", "not empty": "not empty", "unknown method": "no trained method 'nope'"}[case]
+    assert want in r.stderr and str(out if case != "unknown method" else "method") in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    if case == "not empty":
+        assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+def test_push_to_hub_offline_is_one_line_and_leaves_the_bundle_it_would_upload(trained, tmp_path):
+    r = ravla_cli("export", trained, "--method", "ra-vla", "--out", tmp_path / "b", "--push-to-hub", "me/ra-vla",
+                  env={"HF_HUB_OFFLINE": "1"})
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "HF_HUB_OFFLINE" in r.stderr and "--push-to-hub" in r.stderr
+    # what upload_folder would send: the whole bundle, and it loads
+    bundle.verify_bundle(tmp_path / "b")
+    assert load_policy(tmp_path / "b").metadata()["method"] == "ra-vla"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ravla_serve_of_a_bundle_answers_a_chunk(trained, tmp_path):
+    from ravla.serve.client import PolicyClient
+
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    port = _free_port()
+    proc = subprocess.Popen(RAVLA + ["serve", str(d), "--port", str(port)], env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert proc.poll() is None, proc.stderr.read()
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as resp:
+                    if resp.status == 200:
+                        break
+            except OSError:
+                pass
+            assert time.monotonic() < deadline, "server did not come up"
+            time.sleep(0.2)
+        store = open_store(trained)
+        with PolicyClient(f"ws://127.0.0.1:{port}") as client:
+            assert client.metadata()["method"] == "ra-vla"
+            out = client.infer(aw.obs_of(store))
+        assert out["actions"].shape == (16, 3) and np.isfinite(out["actions"]).all()
+        assert out["segment_tasks"] == ["visit-two"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

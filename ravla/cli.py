@@ -237,8 +237,10 @@ def buffer_info(store: Path) -> None:
 
 @buffer_app.command("verify")
 def buffer_verify(store: Path) -> None:
-    """Recompute every episode and segment hash; name what changed (exit 2 if anything did)."""
+    """Recompute every episode, segment and checkpoint hash; name what changed (exit 2 if anything did)."""
+    from ravla.compose import STAGE_NAMES
     from ravla.store import open_store
+    from ravla.store.artifacts import read_stage_manifest
 
     st = open_store(store, create=False)
     with _progress() as progress:
@@ -248,9 +250,13 @@ def buffer_verify(store: Path) -> None:
     n_seg = sum(len(st.read_buffer(b, verify=False)) for b in st.buffers()) if not problems else None
     if problems:
         for p in problems:
-            err.print(p, markup=False, highlight=False)
+            err.print(p, markup=False, highlight=False, soft_wrap=True)
         raise RavlaError(f"{len(problems)} problem(s) found", where=str(store))
-    out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their hashes")
+    root = st.stage_root()  # listed, not created: a read-only store is verified too
+    n_files = sum(len((read_stage_manifest(root / s) or {}).get("files") or {})
+                  for s in STAGE_NAMES if root is not None and (root / s).is_dir())
+    out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their "
+              f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs")
 
 
 @buffer_app.command("import")

@@ -223,13 +223,7 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
              f"- context buffer: {info['buffer_segments']} segments"
              + (f" (`{info['buffer']}`)" if info.get("buffer") else " (left out: add demonstrations at run time)"),
              "", "## Results", ""]
-    ev = Path(str(getattr(store, "path", ""))) / "evaluate" / "evaluation.json"
-    res = None
-    if ev.is_file():
-        try:
-            res = json.loads(ev.read_text()).get("methods", {}).get(method)
-        except (OSError, ValueError):
-            res = None
+    res, why = evaluation_of(store, method)
     if res:
         rate = res.get("rates", {}).get("average", {}).get("success", {})
         lines.append(f"- success rate on the held-out tasks: {rate.get('rate')} (n = {rate.get('n', '?')})")
@@ -238,12 +232,28 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
         if res.get("latency"):
             lines.append(f"- latency: {json.dumps(res['latency'])}")
     else:
-        lines.append("Not evaluated (the store has no evaluation of this method).")
+        lines.append(f"Not evaluated ({why}).")
     lines += ["", "## Use", "", "```python", "import ravla", "policy = ravla.load_policy(\"<this directory>\")",
               "chunk = policy.infer({\"images\": {...}, \"state\": state, \"instruction\": \"...\"})[\"actions\"]",
               "```", "", "or `ravla serve <this directory>`. `hashes.json` holds every file's sha256; loading checks them.",
               ""]
     return "\n".join(lines)
+
+
+def evaluation_of(store: Any, method: str) -> tuple[dict[str, Any] | None, str]:
+    """The evaluate stage's record of ``method``, if that evaluation is of the checkpoints there now."""
+    from ravla.compose import read_manifest
+
+    ev, fp = read_manifest(store, "evaluate"), read_manifest(store, "fit-policy")
+    if ev is None or fp is None:
+        return None, "the store has no evaluation"
+    if ev.get("inputs", {}).get("fit-policy") != f"{fp['hash']}:{fp.get('outputs', '')}":
+        return None, "the store's evaluation is of other checkpoints"
+    try:
+        res = json.loads((store.stage_dir("evaluate") / "evaluation.json").read_text()).get("methods", {}).get(method)
+    except (OSError, ValueError):
+        return None, "the store's evaluation is unreadable"
+    return (res, "") if res else (None, "the store's evaluation has no such method")
 
 
 def upload_folder(folder: Path, repo: str) -> str:

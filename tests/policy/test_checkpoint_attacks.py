@@ -162,6 +162,10 @@ def test_fit_policy_keeps_unchanged_methods_across_runs_and_refits_when_the_back
     store = aw.copy(trained, tmp_path / "toy")
     fp = store.stage_dir("fit-policy")
     sha = {m: checkpoint.file_sha256(fp / f"{m}.safetensors") for m in ("ra-vla", "raea")}
+    r_sha = checkpoint.file_sha256(store.stage_dir("fit-retriever") / "default.safetensors")
+    kept_r = aw.run(store, aw.spec(), stages=("fit-retriever",))["fit-retriever"]
+    assert kept_r["default"]["reused"] is True  # carried into the new directory, byte for byte
+    assert checkpoint.file_sha256(store.stage_dir("fit-retriever") / "default.safetensors") == r_sha
     again = aw.run(store, aw.spec(), stages=("fit-policy",))["fit-policy"]
     assert again["ra-vla"]["kept"] == "ra-vla" and again["raea"]["kept"] == "raea"
     assert checkpoint.load(fp / "ra-vla.safetensors")["state"]  # carried into the new directory

@@ -39,8 +39,9 @@ def open_store(target: Any, **kw: Any) -> "Store":
     return _open(target, **kw)
 
 
-def load_policy(store: Any, method: str, **kw: Any) -> Any:
-    """The composed policy of one method, with ``infer(obs)`` and ``reset()``."""
+def load_policy(store: Any, method: str | None = None, **kw: Any) -> Any:
+    """The composed policy of one method of a store, or of a bundle (``ravla export``; ``method``
+    optional there), with ``infer(obs)`` and ``reset()``."""
     from ravla.policy.load import load_policy as _load
 
     return _load(store, method, **kw)

@@ -75,12 +75,10 @@ def old_format_error(path: Path) -> RavlaError:
 
 def split_file(data: bytes, where: str) -> tuple[dict[str, Any], int]:
     """(header, offset of the data section) of a safetensors file's bytes."""
-    if data[:4] == b"PK\x03\x04" or data[:1] == b"\x80":  # a torch zip or a bare pickle
-        raise old_format_error(Path(where))
-    if len(data) < 8:
-        raise RavlaError("unreadable checkpoint (truncated)", where=where)
-    n = int.from_bytes(data[:8], "little")
-    if n <= 0 or 8 + n > len(data):
+    n = int.from_bytes(data[:8], "little") if len(data) >= 8 else 0
+    if not (0 < n and 8 + n <= len(data) and data[8:9] == b"{"):  # not a safetensors header
+        if data[:4] == b"PK\x03\x04" or (data[:1] == b"\x80" and data[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")):
+            raise old_format_error(Path(where))  # a torch zip or a bare pickle
         raise RavlaError("unreadable checkpoint (not a safetensors file, or truncated)", where=where)
     try:
         header = json.loads(data[8:8 + n].decode("utf-8"))

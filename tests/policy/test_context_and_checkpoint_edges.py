@@ -106,3 +106,15 @@ def test_checkpoint_load_refuses_a_foreign_file(tmp_path, content):
 def test_checkpoint_load_of_a_missing_file_says_what_to_run(tmp_path):
     with pytest.raises(RavlaError, match="checkpoint not found .*compose"):
         checkpoint.load(tmp_path / "nope.safetensors")
+
+
+def test_a_checkpoint_whose_header_length_starts_with_a_pickle_byte_loads(tmp_path):
+    """The first byte of a safetensors file is its header length's low byte: 0x80 there is no pickle."""
+    path = tmp_path / "replay.safetensors"
+    seen = 0
+    for n in range(300):
+        checkpoint.save(path, {"note": "x" * n, "state": {"w": torch.zeros(2)}})
+        if path.read_bytes()[0] == 0x80:
+            seen += 1
+            assert checkpoint.load(path)["note"] == "x" * n
+    assert seen > 0

@@ -201,7 +201,7 @@ def export(
     d = export_bundle(st, method, out_dir, buffer=buffer, include_buffer=not no_buffer)
     files = sorted(p.name for p in d.iterdir())
     size = sum(p.stat().st_size for p in d.iterdir()) / 2**20
-    out.print(f"exported {method} to {d}: {len(files)} files, {size:.1f} MiB ({', '.join(files)})")
+    out.print(f"exported {method} to {d}: {len(files)} files, {size:.1f} MiB ({', '.join(files)})", soft_wrap=True)
     if push_to_hub:
         url = upload_folder(d, push_to_hub)
         out.print(f"pushed to {url}")
@@ -256,7 +256,8 @@ def buffer_verify(store: Path) -> None:
     n_files = sum(len((read_stage_manifest(root / s) or {}).get("files") or {})
                   for s in STAGE_NAMES if root is not None and (root / s).is_dir())
     out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their "
-              f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs")
+              f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs",
+              soft_wrap=True)
 
 
 @buffer_app.command("import")

@@ -226,11 +226,14 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
     res, why = evaluation_of(store, method)
     if res:
         rate = res.get("rates", {}).get("average", {}).get("success", {})
-        lines.append(f"- success rate on the held-out tasks: {rate.get('rate')} (n = {rate.get('n', '?')})")
+        ci = rate.get("ci95") or [None, None]
+        lines.append(f"- success rate on the held-out tasks: {rate.get('rate')} ({rate.get('successes')} of "
+                     f"{rate.get('trials')} trials; 95 % interval {ci[0]:.2f}–{ci[1]:.2f})" if ci[0] is not None
+                     else f"- success rate on the held-out tasks: {rate.get('rate')}")
         if (res.get("sctx") or {}).get("mean") is not None:
             lines.append(f"- S_ctx (context sensitivity): {res['sctx']['mean']:.3f}")
-        if res.get("latency"):
-            lines.append(f"- latency: {json.dumps(res['latency'])}")
+        if (res.get("latency_ms") or {}).get("median") is not None:
+            lines.append(f"- inference latency: median {res['latency_ms']['median']:.1f} ms (on the machine that evaluated)")
     else:
         lines.append(f"Not evaluated ({why}).")
     lines += ["", "## Use", "", "```python", "import ravla", "policy = ravla.load_policy(\"<this directory>\")",

@@ -81,6 +81,19 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     report = tmp_path / "quickstart" / "report"
     results = json.loads((report / "results.json").read_text())
     ev = results["evaluation"]
+    # every stage's outputs check out, and an export of the evaluated store carries its results
+    store = tmp_path / "quickstart"
+    ok = subprocess.run([sys.executable, "-m", "ravla.cli", "buffer", "verify", str(store)], capture_output=True,
+                        text=True, timeout=300, cwd=ROOT)
+    assert ok.returncode == 0 and "stage output file(s)" in ok.stdout, ok.stderr
+    summary = json.loads((store / "report" / "manifest.json").read_text())["summary"]
+    assert summary["report"] == str(report / "report.md")  # named where it is, not where it was written
+    r = subprocess.run([sys.executable, "-m", "ravla.cli", "export", str(store), "--method", "ra-vla", "--out",
+                        str(tmp_path / "bundle")], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    card = (tmp_path / "bundle" / "README.md").read_text()
+    rate = ev["methods"]["ra-vla"]["rates"]["average"]["success"]["rate"]
+    assert f"success rate on the held-out tasks: {rate} (" in card
     assert ev["held_out"] == ["close-drawer"] and ev["seeds"]["close-drawer"] == [100_000]
     assert ev["methods"]["expert"]["rates"]["tasks"]["close-drawer"]["success"]["successes"] == 1
     assert ev["methods"]["ra-vla"]["sctx"]["n"] == 8
@@ -96,16 +109,3 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     assert curve and {"rel", "irrel", "hinge"} <= set(curve[0])
     text = (report / "report.md").read_text()
     assert "RICL's interpolation weight" in text and "hinge active" in text and (report / "training.png").is_file()
-    # every stage's outputs check out, and an export of the evaluated store carries its results
-    store = tmp_path / "quickstart"
-    ok = subprocess.run([sys.executable, "-m", "ravla.cli", "buffer", "verify", str(store)], capture_output=True,
-                        text=True, timeout=300, cwd=ROOT)
-    assert ok.returncode == 0 and "stage output file(s)" in ok.stdout, ok.stderr
-    summary = json.loads((store / "report" / "manifest.json").read_text())["summary"]
-    assert summary["report"] == str(report / "report.md")  # named where it is, not where it was written
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "export", str(store), "--method", "ra-vla", "--out",
-                        str(tmp_path / "bundle")], capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    card = (tmp_path / "bundle" / "README.md").read_text()
-    rate = ev["methods"]["ra-vla"]["rates"]["average"]["success"]["rate"]
-    assert f"success rate on the held-out tasks: {rate}" in card

@@ -1,11 +1,12 @@
 """The stages of ``ravla compose``, their manifests, and skip / force.
 
 Each stage reads what earlier stages wrote to the store and writes under ``stage_dir(name)`` a
-``manifest.json``: the hash of the spec sections it depends on, its input stages' manifest hashes
-and output digests, ravla's version, and what it wrote and read: ``files`` (every output's sha256
-and size), ``episodes`` (the ids and a hash of the content hashes of the episodes it read) and
-``normalization_sha256``. A stage whose manifest matches is skipped; ``force`` re-runs it (and so
-invalidates the stages after it, whose inputs' digest changes when its outputs do).
+``manifest.json``: the hash of the spec sections it depends on, its input stages' manifest hashes,
+ravla's version, and what it read and wrote: ``input_outputs`` (the digests of its input stages'
+outputs), ``files`` (every output's sha256 and size), ``episodes`` (the ids and a hash of the
+content hashes of the episodes it read) and ``normalization_sha256``. A stage whose hash and
+``input_outputs`` match is skipped; ``force`` re-runs it (and so the stages after it, when the
+re-run wrote other bytes).
 
 A stage writes into a fresh directory beside its own (``.<stage>.partial``); only when it has
 finished is its manifest written there and the directory swapped in, so a stage killed half way
@@ -199,13 +200,27 @@ def read_manifest(store: Store, stage: str) -> dict[str, Any] | None:
 
 
 def _input_hash(spec: Spec, store: Store, stage: StageDef) -> dict[str, str]:
-    """Per input stage: its manifest's hash and, so that a re-run that wrote other bytes counts as
-    a change, the digest of its outputs."""
     inputs = {}
     for name in stage.inputs:
         m = read_manifest(store, name)
-        inputs[name] = f"{m['hash']}:{m.get('outputs', '')}" if m else "missing"
+        inputs[name] = m["hash"] if m else "missing"
     return inputs
+
+
+def _input_outputs(store: Store, stage: StageDef) -> dict[str, str | None]:
+    """Per input stage, the digest of its outputs: a re-run that wrote other bytes (another backbone)
+    makes the stages after it run again, while the stage hash stays what the spec and the inputs'
+    hashes make it (the same under any world size)."""
+    out: dict[str, str | None] = {}
+    for name in stage.inputs:
+        m = read_manifest(store, name)
+        out[name] = m.get("outputs") if m else None
+    return out
+
+
+def _up_to_date(old: dict[str, Any] | None, digest: str, store: Store, stage: StageDef) -> bool:
+    return bool(old and old.get("hash") == digest and "files" in old
+                and old.get("input_outputs") == _input_outputs(store, stage))
 
 
 def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str], embodiment: Any = None) -> str:
@@ -274,8 +289,7 @@ def compose(
         old = read_manifest(store, stage.name)
         fn = _load(stage)
         if world > 1:  # rank 0's view decides, so every process runs (or skips) the same stages
-            skip = distributed.broadcast(bool(old and old.get("hash") == digest and "files" in old
-                                              and stage.name not in force))
+            skip = distributed.broadcast(_up_to_date(old, digest, store, stage) and stage.name not in force)
             if not main and stage.name not in DISTRIBUTED_STAGES and fn is not None:
                 distributed.barrier()  # rank 0 runs it and writes; then read its manifest
                 m = read_manifest(open_store(spec) if spec.store.kind != "memory" else store, stage.name) or {}
@@ -294,7 +308,7 @@ def compose(
             break
         if world > 1 and skip:
             result = StageResult(stage.name, "skipped", 0.0, (old or {}).get("summary", {}))
-        elif world == 1 and old and old.get("hash") == digest and "files" in old and stage.name not in force:
+        elif world == 1 and _up_to_date(old, digest, store, stage) and stage.name not in force:
             result = StageResult(stage.name, "skipped", 0.0, old.get("summary", {}))
         elif not main:  # a training stage: compute with rank 0, write nothing
             ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force, device=device)
@@ -356,7 +370,7 @@ def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageCon
             "stage": stage.name, "hash": digest, "inputs": inputs, "version": __version__,
             "sections": list(stage.sections), "seconds": round(time.perf_counter() - t0, 3), "world_size": world,
             "summary": summary,
-            "files": files, "outputs": outputs_digest(files),
+            "input_outputs": _input_outputs(store, stage), "files": files, "outputs": outputs_digest(files),
             "episodes": episodes_record(store.episodes, sorted(ctx.episodes_read)),
             "normalization_sha256": stats_sha256(stats) if stats is not None else None,
         }

@@ -250,7 +250,8 @@ def evaluation_of(store: Any, method: str) -> tuple[dict[str, Any] | None, str]:
     ev, fp = read_manifest(store, "evaluate"), read_manifest(store, "fit-policy")
     if ev is None or fp is None:
         return None, "the store has no evaluation"
-    if ev.get("inputs", {}).get("fit-policy") != f"{fp['hash']}:{fp.get('outputs', '')}":
+    if ev.get("inputs", {}).get("fit-policy") != fp["hash"] or \
+            (ev.get("input_outputs") or {}).get("fit-policy") != fp.get("outputs"):
         return None, "the store's evaluation is of other checkpoints"
     try:
         res = json.loads((store.stage_dir("evaluate") / "evaluation.json").read_text()).get("methods", {}).get(method)

@@ -201,3 +201,27 @@ def test_a_buffer_rewritten_after_its_retriever_is_refused(trained, tmp_path):
     with pytest.raises(RavlaError, match="buffer 'context' is not the one fit-retriever keyed"):
         load_policy(store, "ra-vla")
     assert any("buffer 'context' is not the one it was made with" in p for p in store.verify())
+
+
+def test_compose_reruns_a_stage_whose_input_stage_wrote_other_bytes_under_the_same_hash(trained, tmp_path):
+    """A re-run that is not bit-for-bit (another backbone under the same pretrain hash, as a GPU run or
+    another world size gives) makes encode run again: its manifest records its inputs' output digests."""
+    from ravla.compose import _input_hash, _stage, _stage_hash, _up_to_date, read_manifest
+
+    store = aw.copy(trained, tmp_path / "toy")
+    sp, enc = aw.spec(), _stage("encode")
+    emb = aw.tw.ToyEmbodiment()
+
+    def encode_up_to_date() -> bool:
+        return _up_to_date(read_manifest(store, "encode"), _stage_hash(sp, enc, _input_hash(sp, store, enc), emb),
+                           store, enc)
+
+    assert encode_up_to_date()
+    old = read_manifest(store, "pretrain")
+    aw.run(store, aw.spec(pretrain_steps=3), stages=("pretrain",))
+    m = read_manifest(store, "pretrain")
+    assert m["outputs"] != old["outputs"]
+    m["hash"] = old["hash"]  # the same stage hash, other weights
+    (store.stage_dir("pretrain") / "manifest.json").write_text(json.dumps(m))
+    assert _input_hash(sp, store, enc) == read_manifest(store, "encode")["inputs"]
+    assert not encode_up_to_date()

@@ -1,4 +1,4 @@
-"""``ravla compose | validate | plugins | buffer | bench | serve``: a thin layer over the Python API.
+"""``ravla compose | validate | plugins | export | buffer | bench | serve``: a thin layer over the Python API.
 
 A ``RavlaError`` (a user mistake) is printed as one line on stderr with exit status 2; anything
 else is a bug and keeps its traceback.
@@ -184,6 +184,29 @@ def _default(field: Any) -> str:
     return "(required)"
 
 
+@app.command()
+def export(
+    store: Path = typer.Argument(..., help="A store directory (stores/<name>) with the trained method."),
+    method: str = typer.Option(..., "--method", "-m", help="The trained method to export, e.g. ra-vla."),
+    out_dir: Path = typer.Option(..., "--out", help="A new or empty directory for the bundle."),
+    no_buffer: bool = typer.Option(False, "--no-buffer", help="Leave the context buffer out (an empty one)."),
+    buffer: str = typer.Option("context", help="The buffer to bundle (split name or stored buffer)."),
+    push_to_hub: Optional[str] = typer.Option(None, "--push-to-hub", help="Then upload it as this Hub model repo."),
+) -> None:
+    """Write a trained method as a self-contained policy bundle (safetensors + JSON, hashed)."""
+    from ravla.policy.bundle import export_bundle, upload_folder
+    from ravla.store import open_store
+
+    st = open_store(store, create=False)
+    d = export_bundle(st, method, out_dir, buffer=buffer, include_buffer=not no_buffer)
+    files = sorted(p.name for p in d.iterdir())
+    size = sum(p.stat().st_size for p in d.iterdir()) / 2**20
+    out.print(f"exported {method} to {d}: {len(files)} files, {size:.1f} MiB ({', '.join(files)})", soft_wrap=True)
+    if push_to_hub:
+        url = upload_folder(d, push_to_hub)
+        out.print(f"pushed to {url}")
+
+
 @buffer_app.command("info")
 def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s3://bucket/prefix/name).")) -> None:
     """Episodes per task and split, frames, arrays, buffers and the manifest of a store."""
@@ -214,8 +237,10 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
 
 @buffer_app.command("verify")
 def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL (s3://bucket/prefix/name).")) -> None:
-    """Recompute every episode and segment hash; name what changed (exit 2 if anything did)."""
+    """Recompute every episode, segment and checkpoint hash; name what changed (exit 2 if anything did)."""
+    from ravla.compose import STAGE_NAMES
     from ravla.store import open_store
+    from ravla.store.artifacts import read_stage_manifest
 
     st = open_store(store, create=False)
     with _progress() as progress:
@@ -225,9 +250,14 @@ def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL 
     n_seg = sum(len(st.read_buffer(b, verify=False)) for b in st.buffers()) if not problems else None
     if problems:
         for p in problems:
-            err.print(p, markup=False, highlight=False)
+            err.print(p, markup=False, highlight=False, soft_wrap=True)
         raise RavlaError(f"{len(problems)} problem(s) found", where=str(store))
-    out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their hashes")
+    root = st.stage_root()  # listed, not created: a read-only store is verified too
+    n_files = sum(len((read_stage_manifest(root / s) or {}).get("files") or {})
+                  for s in STAGE_NAMES if root is not None and (root / s).is_dir())
+    out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their "
+              f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs",
+              soft_wrap=True)
 
 
 @buffer_app.command("import")

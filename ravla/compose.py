@@ -167,7 +167,7 @@ class StageContext:
         return resolve_tasks(self.embodiment(), names, where=f"tasks.{which}")
 
     def check_no_leak(self, tasks: Iterable[str]) -> None:
-        """Refuse training data that contains a held-out task (DESIGN.md §4)."""
+        """Refuse training data that contains a held-out task (docs/architecture.md, "The stages of ravla compose")."""
         held = set(self.tasks("held_out"))
         leaked = sorted(set(tasks) & held)
         if leaked:

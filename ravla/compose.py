@@ -160,11 +160,16 @@ class StageContext:
         return self._embodiment
 
     def tasks(self, which: str) -> list[str]:
-        """Task ids of ``train`` or ``held_out``, groups expanded."""
+        """Task ids of ``train``, ``held_out`` or ``in_distribution``, groups expanded."""
         from ravla.embodiment import resolve_tasks
 
         names = getattr(self.spec.tasks, which)
         return resolve_tasks(self.embodiment(), names, where=f"tasks.{which}")
+
+    def evaluated_tasks(self) -> list[str]:
+        """The tasks that get a context buffer and are evaluated: held-out, then in-distribution ones."""
+        held = self.tasks("held_out")
+        return held + [t for t in self.tasks("in_distribution") if t not in held]
 
     def check_no_leak(self, tasks: Iterable[str]) -> None:
         """Refuse training data that contains a held-out task (docs/architecture.md, "The stages of ravla compose")."""

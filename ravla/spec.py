@@ -39,6 +39,9 @@ class Section(BaseModel):
 class TasksSpec(Section):
     train: list[str] = Field(default_factory=list)  # task ids or task-group names of the embodiment
     held_out: list[str] = Field(default_factory=list)  # never enter pretrain / fit-retriever / fit-policy
+    # training tasks also evaluated in distribution, each with context demonstrations of its own
+    # (split context, never trained on); reported as the group "in-distribution", outside the average
+    in_distribution: list[str] = Field(default_factory=list)
 
 
 class ContextSpec(Section):

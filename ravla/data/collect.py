@@ -66,6 +66,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
         raise RavlaError(f"held-out task(s) {', '.join(leaked)} also in the training tasks", where="tasks")
     if not train:
         raise RavlaError("no training tasks", where="tasks.train")
+    outside = sorted(set(ctx.tasks("in_distribution")) - set(train))
+    if outside:
+        raise RavlaError(f"in-distribution task(s) {', '.join(outside)} are not training tasks",
+                         where="tasks.in_distribution")
+    held = ctx.evaluated_tasks()
     origin, version = _origin(ctx)
     eps = store.episodes
     if len(eps):

@@ -62,8 +62,10 @@ class Trial:
         return asdict(self)
 
 
-def rates(trials: Iterable[Trial], tasks: Sequence[str], groups: Mapping[str, Sequence[str]]) -> dict[str, Any]:
-    """Per task, per group and average success and sub-goal rates of one method's trials."""
+def rates(trials: Iterable[Trial], tasks: Sequence[str], groups: Mapping[str, Sequence[str]],
+          average: Sequence[str] | None = None) -> dict[str, Any]:
+    """Per task, per group and average success and sub-goal rates of one method's trials; the
+    average over ``average`` (default: all ``tasks``)."""
     trials = list(trials)
     per_task: dict[str, dict[str, Any]] = {}
     for task in tasks:
@@ -78,7 +80,9 @@ def rates(trials: Iterable[Trial], tasks: Sequence[str], groups: Mapping[str, Se
         mine = [t for t in trials if t.task in set(members)]
         if mine:
             per_group[name] = _pooled(mine, [m for m in members if m in per_task], per_task)
-    return {"tasks": per_task, "groups": per_group, "average": _pooled(trials, list(tasks), per_task)}
+    pooled = list(tasks) if average is None else [t for t in tasks if t in set(average)]
+    mine = [t for t in trials if t.task in set(pooled)]
+    return {"tasks": per_task, "groups": per_group, "average": _pooled(mine, pooled, per_task)}
 
 
 def _pooled(trials: list[Trial], tasks: list[str], per_task: dict[str, dict[str, Any]]) -> dict[str, Any]:

@@ -164,12 +164,14 @@ def main_table(evaluation: dict[str, Any]) -> str:
     """Paper table 2's layout: per task its sub-goal rate (italic) and success rate, then the average."""
     tasks = evaluation["held_out"]
     subgoals = evaluation.get("subgoals", {})
+    in_dist = set(evaluation.get("in_distribution", []))
     header = ["Method"]
     for t in tasks:
+        label = f"{t} (in distribution)" if t in in_dist else t
         if subgoals.get(t):
-            header.append(f"{t}: *{subgoals[t]}*")
-        header.append(f"{t}: success")
-    header.append("Average")
+            header.append(f"{label}: *{subgoals[t]}*")
+        header.append(f"{label}: success")
+    header.append("Average (held-out)" if in_dist and len(in_dist) < len(tasks) else "Average")
     best = _best(evaluation)
     rows = []
     for name, m in evaluation["methods"].items():

@@ -19,7 +19,7 @@ import logging
 import math
 import pickle
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,7 @@ from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSetti
 from ravla.registry import registry
 
 log = logging.getLogger(__name__)
+IN_DISTRIBUTION = "in-distribution"  # the report group of tasks.in_distribution
 
 EVALUATION = "evaluation.json"
 MAX_AT_CAP = 0.05  # share of chunks with RICL's w at its cap above which the evaluation warns
@@ -117,13 +118,17 @@ def load_method(store_path: str | None, method: str, embodiment: Embodiment, *, 
 def run(ctx: StageContext) -> dict[str, Any]:
     spec, ev = ctx.spec, ctx.spec.evaluate
     embodiment = ctx.embodiment()
-    held = ctx.tasks("held_out")
+    held = ctx.evaluated_tasks()
     if not held:
-        raise RavlaError("no held-out tasks; evaluation runs on held-out tasks only", where="tasks.held_out")
+        raise RavlaError("no held-out tasks; evaluation runs on held-out (and tasks.in_distribution) tasks only",
+                         where="tasks.held_out")
     seeds = eval_seeds(ev.trials_per_task)
     context, short = check_context(ctx, held, seeds)
     held = [t for t in held if t not in short]
     groups = {g: [t for t in members if t in held] for g, members in report_groups(ctx, embodiment, held).items()}
+    in_dist = [t for t in ctx.tasks("in_distribution") if t in held]
+    if in_dist:
+        groups[IN_DISTRIBUTION] = in_dist
     store_path = getattr(ctx.store, "path", None)
     entries: list[tuple[str, PolicyFactory, dict[str, Any]]] = []
     if ev.expert_reference:
@@ -146,7 +151,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         out = evaluate_methods(
             entries, embodiment=embodiment, embodiment_section=spec.embodiment.dump(), held=held, seeds=seeds,
             groups=groups, ev=ev, out_dir=ctx.dir, progress=ctx.progress, seed=spec.seed,
-            alignment=lambda policy: _alignment(ctx, policy, held),
+            alignment=lambda policy: _alignment(ctx, policy, held), in_distribution=in_dist,
         )
     finally:
         _torch_threads(threads)
@@ -183,8 +188,10 @@ def evaluate_methods(
     progress: Callable[..., Any] | None = None,
     seed: int = 0,
     alignment: Callable[[Policy], dict[str, Any] | None] | None = None,
+    in_distribution: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Roll out every (name, factory, info) entry on ``held`` × ``seeds``; the evaluation record."""
+    """Roll out every (name, factory, info) entry on ``held`` × ``seeds``; the evaluation record.
+    Tasks in ``in_distribution`` (training tasks) are rolled out too but left out of the average."""
     tasks = embodiment.tasks()
     settings = RolloutSettings(ev.replan_every, ev.max_steps, ev.video_stride, ev.threads)
     n_trials = len(held) * len(seeds)
@@ -201,9 +208,11 @@ def evaluate_methods(
             methods[name] = _evaluate_one(name, factory, info, embodiment=embodiment,
                                           embodiment_section=embodiment_section, held=held, seeds=seeds,
                                           groups=groups, ev=ev, settings=settings, video_dir=video_dir, pool=pool,
-                                          progress=progress, seed=seed, alignment=alignment)
+                                          progress=progress, seed=seed, alignment=alignment,
+                                          average=[t for t in held if t not in set(in_distribution)] or held)
     return {
         "held_out": held,
+        "in_distribution": list(in_distribution),
         "groups": groups,
         "seeds": {t: list(seeds) for t in held},
         "instructions": {t: tasks[t].instruction for t in held},
@@ -221,7 +230,8 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
                   embodiment_section: dict[str, Any], held: list[str], seeds: list[int],
                   groups: dict[str, list[str]], ev: Any, settings: RolloutSettings, video_dir: Path,
                   pool: RolloutPool | None, progress: Callable[..., Any] | None, seed: int,
-                  alignment: Callable[[Policy], dict[str, Any] | None] | None) -> dict[str, Any]:
+                  alignment: Callable[[Policy], dict[str, Any] | None] | None,
+                  average: list[str] | None = None) -> dict[str, Any]:
     """One method's record: rollouts (in ``pool`` when given), rates, latency, S_ctx, alignment, videos."""
     n_trials = len(held) * len(seeds)
     t0 = time.perf_counter()
@@ -244,7 +254,7 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
     record: dict[str, Any] = {
         **info,
         "metadata": _metadata(policy),
-        "rates": rates(trials, held, groups),
+        "rates": rates(trials, held, groups, average),
         "trials": [t.dump() for t in trials],
         "latency_ms": summary_stats(latencies),
         "sctx": None,

@@ -74,12 +74,12 @@ def load_split(d: Path) -> dict[str, np.ndarray]:
 
 
 def context_episodes(ctx: StageContext) -> dict[str, list[int]]:
-    """The buffer demonstrations per held-out task: its first ``context.demos_per_task`` context episodes.
+    """The buffer demonstrations per evaluated task (held-out and in-distribution): its first ``context.demos_per_task`` context episodes.
 
     A store may hold more (collected for a larger N earlier); the buffer never takes them.
     """
     eps, n = ctx.store.episodes, ctx.spec.context.demos_per_task
-    return {task: eps.select(split="context", tasks=[task])[:n] for task in ctx.tasks("held_out")}
+    return {task: eps.select(split="context", tasks=[task])[:n] for task in ctx.evaluated_tasks()}
 
 
 def run(ctx: StageContext) -> dict[str, Any]:

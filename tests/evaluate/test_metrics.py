@@ -30,6 +30,15 @@ def test_rates_per_task_group_and_average():
     assert lo < 0.75 < hi
 
 
+def test_the_average_leaves_out_in_distribution_tasks():
+    trials = [Trial("held", s, s < 1, False, 10, 2) for s in range(4)] + \
+             [Trial("trained", s, True, True, 10, 2) for s in range(4)]
+    r = rates(trials, ["held", "trained"], {"in-distribution": ["trained"]}, average=["held"])
+    assert r["average"]["success"]["rate"] == 0.25 and r["average"]["success"]["trials"] == 4
+    assert r["tasks"]["trained"]["success"]["rate"] == 1.0
+    assert r["groups"]["in-distribution"]["success"]["rate"] == 1.0
+
+
 def test_summary_stats_quantiles():
     s = summary_stats(list(range(11)))
     assert s["median"] == 5 and s["p10"] == 1 and s["p90"] == 9 and s["n"] == 11

@@ -60,6 +60,29 @@ def test_refuses_evaluation_seeds_that_a_stored_episode_used(episode_factory):
         evaluate(_ctx(store))
 
 
+def test_in_distribution_tasks_get_a_buffer_of_their_own_context_demonstrations(episode_factory):
+    from ravla.evaluate.run import check_context
+
+    store = _context_store(episode_factory, {"close-drawer": 4, "open-drawer": 4})
+    with store.writer():  # a training episode of the in-distribution task never enters its buffer
+        store.episodes.append(episode_factory(task="open-drawer", seed=0, split="train"))
+    ctx = _ctx(store, "tasks.in_distribution=[open-drawer]")
+    assert ctx.evaluated_tasks() == ["close-drawer", "open-drawer"]
+    context, short = check_context(ctx, ctx.evaluated_tasks(), [100_000])
+    assert context == {"close-drawer": [0, 1, 2, 3], "open-drawer": [4, 5, 6, 7]} and short == {}
+
+
+def test_collect_refuses_an_in_distribution_task_that_is_not_trained(tmp_path):
+    from ravla.data.collect import run as collect
+    from ravla.store import open_store
+
+    spec = load_spec(QUICKSTART, [f"store.root={tmp_path}", "tasks.in_distribution=[press-pedal]"])
+    store = open_store(spec)
+    with store.writer(), pytest.raises(RavlaError, match=r"in-distribution task\(s\) press-pedal are not training"):
+        collect(StageContext(spec, store, "collect"))
+    assert len(store.episodes) == 0
+
+
 @pytest.mark.slow
 def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     """The README's command on configs/quickstart.yaml, cut to seconds per stage."""

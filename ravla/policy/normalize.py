@@ -16,7 +16,10 @@ from torch import Tensor
 
 from ravla.errors import RavlaError
 
-MIN_STD = 1e-6
+# A spread at or below this is a constant dimension: it keeps unit scale. collect floors the stored
+# std at 1e-6, which float32 rounds to just under 1e-6; comparing against a threshold ten times
+# larger keeps that rounding from scaling an off-training value of a constant dimension by 1e6.
+MIN_STD = 1e-5
 
 
 def read_stats(manifest: dict[str, Any], where: str = "store manifest") -> dict[str, dict[str, list[float]]]:
@@ -36,7 +39,7 @@ class Normalizer:
     def __init__(self, stats: dict[str, Any]):
         self.mean = torch.as_tensor(np.asarray(stats["mean"], dtype=np.float32))
         std = torch.as_tensor(np.asarray(stats["std"], dtype=np.float32))
-        self.std = torch.where(std < MIN_STD, torch.ones_like(std), std)
+        self.std = torch.where(std <= MIN_STD, torch.ones_like(std), std)
 
     def __call__(self, x: Tensor) -> Tensor:
         return (x - self.mean) / self.std

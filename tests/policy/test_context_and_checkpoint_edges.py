@@ -118,3 +118,15 @@ def test_a_checkpoint_whose_header_length_starts_with_a_pickle_byte_loads(tmp_pa
             seen += 1
             assert checkpoint.load(path)["note"] == "x" * n
     assert seen > 0
+
+
+def test_a_constant_dimension_keeps_unit_scale_after_float32_rounding():
+    """collect stores std = max(std, 1e-6); float32 rounds that just under 1e-6: still constant."""
+    import torch
+
+    from ravla.policy.normalize import Normalizer
+
+    norm = Normalizer({"mean": [0.5, 0.0], "std": [1e-6, 2.0]})
+    out = norm(torch.tensor([[1.5, 4.0]]))
+    assert out.tolist() == [[1.0, 2.0]]  # the constant dim moved by 1.0, not by 1e6
+    assert torch.equal(norm.inverse(out), torch.tensor([[1.5, 4.0]]))

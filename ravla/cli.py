@@ -314,14 +314,35 @@ _EXTENSIONS = (
     ("ravla.serve.cli", "register_buffer", "buffer", ("buffer",)),
     ("ravla.serve.cli", "register", "app", ("serve", "run", None)),  # with None it adds the two above
     ("ravla.evaluate.cli", "register", "app", ("report", None)),
-    ("ravla_libero.bench", "register", "bench", ("bench", None)),  # when the LIBERO plugin is installed
 )
+# Plugins add commands through this entry-point group: the name is the command group extended
+# (``bench``, ``buffer``, or ``app`` for top-level commands), optionally ``<group>.<anything>``; the
+# value ``module:function`` is called with that typer app. Loaded when the first word is the group
+# (``app``: always), or for the help.
+CLI_GROUP = "ravla.cli"
+
+
+def _plugin_extensions() -> list[tuple[str, str, str, tuple[str | None, ...]]]:
+    from importlib.metadata import entry_points
+
+    out = []
+    for ep in entry_points(group=CLI_GROUP):
+        target = ep.name.split(".", 1)[0]
+        module, _, fn = ep.value.partition(":")
+        if target not in ("bench", "buffer", "app") or not fn:
+            logging.getLogger(__name__).warning("ignoring %s entry point '%s = %s' (expected bench|buffer|app"
+                                                "[.name] = module:function)", CLI_GROUP, ep.name, ep.value)
+            continue
+        out.append((module, fn, target, (target, None) if target != "app" else ()))
+    return out
 
 
 def _register_extensions(argv: list[str]) -> None:
     first = next((a for a in argv if not a.startswith("-")), None)
     targets = {"bench": bench_app, "app": app, "buffer": buffer_app}
-    for module, fn, target, wanted_by in _EXTENSIONS:
+    for module, fn, target, wanted_by in (*_EXTENSIONS, *_plugin_extensions()):
+        if wanted_by == ():
+            wanted_by = (first,)  # a plugin's top-level commands: always there
         if first not in wanted_by:
             continue
         try:

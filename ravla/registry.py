@@ -75,6 +75,10 @@ class Registry:
             self._plugins[group] = dict(sorted(found.items()))
         return self._plugins[group]
 
+    def distributions(self) -> list[str]:
+        """The distributions that declare plugins in any group, ravla's own included (sorted)."""
+        return sorted({info.distribution for g in GROUPS for info in self._entry_points(g).values()})
+
     def kinds(self, group: str) -> list[str]:
         return list(self._entry_points(group))
 

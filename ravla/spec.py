@@ -224,15 +224,26 @@ class Spec(Section):
         raise RavlaError(f"unknown method '{name}'; methods: {', '.join(m.name for m in self.methods)}")
 
 
-# Plugin sections, their groups and defaults (the embedded defaults: local zarr, the UR5e twin, CPU).
+# Plugin sections, their groups and defaults (the embedded defaults: local zarr, CPU). None: the
+# group's only installed kind, else the section is required (the core names no plugin).
 PLUGIN_SECTIONS: dict[str, tuple[str, dict[str, Any] | None]] = {
     "store": ("stores", {"kind": "zarr"}),
-    "embodiment": ("embodiments", {"kind": "ur5e"}),
+    "embodiment": ("embodiments", None),
     "source": ("sources", {"kind": "scripted"}),
     "backbone": ("backbones", {"kind": "tiny"}),
     "retriever": ("retrievers", {"kind": "action-aware"}),
     "index": ("indexes", {"kind": "exact"}),
 }
+
+
+def section_default(section: str) -> dict[str, Any]:
+    """A plugin section's default: its fixed kind, or the only installed kind of its group (none:
+    ``{}``, which the registry refuses naming the installed kinds)."""
+    group, default = PLUGIN_SECTIONS[section]
+    if default is not None:
+        return dict(default)
+    kinds = registry().kinds(group)
+    return {"kind": kinds[0]} if len(kinds) == 1 else {}
 
 
 def _get(d: Any, path: list[str]) -> Any:
@@ -265,7 +276,7 @@ def apply_override(raw: dict[str, Any], override: str) -> None:
             raise RavlaError(f"no method's grounding has option '{keys[1]}'", where=f"-o {override}")
         return
     if keys[0] in PLUGIN_SECTIONS and keys[0] not in raw and len(keys) > 1:
-        raw[keys[0]] = dict(PLUGIN_SECTIONS[keys[0]][1] or {})  # `-o store.root=x` extends the default
+        raw[keys[0]] = section_default(keys[0])  # `-o store.root=x` extends the default
     _set(raw, keys, value, override)
 
 
@@ -304,8 +315,8 @@ def _set(node: Any, keys: list[str], value: Any, override: str) -> None:
 def _resolve_plugins(raw: dict[str, Any], where: str) -> dict[str, Any]:
     reg = registry()
     out = dict(raw)
-    for section, (group, default) in PLUGIN_SECTIONS.items():
-        value = out.get(section, default)
+    for section, (group, _) in PLUGIN_SECTIONS.items():
+        value = out[section] if section in out else section_default(section)
         out[section] = reg.options(group, value, where=f"{where}{section}")
     methods = out.get("methods")
     if isinstance(methods, list):

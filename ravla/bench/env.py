@@ -58,10 +58,11 @@ def pin_one_core() -> str:
         return "unpinned"
 
 
-def _embodiment(kind: str, overrides: list[str]) -> Any:
+def _embodiment(kind: str | None, overrides: list[str]) -> Any:
     from ravla.registry import registry
+    from ravla.spec import section_default
 
-    section: dict[str, Any] = {"kind": kind}
+    section: dict[str, Any] = {"kind": kind} if kind else section_default("embodiment")
     for o in overrides:
         key, sep, value = o.partition("=")
         if not sep:
@@ -210,7 +211,7 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
 def register(app: typer.Typer) -> None:
     @app.command("env")
     def bench_env(
-        embodiment: str = typer.Option("ur5e", help="Embodiment kind (installed plugin)."),
+        embodiment: Optional[str] = typer.Option(None, help="Embodiment kind (default: the only one installed)."),
         option: list[str] = typer.Option([], "--option", "-o", help="Embodiment option key=value, e.g. image_size=64."),
         tasks: Optional[list[str]] = typer.Option(None, "--tasks", help="Tasks or task groups (default: all)."),
         steps: int = typer.Option(200, help="Env steps timed per task, rendered and physics-only each."),
@@ -219,9 +220,11 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Env steps/s (rendered and physics-only), expert success and demos/min, on one core."""
         from ravla.embodiment import resolve_tasks
+        from ravla.spec import section_default
 
         pinned = pin_one_core()
         emb = _embodiment(embodiment, option)
+        embodiment = embodiment or section_default("embodiment")["kind"]
         names = [t for arg in (tasks or []) for t in arg.split(",") if t] or list(emb.tasks())
         task_ids = resolve_tasks(emb, names, where="--tasks")
         spec = emb.spec()

@@ -32,10 +32,12 @@ from ravla.errors import RavlaError
 from ravla.evaluate import plots
 from ravla.evaluate.run import EVALUATION
 from ravla.evaluate.video import write_gif
+from ravla.registry import registry
 
 log = logging.getLogger(__name__)
 
-DISTRIBUTIONS = ("ravla", "ravla-ur5e", "ravla-libero", "torch", "numpy", "mujoco", "mink", "zarr", "faiss-cpu",
+# the libraries whose versions a report records; the plugin distributions come from the registry
+DISTRIBUTIONS = ("ravla", "torch", "numpy", "mujoco", "mink", "zarr", "faiss-cpu",
                  "transformers", "dtaidistance", "matplotlib", "imageio", "pillow")
 
 
@@ -55,6 +57,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "command": _command(),
         "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "versions": versions(),
+        "plugin_distributions": [d for d in registry().distributions() if d != "ravla"],
         "stage_seconds": timings,
         "training": training_record(read_manifest(ctx.store, "fit-policy")),
     }
@@ -81,7 +84,8 @@ def _command() -> str | None:
 
 def versions() -> dict[str, str]:
     out = {"python": platform.python_version(), "platform": platform.platform()}
-    for dist in DISTRIBUTIONS:
+    plugins = [d for d in registry().distributions() if d not in DISTRIBUTIONS]
+    for dist in (*DISTRIBUTIONS, *plugins):
         try:
             out[dist] = md.version(dist)
         except md.PackageNotFoundError:
@@ -307,8 +311,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     if isinstance(info.get("spec_hash"), str):
         head.append(f"Spec hash `{info['spec_hash'][:16]}`.")
     if v:
-        head.append(", ".join(f"{d} {v[d]}" for d in ("ravla", "ravla_git", "ravla-ur5e", "torch", "mujoco", "python")
-                              if d in v) + ".")
+        shown = ("ravla", "ravla_git", *info.get("plugin_distributions", ()), "torch", "mujoco", "python")
+        head.append(", ".join(f"{d} {v[d]}" for d in shown if d in v) + ".")
     parts = [f"# ravla report: {info.get('name')}", "", " ".join(head)]
     if info.get("fold_commands"):
         parts += ["", "Folds:", ""] + [f"- `{c}`" for c in info["fold_commands"] if c]

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import typer
+from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
@@ -23,7 +24,7 @@ err = Console(stderr=True)
 log = logging.getLogger(__name__)
 
 TokenOpt = typer.Option(None, "--token", envvar="RAVLA_TOKEN", help="Shared secret; required off loopback.")
-ROBOTS = ("ur5e-rtde", "sim")
+SIM = "sim"  # the spec's embodiment as configured (the twin); embodiments add robots (``robots``)
 OverrideOpt = typer.Option([], "-o", "--override",
                            help="Override a spec field: -o device=cpu, -o precision=bf16 (a store directory "
                                 "takes only these two).")
@@ -103,10 +104,31 @@ def serve(
     server.run()
 
 
+def _robot(reg: Any, section: Any, robot: str | None, host: str | None) -> tuple[str, Any]:
+    """The robot to drive and the embodiment section for it: ``sim`` is the spec's section as it is;
+    any other is one of the embodiment plugin's ``robots``, its options made by ``robot_options``."""
+    from ravla.registry import PluginSpec
+
+    cls = reg.get("embodiments", section.kind, where="embodiment.kind")
+    robots = dict(getattr(cls, "robots", {}) or {})
+    robot = robot or next(iter(robots), SIM)
+    if robot == SIM:
+        return robot, section
+    if robot not in robots:
+        raise RavlaError(f"unknown robot '{robot}' for embodiment '{section.kind}'; robots: "
+                         f"{', '.join([SIM, *robots])}", where="--robot")
+    try:
+        options = cls.robot_options(section.options, robot, host)
+    except ValidationError as exc:
+        raise RavlaError(f"options for --robot {robot}: {exc.errors()[0]['msg']}", where="embodiment") from None
+    return robot, PluginSpec(kind=section.kind, options=options)
+
+
 def run(
     spec: Path = typer.Argument(..., help="The spec whose store records the episodes."),
-    robot: str = typer.Option("ur5e-rtde", help=f"Which robot: {', '.join(ROBOTS)}."),
-    host: Optional[str] = typer.Option(None, help="The UR controller's address (ur5e-rtde)."),
+    robot: Optional[str] = typer.Option(None, help="Which robot: sim, or one the spec's embodiment provides "
+                                                   "(`ravla plugins`); default: its first one."),
+    host: Optional[str] = typer.Option(None, help="The robot controller's address."),
     server: Optional[str] = typer.Option(None, help="ws://host:port of a policy server; else in-process."),
     method: Optional[str] = typer.Option(None, "--method", "-m", help="In-process: the trained method to run."),
     token: Optional[str] = TokenOpt,
@@ -124,28 +146,16 @@ def run(
     from ravla.embodiment import resolve_tasks
     from ravla.spec import load_spec
     from ravla.store import open_store
-    from ravla.registry import PluginSpec, registry
+    from ravla.registry import registry
     from ravla.serve.run_loop import check_compatible, run_episodes
 
-    if robot not in ROBOTS:
-        raise RavlaError(f"unknown robot '{robot}'; robots: {', '.join(ROBOTS)}", where="--robot")
     if (server is None) == (method is None):
         raise RavlaError("give either --server ws://... or --method M (in-process)", where="--server")
     s = load_spec(spec, override)
     store = open_store(s)
     len(store.episodes)  # refuse a store whose index does not check out before anything moves
     reg = registry()
-    emb_spec = s.embodiment
-    if robot == "ur5e-rtde":
-        if s.embodiment.kind != "ur5e":
-            raise RavlaError(f"--robot ur5e-rtde needs a ur5e embodiment, the spec has '{s.embodiment.kind}'",
-                             where="embodiment.kind")
-        if not host:
-            raise RavlaError("--robot ur5e-rtde needs --host (the controller's address)", where="--host")
-        opts = s.embodiment.options.model_copy(deep=True)
-        opts.backend = "rtde"
-        opts.rtde = {**opts.rtde, "host": host}
-        emb_spec = PluginSpec(kind="ur5e", options=opts)
+    robot, emb_spec = _robot(reg, s.embodiment, robot, host)
     embodiment = reg.build("embodiments", emb_spec)
     es = embodiment.spec()
     task = task or (resolve_tasks(embodiment, s.tasks.held_out, where="tasks.held_out") or [None])[0]
@@ -166,7 +176,7 @@ def run(
     env = embodiment.make_env(task, seed)
     arm = getattr(env, "arm", None)
     ask = sys.stdin.isatty() if ask is None else ask
-    judge = _operator_judge if (ask and robot == "ur5e-rtde") else None
+    judge = _operator_judge if (ask and robot != SIM) else None
     try:
         results = run_episodes(env, policy, store, episodes=episodes, max_steps=max_steps,
                                replan_every=replan_every or s.evaluate.replan_every, split=split, source=source,

@@ -116,8 +116,8 @@ def test_validate_prints_a_resolved_spec_that_loads_to_itself(tmp_path):
 
     from ravla.spec import load_spec
 
-    p = spec(tmp_path, "name: x\nstore: {kind: zarr, lowdim_chunk: 64}\ntasks: {train: [stack-box]}\n"
-                       "methods: [{name: ra-vla, grounding: {kind: pairwise}}]\n")
+    p = spec(tmp_path, "name: x\nembodiment: {kind: ur5e}\nstore: {kind: zarr, lowdim_chunk: 64}\n"
+                       "tasks: {train: [stack-box]}\nmethods: [{name: ra-vla, grounding: {kind: pairwise}}]\n")
     r = ravla("validate", p)
     assert r.returncode == 0, r.stderr
     printed = yaml.safe_load(r.stdout)

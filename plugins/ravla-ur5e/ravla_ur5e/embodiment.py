@@ -57,6 +57,18 @@ class UR5e:
                 raise ValueError(f"unknown camera(s) {bad or v}; cameras: {', '.join(CAMERAS)}")
             return v
 
+    # robots `ravla run --robot` can drive besides the twin ("sim"), and how each one's options are made
+    robots = {"ur5e-rtde": "a UR5e (or a controller speaking RTDE) at --host, through ur_rtde"}
+
+    @classmethod
+    def robot_options(cls, options: "UR5e.Options", robot: str, host: str | None) -> "UR5e.Options":
+        """The spec's options, re-validated, for driving ``robot`` (a key of ``robots``)."""
+        if not host:
+            raise RavlaError(f"--robot {robot} needs --host (the controller's address)", where="--host")
+        data = options.model_dump()
+        data.update(backend="rtde", rtde={**data["rtde"], "host": host})
+        return cls.Options.model_validate(data)
+
     def __init__(self, options: "UR5e.Options | None" = None, **context: Any):
         self.options = options or UR5e.Options()
 

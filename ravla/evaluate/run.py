@@ -279,8 +279,11 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
     if alignment is not None and info.get("kind") == "method":
         record["alignment"] = alignment(policy)
     record["seconds"] = time.perf_counter() - t0
-    log.info("method %s: success %.3f over %d trials (%.0f s)", name,
-             record["rates"]["average"]["success"]["rate"], len(trials), record["seconds"])
+    avg = record["rates"]["average"]["success"]
+    inside = record["rates"]["groups"].get(IN_DISTRIBUTION)
+    log.info("method %s: success %.3f over %d trials%s (%.0f s)", name, avg["rate"], avg["trials"],
+             f", in distribution {inside['success']['rate']:.3f} over {inside['success']['trials']}" if inside
+             and avg["trials"] != inside["success"]["trials"] else "", record["seconds"])
     return record
 
 

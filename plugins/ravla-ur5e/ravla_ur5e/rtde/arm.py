@@ -6,8 +6,12 @@ base turned by pi about z, x pointing into the workspace), TCP at the grasp poin
 (``robot.TCP_OFFSET`` past the flange, set on the controller with ``setTcp``), so a policy trained
 in the twin commands the same poses here.
 
-Every client call but the constructors runs with a deadline (``deadline.py``); the constructors
-hold the GIL and hang on a silent peer, so ``probe.py`` checks the controller first. The stop
+ur_rtde runs in a process of its own (``session.py``): its constructors hold the GIL while they
+wait for the controller, so only a process can be abandoned when a controller answers the
+pre-flight probe (``probe.py``) and then goes silent. The whole connection attempt -- probe, both
+ur_rtde handshakes, setTcp, the gripper -- ends within ``connect_timeout``; every later call
+within its own timeout. A failed call whose cause is the link (the session process ended,
+``isConnected()`` false, the watchdog saw it drop) is a ``LinkLost`` that says so. The stop
 path -- servoStop, then stopScript -- is the same for the watchdog, ``close()`` and Ctrl-C, and
 never waits behind a hung call.
 """
@@ -29,6 +33,7 @@ from ravla_ur5e.rtde import kinematics as kin
 from ravla_ur5e.rtde.deadline import bounded
 from ravla_ur5e.rtde.gripper import Gripper
 from ravla_ur5e.rtde.probe import probe
+from ravla_ur5e.rtde.session import LinkLost, Remote, RemoteMethod, RtdeSession
 from ravla_ur5e.rtde.safety import Safety
 from ravla_ur5e.rtde.watchdog import Watchdog
 
@@ -54,7 +59,7 @@ class ArmOptions(PluginOptions):
     max_angular_speed: float = Field(1.0, gt=0)  # rad/s
     action_deadline: float = Field(0.5, gt=0)  # s without a fresh action before the watchdog stops the arm (5 periods)
     call_timeout: float = Field(1.0, gt=0)  # s for one client call
-    connect_timeout: float = Field(3.0, gt=0)  # s for each step of the pre-flight probe
+    connect_timeout: float = Field(10.0, gt=0)  # s for the whole connection attempt (probe, ur_rtde, setTcp, gripper)
     move_timeout: float = Field(20.0, gt=0)  # s for a moveJ home
     tcp_offset: float = robot.TCP_OFFSET  # m, flange to grasp point
     gripper: bool = True  # a Robotiq 2F-85 on the URCap socket
@@ -81,7 +86,8 @@ class RtdeArm:
         self.dt = 1.0 / options.control_hz
         lo, hi = np.array(options.workspace_lo), np.array(options.workspace_hi)
         self.safety = Safety(lo, hi, options.max_linear_speed, options.max_angular_speed)
-        self.receive: Any = None
+        self.session: RtdeSession | None = None
+        self.receive: Any = None  # Remote proxies of the session's ur_rtde objects
         self.control: Any = None
         self.gripper: Gripper | None = None
         self.watchdog: Watchdog | None = None
@@ -91,38 +97,79 @@ class RtdeArm:
 
     # -- connection ---------------------------------------------------------------------------
     def connect(self) -> "RtdeArm":
-        import rtde_control
-        import rtde_receive
-
+        """Probe, start ur_rtde in its process, set the TCP, activate the gripper: all within ``connect_timeout``."""
         o = self.o
-        self.info = probe(o.host, timeout=o.connect_timeout)
+        end = time.monotonic() + o.connect_timeout
+
+        def left(cap: float | None = None) -> float:
+            rest = end - time.monotonic()
+            if rest <= 0:
+                raise RavlaError(f"connecting to the UR controller {o.host} took longer than the connect_timeout "
+                                 f"of {o.connect_timeout:g} s; the attempt was abandoned")
+            return min(rest, cap) if cap else rest
+
+        self.info = probe(o.host, timeout=left(), budget=o.connect_timeout)
         try:
-            try:
-                self.receive = rtde_receive.RTDEReceiveInterface(o.host, o.rtde_hz, STATE_VARIABLES)
-                flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
-                flags |= getattr(rtde_control.RTDEControlInterface, "FLAG_NO_EXT_FT", 0)
-                self.control = rtde_control.RTDEControlInterface(o.host, o.rtde_hz, flags)
-            except RuntimeError as exc:
-                raise RavlaError(f"ur_rtde could not connect to {o.host}: {exc}") from None
-            if not self._call("isProgramRunning", self.control.isProgramRunning):
+            self.session = RtdeSession(o.host, o.rtde_hz, STATE_VARIABLES)
+            self.session.start(timeout=left(), budget=o.connect_timeout)
+            self.receive = Remote(self.session, "receive", o.call_timeout)
+            self.control = Remote(self.session, "control", o.call_timeout)
+            if not self._call("isProgramRunning", self.control.isProgramRunning, timeout=left(o.call_timeout)):
                 raise RavlaError(f"the ur_rtde control script is not running on {o.host}; is the arm in remote control?")
-            self._call("setTcp", self.control.setTcp, [0.0, 0.0, o.tcp_offset, 0.0, 0.0, 0.0])
+            self._call("setTcp", self.control.setTcp, [0.0, 0.0, o.tcp_offset, 0.0, 0.0, 0.0],
+                       timeout=left(o.call_timeout))
             time.sleep(3.0 / o.rtde_hz)  # the pose streamed next is the new TCP's
             if o.gripper:
-                self.gripper = Gripper(o.host, timeout=o.call_timeout).connect()
-                self.gripper.activate()
+                self.gripper = Gripper(o.host, timeout=left(o.call_timeout)).connect()
+                self.gripper.activate(wait=left())
         except BaseException:
-            self.close()  # what was opened is stopped and disconnected
+            self.close()  # what was opened is stopped and disconnected, the session process ended
             raise
         self.watchdog = Watchdog(o.action_deadline, self.stop, self.connected)
         log.info("connected to UR controller %s (%s)", o.host, self.info.get("polyscope"))
         return self
 
     def connected(self) -> bool:
+        if self.session is not None and self.session.lost:
+            return False
         return bool(self.control is not None and self.control.isConnected() and self.receive.isConnected())
 
-    def _call(self, what: str, fn: Any, *args: Any, timeout: float | None = None) -> Any:
-        return bounded(fn, *args, timeout=timeout or self.o.call_timeout, what=f"{what} on {self.o.host}")
+    def _call(self, what: str, fn: Any, *args: Any, timeout: float | None = None, explain: bool = True) -> Any:
+        """``fn(*args)`` within ``timeout`` (default ``call_timeout``); a failure caused by the link is a LinkLost."""
+        timeout = timeout or self.o.call_timeout
+        label = f"{what} on {self.o.host}"
+        try:
+            if isinstance(fn, RemoteMethod):
+                return fn.call(args, timeout=timeout, what=label)
+            return bounded(fn, *args, timeout=timeout, what=label)
+        except LinkLost:
+            raise
+        except RavlaError as exc:
+            if not explain:
+                raise
+            link = self._link_problem()
+            if link is None:
+                raise
+            raise self._lost(f"{label} failed ({exc}); {link}") from None
+
+    def _link_problem(self) -> str | None:
+        """Why the link to the controller is down, or None while it is up."""
+        if self.session is not None and self.session.lost:
+            return self.session.lost
+        if self.watchdog is not None and self.watchdog.tripped and self.watchdog.link_lost:
+            return self.watchdog.tripped
+        try:
+            up = (bool(self.control.isConnected.call((), timeout=0.5)) and
+                  bool(self.receive.isConnected.call((), timeout=0.5)))
+        except (RavlaError, AttributeError) as exc:
+            return f"the connection check failed ({exc})"
+        return None if up else "isConnected() is False"
+
+    def _lost(self, detail: str) -> LinkLost:
+        """Stop the arm (as far as the link allows) and return the LinkLost naming ``detail``."""
+        msg = f"lost the link to the UR controller {self.o.host}:30004 (RTDE): {detail}; the arm was stopped"
+        self.stop(msg)
+        return LinkLost(msg)
 
     # -- state --------------------------------------------------------------------------------
     def tcp_pose(self) -> np.ndarray:
@@ -145,6 +192,11 @@ class RtdeArm:
 
     # -- motion -------------------------------------------------------------------------------
     def _check(self) -> None:
+        if self.watchdog and self.watchdog.tripped and self.watchdog.link_lost:
+            raise LinkLost(f"lost the link to the UR controller {self.o.host}:30004 (RTDE): {self.watchdog.tripped}; "
+                           "the watchdog stopped the arm")
+        if self.stopped and self.stopped.startswith("lost the link"):
+            raise LinkLost(self.stopped)
         if self.stopped:
             raise RavlaError(f"the arm was stopped ({self.stopped}); reconnect to continue")
         if self.watchdog and self.watchdog.tripped:
@@ -163,6 +215,9 @@ class RtdeArm:
         if self.watchdog:
             self.watchdog.feed()
         if not ok:
+            link = self._link_problem()
+            if link is not None:
+                raise self._lost(f"servoL was not accepted; {link}")
             raise RavlaError(f"controller {self.o.host} refused servoL (is the control script still running?)")
         return target
 
@@ -187,7 +242,7 @@ class RtdeArm:
             self.watchdog.pause()
         if not self.stopped and self.control is not None:
             try:
-                self._call("servoStop", self.control.servoStop, 2.0)
+                self._call("servoStop", self.control.servoStop, 2.0, explain=False)
             except Exception as exc:
                 log.warning("servoStop failed: %s", exc)
 
@@ -201,7 +256,7 @@ class RtdeArm:
         log.warning("stopping the arm on %s: %s", self.o.host, reason)
         for what, fn, args in (("servoStop", self.control.servoStop, (2.0,)), ("stopScript", self.control.stopScript, ())):
             try:
-                self._call(what, fn, *args)
+                self._call(what, fn, *args, explain=False)
             except Exception as exc:  # the link may be gone: the next step must still be tried
                 log.error("%s failed while stopping: %s", what, exc)
 
@@ -210,11 +265,13 @@ class RtdeArm:
         if self.watchdog:
             self.watchdog.close()
         for what, obj in (("control.disconnect", self.control), ("receive.disconnect", self.receive)):
-            if obj is not None:
+            if obj is not None and not (self.session and self.session.lost):
                 try:
-                    self._call(what, obj.disconnect, timeout=1.5)
+                    self._call(what, obj.disconnect, timeout=1.5, explain=False)
                 except Exception as exc:
                     log.warning("%s failed: %s", what, exc)
+        if self.session is not None:
+            self.session.close()  # the process ends (killed after 1 s if a call holds it)
         if self.gripper:
             self.gripper.close()
 

@@ -21,7 +21,10 @@ The ports are fixed by the client, so each instance binds its own loopback addre
     python -m ravla_ur5e.rtde.loopback --host 127.0.0.2 --events /tmp/events.jsonl
 
 ``--silent`` accepts connections and never answers (the peer ur_rtde's constructor hangs on);
-``--silent-port 30004`` does so on one port only.
+``--silent-port 30004`` does so on one port only. ``--silent-after N`` answers the first N
+connections (of every port, or of the ``--silent-port`` ones) and is silent on the later ones:
+``--silent-after 1`` answers the backend's pre-flight probe and then goes silent for ur_rtde's
+own handshake, the controller that used to hang ``ravla run``.
 Every processed command is appended to the events file as one JSON line.
 """
 
@@ -250,9 +253,11 @@ class Loopback:
     """All four servers on one address, and the tick that moves the arm."""
 
     def __init__(self, host: str = "127.0.0.2", *, events: str | Path | None = None, silent: bool = False,
-                 silent_ports: tuple[int, ...] = (), tick_hz: float = 250.0, q0: np.ndarray | None = None):
+                 silent_ports: tuple[int, ...] = (), silent_after: int | None = None, tick_hz: float = 250.0,
+                 q0: np.ndarray | None = None):
         self.host, self.silent, self.tick_hz = host, silent, tick_hz
         self.silent_ports = set(silent_ports)
+        self.silent_after = silent_after  # answer this many connections per port, then be silent
         self.arm = Arm(robot.HOME if q0 is None else q0, Path(events) if events else None)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -270,7 +275,11 @@ class Loopback:
             srv.listen(8)
             srv.settimeout(0.2)
             self._listeners.append(srv)
-            self._spawn(self._accept, srv, handler, self.silent or port in self.silent_ports)
+            chosen = port in self.silent_ports or (self.silent_after is not None and not self.silent_ports)
+            if self.silent_after is not None:  # silent from connection N + 1 on, on the chosen ports
+                self._spawn(self._accept, srv, handler, False, self.silent_after if chosen else None)
+            else:
+                self._spawn(self._accept, srv, handler, self.silent or chosen)
         if not self.silent:
             self._spawn(self._ticker)
         return self
@@ -297,7 +306,8 @@ class Loopback:
         t.start()
         self._threads.append(t)
 
-    def _accept(self, srv: socket.socket, handler: Any, silent: bool) -> None:
+    def _accept(self, srv: socket.socket, handler: Any, silent: bool, answer_first: int | None = None) -> None:
+        served = 0
         while not self._stop.is_set():
             try:
                 conn, _ = srv.accept()
@@ -307,6 +317,12 @@ class Loopback:
                 return
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._conns.append(conn)
+            if answer_first is not None:
+                silent = served >= answer_first
+                served += 1
+                if silent:
+                    with self.arm.lock:
+                        self.arm.event("silent_connection", port=srv.getsockname()[1])
             if not silent:
                 self._spawn(self._guard, handler, conn)
 
@@ -494,11 +510,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--events", default=None, help="append every processed command here, one JSON line each")
     p.add_argument("--silent", action="store_true", help="accept connections and never answer")
     p.add_argument("--silent-port", type=int, action="append", default=[], help="be silent on this port only")
+    p.add_argument("--silent-after", type=int, default=None, metavar="N",
+                   help="answer the first N connections per port (or per --silent-port), be silent on later ones")
     p.add_argument("--tick-hz", type=float, default=250.0, help="control-script / kinematics rate")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     lb = Loopback(args.host, events=args.events, silent=args.silent, silent_ports=tuple(args.silent_port),
-                  tick_hz=args.tick_hz).start()
+                  silent_after=args.silent_after, tick_hz=args.tick_hz).start()
     print(f"loopback UR controller on {args.host} ready", flush=True)  # the line tests wait for
     parent = os.getppid()
     try:

@@ -3,7 +3,8 @@
 A thread checks, every ``poll`` seconds, that an action was fed within ``deadline`` seconds and
 that ``connected()`` still holds (ur_rtde's ``servoL`` can return True after the controller has
 died while ``isConnected()`` is already False). The first failure calls ``on_trip(reason)``
-once -- the backend's servoStop-then-stopScript -- and latches: ``tripped`` names the reason.
+once -- the backend's servoStop-then-stopScript -- and latches: ``tripped`` names the reason,
+``link_lost`` says whether it was the link (not a stale action).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class Watchdog:
         self._armed = False
         self._stop = threading.Event()
         self.tripped: str | None = None
+        self.link_lost = False
         self._thread = threading.Thread(target=self._run, daemon=True, name="ur-watchdog")
         self._thread.start()
 
@@ -52,6 +54,7 @@ class Watchdog:
                     reason = "the controller link dropped (isConnected() is False)"
             except Exception as exc:  # a check that cannot run is a lost link too
                 reason = f"the connection check failed ({type(exc).__name__}: {exc})"
+            self.link_lost = reason is not None
             if reason is None and self._armed:
                 age = time.monotonic() - self._last
                 if age > self.deadline:

@@ -7,8 +7,18 @@ recording every episode into the episode store.
 ``metadata()``: a loaded ``ravla`` Policy or a ``PolicyClient``. Each episode is appended as
 ``Episode(action (T, A), state (T, S), image.<cam> (T, H, W, 3))`` with ``source`` and ``split``
 as given, so real runs become demonstrations or evaluation data. Ctrl-C stops the robot, records
-the partial episode (``success=False``, ``extra.interrupted``) and re-raises; so does any other
-error (e.g. the watchdog stopped the arm), with ``extra.error``.
+the partial episode (``success=False``, ``extra.interrupted``) and re-raises.
+
+Any other stop -- the policy answered a NaN/inf action or failed, the link to the robot was lost,
+the watchdog stopped the arm -- stops the robot, keeps the partial episode marked failed
+(``success=False``, ``extra.failure`` the cause, ``extra.error`` the message, ``extra.failed_step``)
+and raises ``EpisodeFailed``, whose message is the cause's own with where the episode went. What
+is kept is what the robot did: the steps it executed, each with the action sent, and, when the
+policy failed, the observation it failed on with the action the robot got instead, the env's
+``hold_action()`` (no motion, the gripper as last commanded; ``extra.held``) -- never the NaN.
+A step whose recorded values are not finite (a broken sensor) ends the kept episode before it
+(``extra.truncated``), so the partial episode always passes the store's validation; if storing it
+fails all the same, the error still names the cause, and says the episode was not stored.
 """
 
 from __future__ import annotations
@@ -36,25 +46,117 @@ def check_compatible(metadata: dict[str, Any], action_dim: int, state_dim: int, 
         raise RavlaError(f"the policy sees cameras {list(pc)}, the robot has {list(cameras)}", where="embodiment.cameras")
 
 
+class NonFiniteAction(RavlaError):
+    """The policy answered an action chunk with NaN or inf in it; none of it reached the robot."""
+
+    cause = "non-finite action"
+
+
+class PolicyFailed(RavlaError):
+    """The policy (or the server it runs on) did not answer a chunk."""
+
+    cause = "policy error"
+
+
+class EpisodeFailed(RavlaError):
+    """An episode stopped on an error; ``cause``, and ``episode`` (its store index, or None)."""
+
+    def __init__(self, message: str, *, cause: str, episode: int | None):
+        super().__init__(message)
+        self.cause, self.episode = cause, episode
+
+
+def describe_non_finite(chunk: np.ndarray, step: int) -> str:
+    """One line naming the bad values of an action chunk."""
+    bad = ~np.isfinite(chunk)
+    nan = int(np.isnan(chunk).sum())
+    where = ""
+    if chunk.ndim == 2:
+        r, c = (int(v) for v in np.argwhere(bad)[0])
+        where = f", first at chunk row {r}, action dimension {c}"
+    kind = "NaN" if nan else "infinite"
+    return (f"the policy returned a {kind} action at step {step} ({int(bad.sum())} of {chunk.size} values "
+            f"non-finite: {nan} NaN, {int(bad.sum()) - nan} inf{where}); the robot was stopped and nothing of "
+            "that chunk was sent")
+
+
+class _Screened:
+    """The policy, with every chunk checked before the loop sees it. When it fails (a NaN/inf chunk,
+    an error answer), the observation it failed on is recorded with the env's hold action -- what
+    the robot did at that step -- and the error raised names the policy."""
+
+    def __init__(self, policy: Any, env: Any, keep: Callable[[dict[str, Any], np.ndarray], None],
+                 record: dict[str, list]):
+        self.policy, self.env, self.keep, self.record = policy, env, keep, record
+        self.held = False
+
+    def metadata(self) -> dict[str, Any]:
+        return self.policy.metadata()
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        step = len(self.record.get("action", []))
+        try:
+            out = self.policy.infer(obs)
+        except RavlaError as exc:
+            self._hold(obs)
+            cls = NonFiniteAction if "non-finite action" in str(exc) else PolicyFailed
+            raise cls(f"{exc} (at step {step}); the robot was stopped") from None
+        chunk = np.asarray(out["actions"], dtype=np.float32) if isinstance(out, dict) and "actions" in out else None
+        if chunk is not None and chunk.size and not np.isfinite(chunk).all():
+            self._hold(obs)
+            raise NonFiniteAction(describe_non_finite(chunk, step))
+        return out
+
+    def _hold(self, obs: dict[str, Any]) -> None:
+        hold = getattr(self.env, "hold_action", None)
+        if hold is None:
+            return  # no hold action known for this env: the episode ends with the last executed step
+        try:
+            action = np.asarray(hold(), dtype=np.float32)
+        except Exception as exc:  # the link may be gone too: keep what was executed
+            log.warning("no hold action to record for the failed step: %s", exc)
+            return
+        self.keep(obs, action)
+        self.held = True
+
+
 def run_episode(env: Any, policy: Any, record: dict[str, list], *, max_steps: int, replan_every: int,
-                stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+                stop: Callable[[], bool] | None = None, screened: list | None = None) -> dict[str, Any]:
     """One episode, appending each step's action, state and images to ``record`` as it goes (so an
     interrupted episode keeps what it saw); returns stats. ``stop()`` true ends it early. The loop
-    is ``ravla_client.run_episode``, the one a robot computer runs without ravla."""
+    is ``ravla_client.run_episode``, the one a robot computer runs without ravla; the policy is
+    screened (``_Screened``), and ``screened``, when given, receives the wrapper."""
     def keep(obs: dict[str, Any], action: np.ndarray) -> None:
         record.setdefault("state", []).append(np.asarray(obs["state"], dtype=np.float32))
         for cam, img in obs.get("images", {}).items():
             record.setdefault(IMAGE_PREFIX + cam, []).append(np.asarray(img, dtype=np.uint8))
         record.setdefault("action", []).append(action)
 
-    return robot_loop.run_episode(env, policy, max_steps=max_steps, replan_every=replan_every, on_step=keep, stop=stop)
+    checked = _Screened(policy, env, keep, record)
+    if screened is not None:
+        screened.append(checked)
+    return robot_loop.run_episode(env, checked, max_steps=max_steps, replan_every=replan_every, on_step=keep,
+                                  stop=stop)
 
 
-def _stack(record: dict[str, list]) -> dict[str, np.ndarray] | None:
+def _stack(record: dict[str, list]) -> tuple[dict[str, np.ndarray] | None, int]:
+    """The recorded arrays, ended before the first step with a non-finite value; and how many steps were dropped."""
     n = len(record.get("action", []))  # a step interrupted half-way has a state but no action
     if n == 0:
-        return None
-    return {k: np.stack(v[:n]) for k, v in record.items()}
+        return None, 0
+    data = {k: np.stack(v[:n]) for k, v in record.items()}
+    ok = n
+    for a in data.values():
+        if a.dtype.kind == "f":
+            bad = ~np.isfinite(a.reshape(n, -1)).all(axis=1)
+            if bad.any():
+                ok = min(ok, int(np.argmax(bad)))
+    if ok == 0:
+        return None, n
+    return {k: v[:ok] for k, v in data.items()}, n - ok
 
 
 def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_steps: int | None = None,
@@ -74,8 +176,10 @@ def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_st
         record: dict[str, list] = {}
         stats: dict[str, Any] = {}
         interrupted, failure = False, None
+        screened: list[_Screened] = []
         try:
-            stats = run_episode(env, policy, record, max_steps=max_steps, replan_every=replan_every)
+            stats = run_episode(env, policy, record, max_steps=max_steps, replan_every=replan_every,
+                                screened=screened)
         except KeyboardInterrupt:
             interrupted = True
             if on_stop is not None:
@@ -90,24 +194,42 @@ def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_st
                 env.close()
             except Exception as exc:
                 log.warning("closing the environment failed: %s", exc)
-        data = _stack(record)
+        data, truncated = _stack(record)
         stats["steps"] = 0 if data is None else int(len(data["action"]))
         if judge is not None and not interrupted:
             success, subgoal = judge(env)
         else:
             success, subgoal = (False, False) if interrupted else (bool(env.success()), bool(env.subgoal()))
-        index = None
+        cause = None if not interrupted else (getattr(failure, "cause", "error") if failure else "interrupted")
+        held = bool(screened and screened[0].held) and not truncated
+        index, not_stored = None, None
         if data is not None and stats["steps"] > 0:
             meta = EpisodeMeta(task=env.task.id, instruction=env.task.instruction, source=source, split=split,
                                success=success, seed=seed,
                                extra={**meta_extra, **stats, "subgoal": subgoal, "interrupted": interrupted,
-                                      "error": str(failure) if failure else None})
-            with store.writer(wait=True, timeout=30):
-                index = store.episodes.append(Episode(data, meta))
+                                      "error": str(failure) if failure else None, "failure": cause,
+                                      "failed_step": stats["steps"] - 1 if interrupted else None,
+                                      "held": held, "truncated": truncated})
+            try:
+                with store.writer(wait=True, timeout=30):
+                    index = store.episodes.append(Episode(data, meta))
+            except Exception as exc:  # the cause of the stop stays the error shown
+                if failure is None and not interrupted:
+                    raise
+                not_stored = f"{type(exc).__name__}: {exc}" if not isinstance(exc, RavlaError) else str(exc)
+                log.error("the partial episode could not be stored: %s", not_stored)
         results.append({"episode": index, "task": env.task.id, "success": success, "subgoal": subgoal,
                         "interrupted": interrupted, **stats})
         if failure is not None:
-            raise failure
+            if not_stored is not None:
+                where = f"the partial episode could not be stored ({not_stored})"
+            elif index is None:
+                where = "no step was recorded, so no episode was stored"
+            else:
+                where = f"the {stats['steps']} step(s) recorded are kept as episode {index}, marked failed"
+            if not isinstance(failure, RavlaError):
+                raise failure  # a bug keeps its traceback; the episode is stored all the same
+            raise EpisodeFailed(f"{failure}; {where}", cause=cause or "error", episode=index) from None
         if interrupted:
             raise KeyboardInterrupt
     return results

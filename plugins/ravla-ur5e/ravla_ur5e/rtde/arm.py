@@ -31,7 +31,7 @@ from ravla.registry import Options as PluginOptions
 from ravla_ur5e import robot
 from ravla_ur5e.rtde import kinematics as kin
 from ravla_ur5e.rtde.deadline import bounded
-from ravla_ur5e.rtde.gripper import Gripper
+from ravla_ur5e.rtde.gripper import Gripper, GripperLinkError
 from ravla_ur5e.rtde.probe import probe
 from ravla_ur5e.rtde.session import LinkLost, Remote, RemoteMethod, RtdeSession
 from ravla_ur5e.rtde.safety import Safety
@@ -188,14 +188,32 @@ class RtdeArm:
 
     def gripper_opening(self) -> float:
         """0 open .. 1 closed, as measured; 0 without a gripper."""
-        return self.gripper.position() / 255.0 if self.gripper else 0.0
+        return self._grip_call(self.gripper.position) / 255.0 if self.gripper else 0.0
+
+    def _grip_call(self, fn: Any, *args: Any) -> Any:
+        """A gripper exchange; a gripper socket that went silent or closed is a LinkLost, the controller's
+        when RTDE is down too (a controller that died closes both; the gripper's socket often notices first)."""
+        try:
+            return fn(*args)
+        except GripperLinkError as exc:
+            link = None
+            for _ in range(3):  # give ur_rtde's receive thread a moment to see the same EOF
+                link = self._link_problem()
+                if link is not None:
+                    break
+                time.sleep(0.1)
+            if link is not None:
+                raise self._lost(f"{exc}; {link}") from None
+            msg = f"lost the link to the Robotiq gripper at {self.o.host}:63352: {exc}; the arm was stopped"
+            self.stop(msg)
+            raise LinkLost(msg) from None
 
     # -- motion -------------------------------------------------------------------------------
     def _check(self) -> None:
         if self.watchdog and self.watchdog.tripped and self.watchdog.link_lost:
             raise LinkLost(f"lost the link to the UR controller {self.o.host}:30004 (RTDE): {self.watchdog.tripped}; "
                            "the watchdog stopped the arm")
-        if self.stopped and self.stopped.startswith("lost the link"):
+        if self.stopped and self.stopped.startswith("lost the link"):  # _lost() stopped it
             raise LinkLost(self.stopped)
         if self.stopped:
             raise RavlaError(f"the arm was stopped ({self.stopped}); reconnect to continue")
@@ -225,7 +243,7 @@ class RtdeArm:
         """Command the gripper: 0 open .. 1 closed."""
         self._check()
         if self.gripper:
-            self.gripper.move(round(float(np.clip(closed, 0.0, 1.0)) * 255))
+            self._grip_call(self.gripper.move, round(float(np.clip(closed, 0.0, 1.0)) * 255))
 
     def move_home(self) -> None:
         """moveJ to ``home`` (blocking, bounded by ``move_timeout``); the watchdog rests meanwhile."""

@@ -9,6 +9,9 @@ State (13,): joints (6), TCP position (3), rotvec(TOOL_DOWN^T R) (3), gripper ga
 Images come from ``cameras`` (a callable returning {camera: uint8 (H, W, 3)}); ur_rtde has no
 camera, so without one the frames are black and a warning says so once.
 
+``hold_action()`` is the action of a step on which the arm was held instead (no motion, the
+gripper as last commanded): ``ravla run`` records it for the step at which the policy failed.
+
 Success and the sub-goal cannot be sensed on the real arm; the operator marks them
 (``mark(success=..., subgoal=...)``, or ``ravla run``'s prompt), as the paper's trials were judged.
 """
@@ -52,12 +55,14 @@ class RtdeEnv:
         self._subgoal = False
         self._next = 0.0
         self._target: tuple[np.ndarray, np.ndarray] | None = None  # last commanded (pos, rot)
+        self._grip = -1.0  # last gripper command, -1 open .. +1 closed (reset() opens it)
         self._warned = False
 
     def reset(self) -> dict[str, Any]:
         if self.move_home:
             self.arm.move_home()
         self.arm.grip(0.0)
+        self._grip = -1.0
         self.steps, self._success, self._subgoal = 0, False, False
         self._next = time.monotonic()
         self._target = None
@@ -65,8 +70,10 @@ class RtdeEnv:
 
     def step(self, action: np.ndarray) -> dict[str, Any]:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (7,) or not np.isfinite(a).all():
-            raise RavlaError(f"action must be 7 finite numbers [dx,dy,dz,drx,dry,drz,gripper], got {a.shape}")
+        if a.shape != (7,):
+            raise RavlaError(f"action must be 7 numbers [dx,dy,dz,drx,dry,drz,gripper], got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise RavlaError(f"non-finite action at step {self.steps}: {a.tolist()}; nothing was sent to the arm")
         dpos = np.clip(a[:3], -MAX_DPOS, MAX_DPOS)
         drot = a[3:6]
         n = float(np.linalg.norm(drot))
@@ -79,12 +86,17 @@ class RtdeEnv:
             pos, rot = self._target
         sent = self.arm.servo(pos + dpos, kin.rotvec_to_matrix(drot) @ rot)
         self._target = base_to_task(sent)  # what the safety limits let through
-        self.arm.grip((float(np.clip(a[6], -1.0, 1.0)) + 1.0) / 2.0)
+        self._grip = float(np.clip(a[6], -1.0, 1.0))
+        self.arm.grip((self._grip + 1.0) / 2.0)
         self.steps += 1
         # hold the control rate: the next step starts one period after this one was due
         self._next = max(self._next + self.arm.dt, time.monotonic() - self.arm.dt)
         time.sleep(max(0.0, self._next - time.monotonic()))
         return self.observe()
+
+    def hold_action(self) -> np.ndarray:
+        """(7,) float32: no motion, the gripper as last commanded -- what a held step did."""
+        return np.array([0.0] * 6 + [self._grip], dtype=np.float32)
 
     def mark(self, *, success: bool | None = None, subgoal: bool | None = None) -> None:
         """The operator's judgement of this episode."""

@@ -15,6 +15,10 @@ from ravla.errors import RavlaError
 PORT = 63352
 
 
+class GripperLinkError(RavlaError):
+    """The gripper's socket went silent or closed: the link, not a refused command."""
+
+
 class Gripper:
     def __init__(self, host: str, *, timeout: float = 2.0, speed: int = 255, force: int = 128):
         self.host, self.timeout, self.speed, self.force = host, timeout, speed, force
@@ -37,16 +41,16 @@ class Gripper:
 
     def _ask(self, line: str) -> str:
         if self._sock is None:
-            raise RavlaError("gripper not connected")
+            raise GripperLinkError("gripper not connected")
         try:
             self._sock.sendall(line.encode() + b"\n")
             answer = self._file.readline().decode(errors="replace").strip()
         except TimeoutError:
-            raise RavlaError(f"Robotiq gripper at {self.host}:{PORT} did not answer '{line}' within {self.timeout:g} s") from None
+            raise GripperLinkError(f"Robotiq gripper at {self.host}:{PORT} did not answer '{line}' within {self.timeout:g} s") from None
         except OSError as exc:
-            raise RavlaError(f"Robotiq gripper at {self.host}:{PORT} connection lost: {exc}") from None
+            raise GripperLinkError(f"Robotiq gripper at {self.host}:{PORT} connection lost: {exc}") from None
         if not answer:
-            raise RavlaError(f"Robotiq gripper at {self.host}:{PORT} closed the connection")
+            raise GripperLinkError(f"Robotiq gripper at {self.host}:{PORT} closed the connection")
         return answer
 
     def set(self, **values: int) -> None:

@@ -103,7 +103,7 @@ class _Screened:
         except RavlaError as exc:
             self._hold(obs)
             cls = NonFiniteAction if "non-finite action" in str(exc) else PolicyFailed
-            raise cls(f"{exc} (at step {step}); the robot was stopped") from None
+            raise cls(f"the policy failed at step {step}: {exc}; the robot was stopped") from None
         chunk = np.asarray(out["actions"], dtype=np.float32) if isinstance(out, dict) and "actions" in out else None
         if chunk is not None and chunk.size and not np.isfinite(chunk).all():
             self._hold(obs)

@@ -4,10 +4,11 @@
 embodiment's ``rtde`` options are ``arm.ArmOptions`` (host, limits, watchdog deadline, ...) plus
 ``cameras_from: "package.module:function"``, a callable returning {camera: uint8 (H, W, 3)}.
 
-Parts: ``arm`` (ur_rtde client behind ``safety`` and ``watchdog``, every call bounded by
-``deadline``, the controller checked first by ``probe``), ``gripper`` (Robotiq 2F-85 socket),
-``env`` (the twin's action/observation on the real arm), ``kinematics`` (UR5e DH, numpy),
-``loopback`` (a controller speaking the real protocols, for tests and dry runs), ``wire`` (RTDE).
+Parts: ``arm`` (ur_rtde client behind ``safety`` and ``watchdog``, the controller checked first by
+``probe``), ``session`` (ur_rtde in a process of its own, ``session_child``, so every connection
+attempt and call ends within its timeout), ``gripper`` (Robotiq 2F-85 socket), ``env`` (the twin's
+action/observation on the real arm), ``kinematics`` (UR5e DH, numpy), ``loopback`` (a controller
+speaking the real protocols, for tests and dry runs), ``wire`` (RTDE), ``latency`` (per-call timing).
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Client calls with a deadline.
 
-ur_rtde's methods release the GIL, so a call that hangs on a dead or silent controller can be
-left behind on its own thread while the caller gets a clear error in time. (Its constructors do
-not release the GIL; ``probe.py`` checks the peer before one is called.)
+``bounded`` runs a call on a thread of its own and gives up on it after its timeout. The arm's
+ur_rtde calls no longer need it -- they go to the session process (``session.py``), whose answers
+are awaited with a timeout, because ur_rtde's constructors hold the GIL and no thread can time
+them out -- but any other blocking call that releases the GIL can use it.
 """
 
 from __future__ import annotations

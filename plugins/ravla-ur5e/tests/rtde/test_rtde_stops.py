@@ -180,8 +180,9 @@ def test_ravla_run_with_a_nan_policy_names_the_nan_and_stores_the_failed_episode
     assert "Traceback" not in proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     # the server refuses the chunk; the client's error is the one shown, and where the episode went
-    assert last.startswith("error: policy server: the policy returned a non-finite action chunk"), last
-    assert "at step 8" in last and "kept as episode 0, marked failed" in last
+    assert last.startswith("error: the policy failed at step 8: policy server: the policy returned a non-finite "
+                           "action chunk (1 of 28 values NaN/inf)"), last
+    assert "kept as episode 0, marked failed" in last
     import ravla
 
     store = ravla.open_store(ravla.load_spec(spec))

@@ -128,8 +128,9 @@ def test_a_non_finite_chunk_stops_the_loop_before_the_robot_gets_it_and_names_th
     policy.chunks[:] = np.nan  # what the real policy answered for a state of 3e38
     stopped = []
     store = MemoryStore(MemoryStore.Options())
-    with pytest.raises(RavlaError, match="the policy returned a non-finite action chunk at step 0"):
+    with pytest.raises(RavlaError, match=r"the policy returned a NaN action at step 0 \(28 of 28 values non-finite"):
         run_episodes(env, policy, store, max_steps=6, replan_every=4, split="other", source="rollout",
                      on_stop=stopped.append)
-    assert stopped and "non-finite action chunk" in stopped[0]  # the robot was stopped, blaming the policy
-    assert len(store.episodes) == 0  # no step was taken, so there is nothing to record, and no NaN stored
+    assert stopped and "NaN action" in stopped[0]  # the robot was stopped, blaming the policy
+    # no step was taken and the twin has no hold action to record, so there is nothing to store, and no NaN
+    assert len(store.episodes) == 0

@@ -117,9 +117,10 @@ class RtdeSession:
             self._pending[rid] = (done, box)
         try:
             with self._send_lock:
-                self.conn.send((rid, target, method, tuple(args)))
+                self.conn.send((rid, target, method, tuple(_plain(a) for a in args)))
         except OSError as exc:
-            self._pending.pop(rid, None)
+            with self._lock:
+                self._pending.pop(rid, None)
             raise LinkLost(f"{what}: the ur_rtde session is gone ({exc})") from None
         if not done.wait(timeout):
             with self._lock:
@@ -185,6 +186,16 @@ class RtdeSession:
             return self.proc.wait(timeout=5.0)
         except subprocess.TimeoutExpired:
             return None
+
+
+def _plain(value: Any) -> Any:
+    """Python floats, ints, bools and lists for the child: a numpy scalar would make it import numpy
+    to unpickle the first one (measured: the first servoL of an episode then took 60-170 ms)."""
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return value.tolist()
+    return value
 
 
 class RemoteMethod:

@@ -271,3 +271,14 @@ def _ravla_run(spec: Path, host: str, url: str, *, timeout: float) -> subprocess
     return subprocess.run([sys.executable, "-m", "ravla.cli", "run", str(spec), "--robot", "ur5e-rtde", "--host", host,
                            "--server", url, "--max-steps", "40", "--no-ask"],
                           capture_output=True, text=True, timeout=timeout, env=env, cwd=REPO)
+
+
+def test_calls_reach_the_session_process_as_plain_python_values():
+    """A numpy scalar in a call would make the child import numpy to unpickle it: the first servoL of
+    an episode then took 60-170 ms and the arm fell a step behind (test_servol_steps_reach_their_target)."""
+    from ravla_ur5e.rtde.session import _plain
+
+    got = _plain((np.arange(3.0), [np.float64(0.5), np.int64(2)], np.bool_(True), 0.1))
+    assert got == [[0.0, 1.0, 2.0], [0.5, 2], True, 0.1]
+    flat = [got[0][0], got[1][0], got[1][1], got[2]]
+    assert [type(v) for v in flat] == [float, float, int, bool]

@@ -223,6 +223,8 @@ def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_st
         if failure is not None:
             if not_stored is not None:
                 where = f"the partial episode could not be stored ({not_stored})"
+            elif index is None and truncated:
+                where = "every recorded step had a non-finite value, so no episode was stored"
             elif index is None:
                 where = "no step was recorded, so no episode was stored"
             else:

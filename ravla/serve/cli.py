@@ -131,6 +131,10 @@ def run(
         raise RavlaError(f"unknown robot '{robot}'; robots: {', '.join(ROBOTS)}", where="--robot")
     if (server is None) == (method is None):
         raise RavlaError("give either --server ws://... or --method M (in-process)", where="--server")
+    from ravla.data.episode import SPLITS
+
+    if split not in SPLITS:  # before the arm moves, not when the first episode is stored
+        raise RavlaError(f"unknown split '{split}'; choices: {', '.join(SPLITS)}", where="--split")
     s = load_spec(spec, override)
     store = open_store(s)
     len(store.episodes)  # refuse a store whose index does not check out before anything moves

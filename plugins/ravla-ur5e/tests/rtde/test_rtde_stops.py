@@ -282,3 +282,41 @@ def test_calls_reach_the_session_process_as_plain_python_values():
     assert got == [[0.0, 1.0, 2.0], [0.5, 2], True, 0.1]
     flat = [got[0][0], got[1][0], got[1][1], got[2]]
     assert [type(v) for v in flat] == [float, float, int, bool]
+
+
+def test_the_session_process_dies_with_its_parent(make_controller):
+    """A ``ravla run`` killed (SIGKILL) while ur_rtde hangs in its handshake leaves no process behind."""
+    c = make_controller("--silent-after", "1")
+    code = textwrap.dedent(f"""
+        import threading, time
+        from ravla_ur5e.rtde.arm import ArmOptions, RtdeArm
+        arm = RtdeArm(ArmOptions(host={c.host!r}, rtde_hz=125.0, connect_timeout=120.0))
+        def report():
+            while getattr(getattr(arm, "session", None), "proc", None) is None:
+                time.sleep(0.01)
+            print(arm.session.proc.pid, flush=True)
+        threading.Thread(target=report, daemon=True).start()
+        arm.connect()
+        """)
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        deadline = time.monotonic() + 20
+        while "silent_connection" not in c.names() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "silent_connection" in c.names() and _alive(child)  # ur_rtde is in the silent handshake
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 10
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(child)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")  # a zombie has exited

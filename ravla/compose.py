@@ -102,6 +102,7 @@ class StageContext:
     _embodiment: Any = field(default=None, repr=False)
     out_dir: Path | None = None  # where this run writes (compose: a fresh directory swapped in at the end)
     episodes_read: set[int] = field(default_factory=set)
+    resume_key: str | None = None  # the stage's hash and its inputs' outputs: names its resume checkpoints
 
     def __post_init__(self) -> None:
         if self.device is None:
@@ -153,6 +154,24 @@ class StageContext:
 
     def stage_dir(self, name: str) -> Path:
         return self.store.stage_dir(name)
+
+    def metrics(self, name: str) -> Any:
+        """The per-step metrics log ``<stage>/logs/<name>.csv`` of this process (None on other ranks)."""
+        from ravla.train.metrics import MetricsLog
+
+        return MetricsLog(self.dir, name) if self.main else None
+
+    def resume(self, name: str, every: int | None, salt: str = "") -> Any:
+        """Where training run ``name`` of this stage keeps its resume checkpoint (``ravla.train.resume``);
+        None when ``every`` is None or the stage runs outside the stage runner. ``salt``: what else
+        the run is made from (a method's fit hash)."""
+        from ravla.train import resume
+
+        root = resume.stage_dir(self.store, self.stage)
+        if every is None or self.resume_key is None or root is None:
+            return None
+        file = f"{name}-{salt[:16]}{resume.EXT}" if salt else f"{name}{resume.EXT}"
+        return resume.Resume(root / self.resume_key[:16] / file, every)
 
     def embodiment(self) -> Any:
         if self._embodiment is None:
@@ -362,7 +381,7 @@ def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageCon
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
     ctx = StageContext(spec, store, stage.name, progress, force=forced, device=device, _embodiment=embodiment,
-                       out_dir=partial)
+                       out_dir=partial, resume_key=_resume_key(digest, _input_outputs(store, stage)))
     try:
         summary = fn(ctx) or {}
         # a stage may name its outputs by path: name them where they will be
@@ -387,7 +406,15 @@ def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageCon
         live.rename(old)
     partial.rename(live)
     shutil.rmtree(old, ignore_errors=True)
+    from ravla.train import resume
+
+    resume.clear(store, stage.name)  # finished: nothing to resume
     return summary
+
+
+def _resume_key(digest: str, input_outputs: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps({"hash": digest, "input_outputs": input_outputs}, sort_keys=True).encode()
+                          ).hexdigest()
 
 
 def _recover(store: Store) -> None:

@@ -130,6 +130,9 @@ class TrainSpec(Section):
     weight_decay: float = Field(1e-4, ge=0)
     threads: int = Field(2, ge=1)  # torch intra-op threads
     grad_clip: float = Field(1.0, gt=0)  # max gradient norm (GR00T N1.5's fine-tuning default)
+    # steps between resume checkpoints (model, optimizer, RNG states; ravla.train.resume); None: none.
+    # Not part of any hash: a resumed run ends with the bytes of an uninterrupted one
+    checkpoint_every: int | None = Field(None, ge=1)
 
 
 class FitPolicySpec(TrainSpec):
@@ -211,6 +214,9 @@ class Spec(Section):
     def section_hash(self, *sections: str) -> str:
         """sha256 of the named sections (dotted paths allowed), the input of a stage's manifest."""
         full = self.resolved()
+        for name in TRAIN_SECTIONS:  # how often a stage checkpoints does not change what it makes
+            for key in UNHASHED_TRAIN_FIELDS:
+                full[name].pop(key, None)
         picked = {s: _get(full, s.split(".")) for s in sorted(sections)}
         return hashlib.sha256(json.dumps(picked, sort_keys=True).encode()).hexdigest()
 
@@ -230,6 +236,10 @@ PLUGIN_SECTIONS: dict[str, tuple[str, dict[str, Any] | None]] = {
     "retriever": ("retrievers", {"kind": "action-aware"}),
     "index": ("indexes", {"kind": "exact"}),
 }
+
+
+TRAIN_SECTIONS = ("pretrain", "fit_retriever", "fit_policy")
+UNHASHED_TRAIN_FIELDS = ("checkpoint_every",)
 
 
 def _get(d: Any, path: list[str]) -> Any:

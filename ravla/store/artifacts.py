@@ -60,7 +60,9 @@ def files_record(d: Path) -> dict[str, dict[str, Any]]:
 
 
 def outputs_digest(files: dict[str, dict[str, Any]]) -> str:
-    return bytes_sha256(json.dumps({k: v["sha256"] for k, v in sorted(files.items())}).encode())
+    """One hash of a stage's outputs, its ``logs/`` left out (per-step rates differ from run to run)."""
+    return bytes_sha256(json.dumps({k: v["sha256"] for k, v in sorted(files.items())
+                                    if not k.startswith("logs/")}).encode())
 
 
 def old_format_error(path: Path) -> RavlaError:

@@ -42,6 +42,7 @@ import json
 import logging
 import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -66,6 +67,7 @@ from ravla.spec import HeadSpec, MethodSpec
 from ravla.train.encode import load_backbone, load_split
 from ravla.train.fit_retriever import buffer_name, method_retriever
 from ravla.train.loop import Step, train
+from ravla.train.metrics import carry_log
 from ravla.version import __version__
 
 log = logging.getLogger(__name__)
@@ -229,9 +231,9 @@ def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any,
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
-def kept_checkpoint(ctx: StageContext, method: MethodSpec, digest: str) -> dict[str, Any] | None:
+def kept_checkpoint(ctx: StageContext, method: MethodSpec, digest: str) -> tuple[dict[str, Any], Path] | None:
     """A checkpoint of any method trained from the same inputs (``fit_hash``), unless forced: from
-    the stage's last finished run, or from this run (another method of the same options)."""
+    the stage's last finished run, or from this run (another method of the same options); with its path."""
     if ctx.force:
         return None
     own = checkpoint.path(ctx.previous, method.name)
@@ -242,7 +244,7 @@ def kept_checkpoint(ctx: StageContext, method: MethodSpec, digest: str) -> dict[
         except RavlaError:
             continue
         if payload.get("fit_hash") == digest:
-            return payload
+            return payload, path
     return None
 
 
@@ -256,10 +258,12 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     grounding: Grounding = registry().build("grounding", method.grounding)
     inputs = method_inputs(ctx, rid, buffer_name("train", rid), grounding)
     digest = method_fit_hash(ctx, method, rid, buf, inputs)
-    kept = kept_checkpoint(ctx, method, digest) if ctx.main else None
-    if distributed.broadcast(kept is not None):  # every process keeps (or trains) the same methods
+    found = kept_checkpoint(ctx, method, digest) if ctx.main else None
+    if distributed.broadcast(found is not None):  # every process keeps (or trains) the same methods
         if not ctx.main:
             return {}
+        kept, kept_path = found
+        carry_log(kept_path.parent, kept["method"]["name"], ctx.dir, method.name)
         checkpoint.save(checkpoint.path(ctx.dir, method.name), {**kept, "method": spec.resolved()["methods"][index],
                                                          "spec_hash": checkpoint.spec_hash(spec),
                                                          "spec": spec.resolved()})
@@ -277,7 +281,7 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         out["reused"] = "pretrain"  # the Vanilla VLA is the pretrained pair itself; replay runs no head
         summary: dict[str, Any] = {"steps": 0}
     else:
-        summary, prompt = train_method(ctx, method, index, grounding, head, table, rid, norm_s, norm_a, out)
+        summary, prompt = train_method(ctx, method, index, grounding, head, table, rid, norm_s, norm_a, out, digest)
     out.update(summary)
     if not ctx.main:
         return out
@@ -289,15 +293,16 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),
         "train_buffer": buffer_name("train", rid), "fit_hash": digest, "grounding_state": grounding.state(),
         "prompt": None if prompt is None else {"token_dim": prompt.token_dim, "state": prompt.state_dict()},
-        "summary": out,
+        "summary": {k: v for k, v in out.items() if k != "resumed_from"},  # the bytes of an uninterrupted run
     })
     return out
 
 
 def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: Grounding, head: ActionHead,
-                 table: ContextTable, rid: str, norm_s: Normalizer, norm_a: Normalizer, out: dict[str, Any]
-                 ) -> tuple[dict[str, Any], PromptEncoder | None]:
-    """Train one method's head (and prompt encoder); returns its summary and the encoder."""
+                 table: ContextTable, rid: str, norm_s: Normalizer, norm_a: Normalizer, out: dict[str, Any],
+                 fit_hash: str = "") -> tuple[dict[str, Any], PromptEncoder | None]:
+    """Train one method's head (and prompt encoder); returns its summary and the encoder. ``fit_hash``
+    (what the head is trained from) names its resume checkpoint."""
     spec, dev = ctx.spec, ctx.device
     backbone = prompt = is_text = None
     if grounding.conditions_backbone:
@@ -346,8 +351,10 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
                          shard=shard)
 
     head.to(dev).train()
-    summary = train(Step(step, head=head, prompt=prompt), spec.fit_policy, len(samples), seed=spec.seed + index,
-                    progress=ctx.progress, desc=f"fit-policy {method.name}", device=dev, precision=spec.precision)
+    summary = train(Step(step, rngs={"adherence": rng}, head=head, prompt=prompt), spec.fit_policy, len(samples),
+                    seed=spec.seed + index, progress=ctx.progress, desc=f"fit-policy {method.name}", device=dev,
+                    precision=spec.precision, metrics=ctx.metrics(method.name),
+                    resume=ctx.resume(method.name, spec.fit_policy.checkpoint_every, fit_hash))
     head.cpu().eval()  # checkpoints are written from the CPU; they load onto any device
     if prompt is not None:
         prompt.cpu()

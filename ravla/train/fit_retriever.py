@@ -43,6 +43,7 @@ from ravla.spec import MethodSpec, Spec
 from ravla.store.base import BufferData
 from ravla.train.encode import load_split
 from ravla.train.loop import Step, train
+from ravla.train.metrics import carry_log
 from ravla.train.segments import episode_actions
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,7 @@ def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> di
         return None
     if path.parent != ctx.dir:
         shutil.copy2(path, checkpoint.path(ctx.dir, rid))
+        carry_log(path.parent, rid, ctx.dir)
     return {**(old.get("info") or {}), "reused": True}
 
 
@@ -177,8 +179,10 @@ def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarra
 
 
 def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.ndarray, spec: Any, *, seed: int,
-        progress: Any = None, device: torch.device | None = None, precision: str = "fp32") -> dict[str, Any]:
-    """Train a retriever with InfoNCE on positive pairs (P, 2) of rows of ``split``.
+        progress: Any = None, device: torch.device | None = None, precision: str = "fp32", metrics: Any = None,
+        resume: Any = None) -> dict[str, Any]:
+    """Train a retriever with InfoNCE on positive pairs (P, 2) of rows of ``split`` (``metrics``,
+    ``resume``: as :func:`ravla.train.loop.train` takes them).
 
     Under torchrun each process embeds its share of the batch's pairs and InfoNCE sees every
     process's embeddings (``Shard.gather``), so the negatives are the whole batch's, as in one process."""
@@ -204,7 +208,7 @@ def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.n
         return {"loss": info_nce(mine.gather(z[: len(p)]), mine.gather(z[len(p):]), tau)}
 
     summary = train(Step(step, retriever=retriever), spec, len(pairs), seed=seed, progress=progress,
-                    desc="fit-retriever", device=dev, precision=precision)
+                    desc="fit-retriever", device=dev, precision=precision, metrics=metrics, resume=resume)
     retriever.cpu().eval()  # keys are embedded, and the checkpoint written, from the CPU
     return summary
 
@@ -260,7 +264,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
             info["alignment_untrained"] = held_out_alignment(retriever, eps, context_split, cameras)
             if len(pairs):
                 info.update(fit(retriever, eps, train_split, pairs, spec.fit_retriever, seed=spec.seed,
-                                progress=ctx.progress, device=ctx.device, precision=spec.precision))
+                                progress=ctx.progress, device=ctx.device, precision=spec.precision,
+                                metrics=ctx.metrics(rid),
+                                resume=ctx.resume(rid, spec.fit_retriever.checkpoint_every, digest)))
         if not ctx.main:  # rank 0 alone embeds the buffers and writes them
             continue
         attrs = {"retriever": rs.dump(), "retriever_id": rid, "spec_hash": checkpoint.spec_hash(spec),

@@ -11,6 +11,7 @@ fp32 weights; fp16 on CUDA scales the loss.
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -22,6 +23,8 @@ from ravla import distributed
 from ravla.device import autocast, grad_scaler
 from ravla.distributed import Shard
 from ravla.spec import TrainSpec
+from ravla.train.metrics import MetricsLog
+from ravla.train.resume import Resume
 
 log = logging.getLogger(__name__)
 
@@ -30,11 +33,13 @@ StepFn = Callable[[np.ndarray, torch.Generator, Shard], dict[str, Tensor]]
 
 class Step(nn.Module):
     """A stage's training step as a module: ``Step(fn, head=head, ...)`` trains the named modules'
-    parameters (those that require grad); ``forward(ids, gen, shard)`` is ``fn(ids, gen, shard)``."""
+    parameters (those that require grad); ``forward(ids, gen, shard)`` is ``fn(ids, gen, shard)``.
+    ``rngs``: numpy generators ``fn`` draws from, saved and restored with a resume checkpoint."""
 
-    def __init__(self, fn: StepFn, **modules: nn.Module):
+    def __init__(self, fn: StepFn, rngs: dict[str, np.random.Generator] | None = None, **modules: nn.Module):
         super().__init__()
         self.fn = fn
+        self.rngs = dict(rngs or {})
         for name, m in modules.items():
             if m is not None:
                 self.add_module(name, m)
@@ -46,14 +51,19 @@ class Step(nn.Module):
 def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples: int,
           step: Callable[[np.ndarray, torch.Generator], dict[str, Tensor]] | None = None, *, seed: int,
           progress: Any = None, desc: str = "train", device: torch.device | None = None,
-          precision: str = "fp32") -> dict[str, Any]:
+          precision: str = "fp32", metrics: MetricsLog | None = None, resume: Resume | None = None) -> dict[str, Any]:
     """Run ``spec.steps`` steps of ``model`` (a :class:`Step`); its forward returns losses with a
     ``"loss"`` to minimise. (``train(params, spec, n, step)`` with ``step(ids, gen)`` is the same in
     one process.)
 
+    ``metrics``: where every step's row goes (``ravla.train.metrics``); ``resume``: where the resume
+    checkpoints go, and the one to go on from (``ravla.train.resume``). The progress bar (a
+    ``progress`` whose iterable has tqdm's ``set_postfix``) shows the running loss.
+
     Returns a summary: first / last loss (mean of the first and last 10 % of the steps), the
     last value of every other entry, and ``curve``: every entry averaged over windows of
-    ``spec.log_every`` steps (10 when the spec has no such field), one point per window.
+    ``spec.log_every`` steps (10 when the spec has no such field), one point per window;
+    ``resumed_from`` when it went on from a resume checkpoint.
     """
     if not isinstance(model, nn.Module):
         if distributed.world_size() > 1:
@@ -69,33 +79,74 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
 
         forward = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                           find_unused_parameters=True)
+        if resume is not None:
+            log.warning("%s: checkpoint_every is not used under torchrun; a killed run starts again", desc)
+            resume = None
     opt = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
     scaler = grad_scaler(device, precision)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)  # the batch sampler: its state is part of a resume checkpoint
     gen = torch.Generator().manual_seed(seed)
-    history: list[dict[str, float]] = []
-    steps = range(spec.steps)
-    it = progress(steps, total=spec.steps, desc=desc) if progress else steps
+    start, history, extra = resume.restore(spec.steps, model, opt, scaler, rng, gen) if resume else (0, [], [])
+    if metrics:  # a resumed run's log starts with the steps done before
+        for j in range(start):
+            metrics.write({"step": j + 1, **history[j], **extra[j]})
+    steps = range(start, spec.steps)
+    it = progress(steps, total=len(steps), desc=desc) if progress else steps
+    t_last = time.perf_counter()
     for i in it:
         ids = rng.choice(n_samples, size=min(spec.batch_size, n_samples), replace=False)
         shard = Shard.of(len(ids)) if world > 1 else Shard(0, len(ids), len(ids))
         with autocast(device, precision):
             out = forward(ids, gen, shard)
-        opt.zero_grad(set_to_none=True)
-        if scaler is None:
-            out["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(params, spec.grad_clip)
-            opt.step()
-        else:
-            scaler.scale(out["loss"]).backward()
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(params, spec.grad_clip)
-            scaler.step(opt)
-            scaler.update()
+        norm = _optimise(out["loss"], opt, scaler, params, spec.grad_clip)
+        now = time.perf_counter()
         history.append({k: float(v.detach()) for k, v in out.items()})
+        extra.append({"lr": float(opt.param_groups[0]["lr"]), "grad_norm": norm,
+                      "steps_per_s": 1.0 / max(now - t_last, 1e-9)})
+        t_last = now
+        if metrics:
+            metrics.write({"step": i + 1, **history[-1], **extra[-1]})
+        _postfix(it, history)
         if i % max(1, spec.steps // 10) == 0:
             log.info("%s step %d/%d: %s", desc, i, spec.steps,
                      ", ".join(f"{k} {v:.4f}" for k, v in history[-1].items()))
+        if resume and distributed.is_main() and resume.due(i + 1, spec.steps):
+            resume.save(i + 1, spec.steps, model, opt, scaler, rng, gen, history, extra)
+    if metrics:
+        metrics.close()
+    summary = _summary(history, int(getattr(spec, "log_every", 10)))
+    if start:
+        summary["resumed_from"] = start
+    if world > 1:
+        summary["world_size"] = world
+    return summary
+
+
+def _optimise(loss: Tensor, opt: torch.optim.Optimizer, scaler: Any, params: list[nn.Parameter],
+              clip: float) -> float:
+    """One optimizer step on ``loss``; the gradients' total norm before clipping."""
+    opt.zero_grad(set_to_none=True)
+    if scaler is None:
+        loss.backward()
+        norm = torch.nn.utils.clip_grad_norm_(params, clip)
+        opt.step()
+    else:
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
+        norm = torch.nn.utils.clip_grad_norm_(params, clip)
+        scaler.step(opt)
+        scaler.update()
+    return float(norm)
+
+
+def _postfix(it: Any, history: list[dict[str, float]], window: int = 10) -> None:
+    """The running loss (mean of the last ``window`` steps) on a progress bar that takes a postfix."""
+    if hasattr(it, "set_postfix"):
+        last = history[-window:]
+        it.set_postfix(loss=f"{sum(h['loss'] for h in last) / len(last):.4f}")
+
+
+def _summary(history: list[dict[str, float]], log_every: int) -> dict[str, Any]:
     if not history:
         return {"steps": 0}
     tenth = max(1, len(history) // 10)
@@ -107,9 +158,7 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
             summary[f"{k}_last"] = float(np.mean([h[k] for h in history[-tenth:]]))
     if "hinge" in history[-1]:
         summary["hinge_share"] = float(np.mean([h["hinge"] for h in history]))
-    summary["curve"] = curve(history, int(getattr(spec, "log_every", 10)))
-    if world > 1:
-        summary["world_size"] = world
+    summary["curve"] = curve(history, log_every)
     return summary
 
 

@@ -79,7 +79,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         return head_loss(head, grounding, batch, None, generator=gen, shard=shard)
 
     summary = train(Step(step, backbone=backbone, head=head), spec.pretrain, len(seg), seed=spec.seed,
-                    progress=ctx.progress, desc="pretrain", device=dev, precision=spec.precision)
+                    progress=ctx.progress, desc="pretrain", device=dev, precision=spec.precision,
+                    metrics=ctx.metrics("pretrain"), resume=ctx.resume("pretrain", spec.pretrain.checkpoint_every))
     backbone.cpu(), head.cpu()  # checkpoints are written from the CPU; they load onto any device
     if not ctx.main:
         return summary

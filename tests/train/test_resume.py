@@ -1,0 +1,105 @@
+"""Resume checkpoints of the training loop: an interrupted run, re-run, ends bit for bit where an
+uninterrupted one does (weights, summary, per-step log); checkpoint_every is in no stage hash."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from ravla.errors import RavlaError
+from ravla.policy import checkpoint
+from ravla.spec import TrainSpec
+from ravla.train.loop import Step, train
+from ravla.train.metrics import MetricsLog, read_csv
+from ravla.train.resume import Resume
+
+torch.set_num_threads(1)
+X = torch.from_numpy(np.random.default_rng(0).normal(size=(64, 6)).astype(np.float32))
+Y = X @ torch.arange(6, dtype=torch.float32) + 0.5
+
+
+class Stop(Exception):
+    """What a kill is to the loop: it stops between two steps."""
+
+
+def make_step(seed: int = 3) -> Step:
+    torch.manual_seed(seed)
+    net = nn.Sequential(nn.Linear(6, 16), nn.Dropout(0.2), nn.Linear(16, 1))  # dropout: torch's global RNG
+    noise = np.random.default_rng(7)  # a step's own numpy generator (as fit-policy's L_irrel draws)
+
+    def fn(ids, gen, shard):
+        jitter = torch.from_numpy(noise.normal(0, 0.01, len(ids)).astype(np.float32))
+        eps = torch.randn(len(ids), generator=gen) * 0.01
+        pred = net(X[ids]).squeeze(1)
+        loss = ((pred - Y[ids] - jitter - eps) ** 2).mean()
+        return {"loss": loss, "rel": loss.detach() * 0.5}
+
+    return Step(fn, rngs={"noise": noise}, net=net)
+
+
+def stop_after(n: int):
+    def progress(it, total=None, desc=""):
+        for k, x in enumerate(it):
+            if k == n:
+                raise Stop
+            yield x
+
+    return progress
+
+
+def run(tmp_path, name, spec, resume=None, progress=None):
+    step = make_step()
+    summary = train(step, spec, len(X), seed=5, progress=progress, metrics=MetricsLog(tmp_path / name, "run"),
+                    resume=resume)
+    return step, summary
+
+
+def test_an_interrupted_run_resumed_ends_with_an_uninterrupted_run_s_weights_summary_and_log(tmp_path):
+    spec = TrainSpec(steps=23, batch_size=8, lr=1e-2, checkpoint_every=5)
+    whole, s_whole = run(tmp_path, "whole", spec)
+    res = Resume(tmp_path / ".resume" / "run.safetensors", spec.checkpoint_every)
+    with pytest.raises(Stop):
+        run(tmp_path, "cut", spec, res, progress=stop_after(13))  # killed during step 14: 10 steps saved
+    assert checkpoint.load(res.path)["step"] == 10
+    again, s_again = run(tmp_path, "cut", spec, res)
+    assert s_again.pop("resumed_from") == 10
+    assert s_again == s_whole
+    for (k, a), (_, b) in zip(whole.state_dict().items(), again.state_dict().items()):
+        assert torch.equal(a, b), k
+    log_whole, log_again = read_csv(tmp_path / "whole/logs/run.csv"), read_csv(tmp_path / "cut/logs/run.csv")
+    assert log_again["step"] == [float(i) for i in range(1, 24)]
+    for col in ("loss", "rel", "lr", "grad_norm"):
+        assert log_again[col] == log_whole[col], col
+    assert all(v > 0 for v in log_again["steps_per_s"]) and len(log_again["steps_per_s"]) == 23
+
+
+def test_a_finished_run_s_checkpoint_is_the_end_and_a_foreign_file_is_not_used(tmp_path):
+    spec = TrainSpec(steps=6, batch_size=8, lr=1e-2, checkpoint_every=100)
+    res = Resume(tmp_path / "r.safetensors", spec.checkpoint_every)
+    first, s_first = run(tmp_path, "a", spec, res)
+    assert checkpoint.load(res.path)["step"] == 6  # the last step is saved whatever checkpoint_every is
+    second, s_second = run(tmp_path, "b", spec, res)
+    assert s_second.pop("resumed_from") == 6 and s_second == s_first
+    assert all(torch.equal(a, b) for a, b in zip(first.state_dict().values(), second.state_dict().values()))
+    longer = TrainSpec(steps=9, batch_size=8, lr=1e-2, checkpoint_every=100)
+    _, s_longer = run(tmp_path, "c", longer, res)  # another run's file (6 steps of 6) is not resumed
+    assert "resumed_from" not in s_longer and s_longer["steps"] == 9
+
+
+def test_checkpoint_every_is_in_no_stage_hash_and_must_be_positive(tmp_path):
+    from ravla.spec import load_spec
+
+    p = tmp_path / "spec.yaml"
+    p.write_text("name: r\ntasks: {train: [stack-box], held_out: [close-drawer]}\n"
+                 "pretrain: {steps: 10}\nfit_retriever: {steps: 10}\nfit_policy: {steps: 10}\n")
+    plain = load_spec(p)
+    every = load_spec(p, ["pretrain.checkpoint_every=50", "fit_policy.checkpoint_every=5",
+                          "fit_retriever.checkpoint_every=7"])
+    assert every.fit_policy.checkpoint_every == 5
+    for sections in (("pretrain",), ("fit_retriever",), ("seed", "fit_policy", "head")):
+        assert plain.section_hash(*sections) == every.section_hash(*sections)
+    assert plain.section_hash("pretrain") != load_spec(p, ["pretrain.steps=7"]).section_hash("pretrain")
+    with pytest.raises(RavlaError, match=r"fit_policy\.checkpoint_every"):
+        load_spec(p, ["fit_policy.checkpoint_every=0"])

@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 
 OverrideOpt = typer.Option([], "-o", "--override", help="Override a spec field: -o a.b=value (value is YAML).")
 LOG_LEVELS = ("debug", "info", "warning", "error")
+VerboseOpt = typer.Option(False, "-v", "--verbose", help="Log progress (INFO), e.g. evaluation every 10 %.")
+LogLevelOpt = typer.Option(None, "--log-level", help="debug | info | warning | error.")
 
 
 def _version(value: bool) -> None:
@@ -46,12 +48,18 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _options(
-    verbose: bool = typer.Option(False, "-v", "--verbose", help="Log progress (INFO), e.g. evaluation every 10 %."),
-    log_level: Optional[str] = typer.Option(None, "--log-level", help="debug | info | warning | error."),
+    verbose: bool = VerboseOpt,
+    log_level: Optional[str] = LogLevelOpt,
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
-    """Options that come before the command: ravla -v compose SPEC."""
-    level = (log_level or ("info" if verbose else "warning")).lower()
+    """Options that come before the command: ravla -v compose SPEC (compose takes them after it too)."""
+    _set_log_level(verbose, log_level)
+
+
+def _set_log_level(verbose: bool, log_level: str | None) -> None:
+    if not verbose and log_level is None:
+        return  # as set before (the default WARNING, or the options before the command)
+    level = (log_level or "info").lower()
     if level not in LOG_LEVELS:
         raise RavlaError(f"unknown log level '{level}'; levels: {', '.join(LOG_LEVELS)}", where="--log-level")
     root = logging.getLogger()
@@ -61,15 +69,29 @@ def _options(
             handler.addFilter(lambda r: r.levelno >= logging.WARNING or r.name.startswith("ravla"))
 
 
-def _progress_factory(progress: Progress):
-    def wrap(it: Iterable[Any], total: int | None = None, desc: str = "") -> Iterable[Any]:
-        task = progress.add_task(desc, total=total)
+class _Bar:
+    """One bar of a rich ``Progress`` over an iterable; ``set_postfix`` (tqdm's) adds text to its label."""
+
+    def __init__(self, progress: Progress, it: Iterable[Any], total: int | None, desc: str):
+        self.progress, self.it, self.desc = progress, it, desc
+        self.task = progress.add_task(desc, total=total)
+
+    def __iter__(self):
         try:
-            for x in it:
+            for x in self.it:
                 yield x
-                progress.advance(task)
+                self.progress.advance(self.task)
         finally:
-            progress.remove_task(task)
+            self.progress.remove_task(self.task)
+
+    def set_postfix(self, **values: Any) -> None:
+        text = ", ".join(f"{k} {v}" for k, v in values.items())
+        self.progress.update(self.task, description=f"{self.desc} [{text}]")
+
+
+def _progress_factory(progress: Progress):
+    def wrap(it: Iterable[Any], total: int | None = None, desc: str = "") -> _Bar:
+        return _Bar(progress, it, total, desc)
 
     return wrap
 
@@ -107,10 +129,13 @@ def compose(
     override: list[str] = OverrideOpt,
     until: Optional[str] = typer.Option(None, help="Stop after this stage."),
     force: list[str] = typer.Option([], help="Re-run this stage (repeatable; 'all' for every stage)."),
+    verbose: bool = VerboseOpt,
+    log_level: Optional[str] = LogLevelOpt,
 ) -> None:
     """Run the stages collect → pretrain → encode → fit-retriever → fit-policy → evaluate → report."""
     from ravla.compose import compose as run
 
+    _set_log_level(verbose, log_level)
     s = _load(spec, override)
     with _progress() as progress:
         def on_stage(r: Any) -> None:

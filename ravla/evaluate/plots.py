@@ -4,7 +4,8 @@
 - latency per chunk vs retrieved segments K, one line per grounding scheme (figure 6);
 - S_ctx vs success rate, one point per method (table 3's trend);
 - fit-policy's training curves: the loss of every method, and for methods with the adherence
-  loss L_rel, L_irrel and the share of steps whose hinge is active.
+  loss L_rel, L_irrel and the share of steps whose hinge is active;
+- every training stage's per-step loss, from the CSVs under each stage's ``logs/``.
 """
 
 from __future__ import annotations
@@ -138,3 +139,46 @@ def training_curves(training: dict[str, Any], path: Path) -> Path | None:
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def training_steps(logs: dict[str, dict[str, Path]], path: Path) -> Path | None:
+    """logs: {stage: {run: its metrics CSV}} (``ravla.train.metrics``): one panel per stage, every
+    run's per-step loss (faint) and its moving average; L_irrel dashed where the run has it."""
+    from ravla.train.metrics import read_csv
+
+    stages = {s: runs for s, runs in logs.items() if runs}
+    if not stages:
+        return None
+    fig, axes = plt.subplots(1, len(stages), figsize=(4.2 * len(stages), 3.2), dpi=120, squeeze=False)
+    for ax, (stage, runs) in zip(axes[0], stages.items()):
+        for name, csv in sorted(runs.items()):
+            cols = read_csv(csv)
+            if not cols.get("loss"):
+                continue
+            steps, loss = np.asarray(cols["step"]), np.asarray(cols["loss"])
+            raw, = ax.plot(steps, loss, alpha=0.25, linewidth=0.7)
+            ax.plot(steps, _smooth(loss), color=raw.get_color(), label=name)
+            if cols.get("irrel"):
+                ax.plot(steps, _smooth(np.asarray(cols["irrel"])), "--", color=raw.get_color(),
+                        label=f"{name} L_irrel")
+        ax.set_xlabel(f"{stage} step")
+        ax.set_ylabel("training loss")
+        if ax.lines and all(np.all(line.get_ydata() > 0) for line in ax.lines):
+            ax.set_yscale("log")
+        ax.set_title(stage, fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _smooth(x: np.ndarray) -> np.ndarray:
+    """Moving average over a 50th of the run (at least 1 step), as long as ``x``."""
+    w = max(1, len(x) // 50)
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    out = np.empty_like(x, dtype=float)
+    for i in range(len(x)):
+        lo = max(0, i + 1 - w)
+        out[i] = (c[i + 1] - c[lo]) / (i + 1 - lo)
+    return out

@@ -7,7 +7,8 @@ Writes under ``stores/<name>/report/``:
   sub-goal and success per task, groups as table 1, S_ctx as table 3), trial counts and Wilson
   95% intervals, retrieval alignment, latency, the seeds;
 - ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``, ``training.png`` (fit-policy's
-  loss and adherence curves, from its manifest);
+  loss and adherence curves, from its manifest), ``losses.png`` (every training stage's per-step
+  loss, from the CSVs under its ``logs/``);
 - ``videos/<method>__<task>__<success|failure>.gif``.
 
 Its summary carries the main table as text (``table``), which ``ravla compose`` prints last.
@@ -57,6 +58,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "versions": versions(),
         "stage_seconds": timings,
         "training": training_record(read_manifest(ctx.store, "fit-policy")),
+        "training_logs": training_logs(ctx),
     }
     return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
                         evaluation_dir=ctx.stage_dir("evaluate"))
@@ -69,6 +71,17 @@ def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
         if isinstance(m, dict):
             out[name] = {k: m.get(k) for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last",
                                                 "hinge_share", "prior", "samples") if m.get(k) is not None}
+    return out
+
+
+def training_logs(ctx: StageContext) -> dict[str, dict[str, str]]:
+    """{stage: {run: its per-step metrics CSV}} of the training stages (``ravla.train.metrics``)."""
+    from ravla.train.metrics import LOGS
+
+    out = {}
+    for stage in ("pretrain", "fit-retriever", "fit-policy"):
+        d = ctx.stage_dir(stage) / LOGS
+        out[stage] = {p.stem: str(p) for p in sorted(d.glob("*.csv"))} if d.is_dir() else {}
     return out
 
 
@@ -120,6 +133,9 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
         "latency_vs_k": plots.latency_vs_k(evaluation, out_dir / "latency_vs_k.png"),
         "sctx_vs_success": plots.sctx_vs_success(evaluation, out_dir / "sctx_vs_success.png"),
         "training": plots.training_curves(info.get("training") or {}, out_dir / "training.png"),
+        "losses": plots.training_steps({s: {n: Path(p) for n, p in runs.items()}
+                                        for s, runs in (info.get("training_logs") or {}).items()},
+                                       out_dir / "losses.png"),
     }
     videos = []
     for old in (out_dir / "videos").glob("*.gif"):
@@ -362,6 +378,10 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
                   "curves in `training.png`.", "", tt]
         if figures.get("training"):
             parts += ["", f"![training curves]({Path(figures['training']).name})"]
+    if figures.get("losses"):
+        parts += ["", "Per-step training loss of every training stage (faint: each step; solid: moving average; "
+                  "dashed: L_irrel), from the CSVs under each stage's `logs/` (`step, loss, …, lr, grad_norm, "
+                  "steps_per_s`):", "", f"![per-step training losses]({Path(figures['losses']).name})"]
     parts += [
         "",
         "## Retrieval",
@@ -387,7 +407,7 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         "## Figures",
         "",
-        *[f"![{k}]({p.name})" for k, p in figures.items() if p is not None and k != "training"],
+        *[f"![{k}]({p.name})" for k, p in figures.items() if p is not None and k not in ("training", "losses")],
     ]
     if videos:
         parts += ["", "## Rollout videos", ""]

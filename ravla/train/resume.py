@@ -46,6 +46,10 @@ def clear(store: Any, stage: str) -> None:
     d = stage_dir(store, stage)
     if d is not None:
         shutil.rmtree(d, ignore_errors=True)
+        try:
+            d.parent.rmdir()  # .resume itself, when no other stage has a run to resume
+        except OSError:
+            pass
 
 
 @dataclass

@@ -38,6 +38,13 @@ from ravla.spec import HeadSpec
 CAMERAS = ("front", "wrist")
 INSTRUCTION = "close the drawer"
 SCHEMES = {"pairwise": PairwiseGrounding, "concat": ConcatGrounding, "ricl": RiclGrounding}
+FLAT = 0.10  # pairwise is "flat in K" when its largest K's median is within ±10 % of its smallest K's
+
+
+def within(ratio: float, tolerance: float = FLAT) -> bool:
+    """``ratio`` within ± ``tolerance`` of 1, both ways: a chunk 30 % faster at K = 8 is no flatter
+    than one 30 % slower (either says the measurement, not the scheme, moved)."""
+    return abs(ratio - 1.0) <= tolerance + 1e-12  # 1.1 is within 10 %, its float error aside
 
 
 def _context(k: int, n_tok: int, token_dim: int, feature_dim: int, state_dim: int, action_dim: int,
@@ -143,7 +150,10 @@ def register(app: typer.Typer) -> None:
         console.print(table)
         lo, hi = min(k_list), max(k_list)
         by = {(r["scheme"], r["k"]): r for r in res["rows"]}
-        console.print("; ".join(f"{sc} K={hi} / K={lo}: {by[(sc, hi)]['median_ms'] / by[(sc, lo)]['median_ms']:.3f}"
-                                for sc in SCHEMES))
+        ratios = {sc: by[(sc, hi)]["median_ms"] / by[(sc, lo)]["median_ms"] for sc in SCHEMES}
+        flat = "within" if within(ratios["pairwise"]) else "NOT within"
+        console.print("; ".join(f"{sc} K={hi} / K={lo}: {r:.3f}" + (f" ({flat} ±{FLAT:.0%} of 1)" if sc == "pairwise" else "")
+                                for sc, r in ratios.items()))
+        res["pairwise_flat"] = {"ratio": ratios["pairwise"], "tolerance": FLAT, "within": within(ratios["pairwise"])}
         if json_out:
             json_out.write_text(json.dumps(res, indent=2))

@@ -166,3 +166,11 @@ def test_the_python_api_s_progress_callback_sees_every_training_loop_and_its_run
     ravla.compose(spec, until="fit-policy", force=["pretrain", "fit-retriever"], progress=Bar)
     assert len(seen["pretrain"]) == 20 and len(seen["fit-policy ra-vla"]) == 30
     assert "fit-retriever" in seen and all(float(x) > 0 for x in seen["fit-policy ra-vla"])
+    # a change to another method's sampling option keeps ra-vla's head, and with it its log
+    store = tmp_path / "stores" / "tiny"
+    trained = read_csv(store / "fit-policy" / "logs" / "ra-vla.csv")
+    again = ravla.compose(ravla.load_spec(tmp_path / "spec.yaml", ["fit_policy.steps=30",
+                                                                    "methods.vanilla.velocity_scale=0.5"]),
+                          until="fit-policy")
+    assert again[-1].status == "ran" and again[-1].summary["ra-vla"]["kept"] == "ra-vla"
+    assert read_csv(store / "fit-policy" / "logs" / "ra-vla.csv") == trained

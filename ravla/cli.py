@@ -6,6 +6,7 @@ else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import sys
@@ -16,8 +17,10 @@ from typing import Any, Optional
 import typer
 import yaml
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
 from rich.table import Table
+from rich.text import Text
 
 from ravla.errors import RavlaError
 
@@ -85,8 +88,28 @@ class _Bar:
             self.progress.remove_task(self.task)
 
     def set_postfix(self, **values: Any) -> None:
-        text = ", ".join(f"{k} {v}" for k, v in values.items())
-        self.progress.update(self.task, description=f"{self.desc} [{text}]")
+        self.progress.update(self.task, postfix=", ".join(f"{k} {v}" for k, v in values.items()))
+
+
+class _PostfixColumn(ProgressColumn):
+    """A bar's postfix (the running loss of a training loop), empty for the others."""
+
+    def render(self, task: Any) -> Text:
+        return Text(task.fields.get("postfix", ""))
+
+
+@contextlib.contextmanager
+def _logs_above(progress: Progress):
+    """Log lines go through the live display's stderr (printed above the bars, not through them)."""
+    handlers = [h for h in logging.getLogger().handlers if type(h) is logging.StreamHandler]
+    streams = [h.stream for h in handlers]
+    for h in handlers:
+        h.setStream(sys.stderr)  # on a terminal rich has put its redirect there
+    try:
+        yield
+    finally:
+        for h, stream in zip(handlers, streams):
+            h.setStream(stream)
 
 
 def _progress_factory(progress: Progress):
@@ -97,8 +120,8 @@ def _progress_factory(progress: Progress):
 
 
 def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("left"), TimeRemainingColumn(), console=err, transient=True)
+    return Progress(TextColumn("{task.description}"), BarColumn(bar_width=30), MofNCompleteColumn(), _PostfixColumn(),
+                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=err, transient=True)
 
 
 @app.command()
@@ -143,7 +166,8 @@ def compose(
                     "unavailable": "[yellow]not available in this installation[/]"}[r.status]
             err.print(f"  {r.name:<14} {mark} {r.seconds:8.1f}s")
 
-        results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
+        with _logs_above(progress):
+            results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
     from ravla import distributed
 
     main = distributed.is_main()

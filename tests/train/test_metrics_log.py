@@ -65,7 +65,8 @@ def test_the_cli_progress_bar_shows_the_running_loss():
 
             def spy(**kw):
                 real(**kw)
-                labels.append(progress.tasks[-1].description)
+                task = progress.tasks[-1]
+                labels.append(f"{task.description} [{task.fields['postfix']}]")
 
             bar.set_postfix = spy
             return bar

@@ -73,7 +73,8 @@ class Resume:
                    "optimizer": opt.state_dict(), "scaler": scaler.state_dict() if scaler is not None else None,
                    "rng": _np_state(rng), "step_rngs": {k: _np_state(g) for k, g in _step_rngs(model).items()},
                    "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                   "history": history, "extra": extra}
+                   "history": history, "extra": extra,
+                   "columns": [list(history[0]), list(extra[0])] if history else [[], []]}  # JSON sorts keys
         checkpoint.save(self.path, payload)
 
     def restore(self, total: int, model: torch.nn.Module, opt: torch.optim.Optimizer, scaler: Any,
@@ -95,7 +96,9 @@ class Resume:
         gen.set_state(payload["generator"])
         torch.set_rng_state(payload["torch_rng"])
         log.info("resuming from step %d of %d (%s)", payload["step"], total, self.path)
-        return int(payload["step"]), list(payload["history"]), list(payload["extra"])
+        losses, metrics = payload["columns"]
+        return (int(payload["step"]), [{k: h[k] for k in losses} for h in payload["history"]],
+                [{k: e[k] for k in metrics} for e in payload["extra"]])
 
     def _read(self, total: int) -> dict[str, Any] | None:
         from ravla.policy import checkpoint

@@ -115,7 +115,9 @@ def test_a_sigkilled_fit_policy_resumes_from_its_last_checkpoint_and_ends_as_an_
     a, b = checkpoint.load(resumed)["state"], checkpoint.load(tmp_path / "whole.safetensors")["state"]
     assert a.keys() == b.keys() and len(a) > 10 and all(torch.equal(a[k], b[k]) for k in a)
     log = read_csv(store / "fit-policy" / "logs" / "ra-vla.csv")
+    assert list(log) == list(whole_log)  # the same columns in the same order
     assert log["step"] == whole_log["step"] and log["loss"] == whole_log["loss"] and log["irrel"] == whole_log["irrel"]
+    assert summary["curve"] == json.loads(whole_manifest)["summary"]["ra-vla"]["curve"]
     assert not (store / ".resume").exists()
 
 

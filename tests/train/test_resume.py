@@ -69,7 +69,7 @@ def test_an_interrupted_run_resumed_ends_with_an_uninterrupted_run_s_weights_sum
     for (k, a), (_, b) in zip(whole.state_dict().items(), again.state_dict().items()):
         assert torch.equal(a, b), k
     log_whole, log_again = read_csv(tmp_path / "whole/logs/run.csv"), read_csv(tmp_path / "cut/logs/run.csv")
-    assert log_again["step"] == [float(i) for i in range(1, 24)]
+    assert log_again["step"] == [float(i) for i in range(1, 24)] and list(log_again) == list(log_whole)
     for col in ("loss", "rel", "lr", "grad_norm"):
         assert log_again[col] == log_whole[col], col
     assert all(v > 0 for v in log_again["steps_per_s"]) and len(log_again["steps_per_s"]) == 23

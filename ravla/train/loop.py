@@ -73,53 +73,64 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
     device = device or torch.device("cpu")
     params = [p for p in model.parameters() if p.requires_grad]
     world = distributed.world_size()
-    forward: nn.Module = model
-    if world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        forward = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                          find_unused_parameters=True)
-        if resume is not None:
-            log.warning("%s: checkpoint_every is not used under torchrun; a killed run starts again", desc)
-            resume = None
+    forward, resume = _distributed(model, device, resume, desc)
     opt = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
     scaler = grad_scaler(device, precision)
     rng = np.random.default_rng(seed)  # the batch sampler: its state is part of a resume checkpoint
     gen = torch.Generator().manual_seed(seed)
     start, history, extra = resume.restore(spec.steps, model, opt, scaler, rng, gen) if resume else (0, [], [])
-    if metrics:  # a resumed run's log starts with the steps done before
-        for j in range(start):
-            metrics.write({"step": j + 1, **history[j], **extra[j]})
+    for j in range(start if metrics else 0):  # a resumed run's log starts with the steps done before
+        metrics.write({"step": j + 1, **history[j], **extra[j]})
     steps = range(start, spec.steps)
     it = progress(steps, total=len(steps), desc=desc) if progress else steps
     t_last = time.perf_counter()
-    for i in it:
-        ids = rng.choice(n_samples, size=min(spec.batch_size, n_samples), replace=False)
-        shard = Shard.of(len(ids)) if world > 1 else Shard(0, len(ids), len(ids))
-        with autocast(device, precision):
-            out = forward(ids, gen, shard)
-        norm = _optimise(out["loss"], opt, scaler, params, spec.grad_clip)
-        now = time.perf_counter()
-        history.append({k: float(v.detach()) for k, v in out.items()})
-        extra.append({"lr": float(opt.param_groups[0]["lr"]), "grad_norm": norm,
-                      "steps_per_s": 1.0 / max(now - t_last, 1e-9)})
-        t_last = now
+    try:
+        for i in it:
+            ids = rng.choice(n_samples, size=min(spec.batch_size, n_samples), replace=False)
+            shard = Shard.of(len(ids)) if world > 1 else Shard(0, len(ids), len(ids))
+            with autocast(device, precision):
+                out = forward(ids, gen, shard)
+            norm = _optimise(out["loss"], opt, scaler, params, spec.grad_clip)
+            now = time.perf_counter()
+            history.append({k: float(v.detach()) for k, v in out.items()})
+            extra.append({"lr": float(opt.param_groups[0]["lr"]), "grad_norm": norm,
+                          "steps_per_s": 1.0 / max(now - t_last, 1e-9)})
+            t_last = now
+            _report(i, spec.steps, desc, history, extra, metrics, it)
+            if resume and distributed.is_main() and resume.due(i + 1, spec.steps):
+                resume.save(i + 1, spec.steps, model, opt, scaler, rng, gen, history, extra)
+    finally:
         if metrics:
-            metrics.write({"step": i + 1, **history[-1], **extra[-1]})
-        _postfix(it, history)
-        if i % max(1, spec.steps // 10) == 0:
-            log.info("%s step %d/%d: %s", desc, i, spec.steps,
-                     ", ".join(f"{k} {v:.4f}" for k, v in history[-1].items()))
-        if resume and distributed.is_main() and resume.due(i + 1, spec.steps):
-            resume.save(i + 1, spec.steps, model, opt, scaler, rng, gen, history, extra)
-    if metrics:
-        metrics.close()
+            metrics.close()
     summary = _summary(history, int(getattr(spec, "log_every", 10)))
     if start:
         summary["resumed_from"] = start
     if world > 1:
         summary["world_size"] = world
     return summary
+
+
+def _distributed(model: nn.Module, device: torch.device, resume: Resume | None, desc: str
+                 ) -> tuple[nn.Module, Resume | None]:
+    """What the forward goes through (DDP under torchrun), and the resume location (none under torchrun)."""
+    if distributed.world_size() == 1:
+        return model, resume
+    from torch.nn.parallel import DistributedDataParallel
+
+    if resume is not None:
+        log.warning("%s: checkpoint_every is not used under torchrun; a killed run starts again", desc)
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                   find_unused_parameters=True), None
+
+
+def _report(i: int, total: int, desc: str, history: list[dict[str, float]], extra: list[dict[str, float]],
+            metrics: MetricsLog | None, it: Any) -> None:
+    """Step ``i``'s row to the metrics log, the running loss to the bar, every 10 % a log line."""
+    if metrics:
+        metrics.write({"step": i + 1, **history[-1], **extra[-1]})
+    _postfix(it, history)
+    if i % max(1, total // 10) == 0:
+        log.info("%s step %d/%d: %s", desc, i, total, ", ".join(f"{k} {v:.4f}" for k, v in history[-1].items()))
 
 
 def _optimise(loss: Tensor, opt: torch.optim.Optimizer, scaler: Any, params: list[nn.Parameter],

@@ -73,6 +73,7 @@ class Resume:
                    "optimizer": opt.state_dict(), "scaler": scaler.state_dict() if scaler is not None else None,
                    "rng": _np_state(rng), "step_rngs": {k: _np_state(g) for k, g in _step_rngs(model).items()},
                    "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
+                   "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None,
                    "history": history, "extra": extra,
                    "columns": [list(history[0]), list(extra[0])] if history else [[], []]}  # JSON sorts keys
         checkpoint.save(self.path, payload)
@@ -95,6 +96,9 @@ class Resume:
             g.bit_generator.state = payload["step_rngs"][k]
         gen.set_state(payload["generator"])
         torch.set_rng_state(payload["torch_rng"])
+        cuda = payload.get("cuda_rng")
+        if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(cuda)
         log.info("resuming from step %d of %d (%s)", payload["step"], total, self.path)
         losses, metrics = payload["columns"]
         return (int(payload["step"]), [{k: h[k] for k in losses} for h in payload["history"]],

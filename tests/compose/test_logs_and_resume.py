@@ -171,8 +171,11 @@ def test_the_python_api_s_progress_callback_sees_every_training_loop_and_its_run
     # a change to another method's sampling option keeps ra-vla's head, and with it its log
     store = tmp_path / "stores" / "tiny"
     trained = read_csv(store / "fit-policy" / "logs" / "ra-vla.csv")
+    retriever = read_csv(store / "fit-retriever" / "logs" / "default.csv")
     again = ravla.compose(ravla.load_spec(tmp_path / "spec.yaml", ["fit_policy.steps=30",
                                                                     "methods.vanilla.velocity_scale=0.5"]),
                           until="fit-policy")
     assert again[-1].status == "ran" and again[-1].summary["ra-vla"]["kept"] == "ra-vla"
     assert read_csv(store / "fit-policy" / "logs" / "ra-vla.csv") == trained
+    assert again[-2].status == "ran" and again[-2].summary["default"]["reused"]  # methods changed: it re-ran, kept
+    assert read_csv(store / "fit-retriever" / "logs" / "default.csv") == retriever

@@ -6,6 +6,7 @@ else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import sys
@@ -16,8 +17,10 @@ from typing import Any, Optional
 import typer
 import yaml
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
 from rich.table import Table
+from rich.text import Text
 
 from ravla.errors import RavlaError
 
@@ -34,6 +37,8 @@ log = logging.getLogger(__name__)
 
 OverrideOpt = typer.Option([], "-o", "--override", help="Override a spec field: -o a.b=value (value is YAML).")
 LOG_LEVELS = ("debug", "info", "warning", "error")
+VerboseOpt = typer.Option(False, "-v", "--verbose", help="Log progress (INFO), e.g. evaluation every 10 %.")
+LogLevelOpt = typer.Option(None, "--log-level", help="debug | info | warning | error.")
 
 
 def _version(value: bool) -> None:
@@ -46,12 +51,18 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _options(
-    verbose: bool = typer.Option(False, "-v", "--verbose", help="Log progress (INFO), e.g. evaluation every 10 %."),
-    log_level: Optional[str] = typer.Option(None, "--log-level", help="debug | info | warning | error."),
+    verbose: bool = VerboseOpt,
+    log_level: Optional[str] = LogLevelOpt,
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
-    """Options that come before the command: ravla -v compose SPEC."""
-    level = (log_level or ("info" if verbose else "warning")).lower()
+    """Options that come before the command: ravla -v compose SPEC (compose takes them after it too)."""
+    _set_log_level(verbose, log_level)
+
+
+def _set_log_level(verbose: bool, log_level: str | None) -> None:
+    if not verbose and log_level is None:
+        return  # as set before (the default WARNING, or the options before the command)
+    level = (log_level or "info").lower()
     if level not in LOG_LEVELS:
         raise RavlaError(f"unknown log level '{level}'; levels: {', '.join(LOG_LEVELS)}", where="--log-level")
     root = logging.getLogger()
@@ -61,22 +72,56 @@ def _options(
             handler.addFilter(lambda r: r.levelno >= logging.WARNING or r.name.startswith("ravla"))
 
 
-def _progress_factory(progress: Progress):
-    def wrap(it: Iterable[Any], total: int | None = None, desc: str = "") -> Iterable[Any]:
-        task = progress.add_task(desc, total=total)
+class _Bar:
+    """One bar of a rich ``Progress`` over an iterable; ``set_postfix`` (tqdm's) adds text to its label."""
+
+    def __init__(self, progress: Progress, it: Iterable[Any], total: int | None, desc: str):
+        self.progress, self.it, self.desc = progress, it, desc
+        self.task = progress.add_task(desc, total=total)
+
+    def __iter__(self):
         try:
-            for x in it:
+            for x in self.it:
                 yield x
-                progress.advance(task)
+                self.progress.advance(self.task)
         finally:
-            progress.remove_task(task)
+            self.progress.remove_task(self.task)
+
+    def set_postfix(self, **values: Any) -> None:
+        self.progress.update(self.task, postfix=", ".join(f"{k} {v}" for k, v in values.items()))
+
+
+class _PostfixColumn(ProgressColumn):
+    """A bar's postfix (the running loss of a training loop), empty for the others."""
+
+    def render(self, task: Any) -> Text:
+        return Text(task.fields.get("postfix", ""))
+
+
+@contextlib.contextmanager
+def _logs_above(progress: Progress):
+    """Log lines go through the live display's stderr (printed above the bars, not through them)."""
+    handlers = [h for h in logging.getLogger().handlers if type(h) is logging.StreamHandler]
+    streams = [h.stream for h in handlers]
+    for h in handlers:
+        h.setStream(sys.stderr)  # on a terminal rich has put its redirect there
+    try:
+        yield
+    finally:
+        for h, stream in zip(handlers, streams):
+            h.setStream(stream)
+
+
+def _progress_factory(progress: Progress):
+    def wrap(it: Iterable[Any], total: int | None = None, desc: str = "") -> _Bar:
+        return _Bar(progress, it, total, desc)
 
     return wrap
 
 
 def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("left"), TimeRemainingColumn(), console=err, transient=True)
+    return Progress(TextColumn("{task.description}"), BarColumn(bar_width=30), MofNCompleteColumn(), _PostfixColumn(),
+                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=err, transient=True)
 
 
 @app.command()
@@ -107,10 +152,13 @@ def compose(
     override: list[str] = OverrideOpt,
     until: Optional[str] = typer.Option(None, help="Stop after this stage."),
     force: list[str] = typer.Option([], help="Re-run this stage (repeatable; 'all' for every stage)."),
+    verbose: bool = VerboseOpt,
+    log_level: Optional[str] = LogLevelOpt,
 ) -> None:
     """Run the stages collect → pretrain → encode → fit-retriever → fit-policy → evaluate → report."""
     from ravla.compose import compose as run
 
+    _set_log_level(verbose, log_level)
     s = _load(spec, override)
     with _progress() as progress:
         def on_stage(r: Any) -> None:
@@ -118,7 +166,8 @@ def compose(
                     "unavailable": "[yellow]not available in this installation[/]"}[r.status]
             err.print(f"  {r.name:<14} {mark} {r.seconds:8.1f}s")
 
-        results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
+        with _logs_above(progress):
+            results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
     from ravla import distributed
 
     main = distributed.is_main()

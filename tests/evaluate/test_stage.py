@@ -90,7 +90,7 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
         f"store.root={tmp_path}", "tasks.train=[open-drawer, press-button]", "source.demos_per_task=2",
         "context.demos_per_task=2", "pretrain.steps=2", "fit_retriever.steps=2", "fit_policy.steps=2",
         "evaluate.trials_per_task=1", "evaluate.sctx_samples=8", "evaluate.latency_runs=1",
-        "evaluate.latency_ks=[1, 2]", "evaluate.max_steps=24",
+        "evaluate.latency_ks=[1, 2]",  # the task's own max_steps: the expert at teleoperation pace needs ~140
     ]
     args = [sys.executable, "-m", "ravla.cli", "compose", str(QUICKSTART)]
     for o in overrides:

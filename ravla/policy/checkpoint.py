@@ -78,7 +78,18 @@ def encode(payload: dict[str, Any]) -> bytes:
     bare = save(tensors)  # the tensors' bytes as the file will hold them, for the content hash
     header, start = artifacts.split_file(bare, "checkpoint")
     digest = artifacts.content_sha256(text, bare, header, start)
-    return save(tensors, metadata={"format": FORMAT, "payload": text, "content_sha256": digest})
+    data = save(tensors, metadata={"format": FORMAT, "payload": text, "content_sha256": digest})
+    return _canonical(data)
+
+
+def _canonical(data: bytes) -> bytes:
+    """The file with its header's keys in sorted order: safetensors writes the metadata entries in
+    hash-map order, which differs between processes, so the same checkpoint would have other bytes
+    (and a re-run stage another outputs digest). The offsets are into the data section: unchanged."""
+    header, start = artifacts.split_file(data, "checkpoint")
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-(8 + len(text)) % 8)  # the data section stays 8-byte aligned, as safetensors keeps it
+    return len(text).to_bytes(8, "little") + text + data[start:]
 
 
 def save(path: Path, payload: dict[str, Any]) -> str:

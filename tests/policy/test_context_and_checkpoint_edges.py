@@ -130,3 +130,30 @@ def test_a_constant_dimension_keeps_unit_scale_after_float32_rounding():
     out = norm(torch.tensor([[1.5, 4.0]]))
     assert out.tolist() == [[1.0, 2.0]]  # the constant dim moved by 1.0, not by 1e6
     assert torch.equal(norm.inverse(out), torch.tensor([[1.5, 4.0]]))
+
+
+def test_the_same_checkpoint_has_the_same_bytes_in_every_process(tmp_path):
+    """safetensors orders its metadata by hash map, per process: the file is canonicalised."""
+    import subprocess
+    import sys
+
+    code = ("import hashlib, torch; from ravla.policy.checkpoint import encode, read\n"
+            "b = encode({'w': torch.arange(6.0).reshape(2, 3), 'opt': {'lr': 1e-4, 'name': 'x', 'z': [1, 2]}})\n"
+            "print(hashlib.sha256(b).hexdigest())\n")
+    digests = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                              env={**__import__("os").environ, "PYTHONHASHSEED": str(seed)}).stdout.strip()
+               for seed in range(4)}
+    assert len(digests) == 1
+
+
+def test_a_canonical_checkpoint_reads_back_through_safetensors(tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    from ravla.policy.checkpoint import read, save
+
+    path = tmp_path / "c.safetensors"
+    save(path, {"w": torch.arange(6.0).reshape(2, 3), "b": torch.ones(5, dtype=torch.float16), "n": 3})
+    tensors = load_file(path)  # safetensors' own reader takes the canonical header
+    assert sorted(t.shape for t in tensors.values()) == [(2, 3), (5,)]
+    assert read(path).payload["n"] == 3 and read(path).payload["b"].dtype == torch.float16

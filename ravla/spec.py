@@ -138,7 +138,21 @@ class TrainSpec(Section):
     checkpoint_every: int | None = Field(None, ge=1)
 
 
+# Each training stage's own defaults are its section's: a spec that gives only some fields of a
+# section (e.g. `fit_policy: {checkpoint_every: 100}`) keeps the stage's steps / lr for the rest.
+class PretrainSpec(TrainSpec):
+    steps: int = Field(2000, ge=0)
+
+
+class FitRetrieverSpec(TrainSpec):
+    steps: int = Field(1000, ge=0)
+    batch_size: int = Field(256, ge=1)
+    lr: float = Field(1e-4, gt=0)
+
+
 class FitPolicySpec(TrainSpec):
+    steps: int = Field(2000, ge=0)
+    lr: float = Field(1e-4, gt=0)
     # training samples: segment starts of the train buffer (every stride-th frame), or every frame of
     # the train episodes, each with its own features and retrieved context (encoded in fit-policy)
     samples: Literal["segment-starts", "every-frame"] = "segment-starts"
@@ -187,9 +201,9 @@ class Spec(Section):
     index: Plugin
     methods: list[MethodSpec] = Field(default_factory=list)
     head: HeadSpec = Field(default_factory=HeadSpec)
-    pretrain: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=2000))
-    fit_retriever: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=1000, batch_size=256, lr=1e-4))
-    fit_policy: FitPolicySpec = Field(default_factory=lambda: FitPolicySpec(steps=2000, lr=1e-4))
+    pretrain: PretrainSpec = Field(default_factory=PretrainSpec)
+    fit_retriever: FitRetrieverSpec = Field(default_factory=FitRetrieverSpec)
+    fit_policy: FitPolicySpec = Field(default_factory=FitPolicySpec)
     evaluate: EvaluateSpec = Field(default_factory=EvaluateSpec)
 
     @field_validator("device")

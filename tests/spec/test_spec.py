@@ -93,3 +93,15 @@ def test_a_method_prior_and_velocity_scale_are_validated(tmp_path):
     assert "velocity_scale" not in m.fit_dump() and "name" not in m.fit_dump()  # sampling only: no re-fit
     with pytest.raises(RavlaError, match="prior"):
         load_spec(write(tmp_path, BASE.replace("{kind: concat}}", "{kind: concat}, prior: {kind: mean}}")))
+
+
+def test_a_partial_training_section_keeps_that_stages_defaults(tmp_path):
+    from ravla.spec import load_spec
+
+    p = tmp_path / "s.yaml"
+    p.write_text("name: x\nembodiment: {kind: ur5e}\ntasks: {train: [stack-box]}\n"
+                 "fit_policy: {checkpoint_every: 100}\nfit_retriever: {steps: 5}\npretrain: {lr: 1.0e-3}\n")
+    s = load_spec(p)
+    assert (s.fit_policy.steps, s.fit_policy.lr, s.fit_policy.checkpoint_every) == (2000, 1e-4, 100)
+    assert (s.fit_retriever.steps, s.fit_retriever.batch_size, s.fit_retriever.lr) == (5, 256, 1e-4)
+    assert (s.pretrain.steps, s.pretrain.lr) == (2000, 1e-3)

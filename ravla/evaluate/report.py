@@ -168,6 +168,17 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
 
 # -- tables -----------------------------------------------------------------------------------------
 
+def _task_sets(evaluation: dict[str, Any]) -> str:
+    """"Held-out tasks: …." and, where there are any, the in-distribution (training) tasks."""
+    inside = evaluation.get("in_distribution") or []
+    held = [t for t in evaluation["held_out"] if t not in inside]
+    text = f"Held-out tasks: {', '.join(held) or 'none'}."
+    if inside:
+        text += (f" In distribution (training tasks, with context demonstrations never trained on; "
+                 f"outside the average): {', '.join(inside)}.")
+    return text
+
+
 def _f(x: float | None, digits: int = 3) -> str:
     return "–" if x is None else f"{x:.{digits}f}"
 
@@ -339,7 +350,7 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         parts += ["", f"Wall time of the stages: {total:.0f} s ({stages})."]
     parts += [
         "",
-        f"Held-out tasks: {', '.join(tasks)}. {evaluation['trials_per_task']} trials per task and method, "
+        f"{_task_sets(evaluation)} {evaluation['trials_per_task']} trials per task and method, "
         f"re-planning every {evaluation['replan_every']} steps of each chunk, step budget "
         + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items()) + "."
         + "".join(f" Not evaluated: {t} ({why})." for t, why in (evaluation.get("not_evaluated") or {}).items()),

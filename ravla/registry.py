@@ -5,12 +5,14 @@ Every variable part of ravla is a *kind* in one of seven entry-point groups. A p
 ``plugin(options, **context)``. Built-ins are declared in ravla's own ``pyproject.toml`` exactly as
 a third-party package declares its own, so both take the same path.
 
-A plugin that fails to import is recorded with its error and reported by ``ravla plugins``; it
-does not stop the other plugins from loading.
+A plugin that fails to import, or does not fit its group's interface (``ravla.interfaces``: its
+base class or protocol, and its ``Options`` model), is recorded with its error and reported by
+``ravla plugins``; it does not stop the other plugins from loading.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
 from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
@@ -19,6 +21,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from ravla.errors import RavlaError
+from ravla.interfaces import instance_problem, plugin_problem
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +53,7 @@ class PluginInfo:
     target: str  # "module:attr"
     plugin: Any = None  # the loaded class, or None when loading failed
     error: str | None = None  # why loading failed
+    mismatch: bool = False  # it loaded but does not fit its group's interface (``error`` says how)
 
 
 @dataclass
@@ -93,10 +97,9 @@ class Registry:
         if info.plugin is None and info.error is None:
             try:
                 info.plugin = EntryPoint(info.kind, info.target, GROUPS[info.group]).load()
-                if not isinstance(getattr(info.plugin, "Options", None), type) or not issubclass(
-                    info.plugin.Options, BaseModel
-                ):
-                    raise TypeError(f"{info.target} has no pydantic 'Options' model")
+                problem = plugin_problem(info.group, info.plugin)
+                if problem:
+                    info.plugin, info.error, info.mismatch = None, problem, True
             except Exception as exc:  # a broken plugin must not break the others
                 info.plugin = None
                 info.error = f"{type(exc).__name__}: {exc}"
@@ -116,6 +119,8 @@ class Registry:
             )
         info = plugins[kind]
         plugin = self._load(info)
+        if plugin is None and info.mismatch:
+            raise RavlaError(f"{SINGULAR[group]} '{kind}' ({info.distribution}) {info.error}", where=where)
         if plugin is None:
             raise RavlaError(
                 f"{group} kind '{kind}' from {info.distribution} failed to load: {info.error}", where=where
@@ -141,7 +146,27 @@ class Registry:
         return PluginSpec(kind=kind, options=opts)
 
     def build(self, group: str, spec: "PluginSpec", **context: Any) -> Any:
-        return self.get(group, spec.kind)(spec.options, **context)
+        plugin = self.get(group, spec.kind)
+        obj = plugin(spec.options, **context)
+        if not inspect.isclass(plugin):  # a factory: what it built is checked instead
+            problem = instance_problem(group, obj)
+            if problem:
+                info = self._entry_points(group)[spec.kind]
+                raise RavlaError(f"{SINGULAR[group]} '{spec.kind}' ({info.distribution}) {problem}", where=group)
+        return obj
+
+    def add(self, group: str, kind: str, plugin: Any, *, distribution: str = "in-process") -> PluginInfo:
+        """Make ``plugin`` the kind ``kind`` of ``group`` in this process, as if installed (the
+        conformance kit checks a class this way before it is packaged); checked as a loaded one."""
+        info = PluginInfo(group, kind, distribution, f"{plugin.__module__}:{plugin.__qualname__}")
+        problem = plugin_problem(group, plugin)
+        info.plugin, info.error, info.mismatch = (None, problem, True) if problem else (plugin, None, False)
+        self._entry_points(group)[kind] = info
+        return info
+
+    def remove(self, group: str, kind: str) -> None:
+        """Forget a kind added with :meth:`add` (or an installed one, until ``reset_registry``)."""
+        self._entry_points(group).pop(kind, None)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ version = "0.3.1"
 
 [project.entry-points."ravla.retrievers"]
 random-proj = "ravla_contrib_demo.retriever:RandomProjection"
+stray = "ravla_contrib_demo.retriever:Stray"
 
 [project.entry-points."ravla.indexes"]
 broken = "ravla_contrib_demo.broken:BrokenIndex"
@@ -35,24 +36,31 @@ RETRIEVER = '''
 import torch
 from pydantic import Field
 from ravla.registry import Options
+from ravla.retrievers.base import Retriever, masked_mean
 
 
-class RandomProjection:
+class RandomProjection(Retriever):
     class Options(Options):
         dim: int = Field(64, ge=1)
         seed: int = 0
 
-    def __init__(self, options, **context):
+    def __init__(self, options, *, token_dim, **context):
+        super().__init__()
+        self.options, self.dim = options, options.dim
         g = torch.Generator().manual_seed(options.seed)
-        self.options = options
-        self.weight = None
-        self._g = g
+        self.register_buffer("weight", torch.randn(token_dim, options.dim, generator=g))
 
-    def embed(self, tokens):  # (B, N, D) -> (B, dim)
-        if self.weight is None:
-            self.weight = torch.randn(tokens.shape[-1], self.options.dim, generator=self._g)
-        z = tokens.mean(1) @ self.weight
+    def embed(self, tokens, images=None):  # TokenBatch (B, N, E) -> (B, dim)
+        z = masked_mean(tokens.tokens, tokens.mask) @ self.weight
         return torch.nn.functional.normalize(z, dim=-1)
+
+
+class Stray:  # embeds, but is no Retriever: the registry refuses it by name
+    class Options(Options):
+        pass
+
+    def embed(self, tokens, images=None):
+        return tokens
 '''
 
 
@@ -87,27 +95,35 @@ def test_listed_with_its_distribution_and_options(site):
     assert "ravla-contrib-demo" in row and "dim=64" in row
     # the broken plugin is reported by name with its error, and the rest still load
     assert "indexes/broken (ravla-contrib-demo" in r.stderr and "not_a_real_module_xyz" in r.stderr
+    # a kind that does not fit its group's interface is reported the same way, with what is wrong
+    assert ("retrievers/stray (ravla-contrib-demo, ravla_contrib_demo.retriever:Stray) failed to load: does not "
+            "subclass ravla.retrievers.base.Retriever") in " ".join(r.stderr.split())  # rich wraps long lines
     assert any("action-aware" in line and "failed" not in line for line in r.stdout.splitlines())
 
 
 @pytest.mark.slow
 def test_usable_from_a_spec(site, tmp_path):
     spec = tmp_path / "spec.yaml"
-    spec.write_text("name: contrib\nretriever: {kind: random-proj, dim: 32}\n")
+    spec.write_text("name: contrib\nembodiment: {kind: ur5e}\nretriever: {kind: random-proj, dim: 32}\n")
     code = textwrap.dedent(f"""
         import torch, ravla
         from ravla.registry import registry
         spec = ravla.load_spec({str(spec)!r})
-        r = registry().build("retrievers", spec.retriever)
-        z = r.embed(torch.randn(3, 5, 16))
+        from ravla.backbones.base import TokenBatch
+        r = registry().build("retrievers", spec.retriever, token_dim=16)
+        z = r.embed(TokenBatch(torch.randn(3, 5, 16), torch.ones(3, 5, dtype=torch.bool), torch.zeros(5, dtype=torch.bool)))
         print(spec.retriever.kind, spec.retriever.options.dim, tuple(z.shape))
     """)
     r = run(site, code=code)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["random-proj", "32", "(3,", "32)"]
-    spec.write_text("name: contrib\nretriever: {kind: random-proj, dims: 32}\n")
+    spec.write_text("name: contrib\nembodiment: {kind: ur5e}\nretriever: {kind: random-proj, dims: 32}\n")
     r = run(site, "validate", str(spec))
     assert r.returncode == 2 and "retriever.dims: extra field not permitted" in r.stderr
-    spec.write_text("name: contrib\nindex: {kind: broken}\n")
+    spec.write_text("name: contrib\nembodiment: {kind: ur5e}\nindex: {kind: broken}\n")
     r = run(site, "validate", str(spec))
     assert r.returncode == 2 and "index.kind: indexes kind 'broken' from ravla-contrib-demo failed to load" in r.stderr
+    spec.write_text("name: contrib\nembodiment: {kind: ur5e}\nretriever: {kind: stray}\n")
+    r = run(site, "validate", str(spec))
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
+        "retriever.kind: retriever 'stray' (ravla-contrib-demo) does not subclass ravla.retrievers.base.Retriever")

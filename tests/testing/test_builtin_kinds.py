@@ -79,7 +79,7 @@ def _lerobot(tmp: Path) -> dict[str, Any]:
 CASES: dict[str, dict[str, Callable[[Path], dict[str, Any]] | dict[str, Any]]] = {
     "stores": {"memory": {}, "zarr": lambda tmp: {"options": {"root": str(tmp)}}},
     "sources": {"scripted": {}, "lerobot": _lerobot, "libero-hdf5": _libero_hdf5,
-                "libero-scripted": lambda tmp: _libero(per_task=1)},
+                "libero-scripted": lambda tmp: _libero(options={"render": False, "precheck": False})},
     "embodiments": {"ur5e": {"steps": 3}, "libero": {"steps": 2}},
     "backbones": {"tiny": {"options": {"token_dim": 32, "dim": 32, "heads": 2, "grid": 2, "resize": 16}},
                   "vlm": lambda tmp: {"options": {"config": VLM_CONFIG, "tokenizer": _minilm(), "text_tokens": 8}}},
@@ -88,7 +88,7 @@ CASES: dict[str, dict[str, Callable[[Path], dict[str, Any]] | dict[str, Any]]] =
     "indexes": {"exact": {}, "faiss": {}},
     "grounding": {"none": {}, "pairwise": {}, "concat": {}, "ricl": {}, "replay": {}},
 }
-SLOW = {("sources", "libero-scripted"), ("embodiments", "libero"), ("backbones", "vlm")}
+SLOW = {("sources", "libero-scripted"), ("embodiments", "libero")}  # LIBERO's simulator: seconds to start, a rollout
 
 
 def installed() -> list[Any]:

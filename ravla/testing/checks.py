@@ -627,6 +627,8 @@ def _infer(run: Any, method: str, what: str) -> None:
     from ravla.policy.load import load_policy
     from ravla.testing.compose import EMBODIMENT
 
+    if "evaluate" in run.summaries:
+        assert method in run.summaries["evaluate"], f"{what}: evaluate reports no method {method}"
     env = run.embodiment.make_env("reach-up", 100_000)
     with as_kind("embodiments", ToyEmbodiment, EMBODIMENT):
         try:

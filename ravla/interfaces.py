@@ -60,7 +60,7 @@ def plugin_problem(group: str, plugin: Any) -> str | None:
     options = getattr(plugin, "Options", None)
     if not (isinstance(options, type) and issubclass(options, BaseModel)):
         return "has no 'Options' model (a pydantic model; subclass ravla.registry.Options)"
-    if not inspect.isclass(plugin):
+    if not inspect.isclass(plugin) or group not in INTERFACES:  # a group without one yet: its Options only
         return None
     spec = INTERFACES[group]
     base = spec.load()
@@ -79,6 +79,8 @@ def plugin_problem(group: str, plugin: Any) -> str | None:
 
 def instance_problem(group: str, obj: Any) -> str | None:
     """Why an object a plugin built does not fit its group; None when it fits."""
+    if group not in INTERFACES:
+        return None
     spec = INTERFACES[group]
     base = spec.load()
     if spec.subclass:

@@ -111,7 +111,8 @@ def _module_round_trip(group: str, cls: Any, options: Any, module: Any, call: An
     again.eval()
     with torch.no_grad():
         assert _close(call(module), call(again)), \
-            f"{name}: a fresh instance with its state_dict loaded computes something else (state outside the state_dict?)"
+            f"{name}: a fresh instance with its state_dict loaded computes something else " \
+            "(state outside the state_dict?)"
 
 
 # -- retrievers ----------------------------------------------------------------------------------
@@ -216,7 +217,8 @@ def check_grounding(cls: Any, options: Any = None, *, compose: bool = True) -> N
             try:
                 mems = g.layer_memories(obs, ctx, n_cross)
             except Exception as exc:
-                raise AssertionError(f"{name}.layer_memories(obs (B, T, C), {'None' if ctx is None else '(B, K, Ls, C)'}, "
+                got = "None" if ctx is None else "(B, K, Ls, C)"
+                raise AssertionError(f"{name}.layer_memories(obs (B, T, C), {got}, "
                                      f"n_cross={n_cross}) failed: {type(exc).__name__}: {exc}") from exc
             assert isinstance(mems, list) and len(mems) == n_cross, \
                 f"{name}.layer_memories must return one Memory per cross-attention layer ({n_cross}), got " \
@@ -275,7 +277,8 @@ def check_grounding(cls: Any, options: Any = None, *, compose: bool = True) -> N
 
 def check_index(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     """What fit-policy and the policy call: built as ``cls(options, dim=D)``; ``add(keys (N, D))``,
-    ``search(queries (B, D), k) → scores (B, k) float32 descending, ids (B, k) int64`` (−inf / −1 pad), ``len``."""
+    ``search(queries (B, D), k) → scores (B, k) float32 descending, ids (B, k) int64`` (−inf / −1 pad),
+    ``len``."""
     group = "indexes"
     options = _options(group, cls, options)
     name = _name(group, cls)
@@ -287,9 +290,11 @@ def check_index(cls: Any, options: Any = None, *, compose: bool = True) -> None:
         try:
             s, i = index.search(q, k)
         except Exception as exc:
-            raise AssertionError(f"{name}.search(queries {q.shape}, k={k}) failed: {type(exc).__name__}: {exc}") from exc
+            raise AssertionError(f"{name}.search(queries {q.shape}, k={k}) failed: "
+                                 f"{type(exc).__name__}: {exc}") from exc
         s, i = np.asarray(s), np.asarray(i)
-        assert s.shape == i.shape == (len(q), k), f"{name}.search must return (B, k) = {(len(q), k)}, got {s.shape}, {i.shape}"
+        assert s.shape == i.shape == (len(q), k), \
+            f"{name}.search must return (B, k) = {(len(q), k)}, got {s.shape}, {i.shape}"
         assert s.dtype == np.float32 and i.dtype == np.int64, \
             f"{name}.search must return float32 scores and int64 ids, got {s.dtype}, {i.dtype}"
         return s, i
@@ -357,7 +362,8 @@ def check_backbone(cls: Any, options: Any = None, *, compose: bool = True) -> No
         N = tb.tokens.shape[1]
         assert tuple(tb.tokens.shape) == (B, N, bb.token_dim), \
             f"{name}.tokens: tokens must be (B, N, token_dim), got {tuple(tb.tokens.shape)}"
-        assert tb.mask.dtype == torch.bool and tuple(tb.mask.shape) == (B, N), f"{name}.tokens: mask must be bool (B, N)"
+        assert tb.mask.dtype == torch.bool and tuple(tb.mask.shape) == (B, N), \
+            f"{name}.tokens: mask must be bool (B, N)"
         assert tb.is_text.dtype == torch.bool and tuple(tb.is_text.shape) == (N,), \
             f"{name}.tokens: is_text must be bool (N,)"
         assert torch.isfinite(tb.tokens).all(), f"{name}.tokens returned NaN/inf"
@@ -451,8 +457,8 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
     """What every stage calls: built as ``cls(options, name=<spec name>)``; episodes appended under the
     writer lock and read back bit for bit, ``extend`` all or nothing, one writer at a time, buffers
     round-tripped with their hashes, the manifest, stage directories, ``verify()`` clean."""
-    from ravla.data.scripted import rollout
     from ravla.data.episode import Episode, EpisodeMeta
+    from ravla.data.scripted import rollout
     from ravla.store.base import BufferData, EpisodeStore, Store
 
     group = "stores"
@@ -569,7 +575,8 @@ def check_embodiment(cls: Any, options: Any = None, *, tasks: list[str] | None =
     all_tasks = emb.tasks()
     assert isinstance(all_tasks, dict) and all_tasks, f"{name}.tasks() must be a non-empty dict of TaskInfo"
     for tid, info in all_tasks.items():
-        assert isinstance(info, TaskInfo) and info.id == tid, f"{name}.tasks()['{tid}'] must be a TaskInfo with id '{tid}'"
+        assert isinstance(info, TaskInfo) and info.id == tid, \
+            f"{name}.tasks()['{tid}'] must be a TaskInfo with id '{tid}'"
         assert isinstance(info.instruction, str) and info.instruction, f"{name}: task '{tid}' has no instruction"
         assert isinstance(info.max_steps, int) and info.max_steps >= 1, f"{name}: task '{tid}' max_steps must be ≥ 1"
     groups = emb.groups()
@@ -588,7 +595,8 @@ def check_embodiment(cls: Any, options: Any = None, *, tasks: list[str] | None =
 
     def check_obs(obs: Any, where: str) -> None:
         assert isinstance(obs, dict) and {"images", "state", "instruction"} <= set(obs), \
-            f"{name}: {where} must be a dict with images, state and instruction, got {sorted(obs) if isinstance(obs, dict) else type(obs).__name__}"
+            f"{name}: {where} must be a dict with images, state and instruction, got " \
+            f"{sorted(obs) if isinstance(obs, dict) else type(obs).__name__}"
         state = np.asarray(obs["state"])
         assert state.shape == (spec.state_dim,) and np.isfinite(state).all(), \
             f"{name}: {where}'s state must be finite ({spec.state_dim},), got {state.shape}"
@@ -598,12 +606,14 @@ def check_embodiment(cls: Any, options: Any = None, *, tasks: list[str] | None =
                 assert cam in obs["images"], f"{name}: {where} lacks camera '{cam}'"
                 img = np.asarray(obs["images"][cam])
                 assert img.dtype == np.uint8 and img.shape == (*spec.image_size, 3), \
-                    f"{name}: {where}'s image '{cam}' must be uint8 {(*spec.image_size, 3)}, got {img.dtype} {img.shape}"
+                    f"{name}: {where}'s image '{cam}' must be uint8 {(*spec.image_size, 3)}, " \
+                    f"got {img.dtype} {img.shape}"
 
     for task in tasks or list(all_tasks)[:1]:
         env = emb.make_env(task, 0, render=render)
         try:
-            assert getattr(env, "task", None) == all_tasks[task], f"{name}: make_env('{task}', 0).task is not its TaskInfo"
+            assert getattr(env, "task", None) == all_tasks[task], \
+                f"{name}: make_env('{task}', 0).task is not its TaskInfo"
             obs = env.reset()
             check_obs(obs, f"make_env('{task}', 0).reset()")
             expert = emb.expert(env)

@@ -58,6 +58,14 @@ def test_a_kind_that_does_not_fit_is_refused_by_name(group, plugin, why):
     assert all(i.plugin is not None for i in reg.info(group) if i.kind != "stray")
 
 
+def test_every_group_has_an_interface_that_imports():
+    from ravla.interfaces import INTERFACES
+
+    assert set(INTERFACES) == set(GROUPS)
+    for group, interface in INTERFACES.items():
+        assert isinstance(interface.load(), type), group
+
+
 def test_every_installed_kind_fits_its_group():
     for group in GROUPS:
         for info in registry().info(group):

@@ -102,7 +102,7 @@ def installed() -> list[Any]:
 
 @pytest.mark.parametrize(("group", "kind"), installed())
 def test_installed_kind_passes_the_kit(group, kind, tmp_path):
-    assert kind in CASES[group], f"no conformance case for the installed {group} kind '{kind}': add one to CASES"
+    assert kind in CASES.get(group, {}), f"no conformance case for the installed {group} kind '{kind}': add one to CASES"
     case = CASES[group][kind]
     kwargs = dict(case(tmp_path) if callable(case) else case)
     CHECKS[group](registry().get(group, kind), **kwargs)

@@ -14,8 +14,18 @@ from ravla.index.exact import ExactIndex
 from ravla.registry import registry
 from ravla.retrievers.visual import VisualRetriever
 from ravla.store.memory import MemoryEpisodes, MemoryStore
-from ravla.testing import (ToyEmbodiment, as_kind, check_embodiment, check_grounding, check_index, check_retriever,
-                           check_source, check_store, tiny_compose, tiny_spec)
+from ravla.testing import (
+    ToyEmbodiment,
+    as_kind,
+    check_embodiment,
+    check_grounding,
+    check_index,
+    check_retriever,
+    check_source,
+    check_store,
+    tiny_compose,
+    tiny_spec,
+)
 from ravla.testing.toy import ToyEnv
 
 torch.set_num_threads(1)

@@ -87,10 +87,10 @@ def tiny_compose(spec: Any, *, until: str = UNTIL, what: str = "the plugin") -> 
     from ravla.compose import STAGE_NAMES, compose
     from ravla.store.memory import MemoryStore
 
-    torch.set_num_threads(1)
     store = MemoryStore(name=spec.name)
     run = TinyRun(spec, store, ToyEmbodiment())
-    with as_kind("embodiments", ToyEmbodiment, EMBODIMENT):
+    threads = torch.get_num_threads()  # the stages set their own; the caller's comes back after
+    with as_kind("embodiments", ToyEmbodiment, EMBODIMENT), _restore_threads(threads):
         for stage in STAGE_NAMES[: STAGE_NAMES.index(until) + 1]:
             try:
                 results = compose(spec, until=stage, store=store, embodiment=run.embodiment)
@@ -102,3 +102,13 @@ def tiny_compose(spec: Any, *, until: str = UNTIL, what: str = "the plugin") -> 
                 f"{what}: stage {stage} did not run in the tiny compose ({last.name}: {last.status})"
             run.summaries[stage] = last.summary
     return run
+
+
+@contextmanager
+def _restore_threads(n: int) -> Iterator[None]:
+    import torch
+
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)

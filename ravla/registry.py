@@ -152,7 +152,7 @@ class Registry:
             problem = instance_problem(group, obj)
             if problem:
                 info = self._entry_points(group)[spec.kind]
-                raise RavlaError(f"{SINGULAR[group]} '{spec.kind}' ({info.distribution}) {problem}", where=group)
+                raise RavlaError(f"{SINGULAR[group]} '{spec.kind}' ({info.distribution}) {problem}")
         return obj
 
     def add(self, group: str, kind: str, plugin: Any, *, distribution: str = "in-process") -> PluginInfo:

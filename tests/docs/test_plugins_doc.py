@@ -12,6 +12,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 DOC = Path(__file__).parents[2] / "docs" / "plugins.md"
 BLOCK = re.compile(r'^```(\w+) title="([^"]+)"\n(.*?)^```$', re.MULTILINE | re.DOTALL)
 
@@ -62,6 +64,7 @@ def test_the_example_kinds_pass_the_kit_in_process(tmp_path):
             del sys.modules[name]
 
 
+@pytest.mark.slow  # a pip install and three compose runs in subprocesses: 15 s alone, 50 s on a busy machine
 def test_the_doc_package_installs_conforms_and_composes(tmp_path):
     src = write_package(tmp_path / "src")
     site = tmp_path / "site"

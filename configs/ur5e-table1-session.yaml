@@ -30,12 +30,12 @@ methods:
   - {name: replay, grounding: {kind: replay}}
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
 # one torch thread per process: two threads on this 2-core machine spin and run several times slower
-pretrain: {steps: 3000, batch_size: 32, threads: 1}
+pretrain: {steps: 1500, batch_size: 32, threads: 1}
 fit_retriever: {steps: 600, batch_size: 128, lr: 1.0e-4, threads: 1}
-fit_policy: {steps: 2000, batch_size: 32, lr: 1.0e-4, threads: 1}
+fit_policy: {steps: 1000, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:
   trials_per_task: 20
   replan_every: 8
-  workers: 1
+  workers: 2
   sctx_samples: 500
   expert_reference: true

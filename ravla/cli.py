@@ -1,4 +1,4 @@
-"""``ravla compose | validate | plugins | export | buffer | bench | serve``: a thin layer over the Python API.
+"""``ravla compose | validate | schema | plugins | export | buffer | bench | serve``: a thin layer over the Python API.
 
 A ``RavlaError`` (a user mistake) is printed as one line on stderr with exit status 2; anything
 else is a bug and keeps its traceback.
@@ -88,6 +88,16 @@ def validate(spec: Path, override: list[str] = OverrideOpt) -> None:
     _check_tasks(s)
     # plain echo: a console that wraps lines would break the YAML
     typer.echo(yaml.safe_dump(s.resolved(), sort_keys=False, default_flow_style=None, width=110).rstrip())
+
+
+@app.command()
+def schema() -> None:
+    """Print the spec's JSON schema, with every installed plugin's options (for editors: docs/spec.md)."""
+    import json
+
+    from ravla.spec import spec_json_schema
+
+    typer.echo(json.dumps(spec_json_schema(), indent=2))
 
 
 def _check_tasks(s: Any) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
@@ -122,7 +122,7 @@ class Registry:
             )
         return plugin
 
-    def options(self, group: str, section: dict[str, Any], *, where: str) -> "PluginSpec":
+    def options(self, group: str, section: dict[str, Any], *, where: str) -> "PluginSpec[BaseModel]":
         """Validate a ``{kind, ...options}`` section against its plugin's options model."""
         if not isinstance(section, dict):
             raise RavlaError(f"expected a mapping with 'kind', got {type(section).__name__}", where=where)
@@ -140,16 +140,20 @@ class Registry:
             raise RavlaError(msg, where=f"{where}.{loc}" if loc else where) from None
         return PluginSpec(kind=kind, options=opts)
 
-    def build(self, group: str, spec: "PluginSpec", **context: Any) -> Any:
+    def build(self, group: str, spec: "PluginSpec[BaseModel]", **context: Any) -> Any:
         return self.get(group, spec.kind)(spec.options, **context)
 
 
+O = TypeVar("O", bound=BaseModel)
+
+
 @dataclass(frozen=True)
-class PluginSpec:
-    """A validated ``{kind, ...options}`` section."""
+class PluginSpec(Generic[O]):
+    """A validated ``{kind, ...options}`` section: ``options`` is an instance of the kind's own
+    ``Options`` model (``PluginSpec[ZarrStore.Options]``)."""
 
     kind: str
-    options: BaseModel
+    options: O
 
     def dump(self) -> dict[str, Any]:
         return {"kind": self.kind, **self.options.model_dump(mode="json")}

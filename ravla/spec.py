@@ -1,9 +1,14 @@
 """The spec: one pydantic model, loaded from YAML, that composes every part of an experiment.
 
-Plugin-typed sections are ``{kind: <name>, ...options}``; each is validated by its plugin's own
-options model, found through the registry, so a typo is reported with its full path
-(``retriever.hidden_size: extra field not permitted``). Overrides from the command line,
-``-o a.b=value``, are applied to the YAML before validation; ``value`` is read as YAML.
+Plugin-typed sections are ``{kind: <name>, ...options}``. Each is a field typed as a discriminated
+union on ``kind`` of its group's installed kinds, built from the registry when the spec model is
+first used: every kind's ``Options`` model extended with ``kind: Literal[<kind>]``. A validated
+section is a ``PluginSpec`` whose ``options`` is an instance of that plugin's own ``Options``; it
+dumps back to ``{kind, ...options}``, so ``Spec.model_validate(spec.resolved())`` is the same spec.
+A typo is reported with its full path (``retriever.hidden_size: extra field not permitted``), an
+unknown kind with the installed ones. ``spec_json_schema()`` (``ravla schema``) is the same model
+as a JSON schema, for editors. Overrides from the command line, ``-o a.b=value``, are applied to
+the YAML before validation; ``value`` is read as YAML.
 """
 
 from __future__ import annotations
@@ -11,29 +16,156 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import logging
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import (BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, ValidationError, field_validator,
-                      model_validator)
+from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError, core_schema
 
 from ravla.device import Precision, check_name
 from ravla.errors import RavlaError
-from ravla.registry import PluginSpec, first_error, registry
+from ravla.registry import SINGULAR, PluginSpec, Registry, registry
+
+log = logging.getLogger(__name__)
+
+# Plugin sections, their groups and defaults (the embedded defaults: local zarr, CPU). None: the
+# group's only installed kind, else the section is required (the core names no plugin).
+PLUGIN_SECTIONS: dict[str, tuple[str, dict[str, Any] | None]] = {
+    "store": ("stores", {"kind": "zarr"}),
+    "embodiment": ("embodiments", None),
+    "source": ("sources", {"kind": "scripted"}),
+    "backbone": ("backbones", {"kind": "tiny"}),
+    "retriever": ("retrievers", {"kind": "action-aware"}),
+    "index": ("indexes", {"kind": "exact"}),
+}
 
 
-def _plugin_value(v: Any) -> PluginSpec:
-    if isinstance(v, PluginSpec):
-        return v
-    raise ValueError("expected a validated plugin section")  # dicts are resolved in _resolve_plugins
+def section_default(section: str) -> dict[str, Any]:
+    """A plugin section's default: its fixed kind, or the only installed kind of its group (none:
+    ``{}``, which the registry refuses naming the installed kinds)."""
+    group, default = PLUGIN_SECTIONS[section]
+    if default is not None:
+        return dict(default)
+    kinds = registry().kinds(group)
+    return {"kind": kinds[0]} if len(kinds) == 1 else {}
 
 
-Plugin = Annotated[PluginSpec, PlainValidator(_plugin_value), PlainSerializer(lambda p: p.dump())]
+# The section models of each group: (the registry they were built from, kind -> model), and the
+# plugin Options model each section model extends.
+_SECTION_MODELS: dict[str, tuple[Registry, dict[str, type[BaseModel]]]] = {}
+_OPTIONS_OF: dict[type[BaseModel], type[BaseModel]] = {}
+
+
+def section_models(group: str) -> dict[str, type[BaseModel]]:
+    """Per installed kind of ``group`` that loads, its ``Options`` model extended with ``kind:
+    Literal[<kind>]``: the members of the group's discriminated union."""
+    reg = registry()
+    cached = _SECTION_MODELS.get(group)
+    if cached is not None and cached[0] is reg:
+        return cached[1]
+    models: dict[str, type[BaseModel]] = {}
+    for info in reg.info(group):
+        if info.plugin is None:
+            continue  # failed to load: refused by name in _kind_problem
+        options: type[BaseModel] = info.plugin.Options
+        if "kind" in options.model_fields:
+            log.warning("%s kind '%s' (%s): its Options define 'kind', which names the kind in a spec; "
+                        "left out of the spec", group, info.kind, info.distribution)
+            continue
+        doc = (options.__doc__ or info.plugin.__doc__ or "").strip().split("\n\n")[0]
+        name = SINGULAR[group].title() + "".join(w[:1].upper() + w[1:] for w in re.split(r"[^A-Za-z0-9]+", info.kind))
+        while any(m.__name__ == name for m in models.values()):
+            name += "_"
+        namespace = {
+            "__module__": __name__, "__qualname__": name,
+            "__doc__": f"{SINGULAR[group]} '{info.kind}' ({info.distribution})" + (f": {doc}" if doc else ""),
+            "__annotations__": {"kind": Literal[info.kind]},  # type: ignore[valid-type]
+            "model_config": ConfigDict(json_schema_extra=_kind_first),
+        }
+        model = type(options)(name, (options,), namespace)
+        _OPTIONS_OF[model] = options
+        models[info.kind] = model
+    _SECTION_MODELS[group] = (reg, models)
+    return models
+
+
+def _kind_first(schema: dict[str, Any]) -> None:
+    props = schema.get("properties", {})
+    if "kind" in props:
+        schema["properties"] = {"kind": props["kind"], **{k: v for k, v in props.items() if k != "kind"}}
+
+
+def _kind_problem(group: str, value: Any) -> tuple[str, str] | None:
+    """Why ``value`` is not a section of an installed kind of ``group``: (the field, if any, and
+    the message), the same as ``Registry.options`` says it; None when its kind is there."""
+    reg = registry()
+    if not isinstance(value, dict):
+        return "", f"expected a mapping with 'kind', got {type(value).__name__}"
+    if "kind" not in value:
+        return "", f"missing 'kind'; installed: {', '.join(reg.kinds(group)) or 'none'}"
+    kind = value["kind"]
+    if not isinstance(kind, str):
+        return "kind", f"'kind' must be a string, got {kind!r}"
+    if kind in section_models(group):
+        return None
+    try:
+        reg.get(group, kind)
+    except RavlaError as exc:  # unknown, or failed to load
+        return "kind", str(exc).removeprefix(f"{exc.where}: ")
+    return "kind", f"{group} kind '{kind}' defines an option 'kind' and cannot be used in a spec"
+
+
+class PluginField:
+    """``Annotated[PluginSpec, PluginField(group)]``: a plugin section of ``group``, validated by the
+    discriminated union of ``section_models(group)`` (the JSON schema is that union's), held as a
+    ``PluginSpec`` of the plugin's own Options, dumped as ``{kind, ...options}``. An already
+    validated ``PluginSpec`` is taken as it is."""
+
+    def __init__(self, group: str) -> None:
+        self.group = group
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        choices = {kind: handler.generate_schema(model) for kind, model in section_models(self.group).items()}
+        inner = core_schema.tagged_union_schema(choices, discriminator="kind") if choices else core_schema.any_schema()
+        return core_schema.no_info_wrap_validator_function(
+            self._validate, inner,
+            serialization=core_schema.plain_serializer_function_ser_schema(lambda p: p.dump()))
+
+    def _validate(self, value: Any, handler: core_schema.ValidatorFunctionWrapHandler) -> PluginSpec[BaseModel]:
+        if isinstance(value, PluginSpec):
+            return value
+        problem = _kind_problem(self.group, value)
+        if problem is not None:
+            raise PydanticCustomError("plugin_kind", "{message}", {"message": problem[1], "field": problem[0]})
+        section = handler(value)
+        options = _OPTIONS_OF[type(section)]
+        return PluginSpec(section.kind, options.model_validate({k: v for k, v in section if k != "kind"}))
+
+
+Store = Annotated[PluginSpec, PluginField("stores")]
+Embodiment = Annotated[PluginSpec, PluginField("embodiments")]
+Source = Annotated[PluginSpec, PluginField("sources")]
+Backbone = Annotated[PluginSpec, PluginField("backbones")]
+Retriever = Annotated[PluginSpec, PluginField("retrievers")]
+Index = Annotated[PluginSpec, PluginField("indexes")]
+Grounding = Annotated[PluginSpec, PluginField("grounding")]
+
+
+def _default(section: str) -> Any:
+    """The field of a plugin section: its default is found when the spec is validated (the only
+    installed embodiment), and shown in the JSON schema where it is fixed."""
+    fixed = PLUGIN_SECTIONS[section][1]
+    return Field(default_factory=lambda: section_default(section),
+                 json_schema_extra={"default": fixed} if fixed is not None else None)
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, validate_default=True)
+    # defer_build: the plugin unions are built from the registry when the spec is first used, not
+    # when this module is imported (which would load every plugin)
+    model_config = ConfigDict(extra="forbid", validate_default=True, defer_build=True)
 
 
 class TasksSpec(Section):
@@ -81,9 +213,9 @@ SAMPLING_OPTIONS = ("velocity_scale",)
 
 class MethodSpec(Section):
     name: str
-    grounding: Plugin
+    grounding: Grounding
     adherence: AdherenceSpec | None = None  # the contextual adherence loss; None trains with L_rel only
-    retriever: Plugin | None = None  # overrides the spec's retriever for this method (table 1's rows)
+    retriever: Retriever | None = None  # overrides the spec's retriever for this method (table 1's rows)
     # None: the grounding's default — retrieved-mean for pairwise (RA-VLA), N(0, I) for every baseline
     prior: PriorSpec | None = None
     # Euler step scale at inference (appendix E footnote: "reducing the update magnitude"); 1.0 as the main tables
@@ -172,16 +304,16 @@ class Spec(Section):
     # autocast dtype of the forward passes (weights stay fp32); part of the training stages' hashes
     # when not fp32, since it changes what they learn
     precision: Precision = "fp32"
-    store: Plugin
-    embodiment: Plugin
+    store: Store = _default("store")
+    embodiment: Embodiment = _default("embodiment")
     tasks: TasksSpec = Field(default_factory=TasksSpec)
-    source: Plugin
+    source: Source = _default("source")
     collect: CollectSpec = Field(default_factory=CollectSpec)
     context: ContextSpec = Field(default_factory=ContextSpec)
     segments: SegmentsSpec = Field(default_factory=SegmentsSpec)
-    backbone: Plugin
-    retriever: Plugin
-    index: Plugin
+    backbone: Backbone = _default("backbone")
+    retriever: Retriever = _default("retriever")
+    index: Index = _default("index")
     methods: list[MethodSpec] = Field(default_factory=list)
     head: HeadSpec = Field(default_factory=HeadSpec)
     pretrain: TrainSpec = Field(default_factory=lambda: TrainSpec(steps=2000))
@@ -222,28 +354,6 @@ class Spec(Section):
             if m.name == name:
                 return m
         raise RavlaError(f"unknown method '{name}'; methods: {', '.join(m.name for m in self.methods)}")
-
-
-# Plugin sections, their groups and defaults (the embedded defaults: local zarr, CPU). None: the
-# group's only installed kind, else the section is required (the core names no plugin).
-PLUGIN_SECTIONS: dict[str, tuple[str, dict[str, Any] | None]] = {
-    "store": ("stores", {"kind": "zarr"}),
-    "embodiment": ("embodiments", None),
-    "source": ("sources", {"kind": "scripted"}),
-    "backbone": ("backbones", {"kind": "tiny"}),
-    "retriever": ("retrievers", {"kind": "action-aware"}),
-    "index": ("indexes", {"kind": "exact"}),
-}
-
-
-def section_default(section: str) -> dict[str, Any]:
-    """A plugin section's default: its fixed kind, or the only installed kind of its group (none:
-    ``{}``, which the registry refuses naming the installed kinds)."""
-    group, default = PLUGIN_SECTIONS[section]
-    if default is not None:
-        return dict(default)
-    kinds = registry().kinds(group)
-    return {"kind": kinds[0]} if len(kinds) == 1 else {}
 
 
 def _get(d: Any, path: list[str]) -> Any:
@@ -312,46 +422,74 @@ def _set(node: Any, keys: list[str], value: Any, override: str) -> None:
             raise RavlaError(f"'{'.'.join(keys[:i])}' is not a mapping", where=f"-o {override}")
 
 
-def _resolve_plugins(raw: dict[str, Any], where: str) -> dict[str, Any]:
+_built_for: Registry | None = None  # the registry the spec models' plugin unions were built from
+
+
+def _current_models() -> None:
+    """Build (or, after ``reset_registry()``, rebuild) the spec models from the current registry."""
+    global _built_for
     reg = registry()
-    out = dict(raw)
-    for section, (group, _) in PLUGIN_SECTIONS.items():
-        value = out[section] if section in out else section_default(section)
-        out[section] = reg.options(group, value, where=f"{where}{section}")
-    methods = out.get("methods")
-    if isinstance(methods, list):
-        resolved = []
-        for i, m in enumerate(methods):
-            if not isinstance(m, dict):
-                raise RavlaError(f"expected a mapping, got {type(m).__name__}", where=f"{where}methods[{i}]")
-            m = dict(m)
-            label = f"{where}methods[{i}]"
-            if "grounding" not in m:
-                raise RavlaError("missing 'grounding'", where=label)
-            m["grounding"] = reg.options("grounding", m["grounding"], where=f"{label}.grounding")
-            if m.get("retriever") is not None:
-                m["retriever"] = reg.options("retrievers", m["retriever"], where=f"{label}.retriever")
-            resolved.append(m)
-        out["methods"] = resolved
-    return out
+    if _built_for is not reg:
+        MethodSpec.model_rebuild(force=True)
+        Spec.model_rebuild(force=True)
+        _built_for = reg
+
+
+def _error(exc: ValidationError, raw: Any) -> tuple[str, str]:
+    """The path (``methods[1].grounding.k``) and one-line message of a validation's first error.
+    The discriminated unions put the kind in the location (``retriever.action-aware.hidden``); it
+    is left out, found as the ``kind`` of the data at that point."""
+    err = exc.errors()[0]
+    path, node, prev = "", raw, None
+    for part in err["loc"]:
+        if isinstance(part, int):
+            path += f"[{part}]"
+            node = node[part] if isinstance(node, list) and -len(node) <= part < len(node) else None
+        elif isinstance(node, dict) and part not in node and node.get("kind") == part:
+            pass  # the union's tag
+        elif node is None and prev in _PLUGIN_FIELDS and part in registry().kinds(_PLUGIN_FIELDS[prev]):
+            pass  # the tag of a section filled in by its default
+        else:
+            path += f".{part}" if path else str(part)
+            node = node.get(part) if isinstance(node, dict) else None
+        prev = part
+    ctx = err.get("ctx") or {}
+    if err["type"] == "plugin_kind" and ctx.get("field"):
+        path += f".{ctx['field']}" if path else ctx["field"]
+    msg = "extra field not permitted" if err["type"] == "extra_forbidden" else err["msg"]
+    return path, msg
+
+
+# field name -> group of every plugin-typed field (the spec's sections and a method's)
+_PLUGIN_FIELDS = {**{s: g for s, (g, _) in PLUGIN_SECTIONS.items()}, "grounding": "grounding"}
 
 
 def spec_from_dict(raw: Any, *, source: str = "spec") -> Spec:
     """Validate raw data (already overridden) into a Spec; errors name ``source`` and the field."""
     if not isinstance(raw, dict):
         raise RavlaError(f"a spec must be a mapping, got {type(raw).__name__}", where=source)
-    prefix = f"{source}: "
     unknown = set(raw) - set(Spec.model_fields)
     if unknown:
         raise RavlaError(
             f"unknown top-level key '{sorted(unknown)[0]}'; keys: {', '.join(Spec.model_fields)}", where=source
         )
-    resolved = _resolve_plugins(copy.deepcopy(raw), prefix)
+    _current_models()
+    raw = copy.deepcopy(raw)
     try:
-        return Spec.model_validate(resolved)
+        return Spec.model_validate(raw)
     except ValidationError as exc:
-        loc, msg = first_error(exc)
+        loc, msg = _error(exc, raw)
         raise RavlaError(msg, where=f"{source}: {loc}" if loc else source) from None
+
+
+def spec_json_schema() -> dict[str, Any]:
+    """The spec as a JSON schema (draft 2020-12) with every installed plugin's options, each plugin
+    section a ``oneOf`` discriminated on ``kind``: what ``ravla schema`` prints, for editors."""
+    _current_models()
+    schema = Spec.model_json_schema()
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": "ravla spec", "description": "An experiment: ravla validate SPEC, ravla compose SPEC "
+            "(docs/spec.md).", **{k: v for k, v in schema.items() if k not in ("title", "description")}}
 
 
 def load_spec(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Spec:

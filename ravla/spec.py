@@ -76,8 +76,9 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
             log.warning("%s kind '%s' (%s): its Options define 'kind', which names the kind in a spec; "
                         "left out of the spec", group, info.kind, info.distribution)
             continue
-        doc = (options.__doc__ or info.plugin.__doc__ or "").strip().split("\n\n")[0]
-        name = SINGULAR[group].title() + "".join(w[:1].upper() + w[1:] for w in re.split(r"[^A-Za-z0-9]+", info.kind))
+        doc = " ".join((options.__doc__ or info.plugin.__doc__ or "").strip().split("\n\n")[0].split())
+        words = re.split(r"[^A-Za-z0-9]+", info.kind)
+        name = SINGULAR[group].title() + "".join(w[:1].upper() + w[1:] for w in words)  # RetrieverActionAware
         while any(m.__name__ == name for m in models.values()):
             name += "_"
         namespace = {
@@ -146,13 +147,13 @@ class PluginField:
         return PluginSpec(section.kind, options.model_validate({k: v for k, v in section if k != "kind"}))
 
 
-Store = Annotated[PluginSpec, PluginField("stores")]
-Embodiment = Annotated[PluginSpec, PluginField("embodiments")]
-Source = Annotated[PluginSpec, PluginField("sources")]
-Backbone = Annotated[PluginSpec, PluginField("backbones")]
-Retriever = Annotated[PluginSpec, PluginField("retrievers")]
-Index = Annotated[PluginSpec, PluginField("indexes")]
-Grounding = Annotated[PluginSpec, PluginField("grounding")]
+Store = Annotated[PluginSpec[BaseModel], PluginField("stores")]
+Embodiment = Annotated[PluginSpec[BaseModel], PluginField("embodiments")]
+Source = Annotated[PluginSpec[BaseModel], PluginField("sources")]
+Backbone = Annotated[PluginSpec[BaseModel], PluginField("backbones")]
+Retriever = Annotated[PluginSpec[BaseModel], PluginField("retrievers")]
+Index = Annotated[PluginSpec[BaseModel], PluginField("indexes")]
+Grounding = Annotated[PluginSpec[BaseModel], PluginField("grounding")]
 
 
 def _default(section: str) -> Any:

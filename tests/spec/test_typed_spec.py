@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from ravla.errors import RavlaError
-from ravla.registry import SINGULAR, registry, reset_registry
+from ravla.registry import SINGULAR, registry
 from ravla.spec import PLUGIN_SECTIONS, Spec, load_spec, section_models, spec_from_dict
 
 ROOT = Path(__file__).parents[2]
@@ -69,19 +69,31 @@ def test_each_groups_union_has_every_installed_kind_with_kind_as_a_literal():
             assert model.model_json_schema()["properties"]["kind"]["const"] == kind
 
 
-def test_the_unions_are_rebuilt_from_a_new_registry(tmp_path):
-    before = section_models("retrievers")["visual"]
-    reset_registry()
-    try:
-        p = tmp_path / "s.yaml"
-        p.write_text("name: x\nembodiment: {kind: ur5e}\nretriever: {kind: visual, images_only: false}\n")
-        spec = load_spec(p)
-        assert section_models("retrievers")["visual"] is not before
-        assert spec.retriever.options.images_only is False
-        with pytest.raises(RavlaError, match=r"retriever.images_only: Input should be a valid boolean"):
-            load_spec(p, ["retriever.images_only=[1]"])
-    finally:
-        reset_registry()
+def test_the_unions_are_rebuilt_from_a_new_registry(tmp_path, monkeypatch):
+    import ravla.registry
+    from ravla.registry import Registry
+    from ravla.spec import spec_json_schema
+
+    def mapping(schema: dict) -> list[str]:
+        return sorted(schema["properties"]["retriever"]["discriminator"]["mapping"])
+
+    assert mapping(spec_json_schema()) == ["action-aware", "siglip2", "visual"]
+    fewer = Registry()
+    fewer._entry_points("retrievers")
+    del fewer._plugins["retrievers"]["visual"]  # as if its distribution were uninstalled
+    monkeypatch.setattr(ravla.registry, "_registry", fewer)
+    schema = spec_json_schema()
+    assert mapping(schema) == ["action-aware", "siglip2"]
+    method_retriever = schema["$defs"]["MethodSpec"]["properties"]["retriever"]["anyOf"][0]  # or null
+    assert sorted(method_retriever["discriminator"]["mapping"]) == ["action-aware", "siglip2"]
+    p = tmp_path / "s.yaml"
+    p.write_text("name: x\nembodiment: {kind: ur5e}\nretriever: {kind: visual}\n")
+    unknown = r"retriever.kind: unknown retriever 'visual'; installed: action-aware, siglip2$"
+    with pytest.raises(RavlaError, match=unknown):
+        load_spec(p)
+    assert load_spec(p, ["retriever.kind=action-aware"]).retriever.kind == "action-aware"
+    monkeypatch.undo()
+    assert load_spec(p).retriever.kind == "visual" and mapping(spec_json_schema())[-1] == "visual"
 
 
 def test_the_typed_model_itself_names_the_installed_kinds():

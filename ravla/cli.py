@@ -95,9 +95,13 @@ def schema() -> None:
     """Print the spec's JSON schema, with every installed plugin's options (for editors: docs/spec.md)."""
     import json
 
+    from ravla.registry import GROUPS, registry
     from ravla.spec import spec_json_schema
 
     typer.echo(json.dumps(spec_json_schema(), indent=2))
+    for info in (i for g in GROUPS for i in registry().info(g) if i.plugin is None):
+        err.print(f"plugin {info.group}/{info.kind} ({info.distribution}) failed to load, left out of the schema: "
+                  f"{info.error}", markup=False, highlight=False, soft_wrap=True)
 
 
 def _check_tasks(s: Any) -> None:

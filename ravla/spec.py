@@ -85,19 +85,12 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
             "__module__": __name__, "__qualname__": name,
             "__doc__": f"{SINGULAR[group]} '{info.kind}' ({info.distribution})" + (f": {doc}" if doc else ""),
             "__annotations__": {"kind": Literal[info.kind]},  # type: ignore[valid-type]
-            "model_config": ConfigDict(json_schema_extra=_kind_first),
         }
         model = type(options)(name, (options,), namespace)
         _OPTIONS_OF[model] = options
         models[info.kind] = model
     _SECTION_MODELS[group] = (reg, models)
     return models
-
-
-def _kind_first(schema: dict[str, Any]) -> None:
-    props = schema.get("properties", {})
-    if "kind" in props:
-        schema["properties"] = {"kind": props["kind"], **{k: v for k, v in props.items() if k != "kind"}}
 
 
 def _kind_problem(group: str, value: Any) -> tuple[str, str] | None:
@@ -489,6 +482,11 @@ def spec_json_schema() -> dict[str, Any]:
     section a ``oneOf`` discriminated on ``kind``: what ``ravla schema`` prints, for editors."""
     _current_models()
     schema = Spec.model_json_schema()
+    for group in SINGULAR:  # `kind` first in each plugin's options, as a spec writes it
+        for model in section_models(group).values():
+            d = schema["$defs"].get(model.__name__)
+            if d is not None and "kind" in d.get("properties", {}):
+                d["properties"] = {"kind": d["properties"].pop("kind"), **d["properties"]}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema",
             "title": "ravla spec", "description": "An experiment: ravla validate SPEC, ravla compose SPEC "
             "(docs/spec.md).", **{k: v for k, v in schema.items() if k not in ("title", "description")}}

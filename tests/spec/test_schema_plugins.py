@@ -31,6 +31,14 @@ class Dropout:
 
     def __init__(self, options, **context):
         self.options = options
+
+
+class Kinded:
+    class Options(Options):
+        kind: str = "mine"  # names the kind in a spec: cannot be an option too
+
+    def __init__(self, options, **context):
+        self.options = options
 '''
 
 
@@ -41,7 +49,8 @@ def install(site: Path) -> None:
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: ravla-schema-demo\nVersion: 0.1\n")
     (info / "entry_points.txt").write_text("[ravla.grounding]\ndropout = schema_demo:Dropout\n\n"
-                                           "[ravla.indexes]\nbroken = schema_demo_broken:Broken\n")
+                                           "[ravla.indexes]\nbroken = schema_demo_broken:Broken\n\n"
+                                           "[ravla.sources]\nkinded = schema_demo:Kinded\n")
 
 
 def test_an_installed_kind_is_in_the_schema_and_a_broken_one_is_named(tmp_path):
@@ -59,6 +68,8 @@ def test_an_installed_kind_is_in_the_schema_and_a_broken_one_is_named(tmp_path):
                                              "type": "number"}
     assert "broken" not in schema["properties"]["index"]["discriminator"]["mapping"]
     assert "indexes/broken (ravla-schema-demo) failed to load" in r.stderr and "not_a_real_module_xyz" in r.stderr
+    assert "kinded" not in schema["properties"]["source"]["discriminator"]["mapping"]
+    assert "sources kind 'kinded' (ravla-schema-demo): its Options define 'kind'" in r.stderr
     validator = jsonschema.Draft202012Validator(schema)
     spec = {"name": "x", "methods": [{"name": "d", "grounding": {"kind": "dropout", "rate": 0.5}}]}
     assert list(validator.iter_errors(spec)) == []
@@ -71,7 +82,11 @@ def test_an_installed_kind_is_in_the_schema_and_a_broken_one_is_named(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True,
                        env=env, timeout=300)
     assert r.returncode == 2 and "index.kind: indexes kind 'broken' from ravla-schema-demo failed to load" in r.stderr
-    p.write_text(p.read_text().replace("index: {kind: broken}\n", ""))
+    p.write_text(p.read_text().replace("index: {kind: broken}", "source: {kind: kinded}"))
+    r = subprocess.run([sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 2 and "source.kind: sources kind 'kinded' defines an option 'kind'" in r.stderr
+    p.write_text(p.read_text().replace("source: {kind: kinded}\n", ""))
     r = subprocess.run([sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True,
                        env=env, timeout=300)
     assert r.returncode == 0, r.stderr

@@ -16,7 +16,7 @@ import inspect
 import logging
 from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
@@ -127,7 +127,7 @@ class Registry:
             )
         return plugin
 
-    def options(self, group: str, section: dict[str, Any], *, where: str) -> "PluginSpec":
+    def options(self, group: str, section: dict[str, Any], *, where: str) -> "PluginSpec[BaseModel]":
         """Validate a ``{kind, ...options}`` section against its plugin's options model."""
         if not isinstance(section, dict):
             raise RavlaError(f"expected a mapping with 'kind', got {type(section).__name__}", where=where)
@@ -145,7 +145,7 @@ class Registry:
             raise RavlaError(msg, where=f"{where}.{loc}" if loc else where) from None
         return PluginSpec(kind=kind, options=opts)
 
-    def build(self, group: str, spec: "PluginSpec", **context: Any) -> Any:
+    def build(self, group: str, spec: "PluginSpec[BaseModel]", **context: Any) -> Any:
         plugin = self.get(group, spec.kind)
         obj = plugin(spec.options, **context)
         if not inspect.isclass(plugin):  # a factory: what it built is checked instead
@@ -169,12 +169,16 @@ class Registry:
         self._entry_points(group).pop(kind, None)
 
 
+O = TypeVar("O", bound=BaseModel)
+
+
 @dataclass(frozen=True)
-class PluginSpec:
-    """A validated ``{kind, ...options}`` section."""
+class PluginSpec(Generic[O]):
+    """A validated ``{kind, ...options}`` section: ``options`` is an instance of the kind's own
+    ``Options`` model (``PluginSpec[ZarrStore.Options]``)."""
 
     kind: str
-    options: BaseModel
+    options: O
 
     def dump(self) -> dict[str, Any]:
         return {"kind": self.kind, **self.options.model_dump(mode="json")}

@@ -61,6 +61,7 @@ class Registry:
     """The installed plugins of every group, loaded lazily on first use."""
 
     _plugins: dict[str, dict[str, PluginInfo]] = field(default_factory=dict)
+    generation: int = 0  # bumped by add / remove: what was built from the kinds (the spec's unions) is stale
 
     def _entry_points(self, group: str) -> dict[str, PluginInfo]:
         if group not in GROUPS:
@@ -162,11 +163,13 @@ class Registry:
         problem = plugin_problem(group, plugin)
         info.plugin, info.error, info.mismatch = (None, problem, True) if problem else (plugin, None, False)
         self._entry_points(group)[kind] = info
+        self.generation += 1
         return info
 
     def remove(self, group: str, kind: str) -> None:
         """Forget a kind added with :meth:`add` (or an installed one, until ``reset_registry``)."""
         self._entry_points(group).pop(kind, None)
+        self.generation += 1
 
 
 O = TypeVar("O", bound=BaseModel)

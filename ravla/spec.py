@@ -56,7 +56,7 @@ def section_default(section: str) -> dict[str, Any]:
 
 # The section models of each group: (the registry they were built from, kind -> model), and the
 # plugin Options model each section model extends.
-_SECTION_MODELS: dict[str, tuple[Registry, dict[str, type[BaseModel]]]] = {}
+_SECTION_MODELS: dict[str, tuple[Registry, int, dict[str, type[BaseModel]]]] = {}
 _OPTIONS_OF: dict[type[BaseModel], type[BaseModel]] = {}
 
 
@@ -65,8 +65,8 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
     Literal[<kind>]``: the members of the group's discriminated union."""
     reg = registry()
     cached = _SECTION_MODELS.get(group)
-    if cached is not None and cached[0] is reg:
-        return cached[1]
+    if cached is not None and cached[0] is reg and cached[1] == reg.generation:
+        return cached[2]
     models: dict[str, type[BaseModel]] = {}
     for info in reg.info(group):
         if info.plugin is None:
@@ -89,7 +89,7 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
         model = type(options)(name, (options,), namespace)
         _OPTIONS_OF[model] = options
         models[info.kind] = model
-    _SECTION_MODELS[group] = (reg, models)
+    _SECTION_MODELS[group] = (reg, reg.generation, models)
     return models
 
 

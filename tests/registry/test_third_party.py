@@ -82,7 +82,7 @@ def site(tmp_path_factory) -> Path:
 
 
 def run(site: Path, *args: str, code: str | None = None) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(site)}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p)}
     cmd = [sys.executable, "-c", code] if code else [sys.executable, "-m", "ravla.cli", *args]
     return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
 

@@ -37,7 +37,7 @@ def test_the_spec_takes_device_and_precision_and_refuses_a_misspelt_device(tmp_p
     from ravla.spec import load_spec
 
     p = tmp_path / "s.yaml"
-    p.write_text("name: s\n")
+    p.write_text("name: s\nembodiment: {kind: ur5e}\n")
     s = load_spec(p)
     assert (s.device, s.precision) == ("auto", "fp32")
     s = load_spec(p, ["device=cpu", "precision=bf16"])
@@ -53,7 +53,7 @@ def test_fp32_leaves_every_stage_hash_as_it_was_and_bf16_changes_the_training_st
     from ravla.spec import load_spec
 
     p = tmp_path / "s.yaml"
-    p.write_text("name: s\n")
+    p.write_text("name: s\nembodiment: {kind: ur5e}\n")
     base, cpu, bf16 = load_spec(p), load_spec(p, ["device=cpu"]), load_spec(p, ["precision=bf16"])
     for st in STAGES:
         assert _stage_hash(base, st, {}) == _stage_hash(cpu, st, {})  # device: the same model's numbers
@@ -108,7 +108,7 @@ def test_serve_and_run_take_device_and_precision_as_overrides(tmp_path):
     from ravla.spec import load_spec
 
     p = tmp_path / "s.yaml"
-    p.write_text("name: s\ndevice: cuda\n")
+    p.write_text("name: s\nembodiment: {kind: ur5e}\ndevice: cuda\n")
     assert _device_of(load_spec(p, ["device=cpu"]), ["device=cpu"]) == {"device": "cpu", "precision": "fp32"}
     # a store directory has no spec: only these two overrides mean anything there
     assert _device_of(None, ["device=cpu", "precision=bf16"]) == {"device": "cpu", "precision": "bf16"}

@@ -92,7 +92,7 @@ def test_checkpoint_every_is_in_no_stage_hash_and_must_be_positive(tmp_path):
     from ravla.spec import load_spec
 
     p = tmp_path / "spec.yaml"
-    p.write_text("name: r\ntasks: {train: [stack-box], held_out: [close-drawer]}\n"
+    p.write_text("name: r\nembodiment: {kind: ur5e}\ntasks: {train: [stack-box], held_out: [close-drawer]}\n"
                  "pretrain: {steps: 10}\nfit_retriever: {steps: 10}\nfit_policy: {steps: 10}\n")
     plain = load_spec(p)
     every = load_spec(p, ["pretrain.checkpoint_every=50", "fit_policy.checkpoint_every=5",

@@ -422,7 +422,7 @@ def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_eve
     store = f"{bucket[5:]}/runs/quickstart"
     for stage in ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report"):
         assert fs.exists(f"{store}/{stage}/manifest.json"), stage
-    assert fs.exists(f"{store}/fit-policy/ra-vla.pt") and fs.exists(f"{store}/report/report.md")
+    assert fs.exists(f"{store}/fit-policy/ra-vla.safetensors") and fs.exists(f"{store}/report/report.md")
     v = ravla("buffer", "verify", f"{bucket}/runs/quickstart")
     assert v.returncode == 0 and v.stdout.startswith("ok: "), v.stderr
     again = compose("machine-b")

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 from ravla.backbones.base import TokenBatch
 from ravla.errors import RavlaError
 from ravla.registry import Options as _Options
+from ravla.retrievers.alignment import info_nce
 from ravla.retrievers.base import Retriever, masked_mean
 
 
@@ -49,3 +50,7 @@ class ActionAwareRetriever(Retriever):
                              where="retriever.max_tokens")
         h = self.encoder(self.proj(x) + self.pos[:, : x.shape[1]], src_key_padding_mask=~tokens.mask)
         return F.normalize(masked_mean(self.norm(h), tokens.mask), dim=-1)
+
+    def alignment_loss(self, za: Tensor, zb: Tensor) -> Tensor:
+        """InfoNCE at the options' temperature ``tau`` (0.01, appendix E)."""
+        return info_nce(za, zb, self.options.tau)

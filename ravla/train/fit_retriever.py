@@ -2,8 +2,8 @@
 
 1. Behavioural pairs: for each train task, pairs of its demonstrations are aligned by DTW on their
    action sequences (``ravla.data.dtw.aligned_pairs``); aligned segments are positives.
-2. A trainable retriever (``action-aware``) is trained with InfoNCE (τ from its options) on batches
-   of positive pairs, every other segment of the batch a negative. Others (``visual``, ``siglip2``)
+2. A trainable retriever (``action-aware``) is trained with its own ``alignment_loss`` (InfoNCE, τ
+   from its options) on batches of positive pairs, every other segment of the batch a negative. Others (``visual``, ``siglip2``)
    are used as they are.
 3. Keys z' for every segment of the train and context splits; the context buffers are written with
    ``store.write_buffer``: ``train`` and ``context`` for the spec's retriever, ``train@<id>`` and
@@ -38,7 +38,7 @@ from ravla.distributed import Shard
 from ravla.errors import RavlaError
 from ravla.policy import checkpoint
 from ravla.registry import PluginSpec, registry
-from ravla.retrievers.alignment import alignment_accuracy, info_nce
+from ravla.retrievers.alignment import alignment_accuracy
 from ravla.spec import MethodSpec, Spec
 from ravla.store.base import BufferData
 from ravla.train.encode import load_split
@@ -181,12 +181,11 @@ def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarra
 def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.ndarray, spec: Any, *, seed: int,
         progress: Any = None, device: torch.device | None = None, precision: str = "fp32", metrics: Any = None,
         resume: Any = None) -> dict[str, Any]:
-    """Train a retriever with InfoNCE on positive pairs (P, 2) of rows of ``split`` (``metrics``,
+    """Train a retriever with its ``alignment_loss`` (InfoNCE) on positive pairs (P, 2) of rows of ``split`` (``metrics``,
     ``resume``: as :func:`ravla.train.loop.train` takes them).
 
     Under torchrun each process embeds its share of the batch's pairs and InfoNCE sees every
     process's embeddings (``Shard.gather``), so the negatives are the whole batch's, as in one process."""
-    tau = float(getattr(retriever.options, "tau", 0.01))
     cameras = getattr(retriever, "cameras", [])
     dev = device or torch.device("cpu")
     retriever.to(dev).train()
@@ -205,7 +204,7 @@ def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.n
         rows = np.concatenate([p[:, 0], p[:, 1]])
         imgs = images_of(episodes, split, rows, cameras) if retriever.needs_images else None
         z = retriever.embed(to_device(tokens_of(split, rows), dev), to_device(imgs, dev))
-        return {"loss": info_nce(mine.gather(z[: len(p)]), mine.gather(z[len(p):]), tau)}
+        return {"loss": retriever.alignment_loss(mine.gather(z[: len(p)]), mine.gather(z[len(p):]))}
 
     summary = train(Step(step, retriever=retriever), spec, len(pairs), seed=seed, progress=progress,
                     desc="fit-retriever", device=dev, precision=precision, metrics=metrics, resume=resume)

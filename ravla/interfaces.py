@@ -44,6 +44,7 @@ INTERFACES: dict[str, Interface] = {
     "retrievers": Interface("ravla.retrievers.base:Retriever", subclass=True),
     "indexes": Interface("ravla.index.base:Index", subclass=True),
     "grounding": Interface("ravla.grounding.base:Grounding", subclass=True),
+    "heads": Interface("ravla.policy.head_base:ActionHead", subclass=True),
 }
 
 

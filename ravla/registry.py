@@ -1,6 +1,6 @@
 """Plugin kinds, discovered through entry points.
 
-Every variable part of ravla is a *kind* in one of seven entry-point groups. A plugin is a class
+Every variable part of ravla is a *kind* in one of eight entry-point groups. A plugin is a class
 (or factory) with an ``Options`` attribute, a pydantic model with ``extra="forbid"``; it is built as
 ``plugin(options, **context)``. Built-ins are declared in ravla's own ``pyproject.toml`` exactly as
 a third-party package declares its own, so both take the same path.
@@ -33,10 +33,12 @@ GROUPS: dict[str, str] = {
     "retrievers": "ravla.retrievers",
     "indexes": "ravla.indexes",
     "grounding": "ravla.grounding",
+    "heads": "ravla.heads",
 }
 
 SINGULAR = {"stores": "store", "sources": "source", "embodiments": "embodiment", "backbones": "backbone",
-            "retrievers": "retriever", "indexes": "index", "grounding": "grounding"}
+            "retrievers": "retriever", "indexes": "index", "grounding": "grounding",
+            "heads": "head"}
 
 
 class Options(BaseModel):

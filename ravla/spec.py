@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import (BaseModel, ConfigDict, Field, GetCoreSchemaHandler, ValidationError, field_validator,
-                      model_validator)
+from pydantic import (BaseModel, ConfigDict, Field, GetCoreSchemaHandler, SerializerFunctionWrapHandler,
+                      ValidationError, field_validator, model_serializer, model_validator)
 from pydantic_core import PydanticCustomError, core_schema
 
 from ravla.device import Precision, check_name
@@ -147,6 +147,7 @@ Backbone = Annotated[PluginSpec[BaseModel], PluginField("backbones")]
 Retriever = Annotated[PluginSpec[BaseModel], PluginField("retrievers")]
 Index = Annotated[PluginSpec[BaseModel], PluginField("indexes")]
 Grounding = Annotated[PluginSpec[BaseModel], PluginField("grounding")]
+Head = Annotated[PluginSpec[BaseModel], PluginField("heads")]
 
 
 def _default(section: str) -> Any:
@@ -202,6 +203,8 @@ class PriorSpec(Section):
     noise: float = Field(0.0, ge=0)
 
 
+BUILTIN_HEAD = "dit"  # the kind of ravla.heads the top-level `head` section configures (ravla.policy.head)
+
 # sampling-only options of a method: changing them re-evaluates it but does not re-fit it
 SAMPLING_OPTIONS = ("velocity_scale",)
 
@@ -215,13 +218,23 @@ class MethodSpec(Section):
     prior: PriorSpec | None = None
     # Euler step scale at inference (appendix E footnote: "reducing the update magnitude"); 1.0 as the main tables
     velocity_scale: float = Field(1.0, gt=0)
+    # the method's action head, a kind of ravla.heads; None (the default, left out of the resolved
+    # spec): the built-in DiT of the spec's top-level `head` section, started from the pretrained head
+    head: Head | None = None
 
     @model_validator(mode="after")
     def _default_prior(self) -> "MethodSpec":
-        if self.prior is None:
-            cls = registry().get("grounding", self.grounding.kind)
-            self.prior = PriorSpec(kind=getattr(cls, "default_prior", "gaussian"))
+        if self.prior is None:  # the grounding scheme's default (Grounding.prior_spec)
+            self.prior = registry().get("grounding", self.grounding.kind).prior_spec()
         return self
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # a method without a head of its own dumps as before heads were a group (same hashes)
+        d = handler(self)
+        if d.get("head", 0) is None:
+            d.pop("head")
+        return d
 
     def fit_dump(self) -> dict[str, Any]:
         """What the method's head is trained from: everything but its name and the sampling options."""
@@ -346,6 +359,13 @@ class Spec(Section):
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(f"methods: duplicate name(s) {', '.join(sorted(dup))}")
+        for m in self.methods:
+            if m.head is not None and m.head.kind == BUILTIN_HEAD and m.head.options == self.head:
+                m.head = None  # the spec's own head, spelled out: the same method as without it
+            horizon = getattr(m.head.options, "horizon", self.head.horizon) if m.head is not None else self.head.horizon
+            if horizon != self.segments.horizon:
+                raise ValueError(f"methods.{m.name}.head.horizon ({horizon}) must equal segments.horizon "
+                                 f"({self.segments.horizon})")
         both = set(self.tasks.train) & set(self.tasks.held_out)
         if both:
             raise ValueError(f"tasks: {', '.join(sorted(both))} both in train and held_out")

@@ -7,9 +7,16 @@ A grounding scheme decides
   reach the **head** only, each encoded into memory tokens (its features H', state s' and action
   chunk A'; see ``ravla.policy.head``) that the scheme hands to the DiT's cross-attention layers
   (``layer_memories``: pairwise grounding, RA-VLA);
-* the default A^(0) of a method using it (``default_prior``; the method's ``prior`` overrides it);
-* whether the head's output is blended with the nearest segment's chunk (``output`` / ``target``:
-  RICL), or replaced by it (``replay``).
+* what the backbone reads (``backbone_input``: the observation's tokens, followed by the retrieved
+  segments' through the method's prompt encoder when the scheme ``conditions_backbone``);
+* how A^(0) is drawn (``initial``, from the head's ε and the method's ``prior``; ``default_prior``
+  where the method names none: ``ravla.grounding.prior``);
+* whether the head's output is blended with the nearest segment's chunk (``interpolation``, from
+  which ``weight``, ``output`` — the executed chunk — and ``target`` — what the head is trained to
+  produce — follow: RICL), or replaced by it (``replay``).
+
+The head and the stages call these hooks and nothing scheme-specific: a scheme's behaviour is its
+own module's.
 
 Padded or missing segments arrive with their mask False and stay masked inside attention.
 
@@ -26,7 +33,9 @@ import torch
 from pydantic import Field
 from torch import Tensor
 
+from ravla.grounding import prior as _prior
 from ravla.registry import Options as _Options
+from ravla.spec import PriorSpec
 
 
 @dataclass
@@ -91,6 +100,31 @@ class Grounding(ABC):
     def conditions_backbone(self) -> bool:
         """True: the retrieved segments are part of the backbone's input sequence (appendix D)."""
         return False
+
+    # -- what the backbone reads ---------------------------------------------------------------
+
+    def backbone_input(self, query: Any, ctx: Any, prompt: Any = None) -> Any:
+        """The TokenBatch the backbone fuses into H_t: the observation's tokens ``query`` (B, N, E),
+        followed by the retrieved segments' — ``prompt(query, ctx)``, the method's prompt encoder
+        (``ravla.policy.prompt``) — when the scheme conditions the backbone and there is context."""
+        if not self.conditions_backbone or prompt is None or ctx is None:
+            return query
+        return prompt(query, ctx)
+
+    # -- A^(0) ----------------------------------------------------------------------------------
+
+    @classmethod
+    def prior_spec(cls, prior: PriorSpec | None = None) -> PriorSpec:
+        """The method's prior, or this scheme's default: ``default_prior`` without noise."""
+        return prior or PriorSpec(kind=cls.default_prior)
+
+    def initial(self, eps: Tensor, ctx: Any, prior: PriorSpec | None = None, *, train: bool) -> Tensor:
+        """A^(0) (B, h, A) from the head's draw ε ~ N(0, I) (B, h, A), the context and the method's
+        prior: ε for ``gaussian`` (or without context), the retrieved segments' mean chunk for
+        ``retrieved-mean`` (+ noise·ε in training; ``ravla.grounding.prior``)."""
+        return _prior.initial(eps, ctx, self.prior_spec(prior), train=train, uses_context=self.uses_context)
+
+    # -- blending the nearest segment's chunk ---------------------------------------------------
 
     def interpolation(self, distance: Tensor) -> Tensor | None:
         """distance (B,) to the nearest retrieved segment → weight w (B,) of its chunk, or None."""

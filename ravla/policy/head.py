@@ -1,4 +1,5 @@
-"""The action head g_ψ (sec. 2.2, 3.1; GR00T N1.5's flow-matching head).
+"""The action head g_ψ (sec. 2.2, 3.1; GR00T N1.5's flow-matching head): the built-in kind ``dit``
+of ``ravla.heads`` (``ravla.policy.head_base``), options the spec's ``head`` section.
 
 Tokens of the DiT's own sequence: one state token (state encoder) and h action tokens (action
 encoder on the noisy chunk A^(k), plus positions). Memory of its cross-attention layers: the
@@ -10,13 +11,17 @@ segments) is masked.
 
 Flow time embedding → AdaLN of every block. Output: the velocity F̂ (B, h, A). Inference: Euler
 from A^(0) in ``denoising_steps`` steps, each step scaled by the method's ``velocity_scale``
-(1.0; appendix E's footnote); A^(0) is the method's ``prior``: the retrieved segments' mean chunk
-(``retrieved-mean``, sec. 3.3 remark; RA-VLA's default) when context exists, else N(0, I).
+(1.0; appendix E's footnote). The head draws ε ~ N(0, I); the grounding scheme makes A^(0) of it
+and the method's ``prior`` (``Grounding.initial``: the retrieved segments' mean chunk for
+``retrieved-mean``, sec. 3.3 remark, RA-VLA's default; ε for ``gaussian``), and turns the head's
+chunk into the executed one (``Grounding.output``; RICL's blend) and the demonstration into the
+head's training target (``Grounding.target``).
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -26,7 +31,8 @@ from ravla.distributed import Shard
 from ravla.grounding.base import Grounding, Memory, SegmentMemory
 from ravla.policy.context import Context
 from ravla.policy.dit import KV, DiT
-from ravla.spec import HeadSpec, PriorSpec
+from ravla.policy import head_base
+from ravla.spec import AdherenceSpec, HeadSpec, PriorSpec
 
 
 def timestep_embedding(k: Tensor, dim: int) -> Tensor:
@@ -37,10 +43,16 @@ def timestep_embedding(k: Tensor, dim: int) -> Tensor:
     return torch.cat([torch.cos(a), torch.sin(a)], dim=-1)
 
 
-class ActionHead(nn.Module):
-    def __init__(self, spec: HeadSpec, *, feature_dim: int, state_dim: int, action_dim: int):
+class DiTHead(head_base.ActionHead):
+    """GR00T N1.5's flow-matching DiT head (the spec's ``head`` section)."""
+
+    Options = HeadSpec
+
+    def __init__(self, spec: HeadSpec | None = None, *, feature_dim: int, state_dim: int, action_dim: int,
+                 **_: object):
         super().__init__()
-        self.spec = spec
+        spec = self.spec = self.options = spec or HeadSpec()
+        self.default_steps = spec.denoising_steps
         C, h = spec.hidden, spec.horizon
         self.horizon, self.action_dim, self.state_dim, self.feature_dim = h, action_dim, state_dim, feature_dim
         self.obs_proj = nn.Sequential(nn.LayerNorm(feature_dim), nn.Linear(feature_dim, C))
@@ -95,38 +107,24 @@ class ActionHead(nn.Module):
         """One velocity prediction (training): (B, h, A)."""
         return self.velocity(x, k, state, self.memory_cache(features, mask, ctx, grounding))
 
-    def prior_mean(self, ctx: Context | None) -> Tensor | None:
-        """Mean chunk of the retrieved segments (B, h, A); None without context.
-
-        Per step over the segments whose step is real: a missing segment and the padding past a
-        segment's episode end stay out of the mean; a step that no segment has keeps the first
-        valid segment's padding (its last action held).
-        """
-        if ctx is None or ctx.k == 0:
-            return None
-        w = (ctx.chunk_mask & ctx.valid[..., None]).float()[..., None]  # (B, K, h, 1)
-        n = w.sum(1)  # (B, h, 1)
-        mean = (ctx.chunks * w).sum(1) / n.clamp_min(1.0)
-        first = ctx.valid.float().argmax(1)  # (B,) first valid segment
-        held = ctx.chunks[torch.arange(ctx.chunks.shape[0]), first]  # (B, h, A)
-        return torch.where(n > 0, mean, held)
-
     def initial(self, batch: int, ctx: Context | None, grounding: Grounding, prior: PriorSpec | None = None, *,
                 train: bool, generator: torch.Generator | None = None, rows: Shard | None = None) -> Tensor:
-        """A^(0) (B, h, A): retrieved mean (+ prior.noise·ε in training) or ε ~ N(0, I).
-
-        prior None: the grounding's default (retrieved-mean for pairwise, N(0, I) otherwise).
-        ε is drawn on the CPU generator (the same numbers on every device); with ``rows``, as this
-        process's rows of the global batch's draw (torchrun)."""
-        prior = prior or PriorSpec(kind=grounding.default_prior)
+        """A^(0) (B, h, A): ``grounding.initial`` of ε ~ N(0, I) and the method's prior (None: the
+        grounding's default). ε is drawn on the CPU generator (the same numbers on every device),
+        whatever the prior; with ``rows``, as this process's rows of the global batch's draw (torchrun)."""
         shape = (rows.total if rows is not None else batch, self.horizon, self.action_dim)
         eps = torch.randn(shape, generator=generator)
         eps = (rows.take(eps) if rows is not None else eps).to(self.action_pos.device)
-        use_mean = prior.kind == "retrieved-mean" and grounding.uses_context
-        mean = self.prior_mean(ctx) if use_mean else None
-        if mean is None:
-            return eps
-        return mean + prior.noise * eps if (train and prior.noise > 0) else mean.clone()
+        return grounding.initial(eps, ctx, prior, train=train)
+
+    def loss(self, grounding: Grounding, batch: Any, ctx: Context | None, rand_ctx: Context | None = None,
+             adherence: AdherenceSpec | None = None, *, generator: torch.Generator | None = None,
+             prior: PriorSpec | None = None, shard: Shard | None = None) -> dict[str, Tensor]:
+        """The flow-matching losses of ``ravla.policy.losses.head_loss`` (L_rel, + λ·L_adhere)."""
+        from ravla.policy.losses import head_loss
+
+        return head_loss(self, grounding, batch, ctx, rand_ctx, adherence, generator=generator, prior=prior,
+                         shard=shard)
 
     @torch.no_grad()
     def sample(self, features: Tensor, mask: Tensor | None, state: Tensor, ctx: Context | None,
@@ -148,14 +146,9 @@ class ActionHead(nn.Module):
             x = x + dk * velocity_scale * self.velocity(x, k, state, cache)
             if trajectory is not None:
                 trajectory.append(x.clone())
-        return blend(x, ctx, grounding)
+        return grounding.output(x, ctx)  # the executed chunk (RICL: w·A'_1 + (1 − w)·π)
 
 
-def blend(pi: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
-    """The executed chunk: RICL's A = w·A'_1 + (1 − w)·π; identity for other schemes."""
-    return grounding.output(pi, ctx)
-
-
-def unblend_target(actions: Tensor, ctx: Context | None, grounding: Grounding) -> Tensor:
-    """The chunk π must produce so that ``blend`` gives ``actions``: (A − w·A'_1) / (1 − w)."""
-    return grounding.target(actions, ctx)
+# the built-in head's name before heads became a plugin group (ravla.policy.head_base.ActionHead is
+# the group's base class): the stages and the latency bench build it by this name
+ActionHead = DiTHead  # type: ignore[misc]

@@ -13,12 +13,12 @@ from ravla.data.normalize import check_stats
 from ravla.errors import RavlaError
 from ravla.policy import checkpoint
 from ravla.policy.context import ContextTable
-from ravla.policy.head import ActionHead
+from ravla.policy.head_base import build_head
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.policy.policy import Policy
 from ravla.registry import registry
 from ravla.policy.prompt import PromptEncoder
-from ravla.spec import HeadSpec, MethodSpec
+from ravla.spec import MethodSpec
 from ravla.store import artifacts
 from ravla.store.base import BufferData, Store
 from ravla.train.fit_retriever import buffer_name
@@ -138,8 +138,9 @@ def assemble(parts: Parts, method: str, *, tasks: list[str] | None = None, index
     rid = ckpt["retriever_id"]
     retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
     dims = ckpt["dims"]
-    head = ActionHead(HeadSpec.model_validate(ckpt["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
-                      action_dim=dims["action"])
+    # a checkpoint from before heads were a group names no kind: the built-in DiT
+    head = build_head(ckpt.get("head_kind", "dit"), ckpt["head"], feature_dim=dims["feature"], state_dim=dims["state"],
+                      action_dim=dims["action"], where=f"{method}.head")
     head.load_state_dict(ckpt["state"])
     head.to(dev).eval()
     retriever.to(dev)
@@ -187,7 +188,7 @@ def assemble(parts: Parts, method: str, *, tasks: list[str] | None = None, index
         "method": method, "grounding": ckpt["grounding"], "k": grounding.k if grounding.uses_context else 0,
         "retriever": rid, "buffer": name, "buffer_segments": int(len(rows)) if rows is not None else 0,
         "horizon": head.horizon, "stride": int((table_attrs.get("segments") or {}).get("stride", 4)),
-        "denoising_steps": steps or head.spec.denoising_steps, "prior": mspec.prior.model_dump(),
+        "denoising_steps": steps or head.default_steps, "prior": mspec.prior.model_dump(),
         "velocity_scale": mspec.velocity_scale, "grounding_state": grounding.state(),
         "action_dim": head.action_dim, "state_dim": head.state_dim, **emb,
         "normalization": ckpt["normalization"], "spec_hash": ckpt["spec_hash"],
@@ -204,6 +205,7 @@ def _method_spec(ckpt: dict[str, Any], method: str) -> MethodSpec:
     raw["grounding"] = registry().options("grounding", ckpt["grounding"], where=f"{method}.grounding")
     raw.pop("retriever", None)  # not needed here, and a plugin section to resolve
     raw.pop("adherence", None)
+    raw.pop("head", None)  # built from the checkpoint's head_kind and head
     try:
         return MethodSpec.model_validate(raw)
     except Exception as exc:  # a checkpoint from before prior became a method option

@@ -15,6 +15,7 @@ the executed chunk's flow, (1 − w)·(F̂ − F): logged only, not optimised.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -23,8 +24,10 @@ from ravla.distributed import Shard
 from ravla.grounding.base import Grounding
 from ravla.policy.context import Context
 from ravla.policy.flow import interpolate, sample_time
-from ravla.policy.head import ActionHead, unblend_target
 from ravla.spec import AdherenceSpec, PriorSpec
+
+if TYPE_CHECKING:
+    from ravla.policy.head import DiTHead
 
 
 def flow_mse(pred: Tensor, target: Tensor, mask: Tensor, shard: Shard | None = None) -> Tensor:
@@ -56,7 +59,7 @@ class Batch:
     mask_irrel: Tensor | None = None  # (B, T') bool
 
 
-def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context | None,
+def head_loss(head: "DiTHead", grounding: Grounding, batch: Batch, ctx: Context | None,
               rand_ctx: Context | None = None, adherence: AdherenceSpec | None = None,
               generator: torch.Generator | None = None, prior: PriorSpec | None = None,
               shard: Shard | None = None) -> dict[str, Tensor]:
@@ -65,7 +68,7 @@ def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context
     ``shard``: the batch is this process's rows of a global batch (torchrun); random draws and
     the losses are then those of the global batch (``ravla.distributed``)."""
     B = batch.actions.shape[0]
-    target = unblend_target(batch.actions, ctx, grounding)
+    target = grounding.target(batch.actions, ctx)  # RICL: (A − w·A'_1) / (1 − w); A for the others
     rows = {"rows": shard} if shard is not None and shard.world > 1 else {}  # a head of one process need not take it
     a0 = head.initial(B, ctx, grounding, prior, train=True, generator=generator, **rows)
     k = sample_time(B, head.spec.beta_alpha, head.spec.beta_beta, generator, **rows).to(target.device)

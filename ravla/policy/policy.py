@@ -37,9 +37,9 @@ from ravla.device import to as to_device
 from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
 from ravla.policy.context import ContextTable
-from ravla.policy.head import ActionHead
+from ravla.policy.head_base import ActionHead
 from ravla.policy.normalize import Normalizer
-from ravla.policy.prompt import PromptEncoder, conditioned_features
+from ravla.policy.prompt import PromptEncoder
 from ravla.spec import PriorSpec
 from ravla.store.base import BufferData
 
@@ -55,7 +55,7 @@ class Policy:
         # the models on ``device`` (load_policy puts them there); the buffer table and index stay on the CPU
         self.device, self.precision = device or torch.device("cpu"), precision
         self.backbone, self.retriever, self.head, self.grounding = backbone, retriever, head, grounding
-        self.prior = prior or PriorSpec(kind=grounding.default_prior)
+        self.prior = grounding.prior_spec(prior)
         self.velocity_scale, self.prompt = velocity_scale, prompt
         if grounding.conditions_backbone and (prompt is None or table is None or table.tokens is None):
             raise RavlaError(f"method '{meta.get('method')}' prompts the backbone with retrieved segments and "
@@ -65,7 +65,7 @@ class Policy:
         self.normalization = normalization
         self.norm_s, self.norm_a = Normalizer(normalization["state"]), Normalizer(normalization["action"])
         self._meta = meta
-        self.seed, self.steps = seed, steps or head.spec.denoising_steps
+        self.seed, self.steps = seed, steps or head.default_steps
         self.k = grounding.k if grounding.uses_context else 0
         if self.k and (table is None or len(table) == 0):
             raise RavlaError(f"method '{meta.get('method')}' needs a context buffer, and its buffer is empty",
@@ -135,8 +135,7 @@ class Policy:
     def condition(self, tok: Any, ctx: Any) -> tuple[torch.Tensor, torch.Tensor]:
         """H_t (B, T', D) and mask the head cross-attends to: f_φ(V_t, L, D_ret) for a scheme that
         prompts the backbone with the retrieved segments (appendix D), else f_φ(V_t, L)."""
-        prompt = self.prompt if self.grounding.conditions_backbone else None
-        return conditioned_features(self.backbone, prompt, tok, ctx)
+        return self.backbone.features(self.grounding.backbone_input(tok, ctx, self.prompt))
 
     @torch.no_grad()
     def infer(self, obs: dict[str, Any], *, context: Any = None) -> dict[str, Any]:

@@ -17,8 +17,10 @@ is not run):
   segment starts (their features and keys computed here with the frozen backbone and retriever);
   context still comes from the train buffer.
 
-Heads start from the pretrained (context-free) head. A method with grounding ``none`` and no
-adherence *is* the Vanilla VLA: its head is the pretrained one, copied, not trained again; so is
+Heads start from the pretrained (context-free) head; a method that names a head of its own
+(``methods[i].head``, a kind of ``ravla.heads``) starts from a fresh one of that kind, seeded by the
+spec's seed and the method's position. A method with grounding ``none``, no adherence and no head
+of its own *is* the Vanilla VLA: its head is the pretrained one, copied, not trained again; so is
 ``replay``'s, which never runs.
 
 Each method's checkpoint records its ``fit_hash``: what its head was trained from (the method's
@@ -58,8 +60,9 @@ from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
 from ravla.policy import checkpoint
 from ravla.policy.context import ContextTable
-from ravla.policy.head import ActionHead
-from ravla.policy.losses import Batch, head_loss
+from ravla.policy.head import DiTHead
+from ravla.policy.head_base import ActionHead, build_head
+from ravla.policy.losses import Batch
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.policy.prompt import PromptEncoder
 from ravla.registry import PluginSpec, registry
@@ -115,10 +118,10 @@ def random_other(episode: np.ndarray, own: np.ndarray, k: int, rng: np.random.Ge
     return out
 
 
-def load_head(ctx: StageContext) -> tuple[dict[str, Any], ActionHead]:
+def load_head(ctx: StageContext) -> tuple[dict[str, Any], DiTHead]:
     payload = checkpoint.read_checked(checkpoint.path(ctx.stage_dir("pretrain"), "head")).payload
     dims = payload["dims"]
-    head = ActionHead(HeadSpec.model_validate(payload["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
+    head = DiTHead(HeadSpec.model_validate(payload["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
                       action_dim=dims["action"])
     head.load_state_dict(payload["state"])
     return payload, head
@@ -274,10 +277,20 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         check_stats(stats, buf.attrs["normalization"], where=f"buffer {buffer_name('train', rid)}")
     table = ContextTable(buf, norm_s, norm_a)
     head_ckpt, head = load_head(ctx)
+    head_kind, head_options = "dit", head_ckpt["head"]
+    if method.head is not None:  # a head of the method's own: fresh, seeded, not the pretrained one
+        head_kind, head_options = method.head.kind, method.head.options.model_dump(mode="json")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(spec.seed + index)
+            dims = head_ckpt["dims"]
+            head = build_head(method.head.kind, method.head.options, feature_dim=dims["feature"],
+                              state_dim=dims["state"], action_dim=dims["action"], where=f"methods[{index}].head")
     out: dict[str, Any] = {"grounding": method.grounding.kind, "k": grounding.k, "retriever": rid,
                            "adherence": method.adherence is not None, "prior": method.prior.model_dump()}
+    if method.head is not None:
+        out["head"] = head_kind
     prompt = None
-    if (not grounding.uses_context and method.adherence is None) or not grounding.needs_head:
+    if (not grounding.uses_context and method.adherence is None and method.head is None) or not grounding.needs_head:
         out["reused"] = "pretrain"  # the Vanilla VLA is the pretrained pair itself; replay runs no head
         summary: dict[str, Any] = {"steps": 0}
     else:
@@ -287,7 +300,7 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         return out
     resolved = spec.resolved()["methods"][index]
     checkpoint.save(checkpoint.path(ctx.dir, method.name), {
-        "method": resolved, "inputs": inputs, "spec": spec.resolved(), "grounding": method.grounding.dump(), "head": head_ckpt["head"], "dims": head_ckpt["dims"],
+        "method": resolved, "inputs": inputs, "spec": spec.resolved(), "grounding": method.grounding.dump(), "head": head_options, "head_kind": head_kind, "dims": head_ckpt["dims"],
         "state": head.state_dict(), "retriever_id": rid, "index": spec.index.dump(),
         "normalization": stats, "embodiment": head_ckpt["embodiment"], "spec_hash": checkpoint.spec_hash(spec),
         "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),
@@ -335,7 +348,7 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
             f = samples.features[rows].to(dev)
             return f, feature_mask(f)
         query = TokenBatch(samples.tokens[rows].to(dev), samples.token_mask[rows].to(dev), is_text)
-        return backbone.features(prompt(query, c))
+        return backbone.features(grounding.backbone_input(query, c, prompt))
 
     def step(batch_ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         rows = shard.take(batch_ids)  # this process's samples (all of them in one process)
@@ -347,8 +360,7 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
         f, m = features(rows, c)
         fi, mi = features(rows, rc) if (rc is not None and prompt is not None) else (None, None)
         batch = to_device(Batch(f, m, samples.states[rows], samples.chunks[rows], samples.mask[rows], fi, mi), dev)
-        return head_loss(head, grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior,
-                         shard=shard)
+        return head.loss(grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior, shard=shard)
 
     head.to(dev).train()
     summary = train(Step(step, rngs={"adherence": rng}, head=head, prompt=prompt), spec.fit_policy, len(samples),

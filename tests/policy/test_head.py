@@ -10,7 +10,8 @@ from ravla.grounding.none import NoGrounding
 from ravla.grounding.pairwise import PairwiseGrounding
 from ravla.grounding.ricl import RiclGrounding
 from ravla.policy.context import Context
-from ravla.policy.head import ActionHead, blend, timestep_embedding, unblend_target
+from ravla.grounding.prior import retrieved_mean
+from ravla.policy.head import DiTHead, timestep_embedding
 from ravla.spec import HeadSpec, PriorSpec
 
 torch.set_num_threads(1)
@@ -19,7 +20,7 @@ T, D, S, A, H = 6, 16, 3, 2, 16
 
 def head(layers=16, **kw):
     torch.manual_seed(0)
-    return ActionHead(HeadSpec(layers=layers, hidden=32, heads=2, **kw), feature_dim=D, state_dim=S, action_dim=A).eval()
+    return DiTHead(HeadSpec(layers=layers, hidden=32, heads=2, **kw), feature_dim=D, state_dim=S, action_dim=A).eval()
 
 
 def context(k, b=1, seed=1):
@@ -137,7 +138,7 @@ def test_padded_steps_stay_out_of_the_mean():
     ctx = context(2)
     ctx.chunk_mask[0, 1, 10:] = False  # segment 2 ends at step 10: its padding must not count
     ctx.chunks[0, 1, 10:] = 100.0
-    mean = h.prior_mean(ctx)
+    mean = retrieved_mean(ctx)
     assert torch.allclose(mean[0, :10], ctx.chunks[0, :, :10].mean(0))
     assert torch.equal(mean[0, 10:], ctx.chunks[0, 0, 10:])
 
@@ -147,7 +148,7 @@ def test_cached_sampling_equals_step_by_step_forward():
     f, s = obs()
     ctx, g = context(2), PairwiseGrounding(PairwiseGrounding.Options(k=2))
     fast = h.sample(f, None, s, ctx, g)
-    x = h.prior_mean(ctx)
+    x = retrieved_mean(ctx)
     for i in range(4):
         x = x + 0.25 * h(x, torch.tensor([i * 0.25]), s, f, None, ctx, g)
     assert torch.allclose(fast, x, atol=1e-5)
@@ -160,10 +161,10 @@ def test_ricl_blend_and_its_training_target():
     w = g.interpolation(ctx.distance)
     assert torch.allclose(w, torch.tensor([0.9, float(torch.exp(torch.tensor(-0.2))), float(torch.exp(torch.tensor(-1.0)))]))
     pi = torch.randn(3, H, A)
-    out = blend(pi, ctx, g)
+    out = g.output(pi, ctx)
     assert torch.allclose(out, w[:, None, None] * ctx.chunks[:, 0] + (1 - w[:, None, None]) * pi)
-    assert torch.allclose(unblend_target(out, ctx, g), pi, atol=1e-5)
-    assert torch.equal(blend(pi, ctx, PairwiseGrounding()), pi)
+    assert torch.allclose(g.target(out, ctx), pi, atol=1e-5)
+    assert torch.equal(PairwiseGrounding().output(pi, ctx), pi)
 
 
 def test_shapes_and_timestep_embedding():

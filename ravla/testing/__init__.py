@@ -4,7 +4,7 @@
     check_retriever(MyRetriever)            # AssertionError saying what MyRetriever got wrong, if anything
 
 ``check_store``, ``check_source``, ``check_embodiment``, ``check_backbone``, ``check_retriever``,
-``check_index`` and ``check_grounding`` run a plugin class through what the stages call (the model's
+``check_index``, ``check_grounding`` and ``check_head`` run a plugin class through what the stages call (the model's
 groups through a tiny real compose on the memory store, seconds: ``ravla.testing.compose``). A
 class need not be installed to be checked. ravla's own kinds pass them (tests/testing/).
 """
@@ -13,6 +13,7 @@ from ravla.testing.checks import (
     check_backbone,
     check_embodiment,
     check_grounding,
+    check_head,
     check_index,
     check_retriever,
     check_source,
@@ -29,7 +30,8 @@ CHECKS = {
     "retrievers": check_retriever,
     "indexes": check_index,
     "grounding": check_grounding,
+    "heads": check_head,
 }
 
 __all__ = ["CHECKS", "ToyEmbodiment", "as_kind", "check_backbone", "check_embodiment", "check_grounding",
-           "check_index", "check_retriever", "check_source", "check_store", "tiny_compose", "tiny_spec"]
+           "check_head", "check_index", "check_retriever", "check_source", "check_store", "tiny_compose", "tiny_spec"]

@@ -652,3 +652,95 @@ def _infer(run: Any, method: str, what: str) -> None:
     assert actions.shape == (run.spec.head.horizon, spec.action_dim) and np.isfinite(actions).all(), \
         f"{what}: the policy of {method} returned actions {actions.shape}, not a finite " \
         f"({run.spec.head.horizon}, {spec.action_dim}) chunk"
+
+
+# -- heads ---------------------------------------------------------------------------------------
+
+def check_head(cls: Any, options: Any = None, *, compose: bool = True) -> None:
+    """What fit-policy and the policy call: built as ``cls(options, feature_dim=D, state_dim=S,
+    action_dim=A)``, an ``nn.Module`` of chunk length ``horizon``; ``loss(grounding, batch, ctx, …)``
+    (a finite scalar ``loss`` that reaches the parameters, with and without context and with the
+    adherence loss), ``sample(features, mask, state, ctx, grounding, …)`` → (B, h, A) from the
+    generator's draws; ``state_dict`` round trip. Then a tiny compose trains a method with this head
+    (``methods[i].head``) and loads its policy."""
+    import torch
+    from torch import nn
+
+    from ravla.grounding.none import NoGrounding
+    from ravla.grounding.pairwise import PairwiseGrounding
+    from ravla.policy.context import Context
+    from ravla.policy.losses import Batch
+    from ravla.spec import AdherenceSpec
+
+    group = "heads"
+    options = _options(group, cls, options)
+    name = _name(group, cls)
+    D, S, A, T, K = 8, 3, 2, 5, 2
+    dims = {"feature_dim": D, "state_dim": S, "action_dim": A}
+    head = _build(group, cls, options, **dims)
+    assert isinstance(head, nn.Module), f"{name} must be an nn.Module (fit-policy trains and saves its parameters)"
+    h = head.horizon
+    assert isinstance(h, int) and h >= 1, f"{name}.horizon (the chunk length h) must be an int ≥ 1, got {h!r}"
+    assert (head.feature_dim, head.state_dim, head.action_dim) == (D, S, A), \
+        f"{name} must keep feature_dim, state_dim, action_dim as built, got " \
+        f"{(head.feature_dim, head.state_dim, head.action_dim)} for {(D, S, A)}"
+    gen = torch.Generator().manual_seed(0)
+    valid = torch.ones(B, K, dtype=torch.bool)
+    valid[-1] = False  # the last sample retrieved nothing
+    ctx = Context(torch.randn(B, K, T, D, generator=gen), torch.randn(B, K, S, generator=gen),
+                  torch.randn(B, K, h, A, generator=gen), torch.ones(B, K, h, dtype=torch.bool), valid,
+                  torch.rand(B, generator=gen))
+    rand = Context(*(torch.roll(getattr(ctx, f), 1, 0) for f in ("features", "states", "chunks", "chunk_mask",
+                                                                   "valid", "distance")))
+    features = torch.randn(B, T, D, generator=gen)
+    batch = Batch(features, torch.ones(B, T, dtype=torch.bool), torch.randn(B, S, generator=gen),
+                  torch.randn(B, h, A, generator=gen), torch.ones(B, h, dtype=torch.bool))
+    pairwise, none = PairwiseGrounding(PairwiseGrounding.Options(k=K)), NoGrounding()
+    head.train()
+    for what, call in (("without context", lambda: head.loss(none, batch, None, generator=torch.Generator().manual_seed(1))),
+                       ("with context", lambda: head.loss(pairwise, batch, ctx, generator=torch.Generator().manual_seed(1))),
+                       ("with the adherence loss", lambda: head.loss(pairwise, batch, ctx, rand, AdherenceSpec(),
+                                                                     generator=torch.Generator().manual_seed(1)))):
+        head.zero_grad()
+        try:
+            out = call()
+        except Exception as exc:
+            raise AssertionError(f"{name}.loss(grounding, batch, ctx, …) {what} failed: {type(exc).__name__}: {exc}") from exc
+        assert isinstance(out, dict) and "loss" in out, f"{name}.loss must return a dict with 'loss' ({what})"
+        loss = out["loss"]
+        assert isinstance(loss, torch.Tensor) and loss.ndim == 0 and torch.isfinite(loss), \
+            f"{name}.loss {what}: 'loss' must be a finite scalar tensor, got {loss!r}"
+        loss.backward()
+        grads = [p.grad for p in head.parameters() if p.grad is not None]
+        assert grads and any(bool(g.abs().sum() > 0) for g in grads), \
+            f"{name}.loss {what}: no gradient reaches the head's parameters (fit-policy would train nothing)"
+    head.eval()
+
+    def sample(m: Any, grounding: Any, c: Any, seed: int = 3) -> Any:
+        with torch.no_grad():
+            return m.sample(features, None, batch.state, c, grounding, generator=torch.Generator().manual_seed(seed))
+
+    for grounding, c, what in ((none, None, "without context"), (pairwise, ctx, "with context")):
+        try:
+            a = sample(head, grounding, c)
+        except Exception as exc:
+            raise AssertionError(f"{name}.sample(features, mask, state, ctx, grounding, …) {what} failed: "
+                                 f"{type(exc).__name__}: {exc}") from exc
+        assert isinstance(a, torch.Tensor) and tuple(a.shape) == (B, h, A) and torch.isfinite(a).all(), \
+            f"{name}.sample {what} must return a finite (B, h, A) = ({B}, {h}, {A}) chunk, got " \
+            f"{tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__}"
+        assert torch.equal(a, sample(head, grounding, c)), \
+            f"{name}.sample {what}: the same generator seed must give the same chunk (policy.reset re-seeds it)"
+    fresh = _build(group, cls, options, **dims)
+    fresh.load_state_dict(head.state_dict())
+    fresh.eval()
+    assert _close(sample(fresh, pairwise, ctx), sample(head, pairwise, ctx)), \
+        f"{name}: a fresh instance with load_state_dict(state_dict()) samples another chunk"
+    if compose:
+        with as_kind(group, cls) as kind:
+            method = {"name": "under-test", "grounding": {"kind": "pairwise"}, "head": _section(kind, options)}
+            run = tiny_compose(tiny_spec(methods=[METHODS[0], method]), what=name)
+            summary = run.summaries["fit-policy"].get("under-test")
+            assert summary and summary.get("head") == kind and summary.get("steps", 0) > 0, \
+                f"{name}: fit-policy did not train a method under-test with head {kind} ({summary})"
+            _infer(run, "under-test", name)

@@ -87,6 +87,8 @@ CASES: dict[str, dict[str, Callable[[Path], dict[str, Any]] | dict[str, Any]]] =
                    "siglip2": {"options": {"config": SIGLIP2_CONFIG, "grid": 4}}},
     "indexes": {"exact": {}, "faiss": {}},
     "grounding": {"none": {}, "pairwise": {}, "concat": {}, "ricl": {}, "replay": {}},
+    # other options than the tiny compose's own head, so the method's head is a fresh one of its own
+    "heads": {"dit": {"options": {"layers": 2, "hidden": 16, "heads": 2}}},
 }
 SLOW = {("sources", "libero-scripted"), ("embodiments", "libero")}  # LIBERO's simulator: seconds to start, a rollout
 

@@ -461,17 +461,18 @@ def _set(node: Any, keys: list[str], value: Any, override: str) -> None:
             raise RavlaError(f"'{'.'.join(keys[:i])}' is not a mapping", where=f"-o {override}")
 
 
-_built_for: Registry | None = None  # the registry the spec models' plugin unions were built from
+_built_for: tuple[Registry, int] | None = None  # the registry (and its generation) the unions were built from
 
 
 def _current_models() -> None:
-    """Build (or, after ``reset_registry()``, rebuild) the spec models from the current registry."""
+    """Build (or, after ``reset_registry()`` or a kind added in-process, rebuild) the spec models
+    from the current registry."""
     global _built_for
     reg = registry()
-    if _built_for is not reg:
+    if _built_for is None or _built_for[0] is not reg or _built_for[1] != reg.generation:
         MethodSpec.model_rebuild(force=True)
         Spec.model_rebuild(force=True)
-        _built_for = reg
+        _built_for = (reg, reg.generation)
 
 
 def _error(exc: ValidationError, raw: Any) -> tuple[str, str]:

@@ -119,10 +119,9 @@ def _module_round_trip(group: str, cls: Any, options: Any, module: Any, call: An
 
 def check_retriever(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     """What fit-retriever, fit-policy and the policy call: built as ``cls(options, token_dim=E, cameras=[...])``;
-    ``embed(TokenBatch (B, N, E), images {camera: uint8 (B, H, W, 3)} or None) → (B, dim)`` unit keys."""
+    ``embed(TokenBatch (B, N, E), images {camera: uint8 (B, H, W, 3)} or None) → (B, dim)`` unit keys;
+    a trainable one's ``alignment_loss(za, zb)``, a finite scalar that reaches its parameters."""
     import torch
-
-    from ravla.retrievers.alignment import info_nce
 
     group = "retrievers"
     options = _options(group, cls, options)
@@ -167,9 +166,16 @@ def check_retriever(cls: Any, options: Any = None, *, compose: bool = True) -> N
         r.train()
         za = embed(r)
         zb = r.embed(_tokens(seed=1), _images(seed=1) if r.needs_images else None)
-        info_nce(za, zb, float(getattr(r.options, "tau", 0.01))).backward()
+        try:
+            loss = r.alignment_loss(za, zb)  # what fit-retriever minimises
+        except Exception as exc:
+            raise AssertionError(f"{name}.alignment_loss(za (B, dim), zb (B, dim)) failed: "
+                                 f"{type(exc).__name__}: {exc}") from exc
+        assert isinstance(loss, torch.Tensor) and loss.ndim == 0 and torch.isfinite(loss), \
+            f"{name}.alignment_loss must return a finite scalar tensor, got {loss!r}"
+        loss.backward()
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params), \
-            f"{name} is trainable but the alignment loss gives its parameters no gradient"
+            f"{name} is trainable but its alignment_loss gives its parameters no gradient"
         r.zero_grad()
     _module_round_trip(group, cls, options, r, embed, **context)
     if compose:

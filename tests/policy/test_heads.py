@@ -137,3 +137,14 @@ def test_a_third_party_head_beside_ricl_and_the_vanilla_vla():
         # a head of its own is trained even for the context-free method (there is no pretrained one)
         assert fp["regress-vanilla"]["head"] == "mean-state" and fp["regress-vanilla"]["steps"] > 0
         assert np.isfinite(fp["regress"]["loss_last"]) and "regress" in run.summaries["evaluate"]
+
+
+def test_ravla_plugins_lists_the_dit_with_its_options():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "ravla.cli", "plugins"], capture_output=True, text=True, timeout=300,
+                       env={**__import__("os").environ, "COLUMNS": "200"})
+    assert r.returncode == 0, r.stderr
+    row = next(line for line in r.stdout.splitlines() if "heads" in line and "dit" in line)
+    assert "layers=16" in row and "hidden=256" in row and "ravla" in row

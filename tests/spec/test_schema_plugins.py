@@ -19,10 +19,11 @@ from typing import Literal
 
 from pydantic import Field
 
+from ravla.grounding.base import Grounding
 from ravla.registry import Options
 
 
-class Dropout:
+class Dropout(Grounding):
     """Drops retrieved segments at random."""
 
     class Options(Options):
@@ -32,6 +33,9 @@ class Dropout:
     def __init__(self, options, **context):
         self.options = options
 
+    def layer_memories(self, obs, ctx, n_cross):
+        return [obs] * n_cross
+
 
 class Kinded:
     class Options(Options):
@@ -39,6 +43,12 @@ class Kinded:
 
     def __init__(self, options, **context):
         self.options = options
+
+    def episodes(self, tasks, *, split, per_task=None, seed_base=0):
+        return iter(())
+
+    def stats(self):
+        return {}
 '''
 
 

@@ -133,7 +133,7 @@ def test_compose_v_logs_progress_and_the_report_plots_every_stage_s_per_step_los
     log = read_csv(store / "fit-policy" / "logs" / "ra-vla.csv")
     assert list(log) == ["step", "loss", "rel", "irrel", "adhere", "hinge", "lr", "grad_norm", "steps_per_s"]
     assert log["step"] == [float(i) for i in range(1, STEPS + 1)] and all(v > 0 for v in log["grad_norm"])
-    assert set(log["lr"]) == {3e-4}
+    assert set(log["lr"]) == {1e-4}  # fit-policy's own default (the spec gives no lr)
     for stage, run in (("pretrain", "pretrain"), ("fit-retriever", "default")):
         assert len(read_csv(store / stage / "logs" / f"{run}.csv")["loss"]) == 20
     assert not (store / "fit-policy" / "logs" / "vanilla.csv").exists()  # the pretrained head, not trained again

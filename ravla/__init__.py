@@ -27,7 +27,7 @@ def load_spec(path: Any, overrides: list[str] | tuple[str, ...] = ()) -> "Spec":
 
 def compose(spec: "Spec", *, until: str | None = None, force: Any = (), **kw: Any) -> list[Any]:
     """Run the stages of a spec; returns one StageResult per stage reached."""
-    from ravla.compose import compose as _compose
+    from ravla.runner import compose as _compose
 
     return _compose(spec, until=until, force=force, **kw)
 

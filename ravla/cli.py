@@ -170,7 +170,7 @@ def compose(
     log_level: Optional[str] = LogLevelOpt,
 ) -> None:
     """Run the stages collect → pretrain → encode → fit-retriever → fit-policy → evaluate → report."""
-    from ravla.compose import compose as run
+    from ravla.runner import compose as run
 
     _set_log_level(verbose, log_level)
     s = _load(spec, override)
@@ -301,7 +301,7 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
 @buffer_app.command("verify")
 def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL (s3://bucket/prefix/name).")) -> None:
     """Recompute every episode, segment and checkpoint hash; name what changed (exit 2 if anything did)."""
-    from ravla.compose import STAGE_NAMES
+    from ravla.runner import STAGE_NAMES
     from ravla.store import open_store
     from ravla.store.artifacts import read_stage_manifest
 
@@ -334,7 +334,7 @@ def buffer_import(
     wait: bool = typer.Option(False, help="Wait for another writer instead of failing."),
 ) -> None:
     """Import a LeRobot v3 dataset (image or video mode) or a LIBERO/robomimic hdf5 file into a store."""
-    from ravla.data.interchange import import_episodes
+    from ravla.store.interchange import import_episodes
 
     r = import_episodes(source, store, format=format, task=task, split=split, wait=wait)
     skipped = f" ({r.skipped} already there, skipped)" if r.skipped else ""
@@ -355,7 +355,7 @@ def buffer_export(
     robot_type: Optional[str] = typer.Option(None, help="robot_type, for a store that records none."),
 ) -> None:
     """Export a store's episodes as a LeRobotDataset v3, in image or video mode."""
-    from ravla.data.interchange import export_episodes
+    from ravla.store.interchange import export_episodes
     from ravla.data.lerobot import VideoOptions
 
     if mode not in ("image", "video"):

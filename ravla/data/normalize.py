@@ -6,17 +6,26 @@ whose statistics differ from its store's is refused when loaded (mismatched norm
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from ravla.errors import RavlaError
-from ravla.store.base import EpisodeStore
 
 KEYS = ("state", "action")
 
 
-def compute_stats(episodes: EpisodeStore, indices: list[int]) -> dict[str, dict[str, list[float]]]:
+class Episodes(Protocol):
+    """What the statistics read of an episode store (``ravla.store.base.EpisodeStore`` is one; the
+    data layer names no store)."""
+
+    @property
+    def episode_ends(self) -> np.ndarray: ...
+
+    def read(self, key: str, frames: np.ndarray) -> np.ndarray: ...
+
+
+def compute_stats(episodes: Episodes, indices: list[int]) -> dict[str, dict[str, list[float]]]:
     """Per-dimension mean, std, min, max of ``state`` and ``action`` over the given episodes."""
     if not indices:
         raise RavlaError("no train episodes to compute normalisation statistics from", where="tasks.train")

@@ -13,6 +13,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
+EVALUATION = "evaluation.json"  # what the evaluate stage writes under its directory and the report stage reads
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 
 

@@ -1,17 +1,8 @@
-"""The ``report`` stage: the evaluation rendered as the paper's tables, plots and rollout videos.
+"""The report's rendering: the evaluation as the paper's tables, plots and rollout videos.
 
-Writes under ``stores/<name>/report/``:
-
-- ``results.json``: every number of the evaluation, the spec hash, seeds, versions, stage timings;
-- ``report.md``: tables in the paper's layout (methods as rows, tasks as columns: table 2 with
-  sub-goal and success per task, groups as table 1, S_ctx as table 3), trial counts and Wilson
-  95% intervals, retrieval alignment, latency, the seeds;
-- ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``, ``training.png`` (fit-policy's
-  loss and adherence curves, from its manifest), ``losses.png`` (every training stage's per-step
-  loss, from the CSVs under its ``logs/``);
-- ``videos/<method>__<task>__<success|failure>.gif``.
-
-Its summary carries the main table as text (``table``), which ``ravla compose`` prints last.
+``write_report`` writes ``results.json``, ``report.md``, the plots and the videos into a directory;
+the ``report`` stage (``ravla.stages.report``) calls it on the store's evaluation, and
+``ravla evaluate merge`` (``ravla.evaluate.merge``) on folds merged into one.
 """
 
 from __future__ import annotations
@@ -21,17 +12,13 @@ import logging
 import platform
 import shlex
 import sys
-import time
 from importlib import metadata as md
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ravla.compose import STAGE_NAMES, StageContext, read_manifest
-from ravla.errors import RavlaError
 from ravla.evaluate import plots
-from ravla.evaluate.run import EVALUATION
 from ravla.evaluate.video import write_gif
 from ravla.registry import registry
 
@@ -40,52 +27,6 @@ log = logging.getLogger(__name__)
 # the libraries whose versions a report records; the plugin distributions come from the registry
 DISTRIBUTIONS = ("ravla", "torch", "numpy", "mujoco", "mink", "zarr", "faiss-cpu",
                  "transformers", "dtaidistance", "matplotlib", "imageio", "pillow")
-
-
-def run(ctx: StageContext) -> dict[str, Any]:
-    src = ctx.stage_dir("evaluate") / EVALUATION
-    if not src.is_file():
-        raise RavlaError("no evaluation to report; run the evaluate stage first", where=str(src))
-    evaluation = json.loads(src.read_text())
-    timings = {}
-    for stage in STAGE_NAMES:
-        m = read_manifest(ctx.store, stage)
-        if m and stage != "report":
-            timings[stage] = m.get("seconds")
-    info = {
-        "name": ctx.spec.name,
-        "spec_hash": ctx.spec.section_hash(*[k for k in type(ctx.spec).model_fields if k != "store"]),
-        "command": _command(),
-        "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-        "versions": versions(),
-        "plugin_distributions": [d for d in registry().distributions() if d != "ravla"],
-        "stage_seconds": timings,
-        "training": training_record(read_manifest(ctx.store, "fit-policy")),
-        "training_logs": training_logs(ctx),
-    }
-    return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
-                        evaluation_dir=ctx.stage_dir("evaluate"))
-
-
-def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
-    """Per method: fit-policy's curves and last values (loss, L_rel, L_irrel, hinge share)."""
-    out = {}
-    for name, m in ((manifest or {}).get("summary") or {}).items():
-        if isinstance(m, dict):
-            out[name] = {k: m.get(k) for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last",
-                                                "hinge_share", "prior", "samples") if m.get(k) is not None}
-    return out
-
-
-def training_logs(ctx: StageContext) -> dict[str, dict[str, str]]:
-    """{stage: {run: its per-step metrics CSV}} of the training stages (``ravla.train.metrics``)."""
-    from ravla.train.metrics import LOGS
-
-    out = {}
-    for stage in ("pretrain", "fit-retriever", "fit-policy"):
-        d = ctx.stage_dir(stage) / LOGS
-        out[stage] = {p.stem: str(p) for p in sorted(d.glob("*.csv"))} if d.is_dir() else {}
-    return out
 
 
 def _command() -> str | None:

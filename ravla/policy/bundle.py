@@ -245,7 +245,7 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
 
 def evaluation_of(store: Any, method: str) -> tuple[dict[str, Any] | None, str]:
     """The evaluate stage's record of ``method``, if that evaluation is of the checkpoints there now."""
-    from ravla.compose import read_manifest
+    from ravla.store.artifacts import read_manifest
 
     ev, fp = read_manifest(store, "evaluate"), read_manifest(store, "fit-policy")
     if ev is None or fp is None:

@@ -21,7 +21,7 @@ from ravla.policy.prompt import PromptEncoder
 from ravla.spec import HeadSpec, MethodSpec
 from ravla.store import artifacts
 from ravla.store.base import BufferData, Store
-from ravla.train.fit_retriever import buffer_name
+from ravla.store.cache import buffer_name
 
 
 @dataclass
@@ -219,7 +219,7 @@ def _buffer_tokens(store: Store, name: str, expect: int, made_from: dict[str, An
     if split not in ("train", "context") or not (path / "tokens.npy").is_file():
         raise RavlaError(f"buffer '{name}' has no cached input tokens (the encode stage keeps them for the "
                          "train and context splits); a method that prompts the backbone needs them", where="buffer")
-    from ravla.train.encode import load_split
+    from ravla.store.cache import load_split
 
     for f in ("tokens.npy", "token_mask.npy"):
         key = f"encode/{split}/{f}"

@@ -104,7 +104,7 @@ class Policy:
         ones and a new episode number. Returns ``{"segments_added", "rows", "buffer_segments"}``.
         """
         from ravla.store.memory import MemoryStore
-        from ravla.train.segments import read_images, segments_of
+        from ravla.store.segments import read_images, segments_of
 
         if not self.k:
             raise RavlaError(f"method '{self._meta.get('method')}' retrieves no context; it has no buffer to add to",

@@ -11,7 +11,7 @@ a model. A checkpoint is a safetensors file whose header metadata holds (JSON, n
   "episodes": {"ids", "sha256"}}`` of what it was made from.
 
 A stage's ``manifest.json`` lists its files (``files``: ``{relative path: {sha256, bytes}}``) and
-the episodes it read; see ``ravla.compose``.
+the episodes it read; see ``ravla.runner``. ``read_manifest`` reads it back.
 """
 
 from __future__ import annotations
@@ -20,14 +20,34 @@ import hashlib
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ravla.errors import RavlaError
+
+if TYPE_CHECKING:
+    from ravla.store.base import Store
 
 FORMAT = "ravla-checkpoint/2"
 EXT = ".safetensors"
 OLD_EXT = ".pt"
 MANIFEST = "manifest.json"
+
+
+
+def manifest_path(store: Store, stage: str) -> Path:
+    return store.stage_dir(stage) / MANIFEST
+
+
+def read_manifest(store: Store, stage: str) -> dict[str, Any] | None:
+    """A stage's ``manifest.json``; None when it has none (or a torn one)."""
+    p = manifest_path(store, stage)
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError:
+        return None  # a torn manifest means the stage did not finish: run it again
+
 
 _sha_cache: dict[tuple[str, int, int, int], str] = {}
 
@@ -66,9 +86,9 @@ def outputs_digest(files: dict[str, dict[str, Any]]) -> str:
 
 
 def old_format_error(path: Path) -> RavlaError:
-    from ravla.compose import STAGE_NAMES
+    from ravla.store.base import STAGE_DIRS
 
-    stage = Path(path).parent.name if Path(path).parent.name in STAGE_NAMES else "<stage>"
+    stage = Path(path).parent.name if Path(path).parent.name in STAGE_DIRS else "<stage>"
     return RavlaError(f"checkpoint of the old pickled format, which ravla no longer loads; re-run the stage: "
                       f"ravla compose --force {stage} SPEC", where=str(path))
 

@@ -26,6 +26,8 @@ from ravla.data.episode import Episode, EpisodeMeta
 from ravla.errors import RavlaError
 
 LAYOUT = "ravla/1"  # bumped when the on-disk layout changes; a store of another layout is refused
+# the stage directories of a store, in the order compose runs them (ravla.stages.STAGE_NAMES, checked by a test)
+STAGE_DIRS = ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report")
 
 
 class EpisodeStore(ABC):

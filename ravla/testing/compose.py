@@ -84,7 +84,7 @@ def tiny_compose(spec: Any, *, until: str = UNTIL, what: str = "the plugin") -> 
     naming the stage and ``what`` was being checked."""
     import torch
 
-    from ravla.compose import STAGE_NAMES, compose
+    from ravla.runner import STAGE_NAMES, compose
     from ravla.store.memory import MemoryStore
 
     store = MemoryStore(name=spec.name)

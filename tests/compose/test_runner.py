@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ravla
-from ravla.compose import StageContext
+from ravla.stages.context import StageContext
 from ravla.errors import RavlaError
 
 SPEC = """
@@ -90,7 +90,7 @@ def test_a_held_out_task_in_training_data_is_refused(tmp_path):
 
 
 def test_a_new_embodiment_data_version_reruns_collect_and_refuses_the_old_episodes(tmp_path, monkeypatch):
-    from ravla.compose import STAGES, _input_hash, _stage_hash
+    from ravla.runner import STAGES, _input_hash, _stage_hash
     from ravla.registry import registry
 
     spec = load(tmp_path, train="press-button", held="press-pedal", overrides=["source.render=false"])
@@ -107,3 +107,18 @@ def test_a_new_embodiment_data_version_reruns_collect_and_refuses_the_old_episod
     with pytest.raises(RavlaError, match="made by ur5e data version 2, this ur5e is data version 99"):
         ravla.compose(spec, until="collect")
     assert len(ravla.open_store(spec).episodes) == n  # nothing stored was touched
+
+
+def test_the_store_layout_names_the_stages_the_runner_runs():
+    """store.base.STAGE_DIRS (the store's stage directories, what the store layer may know) is
+    ravla.stages.STAGE_NAMES, in the same order."""
+    from ravla.stages import STAGE_NAMES
+    from ravla.store.base import STAGE_DIRS
+
+    assert STAGE_DIRS == STAGE_NAMES
+
+
+def test_ravla_compose_is_the_api_function_after_the_runner_is_imported():
+    import ravla.runner  # noqa: F401  (importing the runner leaves the API function in place)
+
+    assert callable(ravla.compose) and ravla.compose.__module__ == "ravla"

@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ravla.data.interchange import import_episodes
+from ravla.store.interchange import import_episodes
 from ravla.data.lerobot import EPISODES_PATH, write_lerobot
 from ravla.errors import RavlaError
 from ravla.store.zarr_store import ZarrStore

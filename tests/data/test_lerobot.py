@@ -9,7 +9,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ravla.data.interchange import export_episodes, import_episodes
+from ravla.store.interchange import export_episodes, import_episodes
 from ravla.data.lerobot import read_lerobot, write_lerobot
 from ravla.errors import RavlaError
 from ravla.store.zarr_store import ZarrStore

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from ravla.data.interchange import export_episodes, import_episodes
+from ravla.store.interchange import export_episodes, import_episodes
 from ravla.data.lerobot import EPISODES_PATH, VideoOptions
 from ravla.data.lerobot_video import available_encoders
 from ravla.errors import RavlaError

@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ravla.data import lerobot_video
-from ravla.data.interchange import import_episodes
+from ravla.store.interchange import import_episodes
 from ravla.data.lerobot import read_lerobot
 from ravla.errors import RavlaError
 from ravla.store.zarr_store import ZarrStore

@@ -9,7 +9,7 @@ from PIL import Image
 
 from ravla.evaluate.report import write_report
 from ravla.evaluate.rollout import rollout
-from ravla.evaluate.run import evaluate_methods
+from ravla.stages.evaluate import evaluate_methods
 from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
 from ravla.spec import EvaluateSpec

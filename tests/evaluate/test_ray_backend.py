@@ -6,7 +6,7 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="the ray extra is installed by scripts/setup.sh --test")
 
-from ravla.evaluate.run import evaluate_methods  # noqa: E402
+from ravla.stages.evaluate import evaluate_methods  # noqa: E402
 from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy  # noqa: E402
 from ravla.pool import _connect_ray, _stop_ray  # noqa: E402
 from ravla.registry import registry  # noqa: E402

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from ravla.compose import StageContext
+from ravla.stages.context import StageContext
 from ravla.errors import RavlaError
-from ravla.evaluate.run import run as evaluate
+from ravla.stages.evaluate import run as evaluate
 from ravla.spec import load_spec
 from ravla.store.memory import MemoryStore
 
@@ -38,7 +38,7 @@ def test_refuses_without_enough_context_demonstrations(episode_factory):
 
 
 def test_short_context_skip_leaves_out_only_the_short_task(episode_factory):
-    from ravla.evaluate.run import check_context
+    from ravla.stages.evaluate import check_context
 
     store = _context_store(episode_factory, {"close-drawer": 3, "press-pedal": 1})
     both = ("tasks.held_out=[close-drawer,press-pedal]", "context.demos_per_task=3")
@@ -61,7 +61,7 @@ def test_refuses_evaluation_seeds_that_a_stored_episode_used(episode_factory):
 
 
 def test_in_distribution_tasks_get_a_buffer_of_their_own_context_demonstrations(episode_factory):
-    from ravla.evaluate.run import check_context
+    from ravla.stages.evaluate import check_context
 
     store = _context_store(episode_factory, {"close-drawer": 4, "open-drawer": 4})
     with store.writer():  # a training episode of the in-distribution task never enters its buffer
@@ -73,7 +73,7 @@ def test_in_distribution_tasks_get_a_buffer_of_their_own_context_demonstrations(
 
 
 def test_collect_refuses_an_in_distribution_task_that_is_not_trained(tmp_path):
-    from ravla.data.collect import run as collect
+    from ravla.stages.collect import run as collect
     from ravla.store import open_store
 
     spec = load_spec(QUICKSTART, [f"store.root={tmp_path}", "tasks.in_distribution=[press-pedal]"])

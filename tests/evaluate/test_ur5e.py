@@ -4,7 +4,7 @@ the expert's own success rate on the same seeds; a policy that outputs zeros rea
 import numpy as np
 import pytest
 
-from ravla.evaluate.run import evaluate_methods
+from ravla.stages.evaluate import evaluate_methods
 from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy
 from ravla.registry import registry
 from ravla.spec import EvaluateSpec

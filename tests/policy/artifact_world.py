@@ -1,5 +1,5 @@
 """A small trained store on disk (zarr, toy-world demonstrations), its stages run as compose runs them
-(``ravla.compose.run_stage``: fresh directory, manifest, swap), for the checkpoint and bundle tests."""
+(``ravla.runner.run_stage``: fresh directory, manifest, swap), for the checkpoint and bundle tests."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ def make_store(root: Path):
 
 
 def run(store, sp, stages=STAGES, **kw):
-    from ravla.compose import run_stage
+    from ravla.runner import run_stage
 
     return {name: run_stage(sp, store, name, embodiment=tw.ToyEmbodiment(), **kw) for name in stages}
 

@@ -206,7 +206,7 @@ def test_a_buffer_rewritten_after_its_retriever_is_refused(trained, tmp_path):
 def test_compose_reruns_a_stage_whose_input_stage_wrote_other_bytes_under_the_same_hash(trained, tmp_path):
     """A re-run that is not bit-for-bit (another backbone under the same pretrain hash, as a GPU run or
     another world size gives) makes encode run again: its manifest records its inputs' output digests."""
-    from ravla.compose import _input_hash, _stage, _stage_hash, _up_to_date, read_manifest
+    from ravla.runner import _input_hash, _stage, _stage_hash, _up_to_date, read_manifest
 
     store = aw.copy(trained, tmp_path / "toy")
     sp, enc = aw.spec(), _stage("encode")

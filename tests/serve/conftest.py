@@ -56,11 +56,11 @@ def trained():
     sys.path.insert(0, str(Path(__file__).parents[1] / "train"))
     import toy_world as tw  # small structured demonstrations, no simulator
 
-    import ravla.train.encode as encode
-    import ravla.train.fit_policy as fit_policy
-    import ravla.train.fit_retriever as fit_retriever
-    import ravla.train.pretrain as pretrain
-    from ravla.compose import StageContext
+    import ravla.stages.encode as encode
+    import ravla.stages.fit_policy as fit_policy
+    import ravla.stages.fit_retriever as fit_retriever
+    import ravla.stages.pretrain as pretrain
+    from ravla.stages.context import StageContext
 
     torch.set_num_threads(1)
     train, held = ["reach-left", "reach-right"], ["visit-two"]

@@ -47,7 +47,7 @@ def set_end(path: Path, i: int, value: int) -> None:
 
 
 def test_last_end_past_the_data_is_named_by_verify_and_refused_by_readers_and_writers(tmp_path, episode_factory):
-    from ravla.data.interchange import import_episodes
+    from ravla.store.interchange import import_episodes
     from ravla.data.lerobot import write_lerobot
 
     path = make_store(tmp_path, episode_factory)

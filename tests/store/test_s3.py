@@ -335,7 +335,7 @@ def test_bad_url_missing_bucket_and_missing_extra_are_one_line_errors(bucket):
 
 def test_stage_outputs_go_up_manifest_last_and_a_crash_mid_put_leaves_the_stage_undone(bucket, endpoint,
                                                                                         tmp_path, monkeypatch):
-    from ravla.compose import read_manifest
+    from ravla.runner import read_manifest
 
     st = s3_store(bucket, "stages", staging=str(tmp_path / "a"))
     fs = st.loc.fs

@@ -19,11 +19,11 @@ def ur5e_run():
     import toy_world
     import ur5e_demos
 
-    import ravla.train.encode as encode
-    import ravla.train.fit_policy as fit_policy
-    import ravla.train.fit_retriever as fit_retriever
-    import ravla.train.pretrain as pretrain
-    from ravla.compose import StageContext
+    import ravla.stages.encode as encode
+    import ravla.stages.fit_policy as fit_policy
+    import ravla.stages.fit_retriever as fit_retriever
+    import ravla.stages.pretrain as pretrain
+    from ravla.stages.context import StageContext
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()

@@ -49,7 +49,7 @@ def test_the_spec_takes_device_and_precision_and_refuses_a_misspelt_device(tmp_p
 
 
 def test_fp32_leaves_every_stage_hash_as_it_was_and_bf16_changes_the_training_stages(tmp_path):
-    from ravla.compose import STAGES, _stage_hash
+    from ravla.runner import STAGES, _stage_hash
     from ravla.spec import load_spec
 
     p = tmp_path / "s.yaml"

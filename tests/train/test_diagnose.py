@@ -5,11 +5,11 @@ import numpy as np
 import torch
 
 import toy_world as tw
-import ravla.train.encode as encode
-import ravla.train.fit_policy as fit_policy
-import ravla.train.fit_retriever as fit_retriever
-import ravla.train.pretrain as pretrain
-from ravla.compose import StageContext
+import ravla.stages.encode as encode
+import ravla.stages.fit_policy as fit_policy
+import ravla.stages.fit_retriever as fit_retriever
+import ravla.stages.pretrain as pretrain
+from ravla.stages.context import StageContext
 from ravla.data.normalize import compute_stats
 from ravla.evaluate.diagnose import diagnose_policy, render
 from ravla.policy.load import load_policy

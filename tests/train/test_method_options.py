@@ -7,11 +7,11 @@ import pytest
 import torch
 
 import toy_world as tw
-import ravla.train.encode as encode
-import ravla.train.fit_policy as fit_policy
-import ravla.train.fit_retriever as fit_retriever
-import ravla.train.pretrain as pretrain
-from ravla.compose import STAGES, StageContext
+import ravla.stages.encode as encode
+import ravla.stages.fit_policy as fit_policy
+import ravla.stages.fit_retriever as fit_retriever
+import ravla.stages.pretrain as pretrain
+from ravla.runner import STAGES, StageContext
 from ravla.policy import checkpoint
 from ravla.policy.load import load_policy
 from ravla.registry import registry

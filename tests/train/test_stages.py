@@ -6,11 +6,12 @@ import pytest
 import torch
 
 import toy_world as tw
-import ravla.train.encode as encode
-import ravla.train.fit_policy as fit_policy
-import ravla.train.fit_retriever as fit_retriever
-import ravla.train.pretrain as pretrain
-from ravla.compose import StageContext
+import ravla.stages.encode as encode
+import ravla.stages.fit_policy as fit_policy
+import ravla.stages.fit_retriever as fit_retriever
+import ravla.stages.pretrain as pretrain
+from ravla.store.cache import load_split
+from ravla.stages.context import StageContext
 from ravla.errors import RavlaError
 from ravla.registry import registry
 from ravla.store.base import BufferData
@@ -57,9 +58,9 @@ def test_stage_outputs(run):
 
 def test_features_are_cached_not_recomputed(run):
     store = run[0]
-    split = encode.load_split(store.stage_dir("encode") / "train")
+    split = load_split(store.stage_dir("encode") / "train")
     backbone, _ = encode.load_backbone(store)
-    from ravla.train.segments import read_images, segments_of
+    from ravla.store.segments import read_images, segments_of
 
     seg = segments_of(store.episodes, store.episodes.select(split="train"), 16, 4)
     ids = np.arange(3)
@@ -89,7 +90,7 @@ def test_context_excludes_the_samples_own_demonstration():
 
 def test_dtw_pairs_stay_within_a_task(run):
     store = run[0]
-    split = encode.load_split(store.stage_dir("encode") / "train")
+    split = load_split(store.stage_dir("encode") / "train")
     pairs = fit_retriever.dtw_pairs(store.episodes, split, np.random.default_rng(0))
     assert len(pairs) > 0
     assert (split["task"][pairs[:, 0]] == split["task"][pairs[:, 1]]).all()
@@ -134,7 +135,7 @@ def test_encode_buffers_only_the_first_n_context_demonstrations():
     out = encode.run(StageContext(spec, store, "encode", _embodiment=emb))
     ctx_eps = store.episodes.select(split="context", tasks=HELD)
     assert len(ctx_eps) == 3
-    split = encode.load_split(store.stage_dir("encode") / "context")
+    split = load_split(store.stage_dir("encode") / "context")
     assert set(np.unique(split["episode"]).tolist()) == set(ctx_eps[:2])
     assert out["context"]["episodes"] == 2
 

@@ -50,7 +50,8 @@ import torch
 
 from ravla import distributed
 from ravla.backbones.base import TokenBatch, feature_mask
-from ravla.compose import StageContext, read_manifest
+from ravla.stages.context import StageContext
+from ravla.store.artifacts import read_manifest
 from ravla.device import to as to_device
 from ravla.distributed import Shard
 from ravla.data.normalize import check_stats
@@ -64,8 +65,9 @@ from ravla.policy.normalize import Normalizer, read_stats
 from ravla.policy.prompt import PromptEncoder
 from ravla.registry import PluginSpec, registry
 from ravla.spec import HeadSpec, MethodSpec
-from ravla.train.encode import load_backbone, load_split
-from ravla.train.fit_retriever import buffer_name, method_retriever
+from ravla.stages.encode import load_backbone
+from ravla.stages.fit_retriever import method_retriever
+from ravla.store.cache import buffer_name, load_split
 from ravla.train.loop import Step, train
 from ravla.train.metrics import carry_log
 from ravla.version import __version__
@@ -149,10 +151,10 @@ def segment_samples(table: ContextTable) -> Samples:
 
 def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Normalizer) -> Samples:
     """Every frame of the train episodes, encoded by the frozen backbone and keyed by the retriever."""
-    from ravla.train.encode import encode_segments
-    from ravla.train.fit_retriever import tokens_of
-    from ravla.train.pretrain import train_episodes
-    from ravla.train.segments import segments_of
+    from ravla.stages.encode import encode_segments
+    from ravla.stages.fit_retriever import tokens_of
+    from ravla.stages.pretrain import train_episodes
+    from ravla.store.segments import segments_of
 
     spec, eps = ctx.spec, ctx.store.episodes
     backbone, _ = load_backbone(ctx)
@@ -205,7 +207,7 @@ def method_inputs(ctx: StageContext, rid: str, train_buffer: str, grounding: Gro
             f = ctx.stage_dir("encode") / "train" / name
             out[f"encode/train/{name}"] = checkpoint.file_sha256(f) if f.is_file() else "missing"
     if ctx.spec.fit_policy.samples != "segment-starts":  # every frame: read from the episodes themselves
-        from ravla.train.pretrain import train_episodes
+        from ravla.stages.pretrain import train_episodes
 
         out["episodes"] = ctx.episodes_record(train_episodes(ctx))
     return out

@@ -31,7 +31,6 @@ import torch
 
 from ravla import distributed
 from ravla.backbones.base import TokenBatch
-from ravla.compose import StageContext, read_manifest
 from ravla.data.dtw import aligned_pairs
 from ravla.device import to as to_device
 from ravla.distributed import Shard
@@ -40,17 +39,18 @@ from ravla.policy import checkpoint
 from ravla.registry import PluginSpec, registry
 from ravla.retrievers.alignment import alignment_accuracy, info_nce
 from ravla.spec import MethodSpec, Spec
+from ravla.stages.context import StageContext
+from ravla.store.artifacts import read_manifest
 from ravla.store.base import BufferData
-from ravla.train.encode import load_split
+from ravla.store.cache import DEFAULT, buffer_name, load_split
+from ravla.store.segments import episode_actions
 from ravla.train.loop import Step, train
 from ravla.train.metrics import carry_log
-from ravla.train.segments import episode_actions
 
 log = logging.getLogger(__name__)
 
 MAX_PAIRS_PER_TASK = 256  # demonstration pairs aligned per task (all of them when fewer)
 BATCH = 256  # segments embedded at once when writing keys
-DEFAULT = "default"
 
 
 def retriever_id(spec: Spec, rs: PluginSpec | None) -> str:
@@ -63,10 +63,6 @@ def retriever_id(spec: Spec, rs: PluginSpec | None) -> str:
 def method_retriever(spec: Spec, method: MethodSpec) -> tuple[str, PluginSpec]:
     rid = retriever_id(spec, method.retriever)
     return rid, spec.retriever if rid == DEFAULT else method.retriever
-
-
-def buffer_name(split: str, rid: str) -> str:
-    return split if rid == DEFAULT else f"{split}@{rid}"
 
 
 def retrievers(spec: Spec) -> dict[str, PluginSpec]:

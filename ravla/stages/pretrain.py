@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ravla.compose import StageContext
+from ravla.stages.context import StageContext
 from ravla.device import to as to_device
 from ravla.distributed import Shard
 from ravla.errors import RavlaError
@@ -27,7 +27,7 @@ from ravla.policy.losses import Batch, head_loss
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.registry import registry
 from ravla.train.loop import Step, train
-from ravla.train.segments import read_images, segments_of
+from ravla.store.segments import read_images, segments_of
 
 log = logging.getLogger(__name__)
 

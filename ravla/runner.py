@@ -1,4 +1,7 @@
-"""The stages of ``ravla compose``, their manifests, and skip / force.
+"""The stage runner of ``ravla compose``: the stages in order, their manifests, skip / force / until.
+
+The stages themselves are ``ravla.stages`` (one module each, ``run(ctx)`` over a ``StageContext``);
+``ravla.compose(spec, ...)`` is this module's :func:`compose`.
 
 Each stage reads what earlier stages wrote to the store and writes under ``stage_dir(name)`` a
 ``manifest.json``: the hash of the spec sections it depends on, its input stages' manifest hashes,
@@ -28,51 +31,24 @@ import importlib
 import json
 import logging
 import shutil
-import sys
 import time
-import types
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from ravla.errors import RavlaError
-from ravla.registry import registry
 from ravla.spec import Spec
+from ravla.stages import DISTRIBUTED_STAGES, PRECISION_STAGES, STAGE_NAMES, STAGES, StageDef
+from ravla.stages.context import Progress, StageContext, _no_progress
+from ravla.store.artifacts import manifest_path, read_manifest
 from ravla.store.base import Store
 from ravla.version import __version__
 
 log = logging.getLogger(__name__)
-T = TypeVar("T")
 
-
-@dataclass(frozen=True)
-class StageDef:
-    name: str
-    target: str  # "module:function"
-    sections: tuple[str, ...]  # spec sections the output depends on
-    inputs: tuple[str, ...]  # stages whose outputs it reads
-
-
-STAGES: tuple[StageDef, ...] = (
-    StageDef("collect", "ravla.data.collect:run",
-             ("seed", "embodiment", "tasks", "source", "context"), ()),
-    StageDef("pretrain", "ravla.train.pretrain:run",
-             ("seed", "embodiment", "segments", "backbone", "head", "pretrain"), ("collect",)),
-    StageDef("encode", "ravla.train.encode:run", ("segments", "backbone", "context"), ("collect", "pretrain")),
-    StageDef("fit-retriever", "ravla.train.fit_retriever:run",
-             ("seed", "segments", "retriever", "methods", "fit_retriever"), ("encode",)),
-    StageDef("fit-policy", "ravla.train.fit_policy:run",
-             ("seed", "segments", "index", "methods", "head", "fit_policy"), ("encode", "fit-retriever", "pretrain")),
-    StageDef("evaluate", "ravla.evaluate.run:run",
-             ("seed", "embodiment", "context", "index", "methods", "evaluate"), ("collect", "fit-policy")),
-    StageDef("report", "ravla.evaluate.report:run", ("evaluate",), ("evaluate",)),
-)
-STAGE_NAMES = tuple(s.name for s in STAGES)
-# stages every torchrun process runs together (DDP); the others run on rank 0 alone
-DISTRIBUTED_STAGES = ("pretrain", "fit-retriever", "fit-policy")
-# stages whose numbers depend on the spec's precision (its hash enters theirs when it is not fp32)
-PRECISION_STAGES = ("pretrain", "encode", "fit-retriever", "fit-policy", "evaluate")
+__all__ = ["DISTRIBUTED_STAGES", "PRECISION_STAGES", "STAGES", "STAGE_NAMES", "Progress", "StageContext", "StageDef",
+           "StageResult", "compose", "manifest_path", "read_manifest", "run_stage"]
 
 
 def _stage(name: str) -> StageDef:
@@ -82,145 +58,12 @@ def _stage(name: str) -> StageDef:
     raise RavlaError(f"unknown stage '{name}'; stages: {', '.join(STAGE_NAMES)}")
 
 
-Progress = Callable[..., Iterable[Any]]
-
-
-def _no_progress(it: Iterable[T], total: int | None = None, desc: str = "") -> Iterable[T]:
-    return it
-
-
-@dataclass
-class StageContext:
-    """What a stage gets: the spec, the store, its own directory, and a progress wrapper."""
-
-    spec: Spec
-    store: Store
-    stage: str
-    progress: Progress = _no_progress  # progress(iterable, total=None, desc="") -> iterable
-    force: bool = False  # the stage was forced: parts it could keep (per-method checkpoints) are redone
-    device: Any = None  # torch.device the stage computes on (None: the spec's device, resolved)
-    _embodiment: Any = field(default=None, repr=False)
-    out_dir: Path | None = None  # where this run writes (compose: a fresh directory swapped in at the end)
-    episodes_read: set[int] = field(default_factory=set)
-    resume_key: str | None = None  # the stage's hash and its inputs' outputs: names its resume checkpoints
-
-    def __post_init__(self) -> None:
-        if self.device is None:
-            from ravla.device import resolve
-
-            self.device = resolve(self.spec.device)
-
-    @property
-    def main(self) -> bool:
-        """This process writes the stage's outputs (rank 0 under torchrun; always in one process)."""
-        from ravla import distributed
-
-        return distributed.is_main()
-
-    @property
-    def dir(self) -> Path:
-        """Where the stage writes its outputs."""
-        return self.out_dir if self.out_dir is not None else self.store.stage_dir(self.stage)
-
-    @property
-    def previous(self) -> Path:
-        """The stage's outputs of its last finished run (what it may keep); ``dir`` outside compose."""
-        return self.store.stage_dir(self.stage)
-
-    def read_episodes(self, idx: Iterable[int], *, verify: bool = False) -> list[int]:
-        """Record the episodes this stage reads (its manifest and checkpoints name them); with
-        ``verify``, refuse any whose stored content no longer matches its hash."""
-        idx = [int(i) for i in idx]
-        if verify:
-            eps = self.store.episodes
-            for i in idx:
-                meta = eps.meta(i)
-                try:
-                    ok = eps.stored_hash(i) == meta.sha256
-                except Exception as exc:  # a corrupted chunk fails to decode
-                    raise RavlaError(f"episode {i} ({meta.task}) is unreadable ({type(exc).__name__}); stage "
-                                     f"'{self.stage}' refuses it: run ravla buffer verify", where="episodes") from None
-                if not ok:
-                    raise RavlaError(f"episode {i} ({meta.task}): its stored content does not match its hash; stage "
-                                     f"'{self.stage}' refuses it: run ravla buffer verify", where="episodes")
-        self.episodes_read.update(idx)
-        return idx
-
-    def episodes_record(self, idx: Iterable[int] | None = None) -> dict[str, Any]:
-        """ids + hash of the episodes read so far (or of ``idx``), for a checkpoint's ``inputs``."""
-        from ravla.store.artifacts import episodes_record
-
-        return episodes_record(self.store.episodes, sorted(self.episodes_read if idx is None else idx))
-
-    def stage_dir(self, name: str) -> Path:
-        return self.store.stage_dir(name)
-
-    def metrics(self, name: str) -> Any:
-        """The per-step metrics log ``<stage>/logs/<name>.csv`` of this process (None on other ranks)."""
-        from ravla.train.metrics import MetricsLog
-
-        return MetricsLog(self.dir, name) if self.main else None
-
-    def resume(self, name: str, every: int | None, salt: str = "") -> Any:
-        """Where training run ``name`` of this stage keeps its resume checkpoint (``ravla.train.resume``);
-        None when ``every`` is None or the stage runs outside the stage runner. ``salt``: what else
-        the run is made from (a method's fit hash)."""
-        from ravla.train import resume
-
-        root = resume.stage_dir(self.store, self.stage)
-        if every is None or self.resume_key is None or root is None:
-            return None
-        file = f"{name}-{salt[:16]}{resume.EXT}" if salt else f"{name}{resume.EXT}"
-        return resume.Resume(root / self.resume_key[:16] / file, every)
-
-    def embodiment(self) -> Any:
-        if self._embodiment is None:
-            self._embodiment = registry().build("embodiments", self.spec.embodiment)
-        return self._embodiment
-
-    def tasks(self, which: str) -> list[str]:
-        """Task ids of ``train``, ``held_out`` or ``in_distribution``, groups expanded."""
-        from ravla.embodiment import resolve_tasks
-
-        names = getattr(self.spec.tasks, which)
-        return resolve_tasks(self.embodiment(), names, where=f"tasks.{which}")
-
-    def evaluated_tasks(self) -> list[str]:
-        """The tasks that get a context buffer and are evaluated: held-out, then in-distribution ones."""
-        held = self.tasks("held_out")
-        return held + [t for t in self.tasks("in_distribution") if t not in held]
-
-    def check_no_leak(self, tasks: Iterable[str]) -> None:
-        """Refuse training data that contains a held-out task (docs/architecture.md, "The stages of ravla compose")."""
-        held = set(self.tasks("held_out"))
-        leaked = sorted(set(tasks) & held)
-        if leaked:
-            raise RavlaError(
-                f"held-out task(s) {', '.join(leaked)} in the input of training stage '{self.stage}'",
-                where="tasks.held_out",
-            )
-
-
 @dataclass
 class StageResult:
     name: str
     status: str  # "ran" | "skipped" | "unavailable"
     seconds: float = 0.0
     summary: dict[str, Any] = field(default_factory=dict)
-
-
-def manifest_path(store: Store, stage: str) -> Path:
-    return store.stage_dir(stage) / "manifest.json"
-
-
-def read_manifest(store: Store, stage: str) -> dict[str, Any] | None:
-    p = manifest_path(store, stage)
-    if not p.is_file():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except json.JSONDecodeError:
-        return None  # a torn manifest means the stage did not finish: run it again
 
 
 def _input_hash(spec: Spec, store: Store, stage: StageDef) -> dict[str, str]:
@@ -439,15 +282,3 @@ def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(text)
     tmp.replace(path)
-
-
-
-class _CallableModule(types.ModuleType):
-    """Importing this module sets ``ravla.compose`` to it, hiding the API function of the same name;
-    calling the module runs :func:`compose`, so ``ravla.compose(spec)`` works either way."""
-
-    def __call__(self, spec: Spec, **kw: Any) -> list[StageResult]:
-        return compose(spec, **kw)
-
-
-sys.modules[__name__].__class__ = _CallableModule

@@ -20,7 +20,7 @@ import logging
 from collections import Counter
 from typing import Any
 
-from ravla.compose import StageContext
+from ravla.stages.context import StageContext
 from ravla.data.normalize import compute_stats
 from ravla.embodiment import SEED_BASE, data_version
 from ravla.errors import RavlaError

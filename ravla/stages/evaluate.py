@@ -26,12 +26,12 @@ from typing import Any
 
 import numpy as np
 
-from ravla.compose import StageContext
+from ravla.stages.context import StageContext
 from ravla.embodiment import SEED_BASE, Embodiment
 from ravla.errors import RavlaError
 from ravla.evaluate.alignment import buffer_alignment
 from ravla.evaluate.latency import latency_by_k
-from ravla.evaluate.metrics import rates, summary_stats, weight_stats
+from ravla.evaluate.metrics import EVALUATION, rates, summary_stats, weight_stats
 from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
 from ravla.evaluate.scripted import ExpertPolicy
@@ -42,7 +42,6 @@ from ravla.registry import registry
 log = logging.getLogger(__name__)
 IN_DISTRIBUTION = "in-distribution"  # the report group of tasks.in_distribution
 
-EVALUATION = "evaluation.json"
 MAX_AT_CAP = 0.05  # share of chunks with RICL's w at its cap above which the evaluation warns
 MAX_SCTX_OBSERVATIONS = 250  # observations kept for S_ctx per method; each gets several random contexts
 
@@ -55,7 +54,7 @@ def check_context(ctx: StageContext, held: list[str],
                   seeds: list[int]) -> tuple[dict[str, list[int]], dict[str, str]]:
     """The context episodes of each held-out task (≥ N of them), and the tasks left out for having
     fewer (``evaluate.short_context: skip``; otherwise that is an error); evaluation seeds never reused."""
-    from ravla.train.encode import context_episodes
+    from ravla.stages.encode import context_episodes
 
     eps = ctx.store.episodes
     n = ctx.spec.context.demos_per_task

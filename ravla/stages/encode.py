@@ -16,18 +16,18 @@ from typing import Any
 import numpy as np
 import torch
 
-from ravla.compose import StageContext
 from ravla.device import autocast
 from ravla.device import of as device_of
 from ravla.policy import checkpoint
-from ravla.train.pretrain import train_episodes
-from ravla.train.segments import Segments, read_images, segments_of
+from ravla.stages.context import StageContext
+from ravla.stages.pretrain import train_episodes
+from ravla.store.cache import save_split
+from ravla.store.segments import Segments, read_images, segments_of
 
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "context")
 BATCH = 64
-ARRAYS = ("tokens", "token_mask", "is_text", "features", "states", "chunks", "mask", "episode", "t", "task", "frame")
 
 
 def load_backbone(ctx_or_dir: Any) -> tuple[Any, dict[str, Any]]:
@@ -58,19 +58,6 @@ def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any =
             "is_text": is_text, "features": np.concatenate(feats).astype(np.float32), "states": seg.states,
             "chunks": seg.chunks, "mask": seg.mask, "episode": seg.episode, "t": seg.t,
             "task": seg.task.astype(str), "frame": seg.frame}
-
-
-def save_split(d: Path, arrays: dict[str, np.ndarray], instructions: list[str]) -> None:
-    d.mkdir(parents=True, exist_ok=True)
-    for name in ARRAYS:
-        np.save(d / f"{name}.npy", arrays[name])
-    (d / "instructions.txt").write_text("\n".join(instructions))
-
-
-def load_split(d: Path) -> dict[str, np.ndarray]:
-    """The cached arrays of one split; ``task`` as str. Memory-mapped where large."""
-    out = {n: np.load(d / f"{n}.npy", mmap_mode="r" if n in ("tokens", "features") else None) for n in ARRAYS}
-    return out
 
 
 def context_episodes(ctx: StageContext) -> dict[str, list[int]]:

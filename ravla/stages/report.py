@@ -1,0 +1,75 @@
+"""The ``report`` stage: the evaluation rendered as the paper's tables, plots and rollout videos.
+
+Writes under ``stores/<name>/report/``:
+
+- ``results.json``: every number of the evaluation, the spec hash, seeds, versions, stage timings;
+- ``report.md``: tables in the paper's layout (methods as rows, tasks as columns: table 2 with
+  sub-goal and success per task, groups as table 1, S_ctx as table 3), trial counts and Wilson
+  95% intervals, retrieval alignment, latency, the seeds;
+- ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``, ``training.png`` (fit-policy's
+  loss and adherence curves, from its manifest), ``losses.png`` (every training stage's per-step
+  loss, from the CSVs under its ``logs/``);
+- ``videos/<method>__<task>__<success|failure>.gif``.
+
+Its summary carries the main table as text (``table``), which ``ravla compose`` prints last.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+from ravla.errors import RavlaError
+from ravla.evaluate.metrics import EVALUATION
+from ravla.evaluate.report import _command, versions, write_report
+from ravla.registry import registry
+from ravla.stages import STAGE_NAMES
+from ravla.stages.context import StageContext
+from ravla.store.artifacts import read_manifest
+
+
+def run(ctx: StageContext) -> dict[str, Any]:
+    src = ctx.stage_dir("evaluate") / EVALUATION
+    if not src.is_file():
+        raise RavlaError("no evaluation to report; run the evaluate stage first", where=str(src))
+    evaluation = json.loads(src.read_text())
+    timings = {}
+    for stage in STAGE_NAMES:
+        m = read_manifest(ctx.store, stage)
+        if m and stage != "report":
+            timings[stage] = m.get("seconds")
+    info = {
+        "name": ctx.spec.name,
+        "spec_hash": ctx.spec.section_hash(*[k for k in type(ctx.spec).model_fields if k != "store"]),
+        "command": _command(),
+        "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "versions": versions(),
+        "plugin_distributions": [d for d in registry().distributions() if d != "ravla"],
+        "stage_seconds": timings,
+        "training": training_record(read_manifest(ctx.store, "fit-policy")),
+        "training_logs": training_logs(ctx),
+    }
+    return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
+                        evaluation_dir=ctx.stage_dir("evaluate"))
+
+
+def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
+    """Per method: fit-policy's curves and last values (loss, L_rel, L_irrel, hinge share)."""
+    out = {}
+    for name, m in ((manifest or {}).get("summary") or {}).items():
+        if isinstance(m, dict):
+            out[name] = {k: m.get(k) for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last",
+                                                "hinge_share", "prior", "samples") if m.get(k) is not None}
+    return out
+
+
+def training_logs(ctx: StageContext) -> dict[str, dict[str, str]]:
+    """{stage: {run: its per-step metrics CSV}} of the training stages (``ravla.train.metrics``)."""
+    from ravla.train.metrics import LOGS
+
+    out = {}
+    for stage in ("pretrain", "fit-retriever", "fit-policy"):
+        d = ctx.stage_dir(stage) / LOGS
+        out[stage] = {p.stem: str(p) for p in sorted(d.glob("*.csv"))} if d.is_dir() else {}
+    return out

@@ -18,21 +18,21 @@ if TYPE_CHECKING:
 __all__ = ["RavlaError", "__version__", "load_spec", "compose", "open_store", "load_policy"]
 
 
-def load_spec(path: Any, overrides: list[str] | tuple[str, ...] = ()) -> "Spec":
+def load_spec(path: Any, overrides: list[str] | tuple[str, ...] = ()) -> Spec:
     """Read, override and validate a YAML spec."""
     from ravla.spec import load_spec as _load
 
     return _load(path, overrides)
 
 
-def compose(spec: "Spec", *, until: str | None = None, force: Any = (), **kw: Any) -> list[Any]:
+def compose(spec: Spec, *, until: str | None = None, force: Any = (), **kw: Any) -> list[Any]:
     """Run the stages of a spec; returns one StageResult per stage reached."""
     from ravla.runner import compose as _compose
 
     return _compose(spec, until=until, force=force, **kw)
 
 
-def open_store(target: Any, **kw: Any) -> "Store":
+def open_store(target: Any, **kw: Any) -> Store:
     """Open the store of a Spec, or of a store directory (``stores/<name>``)."""
     from ravla.store import open_store as _open
 

@@ -12,13 +12,20 @@ import logging
 import sys
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 import yaml
 from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn,
-                           TimeRemainingColumn)
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 from rich.text import Text
 
@@ -52,7 +59,7 @@ def _version(value: bool) -> None:
 @app.callback()
 def _options(
     verbose: bool = VerboseOpt,
-    log_level: Optional[str] = LogLevelOpt,
+    log_level: str | None = LogLevelOpt,
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
     """Options that come before the command: ravla -v compose SPEC (compose takes them after it too)."""
@@ -108,7 +115,7 @@ def _logs_above(progress: Progress):
     try:
         yield
     finally:
-        for h, stream in zip(handlers, streams):
+        for h, stream in zip(handlers, streams, strict=True):
             h.setStream(stream)
 
 
@@ -164,10 +171,10 @@ def _check_tasks(s: Any) -> None:
 def compose(
     spec: Path,
     override: list[str] = OverrideOpt,
-    until: Optional[str] = typer.Option(None, help="Stop after this stage."),
+    until: str | None = typer.Option(None, help="Stop after this stage."),
     force: list[str] = typer.Option([], help="Re-run this stage (repeatable; 'all' for every stage)."),
     verbose: bool = VerboseOpt,
-    log_level: Optional[str] = LogLevelOpt,
+    log_level: str | None = LogLevelOpt,
 ) -> None:
     """Run the stages collect → pretrain → encode → fit-retriever → fit-policy → evaluate → report."""
     from ravla.runner import compose as run
@@ -254,7 +261,7 @@ def export(
     out_dir: Path = typer.Option(..., "--out", help="A new or empty directory for the bundle."),
     no_buffer: bool = typer.Option(False, "--no-buffer", help="Leave the context buffer out (an empty one)."),
     buffer: str = typer.Option("context", help="The buffer to bundle (split name or stored buffer)."),
-    push_to_hub: Optional[str] = typer.Option(None, "--push-to-hub", help="Then upload it as this Hub model repo."),
+    push_to_hub: str | None = typer.Option(None, "--push-to-hub", help="Then upload it as this Hub model repo."),
 ) -> None:
     """Write a trained method as a self-contained policy bundle (safetensors + JSON, hashed)."""
     from ravla.policy.bundle import export_bundle, upload_folder
@@ -328,7 +335,7 @@ def buffer_import(
     source: Path,
     store: Path = typer.Option(..., help="Store directory (created if missing), e.g. stores/my-demos."),
     format: str = typer.Option(..., help="lerobot | libero-hdf5"),
-    task: Optional[str] = typer.Option(None, help="Task id for episodes that carry none (hdf5; LeRobot data "
+    task: str | None = typer.Option(None, help="Task id for episodes that carry none (hdf5; LeRobot data "
                                                   "not written by ravla)."),
     split: str = typer.Option("train", help="Split for episodes that carry none: train | context | eval | other."),
     wait: bool = typer.Option(False, help="Wait for another writer instead of failing."),
@@ -346,17 +353,17 @@ def buffer_export(
     store: Path,
     dest: Path,
     format: str = typer.Option("lerobot", help="lerobot"),
-    split: Optional[str] = typer.Option(None, help="Only this split."),
+    split: str | None = typer.Option(None, help="Only this split."),
     mode: str = typer.Option("image", help="image (PNG frames, lossless) | video (MP4 per camera, as LeRobot)"),
     video_codec: str = typer.Option("libsvtav1", help="Video mode encoder: libsvtav1 (AV1, LeRobot's default) | "
                                                       "libx264 | libx265."),
     crf: int = typer.Option(30, help="Video mode quality (LeRobot's default 30; lower is closer and larger)."),
-    fps: Optional[float] = typer.Option(None, help="Frames per second, for a store that records none."),
-    robot_type: Optional[str] = typer.Option(None, help="robot_type, for a store that records none."),
+    fps: float | None = typer.Option(None, help="Frames per second, for a store that records none."),
+    robot_type: str | None = typer.Option(None, help="robot_type, for a store that records none."),
 ) -> None:
     """Export a store's episodes as a LeRobotDataset v3, in image or video mode."""
-    from ravla.store.interchange import export_episodes
     from ravla.data.lerobot import VideoOptions
+    from ravla.store.interchange import export_episodes
 
     if mode not in ("image", "video"):
         raise RavlaError(f"unknown mode '{mode}'; modes: image, video", where="--mode")

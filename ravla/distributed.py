@@ -113,7 +113,7 @@ class Shard:
     rank: int = 0
 
     @staticmethod
-    def of(total: int, world: int | None = None, rank_: int | None = None) -> "Shard":
+    def of(total: int, world: int | None = None, rank_: int | None = None) -> Shard:
         world = world_size() if world is None else world
         r = rank() if rank_ is None else rank_
         if total < world:
@@ -138,6 +138,6 @@ class Shard:
         pad = torch.cat([x.new_zeros((self.lo, *x.shape[1:])), x, x.new_zeros((self.total - self.hi, *x.shape[1:]))])
         return _AllReduceSum.apply(pad)
 
-    def sub(self, total: int) -> "Shard":
+    def sub(self, total: int) -> Shard:
         """The same split for a batch of ``total`` rows (a step that keeps part of its batch)."""
         return Shard.of(total, self.world, self.rank)

@@ -37,7 +37,7 @@ class WorkerPool:
         self._pool: Any = None
         self._started_ray = False
 
-    def __enter__(self) -> "WorkerPool":
+    def __enter__(self) -> WorkerPool:
         initializer, initargs = self._init
         if self.backend == "ray":
             from ray.util.multiprocessing import Pool as RayPool

@@ -128,7 +128,7 @@ class Registry:
             )
         return plugin
 
-    def options(self, group: str, section: dict[str, Any], *, where: str) -> "PluginSpec[BaseModel]":
+    def options(self, group: str, section: dict[str, Any], *, where: str) -> PluginSpec[BaseModel]:
         """Validate a ``{kind, ...options}`` section against its plugin's options model."""
         if not isinstance(section, dict):
             raise RavlaError(f"expected a mapping with 'kind', got {type(section).__name__}", where=where)
@@ -146,7 +146,7 @@ class Registry:
             raise RavlaError(msg, where=f"{where}.{loc}" if loc else where) from None
         return PluginSpec(kind=kind, options=opts)
 
-    def build(self, group: str, spec: "PluginSpec[BaseModel]", **context: Any) -> Any:
+    def build(self, group: str, spec: PluginSpec[BaseModel], **context: Any) -> Any:
         plugin = self.get(group, spec.kind)
         obj = plugin(spec.options, **context)
         if not inspect.isclass(plugin):  # a factory: what it built is checked instead
@@ -172,16 +172,16 @@ class Registry:
         self.generation += 1
 
 
-O = TypeVar("O", bound=BaseModel)
+OptionsT = TypeVar("OptionsT", bound=BaseModel)
 
 
 @dataclass(frozen=True)
-class PluginSpec(Generic[O]):
+class PluginSpec(Generic[OptionsT]):
     """A validated ``{kind, ...options}`` section: ``options`` is an instance of the kind's own
     ``Options`` model (``PluginSpec[ZarrStore.Options]``)."""
 
     kind: str
-    options: O
+    options: OptionsT
 
     def dump(self) -> dict[str, Any]:
         return {"kind": self.kind, **self.options.model_dump(mode="json")}

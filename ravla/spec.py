@@ -22,8 +22,15 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import (BaseModel, ConfigDict, Field, GetCoreSchemaHandler, ValidationError, field_validator,
-                      model_validator)
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    GetCoreSchemaHandler,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError, core_schema
 
 from ravla.device import Precision, check_name
@@ -217,7 +224,7 @@ class MethodSpec(Section):
     velocity_scale: float = Field(1.0, gt=0)
 
     @model_validator(mode="after")
-    def _default_prior(self) -> "MethodSpec":
+    def _default_prior(self) -> MethodSpec:
         if self.prior is None:
             cls = registry().get("grounding", self.grounding.kind)
             self.prior = PriorSpec(kind=getattr(cls, "default_prior", "gaussian"))
@@ -339,7 +346,7 @@ class Spec(Section):
         return check_name(v)
 
     @model_validator(mode="after")
-    def _consistent(self) -> "Spec":
+    def _consistent(self) -> Spec:
         if self.head.horizon != self.segments.horizon:
             raise ValueError(f"head.horizon ({self.head.horizon}) must equal segments.horizon ({self.segments.horizon})")
         names = [m.name for m in self.methods]

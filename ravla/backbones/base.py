@@ -33,7 +33,7 @@ class TokenBatch:
     def __len__(self) -> int:
         return int(self.tokens.shape[0])
 
-    def index(self, idx: Tensor) -> "TokenBatch":
+    def index(self, idx: Tensor) -> TokenBatch:
         return TokenBatch(self.tokens[idx], self.mask[idx], self.is_text)
 
 

@@ -21,7 +21,7 @@ TEXT_DIM = 384  # MiniLM-L6 hidden size
 class MiniLMText:
     """instruction → contextual token embeddings (L, 384), L ≤ ``max_tokens`` (CLS/SEP included)."""
 
-    _shared: "MiniLMText | None" = None
+    _shared: MiniLMText | None = None
     _lock = threading.Lock()
 
     def __init__(self) -> None:
@@ -41,7 +41,7 @@ class MiniLMText:
         log.info("loaded MiniLM text encoder from %s", path)
 
     @classmethod
-    def shared(cls) -> "MiniLMText":
+    def shared(cls) -> MiniLMText:
         with cls._lock:
             if cls._shared is None:
                 cls._shared = cls()

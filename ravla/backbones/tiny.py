@@ -35,7 +35,7 @@ class TinyBackbone(Backbone):
         resize: int = Field(64, ge=16)  # images are resized to resize × resize before the stem
         text_tokens: int = Field(16, ge=2)  # MiniLM tokens kept (CLS/SEP included), padded and masked
 
-    def __init__(self, options: "TinyBackbone.Options | None" = None, *, cameras: list[str] | tuple[str, ...],
+    def __init__(self, options: TinyBackbone.Options | None = None, *, cameras: list[str] | tuple[str, ...],
                  image_size: tuple[int, int] | None = None, **_: object):
         super().__init__()
         o = self.options = options or TinyBackbone.Options()

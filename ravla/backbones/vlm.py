@@ -42,7 +42,7 @@ class VlmBackbone(Backbone):
         image_std: float = Field(0.5, gt=0)
         seed: int = 0  # with 'config': the random weights' seed, so every stage rebuilds the same model
 
-    def __init__(self, options: "VlmBackbone.Options | None" = None, *, cameras: list[str] | tuple[str, ...],
+    def __init__(self, options: VlmBackbone.Options | None = None, *, cameras: list[str] | tuple[str, ...],
                  image_size: tuple[int, int] | None = None, **_: object):
         super().__init__()
         o = self.options = options or VlmBackbone.Options()
@@ -79,7 +79,7 @@ class VlmBackbone(Backbone):
                              where="backbone")
         return super().load_state_dict(state_dict, strict=False, assign=assign)
 
-    def train(self, mode: bool = True) -> "VlmBackbone":
+    def train(self, mode: bool = True) -> VlmBackbone:
         super().train(mode)
         self.vlm.eval()  # frozen: dropout and the like stay off
         return self

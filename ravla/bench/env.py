@@ -32,7 +32,7 @@ import sys
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import typer
@@ -157,7 +157,7 @@ def replay(emb: Any, task: str, seed: int, actions: np.ndarray) -> bool:
 def replay_reference(emb: Any, task: str, demos: list[Demo]) -> tuple[int, int]:
     """(successes, trials) of replaying each seed's nearest other demonstration open-loop."""
     wins, trials = 0, 0
-    for d, j in zip(demos, nearest_other(demos)):
+    for d, j in zip(demos, nearest_other(demos), strict=True):
         if j is not None:
             trials += 1
             wins += replay(emb, task, d.seed, demos[j].actions)
@@ -211,9 +211,9 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
 def register(app: typer.Typer) -> None:
     @app.command("env")
     def bench_env(
-        embodiment: Optional[str] = typer.Option(None, help="Embodiment kind (default: the only one installed)."),
+        embodiment: str | None = typer.Option(None, help="Embodiment kind (default: the only one installed)."),
         option: list[str] = typer.Option([], "--option", "-o", help="Embodiment option key=value, e.g. image_size=64."),
-        tasks: Optional[list[str]] = typer.Option(None, "--tasks", help="Tasks or task groups (default: all)."),
+        tasks: list[str] | None = typer.Option(None, "--tasks", help="Tasks or task groups (default: all)."),
         steps: int = typer.Option(200, help="Env steps timed per task, rendered and physics-only each."),
         expert_seeds: int = typer.Option(50, help="Seeds per task for the expert's success rate."),
         demos: int = typer.Option(3, help="Rendered demonstrations per task timed for demos/min."),

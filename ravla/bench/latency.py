@@ -17,7 +17,7 @@ import json
 import platform
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -95,7 +95,7 @@ def measure(ks: list[int], *, runs: int, warmup: int, threads: int, hidden: int,
                 times[j].append((time.perf_counter() - t0) * 1e3)
     seg_len = n_tok + 1 + horizon
     rows = []
-    for c, t, n_h in zip(configs, times, lengths):
+    for c, t, n_h in zip(configs, times, lengths, strict=True):
         through = c["grounding"].conditions_backbone
         memory = n_h if (c["k"] == 0 or through) else n_h + seg_len  # pairwise: H_t + one segment per layer
         rows.append({"scheme": c["scheme"], "k": c["k"], "backbone_tokens": n_tok + (c["k"] * seg_len if through else 0),
@@ -129,7 +129,7 @@ def register(app: typer.Typer) -> None:
         state_dim: int = typer.Option(13, help="State dimension (UR5e: 13)."),
         action_dim: int = typer.Option(7, help="Action dimension (UR5e: 7)."),
         steps: int = typer.Option(4, help="Denoising steps."),
-        json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the raw results here."),
+        json_out: Path | None = typer.Option(None, "--json", help="Also write the raw results here."),
     ) -> None:
         """Latency of one whole action chunk (backbone + head) for K segments, per grounding scheme."""
         k_list = sorted({int(k) for k in ks.split(",") if k.strip()})

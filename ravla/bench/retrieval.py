@@ -16,7 +16,7 @@ import gc
 import json
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -70,7 +70,7 @@ def time_queries(index: Any, queries: np.ndarray, k: int, warmup: int) -> tuple[
 
 
 def recall(found: np.ndarray, truth: np.ndarray) -> float:
-    return float(np.mean([len(set(f) & set(t)) / len(t) for f, t in zip(found, truth)]))
+    return float(np.mean([len(set(f) & set(t)) / len(t) for f, t in zip(found, truth, strict=True)]))
 
 
 def measure(sizes: list[int], *, dim: int, k: int, queries: int, warmup: int, threads: int, kinds: list[str],
@@ -127,7 +127,7 @@ def register(app: typer.Typer) -> None:
         nlist: int = typer.Option(1024, help="IVF lists."),
         nprobe: int = typer.Option(8, help="IVF lists probed per query."),
         bandwidth: bool = typer.Option(True, help="Measure memory bandwidth (numpy copy of 1 GiB)."),
-        json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the raw results here."),
+        json_out: Path | None = typer.Option(None, "--json", help="Also write the raw results here."),
     ) -> None:
         """Query latency and recall@K of exact and faiss search vs buffer size N."""
         console = Console(width=132)

@@ -13,7 +13,7 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import typer
@@ -103,7 +103,7 @@ def register(app: typer.Typer) -> None:
         batch: int = typer.Option(256, help="Segments per random batch read."),
         batches: int = typer.Option(30, help="Batches timed."),
         variants: bool = typer.Option(True, help="Also compare image chunking and codecs on a small store."),
-        root: Optional[Path] = typer.Option(None, help="Where to build the bench stores (default: a temp dir)."),
+        root: Path | None = typer.Option(None, help="Where to build the bench stores (default: a temp dir)."),
     ) -> None:
         """Appends/s and random 256-segment batch reads/s on a store of >= 10,000 segments."""
         console = Console()

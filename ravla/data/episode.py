@@ -39,7 +39,7 @@ class EpisodeMeta:
         return asdict(self)
 
     @classmethod
-    def load(cls, d: dict[str, Any]) -> "EpisodeMeta":
+    def load(cls, d: dict[str, Any]) -> EpisodeMeta:
         return cls(**d)
 
 

@@ -472,7 +472,7 @@ class LeRobotSource:
     class Options(Options):
         path: str  # dataset root (with meta/info.json)
 
-    def __init__(self, options: "LeRobotSource.Options", **_: Any):
+    def __init__(self, options: LeRobotSource.Options, **_: Any):
         self.options = options
         self._stats: dict[str, dict[str, int]] = {}
 

@@ -96,7 +96,7 @@ def _demo(g: Any, where: str, path: Path, instruction: str, flip: bool, task: st
         if all(k in obs for k in keys):
             parts = [np.asarray(obs[k], dtype=np.float32) for k in keys]
             T = len(data["action"])
-            for k, part in zip(keys, parts):
+            for k, part in zip(keys, parts, strict=True):
                 if len(part) != T:
                     raise RavlaError(f"'obs/{k}' has {len(part)} steps but 'actions' has {T}", where=where)
             if "robot0_eef_quat" in keys:  # robomimic: quaternion → axis-angle, as LIBERO's ee_states
@@ -124,7 +124,7 @@ class LiberoHdf5Source:
         paths: list[str]  # hdf5 files or directories of them
         flip: bool = True  # rotate images 180°: LIBERO renders upside down
 
-    def __init__(self, options: "LiberoHdf5Source.Options", **_: Any):
+    def __init__(self, options: LiberoHdf5Source.Options, **_: Any):
         self.options = options
         self._stats: dict[str, dict[str, int]] = {}
 

@@ -67,7 +67,7 @@ class ScriptedSource:
         render: bool = True  # False stores no images (physics-only, for quick checks)
         precheck: bool = True  # render a seed only after a physics-only rollout of it succeeded
 
-    def __init__(self, options: "ScriptedSource.Options | None" = None, *, embodiment: Embodiment | None = None,
+    def __init__(self, options: ScriptedSource.Options | None = None, *, embodiment: Embodiment | None = None,
                  **context: Any):
         if embodiment is None:
             raise RavlaError("the scripted source needs an embodiment with experts", where="source")

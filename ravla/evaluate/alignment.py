@@ -69,7 +69,7 @@ def buffer_alignment(
     total_ok = total_n = 0
     total_chance = 0.0
     for task in tasks:
-        eps = sorted({int(e) for e, t in zip(buffer.episode, buffer.task) if str(t) == task and int(e) in actions})
+        eps = sorted({int(e) for e, t in zip(buffer.episode, buffer.task, strict=True) if str(t) == task and int(e) in actions})
         pairs = list(permutations(eps, 2))[: max_pairs or None]
         ok = n = 0
         chance = 0.0

@@ -31,7 +31,6 @@ import torch
 
 from ravla.errors import RavlaError
 
-
 # per-query values collected per task, then summarised per task and over all tasks
 _ACC = ("policy", "retrieved", "same_task", "mean_action", "gain", "policy_dims", "retrieved_dims", "mean_action_dims")
 

@@ -42,7 +42,7 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
             raise RavlaError(f"task(s) {', '.join(dup)} held out in more than one fold")
         held += e["held_out"]
     names = list(evs[0]["methods"])
-    for r, e in zip(results, evs):
+    for r, e in zip(results, evs, strict=True):
         missing = [n for n in names if n not in e["methods"]]
         if missing:
             raise RavlaError(f"fold '{r.get('name')}' lacks method(s) {', '.join(missing)}")
@@ -125,7 +125,7 @@ def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, An
             "stage_seconds": {f"{r.get('name')}": sum(v for v in (r.get("stage_seconds") or {}).values() if v)
                               for r in results}}
     summary = write_report(evaluation, Path(out_dir), info=info)
-    for p, r in zip(paths, results):
+    for p in paths:
         src = _report_dir(Path(p)) / "videos"
         if src.is_dir():
             dst = Path(out_dir) / "videos"

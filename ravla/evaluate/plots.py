@@ -150,7 +150,7 @@ def training_steps(logs: dict[str, dict[str, Path]], path: Path) -> Path | None:
     if not stages:
         return None
     fig, axes = plt.subplots(1, len(stages), figsize=(4.2 * len(stages), 3.2), dpi=120, squeeze=False)
-    for ax, (stage, runs) in zip(axes[0], stages.items()):
+    for ax, (stage, runs) in zip(axes[0], stages.items(), strict=True):
         for name, csv in sorted(runs.items()):
             cols = read_csv(csv)
             if not cols.get("loss"):

@@ -92,7 +92,7 @@ class RolloutPool:
         self._pool = WorkerPool(workers, _init, (embodiment_section, threads), backend=backend, address=address,
                                 where="evaluate.backend")
 
-    def __enter__(self) -> "RolloutPool":
+    def __enter__(self) -> RolloutPool:
         self._pool.__enter__()
         return self
 

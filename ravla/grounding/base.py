@@ -98,13 +98,13 @@ class Grounding(ABC):
 
     # -- statistics fitted on the train buffer, saved with the method's checkpoint ---------------
 
-    def fit(self, distance: Tensor) -> None:
+    def fit(self, distance: Tensor) -> None:  # noqa: B027  (an optional hook: by default nothing to fit)
         """distance (N,) of every training sample to its nearest retrieved segment."""
 
     def state(self) -> dict[str, float]:
         return {}
 
-    def load_state(self, state: dict[str, float]) -> None:
+    def load_state(self, state: dict[str, float]) -> None:  # noqa: B027  (an optional hook, like fit)
         pass
 
     # -- the chunk the policy executes ----------------------------------------------------------

@@ -13,7 +13,7 @@ class ExactIndex(Index):
     class Options(_Options):
         pass
 
-    def __init__(self, options: "ExactIndex.Options | None" = None, *, dim: int, **_: object):
+    def __init__(self, options: ExactIndex.Options | None = None, *, dim: int, **_: object):
         self.options = options or ExactIndex.Options()
         self.dim = dim
         self._keys = torch.zeros(0, dim)

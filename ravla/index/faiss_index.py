@@ -35,7 +35,7 @@ class FaissIndex(Index):
         threads: int | None = None  # faiss OpenMP threads; None leaves faiss's default
         device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")  # cuda: a GPU where faiss has one, else the CPU
 
-    def __init__(self, options: "FaissIndex.Options | None" = None, *, dim: int, **_: object):
+    def __init__(self, options: FaissIndex.Options | None = None, *, dim: int, **_: object):
         try:
             import faiss
         except ImportError:

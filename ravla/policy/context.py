@@ -29,7 +29,7 @@ class Context:
     def k(self) -> int:
         return int(self.features.shape[1])
 
-    def cat(self, other: "Context") -> "Context":
+    def cat(self, other: Context) -> Context:
         """Stack two contexts along the batch (same K)."""
         def both(f: str) -> Tensor | None:
             a, b = getattr(self, f), getattr(other, f)

@@ -105,7 +105,7 @@ class DiT(nn.Module):
         """One Memory per cross block (lowest first) → its projected keys/values."""
         if len(memories) != self.n_cross:
             raise ValueError(f"{len(memories)} memories for {self.n_cross} cross-attention blocks")
-        return [self.blocks[i].attn.kv(m.tokens, m.mask) for i, m in zip(self.cross_blocks, memories)]
+        return [self.blocks[i].attn.kv(m.tokens, m.mask) for i, m in zip(self.cross_blocks, memories, strict=True)]
 
     def forward(self, x: Tensor, temb: Tensor, kv: list[KV]) -> Tensor:
         it = iter(kv)

@@ -16,8 +16,8 @@ from ravla.policy.context import ContextTable
 from ravla.policy.head import ActionHead
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.policy.policy import Policy
-from ravla.registry import registry
 from ravla.policy.prompt import PromptEncoder
+from ravla.registry import registry
 from ravla.spec import HeadSpec, MethodSpec
 from ravla.store import artifacts
 from ravla.store.base import BufferData, Store
@@ -57,7 +57,6 @@ def load_policy(store: Store | str | Path, method: str | None = None, *, buffer:
     import torch
 
     from ravla.device import check_precision, resolve
-
     from ravla.policy import bundle
     from ravla.store import open_store
 

@@ -167,7 +167,7 @@ class Policy:
         }
         if self.table is not None and self.k:
             safe = np.maximum(local[0], 0)
-            out["segment_tasks"] = [str(self.table.task[i]) if v else "" for i, v in zip(safe, valid)]
+            out["segment_tasks"] = [str(self.table.task[i]) if v else "" for i, v in zip(safe, valid, strict=True)]
             out["segment_episodes"] = np.where(valid, self.table.episode[safe], -1)
             out["segment_t"] = np.where(valid, self.table.t[safe], -1)
         return out

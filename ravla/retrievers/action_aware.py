@@ -29,7 +29,7 @@ class ActionAwareRetriever(Retriever):
         tau: float = Field(0.01, gt=0)  # InfoNCE temperature (appendix E)
         max_tokens: int = Field(512, ge=1)  # positional table size
 
-    def __init__(self, options: "ActionAwareRetriever.Options | None" = None, *, token_dim: int, **_: object):
+    def __init__(self, options: ActionAwareRetriever.Options | None = None, *, token_dim: int, **_: object):
         super().__init__()
         o = self.options = options or ActionAwareRetriever.Options()
         if o.hidden % o.heads:

@@ -41,7 +41,7 @@ class Siglip2Retriever(Retriever):
         grid: int = Field(16, ge=1)  # patches per side: 16×16 = 256, SigLIP 2 naflex's default budget
         cameras: list[str] | None = None  # cameras to embed; None: all the policy has
 
-    def __init__(self, options: "Siglip2Retriever.Options | None" = None, *, cameras: list[str] | tuple[str, ...] = (),
+    def __init__(self, options: Siglip2Retriever.Options | None = None, *, cameras: list[str] | tuple[str, ...] = (),
                  **_: object):
         super().__init__()
         o = self.options = options or Siglip2Retriever.Options()

@@ -19,7 +19,7 @@ class VisualRetriever(Retriever):
     class Options(_Options):
         images_only: bool = True  # pool image patch tokens only (the instruction is shared by a task's segments)
 
-    def __init__(self, options: "VisualRetriever.Options | None" = None, *, token_dim: int, **_: object):
+    def __init__(self, options: VisualRetriever.Options | None = None, *, token_dim: int, **_: object):
         super().__init__()
         self.options = options or VisualRetriever.Options()
         self.dim = token_dim

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 from pydantic import ValidationError
@@ -61,14 +61,14 @@ def _device_of(spec: Any, overrides: list[str]) -> dict[str, str]:
 def serve(
     spec_or_store: str = typer.Argument(..., help="A spec YAML, a store directory (stores/<name>), or a bundle "
                                                   "(ravla export)."),
-    method: Optional[str] = typer.Option(None, "--method", "-m", help="The trained method to serve, e.g. ra-vla "
+    method: str | None = typer.Option(None, "--method", "-m", help="The trained method to serve, e.g. ra-vla "
                                                                        "(a bundle's own by default)."),
     host: str = typer.Option("127.0.0.1", help="Address to bind; anything but loopback needs --token."),
     port: int = typer.Option(8000, help="TCP port."),
-    token: Optional[str] = TokenOpt,
+    token: str | None = TokenOpt,
     buffer: str = typer.Option("context", help="The buffer retrieved from (split name or stored buffer)."),
-    threads: Optional[int] = typer.Option(None, help="torch intra-op threads."),
-    max_request_mb: Optional[float] = typer.Option(
+    threads: int | None = typer.Option(None, help="torch intra-op threads."),
+    max_request_mb: float | None = typer.Option(
         None, help="Largest request (an add_demo episode) in MiB; default: sized to the observation spec."),
     max_sigma: float = typer.Option(1e3, help="Refuse states and demos this many standard deviations from the "
                                               "store's mean."),
@@ -126,28 +126,28 @@ def _robot(reg: Any, section: Any, robot: str | None, host: str | None) -> tuple
 
 def run(
     spec: Path = typer.Argument(..., help="The spec whose store records the episodes."),
-    robot: Optional[str] = typer.Option(None, help="Which robot: sim, or one the spec's embodiment provides "
+    robot: str | None = typer.Option(None, help="Which robot: sim, or one the spec's embodiment provides "
                                                    "(`ravla plugins`); default: its first one."),
-    host: Optional[str] = typer.Option(None, help="The robot controller's address."),
-    server: Optional[str] = typer.Option(None, help="ws://host:port of a policy server; else in-process."),
-    method: Optional[str] = typer.Option(None, "--method", "-m", help="In-process: the trained method to run."),
-    token: Optional[str] = TokenOpt,
-    task: Optional[str] = typer.Option(None, help="Task id (default: the spec's first held-out task)."),
+    host: str | None = typer.Option(None, help="The robot controller's address."),
+    server: str | None = typer.Option(None, help="ws://host:port of a policy server; else in-process."),
+    method: str | None = typer.Option(None, "--method", "-m", help="In-process: the trained method to run."),
+    token: str | None = TokenOpt,
+    task: str | None = typer.Option(None, help="Task id (default: the spec's first held-out task)."),
     episodes: int = typer.Option(1, min=1),
-    max_steps: Optional[int] = typer.Option(None, help="Steps per episode (default: the task's)."),
-    replan_every: Optional[int] = typer.Option(None, help="Actions of each chunk run before re-planning."),
+    max_steps: int | None = typer.Option(None, help="Steps per episode (default: the task's)."),
+    replan_every: int | None = typer.Option(None, help="Actions of each chunk run before re-planning."),
     split: str = typer.Option("eval", help="Split the recorded episodes get (eval, context, train, other)."),
     source: str = typer.Option("rollout", help="Source tag of the recorded episodes."),
     seed: int = typer.Option(0),
-    ask: Optional[bool] = typer.Option(None, "--ask/--no-ask", help="Ask the operator for success (default on a tty)."),
+    ask: bool | None = typer.Option(None, "--ask/--no-ask", help="Ask the operator for success (default on a tty)."),
     override: list[str] = OverrideOpt,
 ) -> None:
     """Control loop robot → policy → robot, recording every episode into the store."""
     from ravla.embodiment import resolve_tasks
-    from ravla.spec import load_spec
-    from ravla.store import open_store
     from ravla.registry import registry
     from ravla.serve.run_loop import check_compatible, run_episodes
+    from ravla.spec import load_spec
+    from ravla.store import open_store
 
     if (server is None) == (method is None):
         raise RavlaError("give either --server ws://... or --method M (in-process)", where="--server")
@@ -188,7 +188,7 @@ def run(
                                extra={"robot": robot, "server": server, "host": host})
     except KeyboardInterrupt:
         err.print("[yellow]interrupted: the arm was stopped and the partial episode recorded[/]")
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     finally:
         if arm is not None:
             arm.close()
@@ -209,7 +209,7 @@ def buffer_add(
     source: str = typer.Argument(..., help="A store directory or spec YAML holding the demonstration."),
     episode: list[int] = typer.Option(..., "--episode", "-e", help="Episode index in that store (repeatable)."),
     server: str = typer.Option("ws://127.0.0.1:8000", help="The running policy server."),
-    token: Optional[str] = TokenOpt,
+    token: str | None = TokenOpt,
 ) -> None:
     """Add demonstrations to a running server's buffer: the next retrieval can return them."""
     from ravla.serve.client import PolicyClient
@@ -225,8 +225,8 @@ def buffer_add(
 
 
 def bench_serve(
-    spec_or_store: Optional[str] = typer.Argument(None, help="Spec or store with a trained method; none: the synthetic stand-in."),
-    method: Optional[str] = typer.Option(None, "--method", "-m"),
+    spec_or_store: str | None = typer.Argument(None, help="Spec or store with a trained method; none: the synthetic stand-in."),
+    method: str | None = typer.Option(None, "--method", "-m"),
     requests: int = typer.Option(200, min=10, help="Requests per measurement."),
     clients: int = typer.Option(4, min=1, help="Concurrent clients for the throughput measurement."),
     threads: int = typer.Option(1, help="torch and BLAS threads of the policy, in-process and served alike."),

@@ -14,8 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from ravla_client.protocol import (MAX_REQUEST_BYTES, REQUESTS, ProtocolError, blank_observation, image_hw,
-                                   is_envelope, metadata_hash, pack, unpack)
+from ravla_client.protocol import (
+    MAX_REQUEST_BYTES,
+    REQUESTS,
+    ProtocolError,
+    blank_observation,
+    image_hw,
+    is_envelope,
+    metadata_hash,
+    pack,
+    unpack,
+)
 
 __all__ = ["MAX_REQUEST_BYTES", "REQUESTS", "ProtocolError", "blank_observation", "is_envelope", "metadata_hash",
            "pack", "unpack", "check_instruction", "check_range", "check_finite_chunk", "request_limits",

@@ -24,13 +24,14 @@ fails all the same, the error still names the cause, and says the episode was no
 from __future__ import annotations
 
 import logging
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
-from ravla_client import loop as robot_loop
 
 from ravla.data.episode import IMAGE_PREFIX, Episode, EpisodeMeta
 from ravla.errors import RavlaError
+from ravla_client import loop as robot_loop
 
 log = logging.getLogger(__name__)
 

@@ -134,7 +134,7 @@ class PolicyServer:
         finally:
             self._executor.shutdown(wait=False, cancel_futures=True)
 
-    def start(self, timeout: float = 10.0) -> "PolicyServer":
+    def start(self, timeout: float = 10.0) -> PolicyServer:
         """Serve on a background thread; returns once listening (``self.port`` is then the bound port)."""
         def target() -> None:
             try:
@@ -156,7 +156,7 @@ class PolicyServer:
             self._thread.join(timeout=5.0)
         self._executor.shutdown(wait=False, cancel_futures=True)
 
-    def __enter__(self) -> "PolicyServer":
+    def __enter__(self) -> PolicyServer:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:

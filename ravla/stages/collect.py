@@ -20,12 +20,12 @@ import logging
 from collections import Counter
 from typing import Any
 
-from ravla.stages.context import StageContext
 from ravla.data.normalize import compute_stats
 from ravla.embodiment import SEED_BASE, data_version
 from ravla.errors import RavlaError
 from ravla.pool import WorkerPool
 from ravla.registry import registry
+from ravla.stages.context import StageContext
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         with WorkerPool(workers, _init_worker, (spec.embodiment.dump(), spec.source.dump()),
                         backend=spec.collect.backend, address=spec.collect.address, where="collect.backend") as pool:
             results = pool.imap(_collect_task, jobs)  # in job order: appended as the serial loop would
-            for (task, split, _, _), (episodes, stats) in ctx.progress(zip(jobs, results), total=len(jobs),
+            for (task, split, _, _), (episodes, stats) in ctx.progress(zip(jobs, results, strict=True), total=len(jobs),
                                                                        desc=f"collect ({workers} workers)"):
                 for ep in episodes:
                     eps.append(ep)

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from ravla.stages.context import StageContext
 from ravla.embodiment import SEED_BASE, Embodiment
 from ravla.errors import RavlaError
 from ravla.evaluate.alignment import buffer_alignment
@@ -38,6 +37,7 @@ from ravla.evaluate.scripted import ExpertPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
 from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSettings, run_trials
 from ravla.registry import registry
+from ravla.stages.context import StageContext
 
 log = logging.getLogger(__name__)
 IN_DISTRIBUTION = "in-distribution"  # the report group of tasks.in_distribution
@@ -345,7 +345,7 @@ def _alignment(ctx: StageContext, policy: Any, held: list[str]) -> dict[str, Any
     if buffer is None or len(buffer) == 0:
         return None
     eps = ctx.store.episodes
-    wanted = {int(e) for e, t in zip(buffer.episode, buffer.task) if str(t) in held}
+    wanted = {int(e) for e, t in zip(buffer.episode, buffer.task, strict=True) if str(t) in held}
     actions = {e: eps.get(e, keys=["action"]).data["action"] for e in sorted(wanted)}
     return buffer_alignment(buffer, actions, held, tolerance=ctx.spec.evaluate.alignment_tolerance)
 

@@ -50,11 +50,9 @@ import torch
 
 from ravla import distributed
 from ravla.backbones.base import TokenBatch, feature_mask
-from ravla.stages.context import StageContext
-from ravla.store.artifacts import read_manifest
+from ravla.data.normalize import check_stats
 from ravla.device import to as to_device
 from ravla.distributed import Shard
-from ravla.data.normalize import check_stats
 from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
 from ravla.policy import checkpoint
@@ -65,8 +63,10 @@ from ravla.policy.normalize import Normalizer, read_stats
 from ravla.policy.prompt import PromptEncoder
 from ravla.registry import PluginSpec, registry
 from ravla.spec import HeadSpec, MethodSpec
+from ravla.stages.context import StageContext
 from ravla.stages.encode import load_backbone
 from ravla.stages.fit_retriever import method_retriever
+from ravla.store.artifacts import read_manifest
 from ravla.store.cache import buffer_name, load_split
 from ravla.train.loop import Step, train
 from ravla.train.metrics import carry_log

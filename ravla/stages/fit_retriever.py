@@ -142,7 +142,7 @@ def dtw_pairs(episodes: Any, split: dict[str, np.ndarray], rng: np.random.Genera
         by_task.setdefault(str(split["task"][rows[0]]), []).append(e)
     actions = {e: episode_actions(episodes, e) for e in by_ep}
     pairs = []
-    for task, eps in sorted(by_task.items()):
+    for _task, eps in sorted(by_task.items()):
         combos = [(a, b) for a in eps for b in eps if a != b]
         if len(combos) > max_pairs_per_task:
             combos = [combos[i] for i in rng.choice(len(combos), max_pairs_per_task, replace=False)]

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from ravla.stages.context import StageContext
 from ravla.device import to as to_device
 from ravla.distributed import Shard
 from ravla.errors import RavlaError
@@ -26,8 +25,9 @@ from ravla.policy.head import ActionHead
 from ravla.policy.losses import Batch, head_loss
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.registry import registry
-from ravla.train.loop import Step, train
+from ravla.stages.context import StageContext
 from ravla.store.segments import read_images, segments_of
+from ravla.train.loop import Step, train
 
 log = logging.getLogger(__name__)
 

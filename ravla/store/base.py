@@ -128,11 +128,11 @@ class BufferData:
             out.append(h.hexdigest())
         return np.array(out, dtype=object)
 
-    def subset(self, idx: np.ndarray) -> "BufferData":
+    def subset(self, idx: np.ndarray) -> BufferData:
         return BufferData(**{n: getattr(self, n)[idx] for n in self.ARRAYS}, attrs=dict(self.attrs))
 
     @classmethod
-    def concat(cls, parts: list["BufferData"]) -> "BufferData":
+    def concat(cls, parts: list[BufferData]) -> BufferData:
         return cls(**{n: np.concatenate([getattr(p, n) for p in parts]) for n in cls.ARRAYS},
                    attrs=dict(parts[0].attrs) if parts else {})
 
@@ -171,7 +171,7 @@ class Store(ABC):
     def stage_dir(self, stage: str) -> Path:
         """A directory for a stage's files (checkpoints, reports), created on demand."""
 
-    def publish_stage(self, stage: str) -> None:
+    def publish_stage(self, stage: str) -> None:  # noqa: B027  (a no-op for a local store)
         """Make what a stage wrote under ``stage_dir(stage)`` part of the store, its manifest.json last.
 
         A no-op where ``stage_dir`` is the store itself (a local directory, memory); on an object

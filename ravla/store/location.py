@@ -33,7 +33,7 @@ def join(root: str, name: str) -> str:
     return f"{root.rstrip('/')}/{name}" if is_url(root) else str(Path(root) / name)
 
 
-def location(target: str | Path, storage_options: dict[str, Any] | None = None) -> "Local | Remote":
+def location(target: str | Path, storage_options: dict[str, Any] | None = None) -> Local | Remote:
     """The location of ``target``: a local path (``file://`` URLs included) or an fsspec URL."""
     if isinstance(target, Path) or not is_url(target):
         return Local(Path(target))
@@ -48,7 +48,7 @@ class Local:
     def __init__(self, path: Path):
         self.path = Path(path)
 
-    def __truediv__(self, name: str) -> "Local":
+    def __truediv__(self, name: str) -> Local:
         return Local(self.path / name)
 
     def __str__(self) -> str:
@@ -105,7 +105,7 @@ class Remote:
         self.fs, self.path, self.url, self.storage_options = fs, path.rstrip("/"), url.rstrip("/"), storage_options
 
     @classmethod
-    def open(cls, url: str, storage_options: dict[str, Any]) -> "Remote":
+    def open(cls, url: str, storage_options: dict[str, Any]) -> Remote:
         import fsspec
 
         protocol = url.split("://", 1)[0]
@@ -135,7 +135,7 @@ class Remote:
         except Exception as exc:  # unreachable endpoint, no credentials: botocore's many types
             raise RavlaError(f"cannot reach the object store ({type(exc).__name__}: {exc})", where=self.url) from None
 
-    def __truediv__(self, name: str) -> "Remote":
+    def __truediv__(self, name: str) -> Remote:
         return Remote(self.fs, f"{self.path}/{name}", f"{self.url}/{name}", self.storage_options)
 
     def __str__(self) -> str:

@@ -23,10 +23,11 @@ import socket
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from ravla.errors import RavlaError
 
@@ -214,7 +215,7 @@ class LeaseLock(_Reentrant):
                 raise RavlaError(f"cannot take the writer lease ({type(exc).__name__}: {exc}); a store that is "
                                  "written to must be writable", where=self.where) from None
             if not wait or (deadline is not None and time.monotonic() >= deadline):
-                until = datetime.fromtimestamp(float(body.get("expires", 0)), timezone.utc).strftime("%H:%M:%S")
+                until = datetime.fromtimestamp(float(body.get("expires", 0)), UTC).strftime("%H:%M:%S")
                 raise _busy(f" ({body.get('owner', 'unknown')}, lease {self.loc.name})", self.where,
                             f"; its lease runs until {until} UTC unless renewed, and a crashed writer's lease "
                             f"is taken over {self.seconds:.0f} s after its last renewal")

@@ -6,11 +6,12 @@ Nothing outlives the process; stage files go to a temporary directory.
 from __future__ import annotations
 
 import tempfile
-from copy import deepcopy
 import threading
+from collections.abc import Iterable, Iterator
 from contextlib import AbstractContextManager, contextmanager
+from copy import deepcopy
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -84,7 +85,7 @@ class MemoryStore(Store):
     class Options(Options):
         pass
 
-    def __init__(self, options: "MemoryStore.Options | None" = None, *, name: str | None = None, **_: Any):
+    def __init__(self, options: MemoryStore.Options | None = None, *, name: str | None = None, **_: Any):
         self.options = options or MemoryStore.Options()
         self.name = name or "memory"
         self.episodes = MemoryEpisodes()

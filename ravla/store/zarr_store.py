@@ -24,7 +24,7 @@ import shutil
 from collections.abc import Iterable
 from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import Any, Literal, Union
+from typing import Any, Literal
 
 import numpy as np
 import zarr
@@ -40,13 +40,13 @@ from ravla.store.lock import LeaseLock, WriterLock
 from ravla.store.manifest import check_manifest, new_manifest, read_json, write_json
 from ravla.store.staging import StageMirror, default_staging
 
-Location = Union[Local, Remote]
+Location = Local | Remote
 log = logging.getLogger(__name__)
 
 
 class ZarrEpisodes(EpisodeStore):
     def __init__(self, path: Location, options: Any, lock: WriterLock | LeaseLock,
-                 store: "ZarrStore | None" = None):
+                 store: ZarrStore | None = None):
         self.path = path  # a Local or Remote location
         self.options = options
         self._store = store  # holds the manifest: the independent index and the commit point
@@ -311,7 +311,7 @@ class ZarrStore(Store):
         image_chunk: int = Field(1, ge=1)  # frames per image chunk; 1 read fastest (ravla bench store)
         image_codec: Literal["lz4", "zstd"] = "zstd"  # zstd read faster and packed 2x smaller (ravla bench store)
 
-    def __init__(self, options: "ZarrStore.Options", *, name: str | None = None, path: str | Path | None = None,
+    def __init__(self, options: ZarrStore.Options, *, name: str | None = None, path: str | Path | None = None,
                  create: bool = True):
         if path is None:
             if name is None:
@@ -506,7 +506,7 @@ class ZarrStore(Store):
         log.info("%s/%s: put %d file(s), manifest.json last", self.url, stage, len(put))
 
 
-def _reopen(cls: type, options: Any, where: str) -> "ZarrStore":
+def _reopen(cls: type, options: Any, where: str) -> ZarrStore:
     return cls(options, path=where)
 
 

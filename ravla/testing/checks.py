@@ -427,7 +427,7 @@ def check_source(cls: Any, options: Any = None, *, embodiment: Any = None, tasks
             f"{where}: actions {ep.data['action'].shape[1:]} per step, the embodiment's are ({spec.action_dim},)"
         assert ep.data["state"].shape[1:] == (spec.state_dim,), \
             f"{where}: states {ep.data['state'].shape[1:]} per step, the embodiment's are ({spec.state_dim},)"
-        for key, a in ep.data.items():
+        for key in ep.data:
             if key.startswith(IMAGE_PREFIX):
                 cam = key[len(IMAGE_PREFIX):]
                 assert cam in spec.cameras, f"{where}: camera '{cam}' is not one of the embodiment's {spec.cameras}"

@@ -91,7 +91,7 @@ class ToyEmbodiment:
     class Options(Options):
         pass
 
-    def __init__(self, options: "ToyEmbodiment.Options | None" = None, **_: object):
+    def __init__(self, options: ToyEmbodiment.Options | None = None, **_: object):
         self.options = options or ToyEmbodiment.Options()
 
     def spec(self) -> EmbodimentSpec:

@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from ravla.store.zarr_store import ZarrStore
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import ravla
-from ravla.stages.context import StageContext
 from ravla.errors import RavlaError
+from ravla.stages.context import StageContext
 
 SPEC = """
 name: runner
@@ -90,8 +90,8 @@ def test_a_held_out_task_in_training_data_is_refused(tmp_path):
 
 
 def test_a_new_embodiment_data_version_reruns_collect_and_refuses_the_old_episodes(tmp_path, monkeypatch):
-    from ravla.runner import STAGES, _input_hash, _stage_hash
     from ravla.registry import registry
+    from ravla.runner import STAGES, _input_hash, _stage_hash
 
     spec = load(tmp_path, train="press-button", held="press-pedal", overrides=["source.render=false"])
     ravla.compose(spec, until="collect")

@@ -18,9 +18,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ravla.store.interchange import import_episodes
 from ravla.data.lerobot import EPISODES_PATH, write_lerobot
 from ravla.errors import RavlaError
+from ravla.store.interchange import import_episodes
 from ravla.store.zarr_store import ZarrStore
 
 
@@ -65,7 +65,7 @@ def test_state_dimension_changing_between_episodes_imports_nothing(tmp_path, epi
     ds = dataset(tmp_path, episode_factory)
     t = pq.read_table(data_file(ds))
     ep = t.column("episode_index").to_pylist()
-    states = [s + [0.5] if e == 2 else s for s, e in zip(t.column("observation.state").to_pylist(), ep)]
+    states = [s + [0.5] if e == 2 else s for s, e in zip(t.column("observation.state").to_pylist(), ep, strict=True)]
     i = t.schema.get_field_index("observation.state")
     pq.write_table(t.set_column(i, "observation.state", pa.array(states, pa.list_(pa.float32()))), data_file(ds))
     refused(ds, tmp_path / "new", r"episode 2\): 'state' is \(7,\) per step, meta/info.json says \(6,\)")

@@ -9,9 +9,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ravla.store.interchange import export_episodes, import_episodes
 from ravla.data.lerobot import read_lerobot, write_lerobot
 from ravla.errors import RavlaError
+from ravla.store.interchange import export_episodes, import_episodes
 from ravla.store.zarr_store import ZarrStore
 
 
@@ -25,7 +25,7 @@ def test_round_trip_is_lossless(tmp_path, episode_factory):
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
     back = list(read_lerobot(tmp_path / "ds"))
     assert [b.meta.task for b in back] == ["lift", "stack", "lift"]
-    for a, b in zip(eps, back):
+    for a, b in zip(eps, back, strict=True):
         for k in a.data:
             np.testing.assert_array_equal(a.data[k], b.data[k])  # PNG is lossless
         assert b.meta.instruction == a.meta.instruction and b.meta.seed == a.meta.seed

@@ -10,10 +10,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from ravla.store.interchange import export_episodes, import_episodes
 from ravla.data.lerobot import EPISODES_PATH, VideoOptions
 from ravla.data.lerobot_video import available_encoders
 from ravla.errors import RavlaError
+from ravla.store.interchange import export_episodes, import_episodes
 from ravla.store.zarr_store import ZarrStore
 
 RECORD = {"robot_type": "ur5e", "fps": 20, "state_names": [f"s{i}" for i in range(6)],

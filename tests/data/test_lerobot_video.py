@@ -17,9 +17,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from ravla.data import lerobot_video
-from ravla.store.interchange import import_episodes
 from ravla.data.lerobot import read_lerobot
 from ravla.errors import RavlaError
+from ravla.store.interchange import import_episodes
 from ravla.store.zarr_store import ZarrStore
 
 FPS = 30
@@ -88,7 +88,7 @@ def lerobot_video_dataset(root: Path, encoder: str, *, lengths=(12, 9, 10), per_
     key = "observation.images.top"
     frames = {e: frames_of(e, T) for e, T in enumerate(lengths)}
     ep_rows, file_parts = [], {}
-    for e, T in enumerate(lengths):
+    for e, _T in enumerate(lengths):
         encode_episode(frames[e], tmp / f"ep{e}.mp4", encoder, crf)
         file_parts.setdefault(e // per_file, []).append(e)
     for f, eps in file_parts.items():

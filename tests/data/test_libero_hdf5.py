@@ -8,9 +8,9 @@ import h5py
 import numpy as np
 import pytest
 
-from ravla.store.interchange import import_episodes
 from ravla.data.libero_hdf5 import read_hdf5
 from ravla.errors import RavlaError
+from ravla.store.interchange import import_episodes
 from ravla.store.zarr_store import ZarrStore
 
 

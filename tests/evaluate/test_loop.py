@@ -4,18 +4,16 @@ versions are in test_ur5e.py)."""
 import json
 
 import numpy as np
-import pytest
 from PIL import Image
+from scripted_policies import CopyRetrieved, IgnoresContext, toy_buffer
+from toy import ToyEmbodiment
 
 from ravla.evaluate.report import write_report
 from ravla.evaluate.rollout import rollout
-from ravla.stages.evaluate import evaluate_methods
 from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
 from ravla.spec import EvaluateSpec
-
-from scripted_policies import CopyRetrieved, IgnoresContext, toy_buffer
-from toy import ToyEmbodiment
+from ravla.stages.evaluate import evaluate_methods
 
 SEEDS = list(range(100_000, 100_008))
 

@@ -53,7 +53,9 @@ def test_alignment_accuracy_perfect_for_phase_keys_and_low_for_shuffled():
     b = np.stack([np.minimum(np.arange(tb) / 50, 1.0), np.zeros(tb)], 1)
     sa, sb = np.arange(0, ta, 4), np.arange(0, tb, 4)
     # keys that encode the phase of the motion (what an action-aware retriever learns)
-    phase = lambda acts, s: np.stack([np.cos(acts[s, 0] * 3), np.sin(acts[s, 0] * 3), (s / len(acts))], 1)
+    def phase(acts, s):
+        return np.stack([np.cos(acts[s, 0] * 3), np.sin(acts[s, 0] * 3), (s / len(acts))], 1)
+
     ok, n = pair_accuracy(phase(a, sa), phase(b, sb), a, b, sa, sb)
     assert n == len(sa) and ok / n > 0.8
     keys_b = phase(b, sb)[rng.permutation(len(sb))]

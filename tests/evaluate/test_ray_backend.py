@@ -6,11 +6,11 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="the ray extra is installed by scripts/setup.sh --test")
 
-from ravla.stages.evaluate import evaluate_methods  # noqa: E402
 from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy  # noqa: E402
 from ravla.pool import _connect_ray, _stop_ray  # noqa: E402
 from ravla.registry import registry  # noqa: E402
 from ravla.spec import EvaluateSpec  # noqa: E402
+from ravla.stages.evaluate import evaluate_methods  # noqa: E402
 
 SECTION = {"kind": "ur5e", "image_size": 32}
 TASKS = ["press-button", "press-pedal"]

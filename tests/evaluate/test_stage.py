@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from ravla.stages.context import StageContext
 from ravla.errors import RavlaError
-from ravla.stages.evaluate import run as evaluate
 from ravla.spec import load_spec
+from ravla.stages.context import StageContext
+from ravla.stages.evaluate import run as evaluate
 from ravla.store.memory import MemoryStore
 
 ROOT = Path(__file__).parents[2]

@@ -4,10 +4,10 @@ the expert's own success rate on the same seeds; a policy that outputs zeros rea
 import numpy as np
 import pytest
 
-from ravla.stages.evaluate import evaluate_methods
 from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy
 from ravla.registry import registry
 from ravla.spec import EvaluateSpec
+from ravla.stages.evaluate import evaluate_methods
 
 SECTION = {"kind": "ur5e", "image_size": 48}
 TASKS = ["press-pedal", "close-drawer"]

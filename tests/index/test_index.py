@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from ravla.index.exact import ExactIndex
 from ravla.index.faiss_index import FaissIndex
@@ -35,7 +36,7 @@ def test_fewer_keys_than_k_pads():
 
 
 def recall(found, truth):
-    return np.mean([len(set(f) & set(t)) / len(t) for f, t in zip(found, truth)])
+    return np.mean([len(set(f) & set(t)) / len(t) for f, t in zip(found, truth, strict=True)])
 
 
 @pytest.mark.parametrize("kind", ["flat", "ivf", "hnsw"])
@@ -91,5 +92,5 @@ def test_faiss_on_cuda_moves_the_index_to_the_gpu_where_faiss_has_one(monkeypatc
         idx.add(keys)
         assert idx.search(keys[:2], 1)[1][:, 0].tolist() == [0, 1]
     assert moved == [("res", 1), ("res", 1)]
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         FaissIndex.Options(device="gpu")

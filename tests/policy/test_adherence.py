@@ -51,8 +51,10 @@ def hinge_share(copy: bool) -> tuple[float, list[dict[str, float]]]:
         i = torch.as_tensor(ids)
         batch = Batch(torch.ones(len(i), 4, 8), torch.ones(len(i), 4, dtype=bool), torch.zeros(len(i), 3),
                       actions[i], torch.ones(len(i), H, dtype=bool))
-        sub = lambda c: Context(*(getattr(c, f)[i] for f in ("features", "states", "chunks", "chunk_mask", "valid",
-                                                             "distance")))
+        def sub(c):
+            return Context(*(getattr(c, f)[i] for f in ("features", "states", "chunks", "chunk_mask", "valid",
+                                                        "distance")))
+
         return head_loss(head, PairwiseGrounding(), batch, sub(rel), sub(rand), AdherenceSpec(weight=0.1, margin=0.01),
                          generator=gen, prior=PriorSpec(kind="gaussian"))
 

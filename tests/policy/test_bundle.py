@@ -19,9 +19,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 import artifact_world as aw  # noqa: E402
 
+from ravla import load_policy  # noqa: E402  (the public API: a bundle needs no method)
 from ravla.errors import RavlaError  # noqa: E402
 from ravla.policy import bundle  # noqa: E402
-from ravla import load_policy  # noqa: E402  (the public API: a bundle needs no method)
 from ravla.store import open_store  # noqa: E402
 
 torch.set_num_threads(1)

@@ -20,6 +20,7 @@ import zarr
 
 sys.path.insert(0, str(Path(__file__).parent))
 import artifact_world as aw  # noqa: E402
+
 from ravla.errors import RavlaError  # noqa: E402
 from ravla.policy import checkpoint  # noqa: E402
 from ravla.policy.load import load_policy  # noqa: E402

@@ -43,7 +43,7 @@ def per_layer_flops(h, grounding, k):
     temb = torch.randn(1, 32)
     out = []
     with torch.no_grad(), sdpa_kernel(SDPBackend.MATH):  # the math kernel, whose matmuls the counter sees
-        for i, mem in zip(h.dit.cross_blocks, memories):
+        for i, mem in zip(h.dit.cross_blocks, memories, strict=True):
             with FlopCounterMode(display=False) as fc:
                 block = h.dit.blocks[i]
                 block(x, temb, block.attn.kv(mem.tokens, mem.mask))

@@ -28,12 +28,13 @@ def server(policy):
 @pytest.fixture
 def loopback_controller(tmp_path):
     """A loopback UR controller process on its own 127.0.0.x address (needs ravla-ur5e and ur-rtde)."""
-    import rtde_control  # noqa: F401  (the real client; part of the test install, never skipped)
-
-    import ravla_ur5e.rtde.loopback  # noqa: F401
     import os
     import select
     import subprocess
+
+    import rtde_control  # noqa: F401  (the real client; part of the test install, never skipped)
+
+    import ravla_ur5e.rtde.loopback  # noqa: F401
 
     host = f"127.0.0.{200 + os.getpid() % 50}"
     events = tmp_path / "events.jsonl"

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 from nearest_policy import ACTION_DIM, H, observation
+
 from ravla_client import BasePolicy, PolicyClient, RavlaError, run_episode
 
 pytestmark = pytest.mark.timeout(60)
@@ -41,7 +42,7 @@ def test_the_loop_replans_every_n_actions_through_the_server(server, policy):
     assert stats["steps"] == 10 and stats["infer_calls"] == 4  # steps 0, 3, 6, 9
     assert policy.calls == 4 and policy.resets == 1
     assert len(seen) == len(env.applied) == 10
-    for (obs, a), applied in zip(seen, env.applied):
+    for (_obs, a), applied in zip(seen, env.applied, strict=True):
         np.testing.assert_array_equal(a, applied)
     # on_step saw the observation the action was chosen for, before the step moved the point
     np.testing.assert_array_equal(seen[0][0]["state"], np.zeros(13, np.float32))

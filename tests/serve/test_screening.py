@@ -8,7 +8,7 @@ import logging
 
 import numpy as np
 import pytest
-from nearest_policy import ACTION_DIM, CAMS, H, STATE_DIM, NearestPolicy, observation
+from nearest_policy import ACTION_DIM, CAMS, STATE_DIM, H, NearestPolicy, observation
 from websockets.sync.client import connect
 
 from ravla.data.episode import Episode, EpisodeMeta

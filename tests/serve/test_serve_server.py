@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
 import threading
 import time
-import json
 import urllib.request
 
 import numpy as np
 import pytest
-from nearest_policy import ACTION_DIM, CAMS, H, STATE_DIM, NearestPolicy, observation
+from nearest_policy import ACTION_DIM, CAMS, STATE_DIM, H, NearestPolicy, observation
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 

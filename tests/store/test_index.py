@@ -47,8 +47,8 @@ def set_end(path: Path, i: int, value: int) -> None:
 
 
 def test_last_end_past_the_data_is_named_by_verify_and_refused_by_readers_and_writers(tmp_path, episode_factory):
-    from ravla.store.interchange import import_episodes
     from ravla.data.lerobot import write_lerobot
+    from ravla.store.interchange import import_episodes
 
     path = make_store(tmp_path, episode_factory)
     set_end(path, N - 1, 83)  # the flip: the last end 556 -> 723, past the data (here 60 -> 83)

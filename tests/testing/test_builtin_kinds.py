@@ -5,8 +5,9 @@ against it. A kind installed later is picked up from the registry; one without a
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest

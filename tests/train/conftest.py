@@ -15,7 +15,6 @@ HELD_OUT = ["close-drawer", "stack-box", "throw-trash"]
 def ur5e_run():
     """Every training stage, once, on real scripted UR5e-twin demonstrations (3 per train task,
     3 context demonstrations per held-out task), all five methods of table 1."""
-    import ravla_ur5e  # noqa: F401  (part of the test install: a missing plugin is an error, not a skip)
     import toy_world
     import ur5e_demos
 
@@ -23,6 +22,7 @@ def ur5e_run():
     import ravla.stages.fit_policy as fit_policy
     import ravla.stages.fit_retriever as fit_retriever
     import ravla.stages.pretrain as pretrain
+    import ravla_ur5e  # noqa: F401  (part of the test install: a missing plugin is an error, not a skip)
     from ravla.stages.context import StageContext
 
     torch.set_num_threads(1)

@@ -3,16 +3,16 @@ head's error, on a small trained toy store."""
 
 import numpy as np
 import torch
-
 import toy_world as tw
+
 import ravla.stages.encode as encode
 import ravla.stages.fit_policy as fit_policy
 import ravla.stages.fit_retriever as fit_retriever
 import ravla.stages.pretrain as pretrain
-from ravla.stages.context import StageContext
 from ravla.data.normalize import compute_stats
 from ravla.evaluate.diagnose import diagnose_policy, render
 from ravla.policy.load import load_policy
+from ravla.stages.context import StageContext
 from ravla.store.memory import MemoryStore
 
 torch.set_num_threads(1)

@@ -46,7 +46,7 @@ def test_action_chunks_have_the_right_shape_and_scale(ur5e_run):
     span = hi - lo
     for m in METHODS:
         policy = load_policy(store, m)
-        for obs, task, expert in observations(store):
+        for obs, _task, _expert in observations(store):
             out = policy.infer(obs)
             a = out["actions"]
             assert a.shape == (16, 7) and a.dtype == np.float32 and np.isfinite(a).all()

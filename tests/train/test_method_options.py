@@ -5,16 +5,15 @@ the fit-policy options (curves, every-frame samples)."""
 import numpy as np
 import pytest
 import torch
-
 import toy_world as tw
+
 import ravla.stages.encode as encode
 import ravla.stages.fit_policy as fit_policy
 import ravla.stages.fit_retriever as fit_retriever
 import ravla.stages.pretrain as pretrain
-from ravla.runner import STAGES, StageContext
 from ravla.policy import checkpoint
 from ravla.policy.load import load_policy
-from ravla.registry import registry
+from ravla.runner import STAGES, StageContext
 from ravla.spec import PriorSpec
 
 torch.set_num_threads(1)

@@ -66,7 +66,7 @@ def test_an_interrupted_run_resumed_ends_with_an_uninterrupted_run_s_weights_sum
     again, s_again = run(tmp_path, "cut", spec, res)
     assert s_again.pop("resumed_from") == 10
     assert s_again == s_whole
-    for (k, a), (_, b) in zip(whole.state_dict().items(), again.state_dict().items()):
+    for (k, a), (_, b) in zip(whole.state_dict().items(), again.state_dict().items(), strict=True):
         assert torch.equal(a, b), k
     log_whole, log_again = read_csv(tmp_path / "whole/logs/run.csv"), read_csv(tmp_path / "cut/logs/run.csv")
     assert log_again["step"] == [float(i) for i in range(1, 24)] and list(log_again) == list(log_whole)
@@ -82,7 +82,7 @@ def test_a_finished_run_s_checkpoint_is_the_end_and_a_foreign_file_is_not_used(t
     assert checkpoint.load(res.path)["step"] == 6  # the last step is saved whatever checkpoint_every is
     second, s_second = run(tmp_path, "b", spec, res)
     assert s_second.pop("resumed_from") == 6 and s_second == s_first
-    assert all(torch.equal(a, b) for a, b in zip(first.state_dict().values(), second.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(first.state_dict().values(), second.state_dict().values(), strict=True))
     longer = TrainSpec(steps=9, batch_size=8, lr=1e-2, checkpoint_every=100)
     _, s_longer = run(tmp_path, "c", longer, res)  # another run's file (6 steps of 6) is not resumed
     assert "resumed_from" not in s_longer and s_longer["steps"] == 9

@@ -12,8 +12,8 @@ from ravla.policy import checkpoint
 from ravla.registry import registry
 from ravla.retrievers.alignment import alignment_accuracy
 from ravla.stages.encode import encode_segments, load_backbone
-from ravla.store.cache import load_split
 from ravla.stages.fit_retriever import embed_all, episode_segments
+from ravla.store.cache import load_split
 from ravla.store.segments import episode_actions, segments_of
 
 pytestmark = pytest.mark.slow

@@ -4,17 +4,17 @@ write, own-demonstration exclusion, DTW pairs, and the held-out leak check."""
 import numpy as np
 import pytest
 import torch
-
 import toy_world as tw
+
 import ravla.stages.encode as encode
 import ravla.stages.fit_policy as fit_policy
 import ravla.stages.fit_retriever as fit_retriever
 import ravla.stages.pretrain as pretrain
-from ravla.store.cache import load_split
-from ravla.stages.context import StageContext
 from ravla.errors import RavlaError
 from ravla.registry import registry
+from ravla.stages.context import StageContext
 from ravla.store.base import BufferData
+from ravla.store.cache import load_split
 
 torch.set_num_threads(1)
 TRAIN, HELD = ["reach-left", "reach-right", "pick-center"], ["visit-two"]

@@ -125,7 +125,7 @@ class PolicyClient(BasePolicy):
     def close(self) -> None:
         self._ws.close()
 
-    def __enter__(self) -> "PolicyClient":
+    def __enter__(self) -> PolicyClient:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -11,7 +11,8 @@ called from it keeps what an interrupted episode saw.
 from __future__ import annotations
 
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

@@ -17,7 +17,7 @@ class BasePolicy(abc.ABC):
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """One action chunk for one observation."""
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027  (optional: a policy without episode state keeps it)
         """Start a new episode (a policy without episode state does nothing)."""
 
     def metadata(self) -> dict[str, Any]:

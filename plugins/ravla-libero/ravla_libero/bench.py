@@ -20,7 +20,7 @@ import os
 import platform
 import time
 from collections.abc import Iterator
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import typer
@@ -124,7 +124,7 @@ def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
 def register(app: typer.Typer) -> None:
     @app.command("libero")
     def bench_libero(
-        suites: Optional[list[str]] = typer.Option(None, "--suites", help="Suites (default: the four)."),
+        suites: list[str] | None = typer.Option(None, "--suites", help="Suites (default: the four)."),
         inits: int = typer.Option(20, help="Upstream init states per task for the expert's success."),
         image_size: int = typer.Option(128, help="Camera size for the rendered timings."),
         steps: int = typer.Option(60, help="Control steps timed per speed measurement."),

@@ -36,7 +36,7 @@ class Libero:
         include_libero_90: bool = False  # also offer the 90 tasks of LIBERO-90 as a group
         keep_envs: int = Field(2, ge=0)  # built envs kept for reuse (building one takes seconds)
 
-    def __init__(self, options: "Libero.Options | None" = None, **_context: Any):
+    def __init__(self, options: Libero.Options | None = None, **_context: Any):
         self.options = options or Libero.Options()
         if len(set(self.options.cameras)) != len(self.options.cameras):
             raise RavlaError(f"cameras repeat: {self.options.cameras}", where="embodiment.cameras")

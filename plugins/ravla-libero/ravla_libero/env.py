@@ -56,7 +56,7 @@ def build_control_env(task: LiberoTask, *, cameras: tuple[str, ...], image_size:
     return control
 
 
-_RENDERING: "weakref.WeakSet[Any]" = weakref.WeakSet()  # built envs that hold an EGL/OSMesa context
+_RENDERING: weakref.WeakSet[Any] = weakref.WeakSet()  # built envs that hold an EGL/OSMesa context
 _exit_hook = False
 
 

@@ -201,7 +201,7 @@ def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
     # Fixture boxes count only when some grasp avoids them: an object inside a drawer touches the
     # drawer's boxes from every side, and then the preferred side is the best guess.
     fixtures_matter = min(h[1] for h in hits) == 0
-    scored = [(h[0], h[1] if fixtures_matter else 0, c[0], i) for i, (h, c) in enumerate(zip(hits, candidates))]
+    scored = [(h[0], h[1] if fixtures_matter else 0, c[0], i) for i, (h, c) in enumerate(zip(hits, candidates, strict=True))]
     best = min(scored)[-1]
     return candidates[best][1], candidates[best][2]
 

@@ -22,7 +22,7 @@ class LiberoScriptedSource(ScriptedSource):
         demos_per_task: int = Field(20, ge=1)  # the 20 demonstrations per training task
         max_attempts_per_demo: int = Field(2, ge=1)  # experts succeed ≥ 80 %: two seeds per wanted demo
 
-    def __init__(self, options: "LiberoScriptedSource.Options | None" = None, *, embodiment: Any = None,
+    def __init__(self, options: LiberoScriptedSource.Options | None = None, *, embodiment: Any = None,
                  **context: Any):
         from ravla_libero.embodiment import Libero
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +63,7 @@ def execution_order(goal: tuple[tuple[str, ...], ...]) -> tuple[tuple[str, ...],
     return tuple(sorted(goal, key=lambda g: g[0] == "close"))  # stable: otherwise upstream's order
 
 
-@lru_cache(maxsize=None)
+@cache
 def suite_tasks(suite: str) -> tuple[LiberoTask, ...]:
     mod = libero()
     from libero.libero import benchmark
@@ -86,7 +86,7 @@ def suite_tasks(suite: str) -> tuple[LiberoTask, ...]:
     return tuple(out)
 
 
-@lru_cache(maxsize=None)
+@cache
 def init_states(path: Path) -> np.ndarray:
     """Upstream's fixed init states (n, state_dim); the files are torch pickles of numpy arrays, read
     with ``weights_only=True`` and only numpy's array reconstruction allowed (nothing else runs)."""

@@ -61,7 +61,7 @@ class UR5e:
     robots = {"ur5e-rtde": "a UR5e (or a controller speaking RTDE) at --host, through ur_rtde"}
 
     @classmethod
-    def robot_options(cls, options: "UR5e.Options", robot: str, host: str | None) -> "UR5e.Options":
+    def robot_options(cls, options: UR5e.Options, robot: str, host: str | None) -> UR5e.Options:
         """The spec's options, re-validated, for driving ``robot`` (a key of ``robots``)."""
         if not host:
             raise RavlaError(f"--robot {robot} needs --host (the controller's address)", where="--host")
@@ -69,7 +69,7 @@ class UR5e:
         data.update(backend="rtde", rtde={**data["rtde"], "host": host})
         return cls.Options.model_validate(data)
 
-    def __init__(self, options: "UR5e.Options | None" = None, **context: Any):
+    def __init__(self, options: UR5e.Options | None = None, **context: Any):
         self.options = options or UR5e.Options()
 
     def spec(self) -> EmbodimentSpec:

@@ -24,17 +24,15 @@ import hashlib
 import logging
 from typing import TYPE_CHECKING, Any
 
+import mujoco  # noqa: E402  (after ravla_ur5e.scene chose MUJOCO_GL)
 import numpy as np
 
 from ravla.embodiment import TaskInfo
 from ravla.errors import RavlaError
 from ravla_ur5e import gl, robot
-from ravla_ur5e.scene import SUBSTEPS, Scene
-
-import mujoco  # noqa: E402  (after ravla_ur5e.scene chose MUJOCO_GL)
-
 from ravla_ur5e.ik import TcpIK  # noqa: E402
 from ravla_ur5e.rotation import mat_to_rotvec, rotvec_to_mat, yaw_mat  # noqa: E402
+from ravla_ur5e.scene import SUBSTEPS, Scene
 
 if TYPE_CHECKING:
     from ravla_ur5e.tasks import TaskDef
@@ -59,7 +57,7 @@ ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 class SimEnv:
     """One (task, seed): the scene, objects and arm perturbation are fixed by the seed."""
 
-    def __init__(self, task: "TaskDef", seed: int, *, image_size: int, cameras: tuple[str, ...],
+    def __init__(self, task: TaskDef, seed: int, *, image_size: int, cameras: tuple[str, ...],
                  render: bool = True, init_joint_noise: float = 0.06,
                  init_tcp: tuple[tuple[float, float, float], tuple[float, float, float], float] = INIT_TCP):
         self.taskdef = task
@@ -231,7 +229,7 @@ class SimEnv:
     def contacts(self) -> list[tuple[int, int]]:
         c = self.data.contact
         n = self.data.ncon
-        return list(zip(c.geom1[:n].tolist(), c.geom2[:n].tolist()))
+        return list(zip(c.geom1[:n].tolist(), c.geom2[:n].tolist(), strict=True))
 
     def geoms_of(self, body: str) -> frozenset[int]:
         """Geom ids of ``body`` and its descendants."""

@@ -141,7 +141,7 @@ def arm_xml(base_pos: str = "0 0 0", base_yaw: float = np.pi, wrist_camera: bool
 def actuator_xml() -> str:
     """Position servos for the six joints and the two fingers (one command drives both)."""
     rows = []
-    for name, kp, f in zip(JOINT_NAMES, _ARM_KP, _ARM_FORCE):
+    for name, kp, f in zip(JOINT_NAMES, _ARM_KP, _ARM_FORCE, strict=True):
         lim = JOINT_LIMIT[JOINT_NAMES.index(name)]
         rows.append(f'<position name="{name}" joint="{name}" kp="{kp}" dampratio="1" '
                     f'ctrlrange="{-lim:.6f} {lim:.6f}" forcerange="{-f} {f}"/>')

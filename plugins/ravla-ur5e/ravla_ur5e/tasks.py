@@ -28,8 +28,20 @@ import numpy as np
 
 from ravla.embodiment import TaskInfo
 from ravla_ur5e.env import SimEnv
-from ravla_ur5e.expert import (CONTACT, GRASP_HOLD, LIFT, NEAR, RELEASE_HOLD, STILL, Phase, at, box_yaw, current_yaw,
-                               pick, place)
+from ravla_ur5e.expert import (
+    CONTACT,
+    GRASP_HOLD,
+    LIFT,
+    NEAR,
+    RELEASE_HOLD,
+    STILL,
+    Phase,
+    at,
+    box_yaw,
+    current_yaw,
+    pick,
+    place,
+)
 from ravla_ur5e.scene import DRAWER_FRONT_X, DRAWER_HALF, HANDLE_Z, Scene
 
 Build = Callable[[Scene, np.random.Generator], dict]

@@ -84,7 +84,7 @@ def test_precheck_renders_only_seeds_whose_physics_only_rollout_succeeded(emb):
                    .episodes(["press-button"], split="train", per_task=2, seed_base=7))
     assert checked.built == [False, True, False, True] and plain.built == [True, True]
     assert [e.meta.seed for e in with_check] == [e.meta.seed for e in without] == [7, 8]
-    for a, b in zip(with_check, without):  # the rendered rollout after the check is the same episode
+    for a, b in zip(with_check, without, strict=True):  # the rendered rollout after the check is the same episode
         assert a.data.keys() == b.data.keys()
         for k in a.data:
             np.testing.assert_array_equal(a.data[k], b.data[k])

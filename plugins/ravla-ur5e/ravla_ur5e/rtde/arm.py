@@ -33,8 +33,8 @@ from ravla_ur5e.rtde import kinematics as kin
 from ravla_ur5e.rtde.deadline import bounded
 from ravla_ur5e.rtde.gripper import Gripper, GripperLinkError
 from ravla_ur5e.rtde.probe import probe
-from ravla_ur5e.rtde.session import LinkLost, Remote, RemoteMethod, RtdeSession
 from ravla_ur5e.rtde.safety import Safety
+from ravla_ur5e.rtde.session import LinkLost, Remote, RemoteMethod, RtdeSession
 from ravla_ur5e.rtde.watchdog import Watchdog
 
 log = logging.getLogger(__name__)
@@ -96,7 +96,7 @@ class RtdeArm:
         self.info: dict[str, Any] = {}
 
     # -- connection ---------------------------------------------------------------------------
-    def connect(self) -> "RtdeArm":
+    def connect(self) -> RtdeArm:
         """Probe, start ur_rtde in its process, set the TCP, activate the gripper: all within ``connect_timeout``."""
         o = self.o
         end = time.monotonic() + o.connect_timeout
@@ -293,7 +293,7 @@ class RtdeArm:
         if self.gripper:
             self.gripper.close()
 
-    def __enter__(self) -> "RtdeArm":
+    def __enter__(self) -> RtdeArm:
         return self.connect()
 
     def __exit__(self, *exc: Any) -> None:

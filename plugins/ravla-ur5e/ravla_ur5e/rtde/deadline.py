@@ -9,7 +9,8 @@ them out -- but any other blocking call that releases the GIL can use it.
 from __future__ import annotations
 
 import threading
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ravla.errors import RavlaError
 

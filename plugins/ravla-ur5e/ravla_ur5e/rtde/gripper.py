@@ -25,7 +25,7 @@ class Gripper:
         self._sock: socket.socket | None = None
         self._file = None
 
-    def connect(self) -> "Gripper":
+    def connect(self) -> Gripper:
         try:
             self._sock = socket.create_connection((self.host, PORT), timeout=self.timeout)
         except OSError as exc:

@@ -265,7 +265,7 @@ class Loopback:
         self._conns: list[socket.socket] = []
 
     # -- lifecycle ------------------------------------------------------------------------------
-    def start(self) -> "Loopback":
+    def start(self) -> Loopback:
         handlers = {RTDE_PORT: self._rtde, DASHBOARD_PORT: self._dashboard, SCRIPT_PORT: self._script,
                     GRIPPER_PORT: self._gripper}
         for port, handler in handlers.items():
@@ -295,7 +295,7 @@ class Loopback:
         for t in self._threads:
             t.join(timeout=1.0)
 
-    def __enter__(self) -> "Loopback":
+    def __enter__(self) -> Loopback:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -360,7 +360,7 @@ class Loopback:
             while streaming.is_set() and not self._stop.is_set():
                 with arm.lock:
                     values = [arm.value(n) for n in outputs]
-                values = [_zero(t) if v is None else v for v, t in zip(values, out_types)]
+                values = [_zero(t) if v is None else v for v, t in zip(values, out_types, strict=False)]
                 try:
                     send(wire.DATA_PACKAGE, bytes([1]) + wire.pack_values(out_types, values))
                 except OSError:
@@ -399,7 +399,7 @@ class Loopback:
                 names, types = recipes.get(payload[0], ([], []))
                 values = wire.unpack_values(types, payload[1:]) if "NOT_FOUND" not in types else []
                 with arm.lock:
-                    for n, v in zip(names, values):
+                    for n, v in zip(names, values, strict=False):
                         if n.startswith("input_int_register_"):
                             arm.in_int[int(n.rsplit("_", 1)[1])] = int(v)
                         elif n.startswith("input_double_register_"):
@@ -467,7 +467,7 @@ class Loopback:
                 continue
             with arm.lock:
                 if words[0] == "SET" and len(words) >= 3 and len(words) % 2 == 1:
-                    for var, val in zip(words[1::2], words[2::2]):
+                    for var, val in zip(words[1::2], words[2::2], strict=False):
                         arm.gripper[var] = int(val)
                         if var == "POS":
                             arm.gripper["PRE"] = int(val)

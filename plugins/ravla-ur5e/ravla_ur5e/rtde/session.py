@@ -64,7 +64,7 @@ class RtdeSession:
         self._reader: threading.Thread | None = None
 
     # -- start ----------------------------------------------------------------------------------
-    def start(self, timeout: float, budget: float | None = None) -> "RtdeSession":
+    def start(self, timeout: float, budget: float | None = None) -> RtdeSession:
         """Both ur_rtde interfaces connected within ``timeout`` s, or a RavlaError and no child left.
         ``budget`` is the connect_timeout the error names (``timeout`` may be what is left of it)."""
         if importlib.util.find_spec("rtde_control") is None:

@@ -74,7 +74,7 @@ def pack(kind: int, payload: bytes = b"") -> bytes:
 
 def pack_values(types: list[str], values: list[Any]) -> bytes:
     out = []
-    for t, v in zip(types, values):
+    for t, v in zip(types, values, strict=False):
         fmt = FORMATS[t]
         out.append(struct.pack(">" + fmt, *(v if fmt[0].isdigit() else (v,))))
     return b"".join(out)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from ravla_ur5e import robot
 from ravla_ur5e.rtde import kinematics as kin

@@ -20,7 +20,6 @@ from ravla.embodiment import TaskInfo
 from ravla.errors import RavlaError
 from ravla_ur5e.rtde.arm import ArmOptions, RtdeArm
 from ravla_ur5e.rtde.env import connect_env
-from ravla_ur5e.rtde.session import LinkLost
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -289,7 +289,8 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
     table = Table(title=f"{store}: {len(eps)} episodes, {int(eps.episode_ends[-1]) if len(eps) else 0} frames")
     for col in ("task", "split", "episodes", "success"):
         table.add_column(col)
-    counts, ok = Counter(), Counter()
+    counts: Counter[tuple[str, str]] = Counter()
+    ok: Counter[tuple[str, str]] = Counter()
     for m in eps.metas():
         counts[(m.task, m.split)] += 1
         ok[(m.task, m.split)] += int(m.success)
@@ -300,9 +301,9 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
     for name in st.buffers():
         b = st.read_buffer(name, verify=False)
         out.print(f"buffer {name}: {len(b)} segments, keys {tuple(b.keys.shape)}, features {tuple(b.features.shape)}")
-    m = st.manifest()
-    out.print(f"layout {m.get('layout')}, written by ravla {m.get('ravla_version')}, "
-              f"normalisation: {'yes' if m.get('normalization') else 'no'}")
+    manifest = st.manifest()
+    out.print(f"layout {manifest.get('layout')}, written by ravla {manifest.get('ravla_version')}, "
+              f"normalisation: {'yes' if manifest.get('normalization') else 'no'}")
 
 
 @buffer_app.command("verify")
@@ -403,7 +404,8 @@ def _plugin_extensions() -> list[tuple[str, str, str, tuple[str | None, ...]]]:
             logging.getLogger(__name__).warning("ignoring %s entry point '%s = %s' (expected bench|buffer|app"
                                                 "[.name] = module:function)", CLI_GROUP, ep.name, ep.value)
             continue
-        out.append((module, fn, target, (target, None) if target != "app" else ()))
+        path: tuple[str | None, ...] = (target, None) if target != "app" else ()
+        out.append((module, fn, target, path))
     return out
 
 

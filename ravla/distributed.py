@@ -90,13 +90,13 @@ class _AllReduceSum(torch.autograd.Function):
     gradient of the output (every process holds the same loss, so DDP's average restores it)."""
 
     @staticmethod
-    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
         y = x.clone()
         dist.all_reduce(y)
         return y
 
     @staticmethod
-    def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:
         g = g.clone()
         dist.all_reduce(g)
         return g

@@ -176,7 +176,7 @@ def compose(
         if world > 1 and skip:
             result = StageResult(stage.name, "skipped", 0.0, (old or {}).get("summary", {}))
         elif world == 1 and _up_to_date(old, digest, store, stage) and stage.name not in force:
-            result = StageResult(stage.name, "skipped", 0.0, old.get("summary", {}))
+            result = StageResult(stage.name, "skipped", 0.0, (old or {}).get("summary", {}))
         elif not main:  # a training stage: compute with rank 0, write nothing
             ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force, device=device)
             t0 = time.perf_counter()

@@ -91,9 +91,10 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
         namespace = {
             "__module__": __name__, "__qualname__": name,
             "__doc__": f"{SINGULAR[group]} '{info.kind}' ({info.distribution})" + (f": {doc}" if doc else ""),
-            "__annotations__": {"kind": Literal[info.kind]},  # type: ignore[valid-type]
+            "__annotations__": {"kind": Literal[info.kind]},
         }
-        model = type(options)(name, (options,), namespace)
+        meta: Any = type(options)  # pydantic's model metaclass
+        model = meta(name, (options,), namespace)
         _OPTIONS_OF[model] = options
         models[info.kind] = model
     _SECTION_MODELS[group] = (reg, reg.generation, models)
@@ -473,7 +474,7 @@ def _error(exc: ValidationError, raw: Any) -> tuple[str, str]:
             node = node[part] if isinstance(node, list) and -len(node) <= part < len(node) else None
         elif isinstance(node, dict) and part not in node and node.get("kind") == part:
             pass  # the union's tag
-        elif node is None and prev in _PLUGIN_FIELDS and part in registry().kinds(_PLUGIN_FIELDS[prev]):
+        elif node is None and prev is not None and prev in _PLUGIN_FIELDS and part in registry().kinds(_PLUGIN_FIELDS[prev]):
             pass  # the tag of a section filled in by its default
         else:
             path += f".{part}" if path else str(part)

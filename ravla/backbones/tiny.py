@@ -64,6 +64,8 @@ class TinyBackbone(Backbone):
         self.register_buffer("_is_text", torch.cat([torch.zeros(n_img, dtype=torch.bool),
                                                     torch.ones(o.text_tokens, dtype=torch.bool)]), persistent=False)
 
+    _is_text: torch.Tensor  # a buffer (register_buffer)
+
     @property
     def n_tokens(self) -> int:
         return int(self._is_text.numel())

@@ -32,6 +32,8 @@ from ravla.registry import Options as _Options
 
 
 class VlmBackbone(Backbone):
+    _is_text: torch.Tensor  # a buffer (register_buffer)
+
     class Options(_Options):
         model: str | None = None  # local directory or cached model id of a SmolVLM / SmolVLM2 checkpoint
         config: dict[str, Any] | None = None  # a SmolVLMConfig's fields: random weights of that architecture
@@ -127,7 +129,7 @@ def _offline() -> None:
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 
-def _load_model(o: VlmBackbone.Options) -> nn.Module:
+def _load_model(o: VlmBackbone.Options) -> Any:  # a SmolVLMModel: config and submodules are dynamic attributes
     _offline()
     from transformers import SmolVLMConfig, SmolVLMModel
 

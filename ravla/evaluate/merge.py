@@ -109,8 +109,8 @@ def _merge_alignment(parts: list[dict[str, Any]]) -> dict[str, Any] | None:
 
 
 def _mean(xs: list[float | None]) -> float | None:
-    xs = [x for x in xs if x is not None]
-    return sum(xs) / len(xs) if xs else None
+    vals = [x for x in xs if x is not None]
+    return sum(vals) / len(vals) if vals else None
 
 
 def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, Any]:

@@ -99,7 +99,7 @@ def rollout(
         for i, a in enumerate(executed):
             needed = (blind is None or i == len(executed) - 1 or steps + 1 >= budget
                       or (record_video and (steps + 1) % video_stride == 0))
-            if needed:
+            if needed or blind is None:
                 obs = env.step(a)
             else:
                 blind(a)

@@ -23,6 +23,7 @@ def all_segments(obs: Memory, ctx: SegmentMemory | None) -> Memory:
 
 class ConcatGrounding(Grounding):
     Options = PromptOptions
+    options: PromptOptions
 
     @property
     def conditions_backbone(self) -> bool:

@@ -39,6 +39,8 @@ class RiclGrounding(Grounding):
         max_weight: float = Field(0.95, gt=0, lt=1)
         distance_scale: Literal["nn-median", "none"] = "nn-median"  # see the module docstring
 
+    options: RiclGrounding.Options
+
     def __init__(self, options: RiclGrounding.Options | None = None, **kw: object):
         super().__init__(options, **kw)
         self.scale = 1.0  # d is divided by this; fitted on the train buffer (nn-median)

@@ -155,7 +155,7 @@ def input_key(path: Path) -> str:
 
 # -- the parts, saved with their plugin kind and options, rebuilt through the registry -----------
 
-def plugin_payload(group: str, kind: str, module: torch.nn.Module, **extra: Any) -> dict[str, Any]:
+def plugin_payload(group: str, kind: str, module: Any, **extra: Any) -> dict[str, Any]:
     return {"group": group, "kind": kind, "options": module.options.model_dump(mode="json"),
             "state": module.state_dict(), **extra}
 

@@ -13,6 +13,7 @@ them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -105,7 +106,8 @@ class DiT(nn.Module):
         """One Memory per cross block (lowest first) → its projected keys/values."""
         if len(memories) != self.n_cross:
             raise ValueError(f"{len(memories)} memories for {self.n_cross} cross-attention blocks")
-        return [self.blocks[i].attn.kv(m.tokens, m.mask) for i, m in zip(self.cross_blocks, memories, strict=True)]
+        blocks = cast(list[Block], list(self.blocks))
+        return [blocks[i].attn.kv(m.tokens, m.mask) for i, m in zip(self.cross_blocks, memories, strict=True)]
 
     def forward(self, x: Tensor, temb: Tensor, kv: list[KV]) -> Tensor:
         it = iter(kv)

@@ -20,7 +20,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from ravla.backbones.base import TokenBatch
+from ravla.backbones.base import Backbone, TokenBatch
 from ravla.policy.context import Context
 
 
@@ -68,7 +68,7 @@ class PromptEncoder(nn.Module):
                           torch.cat([query.mask, mask], dim=1), is_text)
 
 
-def conditioned_features(backbone: nn.Module, prompt: PromptEncoder | None, query: TokenBatch,
+def conditioned_features(backbone: Backbone, prompt: PromptEncoder | None, query: TokenBatch,
                          ctx: Context | None) -> tuple[Tensor, Tensor]:
     """H_t, mask: f_φ(V_t, L, D_ret) when a prompt encoder and context are given, else f_φ(V_t, L)."""
     if prompt is None or ctx is None:

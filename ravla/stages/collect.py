@@ -85,7 +85,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     for m in eps.metas():
         if m.seed is not None:
             last_seed[(m.task, m.split)] = max(m.seed, last_seed.get((m.task, m.split), -1))
-    added = Counter()
+    added: Counter[tuple[str, str]] = Counter()
     plan = [("train", train, per_task), ("context", held, spec.context.demos_per_task)]
     total = sum(len(tasks) * (n or 0) for _, tasks, n in plan) or None
     jobs: list[tuple[str, str, int, int]] = []  # (task, split, missing, first seed)

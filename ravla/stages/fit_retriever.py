@@ -62,7 +62,9 @@ def retriever_id(spec: Spec, rs: PluginSpec | None) -> str:
 
 def method_retriever(spec: Spec, method: MethodSpec) -> tuple[str, PluginSpec]:
     rid = retriever_id(spec, method.retriever)
-    return rid, spec.retriever if rid == DEFAULT else method.retriever
+    if rid == DEFAULT or method.retriever is None:  # retriever_id is DEFAULT when it is None
+        return rid, spec.retriever
+    return rid, method.retriever
 
 
 def retrievers(spec: Spec) -> dict[str, PluginSpec]:

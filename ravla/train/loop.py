@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -68,7 +68,7 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
     if not isinstance(model, nn.Module):
         if distributed.world_size() > 1:
             raise TypeError("train(params, ..., step) runs in one process; hand train a Step module under torchrun")
-        plain = step
+        plain = cast(Callable[..., Any], step)  # train(params, ..., step): the step is given
         model = Step(lambda ids, gen, shard: plain(ids, gen), params=nn.ParameterList(list(model)))
     device = device or torch.device("cpu")
     params = [p for p in model.parameters() if p.requires_grad]
@@ -79,8 +79,9 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
     rng = np.random.default_rng(seed)  # the batch sampler: its state is part of a resume checkpoint
     gen = torch.Generator().manual_seed(seed)
     start, history, extra = resume.restore(spec.steps, model, opt, scaler, rng, gen) if resume else (0, [], [])
-    for j in range(start if metrics else 0):  # a resumed run's log starts with the steps done before
-        metrics.write({"step": j + 1, **history[j], **extra[j]})
+    if metrics is not None:  # a resumed run's log starts with the steps done before
+        for j in range(start):
+            metrics.write({"step": j + 1, **history[j], **extra[j]})
     steps = range(start, spec.steps)
     it = progress(steps, total=len(steps), desc=desc) if progress else steps
     t_last = time.perf_counter()
@@ -178,7 +179,7 @@ def curve(history: list[dict[str, float]], every: int) -> list[dict[str, float]]
     out = []
     for s in range(0, len(history), every):
         window = history[s:s + every]
-        point = {"step": s + len(window)}
+        point: dict[str, float] = {"step": s + len(window)}
         for k in window[0]:
             point[k] = round(float(np.mean([h[k] for h in window])), 6)
         out.append(point)

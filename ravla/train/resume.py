@@ -69,7 +69,7 @@ class Resume:
 
         from ravla.policy import checkpoint
 
-        payload = {"kind": "resume", "step": done, "steps": total, "model": model.state_dict(),
+        payload: dict[str, Any] = {"kind": "resume", "step": done, "steps": total, "model": model.state_dict(),
                    "optimizer": opt.state_dict(), "scaler": scaler.state_dict() if scaler is not None else None,
                    "rng": _np_state(rng), "step_rngs": {k: _np_state(g) for k, g in _step_rngs(model).items()},
                    "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
@@ -121,7 +121,7 @@ class Resume:
 
 
 def _np_state(g: np.random.Generator) -> dict[str, Any]:
-    return g.bit_generator.state
+    return dict(g.bit_generator.state)
 
 
 def _step_rngs(model: torch.nn.Module) -> dict[str, np.random.Generator]:

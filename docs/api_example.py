@@ -1,6 +1,6 @@
 """Drive ravla from Python: load a spec with overrides, run stages, read the store.
 
-    python docs/api_example.py configs/quickstart.yaml
+python docs/api_example.py configs/quickstart.yaml
 """
 
 from __future__ import annotations
@@ -23,7 +23,10 @@ def main(spec_path: str) -> None:
         print(f"  {split}: {', '.join(tasks)}")
     first = episodes.get(0)
     print("  first episode:", first.meta.instruction, {k: v.shape for k, v in first.data.items()})
-    print("normalisation of the actions (mean):", [round(x, 3) for x in store.manifest()["normalization"]["action"]["mean"]])
+    print(
+        "normalisation of the actions (mean):",
+        [round(x, 3) for x in store.manifest()["normalization"]["action"]["mean"]],
+    )
 
 
 if __name__ == "__main__":

@@ -31,8 +31,12 @@ from rich.text import Text
 
 from ravla.errors import RavlaError
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, no_args_is_help=True,
-                  help="Retrieval-augmented VLA policies: compose experiments from a YAML spec.")
+app = typer.Typer(
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    no_args_is_help=True,
+    help="Retrieval-augmented VLA policies: compose experiments from a YAML spec.",
+)
 buffer_app = typer.Typer(no_args_is_help=True, help="Inspect, verify, import and export stores.")
 bench_app = typer.Typer(no_args_is_help=True, help="Measurements the project reports.")
 app.add_typer(buffer_app, name="buffer")
@@ -127,8 +131,17 @@ def _progress_factory(progress: Progress):
 
 
 def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(bar_width=30), MofNCompleteColumn(), _PostfixColumn(),
-                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=err, transient=True)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(bar_width=30),
+        MofNCompleteColumn(),
+        _PostfixColumn(),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+    )
 
 
 @app.command()
@@ -152,8 +165,13 @@ def schema() -> None:
 
     typer.echo(json.dumps(spec_json_schema(), indent=2))
     for info in (i for g in GROUPS for i in registry().info(g) if i.plugin is None):
-        err.print(f"plugin {info.group}/{info.kind} ({info.distribution}) failed to load, left out of the schema: "
-                  f"{info.error}", markup=False, highlight=False, soft_wrap=True)
+        err.print(
+            f"plugin {info.group}/{info.kind} ({info.distribution}) failed to load, left out of the schema: "
+            f"{info.error}",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
 
 
 def _check_tasks(s: Any) -> None:
@@ -182,9 +200,13 @@ def compose(
     _set_log_level(verbose, log_level)
     s = _load(spec, override)
     with _progress() as progress:
+
         def on_stage(r: Any) -> None:
-            mark = {"ran": "[green]ran[/]", "skipped": "[dim]skipped (up to date)[/]",
-                    "unavailable": "[yellow]not available in this installation[/]"}[r.status]
+            mark = {
+                "ran": "[green]ran[/]",
+                "skipped": "[dim]skipped (up to date)[/]",
+                "unavailable": "[yellow]not available in this installation[/]",
+            }[r.status]
             err.print(f"  {r.name:<14} {mark} {r.seconds:8.1f}s")
 
         with _logs_above(progress):
@@ -237,8 +259,11 @@ def plugins() -> None:
             table.add_row(group, info.kind, info.distribution, opts or "—")
     out.print(table)
     for info in broken:
-        err.print(f"plugin {info.group}/{info.kind} ({info.distribution}, {info.target}) failed to load: {info.error}",
-                  markup=False, highlight=False)
+        err.print(
+            f"plugin {info.group}/{info.kind} ({info.distribution}, {info.target}) failed to load: {info.error}",
+            markup=False,
+            highlight=False,
+        )
 
 
 def _default(field: Any) -> str:
@@ -302,8 +327,10 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
         b = st.read_buffer(name, verify=False)
         out.print(f"buffer {name}: {len(b)} segments, keys {tuple(b.keys.shape)}, features {tuple(b.features.shape)}")
     manifest = st.manifest()
-    out.print(f"layout {manifest.get('layout')}, written by ravla {manifest.get('ravla_version')}, "
-              f"normalisation: {'yes' if manifest.get('normalization') else 'no'}")
+    out.print(
+        f"layout {manifest.get('layout')}, written by ravla {manifest.get('ravla_version')}, "
+        f"normalisation: {'yes' if manifest.get('normalization') else 'no'}"
+    )
 
 
 @buffer_app.command("verify")
@@ -324,11 +351,16 @@ def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL 
             err.print(p, markup=False, highlight=False, soft_wrap=True)
         raise RavlaError(f"{len(problems)} problem(s) found", where=str(store))
     root = st.stage_root()  # listed, not created: a read-only store is verified too
-    n_files = sum(len((read_stage_manifest(root / s) or {}).get("files") or {})
-                  for s in STAGE_NAMES if root is not None and (root / s).is_dir())
-    out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their "
-              f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs",
-              soft_wrap=True)
+    n_files = sum(
+        len((read_stage_manifest(root / s) or {}).get("files") or {})
+        for s in STAGE_NAMES
+        if root is not None and (root / s).is_dir()
+    )
+    out.print(
+        f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their "
+        f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs",
+        soft_wrap=True,
+    )
 
 
 @buffer_app.command("import")
@@ -336,8 +368,9 @@ def buffer_import(
     source: Path,
     store: Path = typer.Option(..., help="Store directory (created if missing), e.g. stores/my-demos."),
     format: str = typer.Option(..., help="lerobot | libero-hdf5"),
-    task: str | None = typer.Option(None, help="Task id for episodes that carry none (hdf5; LeRobot data "
-                                                  "not written by ravla)."),
+    task: str | None = typer.Option(
+        None, help="Task id for episodes that carry none (hdf5; LeRobot data not written by ravla)."
+    ),
     split: str = typer.Option("train", help="Split for episodes that carry none: train | context | eval | other."),
     wait: bool = typer.Option(False, help="Wait for another writer instead of failing."),
 ) -> None:
@@ -356,8 +389,9 @@ def buffer_export(
     format: str = typer.Option("lerobot", help="lerobot"),
     split: str | None = typer.Option(None, help="Only this split."),
     mode: str = typer.Option("image", help="image (PNG frames, lossless) | video (MP4 per camera, as LeRobot)"),
-    video_codec: str = typer.Option("libsvtav1", help="Video mode encoder: libsvtav1 (AV1, LeRobot's default) | "
-                                                      "libx264 | libx265."),
+    video_codec: str = typer.Option(
+        "libsvtav1", help="Video mode encoder: libsvtav1 (AV1, LeRobot's default) | libx264 | libx265."
+    ),
     crf: int = typer.Option(30, help="Video mode quality (LeRobot's default 30; lower is closer and larger)."),
     fps: float | None = typer.Option(None, help="Frames per second, for a store that records none."),
     robot_type: str | None = typer.Option(None, help="robot_type, for a store that records none."),
@@ -401,8 +435,12 @@ def _plugin_extensions() -> list[tuple[str, str, str, tuple[str | None, ...]]]:
         target = ep.name.split(".", 1)[0]
         module, _, fn = ep.value.partition(":")
         if target not in ("bench", "buffer", "app") or not fn:
-            logging.getLogger(__name__).warning("ignoring %s entry point '%s = %s' (expected bench|buffer|app"
-                                                "[.name] = module:function)", CLI_GROUP, ep.name, ep.value)
+            logging.getLogger(__name__).warning(
+                "ignoring %s entry point '%s = %s' (expected bench|buffer|app[.name] = module:function)",
+                CLI_GROUP,
+                ep.name,
+                ep.value,
+            )
             continue
         path: tuple[str | None, ...] = (target, None) if target != "app" else ()
         out.append((module, fn, target, path))

@@ -117,14 +117,17 @@ class Shard:
         world = world_size() if world is None else world
         r = rank() if rank_ is None else rank_
         if total < world:
-            raise RavlaError(f"a batch of {total} cannot be split over {world} processes; use batch_size >= "
-                             f"{world} or fewer processes", where="batch_size")
+            raise RavlaError(
+                f"a batch of {total} cannot be split over {world} processes; use batch_size >= "
+                f"{world} or fewer processes",
+                where="batch_size",
+            )
         bounds = np.linspace(0, total, world + 1).round().astype(int)
         return Shard(int(bounds[r]), int(bounds[r + 1]), total, world, r)
 
     def take(self, x: Any) -> Any:
         """This process's rows of ``x`` (global batch first); ``x`` itself in one process."""
-        return x if self.world == 1 else x[self.lo:self.hi]
+        return x if self.world == 1 else x[self.lo : self.hi]
 
     def sum(self, x: torch.Tensor) -> torch.Tensor:
         """The sum of ``x`` over processes (gradients flow back); ``x`` itself in one process."""

@@ -69,8 +69,13 @@ class EmbodimentSpec:
     def store_record(self, robot_type: str) -> dict[str, Any]:
         """What a store records of the robot that made its episodes (manifest ``embodiment``): a
         LeRobot export writes it back as fps, robot_type and feature names."""
-        return {"robot_type": robot_type, "fps": self.control_hz, "state_names": list(self.state_names),
-                "action_names": list(self.action_names), "cameras": list(self.cameras)}
+        return {
+            "robot_type": robot_type,
+            "fps": self.control_hz,
+            "state_names": list(self.state_names),
+            "action_names": list(self.action_names),
+            "cameras": list(self.cameras),
+        }
 
 
 @runtime_checkable

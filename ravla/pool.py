@@ -30,8 +30,16 @@ Backend = Literal["local", "ray"]
 class WorkerPool:
     """``with WorkerPool(...) as pool: pool.imap(fn, items)``; ``fn`` and ``items`` must pickle."""
 
-    def __init__(self, workers: int, initializer: Callable[..., None], initargs: tuple[Any, ...], *,
-                 backend: Backend = "local", address: str | None = None, where: str = "backend"):
+    def __init__(
+        self,
+        workers: int,
+        initializer: Callable[..., None],
+        initargs: tuple[Any, ...],
+        *,
+        backend: Backend = "local",
+        address: str | None = None,
+        where: str = "backend",
+    ):
         self.workers, self.backend, self.address, self.where = workers, backend, address, where
         self._init = (initializer, initargs)
         self._pool: Any = None
@@ -88,8 +96,9 @@ def _connect_ray(address: str | None, workers: int, where: str) -> bool:
         ray.init(address=address, **opts)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         _stop_ray()
-        raise RavlaError(f"cannot reach the Ray cluster at {address!r}: {str(exc).splitlines()[0]}",
-                         where=f"{where} address") from None
+        raise RavlaError(
+            f"cannot reach the Ray cluster at {address!r}: {str(exc).splitlines()[0]}", where=f"{where} address"
+        ) from None
     log.info("ray: %s", "started a local cluster" if address is None else f"connected to {address}")
     return True
 

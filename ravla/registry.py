@@ -35,8 +35,15 @@ GROUPS: dict[str, str] = {
     "grounding": "ravla.grounding",
 }
 
-SINGULAR = {"stores": "store", "sources": "source", "embodiments": "embodiment", "backbones": "backbone",
-            "retrievers": "retriever", "indexes": "index", "grounding": "grounding"}
+SINGULAR = {
+    "stores": "store",
+    "sources": "source",
+    "embodiments": "embodiment",
+    "backbones": "backbone",
+    "retrievers": "retriever",
+    "indexes": "index",
+    "grounding": "grounding",
+}
 
 
 class Options(BaseModel):
@@ -73,7 +80,11 @@ class Registry:
                 if ep.name in found and found[ep.name].distribution != dist:
                     log.warning(
                         "%s kind '%s' is declared by both %s and %s; using %s",
-                        group, ep.name, found[ep.name].distribution, dist, found[ep.name].distribution,
+                        group,
+                        ep.name,
+                        found[ep.name].distribution,
+                        dist,
+                        found[ep.name].distribution,
                     )
                     continue
                 found[ep.name] = PluginInfo(group, ep.name, dist, ep.value)
@@ -104,8 +115,9 @@ class Registry:
             except Exception as exc:  # a broken plugin must not break the others
                 info.plugin = None
                 info.error = f"{type(exc).__name__}: {exc}"
-                log.debug("plugin %s '%s' (%s) failed to load: %s", info.group, info.kind,
-                            info.distribution, info.error)
+                log.debug(
+                    "plugin %s '%s' (%s) failed to load: %s", info.group, info.kind, info.distribution, info.error
+                )
         return info.plugin
 
     def get(self, group: str, kind: str, *, where: str | None = None) -> Any:

@@ -47,8 +47,20 @@ from ravla.version import __version__
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DISTRIBUTED_STAGES", "PRECISION_STAGES", "STAGES", "STAGE_NAMES", "Progress", "StageContext", "StageDef",
-           "StageResult", "compose", "manifest_path", "read_manifest", "run_stage"]
+__all__ = [
+    "DISTRIBUTED_STAGES",
+    "PRECISION_STAGES",
+    "STAGES",
+    "STAGE_NAMES",
+    "Progress",
+    "StageContext",
+    "StageDef",
+    "StageResult",
+    "compose",
+    "manifest_path",
+    "read_manifest",
+    "run_stage",
+]
 
 
 def _stage(name: str) -> StageDef:
@@ -86,8 +98,12 @@ def _input_outputs(store: Store, stage: StageDef) -> dict[str, str | None]:
 
 
 def _up_to_date(old: dict[str, Any] | None, digest: str, store: Store, stage: StageDef) -> bool:
-    return bool(old and old.get("hash") == digest and "files" in old
-                and old.get("input_outputs") == _input_outputs(store, stage))
+    return bool(
+        old
+        and old.get("hash") == digest
+        and "files" in old
+        and old.get("input_outputs") == _input_outputs(store, stage)
+    )
 
 
 def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str], embodiment: Any = None) -> str:
@@ -97,7 +113,9 @@ def _stage_hash(spec: Spec, stage: StageDef, inputs: dict[str, str], embodiment:
     if "embodiment" in stage.sections:
         from ravla.embodiment import data_version
 
-        version = data_version(spec.embodiment.kind) if embodiment is None else getattr(embodiment, "data_version", None)
+        version = (
+            data_version(spec.embodiment.kind) if embodiment is None else getattr(embodiment, "data_version", None)
+        )
         if version is not None:  # absent for embodiments that set none: their hashes stay as they were
             payload["embodiment_data_version"] = version
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
@@ -160,8 +178,9 @@ def compose(
             if not main and stage.name not in DISTRIBUTED_STAGES and fn is not None:
                 distributed.barrier()  # rank 0 runs it and writes; then read its manifest
                 m = read_manifest(open_store(spec) if spec.store.kind != "memory" else store, stage.name) or {}
-                result = StageResult(stage.name, "skipped" if skip else "ran", float(m.get("seconds", 0.0)),
-                                     m.get("summary", {}))
+                result = StageResult(
+                    stage.name, "skipped" if skip else "ran", float(m.get("seconds", 0.0)), m.get("summary", {})
+                )
                 results.append(result)
                 if stage.name == last:
                     break
@@ -185,8 +204,20 @@ def compose(
         else:
             t0 = time.perf_counter()
             with store.writer():
-                summary = _run_stage(spec, store, stage, fn, digest, inputs, progress, t0, stage.name in force,
-                                     device=device, world=world, embodiment=embodiment)
+                summary = _run_stage(
+                    spec,
+                    store,
+                    stage,
+                    fn,
+                    digest,
+                    inputs,
+                    progress,
+                    t0,
+                    stage.name in force,
+                    device=device,
+                    world=world,
+                    embodiment=embodiment,
+                )
                 store.publish_stage(stage.name)  # an object store: the staging copy goes up, manifest last
             result = StageResult(stage.name, "ran", time.perf_counter() - t0, summary)
         if world > 1:
@@ -199,8 +230,15 @@ def compose(
     return results
 
 
-def run_stage(spec: Spec, store: Store, name: str, *, force: bool = False, progress: Progress = _no_progress,
-              embodiment: Any = None) -> dict[str, Any]:
+def run_stage(
+    spec: Spec,
+    store: Store,
+    name: str,
+    *,
+    force: bool = False,
+    progress: Progress = _no_progress,
+    embodiment: Any = None,
+) -> dict[str, Any]:
     """Run one stage as compose runs it (fresh directory, manifest, swap), whatever its manifest says;
     its summary. For a stage whose inputs come from elsewhere than ``collect`` (tests, notebooks)."""
     stage = _stage(name)
@@ -212,15 +250,37 @@ def run_stage(spec: Spec, store: Store, name: str, *, force: bool = False, progr
     inputs = _input_hash(spec, store, stage)
     with store.writer():
         _recover(store)
-        summary = _run_stage(spec, store, stage, fn, _stage_hash(spec, stage, inputs, embodiment), inputs, progress,
-                             time.perf_counter(), force, device=resolve(spec.device), embodiment=embodiment)
+        summary = _run_stage(
+            spec,
+            store,
+            stage,
+            fn,
+            _stage_hash(spec, stage, inputs, embodiment),
+            inputs,
+            progress,
+            time.perf_counter(),
+            force,
+            device=resolve(spec.device),
+            embodiment=embodiment,
+        )
         store.publish_stage(name)
         return summary
 
 
-def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageContext], dict[str, Any]],
-               digest: str, inputs: dict[str, str], progress: Progress, t0: float, forced: bool,
-               device: Any = None, world: int = 1, embodiment: Any = None) -> dict[str, Any]:
+def _run_stage(
+    spec: Spec,
+    store: Store,
+    stage: StageDef,
+    fn: Callable[[StageContext], dict[str, Any]],
+    digest: str,
+    inputs: dict[str, str],
+    progress: Progress,
+    t0: float,
+    forced: bool,
+    device: Any = None,
+    world: int = 1,
+    embodiment: Any = None,
+) -> dict[str, Any]:
     """Run one stage into a fresh directory, write its manifest there, swap it in; its summary."""
     from ravla.store.artifacts import episodes_record, files_record, outputs_digest, stats_sha256
 
@@ -228,8 +288,17 @@ def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageCon
     partial, old = live.with_name(f".{stage.name}.partial"), live.with_name(f".{stage.name}.old")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
-    ctx = StageContext(spec, store, stage.name, progress, force=forced, device=device, _embodiment=embodiment,
-                       out_dir=partial, resume_key=_resume_key(digest, _input_outputs(store, stage)))
+    ctx = StageContext(
+        spec,
+        store,
+        stage.name,
+        progress,
+        force=forced,
+        device=device,
+        _embodiment=embodiment,
+        out_dir=partial,
+        resume_key=_resume_key(digest, _input_outputs(store, stage)),
+    )
     try:
         summary = fn(ctx) or {}
         # a stage may name its outputs by path: name them where they will be
@@ -237,10 +306,17 @@ def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageCon
         files = files_record(partial)
         stats = store.manifest().get("normalization")
         manifest = {
-            "stage": stage.name, "hash": digest, "inputs": inputs, "version": __version__,
-            "sections": list(stage.sections), "seconds": round(time.perf_counter() - t0, 3), "world_size": world,
+            "stage": stage.name,
+            "hash": digest,
+            "inputs": inputs,
+            "version": __version__,
+            "sections": list(stage.sections),
+            "seconds": round(time.perf_counter() - t0, 3),
+            "world_size": world,
             "summary": summary,
-            "input_outputs": _input_outputs(store, stage), "files": files, "outputs": outputs_digest(files),
+            "input_outputs": _input_outputs(store, stage),
+            "files": files,
+            "outputs": outputs_digest(files),
             "episodes": episodes_record(store.episodes, sorted(ctx.episodes_read)),
             "normalization_sha256": stats_sha256(stats) if stats is not None else None,
         }
@@ -261,8 +337,9 @@ def _run_stage(spec: Spec, store: Store, stage: StageDef, fn: Callable[[StageCon
 
 
 def _resume_key(digest: str, input_outputs: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps({"hash": digest, "input_outputs": input_outputs}, sort_keys=True).encode()
-                          ).hexdigest()
+    return hashlib.sha256(
+        json.dumps({"hash": digest, "input_outputs": input_outputs}, sort_keys=True).encode()
+    ).hexdigest()
 
 
 def _recover(store: Store) -> None:

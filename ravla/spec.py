@@ -80,8 +80,12 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
             continue  # failed to load: refused by name in _kind_problem
         options: type[BaseModel] = info.plugin.Options
         if "kind" in options.model_fields:
-            log.warning("%s kind '%s' (%s): its Options define 'kind', which names the kind in a spec; "
-                        "left out of the spec", group, info.kind, info.distribution)
+            log.warning(
+                "%s kind '%s' (%s): its Options define 'kind', which names the kind in a spec; left out of the spec",
+                group,
+                info.kind,
+                info.distribution,
+            )
             continue
         doc = " ".join((options.__doc__ or info.plugin.__doc__ or "").strip().split("\n\n")[0].split())
         words = re.split(r"[^A-Za-z0-9]+", info.kind)
@@ -89,7 +93,8 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
         while any(m.__name__ == name for m in models.values()):
             name += "_"
         namespace = {
-            "__module__": __name__, "__qualname__": name,
+            "__module__": __name__,
+            "__qualname__": name,
             "__doc__": f"{SINGULAR[group]} '{info.kind}' ({info.distribution})" + (f": {doc}" if doc else ""),
             "__annotations__": {"kind": Literal[info.kind]},
         }
@@ -134,8 +139,8 @@ class PluginField:
         choices = {kind: handler.generate_schema(model) for kind, model in section_models(self.group).items()}
         inner = core_schema.tagged_union_schema(choices, discriminator="kind") if choices else core_schema.any_schema()
         return core_schema.no_info_wrap_validator_function(
-            self._validate, inner,
-            serialization=core_schema.plain_serializer_function_ser_schema(lambda p: p.dump()))
+            self._validate, inner, serialization=core_schema.plain_serializer_function_ser_schema(lambda p: p.dump())
+        )
 
     def _validate(self, value: Any, handler: core_schema.ValidatorFunctionWrapHandler) -> PluginSpec[BaseModel]:
         if isinstance(value, PluginSpec):
@@ -161,8 +166,10 @@ def _default(section: str) -> Any:
     """The field of a plugin section: its default is found when the spec is validated (the only
     installed embodiment), and shown in the JSON schema where it is fixed."""
     fixed = PLUGIN_SECTIONS[section][1]
-    return Field(default_factory=lambda: section_default(section),
-                 json_schema_extra={"default": fixed} if fixed is not None else None)
+    return Field(
+        default_factory=lambda: section_default(section),
+        json_schema_extra={"default": fixed} if fixed is not None else None,
+    )
 
 
 class Section(BaseModel):
@@ -255,9 +262,11 @@ class HeadSpec(Section):
         if isinstance(data, dict):
             moved = [k for k in ("prior", "prior_noise") if k in data]
             if moved:
-                raise ValueError(f"head.{moved[0]} is now a per-method option: write methods[i].prior: "
-                                 "{kind: retrieved-mean | gaussian, noise: 0.0} (the default: retrieved-mean "
-                                 "without noise for pairwise grounding, gaussian for every other method)")
+                raise ValueError(
+                    f"head.{moved[0]} is now a per-method option: write methods[i].prior: "
+                    "{kind: retrieved-mean | gaussian, noise: 0.0} (the default: retrieved-mean "
+                    "without noise for pairwise grounding, gaussian for every other method)"
+                )
         return data
 
 
@@ -349,7 +358,9 @@ class Spec(Section):
     @model_validator(mode="after")
     def _consistent(self) -> Spec:
         if self.head.horizon != self.segments.horizon:
-            raise ValueError(f"head.horizon ({self.head.horizon}) must equal segments.horizon ({self.segments.horizon})")
+            raise ValueError(
+                f"head.horizon ({self.head.horizon}) must equal segments.horizon ({self.segments.horizon})"
+            )
         names = [m.name for m in self.methods]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -474,7 +485,12 @@ def _error(exc: ValidationError, raw: Any) -> tuple[str, str]:
             node = node[part] if isinstance(node, list) and -len(node) <= part < len(node) else None
         elif isinstance(node, dict) and part not in node and node.get("kind") == part:
             pass  # the union's tag
-        elif node is None and prev is not None and prev in _PLUGIN_FIELDS and part in registry().kinds(_PLUGIN_FIELDS[prev]):
+        elif (
+            node is None
+            and prev is not None
+            and prev in _PLUGIN_FIELDS
+            and part in registry().kinds(_PLUGIN_FIELDS[prev])
+        ):
             pass  # the tag of a section filled in by its default
         else:
             path += f".{part}" if path else str(part)
@@ -519,9 +535,12 @@ def spec_json_schema() -> dict[str, Any]:
             d = schema["$defs"].get(model.__name__)
             if d is not None and "kind" in d.get("properties", {}):
                 d["properties"] = {"kind": d["properties"].pop("kind"), **d["properties"]}
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
-            "title": "ravla spec", "description": "An experiment: ravla validate SPEC, ravla compose SPEC "
-            "(docs/spec.md).", **{k: v for k, v in schema.items() if k not in ("title", "description")}}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "ravla spec",
+        "description": "An experiment: ravla validate SPEC, ravla compose SPEC (docs/spec.md).",
+        **{k: v for k, v in schema.items() if k not in ("title", "description")},
+    }
 
 
 def load_spec(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Spec:

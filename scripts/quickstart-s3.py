@@ -29,9 +29,15 @@ def main(extra: list[str]) -> int:
     server.start()
     host, port = server.get_host_and_port()
     staging = tempfile.mkdtemp(prefix="ravla-s3-staging-")
-    env = {**os.environ, "AWS_ENDPOINT_URL": f"http://{host}:{port}", "AWS_ACCESS_KEY_ID": "testing",
-           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_EC2_METADATA_DISABLED": "true", "XDG_CACHE_HOME": staging}
+    env = {
+        **os.environ,
+        "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "AWS_EC2_METADATA_DISABLED": "true",
+        "XDG_CACHE_HOME": staging,
+    }
     env.pop("AWS_PROFILE", None)
     os.environ.update({k: env[k] for k in env if k.startswith("AWS_")})
     try:

@@ -35,8 +35,14 @@ class TinyBackbone(Backbone):
         resize: int = Field(64, ge=16)  # images are resized to resize × resize before the stem
         text_tokens: int = Field(16, ge=2)  # MiniLM tokens kept (CLS/SEP included), padded and masked
 
-    def __init__(self, options: TinyBackbone.Options | None = None, *, cameras: list[str] | tuple[str, ...],
-                 image_size: tuple[int, int] | None = None, **_: object):
+    def __init__(
+        self,
+        options: TinyBackbone.Options | None = None,
+        *,
+        cameras: list[str] | tuple[str, ...],
+        image_size: tuple[int, int] | None = None,
+        **_: object,
+    ):
         super().__init__()
         o = self.options = options or TinyBackbone.Options()
         if not cameras:
@@ -47,8 +53,10 @@ class TinyBackbone(Backbone):
         self.token_dim, self.feature_dim = o.token_dim, o.dim
         E = o.token_dim
         self.stem = nn.Sequential(
-            nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.GELU(),
-            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),
+            nn.Conv2d(3, 32, 5, stride=2, padding=2),
+            nn.GELU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1),
+            nn.GELU(),
             nn.Conv2d(64, E, 3, stride=2, padding=1),
         )
         self.cam_emb = nn.Parameter(torch.zeros(len(self.cameras), 1, E))
@@ -56,13 +64,17 @@ class TinyBackbone(Backbone):
         self.text_proj = nn.Linear(TEXT_DIM, E)
         self.text_pos = nn.Parameter(torch.randn(1, o.text_tokens, E) * 0.02)
         self.in_proj = nn.Linear(E, o.dim)
-        layer = nn.TransformerEncoderLayer(o.dim, o.heads, 2 * o.dim, dropout=0.0, batch_first=True,
-                                           norm_first=True, activation="gelu")
+        layer = nn.TransformerEncoderLayer(
+            o.dim, o.heads, 2 * o.dim, dropout=0.0, batch_first=True, norm_first=True, activation="gelu"
+        )
         self.fusion = nn.TransformerEncoder(layer, o.layers, enable_nested_tensor=False)
         self.out_norm = nn.LayerNorm(o.dim)
         n_img = len(self.cameras) * o.grid * o.grid
-        self.register_buffer("_is_text", torch.cat([torch.zeros(n_img, dtype=torch.bool),
-                                                    torch.ones(o.text_tokens, dtype=torch.bool)]), persistent=False)
+        self.register_buffer(
+            "_is_text",
+            torch.cat([torch.zeros(n_img, dtype=torch.bool), torch.ones(o.text_tokens, dtype=torch.bool)]),
+            persistent=False,
+        )
 
     _is_text: torch.Tensor  # a buffer (register_buffer)
 
@@ -91,7 +103,9 @@ class TinyBackbone(Backbone):
             raise RavlaError(f"observation lacks camera(s) {', '.join(missing)}; has {', '.join(images) or 'none'}")
         patches = []
         for c, cam in enumerate(self.cameras):
-            x = torch.as_tensor(images[cam], device=self.cam_emb.device).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
+            x = (
+                torch.as_tensor(images[cam], device=self.cam_emb.device).permute(0, 3, 1, 2).float() / 255.0
+            )  # (B, 3, H, W)
             x = F.interpolate(x, size=(o.resize, o.resize), mode="bilinear", align_corners=False, antialias=True)
             f = F.adaptive_avg_pool2d(self.stem(x * 2.0 - 1.0), o.grid)  # (B, E, g, g)
             patches.append(f.flatten(2).transpose(1, 2) + self.patch_pos + self.cam_emb[c])  # (B, g², E)

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from pydantic import Field
-from torch import Tensor, nn
+from torch import Tensor
 
 from ravla.backbones.base import Backbone, TokenBatch
 from ravla.errors import RavlaError
@@ -44,13 +44,20 @@ class VlmBackbone(Backbone):
         image_std: float = Field(0.5, gt=0)
         seed: int = 0  # with 'config': the random weights' seed, so every stage rebuilds the same model
 
-    def __init__(self, options: VlmBackbone.Options | None = None, *, cameras: list[str] | tuple[str, ...],
-                 image_size: tuple[int, int] | None = None, **_: object):
+    def __init__(
+        self,
+        options: VlmBackbone.Options | None = None,
+        *,
+        cameras: list[str] | tuple[str, ...],
+        image_size: tuple[int, int] | None = None,
+        **_: object,
+    ):
         super().__init__()
         o = self.options = options or VlmBackbone.Options()
         if (o.model is None) == (o.config is None):
-            raise RavlaError("give exactly one of 'model' (pretrained weights) and 'config' (random weights)",
-                             where="backbone")
+            raise RavlaError(
+                "give exactly one of 'model' (pretrained weights) and 'config' (random weights)", where="backbone"
+            )
         if not cameras:
             raise RavlaError("the vlm backbone needs at least one camera", where="backbone")
         self.cameras = list(cameras)
@@ -66,8 +73,11 @@ class VlmBackbone(Backbone):
         patches = (self.side // int(cfg.vision_config.patch_size)) ** 2
         per_camera = patches // int(cfg.scale_factor) ** 2  # the connector's pixel shuffle
         n_img = len(self.cameras) * per_camera
-        self.register_buffer("_is_text", torch.cat([torch.zeros(n_img, dtype=torch.bool),
-                                                    torch.ones(o.text_tokens, dtype=torch.bool)]), persistent=False)
+        self.register_buffer(
+            "_is_text",
+            torch.cat([torch.zeros(n_img, dtype=torch.bool), torch.ones(o.text_tokens, dtype=torch.bool)]),
+            persistent=False,
+        )
 
     # the frozen VLM is rebuilt from the options, never saved: a checkpoint holds no VLM weights
     def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:  # type: ignore[override]
@@ -77,8 +87,9 @@ class VlmBackbone(Backbone):
         own = {k for k in super().state_dict() if not k.startswith("vlm.")}
         extra = sorted(set(state_dict) - own)
         if strict and (extra or own - set(state_dict)):
-            raise RavlaError(f"backbone weights do not fit the vlm backbone (unexpected: {extra[:3]})",
-                             where="backbone")
+            raise RavlaError(
+                f"backbone weights do not fit the vlm backbone (unexpected: {extra[:3]})", where="backbone"
+            )
         return super().load_state_dict(state_dict, strict=False, assign=assign)
 
     def train(self, mode: bool = True) -> VlmBackbone:
@@ -111,15 +122,25 @@ class VlmBackbone(Backbone):
         x = frames.permute(0, 3, 1, 2).float() / 255.0
         x = F.interpolate(x, size=(self.side, self.side), mode="bilinear", align_corners=False, antialias=True)
         x = ((x - o.image_mean) / o.image_std).to(next(self.vlm.vision_model.parameters()).dtype)
-        keep = torch.ones(x.shape[0], self.side // self.vlm.config.vision_config.patch_size,
-                          self.side // self.vlm.config.vision_config.patch_size, dtype=torch.bool, device=x.device)
+        keep = torch.ones(
+            x.shape[0],
+            self.side // self.vlm.config.vision_config.patch_size,
+            self.side // self.vlm.config.vision_config.patch_size,
+            dtype=torch.bool,
+            device=x.device,
+        )
         # called directly, not through get_image_features, which drops all-black frames as padding
         hidden = self.vlm.vision_model(pixel_values=x, patch_attention_mask=keep).last_hidden_state
         return self.vlm.connector(hidden)
 
     def _text_tokens(self, instructions: list[str], device: torch.device) -> tuple[Tensor, Tensor]:
-        enc = self.tokenizer(instructions, padding="max_length", truncation=True,
-                             max_length=self.options.text_tokens, return_tensors="pt")
+        enc = self.tokenizer(
+            instructions,
+            padding="max_length",
+            truncation=True,
+            max_length=self.options.text_tokens,
+            return_tensors="pt",
+        )
         ids = enc["input_ids"].to(device).clamp_max(self.vlm.config.text_config.vocab_size - 1)
         return self.vlm.get_input_embeddings()(ids), enc["attention_mask"].to(device).bool()
 
@@ -143,8 +164,10 @@ def _load_model(o: VlmBackbone.Options) -> Any:  # a SmolVLMModel: config and su
     try:
         return SmolVLMModel.from_pretrained(o.model, local_files_only=True)
     except (OSError, ValueError) as exc:
-        raise RavlaError(f"cannot load a SmolVLM from '{o.model}' without downloading: "
-                         f"{str(exc).splitlines()[0]}", where="backbone.model") from None
+        raise RavlaError(
+            f"cannot load a SmolVLM from '{o.model}' without downloading: {str(exc).splitlines()[0]}",
+            where="backbone.model",
+        ) from None
 
 
 def _load_tokenizer(o: VlmBackbone.Options) -> Any:
@@ -153,10 +176,13 @@ def _load_tokenizer(o: VlmBackbone.Options) -> Any:
 
     source = o.tokenizer or o.model
     if source is None:
-        raise RavlaError("a vlm backbone built from 'config' needs 'tokenizer' (a local directory)",
-                         where="backbone.tokenizer")
+        raise RavlaError(
+            "a vlm backbone built from 'config' needs 'tokenizer' (a local directory)", where="backbone.tokenizer"
+        )
     try:
         return AutoTokenizer.from_pretrained(source, local_files_only=True)
     except (OSError, ValueError) as exc:
-        raise RavlaError(f"cannot load a tokenizer from '{source}' without downloading: "
-                         f"{str(exc).splitlines()[0]}", where="backbone.tokenizer") from None
+        raise RavlaError(
+            f"cannot load a tokenizer from '{source}' without downloading: {str(exc).splitlines()[0]}",
+            where="backbone.tokenizer",
+        ) from None

@@ -164,8 +164,9 @@ def replay_reference(emb: Any, task: str, demos: list[Demo]) -> tuple[int, int]:
     return wins, trials
 
 
-def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int,
-            seed_base: int = 0) -> dict[str, Any]:
+def measure(
+    emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int, seed_base: int = 0
+) -> dict[str, Any]:
     from ravla.data.scripted import rollout
 
     rows = []
@@ -194,17 +195,22 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
         r["demos_per_min"] = round(60 * kept / (time.perf_counter() - t0), 1)
         r["demos_per_cpu_min"] = round(60 * kept / (time.process_time() - c0), 1)
         rows.append(r)
+
     def overall(key: str) -> float:  # total steps / total time, over the tasks
         return round(len(rows) * steps / sum(steps / r[key] for r in rows), 1) if rows else 0.0
 
-    summary = {k: overall(k) for k in ("steps_per_s_rendered", "steps_per_cpu_s_rendered", "steps_per_s_physics",
-                                       "steps_per_cpu_s_physics")}
-    summary.update({
-        "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
-        "replay_success_max": max((r["replay_success"] / max(r["replay_trials"], 1) for r in rows), default=0.0),
-        "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
-        "demos_per_cpu_min": round(float(np.mean([r["demos_per_cpu_min"] for r in rows])), 1) if rows else 0.0,
-    })
+    summary = {
+        k: overall(k)
+        for k in ("steps_per_s_rendered", "steps_per_cpu_s_rendered", "steps_per_s_physics", "steps_per_cpu_s_physics")
+    }
+    summary.update(
+        {
+            "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
+            "replay_success_max": max((r["replay_success"] / max(r["replay_trials"], 1) for r in rows), default=0.0),
+            "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
+            "demos_per_cpu_min": round(float(np.mean([r["demos_per_cpu_min"] for r in rows])), 1) if rows else 0.0,
+        }
+    )
     return {"tasks": rows, "summary": summary}
 
 
@@ -231,28 +237,52 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         result = measure(emb, task_ids, steps=steps, expert_seeds=expert_seeds, demos=demos)
         result.update(
-            embodiment=embodiment, options=option, cameras=list(spec.cameras), image_size=list(spec.image_size),
-            control_hz=spec.control_hz, steps_per_task=steps, pinned=pinned, mujoco_gl=os.environ.get("MUJOCO_GL"),
-            machine=platform.processor() or platform.machine(), seconds=round(time.perf_counter() - t0, 1),
+            embodiment=embodiment,
+            options=option,
+            cameras=list(spec.cameras),
+            image_size=list(spec.image_size),
+            control_hz=spec.control_hz,
+            steps_per_task=steps,
+            pinned=pinned,
+            mujoco_gl=os.environ.get("MUJOCO_GL"),
+            machine=platform.processor() or platform.machine(),
+            seconds=round(time.perf_counter() - t0, 1),
         )
         h, w = spec.image_size
-        table = Table(title=f"ravla bench env: {embodiment}, {len(spec.cameras)} cameras {h}x{w}, one core "
-                            f"({pinned}, MUJOCO_GL={result['mujoco_gl']})")
-        for col in ("task", "steps/s rendered (wall | cpu)", "steps/s physics (wall | cpu)", "expert success",
-                    "steps mean (min-max)", "replay success", "demos/min (wall | cpu)"):
+        table = Table(
+            title=f"ravla bench env: {embodiment}, {len(spec.cameras)} cameras {h}x{w}, one core "
+            f"({pinned}, MUJOCO_GL={result['mujoco_gl']})"
+        )
+        for col in (
+            "task",
+            "steps/s rendered (wall | cpu)",
+            "steps/s physics (wall | cpu)",
+            "expert success",
+            "steps mean (min-max)",
+            "replay success",
+            "demos/min (wall | cpu)",
+        ):
             table.add_column(col, justify="left" if col == "task" else "right")
         for r in result["tasks"]:
-            table.add_row(r["task"], f"{r['steps_per_s_rendered']} | {r['steps_per_cpu_s_rendered']}",
-                          f"{r['steps_per_s_physics']} | {r['steps_per_cpu_s_physics']}",
-                          f"{r['expert_success']}/{r['expert_seeds']}",
-                          f"{r['mean_steps']} ({r['min_steps']}-{r['max_steps']})",
-                          f"{r['replay_success']}/{r['replay_trials']}",
-                          f"{r['demos_per_min']} | {r['demos_per_cpu_min']}")
+            table.add_row(
+                r["task"],
+                f"{r['steps_per_s_rendered']} | {r['steps_per_cpu_s_rendered']}",
+                f"{r['steps_per_s_physics']} | {r['steps_per_cpu_s_physics']}",
+                f"{r['expert_success']}/{r['expert_seeds']}",
+                f"{r['mean_steps']} ({r['min_steps']}-{r['max_steps']})",
+                f"{r['replay_success']}/{r['replay_trials']}",
+                f"{r['demos_per_min']} | {r['demos_per_cpu_min']}",
+            )
         s = result["summary"]
-        table.add_row("[bold]all", f"{s['steps_per_s_rendered']} | {s['steps_per_cpu_s_rendered']}",
-                      f"{s['steps_per_s_physics']} | {s['steps_per_cpu_s_physics']}",
-                      f"min {s['expert_success_min']:.0%}", "", f"max {s['replay_success_max']:.0%}",
-                      f"{s['demos_per_min']} | {s['demos_per_cpu_min']}")
+        table.add_row(
+            "[bold]all",
+            f"{s['steps_per_s_rendered']} | {s['steps_per_cpu_s_rendered']}",
+            f"{s['steps_per_s_physics']} | {s['steps_per_cpu_s_physics']}",
+            f"min {s['expert_success_min']:.0%}",
+            "",
+            f"max {s['replay_success_max']:.0%}",
+            f"{s['demos_per_min']} | {s['demos_per_cpu_min']}",
+        )
         console = Console(width=132)
         console.print(table)
         typer.echo(json.dumps(result))

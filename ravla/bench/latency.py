@@ -47,18 +47,39 @@ def within(ratio: float, tolerance: float = FLAT) -> bool:
     return abs(ratio - 1.0) <= tolerance + 1e-12  # 1.1 is within 10 %, its float error aside
 
 
-def _context(k: int, n_tok: int, token_dim: int, feature_dim: int, state_dim: int, action_dim: int,
-             horizon: int) -> Context:
+def _context(
+    k: int, n_tok: int, token_dim: int, feature_dim: int, state_dim: int, action_dim: int, horizon: int
+) -> Context:
     """K random segments with features H' (1, K, n_tok, D) and input tokens (1, K, n_tok, E)."""
     g = torch.Generator().manual_seed(k)
-    return Context(torch.randn(1, k, n_tok, feature_dim, generator=g), torch.randn(1, k, state_dim, generator=g),
-                   torch.randn(1, k, horizon, action_dim, generator=g), torch.ones(1, k, horizon, dtype=torch.bool),
-                   torch.ones(1, k, dtype=torch.bool), torch.rand(1, generator=g),
-                   torch.randn(1, k, n_tok, token_dim, generator=g), torch.ones(1, k, n_tok, dtype=torch.bool))
+    return Context(
+        torch.randn(1, k, n_tok, feature_dim, generator=g),
+        torch.randn(1, k, state_dim, generator=g),
+        torch.randn(1, k, horizon, action_dim, generator=g),
+        torch.ones(1, k, horizon, dtype=torch.bool),
+        torch.ones(1, k, dtype=torch.bool),
+        torch.rand(1, generator=g),
+        torch.randn(1, k, n_tok, token_dim, generator=g),
+        torch.ones(1, k, n_tok, dtype=torch.bool),
+    )
 
 
-def measure(ks: list[int], *, runs: int, warmup: int, threads: int, hidden: int, layers: int, heads: int,
-            image_size: int, state_dim: int, action_dim: int, horizon: int, steps: int, seed: int = 0) -> dict[str, Any]:
+def measure(
+    ks: list[int],
+    *,
+    runs: int,
+    warmup: int,
+    threads: int,
+    hidden: int,
+    layers: int,
+    heads: int,
+    image_size: int,
+    state_dim: int,
+    action_dim: int,
+    horizon: int,
+    steps: int,
+    seed: int = 0,
+) -> dict[str, Any]:
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     backbone = TinyBackbone(TinyBackbone.Options(), cameras=list(CAMERAS), image_size=(image_size, image_size)).eval()
@@ -67,7 +88,9 @@ def measure(ks: list[int], *, runs: int, warmup: int, threads: int, hidden: int,
     head = ActionHead(spec, feature_dim=backbone.feature_dim, state_dim=state_dim, action_dim=action_dim).eval()
     prompt = PromptEncoder(backbone.token_dim, state_dim, action_dim, horizon).eval()
     rng = np.random.default_rng(seed)
-    images = {c: torch.from_numpy(rng.integers(0, 255, (1, image_size, image_size, 3), dtype=np.uint8)) for c in CAMERAS}
+    images = {
+        c: torch.from_numpy(rng.integers(0, 255, (1, image_size, image_size, 3), dtype=np.uint8)) for c in CAMERAS
+    }
     state = torch.randn(1, state_dim)
     n_tok = backbone.n_tokens
     configs = [{"scheme": "none", "k": 0, "grounding": NoGrounding(), "ctx": None}]
@@ -98,21 +121,51 @@ def measure(ks: list[int], *, runs: int, warmup: int, threads: int, hidden: int,
     for c, t, n_h in zip(configs, times, lengths, strict=True):
         through = c["grounding"].conditions_backbone
         memory = n_h if (c["k"] == 0 or through) else n_h + seg_len  # pairwise: H_t + one segment per layer
-        rows.append({"scheme": c["scheme"], "k": c["k"], "backbone_tokens": n_tok + (c["k"] * seg_len if through else 0),
-                     "memory_per_layer": memory, "median_ms": float(np.median(t)),
-                     "p10_ms": float(np.percentile(t, 10)), "p90_ms": float(np.percentile(t, 90)), "runs": len(t)})
+        rows.append(
+            {
+                "scheme": c["scheme"],
+                "k": c["k"],
+                "backbone_tokens": n_tok + (c["k"] * seg_len if through else 0),
+                "memory_per_layer": memory,
+                "median_ms": float(np.median(t)),
+                "p10_ms": float(np.percentile(t, 10)),
+                "p90_ms": float(np.percentile(t, 90)),
+                "runs": len(t),
+            }
+        )
     for r in rows:
-        base = next(b for b in rows if b["scheme"] == r["scheme"] and b["k"] == min(x["k"] for x in rows
-                                                                                 if x["scheme"] == r["scheme"]))
+        base = next(
+            b
+            for b in rows
+            if b["scheme"] == r["scheme"] and b["k"] == min(x["k"] for x in rows if x["scheme"] == r["scheme"])
+        )
         r["vs_k1"] = r["median_ms"] / base["median_ms"]
-    return {"rows": rows, "params": {"backbone": sum(p.numel() for p in backbone.parameters()),
-                                     "head": sum(p.numel() for p in head.parameters()),
-                                     "prompt": sum(p.numel() for p in prompt.parameters())},
-            "setup": {"threads": threads, "hidden": hidden, "layers": layers, "cross_layers": head.dit.n_cross,
-                      "heads": heads, "obs_tokens": n_tok, "feature_dim": backbone.feature_dim,
-                      "image_size": image_size, "cameras": len(CAMERAS), "horizon": horizon, "denoising_steps": steps,
-                      "batch": 1, "runs": runs, "warmup": warmup, "torch": torch.__version__,
-                      "machine": platform.processor() or platform.machine()}}
+    return {
+        "rows": rows,
+        "params": {
+            "backbone": sum(p.numel() for p in backbone.parameters()),
+            "head": sum(p.numel() for p in head.parameters()),
+            "prompt": sum(p.numel() for p in prompt.parameters()),
+        },
+        "setup": {
+            "threads": threads,
+            "hidden": hidden,
+            "layers": layers,
+            "cross_layers": head.dit.n_cross,
+            "heads": heads,
+            "obs_tokens": n_tok,
+            "feature_dim": backbone.feature_dim,
+            "image_size": image_size,
+            "cameras": len(CAMERAS),
+            "horizon": horizon,
+            "denoising_steps": steps,
+            "batch": 1,
+            "runs": runs,
+            "warmup": warmup,
+            "torch": torch.__version__,
+            "machine": platform.processor() or platform.machine(),
+        },
+    }
 
 
 def register(app: typer.Typer) -> None:
@@ -133,27 +186,52 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Latency of one whole action chunk (backbone + head) for K segments, per grounding scheme."""
         k_list = sorted({int(k) for k in ks.split(",") if k.strip()})
-        res = measure(k_list, runs=runs, warmup=warmup, threads=threads, hidden=hidden, layers=layers, heads=heads,
-                      image_size=image_size, state_dim=state_dim, action_dim=action_dim, horizon=16, steps=steps)
+        res = measure(
+            k_list,
+            runs=runs,
+            warmup=warmup,
+            threads=threads,
+            hidden=hidden,
+            layers=layers,
+            heads=heads,
+            image_size=image_size,
+            state_dim=state_dim,
+            action_dim=action_dim,
+            horizon=16,
+            steps=steps,
+        )
         console = Console(width=132)
         s, p = res["setup"], res["params"]
-        table = Table(title=f"one action chunk, backbone + head: {s['denoising_steps']} Euler steps, batch 1, "
-                            f"{s['threads']} threads; backbone {p['backbone'] / 1e6:.2f} M, head {p['head'] / 1e6:.1f} M "
-                            f"params ({s['layers']} blocks, {s['cross_layers']} cross); {s['runs']} runs after "
-                            f"{s['warmup']} warm-up")
+        table = Table(
+            title=f"one action chunk, backbone + head: {s['denoising_steps']} Euler steps, batch 1, "
+            f"{s['threads']} threads; backbone {p['backbone'] / 1e6:.2f} M, head {p['head'] / 1e6:.1f} M "
+            f"params ({s['layers']} blocks, {s['cross_layers']} cross); {s['runs']} runs after "
+            f"{s['warmup']} warm-up"
+        )
         for col in ("scheme", "K", "backbone tokens", "memory/layer", "median ms", "p10 ms", "p90 ms", "x K=min"):
             table.add_column(col, justify="right")
         for r in res["rows"]:
-            table.add_row(r["scheme"], str(r["k"]) if r["k"] else "–", str(r["backbone_tokens"]),
-                          str(r["memory_per_layer"]), f"{r['median_ms']:.2f}", f"{r['p10_ms']:.2f}",
-                          f"{r['p90_ms']:.2f}", f"{r['vs_k1']:.3f}")
+            table.add_row(
+                r["scheme"],
+                str(r["k"]) if r["k"] else "–",
+                str(r["backbone_tokens"]),
+                str(r["memory_per_layer"]),
+                f"{r['median_ms']:.2f}",
+                f"{r['p10_ms']:.2f}",
+                f"{r['p90_ms']:.2f}",
+                f"{r['vs_k1']:.3f}",
+            )
         console.print(table)
         lo, hi = min(k_list), max(k_list)
         by = {(r["scheme"], r["k"]): r for r in res["rows"]}
         ratios = {sc: by[(sc, hi)]["median_ms"] / by[(sc, lo)]["median_ms"] for sc in SCHEMES}
         flat = "within" if within(ratios["pairwise"]) else "NOT within"
-        console.print("; ".join(f"{sc} K={hi} / K={lo}: {r:.3f}" + (f" ({flat} ±{FLAT:.0%} of 1)" if sc == "pairwise" else "")
-                                for sc, r in ratios.items()))
+        console.print(
+            "; ".join(
+                f"{sc} K={hi} / K={lo}: {r:.3f}" + (f" ({flat} ±{FLAT:.0%} of 1)" if sc == "pairwise" else "")
+                for sc, r in ratios.items()
+            )
+        )
         res["pairwise_flat"] = {"ratio": ratios["pairwise"], "tolerance": FLAT, "within": within(ratios["pairwise"])}
         if json_out:
             json_out.write_text(json.dumps(res, indent=2))

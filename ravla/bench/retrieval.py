@@ -40,8 +40,9 @@ def memory_bandwidth(gib: float = 1.0, repeats: int = 5) -> float:
     return 2 * a.nbytes / best / 1e9
 
 
-def keys_and_queries(n: int, dim: int, n_queries: int, seed: int, per_cluster: int = 64,
-                     spread: float = 0.5, noise: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def keys_and_queries(
+    n: int, dim: int, n_queries: int, seed: int, per_cluster: int = 64, spread: float = 0.5, noise: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
     """Unit keys (n, dim) around n / ``per_cluster`` random centres — a buffer's segments cluster by
     task and phase — and queries (n_queries, dim): stored keys moved by ``noise`` (ℓ2) and renormalised."""
     rng = np.random.default_rng(seed)
@@ -50,9 +51,13 @@ def keys_and_queries(n: int, dim: int, n_queries: int, seed: int, per_cluster: i
     keys = np.empty((n, dim), dtype=np.float32)
     for s in range(0, n, 1 << 16):  # in blocks: no float64 copy of 2 GB
         m = min(1 << 16, n - s)
-        blk = centres[rng.integers(0, len(centres), m)] + (spread / np.sqrt(dim)) * rng.standard_normal((m, dim), dtype=np.float32)
-        keys[s: s + m] = blk / np.linalg.norm(blk, axis=1, keepdims=True)
-    q = keys[rng.choice(n, n_queries, replace=False)] + (noise / np.sqrt(dim)) * rng.standard_normal((n_queries, dim), dtype=np.float32)
+        blk = centres[rng.integers(0, len(centres), m)] + (spread / np.sqrt(dim)) * rng.standard_normal(
+            (m, dim), dtype=np.float32
+        )
+        keys[s : s + m] = blk / np.linalg.norm(blk, axis=1, keepdims=True)
+    q = keys[rng.choice(n, n_queries, replace=False)] + (noise / np.sqrt(dim)) * rng.standard_normal(
+        (n_queries, dim), dtype=np.float32
+    )
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     return keys, q.astype(np.float32)
 
@@ -73,8 +78,21 @@ def recall(found: np.ndarray, truth: np.ndarray) -> float:
     return float(np.mean([len(set(f) & set(t)) / len(t) for f, t in zip(found, truth, strict=True)]))
 
 
-def measure(sizes: list[int], *, dim: int, k: int, queries: int, warmup: int, threads: int, kinds: list[str],
-            hnsw_max: int, nlist: int, nprobe: int, seed: int = 0, log: Any = None) -> dict[str, Any]:
+def measure(
+    sizes: list[int],
+    *,
+    dim: int,
+    k: int,
+    queries: int,
+    warmup: int,
+    threads: int,
+    kinds: list[str],
+    hnsw_max: int,
+    nlist: int,
+    nprobe: int,
+    seed: int = 0,
+    log: Any = None,
+) -> dict[str, Any]:
     torch.set_num_threads(threads)
     rows = []
     for n in sizes:
@@ -85,8 +103,18 @@ def measure(sizes: list[int], *, dim: int, k: int, queries: int, warmup: int, th
         build = time.perf_counter() - t0
         lat, truth = time_queries(exact, q, k, warmup)
         med = float(np.median(lat))
-        rows.append({"index": "exact", "n": n, "build_s": build, "median_ms": med, "p10_ms": float(np.percentile(lat, 10)),
-                     "p90_ms": float(np.percentile(lat, 90)), "recall": 1.0, "scan_gbs": n * dim * 4 / (med / 1e3) / 1e9})
+        rows.append(
+            {
+                "index": "exact",
+                "n": n,
+                "build_s": build,
+                "median_ms": med,
+                "p10_ms": float(np.percentile(lat, 10)),
+                "p90_ms": float(np.percentile(lat, 90)),
+                "recall": 1.0,
+                "scan_gbs": n * dim * 4 / (med / 1e3) / 1e9,
+            }
+        )
         if log:
             log(rows[-1])
         del exact
@@ -100,17 +128,38 @@ def measure(sizes: list[int], *, dim: int, k: int, queries: int, warmup: int, th
             idx.build()
             build = time.perf_counter() - t0
             lat, found = time_queries(idx, q, k, warmup)
-            rows.append({"index": f"faiss-{kind}", "n": n, "build_s": build, "median_ms": float(np.median(lat)),
-                         "p10_ms": float(np.percentile(lat, 10)), "p90_ms": float(np.percentile(lat, 90)),
-                         "recall": recall(found, truth), "scan_gbs": None})
+            rows.append(
+                {
+                    "index": f"faiss-{kind}",
+                    "n": n,
+                    "build_s": build,
+                    "median_ms": float(np.median(lat)),
+                    "p10_ms": float(np.percentile(lat, 10)),
+                    "p90_ms": float(np.percentile(lat, 90)),
+                    "recall": recall(found, truth),
+                    "scan_gbs": None,
+                }
+            )
             if log:
                 log(rows[-1])
             del idx
             gc.collect()
         del keys
         gc.collect()
-    return {"rows": rows, "setup": {"dim": dim, "k": k, "queries": queries, "warmup": warmup, "threads": threads,
-                                    "nlist": nlist, "nprobe": nprobe, "hnsw_m": 32, "torch": torch.__version__}}
+    return {
+        "rows": rows,
+        "setup": {
+            "dim": dim,
+            "k": k,
+            "queries": queries,
+            "warmup": warmup,
+            "threads": threads,
+            "nlist": nlist,
+            "nprobe": nprobe,
+            "hnsw_m": 32,
+            "torch": torch.__version__,
+        },
+    }
 
 
 def register(app: typer.Typer) -> None:
@@ -134,18 +183,36 @@ def register(app: typer.Typer) -> None:
         size_list = [int(float(s)) for s in sizes.split(",") if s.strip()]
         kinds = [s.strip() for s in index.split(",") if s.strip()]
         bw = memory_bandwidth() if bandwidth else None
-        res = measure(size_list, dim=dim, k=k, queries=queries, warmup=warmup, threads=threads, kinds=kinds,
-                      hnsw_max=int(hnsw_max), nlist=nlist, nprobe=nprobe,
-                      log=lambda r: console.log(f"{r['index']} N={r['n']}: {r['median_ms']:.3f} ms"))
+        res = measure(
+            size_list,
+            dim=dim,
+            k=k,
+            queries=queries,
+            warmup=warmup,
+            threads=threads,
+            kinds=kinds,
+            hnsw_max=int(hnsw_max),
+            nlist=nlist,
+            nprobe=nprobe,
+            log=lambda r: console.log(f"{r['index']} N={r['n']}: {r['median_ms']:.3f} ms"),
+        )
         res["memory_bandwidth_gbs"] = bw
-        table = Table(title=f"top-{k} retrieval, {dim}-d float32 keys, batch-1 queries ({queries} timed), "
-                            f"{threads} threads")
+        table = Table(
+            title=f"top-{k} retrieval, {dim}-d float32 keys, batch-1 queries ({queries} timed), {threads} threads"
+        )
         for col in ("index", "N", "build s", "median ms", "p10 ms", "p90 ms", f"recall@{k}", "scan GB/s"):
             table.add_column(col, justify="right")
         for r in res["rows"]:
-            table.add_row(r["index"], f"{r['n']:.0e}", f"{r['build_s']:.2f}", f"{r['median_ms']:.3f}",
-                          f"{r['p10_ms']:.3f}", f"{r['p90_ms']:.3f}", f"{r['recall']:.3f}",
-                          f"{r['scan_gbs']:.1f}" if r["scan_gbs"] is not None else "")
+            table.add_row(
+                r["index"],
+                f"{r['n']:.0e}",
+                f"{r['build_s']:.2f}",
+                f"{r['median_ms']:.3f}",
+                f"{r['p10_ms']:.3f}",
+                f"{r['p90_ms']:.3f}",
+                f"{r['recall']:.3f}",
+                f"{r['scan_gbs']:.1f}" if r["scan_gbs"] is not None else "",
+            )
         console.print(table)
         if bw is not None:
             console.print(f"memory bandwidth (numpy copy of 1 GiB, read + write): {bw:.1f} GB/s")

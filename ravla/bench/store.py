@@ -42,13 +42,23 @@ def synthetic_episode(i: int, T: int, size: int) -> Episode:
         frames = np.repeat(base[None], T, 0)
         for t in range(T):
             x = (t * 2 + 7 * c + i) % (size - 12)
-            frames[t, size // 3:size // 3 + 12, x:x + 12] = (200, 40 + 60 * c, 30)
+            frames[t, size // 3 : size // 3 + 12, x : x + 12] = (200, 40 + 60 * c, 30)
         data[f"image.{cam}"] = frames
     return Episode(data, EpisodeMeta(task=f"task-{i % 8}", instruction="bench", source="bench", seed=i))
 
 
-def measure(root: Path, *, episodes: int, frames: int, size: int, batch: int, batches: int, horizon: int,
-            stride: int, **store_options: Any) -> dict[str, Any]:
+def measure(
+    root: Path,
+    *,
+    episodes: int,
+    frames: int,
+    size: int,
+    batch: int,
+    batches: int,
+    horizon: int,
+    stride: int,
+    **store_options: Any,
+) -> dict[str, Any]:
     st = ZarrStore(ZarrStore.Options(root=str(root), **store_options), name="bench")
     eps = [synthetic_episode(i, frames, size) for i in range(min(episodes, 16))]
     t0 = time.perf_counter()
@@ -82,15 +92,20 @@ def measure(root: Path, *, episodes: int, frames: int, size: int, batch: int, ba
     disk = sum(f.stat().st_size for f in (root / "bench").rglob("*") if f.is_file())
     raw = sum(a.nbytes for a in eps[0].data.values()) * episodes
     return {
-        "episodes": episodes, "frames_per_episode": frames, "image_size": size, "segments": n_seg,
+        "episodes": episodes,
+        "frames_per_episode": frames,
+        "image_size": size,
+        "segments": n_seg,
         "store_options": store_options,
         "append_episodes_per_s": round(episodes / append_s, 2),
         "append_frames_per_s": round(episodes * frames / append_s, 1),
-        "batch": batch, "batch_read_median_ms": round(1000 * float(np.median(times)), 2),
+        "batch": batch,
+        "batch_read_median_ms": round(1000 * float(np.median(times)), 2),
         "batch_read_p90_ms": round(1000 * float(np.percentile(times, 90)), 2),
         "batches_per_s": round(1 / float(np.median(times)), 2),
         "segments_per_s": round(batch / float(np.median(times)), 1),
-        "disk_mb": round(disk / 2**20, 1), "compression_ratio": round(raw / max(disk, 1), 2),
+        "disk_mb": round(disk / 2**20, 1),
+        "compression_ratio": round(raw / max(disk, 1), 2),
     }
 
 
@@ -112,32 +127,60 @@ def register(app: typer.Typer) -> None:
         try:
             runs = [dict(episodes=episodes)]
             if variants:
-                runs += [dict(episodes=60, image_chunk=1, image_codec="zstd"),
-                         dict(episodes=60, image_chunk=16, image_codec="lz4"),
-                         dict(episodes=60, image_chunk=1, image_codec="lz4")]
+                runs += [
+                    dict(episodes=60, image_chunk=1, image_codec="zstd"),
+                    dict(episodes=60, image_chunk=16, image_codec="lz4"),
+                    dict(episodes=60, image_chunk=1, image_codec="lz4"),
+                ]
             for k, run in enumerate(runs):
                 d = base / f"run{k}"
                 opts = {key: v for key, v in run.items() if key != "episodes"}
-                r = measure(d, episodes=run["episodes"], frames=frames, size=image_size, batch=batch,
-                            batches=batches, horizon=16, stride=4, **opts)
+                r = measure(
+                    d,
+                    episodes=run["episodes"],
+                    frames=frames,
+                    size=image_size,
+                    batch=batch,
+                    batches=batches,
+                    horizon=16,
+                    stride=4,
+                    **opts,
+                )
                 rows.append(r)
                 shutil.rmtree(d, ignore_errors=True)
         finally:
             if root is None:
                 shutil.rmtree(base, ignore_errors=True)
         table = Table(title="ravla bench store (zarr, local disk)")
-        for col in ("episodes", "segments", "image chunk / codec", "append ep/s", "append frames/s",
-                    "256-seg batch ms (p50/p90)", "batches/s", "segments/s", "disk MB", "ratio"):
+        for col in (
+            "episodes",
+            "segments",
+            "image chunk / codec",
+            "append ep/s",
+            "append frames/s",
+            "256-seg batch ms (p50/p90)",
+            "batches/s",
+            "segments/s",
+            "disk MB",
+            "ratio",
+        ):
             table.add_column(col)
         from ravla.store.zarr_store import ZarrStore
 
         default = ZarrStore.Options()  # a row without store options is the store as it writes by default
         for r in rows:
             o = r["store_options"]
-            table.add_row(str(r["episodes"]), str(r["segments"]),
-                          f"{o.get('image_chunk', default.image_chunk)} / {o.get('image_codec', default.image_codec)}",
-                          str(r["append_episodes_per_s"]), str(r["append_frames_per_s"]),
-                          f"{r['batch_read_median_ms']} / {r['batch_read_p90_ms']}", str(r["batches_per_s"]),
-                          str(r["segments_per_s"]), str(r["disk_mb"]), str(r["compression_ratio"]))
+            table.add_row(
+                str(r["episodes"]),
+                str(r["segments"]),
+                f"{o.get('image_chunk', default.image_chunk)} / {o.get('image_codec', default.image_codec)}",
+                str(r["append_episodes_per_s"]),
+                str(r["append_frames_per_s"]),
+                f"{r['batch_read_median_ms']} / {r['batch_read_p90_ms']}",
+                str(r["batches_per_s"]),
+                str(r["segments_per_s"]),
+                str(r["disk_mb"]),
+                str(r["compression_ratio"]),
+            )
         console.print(table)
         console.print(json.dumps(rows), markup=False, highlight=False, soft_wrap=True)

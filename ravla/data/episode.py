@@ -53,7 +53,7 @@ class Episode:
 
     @property
     def cameras(self) -> list[str]:
-        return sorted(k[len(IMAGE_PREFIX):] for k in self.data if k.startswith(IMAGE_PREFIX))
+        return sorted(k[len(IMAGE_PREFIX) :] for k in self.data if k.startswith(IMAGE_PREFIX))
 
     def image(self, camera: str) -> np.ndarray:
         return self.data[IMAGE_PREFIX + camera]

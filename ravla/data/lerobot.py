@@ -54,11 +54,18 @@ def _slug(text: str) -> str:
 
 def _pandas_meta(index: str, columns: list[tuple[str, str, str]]) -> bytes:
     """Pandas metadata making ``index`` the DataFrame index, as ``DataFrame.to_parquet`` writes it."""
-    cols = [{"name": n, "field_name": n, "pandas_type": pt, "numpy_type": nt, "metadata": None} for n, pt, nt in columns]
-    return json.dumps({
-        "index_columns": [index], "column_indexes": [], "columns": cols,
-        "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3",
-    }).encode()
+    cols = [
+        {"name": n, "field_name": n, "pandas_type": pt, "numpy_type": nt, "metadata": None} for n, pt, nt in columns
+    ]
+    return json.dumps(
+        {
+            "index_columns": [index],
+            "column_indexes": [],
+            "columns": cols,
+            "creator": {"library": "pyarrow", "version": pa.__version__},
+            "pandas_version": "2.2.3",
+        }
+    ).encode()
 
 
 @dataclass
@@ -75,8 +82,16 @@ def _fps_value(fps: float) -> int | float:
     return int(fps) if float(fps).is_integer() else float(fps)  # LeRobot's info.json has an integer fps
 
 
-def write_lerobot(episodes: Sequence[Episode], dest: Path, *, fps: float, robot_type: str | None = None,
-                  state_names: Any = None, action_names: Any = None, video: VideoOptions | None = None) -> int:
+def write_lerobot(
+    episodes: Sequence[Episode],
+    dest: Path,
+    *,
+    fps: float,
+    robot_type: str | None = None,
+    state_names: Any = None,
+    action_names: Any = None,
+    video: VideoOptions | None = None,
+) -> int:
     """Write episodes as a LeRobot v3 dataset at ``dest`` (must not exist or be empty): frames as PNG
     in the data parquet (``video=None``, lossless) or as one MP4 per camera (``video``)."""
     dest = Path(dest)
@@ -89,26 +104,42 @@ def write_lerobot(episodes: Sequence[Episode], dest: Path, *, fps: float, robot_
     first = episodes[0]
     cams = first.cameras
     tasks: dict[str, int] = {}
-    cols: dict[str, list[Any]] = {k: [] for k in ("observation.state", "action", "timestamp", "frame_index",
-                                                   "episode_index", "index", "task_index")}
+    cols: dict[str, list[Any]] = {
+        k: []
+        for k in ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index")
+    }
     if video is None:
         for c in cams:
             cols[LE_IMAGE + c] = []
-    ep_keys = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index", "dataset_from_index",
-               "dataset_to_index"]
+    ep_keys = [
+        "episode_index",
+        "tasks",
+        "length",
+        "data/chunk_index",
+        "data/file_index",
+        "dataset_from_index",
+        "dataset_to_index",
+    ]
     if video is not None:
         for c in cams:
-            ep_keys += [f"videos/{LE_IMAGE + c}/{k}" for k in ("chunk_index", "file_index", "from_timestamp",
-                                                               "to_timestamp")]
+            ep_keys += [
+                f"videos/{LE_IMAGE + c}/{k}" for k in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+            ]
     ep_keys += ["meta/episodes/chunk_index", "meta/episodes/file_index"] + [f"ravla/{k}" for k in RAVLA_COLUMNS]
     ep_rows: dict[str, list[Any]] = {k: [] for k in ep_keys}
     writers: dict[str, VideoWriter] = {}
     if video is not None:
         for c in cams:
             H, W = first.image(c).shape[1:3]
-            writers[c] = VideoWriter(dest / VIDEO_PATH.format(video_key=LE_IMAGE + c, chunk_index=0, file_index=0),
-                                     fps=fps, size=(H, W), encoder=video.encoder, crf=video.crf, gop=video.gop,
-                                     pix_fmt=video.pix_fmt)
+            writers[c] = VideoWriter(
+                dest / VIDEO_PATH.format(video_key=LE_IMAGE + c, chunk_index=0, file_index=0),
+                fps=fps,
+                size=(H, W),
+                encoder=video.encoder,
+                crf=video.crf,
+                gop=video.gop,
+                pix_fmt=video.pix_fmt,
+            )
     stats = _Stats()
     index = 0
     try:
@@ -122,23 +153,43 @@ def write_lerobot(episodes: Sequence[Episode], dest: Path, *, fps: float, robot_
             cols["episode_index"].extend([e] * T)
             cols["index"].extend(range(index, index + T))
             cols["task_index"].extend([ti] * T)
-            row: dict[str, Any] = {"episode_index": e, "tasks": [ep.meta.instruction], "length": T,
-                                   "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": index,
-                                   "dataset_to_index": index + T, "meta/episodes/chunk_index": 0,
-                                   "meta/episodes/file_index": 0}
+            row: dict[str, Any] = {
+                "episode_index": e,
+                "tasks": [ep.meta.instruction],
+                "length": T,
+                "data/chunk_index": 0,
+                "data/file_index": 0,
+                "dataset_from_index": index,
+                "dataset_to_index": index + T,
+                "meta/episodes/chunk_index": 0,
+                "meta/episodes/file_index": 0,
+            }
             for c in cams:
                 if video is None:
                     cols[LE_IMAGE + c].extend({"bytes": _png(f), "path": None} for f in ep.image(c))
                 else:
                     a, b = writers[c].add(ep.image(c))
                     key = f"videos/{LE_IMAGE + c}"
-                    row.update({f"{key}/chunk_index": 0, f"{key}/file_index": 0,
-                                f"{key}/from_timestamp": a / fps, f"{key}/to_timestamp": b / fps})
+                    row.update(
+                        {
+                            f"{key}/chunk_index": 0,
+                            f"{key}/file_index": 0,
+                            f"{key}/from_timestamp": a / fps,
+                            f"{key}/to_timestamp": b / fps,
+                        }
+                    )
                 stats.add_images(LE_IMAGE + c, ep.image(c))
             m = ep.meta
-            row.update({"ravla/task": m.task, "ravla/split": m.split, "ravla/success": bool(m.success),
-                        "ravla/seed": m.seed, "ravla/source": m.source,
-                        "ravla/extra": json.dumps(m.extra, sort_keys=True, default=str)})
+            row.update(
+                {
+                    "ravla/task": m.task,
+                    "ravla/split": m.split,
+                    "ravla/success": bool(m.success),
+                    "ravla/seed": m.seed,
+                    "ravla/source": m.source,
+                    "ravla/extra": json.dumps(m.extra, sort_keys=True, default=str),
+                }
+            )
             for k in ep_keys:
                 ep_rows[k].append(row[k])
             index += T
@@ -148,9 +199,13 @@ def write_lerobot(episodes: Sequence[Episode], dest: Path, *, fps: float, robot_
     S, A = first.data["state"].shape[1], first.data["action"].shape[1]
     image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
     fields = [
-        pa.field("observation.state", pa.list_(pa.float32(), S)), pa.field("action", pa.list_(pa.float32(), A)),
-        pa.field("timestamp", pa.float32()), pa.field("frame_index", pa.int64()),
-        pa.field("episode_index", pa.int64()), pa.field("index", pa.int64()), pa.field("task_index", pa.int64()),
+        pa.field("observation.state", pa.list_(pa.float32(), S)),
+        pa.field("action", pa.list_(pa.float32(), A)),
+        pa.field("timestamp", pa.float32()),
+        pa.field("frame_index", pa.int64()),
+        pa.field("episode_index", pa.int64()),
+        pa.field("index", pa.int64()),
+        pa.field("task_index", pa.int64()),
     ] + ([pa.field(LE_IMAGE + c, image_type) for c in cams] if video is None else [])
     table = pa.table({f.name: pa.array(cols[f.name], type=f.type) for f in fields}, schema=pa.schema(fields))
     (dest / "data/chunk-000").mkdir(parents=True, exist_ok=True)
@@ -158,10 +213,12 @@ def write_lerobot(episodes: Sequence[Episode], dest: Path, *, fps: float, robot_
     (dest / "meta/episodes/chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(ep_rows), dest / EPISODES_PATH)
     names = list(tasks)
-    task_table = pa.table({"task_index": pa.array([tasks[n] for n in names], pa.int64()),
-                           "task": pa.array(names, pa.string())})
+    task_table = pa.table(
+        {"task_index": pa.array([tasks[n] for n in names], pa.int64()), "task": pa.array(names, pa.string())}
+    )
     task_table = task_table.replace_schema_metadata(
-        {b"pandas": _pandas_meta("task", [("task_index", "int64", "int64"), ("task", "unicode", "object")])})
+        {b"pandas": _pandas_meta("task", [("task_index", "int64", "int64"), ("task", "unicode", "object")])}
+    )
     pq.write_table(task_table, dest / "meta/tasks.parquet")
     features: dict[str, Any] = {
         "observation.state": {"dtype": "float32", "shape": [S], "names": state_names},
@@ -174,15 +231,27 @@ def write_lerobot(episodes: Sequence[Episode], dest: Path, *, fps: float, robot_
     }
     for c in cams:
         H, W = first.image(c).shape[1:3]
-        features[LE_IMAGE + c] = {"dtype": "image" if video is None else "video", "shape": [H, W, 3],
-                                  "names": ["height", "width", "channels"]}
+        features[LE_IMAGE + c] = {
+            "dtype": "image" if video is None else "video",
+            "shape": [H, W, 3],
+            "names": ["height", "width", "channels"],
+        }
         if video is not None:
             features[LE_IMAGE + c]["info"] = writers[c].info()
     info = {
-        "codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": len(episodes),
-        "total_frames": index, "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200, "fps": _fps_value(fps), "splits": {"train": f"0:{len(episodes)}"},
-        "data_path": DATA_PATH, "video_path": VIDEO_PATH if video is not None else None, "features": features,
+        "codebase_version": "v3.0",
+        "robot_type": robot_type,
+        "total_episodes": len(episodes),
+        "total_frames": index,
+        "total_tasks": len(tasks),
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": _fps_value(fps),
+        "splits": {"train": f"0:{len(episodes)}"},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if video is not None else None,
+        "features": features,
     }
     (dest / "meta/info.json").write_text(json.dumps(info, indent=2))
     for key in ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"):
@@ -209,8 +278,13 @@ class _Stats:
 
     def add(self, key: str, x: np.ndarray) -> None:  # (N, D) or (N,)
         x = x.reshape(len(x), -1)
-        d = {"mean": x.mean(0).tolist(), "std": x.std(0).tolist(), "min": x.min(0).tolist(),
-             "max": x.max(0).tolist(), "count": [len(x)]}
+        d = {
+            "mean": x.mean(0).tolist(),
+            "std": x.std(0).tolist(),
+            "min": x.min(0).tolist(),
+            "max": x.max(0).tolist(),
+            "count": [len(x)],
+        }
         for q in self.QUANTILES:
             d[self._qkey(q)] = np.quantile(x, q, axis=0).tolist()
         self._out[key] = d
@@ -223,11 +297,14 @@ class _Stats:
         v = np.arange(256) / 255.0
         n = h.sum(1)  # (3,)
         mean = (h * v).sum(1) / n
-        std = np.sqrt(np.maximum((h * v ** 2).sum(1) / n - mean ** 2, 0))
+        std = np.sqrt(np.maximum((h * v**2).sum(1) / n - mean**2, 0))
         cdf = np.cumsum(h, 1)
-        d: dict[str, Any] = {"mean": mean, "std": std,
-                             "min": np.array([v[np.flatnonzero(r)[0]] for r in h]),
-                             "max": np.array([v[np.flatnonzero(r)[-1]] for r in h])}
+        d: dict[str, Any] = {
+            "mean": mean,
+            "std": std,
+            "min": np.array([v[np.flatnonzero(r)[0]] for r in h]),
+            "max": np.array([v[np.flatnonzero(r)[-1]] for r in h]),
+        }
         for q in self.QUANTILES:  # as np.quantile's linear interpolation over the sorted values
             out = []
             for c in range(3):
@@ -283,8 +360,9 @@ def read_info(root: Path) -> dict[str, Any]:
         raise RavlaError("not a LeRobot v3 dataset (no meta/info.json)", where=str(root))
     info = _read_json(info_path)
     if not str(info.get("codebase_version", "")).startswith("v3"):
-        raise RavlaError(f"LeRobot dataset version {info.get('codebase_version')!r}; ravla reads v3.x",
-                         where=str(info_path))
+        raise RavlaError(
+            f"LeRobot dataset version {info.get('codebase_version')!r}; ravla reads v3.x", where=str(info_path)
+        )
     features = info.get("features", {})
     if not isinstance(features, dict):
         raise RavlaError("'features' is not a map", where=str(info_path))
@@ -297,9 +375,13 @@ def read_info(root: Path) -> dict[str, Any]:
 def embodiment_of(info: dict[str, Any]) -> dict[str, Any]:
     """What a dataset says of its robot, as a store records it (``manifest.json`` ``embodiment``)."""
     f = info["features"]
-    return {"robot_type": info.get("robot_type"), "fps": info.get("fps"),
-            "state_names": f["observation.state"].get("names"), "action_names": f["action"].get("names"),
-            "cameras": sorted(k[len(LE_IMAGE):] for k in f if k.startswith(LE_IMAGE))}
+    return {
+        "robot_type": info.get("robot_type"),
+        "fps": info.get("fps"),
+        "state_names": f["observation.state"].get("names"),
+        "action_names": f["action"].get("names"),
+        "cameras": sorted(k[len(LE_IMAGE) :] for k in f if k.startswith(LE_IMAGE)),
+    }
 
 
 def read_lerobot(root: Path, *, split: str = "train", task: str | None = None) -> Iterator[Episode]:
@@ -311,13 +393,16 @@ def read_lerobot(root: Path, *, split: str = "train", task: str | None = None) -
     info = read_info(root)
     info_path = root / "meta/info.json"
     features = info["features"]
-    cams = [k[len(LE_IMAGE):] for k in features if k.startswith(LE_IMAGE)]
+    cams = [k[len(LE_IMAGE) :] for k in features if k.startswith(LE_IMAGE)]
     video = [c for c in cams if features[LE_IMAGE + c].get("dtype") == "video"]
     if video and not isinstance(info.get("video_path"), str):
-        raise RavlaError(f"camera(s) {', '.join(video)} are video but there is no 'video_path' template",
-                         where=str(info_path))
-    shapes = {"state": _feature_shape(features, "observation.state", str(info_path)),
-              "action": _feature_shape(features, "action", str(info_path))}
+        raise RavlaError(
+            f"camera(s) {', '.join(video)} are video but there is no 'video_path' template", where=str(info_path)
+        )
+    shapes = {
+        "state": _feature_shape(features, "observation.state", str(info_path)),
+        "action": _feature_shape(features, "action", str(info_path)),
+    }
     for c in cams:
         shapes[IMAGE_PREFIX + c] = _feature_shape(features, LE_IMAGE + c, str(info_path))
     ep_files = sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet"))
@@ -346,35 +431,51 @@ def read_lerobot(root: Path, *, split: str = "train", task: str | None = None) -
     _check_episode_index(eps, table, info, ep_path, info_path)
     eps.sort(key=lambda r: int(r["episode_index"]))
     ep_index = np.asarray(table.column("episode_index").to_numpy())
-    frame_index = (np.asarray(table.column("frame_index").to_numpy()) if "frame_index" in table.column_names
-                   else None)
+    frame_index = np.asarray(table.column("frame_index").to_numpy()) if "frame_index" in table.column_names else None
     readers: dict[str, VideoReader] = {}  # one open file per camera: episodes are read in file order
     try:
         for row in eps:
-            yield _episode(root, row, info, table, ep_index, frame_index, cams, video, shapes, readers,
-                           split=split, task=task)
+            yield _episode(
+                root, row, info, table, ep_index, frame_index, cams, video, shapes, readers, split=split, task=task
+            )
     finally:
         for r in readers.values():
             r.close()
     if "total_frames" in info and info["total_frames"] != table.num_rows:
-        raise RavlaError(f"meta/info.json says total_frames {info['total_frames']}, the data holds {table.num_rows}",
-                         where=str(info_path))
+        raise RavlaError(
+            f"meta/info.json says total_frames {info['total_frames']}, the data holds {table.num_rows}",
+            where=str(info_path),
+        )
 
 
-def _episode(root: Path, row: dict[str, Any], info: dict[str, Any], table: pa.Table, ep_index: np.ndarray,
-             frame_index: np.ndarray | None, cams: list[str], video: list[str], shapes: dict[str, tuple[int, ...]],
-             readers: dict[str, VideoReader], *, split: str, task: str | None) -> Episode:
+def _episode(
+    root: Path,
+    row: dict[str, Any],
+    info: dict[str, Any],
+    table: pa.Table,
+    ep_index: np.ndarray,
+    frame_index: np.ndarray | None,
+    cams: list[str],
+    video: list[str],
+    shapes: dict[str, tuple[int, ...]],
+    readers: dict[str, VideoReader],
+    *,
+    split: str,
+    task: str | None,
+) -> Episode:
     e = int(row["episode_index"])
     sel = np.flatnonzero(ep_index == e)
     where = f"{root} (episode {e})"
     if len(sel) != int(row["length"]):
         raise RavlaError(f"episodes table says {row['length']} frames, data has {len(sel)}", where=where)
     if len(sel) and sel[-1] - sel[0] + 1 != len(sel):
-        raise RavlaError("its frames are not contiguous in the data table (rows of other episodes between)",
-                         where=where)
+        raise RavlaError(
+            "its frames are not contiguous in the data table (rows of other episodes between)", where=where
+        )
     if frame_index is not None and not np.array_equal(frame_index[sel], np.arange(len(sel))):
-        raise RavlaError("frame_index does not count 0, 1, 2, ... (frames missing, repeated or out of order)",
-                         where=where)
+        raise RavlaError(
+            "frame_index does not count 0, 1, 2, ... (frames missing, repeated or out of order)", where=where
+        )
     part = table.take(pa.array(sel))
     try:
         data = {
@@ -387,8 +488,10 @@ def _episode(root: Path, row: dict[str, Any], info: dict[str, Any], table: pa.Ta
         if c in video:
             data[IMAGE_PREFIX + c] = _video_frames(root, row, info, c, part, readers, shapes[IMAGE_PREFIX + c])
             continue
-        frames = [_decode_png(x, f"{where}, camera {c}, frame {t}")
-                  for t, x in enumerate(part.column(LE_IMAGE + c).to_pylist())]
+        frames = [
+            _decode_png(x, f"{where}, camera {c}, frame {t}")
+            for t, x in enumerate(part.column(LE_IMAGE + c).to_pylist())
+        ]
         data[IMAGE_PREFIX + c] = np.stack(frames).astype(np.uint8) if frames else np.zeros((0, 0, 0, 3), np.uint8)
     for key, want in shapes.items():
         got = tuple(data[key].shape[1:])
@@ -402,18 +505,28 @@ def _episode(root: Path, row: dict[str, Any], info: dict[str, Any], table: pa.Ta
         except json.JSONDecodeError:
             raise RavlaError("its ravla/extra column is not JSON", where=where) from None
     meta = EpisodeMeta(
-        task=row.get("ravla/task") or task or _slug(instruction), instruction=instruction,
-        source=row.get("ravla/source") or "lerobot", split=row.get("ravla/split") or split,
+        task=row.get("ravla/task") or task or _slug(instruction),
+        instruction=instruction,
+        source=row.get("ravla/source") or "lerobot",
+        split=row.get("ravla/split") or split,
         success=bool(row["ravla/success"]) if row.get("ravla/success") is not None else True,
-        seed=row.get("ravla/seed"), extra=extra,
+        seed=row.get("ravla/seed"),
+        extra=extra,
     )
     ep = Episode(data, meta)
     check_episode(ep, where=where)
     return ep
 
 
-def _video_frames(root: Path, row: dict[str, Any], info: dict[str, Any], cam: str, part: pa.Table,
-                  readers: dict[str, VideoReader], shape: tuple[int, ...]) -> np.ndarray:
+def _video_frames(
+    root: Path,
+    row: dict[str, Any],
+    info: dict[str, Any],
+    cam: str,
+    part: pa.Table,
+    readers: dict[str, VideoReader],
+    shape: tuple[int, ...],
+) -> np.ndarray:
     """The episode's frames of camera ``cam``: those at from_timestamp + timestamp of its data rows."""
     key = LE_IMAGE + cam
     e = int(row["episode_index"])
@@ -422,8 +535,9 @@ def _video_frames(root: Path, row: dict[str, Any], info: dict[str, Any], cam: st
         start = float(row[f"videos/{key}/from_timestamp"])
         rel = info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
     except (TypeError, ValueError, KeyError, IndexError) as exc:
-        raise RavlaError(f"camera {cam}: no video file for it ({type(exc).__name__}: {exc})",
-                         where=f"{root} (episode {e})") from None
+        raise RavlaError(
+            f"camera {cam}: no video file for it ({type(exc).__name__}: {exc})", where=f"{root} (episode {e})"
+        ) from None
     path = root / rel
     times = start + np.asarray(part.column("timestamp").to_numpy(), dtype=np.float64)
     try:
@@ -436,12 +550,13 @@ def _video_frames(root: Path, row: dict[str, Any], info: dict[str, Any], cam: st
             reader = readers[cam] = VideoReader(path, codec_hint=codec)
         return reader.frames(times, size=tuple(shape[:2]))
     except RavlaError as exc:  # name the episode and camera beside the file
-        said = str(exc)[len(exc.where) + 2:] if exc.where else str(exc)
+        said = str(exc)[len(exc.where) + 2 :] if exc.where else str(exc)
         raise RavlaError(f"episode {e}, camera {cam}: {said}", where=exc.where) from None
 
 
-def _check_episode_index(eps: list[dict[str, Any]], table: pa.Table, info: dict[str, Any], where: Path,
-                         info_path: Path) -> None:
+def _check_episode_index(
+    eps: list[dict[str, Any]], table: pa.Table, info: dict[str, Any], where: Path, info_path: Path
+) -> None:
     """Episode indices 0..N-1, each once, in the episodes table and the data; totals as info.json says."""
     index = [row.get("episode_index") for row in eps]
     if any(not isinstance(i, int) for i in index):
@@ -453,17 +568,20 @@ def _check_episode_index(eps: list[dict[str, Any]], table: pa.Table, info: dict[
         seen.add(i)
     missing = sorted(set(range(len(index))) - seen)
     if missing:
-        raise RavlaError(f"the episode index has a gap: episode {missing[0]} is missing "
-                         f"({len(index)} rows, indices {min(index)}..{max(index)})", where=str(where))
+        raise RavlaError(
+            f"the episode index has a gap: episode {missing[0]} is missing "
+            f"({len(index)} rows, indices {min(index)}..{max(index)})",
+            where=str(where),
+        )
     in_data = set(np.unique(np.asarray(table.column("episode_index").to_numpy())).tolist())
     stray = sorted(in_data - seen)
     if stray:
-        raise RavlaError(f"the data has frames of episode {stray[0]}, which the episodes table does not list",
-                         where=str(where))
+        raise RavlaError(
+            f"the data has frames of episode {stray[0]}, which the episodes table does not list", where=str(where)
+        )
     for key, got in (("total_episodes", len(index)),):
         if key in info and info[key] != got:
-            raise RavlaError(f"meta/info.json says {key} {info[key]}, the dataset holds {got}",
-                             where=str(info_path))
+            raise RavlaError(f"meta/info.json says {key} {info[key]}, the dataset holds {got}", where=str(info_path))
 
 
 class LeRobotSource:

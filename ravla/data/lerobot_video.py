@@ -75,14 +75,20 @@ class VideoReader:
         self.codec = found.codec.canonical_name if found is not None else (codec_hint or "unknown")
         if found is None:
             self.container.close()
-            raise RavlaError(f"no decoder for this video's codec ('{self.codec}' says meta/info.json): FFmpeg in "
-                             "this PyAV build does not know it", where=str(self.path))
+            raise RavlaError(
+                f"no decoder for this video's codec ('{self.codec}' says meta/info.json): FFmpeg in "
+                "this PyAV build does not know it",
+                where=str(self.path),
+            )
         names = [d for d in DECODERS.get(self.codec, (self.codec,)) if has_codec(d, "r")]
         if not names:
             self.container.close()
             want = " or ".join(DECODERS.get(self.codec, (self.codec,)))
-            raise RavlaError(f"no decoder for codec '{self.codec}' in this PyAV build (it needs {want}); "
-                             "install an av wheel built with one", where=str(self.path))
+            raise RavlaError(
+                f"no decoder for codec '{self.codec}' in this PyAV build (it needs {want}); "
+                "install an av wheel built with one",
+                where=str(self.path),
+            )
         self.decoder_name = names[0]
         self.ctx = av.codec.CodecContext.create(self.decoder_name, "r")
         if found.extradata:
@@ -97,8 +103,11 @@ class VideoReader:
         try:
             return list(self.ctx.decode(packet))
         except (av.error.FFmpegError, NotImplementedError) as exc:
-            raise RavlaError(f"cannot decode codec '{self.codec}' with {self.decoder_name} "
-                             f"({getattr(exc, 'strerror', None) or exc})", where=str(self.path)) from None
+            raise RavlaError(
+                f"cannot decode codec '{self.codec}' with {self.decoder_name} "
+                f"({getattr(exc, 'strerror', None) or exc})",
+                where=str(self.path),
+            ) from None
 
     def frames(self, times: np.ndarray, *, size: tuple[int, int] | None = None) -> np.ndarray:
         """uint8 (len(times), H, W, 3): the frame within TOLERANCE_S of each time, in RGB."""
@@ -121,8 +130,10 @@ class VideoReader:
                 t = float(frame.pts * self.time_base)
                 last = t
                 if j < len(times) and times[j] < t - TOLERANCE_S:
-                    raise RavlaError(f"no frame at {times[j]:.4f} s (the nearest decoded is {t:.4f} s; "
-                                     f"tolerance {TOLERANCE_S} s)", where=str(self.path))
+                    raise RavlaError(
+                        f"no frame at {times[j]:.4f} s (the nearest decoded is {t:.4f} s; tolerance {TOLERANCE_S} s)",
+                        where=str(self.path),
+                    )
                 if j < len(times) and abs(t - times[j]) <= TOLERANCE_S:
                     out.append(frame.to_ndarray(format="rgb24"))
                     j += 1
@@ -136,20 +147,33 @@ class VideoReader:
             raise RavlaError(f"the video ends before {times[j]:.4f} s ({end})", where=str(self.path))
         arr = np.stack(out)
         if size is not None and arr.shape[1:3] != tuple(size):
-            raise RavlaError(f"frames are {arr.shape[1]}x{arr.shape[2]}, meta/info.json says {size[0]}x{size[1]}",
-                             where=str(self.path))
+            raise RavlaError(
+                f"frames are {arr.shape[1]}x{arr.shape[2]}, meta/info.json says {size[0]}x{size[1]}",
+                where=str(self.path),
+            )
         return arr
 
 
 class VideoWriter:
     """One MP4 file of a camera, episodes appended one after the other at ``fps``."""
 
-    def __init__(self, path: Path, *, fps: float, size: tuple[int, int], encoder: str = "libsvtav1",
-                 crf: int = 30, gop: int = 2, pix_fmt: str = "yuv420p"):
+    def __init__(
+        self,
+        path: Path,
+        *,
+        fps: float,
+        size: tuple[int, int],
+        encoder: str = "libsvtav1",
+        crf: int = 30,
+        gop: int = 2,
+        pix_fmt: str = "yuv420p",
+    ):
         av = _av()
         if not has_codec(encoder, "w"):
-            raise RavlaError(f"no encoder '{encoder}' in this PyAV build; available: "
-                             f"{', '.join(available_encoders()) or 'none'}", where="--video-codec")
+            raise RavlaError(
+                f"no encoder '{encoder}' in this PyAV build; available: {', '.join(available_encoders()) or 'none'}",
+                where="--video-codec",
+            )
         os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr otherwise
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -186,8 +210,15 @@ class VideoWriter:
 
     def info(self) -> dict[str, Any]:
         """The feature's ``info`` block, with LeRobot's keys."""
-        return {"video.height": self.size[0], "video.width": self.size[1],
-                "video.codec": ENCODERS[self.encoder], "video.pix_fmt": self.pix_fmt,
-                "video.is_depth_map": False,
-                "video.fps": int(self.fps) if float(self.fps).is_integer() else self.fps,
-                "video.channels": 3, "has_audio": False, "video.g": self.gop, "video.crf": self.crf}
+        return {
+            "video.height": self.size[0],
+            "video.width": self.size[1],
+            "video.codec": ENCODERS[self.encoder],
+            "video.pix_fmt": self.pix_fmt,
+            "video.is_depth_map": False,
+            "video.fps": int(self.fps) if float(self.fps).is_integer() else self.fps,
+            "video.channels": 3,
+            "has_audio": False,
+            "video.g": self.gop,
+            "video.crf": self.crf,
+        }

@@ -104,16 +104,21 @@ def _demo(g: Any, where: str, path: Path, instruction: str, flip: bool, task: st
             data["state"] = np.concatenate(parts, axis=1)
             break
     else:
-        raise RavlaError(f"missing state keys (need {' + '.join(STATE[0])} or {' + '.join(STATE[1])})",
-                         where=f"{where}/obs")
+        raise RavlaError(
+            f"missing state keys (need {' + '.join(STATE[0])} or {' + '.join(STATE[1])})", where=f"{where}/obs"
+        )
     for cam, candidates in CAMERAS.items():
         key = next((k for k in candidates if k in obs), None)
         if key is None:
             raise RavlaError(f"missing camera '{cam}' (one of {', '.join(candidates)})", where=f"{where}/obs")
         img = np.asarray(obs[key], dtype=np.uint8)
         data[IMAGE_PREFIX + cam] = np.ascontiguousarray(img[:, ::-1, ::-1]) if flip else img
-    meta = EpisodeMeta(task=task or task_of(path), instruction=instruction, source="libero-hdf5",
-                       extra={"file": str(path), "demo": g.name.rsplit("/", 1)[-1]})
+    meta = EpisodeMeta(
+        task=task or task_of(path),
+        instruction=instruction,
+        source="libero-hdf5",
+        extra={"file": str(path), "demo": g.name.rsplit("/", 1)[-1]},
+    )
     return Episode(data, meta)
 
 

@@ -67,8 +67,9 @@ class ScriptedSource:
         render: bool = True  # False stores no images (physics-only, for quick checks)
         precheck: bool = True  # render a seed only after a physics-only rollout of it succeeded
 
-    def __init__(self, options: ScriptedSource.Options | None = None, *, embodiment: Embodiment | None = None,
-                 **context: Any):
+    def __init__(
+        self, options: ScriptedSource.Options | None = None, *, embodiment: Embodiment | None = None, **context: Any
+    ):
         if embodiment is None:
             raise RavlaError("the scripted source needs an embodiment with experts", where="source")
         self.options = options or ScriptedSource.Options()
@@ -95,17 +96,31 @@ class ScriptedSource:
                     kept += 1
                     stats["kept"] += 1
                     info = known[task]
-                    yield Episode(data, EpisodeMeta(task=task, instruction=info.instruction, source="scripted",
-                                                    split=split, success=True, seed=seed))
+                    yield Episode(
+                        data,
+                        EpisodeMeta(
+                            task=task,
+                            instruction=info.instruction,
+                            source="scripted",
+                            split=split,
+                            success=True,
+                            seed=seed,
+                        ),
+                    )
                 else:
                     stats["discarded"] += 1
                     (log.warning if checked else log.info)(
-                        "scripted %s seed %d failed after %d steps%s; discarded", task, seed, len(data["action"]),
-                        " (rendered, after a successful physics-only precheck)" if checked else "")
+                        "scripted %s seed %d failed after %d steps%s; discarded",
+                        task,
+                        seed,
+                        len(data["action"]),
+                        " (rendered, after a successful physics-only precheck)" if checked else "",
+                    )
                 seed += 1
             if kept < per_task:
-                log.warning("scripted %s: only %d of %d demonstrations succeeded in %d attempts",
-                            task, kept, per_task, attempts)
+                log.warning(
+                    "scripted %s: only %d of %d demonstrations succeeded in %d attempts", task, kept, per_task, attempts
+                )
 
     def _run(self, task: str, seed: int, *, render: bool) -> tuple[dict[str, np.ndarray], bool]:
         env = self.embodiment.make_env(task, seed, render=render)

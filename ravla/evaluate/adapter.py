@@ -77,8 +77,12 @@ class EvalPolicy(PlainPolicy):
         if table is None or len(table) == 0:
             return None
         keys = table.keys.numpy() if hasattr(table.keys, "numpy") else np.asarray(table.keys)
-        return KeyedSegments(keys=np.asarray(keys, dtype=np.float32), episode=np.asarray(table.episode),
-                             t=np.asarray(table.t), task=np.asarray(table.task).astype(str))
+        return KeyedSegments(
+            keys=np.asarray(keys, dtype=np.float32),
+            episode=np.asarray(table.episode),
+            t=np.asarray(table.t),
+            task=np.asarray(table.task).astype(str),
+        )
 
 
 def adapt(policy: Any) -> EvalPolicy | PlainPolicy:

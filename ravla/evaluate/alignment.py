@@ -57,7 +57,11 @@ def _pair(keys_a, keys_b, actions_a, actions_b, starts_a, starts_b, tolerance) -
 
 
 def buffer_alignment(
-    buffer: Any, actions: dict[int, np.ndarray], tasks: list[str], *, tolerance: int = 1,
+    buffer: Any,
+    actions: dict[int, np.ndarray],
+    tasks: list[str],
+    *,
+    tolerance: int = 1,
     max_pairs: int | None = None,
 ) -> dict[str, Any]:
     """Alignment accuracy per task and overall, from a buffer's keys and its episodes' actions.
@@ -69,23 +73,42 @@ def buffer_alignment(
     total_ok = total_n = 0
     total_chance = 0.0
     for task in tasks:
-        eps = sorted({int(e) for e, t in zip(buffer.episode, buffer.task, strict=True) if str(t) == task and int(e) in actions})
+        eps = sorted(
+            {int(e) for e, t in zip(buffer.episode, buffer.task, strict=True) if str(t) == task and int(e) in actions}
+        )
         pairs = list(permutations(eps, 2))[: max_pairs or None]
         ok = n = 0
         chance = 0.0
         for ea, eb in pairs:
             ia, ib = _rows(buffer, ea), _rows(buffer, eb)
-            o, m, c = _pair(np.asarray(buffer.keys[ia]), np.asarray(buffer.keys[ib]), actions[ea], actions[eb],
-                            np.asarray(buffer.t[ia]), np.asarray(buffer.t[ib]), tolerance)
+            o, m, c = _pair(
+                np.asarray(buffer.keys[ia]),
+                np.asarray(buffer.keys[ib]),
+                actions[ea],
+                actions[eb],
+                np.asarray(buffer.t[ia]),
+                np.asarray(buffer.t[ib]),
+                tolerance,
+            )
             ok, n, chance = ok + o, n + m, chance + c
         if n:
-            per_task[task] = {"accuracy": ok / n, "chance": chance / n, "aligned": ok, "segments": n,
-                              "pairs": len(pairs)}
+            per_task[task] = {
+                "accuracy": ok / n,
+                "chance": chance / n,
+                "aligned": ok,
+                "segments": n,
+                "pairs": len(pairs),
+            }
             total_ok, total_n, total_chance = total_ok + ok, total_n + n, total_chance + chance
     # chance: the accuracy of a top-1 drawn uniformly from the other demonstration's segments
-    return {"tasks": per_task, "accuracy": total_ok / total_n if total_n else None,
-            "chance": total_chance / total_n if total_n else None,
-            "aligned": total_ok, "segments": total_n, "tolerance_strides": tolerance}
+    return {
+        "tasks": per_task,
+        "accuracy": total_ok / total_n if total_n else None,
+        "chance": total_chance / total_n if total_n else None,
+        "aligned": total_ok,
+        "segments": total_n,
+        "tolerance_strides": tolerance,
+    }
 
 
 def _rows(buffer: Any, episode: int) -> np.ndarray:

@@ -39,13 +39,17 @@ def _query(store: Any, episode: int, t: int, cameras: list[str], cache: dict[int
     if episode not in cache:
         cache[episode] = store.episodes.get(episode, keys=["state", *(f"image.{c}" for c in cameras)])
     ep = cache[episode]
-    return {"images": {c: np.asarray(ep.data[f"image.{c}"][t]) for c in cameras},
-            "state": np.asarray(ep.data["state"][t], dtype=np.float32), "instruction": ep.meta.instruction}
+    return {
+        "images": {c: np.asarray(ep.data[f"image.{c}"][t]) for c in cameras},
+        "state": np.asarray(ep.data["state"][t], dtype=np.float32),
+        "instruction": ep.meta.instruction,
+    }
 
 
 @torch.no_grad()
-def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int, seed: int = 0,
-                    max_queries_per_task: int | None = None) -> dict[str, Any]:
+def diagnose_policy(
+    policy: Any, store: Any, queries: Any, *, replan_every: int, seed: int = 0, max_queries_per_task: int | None = None
+) -> dict[str, Any]:
     """Per-task and overall errors of one loaded ``ravla.policy.policy.Policy`` (see module doc).
 
     queries: the held-out demonstrations' segments (a ``BufferData``: episode, t, task, chunks in
@@ -110,8 +114,11 @@ def diagnose_policy(policy: Any, store: Any, queries: Any, *, replan_every: int,
 
 def _summarise(per_task: dict[str, dict[str, list[Any]]], uses_context: bool) -> dict[str, Any]:
     def stats(acc: dict[str, list[Any]]) -> dict[str, Any]:
-        out: dict[str, Any] = {"queries": len(acc["policy"]), "policy": _mean(acc["policy"]),
-                               "mean_action": _mean(acc["mean_action"])}
+        out: dict[str, Any] = {
+            "queries": len(acc["policy"]),
+            "policy": _mean(acc["policy"]),
+            "mean_action": _mean(acc["mean_action"]),
+        }
         dims = {"policy": _dims(acc["policy_dims"]), "mean_action": _dims(acc["mean_action_dims"])}
         if uses_context:
             out["retrieved"] = _mean(acc["retrieved"])
@@ -141,8 +148,14 @@ def _mean(xs: list[float]) -> float | None:
     return float(np.mean(xs)) if xs else None
 
 
-def diagnose_store(store_path: Path, *, methods: list[str] | None = None, seed: int = 0,
-                   replan_every: int | None = None, max_queries_per_task: int | None = None) -> dict[str, Any]:
+def diagnose_store(
+    store_path: Path,
+    *,
+    methods: list[str] | None = None,
+    seed: int = 0,
+    replan_every: int | None = None,
+    max_queries_per_task: int | None = None,
+) -> dict[str, Any]:
     """Every trained method of a store (or ``methods``), diagnosed; written to ``report/diagnosis.*``.
 
     replan_every: default the evaluation's (``evaluate/evaluation.json``), else 8.
@@ -161,13 +174,15 @@ def diagnose_store(store_path: Path, *, methods: list[str] | None = None, seed: 
     names = methods or trained
     unknown = [m for m in names if m not in trained]
     if unknown:
-        raise RavlaError(f"no trained method(s) {', '.join(unknown)}; trained: {', '.join(trained) or 'none'}",
-                         where="--method")
+        raise RavlaError(
+            f"no trained method(s) {', '.join(unknown)}; trained: {', '.join(trained) or 'none'}", where="--method"
+        )
     out: dict[str, Any] = {"store": str(store_path), "replan_every": replan_every, "seed": seed, "methods": {}}
     for name in names:
         policy = load_policy(store, name, seed=seed)
-        out["methods"][name] = diagnose_policy(policy, store, queries, replan_every=replan_every, seed=seed,
-                                               max_queries_per_task=max_queries_per_task)
+        out["methods"][name] = diagnose_policy(
+            policy, store, queries, replan_every=replan_every, seed=seed, max_queries_per_task=max_queries_per_task
+        )
     report = store.stage_dir("report")
     report.mkdir(parents=True, exist_ok=True)
     (report / "diagnosis.json").write_text(json.dumps(out, indent=1))
@@ -177,16 +192,21 @@ def diagnose_store(store_path: Path, *, methods: list[str] | None = None, seed: 
 
 
 def render(out: dict[str, Any]) -> str:
-    rows = ["| Method | queries | policy MSE | top-1 retrieved MSE | gain | retrieved from the same task "
-            "| mean-action MSE |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    rows = [
+        "| Method | queries | policy MSE | top-1 retrieved MSE | gain | retrieved from the same task "
+        "| mean-action MSE |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
 
     def f(x: Any) -> str:
         return "–" if x is None else f"{x:.4f}"
 
     for name, d in out["methods"].items():
         o = d["overall"]
-        rows.append(f"| {name} | {o['queries']} | {f(o['policy'])} | {f(o.get('retrieved'))} | {f(o.get('gain'))} "
-                    f"| {f(o.get('same_task'))} | {f(o.get('mean_action'))} |")
+        rows.append(
+            f"| {name} | {o['queries']} | {f(o['policy'])} | {f(o.get('retrieved'))} | {f(o.get('gain'))} "
+            f"| {f(o.get('same_task'))} | {f(o.get('mean_action'))} |"
+        )
     names = next((d.get("action_names") for d in out["methods"].values() if d.get("action_names")), None)
     dim_rows: list[str] = []
     first = next(iter(out["methods"].values()), None)
@@ -203,15 +223,17 @@ def render(out: dict[str, Any]) -> str:
             if pd.get("policy"):
                 dim_rows.append(f"| {name}: policy | " + " | ".join(f(x) for x in pd["policy"]) + " |")
     per_dim = ["", "Per action dimension (MSE, normalised units):", "", *dim_rows] if dim_rows else []
-    return "\n".join([
-        "## Offline diagnosis: leave one demonstration out",
-        "",
-        f"Each held-out demonstration's segments queried against the buffer without that demonstration; "
-        f"errors in normalised action units over the first {_steps(out)} steps of the chunk "
-        "(what a rollout executes). *gain* = retrieved − policy: > 0 the head improves on copying its "
-        "retrieval, < 0 it moves away from it. *mean-action*: predicting the training mean action (reference).",
-        "",
-        *rows,
-        *per_dim,
-        "",
-    ])
+    return "\n".join(
+        [
+            "## Offline diagnosis: leave one demonstration out",
+            "",
+            f"Each held-out demonstration's segments queried against the buffer without that demonstration; "
+            f"errors in normalised action units over the first {_steps(out)} steps of the chunk "
+            "(what a rollout executes). *gain* = retrieved − policy: > 0 the head improves on copying its "
+            "retrieval, < 0 it moves away from it. *mean-action*: predicting the training mean action (reference).",
+            "",
+            *rows,
+            *per_dim,
+            "",
+        ]
+    )

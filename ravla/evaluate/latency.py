@@ -22,8 +22,9 @@ from ravla.evaluate.policy import ContextHooks
 log = logging.getLogger(__name__)
 
 
-def latency_by_k(policy: ContextHooks, observations: Sequence[Observation], ks: Sequence[int], runs: int,
-                 *, seed: int = 0) -> dict[str, Any]:
+def latency_by_k(
+    policy: ContextHooks, observations: Sequence[Observation], ks: Sequence[int], runs: int, *, seed: int = 0
+) -> dict[str, Any]:
     """{str(K): latency stats in ms (or {"error": ...})} over ``runs`` chunks per K."""
     if not observations or not ks or runs <= 0:
         return {}

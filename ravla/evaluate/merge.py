@@ -61,22 +61,33 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
             "trials": [t.dump() for t in trials],
             "latency_ms": _merge_stats([p["latency_ms"] for p in parts]),
             "sctx": _merge_stats([p["sctx"] for p in parts if p.get("sctx")]) or None,
-            "latency_by_k": {k: _merge_stats([(p.get("latency_by_k") or {}).get(k) for p in parts])
-                             for k in sorted({k for p in parts for k in (p.get("latency_by_k") or {})}, key=int)},
+            "latency_by_k": {
+                k: _merge_stats([(p.get("latency_by_k") or {}).get(k) for p in parts])
+                for k in sorted({k for p in parts for k in (p.get("latency_by_k") or {})}, key=int)
+            },
             "alignment": _merge_alignment([p["alignment"] for p in parts if p.get("alignment")]),
             "retrieval_same_task": _mean([p.get("retrieval_same_task") for p in parts]),
             "videos": [{**v, "fold": i} for i, p in enumerate(parts) for v in p.get("videos", [])],
             "seconds": sum(p.get("seconds") or 0 for p in parts),
         }
-    merged = {k: {t: v for e in evs for t, v in (e.get(k) or {}).items()}
-              for k in ("seeds", "instructions", "subgoals", "max_steps")}
+    merged = {
+        k: {t: v for e in evs for t, v in (e.get(k) or {}).items()}
+        for k in ("seeds", "instructions", "subgoals", "max_steps")
+    }
     return {
-        "held_out": held, "groups": groups, **merged,
-        "replan_every": evs[0]["replan_every"], "trials_per_task": evs[0]["trials_per_task"],
-        "workers": evs[0].get("workers"), "sctx_samples": evs[0].get("sctx_samples"), "methods": methods,
+        "held_out": held,
+        "groups": groups,
+        **merged,
+        "replan_every": evs[0]["replan_every"],
+        "trials_per_task": evs[0]["trials_per_task"],
+        "workers": evs[0].get("workers"),
+        "sctx_samples": evs[0].get("sctx_samples"),
+        "methods": methods,
         "folds": [r.get("name") for r in results],
-        "context": {"demos_per_task": (evs[0].get("context") or {}).get("demos_per_task"),
-                    "seeds": {t: s for e in evs for t, s in ((e.get("context") or {}).get("seeds") or {}).items()}},
+        "context": {
+            "demos_per_task": (evs[0].get("context") or {}).get("demos_per_task"),
+            "seeds": {t: s for e in evs for t, s in ((e.get("context") or {}).get("seeds") or {}).items()},
+        },
     }
 
 
@@ -103,9 +114,14 @@ def _merge_alignment(parts: list[dict[str, Any]]) -> dict[str, Any] | None:
         return None
     ok, n = sum(p["aligned"] for p in parts), sum(p["segments"] for p in parts)
     chance = sum((p.get("chance") or 0) * p["segments"] for p in parts) / n
-    return {"accuracy": ok / n, "chance": chance, "aligned": ok, "segments": n,
-            "tasks": {t: v for p in parts for t, v in p.get("tasks", {}).items()},
-            "tolerance_strides": parts[0].get("tolerance_strides")}
+    return {
+        "accuracy": ok / n,
+        "chance": chance,
+        "aligned": ok,
+        "segments": n,
+        "tasks": {t: v for p in parts for t, v in p.get("tasks", {}).items()},
+        "tolerance_strides": parts[0].get("tolerance_strides"),
+    }
 
 
 def _mean(xs: list[float | None]) -> float | None:
@@ -119,11 +135,17 @@ def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, An
 
     results = [load_results(p) for p in paths]
     evaluation = merge_folds(results)
-    info = {"name": name, "spec_hash": [r.get("spec_hash") for r in results], "versions": versions(),
-            "generated": results[-1].get("generated"), "command": _command(),
-            "fold_commands": [r.get("command") for r in results],
-            "stage_seconds": {f"{r.get('name')}": sum(v for v in (r.get("stage_seconds") or {}).values() if v)
-                              for r in results}}
+    info = {
+        "name": name,
+        "spec_hash": [r.get("spec_hash") for r in results],
+        "versions": versions(),
+        "generated": results[-1].get("generated"),
+        "command": _command(),
+        "fold_commands": [r.get("command") for r in results],
+        "stage_seconds": {
+            f"{r.get('name')}": sum(v for v in (r.get("stage_seconds") or {}).values() if v) for r in results
+        },
+    }
     summary = write_report(evaluation, Path(out_dir), info=info)
     for p in paths:
         src = _report_dir(Path(p)) / "videos"

@@ -63,8 +63,12 @@ class Trial:
         return asdict(self)
 
 
-def rates(trials: Iterable[Trial], tasks: Sequence[str], groups: Mapping[str, Sequence[str]],
-          average: Sequence[str] | None = None) -> dict[str, Any]:
+def rates(
+    trials: Iterable[Trial],
+    tasks: Sequence[str],
+    groups: Mapping[str, Sequence[str]],
+    average: Sequence[str] | None = None,
+) -> dict[str, Any]:
     """Per task, per group and average success and sub-goal rates of one method's trials; the
     average over ``average`` (default: all ``tasks``)."""
     trials = list(trials)
@@ -106,8 +110,15 @@ def summary_stats(values: Sequence[float]) -> dict[str, float | int]:
         lo, hi = math.floor(i), math.ceil(i)
         return xs[lo] + (xs[hi] - xs[lo]) * (i - lo)
 
-    return {"n": len(xs), "median": q(0.5), "mean": sum(xs) / len(xs), "p10": q(0.1), "p90": q(0.9),
-            "min": xs[0], "max": xs[-1]}
+    return {
+        "n": len(xs),
+        "median": q(0.5),
+        "mean": sum(xs) / len(xs),
+        "p10": q(0.1),
+        "p90": q(0.9),
+        "min": xs[0],
+        "max": xs[-1],
+    }
 
 
 def weight_stats(weights: Sequence[float], cap: float | None) -> dict[str, Any]:

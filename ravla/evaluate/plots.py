@@ -33,8 +33,14 @@ def success_per_task(evaluation: dict[str, Any], path: Path) -> Path:
         vals = np.array([c["rate"] for c in cells])
         lo = np.array([c["ci95"][0] for c in cells])
         hi = np.array([c["ci95"][1] for c in cells])
-        ax.bar(x + (i - (len(methods) - 1) / 2) * width, vals, width, label=name,
-               yerr=np.stack([np.clip(vals - lo, 0, None), np.clip(hi - vals, 0, None)]), capsize=2)
+        ax.bar(
+            x + (i - (len(methods) - 1) / 2) * width,
+            vals,
+            width,
+            label=name,
+            yerr=np.stack([np.clip(vals - lo, 0, None), np.clip(hi - vals, 0, None)]),
+            capsize=2,
+        )
     ax.set_xticks(x, cols, rotation=20, ha="right")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% CI)")
@@ -124,7 +130,7 @@ def training_curves(training: dict[str, Any], path: Path) -> Path | None:
         ax_l, ax_h = axes[0, 1], axes[0, 2]
         for name, c in adhere.items():
             steps = [p["step"] for p in c]
-            line, = ax_l.plot(steps, [p["rel"] for p in c], label=f"{name} L_rel")
+            (line,) = ax_l.plot(steps, [p["rel"] for p in c], label=f"{name} L_rel")
             ax_l.plot(steps, [p["irrel"] for p in c], "--", color=line.get_color(), label=f"{name} L_irrel")
             ax_h.plot(steps, [p["hinge"] for p in c], label=name)
         ax_l.set_yscale("log")
@@ -156,11 +162,10 @@ def training_steps(logs: dict[str, dict[str, Path]], path: Path) -> Path | None:
             if not cols.get("loss"):
                 continue
             steps, loss = np.asarray(cols["step"]), np.asarray(cols["loss"])
-            raw, = ax.plot(steps, loss, alpha=0.25, linewidth=0.7)
+            (raw,) = ax.plot(steps, loss, alpha=0.25, linewidth=0.7)
             ax.plot(steps, _smooth(loss), color=raw.get_color(), label=name)
             if cols.get("irrel"):
-                ax.plot(steps, _smooth(np.asarray(cols["irrel"])), "--", color=raw.get_color(),
-                        label=f"{name} L_irrel")
+                ax.plot(steps, _smooth(np.asarray(cols["irrel"])), "--", color=raw.get_color(), label=f"{name} L_irrel")
         ax.set_xlabel(f"{stage} step")
         ax.set_ylabel("training loss")
         if ax.lines and all(np.all(line.get_ydata() > 0) for line in ax.lines):

@@ -25,8 +25,20 @@ from ravla.registry import registry
 log = logging.getLogger(__name__)
 
 # the libraries whose versions a report records; the plugin distributions come from the registry
-DISTRIBUTIONS = ("ravla", "torch", "numpy", "mujoco", "mink", "zarr", "faiss-cpu",
-                 "transformers", "dtaidistance", "matplotlib", "imageio", "pillow")
+DISTRIBUTIONS = (
+    "ravla",
+    "torch",
+    "numpy",
+    "mujoco",
+    "mink",
+    "zarr",
+    "faiss-cpu",
+    "transformers",
+    "dtaidistance",
+    "matplotlib",
+    "imageio",
+    "pillow",
+)
 
 
 def _command() -> str | None:
@@ -58,17 +70,28 @@ def _git_commit() -> str | None:
     if not (root / ".git").exists():
         return None
     try:
-        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                             text=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
     return (rev + ("+dirty" if dirty else "")) if rev else None
 
 
-def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, Any], spec: dict[str, Any] | None = None,
-                 evaluation_dir: Path | None = None) -> dict[str, Any]:
+def write_report(
+    evaluation: dict[str, Any],
+    out_dir: Path,
+    *,
+    info: dict[str, Any],
+    spec: dict[str, Any] | None = None,
+    evaluation_dir: Path | None = None,
+) -> dict[str, Any]:
     """Render ``evaluation`` (as the evaluate stage wrote it) into ``out_dir``; the stage summary."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {**info, "spec": spec, "evaluation": evaluation}
@@ -78,9 +101,10 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
         "latency_vs_k": plots.latency_vs_k(evaluation, out_dir / "latency_vs_k.png"),
         "sctx_vs_success": plots.sctx_vs_success(evaluation, out_dir / "sctx_vs_success.png"),
         "training": plots.training_curves(info.get("training") or {}, out_dir / "training.png"),
-        "losses": plots.training_steps({s: {n: Path(p) for n, p in runs.items()}
-                                        for s, runs in (info.get("training_logs") or {}).items()},
-                                       out_dir / "losses.png"),
+        "losses": plots.training_steps(
+            {s: {n: Path(p) for n, p in runs.items()} for s, runs in (info.get("training_logs") or {}).items()},
+            out_dir / "losses.png",
+        ),
     }
     videos = []
     for old in (out_dir / "videos").glob("*.gif"):
@@ -109,14 +133,17 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
 
 # -- tables -----------------------------------------------------------------------------------------
 
+
 def _task_sets(evaluation: dict[str, Any]) -> str:
-    """"Held-out tasks: …." and, where there are any, the in-distribution (training) tasks."""
+    """ "Held-out tasks: …." and, where there are any, the in-distribution (training) tasks."""
     inside = evaluation.get("in_distribution") or []
     held = [t for t in evaluation["held_out"] if t not in inside]
     text = f"Held-out tasks: {', '.join(held) or 'none'}."
     if inside:
-        text += (f" In distribution (training tasks, with context demonstrations never trained on; "
-                 f"outside the average): {', '.join(inside)}.")
+        text += (
+            f" In distribution (training tasks, with context demonstrations never trained on; "
+            f"outside the average): {', '.join(inside)}."
+        )
     return text
 
 
@@ -181,8 +208,9 @@ def ci_table(evaluation: dict[str, Any]) -> str:
     for name, m in evaluation["methods"].items():
         r = m["rates"]
         cells = [r["tasks"][t]["success"] for t in tasks] + [r["average"]["success"]]
-        rows.append([name] + [f"{c['successes']}/{c['trials']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
-                              for c in cells])
+        rows.append(
+            [name] + [f"{c['successes']}/{c['trials']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]" for c in cells]
+        )
     return _md(header, rows)
 
 
@@ -204,8 +232,15 @@ def sctx_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
         s = m.get("sctx") or {}
-        rows.append([name, _f(s.get("mean"), 4), _f(s.get("median"), 4), str(s.get("n", "–")),
-                     _f(m["rates"]["average"]["success"]["rate"])])
+        rows.append(
+            [
+                name,
+                _f(s.get("mean"), 4),
+                _f(s.get("median"), 4),
+                str(s.get("n", "–")),
+                _f(m["rates"]["average"]["success"]["rate"]),
+            ]
+        )
     return _md(["Method", "S_ctx (mean)", "median", "samples", "Average success"], rows)
 
 
@@ -214,8 +249,18 @@ def interpolation_table(evaluation: dict[str, Any]) -> str | None:
     for name, m in evaluation["methods"].items():
         w = m.get("interpolation") or {}
         if w.get("n"):
-            rows.append([name, _f(w.get("mean")), _f(w.get("p10")), _f(w.get("p90")), _f(w.get("below_half")),
-                         _f(w.get("cap"), 2), _f(w.get("at_cap")), str(w["n"])])
+            rows.append(
+                [
+                    name,
+                    _f(w.get("mean")),
+                    _f(w.get("p10")),
+                    _f(w.get("p90")),
+                    _f(w.get("below_half")),
+                    _f(w.get("cap"), 2),
+                    _f(w.get("at_cap")),
+                    str(w["n"]),
+                ]
+            )
     if not rows:
         return None
     return _md(["Method", "w mean", "p10", "p90", "share w < 0.5", "cap", "share at cap", "chunks"], rows)
@@ -225,8 +270,16 @@ def training_table(training: dict[str, Any]) -> str | None:
     rows = []
     for name, t in training.items():
         if t.get("steps"):
-            rows.append([name, str(t["steps"]), _f(t.get("loss_last"), 4), _f(t.get("rel_last"), 4),
-                         _f(t.get("irrel_last"), 4), _f(t.get("hinge_share"))])
+            rows.append(
+                [
+                    name,
+                    str(t["steps"]),
+                    _f(t.get("loss_last"), 4),
+                    _f(t.get("rel_last"), 4),
+                    _f(t.get("irrel_last"), 4),
+                    _f(t.get("hinge_share")),
+                ]
+            )
     if not rows:
         return None
     return _md(["Method", "steps", "loss (last 10 %)", "L_rel", "L_irrel", "hinge active (share of steps)"], rows)
@@ -238,18 +291,37 @@ def retrieval_table(evaluation: dict[str, Any]) -> str:
         a = m.get("alignment") or {}
         same = m.get("retrieval_same_task")
         retriever = (m.get("retriever") or {}).get("kind", "–")
-        rows.append([name, retriever if m.get("k") else "–", _f(a.get("accuracy")), _f(a.get("chance")),
-                     str(a.get("segments", "–")), _f(same)])
-    return _md(["Method", "Retriever", "Alignment accuracy (±1 stride)", "chance", "segments",
-                "retrieved from the same task"], rows, ["l", "l", "r", "r", "r", "r"])
+        rows.append(
+            [
+                name,
+                retriever if m.get("k") else "–",
+                _f(a.get("accuracy")),
+                _f(a.get("chance")),
+                str(a.get("segments", "–")),
+                _f(same),
+            ]
+        )
+    return _md(
+        ["Method", "Retriever", "Alignment accuracy (±1 stride)", "chance", "segments", "retrieved from the same task"],
+        rows,
+        ["l", "l", "r", "r", "r", "r"],
+    )
 
 
 def latency_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
         lat = m["latency_ms"]
-        rows.append([name, "–" if m.get("k") is None else str(m["k"]), _f(lat.get("median"), 2),
-                     _f(lat.get("p10"), 2), _f(lat.get("p90"), 2), str(lat.get("n", 0))])
+        rows.append(
+            [
+                name,
+                "–" if m.get("k") is None else str(m["k"]),
+                _f(lat.get("median"), 2),
+                _f(lat.get("p10"), 2),
+                _f(lat.get("p90"), 2),
+                str(lat.get("n", 0)),
+            ]
+        )
     return _md(["Method", "K", "median ms", "p10", "p90", "chunks"], rows)
 
 
@@ -268,8 +340,9 @@ def latency_k_table(evaluation: dict[str, Any]) -> str | None:
     return _md(["Method", *[f"K={k} ms" for k in ks]], rows)
 
 
-def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: dict[str, Path],
-                    videos: list[dict[str, Any]], main: str) -> str:
+def render_markdown(
+    evaluation: dict[str, Any], info: dict[str, Any], figures: dict[str, Path], videos: list[dict[str, Any]], main: str
+) -> str:
     tasks = evaluation["held_out"]
     v = info.get("versions", {})
     total = sum(s for s in (info.get("stage_seconds") or {}).values() if s)
@@ -293,7 +366,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         f"{_task_sets(evaluation)} {evaluation['trials_per_task']} trials per task and method, "
         f"re-planning every {evaluation['replan_every']} steps of each chunk, step budget "
-        + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items()) + "."
+        + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items())
+        + "."
         + "".join(f" Not evaluated: {t} ({why})." for t, why in (evaluation.get("not_evaluated") or {}).items()),
         "",
         "## Success on held-out tasks (paper table 2 layout)",
@@ -324,22 +398,38 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     ]
     wt = interpolation_table(evaluation)
     if wt:
-        parts += ["", "### RICL's interpolation weight", "",
-                  "w(d) = exp(−λ_w·d) of the nearest segment's chunk, per chunk of every rollout (RICL_G should "
-                  "sit mostly below 0.5, RICL_R mostly above); the share at the cap is where w was clipped.",
-                  "", wt]
+        parts += [
+            "",
+            "### RICL's interpolation weight",
+            "",
+            "w(d) = exp(−λ_w·d) of the nearest segment's chunk, per chunk of every rollout (RICL_G should "
+            "sit mostly below 0.5, RICL_R mostly above); the share at the cap is where w was clipped.",
+            "",
+            wt,
+        ]
     tt = training_table(info.get("training") or {})
     if tt:
-        parts += ["", "## Training (fit-policy)", "",
-                  "Loss and, for methods with the contextual adherence loss, L_rel, L_irrel and the share of "
-                  "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps; "
-                  "curves in `training.png`.", "", tt]
+        parts += [
+            "",
+            "## Training (fit-policy)",
+            "",
+            "Loss and, for methods with the contextual adherence loss, L_rel, L_irrel and the share of "
+            "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps; "
+            "curves in `training.png`.",
+            "",
+            tt,
+        ]
         if figures.get("training"):
             parts += ["", f"![training curves]({Path(figures['training']).name})"]
     if figures.get("losses"):
-        parts += ["", "Per-step training loss of every training stage (faint: each step; solid: moving average; "
-                  "dashed: L_irrel), from the CSVs under each stage's `logs/` (`step, loss, …, lr, grad_norm, "
-                  "steps_per_s`):", "", f"![per-step training losses]({Path(figures['losses']).name})"]
+        parts += [
+            "",
+            "Per-step training loss of every training stage (faint: each step; solid: moving average; "
+            "dashed: L_irrel), from the CSVs under each stage's `logs/` (`step, loss, …, lr, grad_norm, "
+            "steps_per_s`):",
+            "",
+            f"![per-step training losses]({Path(figures['losses']).name})",
+        ]
     parts += [
         "",
         "## Retrieval",
@@ -359,8 +449,13 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     ]
     lk = latency_k_table(evaluation)
     if lk:
-        parts += ["", "Median latency per chunk with K segments given explicitly (figure 6; random buffer "
-                  "segments, one process, after a warm-up call):", "", lk]
+        parts += [
+            "",
+            "Median latency per chunk with K segments given explicitly (figure 6; random buffer "
+            "segments, one process, after a warm-up call):",
+            "",
+            lk,
+        ]
     parts += [
         "",
         "## Figures",
@@ -369,13 +464,19 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     ]
     if videos:
         parts += ["", "## Rollout videos", ""]
-        parts += [f"- {x['method']} · {x['task']} · {x['outcome']} (seed {x['seed']}, {x['steps']} steps): "
-                  f"[{x['gif']}]({x['gif']})" for x in videos]
+        parts += [
+            f"- {x['method']} · {x['task']} · {x['outcome']} (seed {x['seed']}, {x['steps']} steps): "
+            f"[{x['gif']}]({x['gif']})"
+            for x in videos
+        ]
     parts += ["", "## Seeds", ""]
     for t in tasks:
         s = evaluation["seeds"][t]
-        parts.append(f"- {t}: evaluation seeds {s[0]}–{s[-1]} ({len(s)})" if s == list(range(s[0], s[0] + len(s)))
-                     else f"- {t}: evaluation seeds {s}")
+        parts.append(
+            f"- {t}: evaluation seeds {s[0]}–{s[-1]} ({len(s)})"
+            if s == list(range(s[0], s[0] + len(s)))
+            else f"- {t}: evaluation seeds {s}"
+        )
     ctxinfo = evaluation.get("context") or {}
     for t, s in (ctxinfo.get("seeds") or {}).items():
         parts.append(f"- {t}: context demonstrations' seeds {s}")

@@ -71,8 +71,11 @@ def rollout(
     observations: list[Observation] = []
     # which policy calls keep their observation for S_ctx: spread over the expected number of chunks
     expected_chunks = max(1, -(-budget // replan_every))
-    keep_at = set(np.linspace(0, expected_chunks - 1, keep_observations).round().astype(int).tolist()) \
-        if keep_observations > 0 else set()
+    keep_at = (
+        set(np.linspace(0, expected_chunks - 1, keep_observations).round().astype(int).tolist())
+        if keep_observations > 0
+        else set()
+    )
     result = RolloutResult(Trial(task.id, seed, False, False, 0, 0))
     steps = chunks = 0
     success = subgoal = False
@@ -97,8 +100,12 @@ def rollout(
             result.weights.append(float(w))
         executed = actions[:replan_every]
         for i, a in enumerate(executed):
-            needed = (blind is None or i == len(executed) - 1 or steps + 1 >= budget
-                      or (record_video and (steps + 1) % video_stride == 0))
+            needed = (
+                blind is None
+                or i == len(executed) - 1
+                or steps + 1 >= budget
+                or (record_video and (steps + 1) % video_stride == 0)
+            )
             if needed or blind is None:
                 obs = env.step(a)
             else:

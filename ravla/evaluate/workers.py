@@ -52,9 +52,16 @@ def build_embodiment(section: dict[str, Any]) -> Embodiment:
 def run_job(embodiment: Embodiment, policy: Policy, job: Job, settings: RolloutSettings) -> RolloutResult:
     env = embodiment.make_env(job.task, job.seed, render=True)
     try:
-        return rollout(env, policy, seed=job.seed, replan_every=settings.replan_every,
-                       max_steps=settings.max_steps, record_video=job.record_video,
-                       video_stride=settings.video_stride, keep_observations=job.keep_observations)
+        return rollout(
+            env,
+            policy,
+            seed=job.seed,
+            replan_every=settings.replan_every,
+            max_steps=settings.max_steps,
+            record_video=job.record_video,
+            video_stride=settings.video_stride,
+            keep_observations=job.keep_observations,
+        )
     finally:
         env.close()
 
@@ -86,11 +93,19 @@ class RolloutPool:
     """Workers kept across methods (``with RolloutPool(...) as pool``), so each worker starts
     (imports torch and MuJoCo, builds the embodiment) once per evaluation, not per method."""
 
-    def __init__(self, workers: int, embodiment_section: dict[str, Any], threads: int = 1, *,
-                 backend: Backend = "local", address: str | None = None):
+    def __init__(
+        self,
+        workers: int,
+        embodiment_section: dict[str, Any],
+        threads: int = 1,
+        *,
+        backend: Backend = "local",
+        address: str | None = None,
+    ):
         self.workers = workers
-        self._pool = WorkerPool(workers, _init, (embodiment_section, threads), backend=backend, address=address,
-                                where="evaluate.backend")
+        self._pool = WorkerPool(
+            workers, _init, (embodiment_section, threads), backend=backend, address=address, where="evaluate.backend"
+        )
 
     def __enter__(self) -> RolloutPool:
         self._pool.__enter__()
@@ -99,7 +114,9 @@ class RolloutPool:
     def __exit__(self, *exc: Any) -> None:
         self._pool.__exit__(*exc)
 
-    def imap(self, items: list[tuple[int, Job, str, PolicyFactory, RolloutSettings]]) -> Iterator[tuple[int, RolloutResult]]:
+    def imap(
+        self, items: list[tuple[int, Job, str, PolicyFactory, RolloutSettings]]
+    ) -> Iterator[tuple[int, RolloutResult]]:
         return self._pool.imap_unordered(_work, items)
 
 
@@ -123,20 +140,32 @@ def run_trials(
     that pool workers build it once."""
     progress = progress or (lambda it, total=None, desc="": it)
     if pool is None and workers > 1 and len(jobs) > 1:
-        with RolloutPool(min(workers, len(jobs)), embodiment_section, settings.threads, backend=backend,
-                         address=address) as own:
-            return run_trials(jobs, factory, settings, embodiment_section=embodiment_section, pool=own, key=key,
-                              progress=progress, desc=desc)
+        with RolloutPool(
+            min(workers, len(jobs)), embodiment_section, settings.threads, backend=backend, address=address
+        ) as own:
+            return run_trials(
+                jobs,
+                factory,
+                settings,
+                embodiment_section=embodiment_section,
+                pool=own,
+                key=key,
+                progress=progress,
+                desc=desc,
+            )
     if pool is None:
         emb = embodiment or build_embodiment(embodiment_section)
         policy = factory(emb)
-        stream: Iterator[tuple[int, RolloutResult]] = ((i, run_job(emb, policy, j, settings)) for i, j in enumerate(jobs))
+        stream: Iterator[tuple[int, RolloutResult]] = (
+            (i, run_job(emb, policy, j, settings)) for i, j in enumerate(jobs)
+        )
         return _collect(stream, len(jobs), progress, desc)
     return _collect(pool.imap([(i, j, key, factory, settings) for i, j in enumerate(jobs)]), len(jobs), progress, desc)
 
 
-def _collect(stream: Iterator[tuple[int, RolloutResult]], total: int,
-             progress: Callable[..., Iterable[Any]], desc: str) -> list[RolloutResult]:
+def _collect(
+    stream: Iterator[tuple[int, RolloutResult]], total: int, progress: Callable[..., Iterable[Any]], desc: str
+) -> list[RolloutResult]:
     out: list[RolloutResult | None] = [None] * total
     t0 = time.perf_counter()
     done = 0

@@ -27,7 +27,9 @@ log = logging.getLogger(__name__)
 class FaissIndex(Index):
     class Options(_Options):
         type: Literal["ivf", "hnsw", "flat"] = "ivf"
-        nlist: int = Field(1024, ge=1)  # IVF lists (nlist 1024, nprobe 8 → recall@8 ≈ 0.998 on 10^6 keys, docs/benchmarks/retrieval.md)
+        nlist: int = Field(
+            1024, ge=1
+        )  # IVF lists (nlist 1024, nprobe 8 → recall@8 ≈ 0.998 on 10^6 keys, docs/benchmarks/retrieval.md)
         nprobe: int = Field(8, ge=1)
         hnsw_m: int = Field(32, ge=2)  # HNSW32
         ef_search: int = Field(128, ge=1)
@@ -39,7 +41,9 @@ class FaissIndex(Index):
         try:
             import faiss
         except ImportError:
-            raise RavlaError("the faiss index needs faiss-cpu: pip install 'ravla[faiss]'", where="index.kind") from None
+            raise RavlaError(
+                "the faiss index needs faiss-cpu: pip install 'ravla[faiss]'", where="index.kind"
+            ) from None
         self.faiss = faiss
         self.options = options or FaissIndex.Options()
         if self.options.threads:

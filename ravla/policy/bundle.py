@@ -41,7 +41,12 @@ from ravla.version import __version__
 FORMAT = "ravla-bundle/1"
 BUFFER_FORMAT = "ravla-buffer/1"
 INFO, HASHES = "ravla-bundle.json", "hashes.json"
-HEAD, BACKBONE, RETRIEVER, BUFFER = "head.safetensors", "backbone.safetensors", "retriever.safetensors", "buffer.safetensors"
+HEAD, BACKBONE, RETRIEVER, BUFFER = (
+    "head.safetensors",
+    "backbone.safetensors",
+    "retriever.safetensors",
+    "buffer.safetensors",
+)
 SPEC, NORMALIZATION, CARD = "spec.yaml", "normalization.json", "README.md"
 REQUIRED = (INFO, HEAD, BACKBONE, RETRIEVER, SPEC, NORMALIZATION, CARD)
 
@@ -72,8 +77,11 @@ def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context"
         tmp.mkdir(parents=True)
         fp, pre, fr = store.stage_dir("fit-policy"), store.stage_dir("pretrain"), store.stage_dir("fit-retriever")
         rid = parts.ckpt["retriever_id"]
-        for src, dst in ((checkpoint.path(fp, method), HEAD), (checkpoint.path(pre, "backbone"), BACKBONE),
-                         (checkpoint.path(fr, rid), RETRIEVER)):
+        for src, dst in (
+            (checkpoint.path(fp, method), HEAD),
+            (checkpoint.path(pre, "backbone"), BACKBONE),
+            (checkpoint.path(fr, rid), RETRIEVER),
+        ):
             shutil.copyfile(src, tmp / dst)
         checkpoint.read(tmp / HEAD)  # the copies check themselves (a file changed while copying is refused)
         if parts.buffer is not None:
@@ -81,16 +89,28 @@ def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context"
             tokens = parts.tokens
             if tokens is not None and not include_buffer:
                 tokens = (tokens[0][:0], tokens[1][:0])
-            (tmp / BUFFER).write_bytes(encode_buffer(data, parts.buffer_name, tokens,
-                                                     digest=store.buffer_digest(parts.buffer_name) if include_buffer else None))
+            (tmp / BUFFER).write_bytes(
+                encode_buffer(
+                    data,
+                    parts.buffer_name,
+                    tokens,
+                    digest=store.buffer_digest(parts.buffer_name) if include_buffer else None,
+                )
+            )
         spec = parts.ckpt.get("spec") or {}
         (tmp / SPEC).write_text(yaml.safe_dump(spec, sort_keys=False, default_flow_style=None, width=110))
         (tmp / NORMALIZATION).write_text(json.dumps(parts.stats, indent=1))
-        info = {"format": FORMAT, "method": method, "ravla_version": __version__, "retriever_id": rid,
-                "buffer": parts.buffer_name if parts.buffer is not None and include_buffer else None,
-                "buffer_segments": int(len(parts.buffer)) if parts.buffer is not None and include_buffer else 0,
-                "grounding": parts.ckpt["grounding"], "spec_hash": parts.ckpt.get("spec_hash"),
-                "source": {"store": str(getattr(store, "path", "")), "spec": spec.get("name")}}
+        info = {
+            "format": FORMAT,
+            "method": method,
+            "ravla_version": __version__,
+            "retriever_id": rid,
+            "buffer": parts.buffer_name if parts.buffer is not None and include_buffer else None,
+            "buffer_segments": int(len(parts.buffer)) if parts.buffer is not None and include_buffer else 0,
+            "grounding": parts.ckpt["grounding"],
+            "spec_hash": parts.ckpt.get("spec_hash"),
+            "source": {"store": str(getattr(store, "path", "")), "spec": spec.get("name")},
+        }
         (tmp / INFO).write_text(json.dumps(info, indent=1))
         (tmp / CARD).write_text(model_card(store, parts, info))
         hashes = {p.name: artifacts.file_sha256(p) for p in sorted(tmp.iterdir()) if p.is_file()}
@@ -107,8 +127,9 @@ def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context"
     return out
 
 
-def encode_buffer(data: BufferData, name: str | None, tokens: tuple[np.ndarray, np.ndarray] | None,
-                  digest: str | None) -> bytes:
+def encode_buffer(
+    data: BufferData, name: str | None, tokens: tuple[np.ndarray, np.ndarray] | None, digest: str | None
+) -> bytes:
     """A buffer's segments as safetensors; task names, attrs and the store's digest as JSON metadata."""
     from safetensors.numpy import save
 
@@ -116,8 +137,13 @@ def encode_buffer(data: BufferData, name: str | None, tokens: tuple[np.ndarray, 
     if tokens is not None:
         arrays["tokens"] = np.ascontiguousarray(tokens[0], dtype=np.float32)
         arrays["token_mask"] = np.ascontiguousarray(tokens[1])
-    meta = {"format": BUFFER_FORMAT, "name": name or "", "task": json.dumps([str(t) for t in data.task]),
-            "attrs": json.dumps(data.attrs, default=str), "digest": digest or ""}
+    meta = {
+        "format": BUFFER_FORMAT,
+        "name": name or "",
+        "task": json.dumps([str(t) for t in data.task]),
+        "attrs": json.dumps(data.attrs, default=str),
+        "digest": digest or "",
+    }
     return save(arrays, metadata=meta)
 
 
@@ -131,8 +157,9 @@ def decode_buffer(path: Path) -> tuple[BufferData, tuple[np.ndarray, np.ndarray]
         if meta.get("format") != BUFFER_FORMAT:
             raise ValueError("format")
         task = np.array(json.loads(meta["task"]), dtype=object)
-        data = BufferData(**{k: arrays[k] for k in BufferData.ARRAYS if k != "task"}, task=task,
-                          attrs=json.loads(meta["attrs"]))
+        data = BufferData(
+            **{k: arrays[k] for k in BufferData.ARRAYS if k != "task"}, task=task, attrs=json.loads(meta["attrs"])
+        )
     except Exception as exc:
         raise RavlaError(f"unreadable bundle buffer ({type(exc).__name__})", where=str(path)) from None
     tokens = (arrays["tokens"], arrays["token_mask"]) if "tokens" in arrays else None
@@ -156,8 +183,11 @@ def verify_bundle(d: Path) -> dict[str, Any]:
         if Path(name).name != name or not p.is_file():
             raise RavlaError("listed in the bundle's hashes but missing", where=str(p))
         if artifacts.file_sha256(p) != want:
-            raise RavlaError(f"hash mismatch: the file changed since the bundle was exported (sha256 "
-                             f"{artifacts.file_sha256(p)[:12]}…, {HASHES} says {str(want)[:12]}…)", where=str(p))
+            raise RavlaError(
+                f"hash mismatch: the file changed since the bundle was exported (sha256 "
+                f"{artifacts.file_sha256(p)[:12]}…, {HASHES} says {str(want)[:12]}…)",
+                where=str(p),
+            )
     info = json.loads((d / INFO).read_text())
     if info.get("format") != FORMAT:
         raise RavlaError(f"not a {FORMAT} bundle", where=str(d / INFO))
@@ -172,13 +202,16 @@ def read_parts(d: Path, method: str | None, *, buffer: str = "context", map_loca
     if method is not None and method != info["method"]:
         raise RavlaError(f"the bundle holds method '{info['method']}', not '{method}'", where=str(d))
     if buffer not in ("context", info.get("buffer") or "context"):
-        raise RavlaError(f"a bundle retrieves from the buffer it carries ('{info.get('buffer')}'), not '{buffer}'",
-                         where="buffer")
+        raise RavlaError(
+            f"a bundle retrieves from the buffer it carries ('{info.get('buffer')}'), not '{buffer}'", where="buffer"
+        )
     head = checkpoint.read(d / HEAD, map_location)
     made_from = head.payload.get("inputs") or {}
     got: dict[str, dict[str, Any]] = {}
-    for part, name, key in (("backbone", BACKBONE, "pretrain/backbone.safetensors"),
-                            ("retriever", RETRIEVER, f"fit-retriever/{head.payload['retriever_id']}.safetensors")):
+    for part, name, key in (
+        ("backbone", BACKBONE, "pretrain/backbone.safetensors"),
+        ("retriever", RETRIEVER, f"fit-retriever/{head.payload['retriever_id']}.safetensors"),
+    ):
         loaded = checkpoint.read(d / name, map_location)
         artifacts.check_input(d / HEAD, made_from, key, loaded.sha256, d / name)
         got[part] = loaded.payload
@@ -208,38 +241,61 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
     method = info["method"]
     tasks = spec.get("tasks") or {}
     episodes = (parts.backbone.get("inputs") or {}).get("episodes") or {}
-    lines = [f"# {method} — a ravla policy", "",
-             f"Exported by ravla {__version__} from store `{info['source']['store']}` (spec `{spec.get('name')}`).", "",
-             "## Method", "",
-             f"- grounding: `{json.dumps(parts.ckpt['grounding'])}`",
-             f"- retriever: `{json.dumps(parts.retriever.get('kind'))}` (id `{parts.ckpt['retriever_id']}`)",
-             f"- backbone: `{parts.backbone.get('kind')}`; action head: `{json.dumps(parts.ckpt['head'])}`",
-             f"- embodiment: `{json.dumps(parts.ckpt.get('embodiment', {}).get('name', spec.get('embodiment', {}).get('kind')))}`",
-             "", "## Training data", "",
-             f"- train tasks: {', '.join(map(str, tasks.get('train') or [])) or '—'}",
-             f"- held-out tasks (never trained on; their demonstrations only in the buffer): "
-             f"{', '.join(map(str, tasks.get('held_out') or [])) or '—'}",
-             f"- train episodes: {len(episodes.get('ids') or [])}",
-             f"- context buffer: {info['buffer_segments']} segments"
-             + (f" (`{info['buffer']}`)" if info.get("buffer") else " (left out: add demonstrations at run time)"),
-             "", "## Results", ""]
+    lines = [
+        f"# {method} — a ravla policy",
+        "",
+        f"Exported by ravla {__version__} from store `{info['source']['store']}` (spec `{spec.get('name')}`).",
+        "",
+        "## Method",
+        "",
+        f"- grounding: `{json.dumps(parts.ckpt['grounding'])}`",
+        f"- retriever: `{json.dumps(parts.retriever.get('kind'))}` (id `{parts.ckpt['retriever_id']}`)",
+        f"- backbone: `{parts.backbone.get('kind')}`; action head: `{json.dumps(parts.ckpt['head'])}`",
+        f"- embodiment: `{json.dumps(parts.ckpt.get('embodiment', {}).get('name', spec.get('embodiment', {}).get('kind')))}`",
+        "",
+        "## Training data",
+        "",
+        f"- train tasks: {', '.join(map(str, tasks.get('train') or [])) or '—'}",
+        f"- held-out tasks (never trained on; their demonstrations only in the buffer): "
+        f"{', '.join(map(str, tasks.get('held_out') or [])) or '—'}",
+        f"- train episodes: {len(episodes.get('ids') or [])}",
+        f"- context buffer: {info['buffer_segments']} segments"
+        + (f" (`{info['buffer']}`)" if info.get("buffer") else " (left out: add demonstrations at run time)"),
+        "",
+        "## Results",
+        "",
+    ]
     res, why = evaluation_of(store, method)
     if res:
         rate = res.get("rates", {}).get("average", {}).get("success", {})
         ci = rate.get("ci95") or [None, None]
-        lines.append(f"- success rate on the held-out tasks: {rate.get('rate')} ({rate.get('successes')} of "
-                     f"{rate.get('trials')} trials; 95 % interval {ci[0]:.2f}–{ci[1]:.2f})" if ci[0] is not None
-                     else f"- success rate on the held-out tasks: {rate.get('rate')}")
+        lines.append(
+            f"- success rate on the held-out tasks: {rate.get('rate')} ({rate.get('successes')} of "
+            f"{rate.get('trials')} trials; 95 % interval {ci[0]:.2f}–{ci[1]:.2f})"
+            if ci[0] is not None
+            else f"- success rate on the held-out tasks: {rate.get('rate')}"
+        )
         if (res.get("sctx") or {}).get("mean") is not None:
             lines.append(f"- S_ctx (context sensitivity): {res['sctx']['mean']:.3f}")
         if (res.get("latency_ms") or {}).get("median") is not None:
-            lines.append(f"- inference latency: median {res['latency_ms']['median']:.1f} ms (on the machine that evaluated)")
+            lines.append(
+                f"- inference latency: median {res['latency_ms']['median']:.1f} ms (on the machine that evaluated)"
+            )
     else:
         lines.append(f"Not evaluated ({why}).")
-    lines += ["", "## Use", "", "```python", "import ravla", "policy = ravla.load_policy(\"<this directory>\")",
-              "chunk = policy.infer({\"images\": {...}, \"state\": state, \"instruction\": \"...\"})[\"actions\"]",
-              "```", "", "or `ravla serve <this directory>`. `hashes.json` holds every file's sha256; loading checks them.",
-              ""]
+    lines += [
+        "",
+        "## Use",
+        "",
+        "```python",
+        "import ravla",
+        'policy = ravla.load_policy("<this directory>")',
+        'chunk = policy.infer({"images": {...}, "state": state, "instruction": "..."})["actions"]',
+        "```",
+        "",
+        "or `ravla serve <this directory>`. `hashes.json` holds every file's sha256; loading checks them.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -250,8 +306,9 @@ def evaluation_of(store: Any, method: str) -> tuple[dict[str, Any] | None, str]:
     ev, fp = read_manifest(store, "evaluate"), read_manifest(store, "fit-policy")
     if ev is None or fp is None:
         return None, "the store has no evaluation"
-    if ev.get("inputs", {}).get("fit-policy") != fp["hash"] or \
-            (ev.get("input_outputs") or {}).get("fit-policy") != fp.get("outputs"):
+    if ev.get("inputs", {}).get("fit-policy") != fp["hash"] or (ev.get("input_outputs") or {}).get(
+        "fit-policy"
+    ) != fp.get("outputs"):
         return None, "the store's evaluation is of other checkpoints"
     try:
         res = json.loads((store.stage_dir("evaluate") / "evaluation.json").read_text()).get("methods", {}).get(method)
@@ -265,19 +322,25 @@ def upload_folder(folder: Path, repo: str) -> str:
     try:
         from huggingface_hub import HfApi, constants
     except ImportError:
-        raise RavlaError("--push-to-hub needs huggingface_hub (pip install huggingface_hub)",
-                         where="--push-to-hub") from None
+        raise RavlaError(
+            "--push-to-hub needs huggingface_hub (pip install huggingface_hub)", where="--push-to-hub"
+        ) from None
     if constants.HF_HUB_OFFLINE:
-        raise RavlaError(f"cannot push while HF_HUB_OFFLINE is set; the bundle is in {folder}, push it later "
-                         f"(hf upload {repo} {folder})", where="--push-to-hub")
+        raise RavlaError(
+            f"cannot push while HF_HUB_OFFLINE is set; the bundle is in {folder}, push it later "
+            f"(hf upload {repo} {folder})",
+            where="--push-to-hub",
+        )
     verify_bundle(folder)
     try:
         api = HfApi()
         api.create_repo(repo, repo_type="model", exist_ok=True)
-        info = api.upload_folder(folder_path=str(folder), repo_id=repo, repo_type="model",
-                                 commit_message=f"ravla bundle ({__version__})")
+        info = api.upload_folder(
+            folder_path=str(folder), repo_id=repo, repo_type="model", commit_message=f"ravla bundle ({__version__})"
+        )
     except Exception as exc:  # network, auth, a repo name the hub refuses: one line, the bundle stays
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise RavlaError(f"push to {repo} failed ({type(exc).__name__}: {first}); the bundle is in {folder}",
-                         where="--push-to-hub") from None
+        raise RavlaError(
+            f"push to {repo} failed ({type(exc).__name__}: {first}); the bundle is in {folder}", where="--push-to-hub"
+        ) from None
     return str(getattr(info, "commit_url", repo))

@@ -103,8 +103,9 @@ def save(path: Path, payload: dict[str, Any]) -> str:
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise RavlaError(f"cannot write ({exc.strerror or exc}; is the store read-only or the disk full?)",
-                         where=str(path)) from None
+        raise RavlaError(
+            f"cannot write ({exc.strerror or exc}; is the store read-only or the disk full?)", where=str(path)
+        ) from None
     return artifacts.bytes_sha256(data)
 
 
@@ -155,9 +156,15 @@ def input_key(path: Path) -> str:
 
 # -- the parts, saved with their plugin kind and options, rebuilt through the registry -----------
 
+
 def plugin_payload(group: str, kind: str, module: Any, **extra: Any) -> dict[str, Any]:
-    return {"group": group, "kind": kind, "options": module.options.model_dump(mode="json"),
-            "state": module.state_dict(), **extra}
+    return {
+        "group": group,
+        "kind": kind,
+        "options": module.options.model_dump(mode="json"),
+        "state": module.state_dict(),
+        **extra,
+    }
 
 
 def build_plugin(payload: dict[str, Any], **context: Any) -> Any:

@@ -31,9 +31,11 @@ class Context:
 
     def cat(self, other: Context) -> Context:
         """Stack two contexts along the batch (same K)."""
+
         def both(f: str) -> Tensor | None:
             a, b = getattr(self, f), getattr(other, f)
             return None if a is None or b is None else torch.cat([a, b])
+
         return Context(*(both(f) for f in FIELDS))
 
 
@@ -65,21 +67,30 @@ class ContextTable:
     def __len__(self) -> int:
         return int(self.keys.shape[0])
 
-    def extend(self, data: BufferData, normalize_state, normalize_action, tokens: Tensor | None = None,
-               token_mask: Tensor | None = None) -> None:
+    def extend(
+        self,
+        data: BufferData,
+        normalize_state,
+        normalize_action,
+        tokens: Tensor | None = None,
+        token_mask: Tensor | None = None,
+    ) -> None:
         """Append segments (a demonstration added at test time), normalised as the rest; with their
         input tokens (n, n_tok, E) when the table keeps tokens."""
         more = ContextTable(data, normalize_state, normalize_action)
         for name in ("keys", "features", "states", "chunks", "mask"):  # all checked before any is changed
             if getattr(more, name).shape[1:] != getattr(self, name).shape[1:]:
-                raise ValueError(f"{name} {tuple(getattr(more, name).shape[1:])} differ from the buffer's "
-                                 f"{tuple(getattr(self, name).shape[1:])}")
+                raise ValueError(
+                    f"{name} {tuple(getattr(more, name).shape[1:])} differ from the buffer's "
+                    f"{tuple(getattr(self, name).shape[1:])}"
+                )
         if self.tokens is not None:
             if tokens is None or token_mask is None:
                 raise ValueError("this table keeps backbone input tokens; extend it with theirs")
             if tuple(tokens.shape[1:]) != tuple(self.tokens.shape[1:]):
-                raise ValueError(f"tokens {tuple(tokens.shape[1:])} differ from the buffer's "
-                                 f"{tuple(self.tokens.shape[1:])}")
+                raise ValueError(
+                    f"tokens {tuple(tokens.shape[1:])} differ from the buffer's {tuple(self.tokens.shape[1:])}"
+                )
             self.tokens = torch.cat([self.tokens, torch.as_tensor(tokens, dtype=torch.float32)])
             self.token_mask = torch.cat([self.token_mask, torch.as_tensor(token_mask, dtype=torch.bool)])
         for name in ("keys", "features", "states", "chunks", "mask"):
@@ -102,5 +113,6 @@ class ContextTable:
         if self.tokens is not None:
             tok = self.tokens[safe] * valid[..., None, None]
             tmask = self.token_mask[safe] & valid[..., None]
-        return Context(feats, self.states[safe], self.chunks[safe], self.mask[safe] & valid[..., None], valid, dist,
-                       tok, tmask)
+        return Context(
+            feats, self.states[safe], self.chunks[safe], self.mask[safe] & valid[..., None], valid, dist, tok, tmask
+        )

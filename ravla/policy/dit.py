@@ -68,8 +68,9 @@ class Attention(nn.Module):
 
     def forward(self, x: Tensor, kv: KV) -> Tensor:  # x (B, Lq, C) → (B, Lq, C)
         q = self._split(self.q(x))
-        o = F.scaled_dot_product_attention(q, kv.k, kv.v, attn_mask=kv.mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        o = F.scaled_dot_product_attention(
+            q, kv.k, kv.v, attn_mask=kv.mask, dropout_p=self.dropout if self.training else 0.0
+        )
         B, H, L, d = o.shape
         return self.out(o.transpose(1, 2).reshape(B, L, H * d))
 

@@ -14,8 +14,9 @@ from ravla.distributed import Shard
 NOISE_S = 0.999  # GR00T N1.5's ``noise_s``
 
 
-def sample_time(n: int, alpha: float, beta: float, generator: torch.Generator | None = None,
-                rows: Shard | None = None) -> Tensor:
+def sample_time(
+    n: int, alpha: float, beta: float, generator: torch.Generator | None = None, rows: Shard | None = None
+) -> Tensor:
     """(n,) flow times in [0, 1); with ``rows``, this process's rows of the global batch's draw."""
     # torch's Beta has no generator argument: draw it from two Gammas via the generator's uniforms
     u = _beta(rows.total if rows is not None else n, alpha, beta, generator)

@@ -72,8 +72,9 @@ class ActionHead(nn.Module):
         mask = torch.cat([fmask, ctx.valid[..., None], ctx.chunk_mask & ctx.valid[..., None]], dim=2)
         return SegmentMemory(torch.cat([f, s, a], dim=2), mask)
 
-    def memory_cache(self, features: Tensor, mask: Tensor | None, ctx: Context | None,
-                     grounding: Grounding) -> list[KV]:
+    def memory_cache(
+        self, features: Tensor, mask: Tensor | None, ctx: Context | None, grounding: Grounding
+    ) -> list[KV]:
         """Keys/values of every cross-attention layer, computed once per chunk."""
         obs = self.obs_memory(features, mask)
         # a scheme that prompts the backbone with the segments gives the head none of them directly
@@ -90,8 +91,16 @@ class ActionHead(nn.Module):
         out = self.dit(tokens, temb, cache)
         return self.decoder(out[:, 1:])
 
-    def forward(self, x: Tensor, k: Tensor, state: Tensor, features: Tensor, mask: Tensor | None,
-                ctx: Context | None, grounding: Grounding) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        k: Tensor,
+        state: Tensor,
+        features: Tensor,
+        mask: Tensor | None,
+        ctx: Context | None,
+        grounding: Grounding,
+    ) -> Tensor:
         """One velocity prediction (training): (B, h, A)."""
         return self.velocity(x, k, state, self.memory_cache(features, mask, ctx, grounding))
 
@@ -111,8 +120,17 @@ class ActionHead(nn.Module):
         held = ctx.chunks[torch.arange(ctx.chunks.shape[0]), first]  # (B, h, A)
         return torch.where(n > 0, mean, held)
 
-    def initial(self, batch: int, ctx: Context | None, grounding: Grounding, prior: PriorSpec | None = None, *,
-                train: bool, generator: torch.Generator | None = None, rows: Shard | None = None) -> Tensor:
+    def initial(
+        self,
+        batch: int,
+        ctx: Context | None,
+        grounding: Grounding,
+        prior: PriorSpec | None = None,
+        *,
+        train: bool,
+        generator: torch.Generator | None = None,
+        rows: Shard | None = None,
+    ) -> Tensor:
         """A^(0) (B, h, A): retrieved mean (+ prior.noise·ε in training) or ε ~ N(0, I).
 
         prior None: the grounding's default (retrieved-mean for pairwise, N(0, I) otherwise).
@@ -129,10 +147,20 @@ class ActionHead(nn.Module):
         return mean + prior.noise * eps if (train and prior.noise > 0) else mean.clone()
 
     @torch.no_grad()
-    def sample(self, features: Tensor, mask: Tensor | None, state: Tensor, ctx: Context | None,
-               grounding: Grounding, prior: PriorSpec | None = None, *, steps: int | None = None,
-               velocity_scale: float = 1.0, generator: torch.Generator | None = None,
-               trajectory: list[Tensor] | None = None) -> Tensor:
+    def sample(
+        self,
+        features: Tensor,
+        mask: Tensor | None,
+        state: Tensor,
+        ctx: Context | None,
+        grounding: Grounding,
+        prior: PriorSpec | None = None,
+        *,
+        steps: int | None = None,
+        velocity_scale: float = 1.0,
+        generator: torch.Generator | None = None,
+        trajectory: list[Tensor] | None = None,
+    ) -> Tensor:
         """An action chunk in normalised units (B, h, A). ``trajectory`` collects A^(0), …, A^(1)."""
         B = features.shape[0]
         if not grounding.needs_head:  # replay: the retrieved chunk as it is

@@ -38,10 +38,19 @@ class Parts:
     where: dict[str, str] = field(default_factory=dict)  # part -> file, for messages
 
 
-def load_policy(store: Store | str | Path, method: str | None = None, *, buffer: str = "context",
-                tasks: list[str] | None = None, index: dict[str, Any] | None = None, steps: int | None = None,
-                seed: int = 0, threads: int | None = None, device: str | Any = "auto",
-                precision: str = "fp32") -> Policy:
+def load_policy(
+    store: Store | str | Path,
+    method: str | None = None,
+    *,
+    buffer: str = "context",
+    tasks: list[str] | None = None,
+    index: dict[str, Any] | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    threads: int | None = None,
+    device: str | Any = "auto",
+    precision: str = "fp32",
+) -> Policy:
     """The policy of ``method``, retrieving from ``buffer`` (``context``: the held-out tasks' demos).
 
     store: a store (or its directory), or a policy bundle written by ``ravla export`` (its method
@@ -70,8 +79,16 @@ def load_policy(store: Store | str | Path, method: str | None = None, *, buffer:
         if method is None:
             raise RavlaError("which method? load_policy(store, method)", where="method")
         parts = store_parts(open_store(store), method, buffer=buffer, map_location=dev)
-    return assemble(parts, method or parts.ckpt["method"]["name"], tasks=tasks, index=index, steps=steps, seed=seed,
-                    device=dev, precision=precision)
+    return assemble(
+        parts,
+        method or parts.ckpt["method"]["name"],
+        tasks=tasks,
+        index=index,
+        steps=steps,
+        seed=seed,
+        device=dev,
+        precision=precision,
+    )
 
 
 def store_parts(store: Store, method: str, *, buffer: str = "context", map_location: Any = "cpu") -> Parts:
@@ -82,25 +99,32 @@ def store_parts(store: Store, method: str, *, buffer: str = "context", map_locat
         if (fp / f"{method}.pt").is_file():
             raise artifacts.old_format_error(fp / f"{method}.pt")
         have = sorted(p.name[: -len(checkpoint.EXT)] for p in fp.glob(f"*{checkpoint.EXT}"))
-        raise RavlaError(f"no trained method '{method}'; trained: {', '.join(have) or 'none (run fit-policy)'}",
-                         where="method")
+        raise RavlaError(
+            f"no trained method '{method}'; trained: {', '.join(have) or 'none (run fit-policy)'}", where="method"
+        )
     ckpt = checkpoint.read_checked(path, map_location).payload
     made_from = ckpt.get("inputs") or {}
     stats = read_stats(store.manifest())
     check_stats(ckpt["normalization"], stats, where=str(path))
     parts: dict[str, dict[str, Any]] = {}
     rid = ckpt["retriever_id"]
-    for part, f in (("backbone", checkpoint.path(store.stage_dir("pretrain"), "backbone")),
-                    ("retriever", checkpoint.path(store.stage_dir("fit-retriever"), rid))):
+    for part, f in (
+        ("backbone", checkpoint.path(store.stage_dir("pretrain"), "backbone")),
+        ("retriever", checkpoint.path(store.stage_dir("fit-retriever"), rid)),
+    ):
         loaded = checkpoint.read_checked(f, map_location)
         artifacts.check_input(path, made_from, checkpoint.input_key(f), loaded.sha256, f)
         parts[part] = loaded.payload
-    check_stats(parts["backbone"]["normalization"], stats, where=str(checkpoint.path(store.stage_dir("pretrain"), "backbone")))
+    check_stats(
+        parts["backbone"]["normalization"], stats, where=str(checkpoint.path(store.stage_dir("pretrain"), "backbone"))
+    )
     for part, payload in parts.items():  # the episodes they were made from are still the store's
         why = artifacts.episodes_problem(store.episodes, (payload.get("inputs") or {}).get("episodes"))
         if why:
-            raise RavlaError(f"{part}: {why}; re-run ravla compose", where=str(store.stage_dir(
-                "pretrain" if part == "backbone" else "fit-retriever")))
+            raise RavlaError(
+                f"{part}: {why}; re-run ravla compose",
+                where=str(store.stage_dir("pretrain" if part == "backbone" else "fit-retriever")),
+            )
     out = Parts(ckpt, parts["backbone"], parts["retriever"], stats, where={"method": str(path)})
     grounding = _grounding(ckpt, method)
     if grounding.uses_context:
@@ -109,8 +133,11 @@ def store_parts(store: Store, method: str, *, buffer: str = "context", map_locat
         data = store.read_buffer(name)
         made = parts["retriever"].get("outputs") or {}
         if f"buffer:{name}" in made and made[f"buffer:{name}"] != store.buffer_digest(name):
-            raise RavlaError(f"buffer '{name}' is not the one fit-retriever keyed with this retriever (rewritten by a "
-                             "later run?); re-run ravla compose", where=str(checkpoint.path(store.stage_dir("fit-retriever"), rid)))
+            raise RavlaError(
+                f"buffer '{name}' is not the one fit-retriever keyed with this retriever (rewritten by a "
+                "later run?); re-run ravla compose",
+                where=str(checkpoint.path(store.stage_dir("fit-retriever"), rid)),
+            )
         out.buffer, out.buffer_name = data, name
         if grounding.conditions_backbone:
             out.tokens = _buffer_tokens(store, name, len(data), parts["retriever"].get("inputs") or {})
@@ -124,21 +151,36 @@ def _grounding(ckpt: dict[str, Any], method: str) -> Any:
     return grounding
 
 
-def assemble(parts: Parts, method: str, *, tasks: list[str] | None = None, index: dict[str, Any] | None = None,
-             steps: int | None = None, seed: int = 0, device: Any = "cpu", precision: str = "fp32") -> Policy:
+def assemble(
+    parts: Parts,
+    method: str,
+    *,
+    tasks: list[str] | None = None,
+    index: dict[str, Any] | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    device: Any = "cpu",
+    precision: str = "fp32",
+) -> Policy:
     """The policy from its checked parts, on ``device``."""
     import torch
 
     dev = torch.device(device)
     ckpt, stats = parts.ckpt, parts.stats
     bb_payload, r_payload = parts.backbone, parts.retriever
-    backbone = checkpoint.build_plugin(bb_payload, cameras=bb_payload["cameras"], image_size=tuple(bb_payload["image_size"]))
+    backbone = checkpoint.build_plugin(
+        bb_payload, cameras=bb_payload["cameras"], image_size=tuple(bb_payload["image_size"])
+    )
     backbone.to(dev).prepare()
     rid = ckpt["retriever_id"]
     retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
     dims = ckpt["dims"]
-    head = ActionHead(HeadSpec.model_validate(ckpt["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
-                      action_dim=dims["action"])
+    head = ActionHead(
+        HeadSpec.model_validate(ckpt["head"]),
+        feature_dim=dims["feature"],
+        state_dim=dims["state"],
+        action_dim=dims["action"],
+    )
     head.load_state_dict(ckpt["state"])
     head.to(dev).eval()
     retriever.to(dev)
@@ -150,8 +192,10 @@ def assemble(parts: Parts, method: str, *, tasks: list[str] | None = None, index
         data, name = parts.buffer, parts.buffer_name
         table_attrs = data.attrs
         if data.attrs.get("retriever_id") not in (None, rid):
-            raise RavlaError(f"buffer '{name}' was keyed by retriever '{data.attrs['retriever_id']}', "
-                             f"the method uses '{rid}'", where="buffer")
+            raise RavlaError(
+                f"buffer '{name}' was keyed by retriever '{data.attrs['retriever_id']}', the method uses '{rid}'",
+                where="buffer",
+            )
         if data.attrs.get("normalization") is not None:
             check_stats(ckpt["normalization"], data.attrs["normalization"], where=f"buffer {name}")
         rows = np.arange(len(data), dtype=np.int64)
@@ -159,15 +203,19 @@ def assemble(parts: Parts, method: str, *, tasks: list[str] | None = None, index
             known = set(data.task.astype(str).tolist())
             unknown = sorted(set(tasks) - known)
             if unknown:
-                raise RavlaError(f"task(s) {', '.join(unknown)} not in buffer '{name}'; it has "
-                                 f"{', '.join(sorted(known))}", where="tasks")
+                raise RavlaError(
+                    f"task(s) {', '.join(unknown)} not in buffer '{name}'; it has {', '.join(sorted(known))}",
+                    where="tasks",
+                )
             rows = np.flatnonzero(np.isin(data.task.astype(str), list(tasks))).astype(np.int64)
             data = data.subset(rows)
         data_tokens = None
         if grounding.conditions_backbone:
             if parts.tokens is None:
-                raise RavlaError(f"buffer '{name}' has no cached input tokens; a method that prompts the backbone "
-                                 "needs them", where="buffer")
+                raise RavlaError(
+                    f"buffer '{name}' has no cached input tokens; a method that prompts the backbone needs them",
+                    where="buffer",
+                )
             tok, tmask = parts.tokens
             data_tokens = (tok[rows], tmask[rows]) if tasks is not None else (tok, tmask)
         idx_spec = reg.options("indexes", index or ckpt["index"], where="index")
@@ -183,18 +231,42 @@ def assemble(parts: Parts, method: str, *, tasks: list[str] | None = None, index
         prompt.to(dev).eval()
     emb = ckpt["embodiment"]
     meta = {
-        "method": method, "grounding": ckpt["grounding"], "k": grounding.k if grounding.uses_context else 0,
-        "retriever": rid, "buffer": name, "buffer_segments": int(len(rows)) if rows is not None else 0,
-        "horizon": head.horizon, "stride": int((table_attrs.get("segments") or {}).get("stride", 4)),
-        "denoising_steps": steps or head.spec.denoising_steps, "prior": mspec.prior.model_dump(),
-        "velocity_scale": mspec.velocity_scale, "grounding_state": grounding.state(),
-        "action_dim": head.action_dim, "state_dim": head.state_dim, **emb,
-        "normalization": ckpt["normalization"], "spec_hash": ckpt["spec_hash"],
+        "method": method,
+        "grounding": ckpt["grounding"],
+        "k": grounding.k if grounding.uses_context else 0,
+        "retriever": rid,
+        "buffer": name,
+        "buffer_segments": int(len(rows)) if rows is not None else 0,
+        "horizon": head.horizon,
+        "stride": int((table_attrs.get("segments") or {}).get("stride", 4)),
+        "denoising_steps": steps or head.spec.denoising_steps,
+        "prior": mspec.prior.model_dump(),
+        "velocity_scale": mspec.velocity_scale,
+        "grounding_state": grounding.state(),
+        "action_dim": head.action_dim,
+        "state_dim": head.state_dim,
+        **emb,
+        "normalization": ckpt["normalization"],
+        "spec_hash": ckpt["spec_hash"],
     }
-    return Policy(backbone=backbone, retriever=retriever, head=head, grounding=grounding, table=table, index=idx,
-                  normalization=ckpt["normalization"], meta=meta, rows=rows, seed=seed, steps=steps,
-                  prior=mspec.prior, velocity_scale=mspec.velocity_scale, prompt=prompt,
-                  device=dev, precision=precision)
+    return Policy(
+        backbone=backbone,
+        retriever=retriever,
+        head=head,
+        grounding=grounding,
+        table=table,
+        index=idx,
+        normalization=ckpt["normalization"],
+        meta=meta,
+        rows=rows,
+        seed=seed,
+        steps=steps,
+        prior=mspec.prior,
+        velocity_scale=mspec.velocity_scale,
+        prompt=prompt,
+        device=dev,
+        precision=precision,
+    )
 
 
 def _method_spec(ckpt: dict[str, Any], method: str) -> MethodSpec:
@@ -206,8 +278,10 @@ def _method_spec(ckpt: dict[str, Any], method: str) -> MethodSpec:
     try:
         return MethodSpec.model_validate(raw)
     except Exception as exc:  # a checkpoint from before prior became a method option
-        raise RavlaError(f"checkpoint of '{method}' predates per-method priors ({type(exc).__name__}); "
-                         "re-run fit-policy", where="method") from None
+        raise RavlaError(
+            f"checkpoint of '{method}' predates per-method priors ({type(exc).__name__}); re-run fit-policy",
+            where="method",
+        ) from None
 
 
 def _buffer_tokens(store: Store, name: str, expect: int, made_from: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
@@ -216,18 +290,25 @@ def _buffer_tokens(store: Store, name: str, expect: int, made_from: dict[str, An
     split = name.split("@", 1)[0]
     path = store.stage_dir("encode") / split
     if split not in ("train", "context") or not (path / "tokens.npy").is_file():
-        raise RavlaError(f"buffer '{name}' has no cached input tokens (the encode stage keeps them for the "
-                         "train and context splits); a method that prompts the backbone needs them", where="buffer")
+        raise RavlaError(
+            f"buffer '{name}' has no cached input tokens (the encode stage keeps them for the "
+            "train and context splits); a method that prompts the backbone needs them",
+            where="buffer",
+        )
     from ravla.store.cache import load_split
 
     for f in ("tokens.npy", "token_mask.npy"):
         key = f"encode/{split}/{f}"
         if key in made_from and made_from[key] != checkpoint.file_sha256(path / f):
-            raise RavlaError(f"is not the {key} the buffer '{name}' was keyed from (changed since fit-retriever); "
-                             "re-run ravla compose", where=str(path / f))
+            raise RavlaError(
+                f"is not the {key} the buffer '{name}' was keyed from (changed since fit-retriever); "
+                "re-run ravla compose",
+                where=str(path / f),
+            )
     arrays = load_split(path)
     tok, mask = np.asarray(arrays["tokens"]), np.asarray(arrays["token_mask"])
     if len(tok) != expect:
-        raise RavlaError(f"encode/{split} has {len(tok)} segments, buffer '{name}' {expect}; re-run compose",
-                         where="buffer")
+        raise RavlaError(
+            f"encode/{split} has {len(tok)} segments, buffer '{name}' {expect}; re-run compose", where="buffer"
+        )
     return tok, mask

@@ -56,10 +56,17 @@ class Batch:
     mask_irrel: Tensor | None = None  # (B, T') bool
 
 
-def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context | None,
-              rand_ctx: Context | None = None, adherence: AdherenceSpec | None = None,
-              generator: torch.Generator | None = None, prior: PriorSpec | None = None,
-              shard: Shard | None = None) -> dict[str, Tensor]:
+def head_loss(
+    head: ActionHead,
+    grounding: Grounding,
+    batch: Batch,
+    ctx: Context | None,
+    rand_ctx: Context | None = None,
+    adherence: AdherenceSpec | None = None,
+    generator: torch.Generator | None = None,
+    prior: PriorSpec | None = None,
+    shard: Shard | None = None,
+) -> dict[str, Tensor]:
     """{"loss", "rel", and with adherence "irrel", "adhere", "hinge"}; ``loss`` is what to minimise.
 
     ``shard``: the batch is this process's rows of a global batch (torchrun); random draws and
@@ -80,19 +87,31 @@ def head_loss(head: ActionHead, grounding: Grounding, batch: Batch, ctx: Context
     # reaches the backbone (then the batch carries H_t under the random context too)
     f_irrel = batch.features if batch.features_irrel is None else batch.features_irrel
     m_irrel = batch.mask if batch.features_irrel is None else batch.mask_irrel
-    pred = head(torch.cat([x, x]), torch.cat([k, k]), torch.cat([batch.state, batch.state]),
-                torch.cat([batch.features, f_irrel]), torch.cat([batch.mask, m_irrel]),
-                ctx.cat(rand_ctx), grounding)
+    pred = head(
+        torch.cat([x, x]),
+        torch.cat([k, k]),
+        torch.cat([batch.state, batch.state]),
+        torch.cat([batch.features, f_irrel]),
+        torch.cat([batch.mask, m_irrel]),
+        ctx.cat(rand_ctx),
+        grounding,
+    )
     rel = flow_mse(pred[:B], flow, batch.action_mask, shard)
     irrel = flow_mse(pred[B:], flow, batch.action_mask, shard)
     adhere = adherence_loss(rel, irrel, adherence.margin)
-    return {"loss": rel + adherence.weight * adhere, "rel": rel.detach(), "irrel": irrel.detach(),
-            "adhere": adhere.detach(), "hinge": (adhere > 0).float().detach(),
-            **_executed(pred[:B], flow, batch.action_mask, ctx, grounding, shard)}
+    return {
+        "loss": rel + adherence.weight * adhere,
+        "rel": rel.detach(),
+        "irrel": irrel.detach(),
+        "adhere": adhere.detach(),
+        "hinge": (adhere > 0).float().detach(),
+        **_executed(pred[:B], flow, batch.action_mask, ctx, grounding, shard),
+    }
 
 
-def _executed(pred: Tensor, flow: Tensor, mask: Tensor, ctx: Context | None, grounding: Grounding,
-              shard: Shard | None = None) -> dict[str, Tensor]:
+def _executed(
+    pred: Tensor, flow: Tensor, mask: Tensor, ctx: Context | None, grounding: Grounding, shard: Shard | None = None
+) -> dict[str, Tensor]:
     """For a blending scheme (RICL): the error of the *executed* chunk's flow, (1 − w)·(F̂ − F), whose
     scale does not depend on w; π's own error is amplified by 1 / (1 − w) in the rearranged target."""
     w = grounding.weight(ctx)

@@ -47,29 +47,51 @@ CPU = torch.device("cpu")
 
 
 class Policy:
-    def __init__(self, *, backbone: Any, retriever: Any, head: ActionHead, grounding: Grounding,
-                 table: ContextTable | None, index: Any, normalization: dict[str, Any], meta: dict[str, Any],
-                 rows: np.ndarray | None = None, seed: int = 0, steps: int | None = None,
-                 prior: PriorSpec | None = None, velocity_scale: float = 1.0, prompt: PromptEncoder | None = None,
-                 device: torch.device | None = None, precision: str = "fp32"):
+    def __init__(
+        self,
+        *,
+        backbone: Any,
+        retriever: Any,
+        head: ActionHead,
+        grounding: Grounding,
+        table: ContextTable | None,
+        index: Any,
+        normalization: dict[str, Any],
+        meta: dict[str, Any],
+        rows: np.ndarray | None = None,
+        seed: int = 0,
+        steps: int | None = None,
+        prior: PriorSpec | None = None,
+        velocity_scale: float = 1.0,
+        prompt: PromptEncoder | None = None,
+        device: torch.device | None = None,
+        precision: str = "fp32",
+    ):
         # the models on ``device`` (load_policy puts them there); the buffer table and index stay on the CPU
         self.device, self.precision = device or torch.device("cpu"), precision
         self.backbone, self.retriever, self.head, self.grounding = backbone, retriever, head, grounding
         self.prior = prior or PriorSpec(kind=grounding.default_prior)
         self.velocity_scale, self.prompt = velocity_scale, prompt
         if grounding.conditions_backbone and (prompt is None or table is None or table.tokens is None):
-            raise RavlaError(f"method '{meta.get('method')}' prompts the backbone with retrieved segments and "
-                             "needs their input tokens and its prompt encoder (re-run fit-policy)", where="method")
+            raise RavlaError(
+                f"method '{meta.get('method')}' prompts the backbone with retrieved segments and "
+                "needs their input tokens and its prompt encoder (re-run fit-policy)",
+                where="method",
+            )
         self.table, self.index = table, index
-        self.rows = rows if rows is not None else (np.arange(len(table)) if table is not None else np.zeros(0, np.int64))
+        self.rows = (
+            rows if rows is not None else (np.arange(len(table)) if table is not None else np.zeros(0, np.int64))
+        )
         self.normalization = normalization
         self.norm_s, self.norm_a = Normalizer(normalization["state"]), Normalizer(normalization["action"])
         self._meta = meta
         self.seed, self.steps = seed, steps or head.spec.denoising_steps
         self.k = grounding.k if grounding.uses_context else 0
         if self.k and (table is None or len(table) == 0):
-            raise RavlaError(f"method '{meta.get('method')}' needs a context buffer, and its buffer is empty",
-                             where=str(meta.get("buffer")))
+            raise RavlaError(
+                f"method '{meta.get('method')}' needs a context buffer, and its buffer is empty",
+                where=str(meta.get("buffer")),
+            )
         self.reset()
 
     def reset(self) -> None:
@@ -90,8 +112,9 @@ class Policy:
         pos = {int(r): i for i, r in enumerate(self.rows)}
         missing = [int(r) for r in want if r >= 0 and int(r) not in pos]
         if missing:
-            raise RavlaError(f"context row(s) {missing[:5]} not in the loaded buffer ({len(self.rows)} rows)",
-                             where="context")
+            raise RavlaError(
+                f"context row(s) {missing[:5]} not in the loaded buffer ({len(self.rows)} rows)", where="context"
+            )
         return np.array([pos[int(r)] if r >= 0 else -1 for r in want], dtype=np.int64)
 
     @torch.no_grad()
@@ -107,14 +130,17 @@ class Policy:
         from ravla.store.segments import read_images, segments_of
 
         if not self.k:
-            raise RavlaError(f"method '{self._meta.get('method')}' retrieves no context; it has no buffer to add to",
-                             where="method")
+            raise RavlaError(
+                f"method '{self._meta.get('method')}' retrieves no context; it has no buffer to add to", where="method"
+            )
         scratch = MemoryStore()
         with scratch.writer():
             scratch.episodes.append(episode)  # validated: keys, lengths, NaN/inf
         seg = segments_of(scratch.episodes, [0], self.head.horizon, int(self._meta.get("stride", 4)))
-        images = {c: torch.from_numpy(a).to(self.device)
-                  for c, a in read_images(scratch.episodes, seg, np.arange(len(seg))).items()}
+        images = {
+            c: torch.from_numpy(a).to(self.device)
+            for c, a in read_images(scratch.episodes, seg, np.arange(len(seg))).items()
+        }
         with autocast(self.device, self.precision):
             tok, h, _ = self.backbone(images, seg.instruction)
             z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (n, key_dim)
@@ -122,9 +148,16 @@ class Policy:
         tokens = (tok.tokens.float(), tok.mask) if self.table.tokens is not None else (None, None)
         n = len(seg)
         number = int(self.table.episode.max()) + 1 if len(self.table) else 0
-        data = BufferData(keys=z.numpy().astype(np.float32), features=h.numpy().astype(np.float32), states=seg.states,
-                          chunks=seg.chunks, mask=seg.mask, episode=np.full(n, number, dtype=np.int64), t=seg.t,
-                          task=seg.task)
+        data = BufferData(
+            keys=z.numpy().astype(np.float32),
+            features=h.numpy().astype(np.float32),
+            states=seg.states,
+            chunks=seg.chunks,
+            mask=seg.mask,
+            episode=np.full(n, number, dtype=np.int64),
+            t=seg.t,
+            task=seg.task,
+        )
         rows = np.arange(n, dtype=np.int64) + (int(self.rows.max()) + 1 if len(self.rows) else 0)
         self.table.extend(data, self.norm_s, self.norm_a, *tokens)
         self.index.add(data.keys)
@@ -149,8 +182,9 @@ class Policy:
         images = {c: torch.as_tensor(np.asarray(v))[None].to(self.device) for c, v in obs["images"].items()}
         state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)).reshape(1, -1)
         if state.shape[1] != self.head.state_dim:
-            raise RavlaError(f"state has {state.shape[1]} dims, the policy expects {self.head.state_dim}",
-                             where="obs.state")
+            raise RavlaError(
+                f"state has {state.shape[1]} dims, the policy expects {self.head.state_dim}", where="obs.state"
+            )
         with autocast(self.device, self.precision):
             a, ctx, local, scores, t_ret = self._chunk(images, state, str(obs["instruction"]), context)
         w = self.grounding.weight(ctx)
@@ -191,6 +225,15 @@ class Policy:
             t_ret = time.perf_counter() - t1
             ctx = to_device(ctx, self.device)
         h, m = self.condition(tok, ctx)
-        a = self.head.sample(h, m, self.norm_s(state).to(self.device), ctx, self.grounding, self.prior,
-                             steps=self.steps, velocity_scale=self.velocity_scale, generator=self._gen)
+        a = self.head.sample(
+            h,
+            m,
+            self.norm_s(state).to(self.device),
+            ctx,
+            self.grounding,
+            self.prior,
+            steps=self.steps,
+            velocity_scale=self.velocity_scale,
+            generator=self._gen,
+        )
         return a, ctx, local, scores, t_ret

@@ -64,12 +64,16 @@ class PromptEncoder(nn.Module):
         K, h = ctx.k, ctx.chunks.shape[2]
         seg_text = torch.cat([query.is_text, torch.zeros(1 + h, dtype=torch.bool, device=query.is_text.device)])
         is_text = torch.cat([query.is_text, seg_text.repeat(K)])
-        return TokenBatch(torch.cat([query.tokens, tokens.to(query.tokens.dtype)], dim=1),
-                          torch.cat([query.mask, mask], dim=1), is_text)
+        return TokenBatch(
+            torch.cat([query.tokens, tokens.to(query.tokens.dtype)], dim=1),
+            torch.cat([query.mask, mask], dim=1),
+            is_text,
+        )
 
 
-def conditioned_features(backbone: Backbone, prompt: PromptEncoder | None, query: TokenBatch,
-                         ctx: Context | None) -> tuple[Tensor, Tensor]:
+def conditioned_features(
+    backbone: Backbone, prompt: PromptEncoder | None, query: TokenBatch, ctx: Context | None
+) -> tuple[Tensor, Tensor]:
     """H_t, mask: f_φ(V_t, L, D_ret) when a prompt encoder and context are given, else f_φ(V_t, L)."""
     if prompt is None or ctx is None:
         return backbone.features(query)

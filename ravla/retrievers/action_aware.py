@@ -37,15 +37,18 @@ class ActionAwareRetriever(Retriever):
         self.dim = o.hidden
         self.proj = nn.Linear(token_dim, o.hidden)
         self.pos = nn.Parameter(torch.randn(1, o.max_tokens, o.hidden) * 0.02)
-        layer = nn.TransformerEncoderLayer(o.hidden, o.heads, o.intermediate, dropout=0.0, batch_first=True,
-                                           norm_first=True, activation="gelu")
+        layer = nn.TransformerEncoderLayer(
+            o.hidden, o.heads, o.intermediate, dropout=0.0, batch_first=True, norm_first=True, activation="gelu"
+        )
         self.encoder = nn.TransformerEncoder(layer, o.layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(o.hidden)
 
     def embed(self, tokens: TokenBatch, images: dict[str, Tensor] | None = None) -> Tensor:
         x = tokens.tokens
         if x.shape[1] > self.pos.shape[1]:
-            raise RavlaError(f"{x.shape[1]} input tokens exceed retriever.max_tokens ({self.pos.shape[1]})",
-                             where="retriever.max_tokens")
+            raise RavlaError(
+                f"{x.shape[1]} input tokens exceed retriever.max_tokens ({self.pos.shape[1]})",
+                where="retriever.max_tokens",
+            )
         h = self.encoder(self.proj(x) + self.pos[:, : x.shape[1]], src_key_padding_mask=~tokens.mask)
         return F.normalize(masked_mean(self.norm(h), tokens.mask), dim=-1)

@@ -23,8 +23,9 @@ def info_nce(za: Tensor, zb: Tensor, tau: float = 0.01) -> Tensor:
     return F.cross_entropy(sim, target)
 
 
-def alignment_accuracy(query: np.ndarray | Tensor, keys: np.ndarray | Tensor, aligned: np.ndarray,
-                       tolerance: int = 1) -> float:
+def alignment_accuracy(
+    query: np.ndarray | Tensor, keys: np.ndarray | Tensor, aligned: np.ndarray, tolerance: int = 1
+) -> float:
     """Share of query segments whose top-1 key is the DTW-aligned one (± ``tolerance`` segments).
 
     query: (n_a, C) keys of demonstration a's segments; keys: (n_b, C) of demonstration b's;

@@ -41,8 +41,9 @@ class Siglip2Retriever(Retriever):
         grid: int = Field(16, ge=1)  # patches per side: 16×16 = 256, SigLIP 2 naflex's default budget
         cameras: list[str] | None = None  # cameras to embed; None: all the policy has
 
-    def __init__(self, options: Siglip2Retriever.Options | None = None, *, cameras: list[str] | tuple[str, ...] = (),
-                 **_: object):
+    def __init__(
+        self, options: Siglip2Retriever.Options | None = None, *, cameras: list[str] | tuple[str, ...] = (), **_: object
+    ):
         super().__init__()
         o = self.options = options or Siglip2Retriever.Options()
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -54,9 +55,11 @@ class Siglip2Retriever(Retriever):
             try:
                 self.model = Siglip2VisionModel.from_pretrained(o.model, local_files_only=True)
             except OSError:
-                raise RavlaError(f"SigLIP 2 weights '{o.model}' not found locally (nothing is downloaded); "
-                                 "set retriever.model to a local directory, or retriever.config for random weights",
-                                 where="retriever.model") from None
+                raise RavlaError(
+                    f"SigLIP 2 weights '{o.model}' not found locally (nothing is downloaded); "
+                    "set retriever.model to a local directory, or retriever.config for random weights",
+                    where="retriever.model",
+                ) from None
         else:
             raise RavlaError("set retriever.model (weights) or retriever.config (random weights)", where="retriever")
         self.model.eval()
@@ -75,7 +78,9 @@ class Siglip2Retriever(Retriever):
         zs = []
         for cam in self.cameras:
             if cam not in images:
-                raise RavlaError(f"no camera '{cam}' for siglip2; cameras: {', '.join(images)}", where="retriever.cameras")
+                raise RavlaError(
+                    f"no camera '{cam}' for siglip2; cameras: {', '.join(images)}", where="retriever.cameras"
+                )
             x = torch.as_tensor(images[cam]).permute(0, 3, 1, 2).float() / 255.0
             x = F.interpolate(x, size=(side, side), mode="bilinear", align_corners=False, antialias=True)
             pv = patchify((x - 0.5) / 0.5, self.patch)  # SigLIP normalisation: mean 0.5, std 0.5

@@ -36,8 +36,16 @@ class SyntheticPolicy:
         self.chunks = rng.normal(size=(1024, 16, 7)).astype(np.float32)
 
     def metadata(self) -> dict[str, Any]:
-        return {"method": "synthetic", "horizon": 16, "action_dim": 7, "state_dim": 13,
-                "cameras": ["agentview", "wrist"], "image_size": [96, 96], "control_hz": 10.0, "spec_hash": None}
+        return {
+            "method": "synthetic",
+            "horizon": 16,
+            "action_dim": 7,
+            "state_dim": 13,
+            "cameras": ["agentview", "wrist"],
+            "image_size": [96, 96],
+            "control_hz": 10.0,
+            "spec_hash": None,
+        }
 
     def reset(self) -> None:
         pass
@@ -47,7 +55,7 @@ class SyntheticPolicy:
         z = np.concatenate([*feats, obs["state"]]).astype(np.float32) @ self.proj
         s = self.keys @ (z / (np.linalg.norm(z) + 1e-8))
         i = int(np.argmax(s))
-        return {"actions": self.chunks[i], "segment_ids": np.array([i]), "scores": s[i:i + 1]}
+        return {"actions": self.chunks[i], "segment_ids": np.array([i]), "scores": s[i : i + 1]}
 
 
 def load(target: str | None, method: str | None, threads: int) -> tuple[Any, str]:
@@ -66,8 +74,11 @@ def load(target: str | None, method: str | None, threads: int) -> tuple[Any, str
 def observation(meta: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
     size = meta.get("image_size") or [96, 96]
     hw = (size, size) if isinstance(size, int) else tuple(size)
-    return {"images": {c: rng.integers(0, 255, (*hw, 3), dtype=np.uint8) for c in meta.get("cameras") or []},
-            "state": rng.normal(size=int(meta["state_dim"])).astype(np.float32), "instruction": "stack the box"}
+    return {
+        "images": {c: rng.integers(0, 255, (*hw, 3), dtype=np.uint8) for c in meta.get("cameras") or []},
+        "state": rng.normal(size=int(meta["state_dim"])).astype(np.float32),
+        "instruction": "stack the box",
+    }
 
 
 def _serve(target: str | None, method: str | None, threads: int, port: int, conn: Any) -> None:
@@ -82,8 +93,13 @@ def _serve(target: str | None, method: str | None, threads: int, port: int, conn
 
 def _row(name: str, times: list[float], rps: float | None = None) -> dict[str, Any]:
     t = np.array(times) * 1e3
-    return {"name": name, "median_ms": float(np.median(t)), "p99_ms": float(np.quantile(t, 0.99)), "n": len(t),
-            "rps": rps}
+    return {
+        "name": name,
+        "median_ms": float(np.median(t)),
+        "p99_ms": float(np.quantile(t, 0.99)),
+        "n": len(t),
+        "rps": rps,
+    }
 
 
 def _inprocess(target: str | None, method: str | None, threads: int, requests: int, conn: Any) -> None:
@@ -108,8 +124,9 @@ def _child(ctx: Any, target: Any, *args: Any) -> tuple[Any, Any]:
     return proc, recv
 
 
-def bench(target: str | None, method: str | None, *, requests: int = 200, clients: int = 4, threads: int = 1,
-          port: int = 0) -> dict[str, Any]:
+def bench(
+    target: str | None, method: str | None, *, requests: int = 200, clients: int = 4, threads: int = 1, port: int = 0
+) -> dict[str, Any]:
     """Both sides run in fresh processes with the same thread settings (``threads`` for torch and
     the BLAS libraries: a multithreaded BLAS on a busy CPU costs a worker thread tens of ms)."""
     from ravla.serve.client import PolicyClient
@@ -170,9 +187,11 @@ def bench(target: str | None, method: str | None, *, requests: int = 200, client
         proc.join(5)
         recv.close()
     flat = [x for xs in lat for x in xs]
-    rows = [_row("in-process infer", inproc, 1.0 / float(np.mean(inproc))),
-            _row("loopback round trip, 1 client", one, 1.0 / float(np.mean(one))),
-            _row("  of which server-side", server_side),
-            _row("  of which the model", model),
-            _row(f"loopback round trip, {clients} clients", flat, len(flat) / wall)]
+    rows = [
+        _row("in-process infer", inproc, 1.0 / float(np.mean(inproc))),
+        _row("loopback round trip, 1 client", one, 1.0 / float(np.mean(one))),
+        _row("  of which server-side", server_side),
+        _row("  of which the model", model),
+        _row(f"loopback round trip, {clients} clients", flat, len(flat) / wall),
+    ]
     return {"policy": desc, "rows": rows, "requests": requests, "clients": clients, "threads": threads}

@@ -25,9 +25,12 @@ log = logging.getLogger(__name__)
 
 TokenOpt = typer.Option(None, "--token", envvar="RAVLA_TOKEN", help="Shared secret; required off loopback.")
 SIM = "sim"  # the spec's embodiment as configured (the twin); embodiments add robots (``robots``)
-OverrideOpt = typer.Option([], "-o", "--override",
-                           help="Override a spec field: -o device=cpu, -o precision=bf16 (a store directory "
-                                "takes only these two).")
+OverrideOpt = typer.Option(
+    [],
+    "-o",
+    "--override",
+    help="Override a spec field: -o device=cpu, -o precision=bf16 (a store directory takes only these two).",
+)
 
 
 def _store_of(target: str, overrides: list[str] = ()) -> tuple[Any, Any]:
@@ -59,21 +62,26 @@ def _device_of(spec: Any, overrides: list[str]) -> dict[str, str]:
 
 
 def serve(
-    spec_or_store: str = typer.Argument(..., help="A spec YAML, a store directory (stores/<name>), or a bundle "
-                                                  "(ravla export)."),
-    method: str | None = typer.Option(None, "--method", "-m", help="The trained method to serve, e.g. ra-vla "
-                                                                       "(a bundle's own by default)."),
+    spec_or_store: str = typer.Argument(
+        ..., help="A spec YAML, a store directory (stores/<name>), or a bundle (ravla export)."
+    ),
+    method: str | None = typer.Option(
+        None, "--method", "-m", help="The trained method to serve, e.g. ra-vla (a bundle's own by default)."
+    ),
     host: str = typer.Option("127.0.0.1", help="Address to bind; anything but loopback needs --token."),
     port: int = typer.Option(8000, help="TCP port."),
     token: str | None = TokenOpt,
     buffer: str = typer.Option("context", help="The buffer retrieved from (split name or stored buffer)."),
     threads: int | None = typer.Option(None, help="torch intra-op threads."),
     max_request_mb: float | None = typer.Option(
-        None, help="Largest request (an add_demo episode) in MiB; default: sized to the observation spec."),
-    max_sigma: float = typer.Option(1e3, help="Refuse states and demos this many standard deviations from the "
-                                              "store's mean."),
-    max_demo_steps: int = typer.Option(2000, min=1, help="Longest add_demo episode (its encoding holds the "
-                                                         "model thread)."),
+        None, help="Largest request (an add_demo episode) in MiB; default: sized to the observation spec."
+    ),
+    max_sigma: float = typer.Option(
+        1e3, help="Refuse states and demos this many standard deviations from the store's mean."
+    ),
+    max_demo_steps: int = typer.Option(
+        2000, min=1, help="Longest add_demo episode (its encoding holds the model thread)."
+    ),
     override: list[str] = OverrideOpt,
 ) -> None:
     """Serve one composed policy over websockets: openpi's protocol, with ravla's requests as extensions."""
@@ -81,25 +89,32 @@ def serve(
 
     check_port(port)  # these before loading a model for nothing
     if not is_loopback(host) and not token:
-        raise RavlaError(f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)",
-                         where="--host")
+        raise RavlaError(
+            f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)", where="--host"
+        )
     if token is not None and len(token) < 8:
         raise RavlaError("the token must be at least 8 characters", where="--token")
     from ravla.policy.bundle import is_bundle
     from ravla.policy.load import load_policy
 
     if is_bundle(Path(spec_or_store)):
-        policy = load_policy(Path(spec_or_store), method, buffer=buffer, threads=threads,
-                             **_device_of(None, override))
+        policy = load_policy(Path(spec_or_store), method, buffer=buffer, threads=threads, **_device_of(None, override))
         method = policy.metadata()["method"]
     else:
         if method is None:
             raise RavlaError("serving from a store needs --method (one of its trained methods)", where="--method")
         spec, store = _store_of(spec_or_store, override)
         policy = load_policy(store, method, buffer=buffer, threads=threads, **_device_of(spec, override))
-    server = PolicyServer(policy, host=host, port=port, token=token, warmup=True, max_sigma=max_sigma,
-                          max_demo_steps=max_demo_steps,
-                          max_request_bytes=None if max_request_mb is None else int(max_request_mb * 2**20))
+    server = PolicyServer(
+        policy,
+        host=host,
+        port=port,
+        token=token,
+        warmup=True,
+        max_sigma=max_sigma,
+        max_demo_steps=max_demo_steps,
+        max_request_bytes=None if max_request_mb is None else int(max_request_mb * 2**20),
+    )
     err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
     server.run()
 
@@ -115,8 +130,10 @@ def _robot(reg: Any, section: Any, robot: str | None, host: str | None) -> tuple
     if robot == SIM:
         return robot, section
     if robot not in robots:
-        raise RavlaError(f"unknown robot '{robot}' for embodiment '{section.kind}'; robots: "
-                         f"{', '.join([SIM, *robots])}", where="--robot")
+        raise RavlaError(
+            f"unknown robot '{robot}' for embodiment '{section.kind}'; robots: {', '.join([SIM, *robots])}",
+            where="--robot",
+        )
     try:
         options = cls.robot_options(section.options, robot, host)
     except ValidationError as exc:
@@ -126,8 +143,9 @@ def _robot(reg: Any, section: Any, robot: str | None, host: str | None) -> tuple
 
 def run(
     spec: Path = typer.Argument(..., help="The spec whose store records the episodes."),
-    robot: str | None = typer.Option(None, help="Which robot: sim, or one the spec's embodiment provides "
-                                                   "(`ravla plugins`); default: its first one."),
+    robot: str | None = typer.Option(
+        None, help="Which robot: sim, or one the spec's embodiment provides (`ravla plugins`); default: its first one."
+    ),
     host: str | None = typer.Option(None, help="The robot controller's address."),
     server: str | None = typer.Option(None, help="ws://host:port of a policy server; else in-process."),
     method: str | None = typer.Option(None, "--method", "-m", help="In-process: the trained method to run."),
@@ -182,10 +200,20 @@ def run(
     ask = sys.stdin.isatty() if ask is None else ask
     judge = _operator_judge if (ask and robot != SIM) else None
     try:
-        results = run_episodes(env, policy, store, episodes=episodes, max_steps=max_steps,
-                               replan_every=replan_every or s.evaluate.replan_every, split=split, source=source,
-                               seed=seed, judge=judge, on_stop=arm.stop if arm is not None else None,
-                               extra={"robot": robot, "server": server, "host": host})
+        results = run_episodes(
+            env,
+            policy,
+            store,
+            episodes=episodes,
+            max_steps=max_steps,
+            replan_every=replan_every or s.evaluate.replan_every,
+            split=split,
+            source=source,
+            seed=seed,
+            judge=judge,
+            on_stop=arm.stop if arm is not None else None,
+            extra={"robot": robot, "server": server, "host": host},
+        )
     except KeyboardInterrupt:
         err.print("[yellow]interrupted: the arm was stopped and the partial episode recorded[/]")
         raise typer.Exit(130) from None
@@ -194,8 +222,14 @@ def run(
             arm.close()
     table = Table("episode", "task", "steps", "success", "infer median ms", "infer p99 ms")
     for r in results:
-        table.add_row(str(r["episode"]), r["task"], str(r["steps"]), str(r["success"]),
-                      f"{r.get('infer_median_s', 0) * 1e3:.1f}", f"{r.get('infer_p99_s', 0) * 1e3:.1f}")
+        table.add_row(
+            str(r["episode"]),
+            r["task"],
+            str(r["steps"]),
+            str(r["success"]),
+            f"{r.get('infer_median_s', 0) * 1e3:.1f}",
+            f"{r.get('infer_p99_s', 0) * 1e3:.1f}",
+        )
     out.print(table)
 
 
@@ -220,12 +254,16 @@ def buffer_add(
             if not 0 <= i < len(store.episodes):
                 raise RavlaError(f"episode {i} not in the store ({len(store.episodes)} episodes)", where="--episode")
             r = client.add_demo(store.episodes.get(i))
-            out.print(f"episode {i} ({store.episodes.meta(i).task}): {r.get('segments_added', '?')} segments added; "
-                      f"buffer now {r.get('buffer_segments', '?')}")
+            out.print(
+                f"episode {i} ({store.episodes.meta(i).task}): {r.get('segments_added', '?')} segments added; "
+                f"buffer now {r.get('buffer_segments', '?')}"
+            )
 
 
 def bench_serve(
-    spec_or_store: str | None = typer.Argument(None, help="Spec or store with a trained method; none: the synthetic stand-in."),
+    spec_or_store: str | None = typer.Argument(
+        None, help="Spec or store with a trained method; none: the synthetic stand-in."
+    ),
     method: str | None = typer.Option(None, "--method", "-m"),
     requests: int = typer.Option(200, min=10, help="Requests per measurement."),
     clients: int = typer.Option(4, min=1, help="Concurrent clients for the throughput measurement."),
@@ -236,13 +274,21 @@ def bench_serve(
     from ravla.serve.bench import bench
 
     if (spec_or_store is None) != (method is None):
-        raise RavlaError("give both SPEC_OR_STORE and --method, or neither (synthetic stand-in policy)", where="--method")
+        raise RavlaError(
+            "give both SPEC_OR_STORE and --method, or neither (synthetic stand-in policy)", where="--method"
+        )
     res = bench(spec_or_store, method, requests=requests, clients=clients, threads=threads, port=port)
     table = Table("measure", "median ms", "p99 ms", "requests/s")
     for row in res["rows"]:
-        table.add_row(row["name"], f"{row['median_ms']:.2f}", f"{row['p99_ms']:.2f}",
-                      f"{row['rps']:.1f}" if row.get("rps") else "")
-    out.print(f"policy: {res['policy']}; {res['requests']} requests, {res['clients']} clients, {res['threads']} thread(s)")
+        table.add_row(
+            row["name"],
+            f"{row['median_ms']:.2f}",
+            f"{row['p99_ms']:.2f}",
+            f"{row['rps']:.1f}" if row.get("rps") else "",
+        )
+    out.print(
+        f"policy: {res['policy']}; {res['requests']} requests, {res['clients']} clients, {res['threads']} thread(s)"
+    )
     out.print(table)
 
 

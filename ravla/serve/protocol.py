@@ -26,9 +26,22 @@ from ravla_client.protocol import (
     unpack,
 )
 
-__all__ = ["MAX_REQUEST_BYTES", "REQUESTS", "ProtocolError", "blank_observation", "is_envelope", "metadata_hash",
-           "pack", "unpack", "check_instruction", "check_range", "check_finite_chunk", "request_limits",
-           "check_observation", "check_episode"]
+__all__ = [
+    "MAX_REQUEST_BYTES",
+    "REQUESTS",
+    "ProtocolError",
+    "blank_observation",
+    "is_envelope",
+    "metadata_hash",
+    "pack",
+    "unpack",
+    "check_instruction",
+    "check_range",
+    "check_finite_chunk",
+    "request_limits",
+    "check_observation",
+    "check_episode",
+]
 
 # an instruction is a sentence: capped before anything tokenises it (a 34 MiB one took 30-40 s)
 MAX_INSTRUCTION_BYTES = 1024
@@ -42,16 +55,23 @@ MAX_DEMO_STEPS = 2000  # the longest add_demo episode (its encoding runs where i
 
 # -- validation against the policy's metadata --------------------------------------------------------
 
-def check_instruction(text: Any, *, max_bytes: int = MAX_INSTRUCTION_BYTES,
-                      max_words: int = MAX_INSTRUCTION_WORDS, name: str = "obs.instruction") -> None:
+
+def check_instruction(
+    text: Any,
+    *,
+    max_bytes: int = MAX_INSTRUCTION_BYTES,
+    max_words: int = MAX_INSTRUCTION_WORDS,
+    name: str = "obs.instruction",
+) -> None:
     """A string of at most ``max_bytes`` UTF-8 bytes and ``max_words`` words, checked before tokenising."""
     if not isinstance(text, str):
         raise ProtocolError(f"{name} must be a string")
     huge = len(text) > 4 * max_bytes  # surely over: do not even encode it
     n = len(text) if huge else len(text.encode("utf-8", "surrogatepass"))
     if n > max_bytes:
-        raise ProtocolError(f"{name} is {'at least ' if huge else ''}{n} bytes; the limit is {max_bytes} "
-                            "(an instruction is a sentence)")
+        raise ProtocolError(
+            f"{name} is {'at least ' if huge else ''}{n} bytes; the limit is {max_bytes} (an instruction is a sentence)"
+        )
     words = len(text.split())
     if words > max_words:
         raise ProtocolError(f"{name} has {words} words; the limit is {max_words}")
@@ -75,9 +95,11 @@ def check_range(name: str, x: np.ndarray, stats: Any, max_sigma: float | None) -
     if (z > max_sigma).any():
         where = tuple(int(i) for i in np.argwhere(z > max_sigma)[0])
         d = where[-1]
-        raise ProtocolError(f"{name}{list(where)} = {float(np.asarray(x)[where]):.4g} is {float(z[where]):.3g} "
-                            f"standard deviations from the store's mean {float(mean[d]):.4g} (std {float(std[d]):.3g}); "
-                            f"the limit is {max_sigma:g} (server option max_sigma)")
+        raise ProtocolError(
+            f"{name}{list(where)} = {float(np.asarray(x)[where]):.4g} is {float(z[where]):.3g} "
+            f"standard deviations from the store's mean {float(mean[d]):.4g} (std {float(std[d]):.3g}); "
+            f"the limit is {max_sigma:g} (server option max_sigma)"
+        )
 
 
 def check_finite_chunk(result: Any) -> Any:
@@ -90,26 +112,40 @@ def check_finite_chunk(result: Any) -> Any:
         raise ProtocolError(f"the policy returned actions of dtype {a.dtype}")
     if a.dtype.kind == "f" and not np.isfinite(a).all():
         bad = int((~np.isfinite(a)).sum())
-        raise ProtocolError(f"the policy returned a non-finite action chunk ({bad} of {a.size} values NaN/inf); "
-                            "refused rather than sent (is the observation far outside the training data?)")
+        raise ProtocolError(
+            f"the policy returned a non-finite action chunk ({bad} of {a.size} values NaN/inf); "
+            "refused rather than sent (is the observation far outside the training data?)"
+        )
     return result
 
 
-def request_limits(metadata: dict[str, Any], *, add_demo: bool, max_demo_steps: int = MAX_DEMO_STEPS,
-                   max_instruction_bytes: int = MAX_INSTRUCTION_BYTES) -> tuple[int, int]:
+def request_limits(
+    metadata: dict[str, Any],
+    *,
+    add_demo: bool,
+    max_demo_steps: int = MAX_DEMO_STEPS,
+    max_instruction_bytes: int = MAX_INSTRUCTION_BYTES,
+) -> tuple[int, int]:
     """(infer, any request) limits in bytes, sized to the observation spec; MAX_REQUEST_BYTES without one."""
     hw, cams = image_hw(metadata), metadata.get("cameras")
     if hw is None or cams is None or metadata.get("state_dim") is None:
         return MAX_REQUEST_BYTES, MAX_REQUEST_BYTES
-    step = len(cams) * hw[0] * hw[1] * 3 + 8 * (int(metadata.get("state_dim") or 0) + int(metadata.get("action_dim") or 0))
+    step = len(cams) * hw[0] * hw[1] * 3 + 8 * (
+        int(metadata.get("state_dim") or 0) + int(metadata.get("action_dim") or 0)
+    )
     infer = step + 4 * max_instruction_bytes + 64 * 1024  # msgpack framing, a few extra fields
     demo = max_demo_steps * step + 64 * 1024 if add_demo else 0
     return infer, min(max(infer, demo), MAX_REQUEST_BYTES)
 
 
-def check_observation(obs: Any, metadata: dict[str, Any], *, max_sigma: float | None = MAX_SIGMA,
-                      max_instruction_bytes: int = MAX_INSTRUCTION_BYTES,
-                      max_instruction_words: int = MAX_INSTRUCTION_WORDS) -> dict[str, Any]:
+def check_observation(
+    obs: Any,
+    metadata: dict[str, Any],
+    *,
+    max_sigma: float | None = MAX_SIGMA,
+    max_instruction_bytes: int = MAX_INSTRUCTION_BYTES,
+    max_instruction_words: int = MAX_INSTRUCTION_WORDS,
+) -> dict[str, Any]:
     """The observation with arrays of the policy's dtypes; ProtocolError naming the first problem."""
     if not isinstance(obs, dict):
         raise ProtocolError(f"'obs' must be a map, got {type(obs).__name__}")
@@ -146,11 +182,16 @@ def check_observation(obs: Any, metadata: dict[str, Any], *, max_sigma: float | 
     return out
 
 
-def check_episode(episode: Any, metadata: dict[str, Any], *, max_sigma: float | None = MAX_SIGMA,
-                  max_steps: int = MAX_DEMO_STEPS) -> dict[str, Any]:
+def check_episode(
+    episode: Any, metadata: dict[str, Any], *, max_sigma: float | None = MAX_SIGMA, max_steps: int = MAX_DEMO_STEPS
+) -> dict[str, Any]:
     """An add_demo episode {data, meta} checked against the metadata: dims, cameras and keys exactly the
     store's, at least one segment horizon of steps, values within ``max_sigma`` of the statistics."""
-    if not isinstance(episode, dict) or not isinstance(episode.get("data"), dict) or not isinstance(episode.get("meta"), dict):
+    if (
+        not isinstance(episode, dict)
+        or not isinstance(episode.get("data"), dict)
+        or not isinstance(episode.get("meta"), dict)
+    ):
         raise ProtocolError("'episode' must be a map with 'data' (arrays) and 'meta' (task, instruction)")
     data, meta = episode["data"], episode["meta"]
     for key in ("task", "instruction"):
@@ -173,8 +214,9 @@ def check_episode(episode: Any, metadata: dict[str, Any], *, max_sigma: float | 
             raise ProtocolError(f"episode.data.{key} has {a.shape[0]} steps, 'action' has {T}")
     horizon = metadata.get("horizon")
     if horizon is not None and T < int(horizon):
-        raise ProtocolError(f"the episode has {T} step(s); a demonstration needs at least one segment horizon "
-                            f"({int(horizon)} steps)")
+        raise ProtocolError(
+            f"the episode has {T} step(s); a demonstration needs at least one segment horizon ({int(horizon)} steps)"
+        )
     if T > max_steps:
         raise ProtocolError(f"the episode has {T} steps; the limit is {max_steps} (server option max_demo_steps)")
     cams, hw = metadata.get("cameras"), image_hw(metadata)
@@ -183,10 +225,17 @@ def check_episode(episode: Any, metadata: dict[str, Any], *, max_sigma: float | 
         if sorted(map(str, data)) != want:
             extra = sorted(set(map(str, data)) - set(want))
             missing = sorted(set(want) - set(map(str, data)))
-            what = "; ".join(p for p in (f"extra {', '.join(extra)}" if extra else "",
-                                         f"missing {', '.join(missing)}" if missing else "") if p)
-            raise ProtocolError(f"episode.data has keys {sorted(map(str, data))}, the store's episodes have "
-                                f"{want} ({what})")
+            what = "; ".join(
+                p
+                for p in (
+                    f"extra {', '.join(extra)}" if extra else "",
+                    f"missing {', '.join(missing)}" if missing else "",
+                )
+                if p
+            )
+            raise ProtocolError(
+                f"episode.data has keys {sorted(map(str, data))}, the store's episodes have {want} ({what})"
+            )
     for cam in cams or []:
         img = data.get(f"image.{cam}")
         if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != T:

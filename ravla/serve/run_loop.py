@@ -38,13 +38,17 @@ log = logging.getLogger(__name__)
 
 def check_compatible(metadata: dict[str, Any], action_dim: int, state_dim: int, cameras: tuple[str, ...]) -> None:
     """The policy's spec must be the robot's: a mismatch is an error, never a silent reshape."""
-    for name, want, got in (("action_dim", action_dim, metadata.get("action_dim")),
-                            ("state_dim", state_dim, metadata.get("state_dim"))):
+    for name, want, got in (
+        ("action_dim", action_dim, metadata.get("action_dim")),
+        ("state_dim", state_dim, metadata.get("state_dim")),
+    ):
         if got is not None and int(got) != int(want):
             raise RavlaError(f"the policy's {name} is {got}, the robot's is {want}", where="--method")
     pc = metadata.get("cameras")
     if pc is not None and sorted(pc) != sorted(cameras):
-        raise RavlaError(f"the policy sees cameras {list(pc)}, the robot has {list(cameras)}", where="embodiment.cameras")
+        raise RavlaError(
+            f"the policy sees cameras {list(pc)}, the robot has {list(cameras)}", where="embodiment.cameras"
+        )
 
 
 class NonFiniteAction(RavlaError):
@@ -76,9 +80,11 @@ def describe_non_finite(chunk: np.ndarray, step: int) -> str:
         r, c = (int(v) for v in np.argwhere(bad)[0])
         where = f", first at chunk row {r}, action dimension {c}"
     kind = "NaN" if nan else "infinite"
-    return (f"the policy returned a {kind} action at step {step} ({int(bad.sum())} of {chunk.size} values "
-            f"non-finite: {nan} NaN, {int(bad.sum()) - nan} inf{where}); the robot was stopped and nothing of "
-            "that chunk was sent")
+    return (
+        f"the policy returned a {kind} action at step {step} ({int(bad.sum())} of {chunk.size} values "
+        f"non-finite: {nan} NaN, {int(bad.sum()) - nan} inf{where}); the robot was stopped and nothing of "
+        "that chunk was sent"
+    )
 
 
 class _Screened:
@@ -86,8 +92,9 @@ class _Screened:
     an error answer), the observation it failed on is recorded with the env's hold action -- what
     the robot did at that step -- and the error raised names the policy."""
 
-    def __init__(self, policy: Any, env: Any, keep: Callable[[dict[str, Any], np.ndarray], None],
-                 record: dict[str, list]):
+    def __init__(
+        self, policy: Any, env: Any, keep: Callable[[dict[str, Any], np.ndarray], None], record: dict[str, list]
+    ):
         self.policy, self.env, self.keep, self.record = policy, env, keep, record
         self.held = False
 
@@ -124,12 +131,21 @@ class _Screened:
         self.held = True
 
 
-def run_episode(env: Any, policy: Any, record: dict[str, list], *, max_steps: int, replan_every: int,
-                stop: Callable[[], bool] | None = None, screened: list | None = None) -> dict[str, Any]:
+def run_episode(
+    env: Any,
+    policy: Any,
+    record: dict[str, list],
+    *,
+    max_steps: int,
+    replan_every: int,
+    stop: Callable[[], bool] | None = None,
+    screened: list | None = None,
+) -> dict[str, Any]:
     """One episode, appending each step's action, state and images to ``record`` as it goes (so an
     interrupted episode keeps what it saw); returns stats. ``stop()`` true ends it early. The loop
     is ``ravla_client.run_episode``, the one a robot computer runs without ravla; the policy is
     screened (``_Screened``), and ``screened``, when given, receives the wrapper."""
+
     def keep(obs: dict[str, Any], action: np.ndarray) -> None:
         record.setdefault("state", []).append(np.asarray(obs["state"], dtype=np.float32))
         for cam, img in obs.get("images", {}).items():
@@ -139,8 +155,7 @@ def run_episode(env: Any, policy: Any, record: dict[str, list], *, max_steps: in
     checked = _Screened(policy, env, keep, record)
     if screened is not None:
         screened.append(checked)
-    return robot_loop.run_episode(env, checked, max_steps=max_steps, replan_every=replan_every, on_step=keep,
-                                  stop=stop)
+    return robot_loop.run_episode(env, checked, max_steps=max_steps, replan_every=replan_every, on_step=keep, stop=stop)
 
 
 def _stack(record: dict[str, list]) -> tuple[dict[str, np.ndarray] | None, int]:
@@ -160,10 +175,21 @@ def _stack(record: dict[str, list]) -> tuple[dict[str, np.ndarray] | None, int]:
     return {k: v[:ok] for k, v in data.items()}, n - ok
 
 
-def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_steps: int | None = None,
-                 replan_every: int = 8, split: str = "eval", source: str = "rollout", seed: int | None = None,
-                 judge: Callable[[Any], tuple[bool, bool]] | None = None, on_stop: Callable[[str], None] | None = None,
-                 extra: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+def run_episodes(
+    env: Any,
+    policy: Any,
+    store: Any,
+    *,
+    episodes: int = 1,
+    max_steps: int | None = None,
+    replan_every: int = 8,
+    split: str = "eval",
+    source: str = "rollout",
+    seed: int | None = None,
+    judge: Callable[[Any], tuple[bool, bool]] | None = None,
+    on_stop: Callable[[str], None] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> list[dict[str, Any]]:
     """Run and record ``episodes`` episodes; returns one summary per episode.
 
     judge(env) -> (success, subgoal) replaces the env's own predicates (an operator on a real arm).
@@ -171,16 +197,18 @@ def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_st
     """
     max_steps = max_steps or env.task.max_steps
     results = []
-    meta_extra = {"policy": policy.metadata().get("method"), "spec_hash": policy.metadata().get("spec_hash"),
-                  **(extra or {})}
+    meta_extra = {
+        "policy": policy.metadata().get("method"),
+        "spec_hash": policy.metadata().get("spec_hash"),
+        **(extra or {}),
+    }
     for i in range(episodes):
         record: dict[str, list] = {}
         stats: dict[str, Any] = {}
         interrupted, failure = False, None
         screened: list[_Screened] = []
         try:
-            stats = run_episode(env, policy, record, max_steps=max_steps, replan_every=replan_every,
-                                screened=screened)
+            stats = run_episode(env, policy, record, max_steps=max_steps, replan_every=replan_every, screened=screened)
         except KeyboardInterrupt:
             interrupted = True
             if on_stop is not None:
@@ -205,12 +233,25 @@ def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_st
         held = bool(screened and screened[0].held) and not truncated
         index, not_stored = None, None
         if data is not None and stats["steps"] > 0:
-            meta = EpisodeMeta(task=env.task.id, instruction=env.task.instruction, source=source, split=split,
-                               success=success, seed=seed,
-                               extra={**meta_extra, **stats, "subgoal": subgoal, "interrupted": interrupted,
-                                      "error": str(failure) if failure else None, "failure": cause,
-                                      "failed_step": stats["steps"] - 1 if interrupted else None,
-                                      "held": held, "truncated": truncated})
+            meta = EpisodeMeta(
+                task=env.task.id,
+                instruction=env.task.instruction,
+                source=source,
+                split=split,
+                success=success,
+                seed=seed,
+                extra={
+                    **meta_extra,
+                    **stats,
+                    "subgoal": subgoal,
+                    "interrupted": interrupted,
+                    "error": str(failure) if failure else None,
+                    "failure": cause,
+                    "failed_step": stats["steps"] - 1 if interrupted else None,
+                    "held": held,
+                    "truncated": truncated,
+                },
+            )
             try:
                 with store.writer(wait=True, timeout=30):
                     index = store.episodes.append(Episode(data, meta))
@@ -219,8 +260,16 @@ def run_episodes(env: Any, policy: Any, store: Any, *, episodes: int = 1, max_st
                     raise
                 not_stored = f"{type(exc).__name__}: {exc}" if not isinstance(exc, RavlaError) else str(exc)
                 log.error("the partial episode could not be stored: %s", not_stored)
-        results.append({"episode": index, "task": env.task.id, "success": success, "subgoal": subgoal,
-                        "interrupted": interrupted, **stats})
+        results.append(
+            {
+                "episode": index,
+                "task": env.task.id,
+                "success": success,
+                "subgoal": subgoal,
+                "interrupted": interrupted,
+                **stats,
+            }
+        )
         if failure is not None:
             if not_stored is not None:
                 where = f"the partial episode could not be stored ({not_stored})"

@@ -71,20 +71,34 @@ def is_loopback(host: str) -> bool:
 
 
 class PolicyServer:
-    def __init__(self, policy: Any, *, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
-                 max_request_bytes: int | None = None, warmup: bool = False, max_sigma: float | None = protocol.MAX_SIGMA,
-                 max_demo_steps: int = protocol.MAX_DEMO_STEPS, max_connections: int = 128):
+    def __init__(
+        self,
+        policy: Any,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        token: str | None = None,
+        max_request_bytes: int | None = None,
+        warmup: bool = False,
+        max_sigma: float | None = protocol.MAX_SIGMA,
+        max_demo_steps: int = protocol.MAX_DEMO_STEPS,
+        max_connections: int = 128,
+    ):
         if not is_loopback(host) and not token:
-            raise RavlaError(f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)",
-                             where="--host")
+            raise RavlaError(
+                f"binding to {host} (not loopback) needs a token: pass --token (or RAVLA_TOKEN)", where="--host"
+            )
         if token is not None and len(token) < 8:
             raise RavlaError("the token must be at least 8 characters", where="--token")
         check_port(port)
         self.policy, self.host, self.port, self.token = policy, host, port, token
         self.max_sigma, self.max_demo_steps, self.max_connections = max_sigma, max_demo_steps, max_connections
         self._connections = 0
-        infer_limit, limit = protocol.request_limits(dict(policy.metadata()), max_demo_steps=max_demo_steps,
-                                                     add_demo=callable(getattr(policy, "add_episode", None)))
+        infer_limit, limit = protocol.request_limits(
+            dict(policy.metadata()),
+            max_demo_steps=max_demo_steps,
+            add_demo=callable(getattr(policy, "add_episode", None)),
+        )
         self.max_request_bytes = limit if max_request_bytes is None else int(max_request_bytes)
         self.max_infer_bytes = min(infer_limit, self.max_request_bytes)
         self.warmup = warmup  # one inference before listening: the first client does not pay for lazy init
@@ -100,11 +114,17 @@ class PolicyServer:
     def _refresh_metadata(self) -> None:
         meta = dict(self.policy.metadata())
         meta["metadata_hash"] = protocol.metadata_hash(meta)
-        meta["server"] = {"ravla": __version__, "requests": list(protocol.REQUESTS), "openpi": True,
-                          "add_demo": callable(getattr(self.policy, "add_episode", None)),
-                          "max_request_bytes": self.max_request_bytes, "max_infer_bytes": self.max_infer_bytes,
-                          "max_instruction_bytes": protocol.MAX_INSTRUCTION_BYTES, "max_sigma": self.max_sigma,
-                          "max_demo_steps": self.max_demo_steps}
+        meta["server"] = {
+            "ravla": __version__,
+            "requests": list(protocol.REQUESTS),
+            "openpi": True,
+            "add_demo": callable(getattr(self.policy, "add_episode", None)),
+            "max_request_bytes": self.max_request_bytes,
+            "max_infer_bytes": self.max_infer_bytes,
+            "max_instruction_bytes": protocol.MAX_INSTRUCTION_BYTES,
+            "max_sigma": self.max_sigma,
+            "max_demo_steps": self.max_demo_steps,
+        }
         self.metadata = meta
 
     # -- running ------------------------------------------------------------------------------
@@ -116,8 +136,14 @@ class PolicyServer:
             blank = protocol.blank_observation(self.metadata)
             await self._loop.run_in_executor(self._executor, lambda: (self.policy.infer(blank), self.policy.reset()))
             log.info("warm-up inference took %.2f s", time.perf_counter() - t0)
-        async with serve(self._handler, self.host, self.port, process_request=self._process_request,
-                         max_size=self.max_request_bytes, compression=None) as server:
+        async with serve(
+            self._handler,
+            self.host,
+            self.port,
+            process_request=self._process_request,
+            max_size=self.max_request_bytes,
+            compression=None,
+        ) as server:
             self.port = server.sockets[0].getsockname()[1]  # the real one when port=0
             log.info("serving %s on ws://%s:%d", self.metadata.get("method"), self.host, self.port)
             self._ready.set()
@@ -130,12 +156,15 @@ class PolicyServer:
         except KeyboardInterrupt:
             log.info("server stopped")
         except OSError as exc:  # the address is taken or cannot be bound
-            raise RavlaError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}", where="--port") from None
+            raise RavlaError(
+                f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}", where="--port"
+            ) from None
         finally:
             self._executor.shutdown(wait=False, cancel_futures=True)
 
     def start(self, timeout: float = 10.0) -> PolicyServer:
         """Serve on a background thread; returns once listening (``self.port`` is then the bound port)."""
+
         def target() -> None:
             try:
                 asyncio.run(self.serve())
@@ -191,10 +220,12 @@ class PolicyServer:
             log.warning("refused a connection from %s: missing or wrong token", connection.remote_address)
             return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
         if self._connections >= self.max_connections:
-            log.warning("refused a connection from %s: %d connections open", connection.remote_address,
-                        self._connections)
-            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
-                                      f"too many connections (limit {self.max_connections})\n")
+            log.warning(
+                "refused a connection from %s: %d connections open", connection.remote_address, self._connections
+            )
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE, f"too many connections (limit {self.max_connections})\n"
+            )
         return None
 
     # -- the websocket ------------------------------------------------------------------------
@@ -232,8 +263,10 @@ class PolicyServer:
             if kind not in protocol.REQUESTS:
                 raise protocol.ProtocolError(f"unknown request type {kind!r}; types: {', '.join(protocol.REQUESTS)}")
             if kind != "add_demo" and len(message) > self.max_infer_bytes:
-                raise protocol.ProtocolError(f"a '{kind}' request of {len(message)} bytes; the limit for the "
-                                             f"policy's observation spec is {self.max_infer_bytes}")
+                raise protocol.ProtocolError(
+                    f"a '{kind}' request of {len(message)} bytes; the limit for the "
+                    f"policy's observation spec is {self.max_infer_bytes}"
+                )
             call = self._prepare(kind, req)
             queued = time.perf_counter()
             result, model_s, started = await asyncio.get_running_loop().run_in_executor(self._executor, _timed, call)
@@ -268,14 +301,21 @@ class PolicyServer:
             return lambda: self.metadata
         add = getattr(self.policy, "add_episode", None)
         if not callable(add):
-            raise RavlaError(f"policy '{self.metadata.get('method')}' cannot add demonstrations at test time "
-                             "(it has no add_episode)")
-        ep = protocol.check_episode(req.get("episode"), self.metadata, max_sigma=self.max_sigma,
-                                    max_steps=self.max_demo_steps)
+            raise RavlaError(
+                f"policy '{self.metadata.get('method')}' cannot add demonstrations at test time (it has no add_episode)"
+            )
+        ep = protocol.check_episode(
+            req.get("episode"), self.metadata, max_sigma=self.max_sigma, max_steps=self.max_demo_steps
+        )
         m = ep["meta"]
-        meta = EpisodeMeta(task=m["task"], instruction=m["instruction"], source=str(m.get("source", "operator")),
-                           split=str(m.get("split", "context")), success=bool(m.get("success", True)),
-                           extra={"added_by": "add_demo"})
+        meta = EpisodeMeta(
+            task=m["task"],
+            instruction=m["instruction"],
+            source=str(m.get("source", "operator")),
+            split=str(m.get("split", "context")),
+            success=bool(m.get("success", True)),
+            extra={"added_by": "add_demo"},
+        )
         episode = Episode(ep["data"], meta)
         check_episode(episode, where="add_demo.episode")
 
@@ -283,13 +323,20 @@ class PolicyServer:
             known = self._known_tasks()
             result = dict(add(episode) or {})
             if known is not None and meta.task not in known:
-                log.warning("add_demo: task '%s' is new to the buffer (it held %d task(s)); added for test-time "
-                            "adaptation", meta.task, len(known))
-                result.update(unknown_task=True, note=f"task '{meta.task}' was not in the buffer; its demonstration "
-                                                       "was added, and retrieval can now return it")
+                log.warning(
+                    "add_demo: task '%s' is new to the buffer (it held %d task(s)); added for test-time adaptation",
+                    meta.task,
+                    len(known),
+                )
+                result.update(
+                    unknown_task=True,
+                    note=f"task '{meta.task}' was not in the buffer; its demonstration "
+                    "was added, and retrieval can now return it",
+                )
             else:
                 result.setdefault("unknown_task", False)
             return result
+
         return call
 
     def _known_tasks(self) -> set[str] | None:

@@ -35,17 +35,32 @@ class StageDef:
 
 
 STAGES: tuple[StageDef, ...] = (
-    StageDef("collect", "ravla.stages.collect:run",
-             ("seed", "embodiment", "tasks", "source", "context"), ()),
-    StageDef("pretrain", "ravla.stages.pretrain:run",
-             ("seed", "embodiment", "segments", "backbone", "head", "pretrain"), ("collect",)),
+    StageDef("collect", "ravla.stages.collect:run", ("seed", "embodiment", "tasks", "source", "context"), ()),
+    StageDef(
+        "pretrain",
+        "ravla.stages.pretrain:run",
+        ("seed", "embodiment", "segments", "backbone", "head", "pretrain"),
+        ("collect",),
+    ),
     StageDef("encode", "ravla.stages.encode:run", ("segments", "backbone", "context"), ("collect", "pretrain")),
-    StageDef("fit-retriever", "ravla.stages.fit_retriever:run",
-             ("seed", "segments", "retriever", "methods", "fit_retriever"), ("encode",)),
-    StageDef("fit-policy", "ravla.stages.fit_policy:run",
-             ("seed", "segments", "index", "methods", "head", "fit_policy"), ("encode", "fit-retriever", "pretrain")),
-    StageDef("evaluate", "ravla.stages.evaluate:run",
-             ("seed", "embodiment", "context", "index", "methods", "evaluate"), ("collect", "fit-policy")),
+    StageDef(
+        "fit-retriever",
+        "ravla.stages.fit_retriever:run",
+        ("seed", "segments", "retriever", "methods", "fit_retriever"),
+        ("encode",),
+    ),
+    StageDef(
+        "fit-policy",
+        "ravla.stages.fit_policy:run",
+        ("seed", "segments", "index", "methods", "head", "fit_policy"),
+        ("encode", "fit-retriever", "pretrain"),
+    ),
+    StageDef(
+        "evaluate",
+        "ravla.stages.evaluate:run",
+        ("seed", "embodiment", "context", "index", "methods", "evaluate"),
+        ("collect", "fit-policy"),
+    ),
     StageDef("report", "ravla.stages.report:run", ("evaluate",), ("evaluate",)),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)

@@ -52,10 +52,14 @@ def _refuse_other_origin(ctx: StageContext, origin: str, version: str | None) ->
         raise RavlaError(
             f"the stored episodes were made by {kind} data version {stored or 'none (older)'}, this {kind} is "
             f"data version {version or 'none'} (its experts or tasks changed); collect into another spec name, "
-            "or move the store's episodes.zarr away first", where=where)
+            "or move the store's episodes.zarr away first",
+            where=where,
+        )
     raise RavlaError(
         "the stored episodes were collected with another embodiment or source; use another spec "
-        "name, or move the store's episodes.zarr away first", where=where)
+        "name, or move the store's episodes.zarr away first",
+        where=where,
+    )
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -68,16 +72,20 @@ def run(ctx: StageContext) -> dict[str, Any]:
         raise RavlaError("no training tasks", where="tasks.train")
     outside = sorted(set(ctx.tasks("in_distribution")) - set(train))
     if outside:
-        raise RavlaError(f"in-distribution task(s) {', '.join(outside)} are not training tasks",
-                         where="tasks.in_distribution")
+        raise RavlaError(
+            f"in-distribution task(s) {', '.join(outside)} are not training tasks", where="tasks.in_distribution"
+        )
     held = ctx.evaluated_tasks()
     origin, version = _origin(ctx)
     eps = store.episodes
     if len(eps):
         _refuse_other_origin(ctx, origin, version)
     embodiment = ctx.embodiment()
-    store.update_manifest(episodes_origin=origin, episodes_data_version=version,
-                          embodiment=embodiment.spec().store_record(spec.embodiment.kind))
+    store.update_manifest(
+        episodes_origin=origin,
+        episodes_data_version=version,
+        embodiment=embodiment.spec().store_record(spec.embodiment.kind),
+    )
     source = registry().build("sources", spec.source, embodiment=embodiment)
     per_task = getattr(source.options, "demos_per_task", None)
     have = Counter((m.task, m.split) for m in eps.metas())
@@ -100,11 +108,18 @@ def run(ctx: StageContext) -> dict[str, Any]:
     workers = min(spec.collect.workers, len(jobs))
     worker_stats: dict[str, Any] = {}
     if workers > 1 and per_task is not None:
-        with WorkerPool(workers, _init_worker, (spec.embodiment.dump(), spec.source.dump()),
-                        backend=spec.collect.backend, address=spec.collect.address, where="collect.backend") as pool:
+        with WorkerPool(
+            workers,
+            _init_worker,
+            (spec.embodiment.dump(), spec.source.dump()),
+            backend=spec.collect.backend,
+            address=spec.collect.address,
+            where="collect.backend",
+        ) as pool:
             results = pool.imap(_collect_task, jobs)  # in job order: appended as the serial loop would
-            for (task, split, _, _), (episodes, stats) in ctx.progress(zip(jobs, results, strict=True), total=len(jobs),
-                                                                       desc=f"collect ({workers} workers)"):
+            for (task, split, _, _), (episodes, stats) in ctx.progress(
+                zip(jobs, results, strict=True), total=len(jobs), desc=f"collect ({workers} workers)"
+            ):
                 for ep in episodes:
                     eps.append(ep)
                     added[(task, split)] += 1

@@ -76,11 +76,17 @@ class StageContext:
                 try:
                     ok = eps.stored_hash(i) == meta.sha256
                 except Exception as exc:  # a corrupted chunk fails to decode
-                    raise RavlaError(f"episode {i} ({meta.task}) is unreadable ({type(exc).__name__}); stage "
-                                     f"'{self.stage}' refuses it: run ravla buffer verify", where="episodes") from None
+                    raise RavlaError(
+                        f"episode {i} ({meta.task}) is unreadable ({type(exc).__name__}); stage "
+                        f"'{self.stage}' refuses it: run ravla buffer verify",
+                        where="episodes",
+                    ) from None
                 if not ok:
-                    raise RavlaError(f"episode {i} ({meta.task}): its stored content does not match its hash; stage "
-                                     f"'{self.stage}' refuses it: run ravla buffer verify", where="episodes")
+                    raise RavlaError(
+                        f"episode {i} ({meta.task}): its stored content does not match its hash; stage "
+                        f"'{self.stage}' refuses it: run ravla buffer verify",
+                        where="episodes",
+                    )
         self.episodes_read.update(idx)
         return idx
 

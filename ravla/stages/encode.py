@@ -33,12 +33,15 @@ BATCH = 64
 def load_backbone(ctx_or_dir: Any) -> tuple[Any, dict[str, Any]]:
     d = ctx_or_dir.stage_dir("pretrain") if hasattr(ctx_or_dir, "stage_dir") else Path(ctx_or_dir)
     payload = checkpoint.read_checked(checkpoint.path(d, "backbone")).payload
-    return checkpoint.build_plugin(payload, cameras=payload["cameras"], image_size=tuple(payload["image_size"])), payload
+    return checkpoint.build_plugin(
+        payload, cameras=payload["cameras"], image_size=tuple(payload["image_size"])
+    ), payload
 
 
 @torch.no_grad()
-def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode",
-                    precision: str = "fp32") -> dict[str, np.ndarray]:
+def encode_segments(
+    backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode", precision: str = "fp32"
+) -> dict[str, np.ndarray]:
     """The backbone's tokens and features of every segment, batch by batch on the backbone's device."""
     dev = device_of(backbone)
     tokens, tmask, feats = [], [], []
@@ -54,10 +57,19 @@ def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any =
         tmask.append(tok.mask.cpu().numpy())
         feats.append(h.float().cpu().numpy())
         is_text = tok.is_text.cpu().numpy()
-    return {"tokens": np.concatenate(tokens).astype(np.float32), "token_mask": np.concatenate(tmask),
-            "is_text": is_text, "features": np.concatenate(feats).astype(np.float32), "states": seg.states,
-            "chunks": seg.chunks, "mask": seg.mask, "episode": seg.episode, "t": seg.t,
-            "task": seg.task.astype(str), "frame": seg.frame}
+    return {
+        "tokens": np.concatenate(tokens).astype(np.float32),
+        "token_mask": np.concatenate(tmask),
+        "is_text": is_text,
+        "features": np.concatenate(feats).astype(np.float32),
+        "states": seg.states,
+        "chunks": seg.chunks,
+        "mask": seg.mask,
+        "episode": seg.episode,
+        "t": seg.t,
+        "task": seg.task.astype(str),
+        "frame": seg.frame,
+    }
 
 
 def context_episodes(ctx: StageContext) -> dict[str, list[int]]:
@@ -90,9 +102,12 @@ def run(ctx: StageContext) -> dict[str, Any]:
                     f.unlink()
             continue
         seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
-        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}",
-                                 precision=spec.precision)
+        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}", precision=spec.precision)
         save_split(d, arrays, seg.instruction)
-        summary[split] = {"segments": len(seg), "episodes": len(idx),
-                          "features": list(arrays["features"].shape[1:]), "tokens": list(arrays["tokens"].shape[1:])}
+        summary[split] = {
+            "segments": len(seg),
+            "episodes": len(idx),
+            "features": list(arrays["features"].shape[1:]),
+            "tokens": list(arrays["tokens"].shape[1:]),
+        }
     return summary

@@ -50,8 +50,7 @@ def eval_seeds(trials: int) -> list[int]:
     return [SEED_BASE["eval"] + i for i in range(trials)]
 
 
-def check_context(ctx: StageContext, held: list[str],
-                  seeds: list[int]) -> tuple[dict[str, list[int]], dict[str, str]]:
+def check_context(ctx: StageContext, held: list[str], seeds: list[int]) -> tuple[dict[str, list[int]], dict[str, str]]:
     """The context episodes of each held-out task (≥ N of them), and the tasks left out for having
     fewer (``evaluate.short_context: skip``; otherwise that is an error); evaluation seeds never reused."""
     from ravla.stages.encode import context_episodes
@@ -67,18 +66,22 @@ def check_context(ctx: StageContext, held: list[str],
             raise RavlaError(
                 f"held-out task '{task}' has {len(idx)} context demonstration(s) in the store, needs {n}; "
                 "run the collect stage (ravla compose ... --force collect), or set evaluate.short_context: skip",
-                where="context.demos_per_task")
+                where="context.demos_per_task",
+            )
         short[task] = f"{len(idx)} of {n} context demonstrations"
         log.warning("held-out task %s has %s: not evaluated (evaluate.short_context: skip)", task, short[task])
         del out[task]
     if len(short) == len(held):
-        raise RavlaError(f"no held-out task has {n} context demonstrations; nothing to evaluate",
-                         where="context.demos_per_task")
+        raise RavlaError(
+            f"no held-out task has {n} context demonstrations; nothing to evaluate", where="context.demos_per_task"
+        )
     used = {m.seed for m in eps.metas() if m.seed is not None and m.task in held}
     clash = sorted(used & set(seeds))
     if clash:
-        raise RavlaError(f"evaluation seed(s) {clash[:5]} are also seeds of stored episodes of held-out tasks",
-                         where="evaluate.trials_per_task")
+        raise RavlaError(
+            f"evaluation seed(s) {clash[:5]} are also seeds of stored episodes of held-out tasks",
+            where="evaluate.trials_per_task",
+        )
     return out, short
 
 
@@ -102,8 +105,15 @@ def method_k(method: Any) -> int:
     return int(getattr(g.options, "k", 1) or 1)
 
 
-def load_method(store_path: str | None, method: str, embodiment: Embodiment, *, store: Any = None,
-                device: str = "cpu", precision: str = "fp32") -> Policy:
+def load_method(
+    store_path: str | None,
+    method: str,
+    embodiment: Embodiment,
+    *,
+    store: Any = None,
+    device: str = "cpu",
+    precision: str = "fp32",
+) -> Policy:
     """A trained method's policy, adapted to the evaluation protocol (picklable as a partial);
     ``device`` / ``precision``: the spec's (the device resolved)."""
     from ravla.evaluate.adapter import adapt
@@ -119,8 +129,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     embodiment = ctx.embodiment()
     held = ctx.evaluated_tasks()
     if not held:
-        raise RavlaError("no held-out tasks; evaluation runs on held-out (and tasks.in_distribution) tasks only",
-                         where="tasks.held_out")
+        raise RavlaError(
+            "no held-out tasks; evaluation runs on held-out (and tasks.in_distribution) tasks only",
+            where="tasks.held_out",
+        )
     seeds = eval_seeds(ev.trials_per_task)
     context, short = check_context(ctx, held, seeds)
     held = [t for t in held if t not in short]
@@ -139,35 +151,61 @@ def run(ctx: StageContext) -> dict[str, Any]:
             factory = partial(load_method, None, m.name, store=ctx.store, **where)
         # a scheme with no head (replay) is a reference row, like the expert: not a learned method
         reference = not getattr(registry().get("grounding", m.grounding.kind), "needs_head", True)
-        entries.append((m.name, factory, {"kind": "method", "grounding": m.grounding.dump(),
-                                          "retriever": (m.retriever or spec.retriever).dump(), "k": method_k(m),
-                                          "prior": m.prior.model_dump(), "velocity_scale": m.velocity_scale,
-                                          "reference": reference}))
+        entries.append(
+            (
+                m.name,
+                factory,
+                {
+                    "kind": "method",
+                    "grounding": m.grounding.dump(),
+                    "retriever": (m.retriever or spec.retriever).dump(),
+                    "k": method_k(m),
+                    "prior": m.prior.model_dump(),
+                    "velocity_scale": m.velocity_scale,
+                    "reference": reference,
+                },
+            )
+        )
     if not entries:
         raise RavlaError("no methods to evaluate", where="methods")
     threads = _torch_threads(ev.threads)
     try:
         out = evaluate_methods(
-            entries, embodiment=embodiment, embodiment_section=spec.embodiment.dump(), held=held, seeds=seeds,
-            groups=groups, ev=ev, out_dir=ctx.dir, progress=ctx.progress, seed=spec.seed,
-            alignment=lambda policy: _alignment(ctx, policy, held), in_distribution=in_dist,
+            entries,
+            embodiment=embodiment,
+            embodiment_section=spec.embodiment.dump(),
+            held=held,
+            seeds=seeds,
+            groups=groups,
+            ev=ev,
+            out_dir=ctx.dir,
+            progress=ctx.progress,
+            seed=spec.seed,
+            alignment=lambda policy: _alignment(ctx, policy, held),
+            in_distribution=in_dist,
         )
     finally:
         _torch_threads(threads)
-    out.update({
-        "name": spec.name,
-        "not_evaluated": short,
-        "spec_hash": spec.section_hash(*_SECTIONS),
-        "context": {"demos_per_task": spec.context.demos_per_task,
-                    "episodes": context,
-                    "seeds": {t: [ctx.store.episodes.meta(i).seed for i in idx] for t, idx in context.items()}},
-    })
+    out.update(
+        {
+            "name": spec.name,
+            "not_evaluated": short,
+            "spec_hash": spec.section_hash(*_SECTIONS),
+            "context": {
+                "demos_per_task": spec.context.demos_per_task,
+                "episodes": context,
+                "seeds": {t: [ctx.store.episodes.meta(i).seed for i in idx] for t, idx in context.items()},
+            },
+        }
+    )
     (ctx.dir / EVALUATION).write_text(json.dumps(out, indent=1, default=_json_default))
     # flat values: the CLI's stage table shows scalars; the per-method details are in evaluation.json
     summary: dict[str, Any] = {"trials_per_method": len(held) * len(seeds)}
     for name, m in out["methods"].items():
         s = m["sctx"]["mean"] if m["sctx"] and m["sctx"].get("mean") is not None else None
-        summary[name] = f"{m['rates']['average']['success']['rate']:.3f}" + (f" (S_ctx {s:.3f})" if s is not None else "")
+        summary[name] = f"{m['rates']['average']['success']['rate']:.3f}" + (
+            f" (S_ctx {s:.3f})" if s is not None else ""
+        )
     return summary
 
 
@@ -201,14 +239,34 @@ def evaluate_methods(
     methods: dict[str, Any] = {}
     parallel = ev.workers > 1 and n_trials > 1 and any(_picklable(f) for _, f, _ in entries)
     with contextlib.ExitStack() as stack:
-        pool = stack.enter_context(RolloutPool(min(ev.workers, n_trials), embodiment_section, ev.threads,
-                                               backend=ev.backend, address=ev.address)) if parallel else None
+        pool = (
+            stack.enter_context(
+                RolloutPool(
+                    min(ev.workers, n_trials), embodiment_section, ev.threads, backend=ev.backend, address=ev.address
+                )
+            )
+            if parallel
+            else None
+        )
         for name, factory, info in entries:
-            methods[name] = _evaluate_one(name, factory, info, embodiment=embodiment,
-                                          embodiment_section=embodiment_section, held=held, seeds=seeds,
-                                          groups=groups, ev=ev, settings=settings, video_dir=video_dir, pool=pool,
-                                          progress=progress, seed=seed, alignment=alignment,
-                                          average=[t for t in held if t not in set(in_distribution)] or held)
+            methods[name] = _evaluate_one(
+                name,
+                factory,
+                info,
+                embodiment=embodiment,
+                embodiment_section=embodiment_section,
+                held=held,
+                seeds=seeds,
+                groups=groups,
+                ev=ev,
+                settings=settings,
+                video_dir=video_dir,
+                pool=pool,
+                progress=progress,
+                seed=seed,
+                alignment=alignment,
+                average=[t for t in held if t not in set(in_distribution)] or held,
+            )
     return {
         "held_out": held,
         "in_distribution": list(in_distribution),
@@ -225,12 +283,25 @@ def evaluate_methods(
     }
 
 
-def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, embodiment: Embodiment,
-                  embodiment_section: dict[str, Any], held: list[str], seeds: list[int],
-                  groups: dict[str, list[str]], ev: Any, settings: RolloutSettings, video_dir: Path,
-                  pool: RolloutPool | None, progress: Callable[..., Any] | None, seed: int,
-                  alignment: Callable[[Policy], dict[str, Any] | None] | None,
-                  average: list[str] | None = None) -> dict[str, Any]:
+def _evaluate_one(
+    name: str,
+    factory: PolicyFactory,
+    info: dict[str, Any],
+    *,
+    embodiment: Embodiment,
+    embodiment_section: dict[str, Any],
+    held: list[str],
+    seeds: list[int],
+    groups: dict[str, list[str]],
+    ev: Any,
+    settings: RolloutSettings,
+    video_dir: Path,
+    pool: RolloutPool | None,
+    progress: Callable[..., Any] | None,
+    seed: int,
+    alignment: Callable[[Policy], dict[str, Any] | None] | None,
+    average: list[str] | None = None,
+) -> dict[str, Any]:
     """One method's record: rollouts (in ``pool`` when given), rates, latency, S_ctx, alignment, videos."""
     n_trials = len(held) * len(seeds)
     t0 = time.perf_counter()
@@ -240,12 +311,23 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
     jobs = [Job(t, s, record_video=ev.videos, keep_observations=keep) for t in held for s in seeds]
     use_pool = pool
     if pool is not None and not _picklable(factory):
-        log.warning("method %s: its policy cannot be sent to worker processes (an in-memory store?); "
-                    "running its rollouts in this process", name)
+        log.warning(
+            "method %s: its policy cannot be sent to worker processes (an in-memory store?); "
+            "running its rollouts in this process",
+            name,
+        )
         use_pool = None
-    results = run_trials(jobs, factory if use_pool else (lambda _emb, p=policy: p), settings,
-                         embodiment_section=embodiment_section, embodiment=embodiment, pool=use_pool, key=name,
-                         progress=progress, desc=f"evaluate {name}")
+    results = run_trials(
+        jobs,
+        factory if use_pool else (lambda _emb, p=policy: p),
+        settings,
+        embodiment_section=embodiment_section,
+        embodiment=embodiment,
+        pool=use_pool,
+        key=name,
+        progress=progress,
+        desc=f"evaluate {name}",
+    )
     trials = [r.trial for r in results]
     latencies = [x * 1000 for r in results for x in r.latencies[1:]]  # the first call of each trial warms up
     if not latencies:
@@ -261,14 +343,21 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
         "alignment": None,
         "retrieval_same_task": _same_task(results),
         # RICL's w(d) over every chunk of every rollout (mean, p10, p90, share below 0.5 and at the cap)
-        "interpolation": weight_stats([w for r in results for w in r.weights],
-                                      (info.get("grounding") or {}).get("max_weight")),
+        "interpolation": weight_stats(
+            [w for r in results for w in r.weights], (info.get("grounding") or {}).get("max_weight")
+        ),
         "videos": _save_videos(name, results, video_dir) if ev.videos else [],
     }
     w = record["interpolation"]
     if w.get("n") and w.get("at_cap", 0) > MAX_AT_CAP:
-        log.warning("method %s: RICL's weight sat at its cap %.2f for %.0f %% of chunks (more than %.0f %%): the "
-                    "blend is a fixed mix there, not w(d)", name, w["cap"], 100 * w["at_cap"], 100 * MAX_AT_CAP)
+        log.warning(
+            "method %s: RICL's weight sat at its cap %.2f for %.0f %% of chunks (more than %.0f %%): the "
+            "blend is a fixed mix there, not w(d)",
+            name,
+            w["cap"],
+            100 * w["at_cap"],
+            100 * MAX_AT_CAP,
+        )
     if context_hooks:
         obs = [o for r in results for o in r.observations]
         log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))
@@ -280,9 +369,16 @@ def _evaluate_one(name: str, factory: PolicyFactory, info: dict[str, Any], *, em
     record["seconds"] = time.perf_counter() - t0
     avg = record["rates"]["average"]["success"]
     inside = record["rates"]["groups"].get(IN_DISTRIBUTION)
-    log.info("method %s: success %.3f over %d trials%s (%.0f s)", name, avg["rate"], avg["trials"],
-             f", in distribution {inside['success']['rate']:.3f} over {inside['success']['trials']}" if inside
-             and avg["trials"] != inside["success"]["trials"] else "", record["seconds"])
+    log.info(
+        "method %s: success %.3f over %d trials%s (%.0f s)",
+        name,
+        avg["rate"],
+        avg["trials"],
+        f", in distribution {inside['success']['rate']:.3f} over {inside['success']['trials']}"
+        if inside and avg["trials"] != inside["success"]["trials"]
+        else "",
+        record["seconds"],
+    )
     return record
 
 
@@ -331,8 +427,16 @@ def _save_videos(method: str, results: list[RolloutResult], video_dir: Path) -> 
         outcome = "success" if ok else "failure"
         path = video_dir / f"{method}__{task}__{outcome}.npz"
         np.savez_compressed(path, frames=r.frames)
-        out.append({"task": task, "outcome": outcome, "seed": r.trial.seed, "steps": r.trial.steps,
-                    "frames": int(len(r.frames)), "file": str(path.relative_to(video_dir.parent))})
+        out.append(
+            {
+                "task": task,
+                "outcome": outcome,
+                "seed": r.trial.seed,
+                "steps": r.trial.steps,
+                "frames": int(len(r.frames)),
+                "file": str(path.relative_to(video_dir.parent)),
+            }
+        )
     return out
 
 

@@ -78,8 +78,9 @@ NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 QUERY_BLOCK = 1024
 
 
-def retrieve_excluding_own(index_spec: PluginSpec, keys: np.ndarray, episode: np.ndarray, k: int
-                           ) -> tuple[np.ndarray, np.ndarray]:
+def retrieve_excluding_own(
+    index_spec: PluginSpec, keys: np.ndarray, episode: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Top-k rows (N, k) for every row's key among rows of *other* episodes; −1 where fewer exist.
 
     Returns (ids (N, k) int64, scores (N, k) float32).
@@ -120,8 +121,12 @@ def random_other(episode: np.ndarray, own: np.ndarray, k: int, rng: np.random.Ge
 def load_head(ctx: StageContext) -> tuple[dict[str, Any], ActionHead]:
     payload = checkpoint.read_checked(checkpoint.path(ctx.stage_dir("pretrain"), "head")).payload
     dims = payload["dims"]
-    head = ActionHead(HeadSpec.model_validate(payload["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
-                      action_dim=dims["action"])
+    head = ActionHead(
+        HeadSpec.model_validate(payload["head"]),
+        feature_dim=dims["feature"],
+        state_dim=dims["state"],
+        action_dim=dims["action"],
+    )
     head.load_state_dict(payload["state"])
     return payload, head
 
@@ -145,8 +150,16 @@ class Samples:
 
 def segment_samples(table: ContextTable) -> Samples:
     """The train buffer's own segments (segment starts, every ``stride``-th frame) as samples."""
-    return Samples(table.features, table.keys, table.states, table.chunks, table.mask, table.episode,
-                   table.tokens, table.token_mask)
+    return Samples(
+        table.features,
+        table.keys,
+        table.states,
+        table.chunks,
+        table.mask,
+        table.episode,
+        table.tokens,
+        table.token_mask,
+    )
 
 
 def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Normalizer) -> Samples:
@@ -170,9 +183,16 @@ def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Norma
             if retriever.needs_images:
                 imgs = {c: torch.from_numpy(eps.read(f"image.{c}", seg.frame[ids])) for c in seg.cameras}
             keys.append(retriever.embed(tokens_of(arrays, ids), imgs))
-    return Samples(torch.from_numpy(arrays["features"]), torch.cat(keys), norm_s(torch.from_numpy(seg.states)),
-                   norm_a(torch.from_numpy(seg.chunks)), torch.from_numpy(seg.mask), seg.episode,
-                   torch.from_numpy(arrays["tokens"]), torch.from_numpy(arrays["token_mask"]))
+    return Samples(
+        torch.from_numpy(arrays["features"]),
+        torch.cat(keys),
+        norm_s(torch.from_numpy(seg.states)),
+        norm_a(torch.from_numpy(seg.chunks)),
+        torch.from_numpy(seg.mask),
+        seg.episode,
+        torch.from_numpy(arrays["tokens"]),
+        torch.from_numpy(arrays["token_mask"]),
+    )
 
 
 def retrieve_for(index_spec: PluginSpec, table: ContextTable, samples: Samples, k: int) -> np.ndarray:
@@ -213,8 +233,9 @@ def method_inputs(ctx: StageContext, rid: str, train_buffer: str, grounding: Gro
     return out
 
 
-def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any,
-                    inputs: dict[str, Any] | None = None) -> str:
+def method_fit_hash(
+    ctx: StageContext, method: MethodSpec, rid: str, buf: Any, inputs: dict[str, Any] | None = None
+) -> str:
     """What the method's head is trained from (module docstring, plus the train buffer's contents
     and ``inputs``, the hashes of the files it is made from)."""
     spec = ctx.spec
@@ -226,10 +247,15 @@ def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any,
     h = hashlib.sha256()
     for a in (buf.keys, buf.chunks, buf.episode, buf.task.astype(str)):
         h.update(np.ascontiguousarray(a).tobytes())
-    payload = {"method": method.fit_dump(), "retriever": r_hash, "version": __version__, "buffer": h.hexdigest(),
-               "sections": spec.section_hash("seed", "segments", "index", "head", "fit_policy"),
-               "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")},
-               "files": inputs or {}}
+    payload = {
+        "method": method.fit_dump(),
+        "retriever": r_hash,
+        "version": __version__,
+        "buffer": h.hexdigest(),
+        "sections": spec.section_hash("seed", "segments", "index", "head", "fit_policy"),
+        "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")},
+        "files": inputs or {},
+    }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
@@ -266,9 +292,15 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
             return {}
         kept, kept_path = found
         carry_log(kept_path.parent, kept["method"]["name"], ctx.dir, method.name)
-        checkpoint.save(checkpoint.path(ctx.dir, method.name), {**kept, "method": spec.resolved()["methods"][index],
-                                                         "spec_hash": checkpoint.spec_hash(spec),
-                                                         "spec": spec.resolved()})
+        checkpoint.save(
+            checkpoint.path(ctx.dir, method.name),
+            {
+                **kept,
+                "method": spec.resolved()["methods"][index],
+                "spec_hash": checkpoint.spec_hash(spec),
+                "spec": spec.resolved(),
+            },
+        )
         return {**kept.get("summary", {}), "kept": kept["method"]["name"]}
     stats = read_stats(store.manifest())
     norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
@@ -276,8 +308,13 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         check_stats(stats, buf.attrs["normalization"], where=f"buffer {buffer_name('train', rid)}")
     table = ContextTable(buf, norm_s, norm_a)
     head_ckpt, head = load_head(ctx)
-    out: dict[str, Any] = {"grounding": method.grounding.kind, "k": grounding.k, "retriever": rid,
-                           "adherence": method.adherence is not None, "prior": method.prior.model_dump()}
+    out: dict[str, Any] = {
+        "grounding": method.grounding.kind,
+        "k": grounding.k,
+        "retriever": rid,
+        "adherence": method.adherence is not None,
+        "prior": method.prior.model_dump(),
+    }
     prompt = None
     if (not grounding.uses_context and method.adherence is None) or not grounding.needs_head:
         out["reused"] = "pretrain"  # the Vanilla VLA is the pretrained pair itself; replay runs no head
@@ -288,21 +325,45 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     if not ctx.main:
         return out
     resolved = spec.resolved()["methods"][index]
-    checkpoint.save(checkpoint.path(ctx.dir, method.name), {
-        "method": resolved, "inputs": inputs, "spec": spec.resolved(), "grounding": method.grounding.dump(), "head": head_ckpt["head"], "dims": head_ckpt["dims"],
-        "state": head.state_dict(), "retriever_id": rid, "index": spec.index.dump(),
-        "normalization": stats, "embodiment": head_ckpt["embodiment"], "spec_hash": checkpoint.spec_hash(spec),
-        "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),
-        "train_buffer": buffer_name("train", rid), "fit_hash": digest, "grounding_state": grounding.state(),
-        "prompt": None if prompt is None else {"token_dim": prompt.token_dim, "state": prompt.state_dict()},
-        "summary": {k: v for k, v in out.items() if k != "resumed_from"},  # the bytes of an uninterrupted run
-    })
+    checkpoint.save(
+        checkpoint.path(ctx.dir, method.name),
+        {
+            "method": resolved,
+            "inputs": inputs,
+            "spec": spec.resolved(),
+            "grounding": method.grounding.dump(),
+            "head": head_ckpt["head"],
+            "dims": head_ckpt["dims"],
+            "state": head.state_dict(),
+            "retriever_id": rid,
+            "index": spec.index.dump(),
+            "normalization": stats,
+            "embodiment": head_ckpt["embodiment"],
+            "spec_hash": checkpoint.spec_hash(spec),
+            "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),
+            "train_buffer": buffer_name("train", rid),
+            "fit_hash": digest,
+            "grounding_state": grounding.state(),
+            "prompt": None if prompt is None else {"token_dim": prompt.token_dim, "state": prompt.state_dict()},
+            "summary": {k: v for k, v in out.items() if k != "resumed_from"},  # the bytes of an uninterrupted run
+        },
+    )
     return out
 
 
-def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: Grounding, head: ActionHead,
-                 table: ContextTable, rid: str, norm_s: Normalizer, norm_a: Normalizer, out: dict[str, Any],
-                 fit_hash: str = "") -> tuple[dict[str, Any], PromptEncoder | None]:
+def train_method(
+    ctx: StageContext,
+    method: MethodSpec,
+    index: int,
+    grounding: Grounding,
+    head: ActionHead,
+    table: ContextTable,
+    rid: str,
+    norm_s: Normalizer,
+    norm_a: Normalizer,
+    out: dict[str, Any],
+    fit_hash: str = "",
+) -> tuple[dict[str, Any], PromptEncoder | None]:
     """Train one method's head (and prompt encoder); returns its summary and the encoder. ``fit_hash``
     (what the head is trained from) names its resume checkpoint."""
     spec, dev = ctx.spec, ctx.device
@@ -316,8 +377,11 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
         prompt = PromptEncoder(backbone.token_dim, head.state_dim, head.action_dim, head.horizon).to(dev)
         backbone.to(dev)
         is_text = is_text.to(dev)
-    samples = segment_samples(table) if spec.fit_policy.samples == "segment-starts" else \
-        frame_samples(ctx, rid, norm_s, norm_a)
+    samples = (
+        segment_samples(table)
+        if spec.fit_policy.samples == "segment-starts"
+        else frame_samples(ctx, rid, norm_s, norm_a)
+    )
     k = max(grounding.k, 1)
     ids = retrieve_for(spec.index, table, samples, k)
     out["samples"], out["context_found"] = len(samples), float((ids >= 0).all(axis=1).mean())
@@ -349,14 +413,23 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
         f, m = features(rows, c)
         fi, mi = features(rows, rc) if (rc is not None and prompt is not None) else (None, None)
         batch = to_device(Batch(f, m, samples.states[rows], samples.chunks[rows], samples.mask[rows], fi, mi), dev)
-        return head_loss(head, grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior,
-                         shard=shard)
+        return head_loss(
+            head, grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior, shard=shard
+        )
 
     head.to(dev).train()
-    summary = train(Step(step, rngs={"adherence": rng}, head=head, prompt=prompt), spec.fit_policy, len(samples),
-                    seed=spec.seed + index, progress=ctx.progress, desc=f"fit-policy {method.name}", device=dev,
-                    precision=spec.precision, metrics=ctx.metrics(method.name),
-                    resume=ctx.resume(method.name, spec.fit_policy.checkpoint_every, fit_hash))
+    summary = train(
+        Step(step, rngs={"adherence": rng}, head=head, prompt=prompt),
+        spec.fit_policy,
+        len(samples),
+        seed=spec.seed + index,
+        progress=ctx.progress,
+        desc=f"fit-policy {method.name}",
+        device=dev,
+        precision=spec.precision,
+        metrics=ctx.metrics(method.name),
+        resume=ctx.resume(method.name, spec.fit_policy.checkpoint_every, fit_hash),
+    )
     head.cpu().eval()  # checkpoints are written from the CPU; they load onto any device
     if prompt is not None:
         prompt.cpu()

@@ -79,8 +79,13 @@ def fit_hash(spec: Spec, rs: PluginSpec, encode_hash: str, inputs: dict[str, Any
     """What a retriever's weights and keys are made from (``inputs``: the files' and episodes' hashes)."""
     from ravla.version import __version__
 
-    payload = {"retriever": rs.dump(), "sections": spec.section_hash("seed", "segments", "fit_retriever"),
-               "encode": encode_hash, "version": __version__, "inputs": inputs or {}}
+    payload = {
+        "retriever": rs.dump(),
+        "sections": spec.section_hash("seed", "segments", "fit_retriever"),
+        "encode": encode_hash,
+        "version": __version__,
+        "inputs": inputs or {},
+    }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
@@ -96,8 +101,9 @@ def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> di
         if old.get("fit_hash") != digest or not all(buffer_name(s, rid) in have for s in splits):
             return None
         made = old.get("outputs") or {}
-        if any(made.get(f"buffer:{buffer_name(s, rid)}") != ctx.store.buffer_digest(buffer_name(s, rid))
-               for s in splits):
+        if any(
+            made.get(f"buffer:{buffer_name(s, rid)}") != ctx.store.buffer_digest(buffer_name(s, rid)) for s in splits
+        ):
             return None
     except RavlaError:
         return None
@@ -108,11 +114,16 @@ def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> di
 
 
 def tokens_of(split: dict[str, np.ndarray], ids: np.ndarray) -> TokenBatch:
-    return TokenBatch(torch.from_numpy(np.asarray(split["tokens"][ids])), torch.from_numpy(split["token_mask"][ids]),
-                      torch.from_numpy(split["is_text"]))
+    return TokenBatch(
+        torch.from_numpy(np.asarray(split["tokens"][ids])),
+        torch.from_numpy(split["token_mask"][ids]),
+        torch.from_numpy(split["is_text"]),
+    )
 
 
-def images_of(episodes: Any, split: dict[str, np.ndarray], ids: np.ndarray, cameras: list[str]) -> dict[str, torch.Tensor]:
+def images_of(
+    episodes: Any, split: dict[str, np.ndarray], ids: np.ndarray, cameras: list[str]
+) -> dict[str, torch.Tensor]:
     frames = split["frame"][ids]
     return {c: torch.from_numpy(episodes.read(f"image.{c}", frames)) for c in cameras}
 
@@ -135,8 +146,9 @@ def episode_segments(split: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
     return {e: np.asarray(sorted(rows, key=lambda r: split["t"][r]), dtype=np.int64) for e, rows in out.items()}
 
 
-def dtw_pairs(episodes: Any, split: dict[str, np.ndarray], rng: np.random.Generator,
-              max_pairs_per_task: int = MAX_PAIRS_PER_TASK) -> np.ndarray:
+def dtw_pairs(
+    episodes: Any, split: dict[str, np.ndarray], rng: np.random.Generator, max_pairs_per_task: int = MAX_PAIRS_PER_TASK
+) -> np.ndarray:
     """Positive pairs (P, 2) of segment rows, from DTW over pairs of demonstrations of one task."""
     by_ep = episode_segments(split)
     by_task: dict[str, list[int]] = {}
@@ -155,8 +167,13 @@ def dtw_pairs(episodes: Any, split: dict[str, np.ndarray], rng: np.random.Genera
     return np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
 
 
-def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarray] | None,
-                       cameras: list[str], keys: np.ndarray | None = None) -> dict[str, float]:
+def held_out_alignment(
+    retriever: Any,
+    episodes: Any,
+    split: dict[str, np.ndarray] | None,
+    cameras: list[str],
+    keys: np.ndarray | None = None,
+) -> dict[str, float]:
     """Per held-out task: alignment accuracy between its first two context demonstrations."""
     if split is None:
         return {}
@@ -170,15 +187,27 @@ def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarra
         if len(eps) < 2:
             continue
         ra, rb = by_ep[eps[0]], by_ep[eps[1]]
-        pairs = aligned_pairs(episode_actions(episodes, eps[0]), episode_actions(episodes, eps[1]),
-                              split["t"][ra], split["t"][rb])
+        pairs = aligned_pairs(
+            episode_actions(episodes, eps[0]), episode_actions(episodes, eps[1]), split["t"][ra], split["t"][rb]
+        )
         out[task] = round(alignment_accuracy(keys[ra], keys[rb], pairs), 4)
     return out
 
 
-def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.ndarray, spec: Any, *, seed: int,
-        progress: Any = None, device: torch.device | None = None, precision: str = "fp32", metrics: Any = None,
-        resume: Any = None) -> dict[str, Any]:
+def fit(
+    retriever: Any,
+    episodes: Any,
+    split: dict[str, np.ndarray],
+    pairs: np.ndarray,
+    spec: Any,
+    *,
+    seed: int,
+    progress: Any = None,
+    device: torch.device | None = None,
+    precision: str = "fp32",
+    metrics: Any = None,
+    resume: Any = None,
+) -> dict[str, Any]:
     """Train a retriever with InfoNCE on positive pairs (P, 2) of rows of ``split`` (``metrics``,
     ``resume``: as :func:`ravla.train.loop.train` takes them).
 
@@ -203,18 +232,36 @@ def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.n
         rows = np.concatenate([p[:, 0], p[:, 1]])
         imgs = images_of(episodes, split, rows, cameras) if retriever.needs_images else None
         z = retriever.embed(to_device(tokens_of(split, rows), dev), to_device(imgs, dev))
-        return {"loss": info_nce(mine.gather(z[: len(p)]), mine.gather(z[len(p):]), tau)}
+        return {"loss": info_nce(mine.gather(z[: len(p)]), mine.gather(z[len(p) :]), tau)}
 
-    summary = train(Step(step, retriever=retriever), spec, len(pairs), seed=seed, progress=progress,
-                    desc="fit-retriever", device=dev, precision=precision, metrics=metrics, resume=resume)
+    summary = train(
+        Step(step, retriever=retriever),
+        spec,
+        len(pairs),
+        seed=seed,
+        progress=progress,
+        desc="fit-retriever",
+        device=dev,
+        precision=precision,
+        metrics=metrics,
+        resume=resume,
+    )
     retriever.cpu().eval()  # keys are embedded, and the checkpoint written, from the CPU
     return summary
 
 
 def buffer_data(split: dict[str, np.ndarray], keys: np.ndarray, attrs: dict[str, Any]) -> BufferData:
-    return BufferData(keys=keys, features=np.asarray(split["features"]), states=split["states"],
-                      chunks=split["chunks"], mask=split["mask"], episode=split["episode"], t=split["t"],
-                      task=split["task"].astype(object), attrs=attrs)
+    return BufferData(
+        keys=keys,
+        features=np.asarray(split["features"]),
+        states=split["states"],
+        chunks=split["chunks"],
+        mask=split["mask"],
+        episode=split["episode"],
+        t=split["t"],
+        task=split["task"].astype(object),
+        attrs=attrs,
+    )
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -261,14 +308,30 @@ def run(ctx: StageContext) -> dict[str, Any]:
             info["pairs"] = int(len(pairs))
             info["alignment_untrained"] = held_out_alignment(retriever, eps, context_split, cameras)
             if len(pairs):
-                info.update(fit(retriever, eps, train_split, pairs, spec.fit_retriever, seed=spec.seed,
-                                progress=ctx.progress, device=ctx.device, precision=spec.precision,
-                                metrics=ctx.metrics(rid),
-                                resume=ctx.resume(rid, spec.fit_retriever.checkpoint_every, digest)))
+                info.update(
+                    fit(
+                        retriever,
+                        eps,
+                        train_split,
+                        pairs,
+                        spec.fit_retriever,
+                        seed=spec.seed,
+                        progress=ctx.progress,
+                        device=ctx.device,
+                        precision=spec.precision,
+                        metrics=ctx.metrics(rid),
+                        resume=ctx.resume(rid, spec.fit_retriever.checkpoint_every, digest),
+                    )
+                )
         if not ctx.main:  # rank 0 alone embeds the buffers and writes them
             continue
-        attrs = {"retriever": rs.dump(), "retriever_id": rid, "spec_hash": checkpoint.spec_hash(spec),
-                 "normalization": store.manifest().get("normalization"), "segments": spec.segments.model_dump()}
+        attrs = {
+            "retriever": rs.dump(),
+            "retriever_id": rid,
+            "spec_hash": checkpoint.spec_hash(spec),
+            "normalization": store.manifest().get("normalization"),
+            "segments": spec.segments.model_dump(),
+        }
         for split_name, split in (("train", train_split), ("context", context_split)):
             if split is None:
                 continue
@@ -278,10 +341,19 @@ def run(ctx: StageContext) -> dict[str, Any]:
                 info["alignment"] = held_out_alignment(retriever, eps, split, cameras, keys)
             info[f"{split_name}_segments"] = int(len(keys))
             outputs[f"buffer:{buffer_name(split_name, rid)}"] = store.buffer_digest(buffer_name(split_name, rid))
-        checkpoint.save(checkpoint.path(ctx.dir, rid), {
-            **checkpoint.plugin_payload("retrievers", rs.kind, retriever), "token_dim": token_dim, "cameras": cameras,
-            "normalization": store.manifest().get("normalization"), "spec_hash": checkpoint.spec_hash(spec),
-            "fit_hash": digest, "info": info, "inputs": inputs, "outputs": outputs})
+        checkpoint.save(
+            checkpoint.path(ctx.dir, rid),
+            {
+                **checkpoint.plugin_payload("retrievers", rs.kind, retriever),
+                "token_dim": token_dim,
+                "cameras": cameras,
+                "normalization": store.manifest().get("normalization"),
+                "spec_hash": checkpoint.spec_hash(spec),
+                "fit_hash": digest,
+                "info": info,
+                "inputs": inputs,
+                "outputs": outputs,
+            },
+        )
         summary[rid] = info
     return summary
-

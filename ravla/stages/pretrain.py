@@ -64,8 +64,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
     masks = torch.from_numpy(seg.mask)
     emb = ctx.embodiment().spec()
     backbone = registry().build("backbones", spec.backbone, cameras=seg.cameras, image_size=tuple(emb.image_size))
-    head = ActionHead(spec.head, feature_dim=backbone.feature_dim, state_dim=seg.states.shape[1],
-                      action_dim=seg.chunks.shape[2])
+    head = ActionHead(
+        spec.head, feature_dim=backbone.feature_dim, state_dim=seg.states.shape[1], action_dim=seg.chunks.shape[2]
+    )
     grounding = NoGrounding()
     dev = ctx.device
     backbone.to(dev).train(), head.to(dev).train()
@@ -73,26 +74,56 @@ def run(ctx: StageContext) -> dict[str, Any]:
     def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         own = shard.take(ids)  # this process's rows of the batch (all of them in one process)
         imgs = {c: images[c][own] for c in seg.cameras} if images is not None else read_images(eps, seg, own)
-        _, h, m = backbone({c: torch.from_numpy(a).to(dev) for c, a in imgs.items()},
-                           [seg.instruction[i] for i in own])
+        _, h, m = backbone({c: torch.from_numpy(a).to(dev) for c, a in imgs.items()}, [seg.instruction[i] for i in own])
         batch = to_device(Batch(h, m, states[own], chunks[own], masks[own]), dev)
         return head_loss(head, grounding, batch, None, generator=gen, shard=shard)
 
-    summary = train(Step(step, backbone=backbone, head=head), spec.pretrain, len(seg), seed=spec.seed,
-                    progress=ctx.progress, desc="pretrain", device=dev, precision=spec.precision,
-                    metrics=ctx.metrics("pretrain"), resume=ctx.resume("pretrain", spec.pretrain.checkpoint_every))
+    summary = train(
+        Step(step, backbone=backbone, head=head),
+        spec.pretrain,
+        len(seg),
+        seed=spec.seed,
+        progress=ctx.progress,
+        desc="pretrain",
+        device=dev,
+        precision=spec.precision,
+        metrics=ctx.metrics("pretrain"),
+        resume=ctx.resume("pretrain", spec.pretrain.checkpoint_every),
+    )
     backbone.cpu(), head.cpu()  # checkpoints are written from the CPU; they load onto any device
     if not ctx.main:
         return summary
-    common = {"normalization": stats, "spec_hash": checkpoint.spec_hash(spec),
-              "stage_hash": spec.section_hash("seed", "embodiment", "segments", "backbone", "head", "pretrain"),
-              "embodiment": emb.dump(), "inputs": {"episodes": ctx.episodes_record(idx)}}
-    checkpoint.save(checkpoint.path(ctx.dir, "backbone"),
-                    {**checkpoint.plugin_payload("backbones", spec.backbone.kind, backbone, cameras=seg.cameras,
-                                                 image_size=list(emb.image_size)), **common})
-    checkpoint.save(checkpoint.path(ctx.dir, "head"), {"head": spec.head.model_dump(mode="json"), "state": head.state_dict(),
-                                          "dims": {"feature": backbone.feature_dim, "state": seg.states.shape[1],
-                                                   "action": seg.chunks.shape[2]}, **common})
-    return {**summary, "segments": len(seg), "episodes": len(idx),
-            "params": {"backbone": sum(p.numel() for p in backbone.parameters()),
-                       "head": sum(p.numel() for p in head.parameters())}}
+    common = {
+        "normalization": stats,
+        "spec_hash": checkpoint.spec_hash(spec),
+        "stage_hash": spec.section_hash("seed", "embodiment", "segments", "backbone", "head", "pretrain"),
+        "embodiment": emb.dump(),
+        "inputs": {"episodes": ctx.episodes_record(idx)},
+    }
+    checkpoint.save(
+        checkpoint.path(ctx.dir, "backbone"),
+        {
+            **checkpoint.plugin_payload(
+                "backbones", spec.backbone.kind, backbone, cameras=seg.cameras, image_size=list(emb.image_size)
+            ),
+            **common,
+        },
+    )
+    checkpoint.save(
+        checkpoint.path(ctx.dir, "head"),
+        {
+            "head": spec.head.model_dump(mode="json"),
+            "state": head.state_dict(),
+            "dims": {"feature": backbone.feature_dim, "state": seg.states.shape[1], "action": seg.chunks.shape[2]},
+            **common,
+        },
+    )
+    return {
+        **summary,
+        "segments": len(seg),
+        "episodes": len(idx),
+        "params": {
+            "backbone": sum(p.numel() for p in backbone.parameters()),
+            "head": sum(p.numel() for p in head.parameters()),
+        },
+    }

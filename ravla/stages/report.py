@@ -50,8 +50,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "training": training_record(read_manifest(ctx.store, "fit-policy")),
         "training_logs": training_logs(ctx),
     }
-    return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
-                        evaluation_dir=ctx.stage_dir("evaluate"))
+    return write_report(
+        evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(), evaluation_dir=ctx.stage_dir("evaluate")
+    )
 
 
 def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
@@ -59,8 +60,11 @@ def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
     out = {}
     for name, m in ((manifest or {}).get("summary") or {}).items():
         if isinstance(m, dict):
-            out[name] = {k: m.get(k) for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last",
-                                                "hinge_share", "prior", "samples") if m.get(k) is not None}
+            out[name] = {
+                k: m.get(k)
+                for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last", "hinge_share", "prior", "samples")
+                if m.get(k) is not None
+            }
     return out
 
 

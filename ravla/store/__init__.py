@@ -27,10 +27,13 @@ def open_store(target: Any, *, create: bool = True) -> Store:
         from ravla.store.zarr_store import ZarrStore
 
         # storage options of a bare URL come from the environment (AWS_ENDPOINT_URL, AWS_PROFILE, …)
-        return ZarrStore(ZarrStore.Options(root=str(target).rstrip("/").rsplit("/", 1)[0]),
-                         path=str(target).rstrip("/"), create=False)
+        return ZarrStore(
+            ZarrStore.Options(root=str(target).rstrip("/").rsplit("/", 1)[0]),
+            path=str(target).rstrip("/"),
+            create=False,
+        )
     if is_url(target):
-        target = str(target)[len("file://"):]
+        target = str(target)[len("file://") :]
     path = Path(target)
     if not path.exists():
         raise RavlaError("store path does not exist", where=str(path))

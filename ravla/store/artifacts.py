@@ -33,7 +33,6 @@ OLD_EXT = ".pt"
 MANIFEST = "manifest.json"
 
 
-
 def manifest_path(store: Store, stage: str) -> Path:
     return store.stage_dir(stage) / MANIFEST
 
@@ -81,19 +80,24 @@ def files_record(d: Path) -> dict[str, dict[str, Any]]:
 
 def outputs_digest(files: dict[str, dict[str, Any]]) -> str:
     """One hash of a stage's outputs, its ``logs/`` left out (per-step rates differ from run to run)."""
-    return bytes_sha256(json.dumps({k: v["sha256"] for k, v in sorted(files.items())
-                                    if not k.startswith("logs/")}).encode())
+    return bytes_sha256(
+        json.dumps({k: v["sha256"] for k, v in sorted(files.items()) if not k.startswith("logs/")}).encode()
+    )
 
 
 def old_format_error(path: Path) -> RavlaError:
     from ravla.store.base import STAGE_DIRS
 
     stage = Path(path).parent.name if Path(path).parent.name in STAGE_DIRS else "<stage>"
-    return RavlaError(f"checkpoint of the old pickled format, which ravla no longer loads; re-run the stage: "
-                      f"ravla compose --force {stage} SPEC", where=str(path))
+    return RavlaError(
+        f"checkpoint of the old pickled format, which ravla no longer loads; re-run the stage: "
+        f"ravla compose --force {stage} SPEC",
+        where=str(path),
+    )
 
 
 # -- safetensors files, read without torch ------------------------------------------------------
+
 
 def split_file(data: bytes, where: str) -> tuple[dict[str, Any], int]:
     """(header, offset of the data section) of a safetensors file's bytes."""
@@ -103,7 +107,7 @@ def split_file(data: bytes, where: str) -> tuple[dict[str, Any], int]:
             raise old_format_error(Path(where))  # a torch zip or a bare pickle
         raise RavlaError("unreadable checkpoint (not a safetensors file, or truncated)", where=where)
     try:
-        header = json.loads(data[8:8 + n].decode("utf-8"))
+        header = json.loads(data[8 : 8 + n].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise RavlaError("unreadable checkpoint (corrupted header)", where=where) from None
     if not isinstance(header, dict):
@@ -119,7 +123,7 @@ def content_sha256(payload_json: str, data: bytes, header: dict[str, Any], start
         t = header[name]
         a, b = t["data_offsets"]
         h.update(json.dumps([name, t["dtype"], t["shape"]]).encode())
-        h.update(data[start + a:start + b])
+        h.update(data[start + a : start + b])
     return h.hexdigest()
 
 
@@ -150,13 +154,16 @@ def read_header(path: Path, data: bytes | None = None) -> dict[str, Any]:
     except (KeyError, TypeError, ValueError):
         raise RavlaError("unreadable checkpoint (corrupted header)", where=str(path)) from None
     if got != meta.get("content_sha256"):
-        raise RavlaError(f"checkpoint content does not match its hash (sha256 {got[:12]}…, recorded "
-                         f"{str(meta.get('content_sha256'))[:12]}…): the file changed since it was written",
-                         where=str(path))
+        raise RavlaError(
+            f"checkpoint content does not match its hash (sha256 {got[:12]}…, recorded "
+            f"{str(meta.get('content_sha256'))[:12]}…): the file changed since it was written",
+            where=str(path),
+        )
     return payload
 
 
 # -- stage manifests ---------------------------------------------------------------------------
+
 
 def read_stage_manifest(d: Path) -> dict[str, Any] | None:
     p = Path(d) / MANIFEST
@@ -177,24 +184,36 @@ def check_listed(path: Path, sha: str) -> None:
         return  # a stage run outside compose (the Python API, tests): the file's own hash was checked
     rec = m["files"].get(path.name)
     if rec is None:
-        raise RavlaError(f"not among the outputs its stage's manifest lists ({', '.join(sorted(m['files'])) or 'none'}):"
-                         f" a leftover; re-run ravla compose --force {path.parent.name} SPEC", where=str(path))
+        raise RavlaError(
+            f"not among the outputs its stage's manifest lists ({', '.join(sorted(m['files'])) or 'none'}):"
+            f" a leftover; re-run ravla compose --force {path.parent.name} SPEC",
+            where=str(path),
+        )
     if rec.get("sha256") != sha:
-        raise RavlaError(f"content (sha256 {sha[:12]}…) is not what the {path.parent.name} stage wrote "
-                         f"({str(rec.get('sha256'))[:12]}…): the file changed since; re-run ravla compose --force "
-                         f"{path.parent.name} SPEC", where=str(path))
+        raise RavlaError(
+            f"content (sha256 {sha[:12]}…) is not what the {path.parent.name} stage wrote "
+            f"({str(rec.get('sha256'))[:12]}…): the file changed since; re-run ravla compose --force "
+            f"{path.parent.name} SPEC",
+            where=str(path),
+        )
 
 
 def check_input(path: Path, made_from: dict[str, Any], key: str, sha: str, what: Path) -> None:
     """``path`` was made from the file ``key`` (``<stage>/<file>``); it must be the one there now (``sha``)."""
     want = (made_from or {}).get(key)
     if want is None:
-        raise RavlaError(f"records no hash of its input {key} (written by an older ravla); re-run ravla compose "
-                         f"--force {Path(path).parent.name} SPEC", where=str(path))
+        raise RavlaError(
+            f"records no hash of its input {key} (written by an older ravla); re-run ravla compose "
+            f"--force {Path(path).parent.name} SPEC",
+            where=str(path),
+        )
     if want != sha:
-        raise RavlaError(f"was made from another {key} (sha256 {str(want)[:12]}…) than the one in the store now "
-                         f"({sha[:12]}…, {what}): it is stale; re-run ravla compose (or --force "
-                         f"{Path(path).parent.name})", where=str(path))
+        raise RavlaError(
+            f"was made from another {key} (sha256 {str(want)[:12]}…) than the one in the store now "
+            f"({sha[:12]}…, {what}): it is stale; re-run ravla compose (or --force "
+            f"{Path(path).parent.name})",
+            where=str(path),
+        )
 
 
 def episodes_record(episodes: Any, ids: list[int]) -> dict[str, Any]:
@@ -256,8 +275,13 @@ def stage_problems(store: Any) -> list[str]:
                 rel = p.relative_to(d).as_posix()
                 if p.is_file() and p.suffix == EXT and rel not in listed:
                     problems.append(f"{d.name}/{rel}: not among the outputs its manifest lists")
-        if m is not None and m.get("normalization_sha256") and d.name == "collect" and stats is not None \
-                and stats_sha256(stats) != m["normalization_sha256"]:
+        if (
+            m is not None
+            and m.get("normalization_sha256")
+            and d.name == "collect"
+            and stats is not None
+            and stats_sha256(stats) != m["normalization_sha256"]
+        ):
             problems.append("store manifest: normalisation statistics changed since collect computed them")
         for p in sorted(d.glob(f"*{EXT}")):
             shas[f"{d.name}/{p.name}"] = file_sha256(p)

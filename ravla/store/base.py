@@ -93,7 +93,8 @@ class EpisodeStore(ABC):
     def select(self, *, split: str | None = None, tasks: list[str] | None = None) -> list[int]:
         """Indices of the episodes of a split and/or a set of tasks."""
         return [
-            i for i, m in enumerate(self.metas())
+            i
+            for i, m in enumerate(self.metas())
             if (split is None or m.split == split) and (tasks is None or m.task in tasks)
         ]
 
@@ -133,8 +134,10 @@ class BufferData:
 
     @classmethod
     def concat(cls, parts: list[BufferData]) -> BufferData:
-        return cls(**{n: np.concatenate([getattr(p, n) for p in parts]) for n in cls.ARRAYS},
-                   attrs=dict(parts[0].attrs) if parts else {})
+        return cls(
+            **{n: np.concatenate([getattr(p, n) for p in parts]) for n in cls.ARRAYS},
+            attrs=dict(parts[0].attrs) if parts else {},
+        )
 
 
 class Store(ABC):
@@ -238,8 +241,10 @@ def buffer_problems(name: str, data: BufferData, stored: np.ndarray, stored_attr
         return [f"buffer '{name}': {len(data)} segments but {len(stored)} hashes"]
     problems = []
     if stored_attrs is not None and attrs_hash(data.attrs) != stored_attrs:
-        problems.append(f"buffer '{name}': its attrs (normalisation, segments, retriever) changed since it "
-                        "was written: hash mismatch")
+        problems.append(
+            f"buffer '{name}': its attrs (normalisation, segments, retriever) changed since it "
+            "was written: hash mismatch"
+        )
     got = data.segment_hashes()
     bad = np.flatnonzero(got != stored)
     return problems + [

@@ -69,8 +69,9 @@ def _describe(sig: dict[str, tuple[str, tuple[int, ...]]]) -> str:
     return ", ".join(f"{k} {d} {s}" for k, (d, s) in sorted(sig.items()))
 
 
-def import_episodes(source: Path, store: Path, *, format: str, task: str | None = None, split: str = "train",
-                    wait: bool = False) -> Imported:
+def import_episodes(
+    source: Path, store: Path, *, format: str, task: str | None = None, split: str = "train", wait: bool = False
+) -> Imported:
     if format not in FORMATS:
         raise RavlaError(f"unknown format '{format}'; formats: {', '.join(FORMATS)}", where="--format")
     source = Path(source)
@@ -120,13 +121,16 @@ def _check_embodiment(st: ZarrStore, record: dict[str, Any] | None, source: Path
     for key in ("fps", "state_names", "action_names"):
         a, b = stored.get(key), record.get(key)
         if a is not None and b is not None and (float(a) != float(b) if key == "fps" else a != b):
-            raise RavlaError(f"the dataset's {key} is {b}, the store's episodes have {a}; import it into another "
-                             "store", where=str(source / "meta/info.json"))
+            raise RavlaError(
+                f"the dataset's {key} is {b}, the store's episodes have {a}; import it into another store",
+                where=str(source / "meta/info.json"),
+            )
     return {k: stored.get(k) if stored.get(k) is not None else record.get(k) for k in record}
 
 
-def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool,
-            record: dict[str, Any] | None) -> Imported:
+def _import(
+    st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool, record: dict[str, Any] | None
+) -> Imported:
     with st.writer(wait=wait):
         have = st.episodes.hashes()  # the store's index checks out, or this is a RavlaError
         record = _check_embodiment(st, record, source)
@@ -139,8 +143,9 @@ def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool,
                 want, first = sig, i
             elif sig != want:
                 ref = "the store's" if len(st.episodes) else f"episode {first}'s"
-                raise RavlaError(f"episode {i} has arrays {_describe(sig)}; {ref} are {_describe(want)}",
-                                 where=str(source))
+                raise RavlaError(
+                    f"episode {i} has arrays {_describe(sig)}; {ref} are {_describe(want)}", where=str(source)
+                )
             h = episode_hash(ep.data)
             if h in seen:
                 n_skip += 1
@@ -148,6 +153,7 @@ def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool,
                 seen.add(h)
                 n_new += 1
         if n_new:
+
             def fresh() -> Iterator[Episode]:
                 taken = set(have)
                 for ep in episodes():
@@ -156,8 +162,12 @@ def _import(st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool,
                         taken.add(h)
                         yield ep
                 if len(taken) - len(have) != n_new:  # raised inside the transaction: nothing commits
-                    raise RavlaError(f"the dataset changed while it was imported ({len(taken) - len(have)} new "
-                                     f"episodes, {n_new} validated)", where=str(source))
+                    raise RavlaError(
+                        f"the dataset changed while it was imported ({len(taken) - len(have)} new "
+                        f"episodes, {n_new} validated)",
+                        where=str(source),
+                    )
+
             st.episodes.extend(fresh())
         if record is not None and (n_new or len(st.episodes)) and st.manifest().get("embodiment") != record:
             st.update_manifest(embodiment=record)  # also on a re-run that found a crash left it out
@@ -179,9 +189,16 @@ class _Episodes(Sequence[Episode]):
         return self.st.episodes.get(self.idx[i])
 
 
-def export_episodes(store: Path, dest: Path, *, format: str = "lerobot", split: str | None = None,
-                    fps: float | None = None, robot_type: str | None = None,
-                    video: VideoOptions | None = None) -> int:
+def export_episodes(
+    store: Path,
+    dest: Path,
+    *,
+    format: str = "lerobot",
+    split: str | None = None,
+    fps: float | None = None,
+    robot_type: str | None = None,
+    video: VideoOptions | None = None,
+) -> int:
     """Write a store's episodes (of ``split``, or all) as a LeRobot v3 dataset; fps, robot type and
     feature names come from the store's embodiment record, or ``fps``/``robot_type`` where given."""
     if format != "lerobot":
@@ -193,17 +210,24 @@ def export_episodes(store: Path, dest: Path, *, format: str = "lerobot", split: 
     record = st.manifest().get("embodiment") or {}
     fps = fps or record.get("fps")
     if not fps:
-        raise RavlaError("the store records no fps (it was collected before ravla recorded its embodiment); "
-                         "give it with --fps", where=str(store))
+        raise RavlaError(
+            "the store records no fps (it was collected before ravla recorded its embodiment); give it with --fps",
+            where=str(store),
+        )
     idx = st.episodes.select(split=split)
     if not idx:
         raise RavlaError(f"no episodes{f' of split {split!r}' if split else ''} to export", where=str(store))
     made = not dest.exists()
     try:
-        return write_lerobot(_Episodes(st, idx), dest, fps=float(fps),
-                             robot_type=robot_type or record.get("robot_type"),
-                             state_names=record.get("state_names"), action_names=record.get("action_names"),
-                             video=video)
+        return write_lerobot(
+            _Episodes(st, idx),
+            dest,
+            fps=float(fps),
+            robot_type=robot_type or record.get("robot_type"),
+            state_names=record.get("state_names"),
+            action_names=record.get("action_names"),
+            video=video,
+        )
     except BaseException as exc:
         if made:  # a failed export leaves no half-written dataset behind
             shutil.rmtree(dest, ignore_errors=True)

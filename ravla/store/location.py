@@ -19,8 +19,14 @@ from urllib.parse import urlsplit
 from ravla.errors import RavlaError
 
 # protocol -> the package that implements it, for the "missing extra" message
-_EXTRAS = {"s3": ("s3fs", "ravla[s3]"), "s3a": ("s3fs", "ravla[s3]"), "gs": ("gcsfs", "gcsfs"),
-           "gcs": ("gcsfs", "gcsfs"), "az": ("adlfs", "adlfs"), "abfs": ("adlfs", "adlfs")}
+_EXTRAS = {
+    "s3": ("s3fs", "ravla[s3]"),
+    "s3a": ("s3fs", "ravla[s3]"),
+    "gs": ("gcsfs", "gcsfs"),
+    "gcs": ("gcsfs", "gcsfs"),
+    "az": ("adlfs", "adlfs"),
+    "abfs": ("adlfs", "adlfs"),
+}
 _BUCKETED = {"s3", "s3a", "gs", "gcs", "az", "abfs"}  # the URL's first component is a bucket
 
 
@@ -115,8 +121,9 @@ class Remote:
             package, extra = _EXTRAS.get(protocol, (protocol, protocol))
             raise RavlaError(f"a {protocol}:// store needs {package}: pip install '{extra}'", where=url) from None
         except ValueError as exc:  # fsspec: "Protocol not known"
-            raise RavlaError(f"not a store URL ({exc}); use a directory or an fsspec URL such as "
-                             "s3://bucket/prefix", where=url) from None
+            raise RavlaError(
+                f"not a store URL ({exc}); use a directory or an fsspec URL such as s3://bucket/prefix", where=url
+            ) from None
         except TypeError as exc:
             raise RavlaError(f"bad storage_options for {protocol}:// ({exc})", where="store.storage_options") from None
         loc = cls(fs, path, url, storage_options)

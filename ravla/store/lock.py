@@ -80,8 +80,11 @@ class _Reentrant:
 
 
 def _busy(holder: str, where: str, extra: str = "") -> RavlaError:
-    return RavlaError(f"another process{holder} is writing to this store; one writer at a time "
-                      f"(wait for it, or pass wait=True / --wait){extra}", where=where)
+    return RavlaError(
+        f"another process{holder} is writing to this store; one writer at a time "
+        f"(wait for it, or pass wait=True / --wait){extra}",
+        where=where,
+    )
 
 
 class WriterLock(_Reentrant):
@@ -95,8 +98,11 @@ class WriterLock(_Reentrant):
             self.path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
-            raise RavlaError(f"cannot take the writer lock ({exc.strerror or exc}); a store that is written to "
-                             "must be a writable directory", where=str(self.path.parent)) from None
+            raise RavlaError(
+                f"cannot take the writer lock ({exc.strerror or exc}); a store that is written to "
+                "must be a writable directory",
+                where=str(self.path.parent),
+            ) from None
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
@@ -143,8 +149,14 @@ class LeaseLock(_Reentrant):
     # -- the object -------------------------------------------------------------------------
 
     def _body(self, token: str) -> bytes:
-        return json.dumps({"owner": f"{socket.gethostname()} pid {os.getpid()}", "token": token,
-                           "expires": time.time() + self.seconds, "seconds": self.seconds}).encode()
+        return json.dumps(
+            {
+                "owner": f"{socket.gethostname()} pid {os.getpid()}",
+                "token": token,
+                "expires": time.time() + self.seconds,
+                "seconds": self.seconds,
+            }
+        ).encode()
 
     def _read(self) -> tuple[dict[str, Any], str | None] | None:
         fs = self.loc.fs
@@ -204,21 +216,31 @@ class LeaseLock(_Reentrant):
                     continue  # released in between: try again
                 body, etag = held
                 if float(body.get("expires", 0)) < time.time():
-                    log.warning("%s: taking over the writer lease of %s, not renewed for %.0f s (crashed?)",
-                                self.where, body.get("owner"), self.seconds)
+                    log.warning(
+                        "%s: taking over the writer lease of %s, not renewed for %.0f s (crashed?)",
+                        self.where,
+                        body.get("owner"),
+                        self.seconds,
+                    )
                     if self._replace(etag, token):
                         break
                     continue
             except RavlaError:
                 raise
             except OSError as exc:
-                raise RavlaError(f"cannot take the writer lease ({type(exc).__name__}: {exc}); a store that is "
-                                 "written to must be writable", where=self.where) from None
+                raise RavlaError(
+                    f"cannot take the writer lease ({type(exc).__name__}: {exc}); a store that is "
+                    "written to must be writable",
+                    where=self.where,
+                ) from None
             if not wait or (deadline is not None and time.monotonic() >= deadline):
                 until = datetime.fromtimestamp(float(body.get("expires", 0)), UTC).strftime("%H:%M:%S")
-                raise _busy(f" ({body.get('owner', 'unknown')}, lease {self.loc.name})", self.where,
-                            f"; its lease runs until {until} UTC unless renewed, and a crashed writer's lease "
-                            f"is taken over {self.seconds:.0f} s after its last renewal")
+                raise _busy(
+                    f" ({body.get('owner', 'unknown')}, lease {self.loc.name})",
+                    self.where,
+                    f"; its lease runs until {until} UTC unless renewed, and a crashed writer's lease "
+                    f"is taken over {self.seconds:.0f} s after its last renewal",
+                )
             time.sleep(min(0.2, self.seconds / 10))
         self._lost = None
         self._stop.clear()
@@ -251,9 +273,11 @@ class LeaseLock(_Reentrant):
             if held is None or held[0].get("token") != self._token:
                 self._lost = f"held by {held[0].get('owner') if held else 'nobody'} now"
         if self._lost is not None:
-            raise RavlaError(f"this process lost the writer lease ({self._lost}: it was not renewed within "
-                             f"{self.seconds:.0f} s and another writer took it over); nothing more was committed",
-                             where=self.where)
+            raise RavlaError(
+                f"this process lost the writer lease ({self._lost}: it was not renewed within "
+                f"{self.seconds:.0f} s and another writer took it over); nothing more was committed",
+                where=self.where,
+            )
 
     def _release(self) -> None:
         self._stop.set()
@@ -268,8 +292,9 @@ class LeaseLock(_Reentrant):
                 else:
                     self.loc.fs.rm_file(self.loc.path)
         except Exception as exc:  # it runs out by itself
-            log.warning("%s: could not delete the writer lease (%s); it expires in %.0f s",
-                        self.where, exc, self.seconds)
+            log.warning(
+                "%s: could not delete the writer lease (%s); it expires in %.0f s", self.where, exc, self.seconds
+            )
         self._token = self._etag = None
 
 

@@ -62,5 +62,6 @@ def write_json(path: Path | Local | Remote, data: dict[str, Any]) -> None:
     try:
         path.write_bytes(json.dumps(data, indent=2, sort_keys=True, default=str).encode())
     except OSError as exc:
-        raise RavlaError(f"cannot write ({exc.strerror or exc}; is the store read-only or the disk full?)",
-                         where=str(path)) from None
+        raise RavlaError(
+            f"cannot write ({exc.strerror or exc}; is the store read-only or the disk full?)", where=str(path)
+        ) from None

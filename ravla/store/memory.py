@@ -65,14 +65,18 @@ class MemoryEpisodes(EpisodeStore):
         where = f"memory store (episode {len(self)}, task {episode.meta.task})"
         check_episode(episode, where=where)
         if self._ends and sorted(self._data) != sorted(episode.data):
-            raise RavlaError(f"episode keys {sorted(episode.data)} differ from the store's {sorted(self._data)}",
-                             where=where)
+            raise RavlaError(
+                f"episode keys {sorted(episode.data)} differ from the store's {sorted(self._data)}", where=where
+            )
         for key, value in episode.data.items():
             if self._ends:
                 ref = self._data[key][0]
                 if ref.shape[1:] != value.shape[1:] or ref.dtype != value.dtype:
-                    raise RavlaError(f"'{key}' is {value.dtype} {value.shape[1:]} per step; the store holds "
-                                     f"{ref.dtype} {ref.shape[1:]}", where=where)
+                    raise RavlaError(
+                        f"'{key}' is {value.dtype} {value.shape[1:]} per step; the store holds "
+                        f"{ref.dtype} {ref.shape[1:]}",
+                        where=where,
+                    )
         for key, value in episode.data.items():
             self._data.setdefault(key, []).append(np.array(value, copy=True))
         self._joined.clear()

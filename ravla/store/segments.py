@@ -32,7 +32,7 @@ class Segments:
 
 
 def cameras_of(episodes: EpisodeStore) -> list[str]:
-    return sorted(k[len(IMAGE_PREFIX):] for k in episodes.keys() if k.startswith(IMAGE_PREFIX))
+    return sorted(k[len(IMAGE_PREFIX) :] for k in episodes.keys() if k.startswith(IMAGE_PREFIX))
 
 
 def episode_actions(episodes: EpisodeStore, i: int) -> np.ndarray:
@@ -61,8 +61,17 @@ def segments_of(episodes: EpisodeStore, indices: list[int], horizon: int, stride
         masks.append(m)
     if not ep:
         raise ValueError("no episodes")
-    return Segments(np.concatenate(ep), np.concatenate(ts), np.concatenate(fr), np.array(tasks, dtype=object), instr,
-                    np.concatenate(states), np.concatenate(chunks), np.concatenate(masks), cameras_of(episodes))
+    return Segments(
+        np.concatenate(ep),
+        np.concatenate(ts),
+        np.concatenate(fr),
+        np.array(tasks, dtype=object),
+        instr,
+        np.concatenate(states),
+        np.concatenate(chunks),
+        np.concatenate(masks),
+        cameras_of(episodes),
+    )
 
 
 def read_images(episodes: EpisodeStore, segments: Segments, ids: np.ndarray) -> dict[str, np.ndarray]:

@@ -54,7 +54,7 @@ class StageMirror:
             found = fs.find(root, detail=True)
         except FileNotFoundError:
             return {}
-        return {name[len(root) + 1:]: info for name, info in found.items() if info.get("type") == "file"}
+        return {name[len(root) + 1 :]: info for name, info in found.items() if info.get("type") == "file"}
 
     def manifest_tag(self, stage: str) -> str | None:
         """The ETag of the stage's remote manifest.json (None: the stage has none): one HEAD."""
@@ -117,14 +117,23 @@ class StageMirror:
             put.append(MANIFEST)
         fs.invalidate_cache(root)
         after = self._remote_files(stage)
-        self._save_record(d, {rel: [info.get("size"), info.get("ETag"), local[rel].stat().st_mtime_ns]
-                              for rel, info in after.items() if rel in local})
+        self._save_record(
+            d,
+            {
+                rel: [info.get("size"), info.get("ETag"), local[rel].stat().st_mtime_ns]
+                for rel, info in after.items()
+                if rel in local
+            },
+        )
         return put
 
 
 def _local_files(d: Path) -> list[Path]:
-    return sorted(p for p in d.rglob("*") if p.is_file() and not p.name.startswith(".ravla-sync")
-                  and not p.name.endswith((".part", ".tmp")))
+    return sorted(
+        p
+        for p in d.rglob("*")
+        if p.is_file() and not p.name.startswith(".ravla-sync") and not p.name.endswith((".part", ".tmp"))
+    )
 
 
 def _unchanged(record: Any, path: Path, info: dict[str, Any]) -> bool:

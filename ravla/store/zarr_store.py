@@ -45,8 +45,7 @@ log = logging.getLogger(__name__)
 
 
 class ZarrEpisodes(EpisodeStore):
-    def __init__(self, path: Location, options: Any, lock: WriterLock | LeaseLock,
-                 store: ZarrStore | None = None):
+    def __init__(self, path: Location, options: Any, lock: WriterLock | LeaseLock, store: ZarrStore | None = None):
         self.path = path  # a Local or Remote location
         self.options = options
         self._store = store  # holds the manifest: the independent index and the commit point
@@ -64,8 +63,9 @@ class ZarrEpisodes(EpisodeStore):
                 try:
                     self._root = zarr.open_group(self.path.zarr(), mode="r+")
                 except Exception as exc:
-                    raise RavlaError(f"unreadable episode store ({type(exc).__name__}: {exc})",
-                                     where=str(self.path)) from None
+                    raise RavlaError(
+                        f"unreadable episode store ({type(exc).__name__}: {exc})", where=str(self.path)
+                    ) from None
             elif create:
                 root = zarr.open_group(self.path.zarr(), mode="w")
                 root.create_group("data")
@@ -93,8 +93,10 @@ class ZarrEpisodes(EpisodeStore):
             root = self._group()
             if root is None:
                 if index and int(index.get("count", 0)):
-                    raise RavlaError(f"manifest.json records {index['count']} episodes, but there is no "
-                                     "episode store", where=str(self.path))
+                    raise RavlaError(
+                        f"manifest.json records {index['count']} episodes, but there is no episode store",
+                        where=str(self.path),
+                    )
                 self._ends = np.zeros(0, np.int64)
             else:
                 self._ends = _committed(root, index, self.path)
@@ -119,8 +121,9 @@ class ZarrEpisodes(EpisodeStore):
     def read(self, key: str, frames: np.ndarray) -> np.ndarray:
         root = self._group()
         if root is None or key not in root["data"]:
-            raise RavlaError(f"no array '{key}' in the episode store (keys: {', '.join(self.keys())})",
-                             where=str(self.path))
+            raise RavlaError(
+                f"no array '{key}' in the episode store (keys: {', '.join(self.keys())})", where=str(self.path)
+            )
         frames = np.asarray(frames, dtype=np.int64)
         n = int(self.episode_ends[-1]) if len(self) else 0
         if frames.size and (frames.min() < 0 or frames.max() >= n):
@@ -130,8 +133,9 @@ class ZarrEpisodes(EpisodeStore):
         try:
             rows = root["data"][key].oindex[uniq]
         except Exception as exc:
-            raise RavlaError(f"corrupted data in '{key}' ({type(exc).__name__}: {exc})",
-                             where=str(self.path / "data" / key)) from None
+            raise RavlaError(
+                f"corrupted data in '{key}' ({type(exc).__name__}: {exc})", where=str(self.path / "data" / key)
+            ) from None
         return rows[inverse]
 
     def stored_hash(self, i: int) -> str:
@@ -172,8 +176,10 @@ class ZarrEpisodes(EpisodeStore):
                 if added:
                     self._commit(np.asarray(ends, dtype=np.int64))
             except OSError as exc:  # read-only, disk full: nothing was committed
-                raise RavlaError(f"cannot write the episode store ({exc.strerror or exc}); nothing of this "
-                                 "append was committed", where=str(self.path)) from None
+                raise RavlaError(
+                    f"cannot write the episode store ({exc.strerror or exc}); nothing of this append was committed",
+                    where=str(self.path),
+                ) from None
             finally:
                 self.refresh()
             return added
@@ -191,8 +197,10 @@ class ZarrEpisodes(EpisodeStore):
         for key, value in episode.data.items():
             arr = data[key] if key in data else self._create(data, key, value)
             if arr.shape[1:] != value.shape[1:] or arr.dtype != value.dtype:
-                raise RavlaError(f"'{key}' is {value.dtype} {value.shape[1:]} per step; the store holds "
-                                 f"{arr.dtype} {arr.shape[1:]}", where=where)
+                raise RavlaError(
+                    f"'{key}' is {value.dtype} {value.shape[1:]} per step; the store holds {arr.dtype} {arr.shape[1:]}",
+                    where=where,
+                )
             # rows past the last committed end are a crashed append's leftovers: overwrite them
             arr.resize((start + len(episode), *arr.shape[1:]))
             arr[start:] = value
@@ -216,28 +224,35 @@ class ZarrEpisodes(EpisodeStore):
     def _create(self, data: zarr.Group, key: str, value: np.ndarray) -> zarr.Array:
         if key.startswith(IMAGE_PREFIX):
             chunks = (self.options.image_chunk, *value.shape[1:])
-            codec = (BloscCodec(cname="lz4", clevel=5, shuffle="shuffle") if self.options.image_codec == "lz4"
-                     else ZstdCodec(level=3))
+            codec = (
+                BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+                if self.options.image_codec == "lz4"
+                else ZstdCodec(level=3)
+            )
         else:
             chunks = (self.options.lowdim_chunk, *value.shape[1:])
             codec = ZstdCodec(level=3)
-        return data.create_array(key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=chunks,
-                                 compressors=codec)
+        return data.create_array(key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=chunks, compressors=codec)
 
 
 def index_entry(ends: np.ndarray) -> dict[str, Any]:
     """The manifest's independent index of the committed episodes: count, frames, hash of the ends."""
     ends = np.ascontiguousarray(ends, dtype="<i8")
-    return {"count": int(len(ends)), "frames": int(ends[-1]) if len(ends) else 0,
-            "ends_sha256": hashlib.sha256(ends.tobytes()).hexdigest()}
+    return {
+        "count": int(len(ends)),
+        "frames": int(ends[-1]) if len(ends) else 0,
+        "ends_sha256": hashlib.sha256(ends.tobytes()).hexdigest(),
+    }
 
 
 def _load_meta(raw: Any, i: int, path: Location) -> EpisodeMeta:
     try:
         return EpisodeMeta.load(json.loads(str(raw)))
     except (json.JSONDecodeError, TypeError) as exc:
-        raise RavlaError(f"meta/episode_info entry {i} is corrupted ({type(exc).__name__}); run `ravla buffer verify`",
-                         where=str(path)) from None
+        raise RavlaError(
+            f"meta/episode_info entry {i} is corrupted ({type(exc).__name__}); run `ravla buffer verify`",
+            where=str(path),
+        ) from None
 
 
 def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Location) -> np.ndarray:
@@ -257,13 +272,18 @@ def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Location) -
         n_info = int(root["meta/episode_info"].shape[0])
         rows = {k: int(a.shape[0]) for k, a in root["data"].arrays()}
     except Exception as exc:
-        raise RavlaError(f"unreadable episode index meta/episode_ends ({type(exc).__name__}: {exc}); "
-                         "run `ravla buffer verify`", where=where) from None
+        raise RavlaError(
+            f"unreadable episode index meta/episode_ends ({type(exc).__name__}: {exc}); run `ravla buffer verify`",
+            where=where,
+        ) from None
     if index is not None:
         n = int(index.get("count", -1))
         if not 0 <= n <= len(ends_all):
-            raise RavlaError(f"manifest.json records {index.get('count')} episodes but meta/episode_ends has "
-                             f"{len(ends_all)} entries; the index is corrupted", where=where)
+            raise RavlaError(
+                f"manifest.json records {index.get('count')} episodes but meta/episode_ends has "
+                f"{len(ends_all)} entries; the index is corrupted",
+                where=where,
+            )
     else:
         n = len(ends_all)
         if n and ends_all[-1] <= (ends_all[-2] if n > 1 else 0):
@@ -273,24 +293,34 @@ def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Location) -
     bad = np.flatnonzero(ends <= prev)
     if bad.size:
         i = int(bad[0])
-        raise RavlaError(f"meta/episode_ends entry {i} is {int(ends[i])}, not after the previous end "
-                         f"{int(prev[i])}; the episode index is corrupted (run `ravla buffer verify`)", where=where)
+        raise RavlaError(
+            f"meta/episode_ends entry {i} is {int(ends[i])}, not after the previous end "
+            f"{int(prev[i])}; the episode index is corrupted (run `ravla buffer verify`)",
+            where=where,
+        )
     if n_info < n:
-        raise RavlaError(f"meta/episode_info has {n_info} entries for {n} committed episodes; the index is "
-                         "corrupted", where=where)
+        raise RavlaError(
+            f"meta/episode_info has {n_info} entries for {n} committed episodes; the index is corrupted", where=where
+        )
     frames = int(ends[-1]) if n else 0
     for key, r in sorted(rows.items()):
         if r < frames:
             i = int(np.searchsorted(ends, r, side="right"))
-            raise RavlaError(f"data/{key} holds {r} rows, but meta/episode_ends says episode {i} ends at "
-                             f"{int(ends[i])}; the index covers more rows than the data", where=where)
+            raise RavlaError(
+                f"data/{key} holds {r} rows, but meta/episode_ends says episode {i} ends at "
+                f"{int(ends[i])}; the index covers more rows than the data",
+                where=where,
+            )
     if index is not None:
         want = index_entry(ends)
         if int(index.get("frames", -1)) != frames or index.get("ends_sha256") != want["ends_sha256"]:
             bad_i = _first_past(ends, index)
-            raise RavlaError(f"meta/episode_ends does not match manifest.json's index ({index.get('count')} "
-                             f"episodes, {index.get('frames')} frames){bad_i}; the index is corrupted "
-                             "(run `ravla buffer verify`)", where=where)
+            raise RavlaError(
+                f"meta/episode_ends does not match manifest.json's index ({index.get('count')} "
+                f"episodes, {index.get('frames')} frames){bad_i}; the index is corrupted "
+                "(run `ravla buffer verify`)",
+                where=where,
+            )
     return ends
 
 
@@ -311,8 +341,14 @@ class ZarrStore(Store):
         image_chunk: int = Field(1, ge=1)  # frames per image chunk; 1 read fastest (ravla bench store)
         image_codec: Literal["lz4", "zstd"] = "zstd"  # zstd read faster and packed 2x smaller (ravla bench store)
 
-    def __init__(self, options: ZarrStore.Options, *, name: str | None = None, path: str | Path | None = None,
-                 create: bool = True):
+    def __init__(
+        self,
+        options: ZarrStore.Options,
+        *,
+        name: str | None = None,
+        path: str | Path | None = None,
+        create: bool = True,
+    ):
         if path is None:
             if name is None:
                 raise ValueError("ZarrStore needs a spec name or a path")
@@ -324,10 +360,10 @@ class ZarrStore(Store):
         if self.path is not None and self.path.exists() and not self.path.is_dir():
             raise RavlaError("a store is a directory (stores/<name>); this is a file", where=str(self.path))
         if self.loc.remote:
-            self._lock: WriterLock | LeaseLock = LeaseLock(self.loc / ".writer.lease", self.url,
-                                                           options.lease_seconds)
-            self._mirror = StageMirror(self.loc, Path(options.staging) if options.staging
-                                       else default_staging(self.url))
+            self._lock: WriterLock | LeaseLock = LeaseLock(self.loc / ".writer.lease", self.url, options.lease_seconds)
+            self._mirror = StageMirror(
+                self.loc, Path(options.staging) if options.staging else default_staging(self.url)
+            )
         else:
             self._lock = WriterLock(self.loc.path / ".writer.lock")
         self._pulled: dict[str, tuple[bool, str | None]] = {}  # stage -> (pulled by the writer, manifest ETag)
@@ -370,8 +406,7 @@ class ZarrStore(Store):
             return None
         index = self._manifest_raw().get("episodes")
         if index is not None and not isinstance(index, dict):
-            raise RavlaError("manifest.json 'episodes' is not an index (count, frames, ends_sha256)",
-                             where=self.url)
+            raise RavlaError("manifest.json 'episodes' is not an index (count, frames, ends_sha256)", where=self.url)
         return index
 
     def _write_index(self, entry: dict[str, Any]) -> None:
@@ -419,13 +454,15 @@ class ZarrStore(Store):
     def _read_buffer_raw(self, name: str) -> tuple[BufferData, np.ndarray, str | None]:
         p = self._buffer_path(name)
         if not p.is_dir():
-            raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}",
-                             where=self.url)
+            raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}", where=self.url)
         try:
             g = zarr.open_group(p.zarr(), mode="r")
             if "n" not in g.attrs:
-                raise RavlaError(f"buffer '{name}' is incomplete (its write did not finish); run the stage "
-                                 "that writes it again (ravla compose)", where=str(p))
+                raise RavlaError(
+                    f"buffer '{name}' is incomplete (its write did not finish); run the stage "
+                    "that writes it again (ravla compose)",
+                    where=str(p),
+                )
             arrays = {f: g[f][:] for f in BufferData.ARRAYS}
             arrays["task"] = np.asarray(arrays["task"]).astype(object)
             stored = np.asarray(g["sha256"][:]).astype(object)
@@ -456,8 +493,7 @@ class ZarrStore(Store):
     def buffer_digest(self, name: str) -> str:
         p = self._buffer_path(name)
         if not p.is_dir():
-            raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}",
-                             where=self.url)
+            raise RavlaError(f"no buffer '{name}'; buffers: {', '.join(self.buffers()) or 'none'}", where=self.url)
         try:  # the stored hashes only: read_buffer checks them against the content
             g = zarr.open_group(p.zarr(), mode="r")
             stored, attrs_sha = np.asarray(g["sha256"][:]).astype(object), g.attrs.get("attrs_sha256")
@@ -488,8 +524,10 @@ class ZarrStore(Store):
                 self._mirror.pull(stage, prune=writer)
             self._pulled[stage] = (writer, tag)
         except OSError as exc:
-            raise RavlaError(f"cannot copy stage '{stage}' from the object store ({type(exc).__name__}: {exc})",
-                             where=f"{self.url}/{stage}") from None
+            raise RavlaError(
+                f"cannot copy stage '{stage}' from the object store ({type(exc).__name__}: {exc})",
+                where=f"{self.url}/{stage}",
+            ) from None
         return self._mirror.local / stage
 
     def publish_stage(self, stage: str) -> None:
@@ -500,9 +538,11 @@ class ZarrStore(Store):
             try:
                 put = self._mirror.publish(stage)
             except OSError as exc:
-                raise RavlaError(f"cannot put stage '{stage}' on the object store ({type(exc).__name__}: {exc}); "
-                                 "its manifest was not written, so the stage runs again next time",
-                                 where=f"{self.url}/{stage}") from None
+                raise RavlaError(
+                    f"cannot put stage '{stage}' on the object store ({type(exc).__name__}: {exc}); "
+                    "its manifest was not written, so the stage runs again next time",
+                    where=f"{self.url}/{stage}",
+                ) from None
         log.info("%s/%s: put %d file(s), manifest.json last", self.url, stage, len(put))
 
 

@@ -31,5 +31,17 @@ CHECKS = {
     "grounding": check_grounding,
 }
 
-__all__ = ["CHECKS", "ToyEmbodiment", "as_kind", "check_backbone", "check_embodiment", "check_grounding",
-           "check_index", "check_retriever", "check_source", "check_store", "tiny_compose", "tiny_spec"]
+__all__ = [
+    "CHECKS",
+    "ToyEmbodiment",
+    "as_kind",
+    "check_backbone",
+    "check_embodiment",
+    "check_grounding",
+    "check_index",
+    "check_retriever",
+    "check_source",
+    "check_store",
+    "tiny_compose",
+    "tiny_spec",
+]

@@ -43,9 +43,11 @@ def _options(group: str, cls: Any, options: Any) -> Any:
         try:
             return cls.Options.model_validate(options or {})
         except Exception as exc:
-            raise AssertionError(f"{_name(group, cls)}: its Options do not validate "
-                                 f"{'without arguments' if options is None else options}; pass options= "
-                                 f"({type(exc).__name__}: {exc})") from None
+            raise AssertionError(
+                f"{_name(group, cls)}: its Options do not validate "
+                f"{'without arguments' if options is None else options}; pass options= "
+                f"({type(exc).__name__}: {exc})"
+            ) from None
     assert isinstance(options, cls.Options), f"{_name(group, cls)}: options must be a {cls.__name__}.Options"
     return options
 
@@ -58,9 +60,11 @@ def _build(group: str, cls: Any, options: Any, **context: Any) -> Any:
     try:
         return cls(options, **context)
     except Exception as exc:
-        raise AssertionError(f"{_name(group, cls)} cannot be built as {cls.__name__}(options, "
-                             f"{', '.join(f'{k}=…' for k in context)}), as the stages build it: "
-                             f"{type(exc).__name__}: {exc}") from exc
+        raise AssertionError(
+            f"{_name(group, cls)} cannot be built as {cls.__name__}(options, "
+            f"{', '.join(f'{k}=…' for k in context)}), as the stages build it: "
+            f"{type(exc).__name__}: {exc}"
+        ) from exc
 
 
 def _np(x: Any) -> np.ndarray:
@@ -99,8 +103,9 @@ def _module_round_trip(group: str, cls: Any, options: Any, module: Any, call: An
     import torch
 
     name = _name(group, cls)
-    assert isinstance(getattr(module, "options", None), cls.Options), \
+    assert isinstance(getattr(module, "options", None), cls.Options), (
         f"{name} does not keep its options as self.options (checkpoints record them)"
+    )
     torch.manual_seed(1234)  # another initialisation than the first instance's
     again = _build(group, cls, cls.Options.model_validate(module.options.model_dump(mode="json")), **context)
     try:
@@ -110,12 +115,14 @@ def _module_round_trip(group: str, cls: Any, options: Any, module: Any, call: An
     module.eval()
     again.eval()
     with torch.no_grad():
-        assert _close(call(module), call(again)), \
-            f"{name}: a fresh instance with its state_dict loaded computes something else " \
+        assert _close(call(module), call(again)), (
+            f"{name}: a fresh instance with its state_dict loaded computes something else "
             "(state outside the state_dict?)"
+        )
 
 
 # -- retrievers ----------------------------------------------------------------------------------
+
 
 def check_retriever(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     """What fit-retriever, fit-policy and the policy call: built as ``cls(options, token_dim=E, cameras=[...])``;
@@ -144,23 +151,29 @@ def check_retriever(cls: Any, options: Any = None, *, compose: bool = True) -> N
         try:
             z = embed(r)
         except Exception as exc:
-            raise AssertionError(f"{name}.embed failed on a TokenBatch of shape {tuple(tokens.tokens.shape)}"
-                                 f"{' and images' if r.needs_images else ''}: {type(exc).__name__}: {exc}") from exc
-        assert isinstance(z, torch.Tensor) and tuple(z.shape) == (B, dim), \
+            raise AssertionError(
+                f"{name}.embed failed on a TokenBatch of shape {tuple(tokens.tokens.shape)}"
+                f"{' and images' if r.needs_images else ''}: {type(exc).__name__}: {exc}"
+            ) from exc
+        assert isinstance(z, torch.Tensor) and tuple(z.shape) == (B, dim), (
             f"{name}.embed must return a tensor (B, dim) = {(B, dim)}, got {getattr(z, 'shape', type(z))}"
+        )
         assert torch.isfinite(z).all(), f"{name}.embed returned NaN/inf"
         norms = z.norm(dim=-1)
-        assert torch.allclose(norms, torch.ones_like(norms), atol=1e-4), \
+        assert torch.allclose(norms, torch.ones_like(norms), atol=1e-4), (
             f"{name}.embed must return unit-norm keys (cosine search), got norms {norms.tolist()}"
+        )
         assert _close(embed(r), z), f"{name}.embed is not deterministic in eval mode"
-        assert _close(embed(r, rows=slice(1, 2))[0], z[1]), \
+        assert _close(embed(r, rows=slice(1, 2))[0], z[1]), (
             f"{name}.embed of one sample differs from the same sample in a batch (keys are embedded in batches)"
+        )
         if not r.needs_images:
             noisy = tokens.tokens + (~tokens.mask)[..., None] * 100.0
             from ravla.backbones.base import TokenBatch
 
-            assert _close(embed(r, TokenBatch(noisy, tokens.mask, tokens.is_text)), z), \
+            assert _close(embed(r, TokenBatch(noisy, tokens.mask, tokens.is_text)), z), (
                 f"{name}.embed changes when padded tokens (mask False) change: it must ignore padding"
+            )
     if r.trainable:
         params = [p for p in r.parameters() if p.requires_grad]
         assert params, f"{name} is trainable but has no parameter that requires grad"
@@ -168,8 +181,9 @@ def check_retriever(cls: Any, options: Any = None, *, compose: bool = True) -> N
         za = embed(r)
         zb = r.embed(_tokens(seed=1), _images(seed=1) if r.needs_images else None)
         info_nce(za, zb, float(getattr(r.options, "tau", 0.01))).backward()
-        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params), \
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params), (
             f"{name} is trainable but the alignment loss gives its parameters no gradient"
+        )
         r.zero_grad()
     _module_round_trip(group, cls, options, r, embed, **context)
     if compose:
@@ -177,16 +191,19 @@ def check_retriever(cls: Any, options: Any = None, *, compose: bool = True) -> N
             run = tiny_compose(tiny_spec(retriever=_section(kind, options)), what=name)
             for buffer in ("train", "context"):
                 keys = run.store.read_buffer(buffer).keys
-                assert keys.shape[1] == dim and np.allclose(np.linalg.norm(keys, axis=1), 1, atol=1e-4), \
+                assert keys.shape[1] == dim and np.allclose(np.linalg.norm(keys, axis=1), 1, atol=1e-4), (
                     f"{name}: the {buffer} buffer's keys are not unit vectors of width {dim}"
+                )
             assert run.summaries["fit-retriever"]["default"]["kind"] == kind
             if r.trainable:
-                assert run.summaries["fit-retriever"]["default"].get("steps"), \
+                assert run.summaries["fit-retriever"]["default"].get("steps"), (
                     f"{name} is trainable but fit-retriever did not train it"
+                )
             _infer(run, "ra-vla", name)
 
 
 # -- grounding -----------------------------------------------------------------------------------
+
 
 def check_grounding(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     """What the head, fit-policy and the policy call: built as ``cls(options)``; ``layer_memories``,
@@ -202,8 +219,9 @@ def check_grounding(cls: Any, options: Any = None, *, compose: bool = True) -> N
     g = _build(group, cls, options)
     k = g.k
     assert isinstance(k, int) and k >= 0, f"{name}: k (segments retrieved) must be an int ≥ 0, got {k!r}"
-    assert g.default_prior in ("gaussian", "retrieved-mean"), \
+    assert g.default_prior in ("gaussian", "retrieved-mean"), (
         f"{name}: default_prior must be 'gaussian' or 'retrieved-mean', got {g.default_prior!r}"
+    )
     for flag in ("uses_context", "needs_head", "conditions_backbone"):
         assert isinstance(getattr(g, flag), bool), f"{name}: {flag} must be a bool"
     K, T, Ls, C, h, A, n_cross = max(k, 1), 5, 7, 8, 16, 3, 4
@@ -218,38 +236,53 @@ def check_grounding(cls: Any, options: Any = None, *, compose: bool = True) -> N
                 mems = g.layer_memories(obs, ctx, n_cross)
             except Exception as exc:
                 got = "None" if ctx is None else "(B, K, Ls, C)"
-                raise AssertionError(f"{name}.layer_memories(obs (B, T, C), {got}, "
-                                     f"n_cross={n_cross}) failed: {type(exc).__name__}: {exc}") from exc
-            assert isinstance(mems, list) and len(mems) == n_cross, \
-                f"{name}.layer_memories must return one Memory per cross-attention layer ({n_cross}), got " \
+                raise AssertionError(
+                    f"{name}.layer_memories(obs (B, T, C), {got}, "
+                    f"n_cross={n_cross}) failed: {type(exc).__name__}: {exc}"
+                ) from exc
+            assert isinstance(mems, list) and len(mems) == n_cross, (
+                f"{name}.layer_memories must return one Memory per cross-attention layer ({n_cross}), got "
                 f"{len(mems) if isinstance(mems, list) else type(mems).__name__}"
+            )
             for i, m in enumerate(mems):
                 assert isinstance(m, Memory), f"{name}.layer_memories[{i}] is a {type(m).__name__}, not a Memory"
-                assert m.tokens.ndim == 3 and m.tokens.shape[0] == B and m.tokens.shape[2] == C, \
+                assert m.tokens.ndim == 3 and m.tokens.shape[0] == B and m.tokens.shape[2] == C, (
                     f"{name}.layer_memories[{i}].tokens must be (B, L, C) = ({B}, L, {C}), got {tuple(m.tokens.shape)}"
-                assert m.mask.dtype == torch.bool and tuple(m.mask.shape) == tuple(m.tokens.shape[:2]), \
+                )
+                assert m.mask.dtype == torch.bool and tuple(m.mask.shape) == tuple(m.tokens.shape[:2]), (
                     f"{name}.layer_memories[{i}].mask must be bool (B, L), got {m.mask.dtype} {tuple(m.mask.shape)}"
+                )
                 assert m.mask.any(dim=1).all(), f"{name}.layer_memories[{i}] leaves a sample nothing to attend to"
     distance = torch.tensor([0.0, 0.5, 1.0, 3.0])
     w = g.interpolation(distance)
     if w is not None:
-        assert tuple(w.shape) == (B,) and torch.isfinite(w).all() and (w >= 0).all() and (w < 1).all(), \
+        assert tuple(w.shape) == (B,) and torch.isfinite(w).all() and (w >= 0).all() and (w < 1).all(), (
             f"{name}.interpolation(distance (B,)) must be None or weights (B,) in [0, 1), got {w}"
+        )
     valid = torch.ones(B, K, dtype=torch.bool)
     valid[-1] = False
-    ctx = Context(torch.randn(B, K, T, C, generator=gen), torch.randn(B, K, A, generator=gen),
-                  torch.randn(B, K, h, A, generator=gen), torch.ones(B, K, h, dtype=torch.bool), valid, distance)
+    ctx = Context(
+        torch.randn(B, K, T, C, generator=gen),
+        torch.randn(B, K, A, generator=gen),
+        torch.randn(B, K, h, A, generator=gen),
+        torch.ones(B, K, h, dtype=torch.bool),
+        valid,
+        distance,
+    )
     actions, pi = torch.randn(B, h, A, generator=gen), torch.randn(B, h, A, generator=gen)
     out = g.output(pi, ctx)
-    assert tuple(out.shape) == (B, h, A) and torch.isfinite(out).all(), \
+    assert tuple(out.shape) == (B, h, A) and torch.isfinite(out).all(), (
         f"{name}.output(π (B, h, A), ctx) must be a finite (B, h, A) chunk, got {tuple(out.shape)}"
+    )
     assert _close(g.output(pi, None), pi), f"{name}.output(π, None) must be π (nothing retrieved)"
     target = g.target(actions, ctx)
-    assert tuple(target.shape) == (B, h, A) and torch.isfinite(target).all(), \
+    assert tuple(target.shape) == (B, h, A) and torch.isfinite(target).all(), (
         f"{name}.target(A (B, h, A), ctx) must be a finite (B, h, A) chunk"
+    )
     if g.needs_head:  # without a head (replay) nothing is trained to the target, nor is there a π to keep
-        assert _close(g.output(target, ctx), actions, atol=1e-3), \
+        assert _close(g.output(target, ctx), actions, atol=1e-3), (
             f"{name}: output(target(A, ctx), ctx) must give A back (π trained to target executes A)"
+        )
         assert _close(out[-1], pi[-1]), f"{name}.output must leave a sample that retrieved nothing as π"
     g.fit(torch.rand(32, generator=gen) + 0.1)
     state = g.state()
@@ -261,19 +294,22 @@ def check_grounding(cls: Any, options: Any = None, *, compose: bool = True) -> N
     fresh = _build(group, cls, options)
     fresh.load_state(state)
     assert fresh.state() == state, f"{name}.load_state(state()) does not restore state()"
-    assert _close(fresh.output(pi, ctx), g.output(pi, ctx)), \
+    assert _close(fresh.output(pi, ctx), g.output(pi, ctx)), (
         f"{name}: a fresh instance with load_state(state()) executes another chunk"
+    )
     if compose:
         with as_kind(group, cls) as kind:
             method = {"name": "under-test", "grounding": _section(kind, options)}
             run = tiny_compose(tiny_spec(methods=[METHODS[0], method]), what=name)
             summary = run.summaries["fit-policy"].get("under-test")
-            assert summary and summary.get("grounding") == kind, \
+            assert summary and summary.get("grounding") == kind, (
                 f"{name}: fit-policy's summary has no method under-test with grounding {kind}"
+            )
             _infer(run, "under-test", name)
 
 
 # -- indexes -------------------------------------------------------------------------------------
+
 
 def check_index(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     """What fit-policy and the policy call: built as ``cls(options, dim=D)``; ``add(keys (N, D))``,
@@ -290,13 +326,16 @@ def check_index(cls: Any, options: Any = None, *, compose: bool = True) -> None:
         try:
             s, i = index.search(q, k)
         except Exception as exc:
-            raise AssertionError(f"{name}.search(queries {q.shape}, k={k}) failed: "
-                                 f"{type(exc).__name__}: {exc}") from exc
+            raise AssertionError(
+                f"{name}.search(queries {q.shape}, k={k}) failed: {type(exc).__name__}: {exc}"
+            ) from exc
         s, i = np.asarray(s), np.asarray(i)
-        assert s.shape == i.shape == (len(q), k), \
+        assert s.shape == i.shape == (len(q), k), (
             f"{name}.search must return (B, k) = {(len(q), k)}, got {s.shape}, {i.shape}"
-        assert s.dtype == np.float32 and i.dtype == np.int64, \
+        )
+        assert s.dtype == np.float32 and i.dtype == np.int64, (
             f"{name}.search must return float32 scores and int64 ids, got {s.dtype}, {i.dtype}"
+        )
         return s, i
 
     rng = np.random.default_rng(0)
@@ -308,24 +347,29 @@ def check_index(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     index.add(keys[20:])
     assert len(index) == 30, f"{name}: len after adding 20 then 10 keys is {len(index)}, not 30"
     s, i = search(keys[:5], 4)
-    assert (i[:, 0] == np.arange(5)).all(), \
+    assert (i[:, 0] == np.arange(5)).all(), (
         f"{name}: a key's own row is not its top hit (ids are row numbers in the order added): {i[:, 0].tolist()}"
+    )
     assert ((i >= 0) & (i < 30)).all(), f"{name}: ids out of range: {i.tolist()}"
     assert (np.diff(s, axis=1) <= 1e-6).all(), f"{name}: scores must be in descending order"
-    assert np.allclose(s, np.einsum("bd,bkd->bk", keys[:5], keys[i]), atol=1e-4), \
+    assert np.allclose(s, np.einsum("bd,bkd->bk", keys[:5], keys[i]), atol=1e-4), (
         f"{name}: scores must be the inner products of the query and the returned keys"
+    )
     s, i = search(keys[:2], 33)
-    assert (i[:, 30:] == -1).all() and np.isneginf(s[:, 30:]).all() and (i[:, :30] >= 0).all(), \
+    assert (i[:, 30:] == -1).all() and np.isneginf(s[:, 30:]).all() and (i[:, :30] >= 0).all(), (
         f"{name}: asked for more than it holds, an index must pad with id −1 and score −inf"
+    )
     if compose:
         with as_kind(group, cls) as kind:
             run = tiny_compose(tiny_spec(index=_section(kind, options)), what=name)
-            assert run.summaries["fit-policy"]["ra-vla"].get("context_found", 0) > 0, \
+            assert run.summaries["fit-policy"]["ra-vla"].get("context_found", 0) > 0, (
                 f"{name}: fit-policy found no context for its samples"
+            )
             _infer(run, "ra-vla", name)
 
 
 # -- backbones -----------------------------------------------------------------------------------
+
 
 def check_backbone(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     """What pretrain, encode and the policy call: built as ``cls(options, cameras=[...], image_size=(H, W))``;
@@ -356,44 +400,62 @@ def check_backbone(cls: Any, options: Any = None, *, compose: bool = True) -> No
         try:
             tb = tokens(bb)
         except Exception as exc:
-            raise AssertionError(f"{name}.tokens(images {{camera: uint8 (B, H, W, 3)}}, instructions) failed: "
-                                 f"{type(exc).__name__}: {exc}") from exc
+            raise AssertionError(
+                f"{name}.tokens(images {{camera: uint8 (B, H, W, 3)}}, instructions) failed: "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
         assert isinstance(tb, TokenBatch), f"{name}.tokens must return a TokenBatch, got {type(tb).__name__}"
         N = tb.tokens.shape[1]
-        assert tuple(tb.tokens.shape) == (B, N, bb.token_dim), \
+        assert tuple(tb.tokens.shape) == (B, N, bb.token_dim), (
             f"{name}.tokens: tokens must be (B, N, token_dim), got {tuple(tb.tokens.shape)}"
-        assert tb.mask.dtype == torch.bool and tuple(tb.mask.shape) == (B, N), \
+        )
+        assert tb.mask.dtype == torch.bool and tuple(tb.mask.shape) == (B, N), (
             f"{name}.tokens: mask must be bool (B, N)"
-        assert tb.is_text.dtype == torch.bool and tuple(tb.is_text.shape) == (N,), \
+        )
+        assert tb.is_text.dtype == torch.bool and tuple(tb.is_text.shape) == (N,), (
             f"{name}.tokens: is_text must be bool (N,)"
+        )
         assert torch.isfinite(tb.tokens).all(), f"{name}.tokens returned NaN/inf"
         h, m = bb.features(tb)
         T = h.shape[1]
-        assert tuple(h.shape) == (B, T, bb.feature_dim) and tuple(m.shape) == (B, T) and m.dtype == torch.bool, \
-            f"{name}.features must return H (B, T, feature_dim) and a bool mask (B, T), got {tuple(h.shape)}, " \
+        assert tuple(h.shape) == (B, T, bb.feature_dim) and tuple(m.shape) == (B, T) and m.dtype == torch.bool, (
+            f"{name}.features must return H (B, T, feature_dim) and a bool mask (B, T), got {tuple(h.shape)}, "
             f"{tuple(m.shape)}"
+        )
         assert torch.isfinite(h).all(), f"{name}.features returned NaN/inf"
-        assert torch.equal(feature_mask(h), m), \
+        assert torch.equal(feature_mask(h), m), (
             f"{name}.features: padding rows of H must be exactly zero and real rows not (feature_mask(H) == mask)"
-        assert _close(tokens(bb).tokens, tb.tokens) and _close(bb.features(tb)[0], h), \
+        )
+        assert _close(tokens(bb).tokens, tb.tokens) and _close(bb.features(tb)[0], h), (
             f"{name} is not deterministic in eval mode"
+        )
         one = tokens(bb, slice(1, 2))
-        assert _close(one.tokens[0], tb.tokens[1]) and _close(bb.features(one)[0][0], h[1]), \
+        assert _close(one.tokens[0], tb.tokens[1]) and _close(bb.features(one)[0][0], h[1]), (
             f"{name}: one observation alone gives other tokens or features than in a batch"
+        )
     _module_round_trip(group, cls, options, bb, lambda mod: mod.features(tokens(mod))[0], **context)
     if compose:
         with as_kind(group, cls) as kind:
             run = tiny_compose(tiny_spec(backbone=_section(kind, options)), what=name)
             enc = run.summaries["encode"]["train"]
-            assert enc["segments"] > 0 and enc["features"][1] == bb.feature_dim, \
+            assert enc["segments"] > 0 and enc["features"][1] == bb.feature_dim, (
                 f"{name}: encode cached features of width {enc['features'][1]}, not feature_dim {bb.feature_dim}"
+            )
             _infer(run, "ra-vla", name)
 
 
 # -- sources -------------------------------------------------------------------------------------
 
-def check_source(cls: Any, options: Any = None, *, embodiment: Any = None, tasks: list[str] | None = None,
-                 per_task: int = 1, compose: bool = True) -> None:
+
+def check_source(
+    cls: Any,
+    options: Any = None,
+    *,
+    embodiment: Any = None,
+    tasks: list[str] | None = None,
+    per_task: int = 1,
+    compose: bool = True,
+) -> None:
     """What collect calls: built as ``cls(options, embodiment=...)``; ``episodes(tasks, split=, per_task=,
     seed_base=)`` yields valid episodes of those tasks and that split, ``stats()`` counts them per task.
     Without ``embodiment`` the toy reacher is used, and the collect stage runs with the source."""
@@ -410,8 +472,10 @@ def check_source(cls: Any, options: Any = None, *, embodiment: Any = None, tasks
     try:
         episodes = list(src.episodes(list(tasks), split="train", per_task=per_task, seed_base=0))
     except Exception as exc:
-        raise AssertionError(f"{name}.episodes({tasks}, split='train', per_task={per_task}, seed_base=0) failed: "
-                             f"{type(exc).__name__}: {exc}") from exc
+        raise AssertionError(
+            f"{name}.episodes({tasks}, split='train', per_task={per_task}, seed_base=0) failed: "
+            f"{type(exc).__name__}: {exc}"
+        ) from exc
     assert episodes, f"{name} yielded no episode of {tasks}"
     spec = emb.spec()
     for n, ep in enumerate(episodes):
@@ -423,20 +487,25 @@ def check_source(cls: Any, options: Any = None, *, embodiment: Any = None, tasks
             raise AssertionError(str(exc)) from None
         assert ep.meta.split == "train", f"{where}: split '{ep.meta.split}', asked for 'train'"
         assert ep.meta.task in tasks, f"{where}: task '{ep.meta.task}' was not asked for ({tasks})"
-        assert ep.data["action"].shape[1:] == (spec.action_dim,), \
+        assert ep.data["action"].shape[1:] == (spec.action_dim,), (
             f"{where}: actions {ep.data['action'].shape[1:]} per step, the embodiment's are ({spec.action_dim},)"
-        assert ep.data["state"].shape[1:] == (spec.state_dim,), \
+        )
+        assert ep.data["state"].shape[1:] == (spec.state_dim,), (
             f"{where}: states {ep.data['state'].shape[1:]} per step, the embodiment's are ({spec.state_dim},)"
+        )
         for key in ep.data:
             if key.startswith(IMAGE_PREFIX):
-                cam = key[len(IMAGE_PREFIX):]
+                cam = key[len(IMAGE_PREFIX) :]
                 assert cam in spec.cameras, f"{where}: camera '{cam}' is not one of the embodiment's {spec.cameras}"
     stats = src.stats()
     assert isinstance(stats, dict), f"{name}.stats() must be a dict, got {type(stats).__name__}"
     for task, counts in stats.items():
-        assert task in tasks and isinstance(counts, dict) and set(counts) >= {"kept", "discarded"} and all(
-            isinstance(v, int) for v in counts.values()), \
-            f"{name}.stats() must map each task to {{'kept': int, 'discarded': int}}, got {task!r}: {counts!r}"
+        assert (
+            task in tasks
+            and isinstance(counts, dict)
+            and set(counts) >= {"kept", "discarded"}
+            and all(isinstance(v, int) for v in counts.values())
+        ), f"{name}.stats() must map each task to {{'kept': int, 'discarded': int}}, got {task!r}: {counts!r}"
     kept = sum(c["kept"] for c in stats.values())
     assert kept == len(episodes), f"{name}.stats() counts {kept} kept episodes, it yielded {len(episodes)}"
     store = MemoryStore(name="conformance")
@@ -452,6 +521,7 @@ def check_source(cls: Any, options: Any = None, *, embodiment: Any = None, tasks
 
 
 # -- stores --------------------------------------------------------------------------------------
+
 
 def check_store(cls: Any, options: Any = None, **context: Any) -> None:
     """What every stage calls: built as ``cls(options, name=<spec name>)``; episodes appended under the
@@ -474,8 +544,12 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
     for n, task in enumerate(["reach-left", "reach-right", "reach-up"]):
         env = emb.make_env(task, n)
         data, _ = rollout(env, emb.expert(env))
-        made.append(Episode(data, EpisodeMeta(task=task, instruction=env.task.instruction, source="conformance",
-                                              split="train", seed=n)))
+        made.append(
+            Episode(
+                data,
+                EpisodeMeta(task=task, instruction=env.task.instruction, source="conformance", split="train", seed=n),
+            )
+        )
     with store.writer():
         assert store.episodes.append(made[0]) == 0, f"{name}: the first append must return index 0"
         assert store.episodes.extend(made[1:]) == [1, 2], f"{name}: extend must return the new indices [1, 2]"
@@ -490,21 +564,25 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
     eps = store.episodes
     assert len(eps) == 3, f"{name}: a failed extend must add nothing (all or none); {len(eps)} episodes, not 3"
     lengths = [len(e) for e in made]
-    assert list(np.asarray(eps.episode_ends)) == list(np.cumsum(lengths)), \
+    assert list(np.asarray(eps.episode_ends)) == list(np.cumsum(lengths)), (
         f"{name}: episode_ends {list(eps.episode_ends)} are not the cumulative lengths {list(np.cumsum(lengths))}"
+    )
     for i, ep in enumerate(made):
         got = eps.get(i)
         assert set(got.data) == set(ep.data), f"{name}: episode {i} reads back keys {sorted(got.data)}"
         for key, a in ep.data.items():
-            assert got.data[key].dtype == a.dtype and np.array_equal(got.data[key], a), \
+            assert got.data[key].dtype == a.dtype and np.array_equal(got.data[key], a), (
                 f"{name}: episode {i}'s '{key}' does not read back as written"
+            )
         meta = eps.meta(i)
-        assert (meta.task, meta.split, meta.seed) == (ep.meta.task, ep.meta.split, ep.meta.seed), \
+        assert (meta.task, meta.split, meta.seed) == (ep.meta.task, ep.meta.split, ep.meta.seed), (
             f"{name}: episode {i}'s meta does not read back as written"
+        )
         assert meta.sha256 and eps.stored_hash(i) == meta.sha256, f"{name}: episode {i}'s stored hash does not match"
     frames = np.array([lengths[0] + 1, 0, 0])
-    assert np.array_equal(eps.read("action", frames), np.concatenate([e.data["action"] for e in made])[frames]), \
+    assert np.array_equal(eps.read("action", frames), np.concatenate([e.data["action"] for e in made])[frames]), (
         f"{name}.episodes.read must return the rows at global frame indices, in the order asked, repeats allowed"
+    )
     held, failed = threading.Event(), []
 
     def second_writer() -> None:
@@ -525,11 +603,17 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
         n = 5
         rng = np.random.default_rng(0)
         keys = rng.standard_normal((n, 4)).astype(np.float32)
-        data = BufferData(keys=keys, features=rng.standard_normal((n, 3, 2)).astype(np.float32),
-                          states=rng.standard_normal((n, 3)).astype(np.float32),
-                          chunks=rng.standard_normal((n, 16, 3)).astype(np.float32), mask=np.ones((n, 16), bool),
-                          episode=np.arange(n, dtype=np.int64) % 3, t=np.arange(n, dtype=np.int64) * 4,
-                          task=np.array(["reach-left"] * n, dtype=object), attrs={"retriever": {"kind": "x"}})
+        data = BufferData(
+            keys=keys,
+            features=rng.standard_normal((n, 3, 2)).astype(np.float32),
+            states=rng.standard_normal((n, 3)).astype(np.float32),
+            chunks=rng.standard_normal((n, 16, 3)).astype(np.float32),
+            mask=np.ones((n, 16), bool),
+            episode=np.arange(n, dtype=np.int64) % 3,
+            t=np.arange(n, dtype=np.int64) * 4,
+            task=np.array(["reach-left"] * n, dtype=object),
+            attrs={"retriever": {"kind": "x"}},
+        )
         store.write_buffer("train", data)
         stage = store.stage_dir("conformance")
         (stage / "out.txt").write_text("ok")
@@ -538,21 +622,25 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
     assert store.buffers() == ["train"], f"{name}.buffers() lists {store.buffers()}, not ['train']"
     back = store.read_buffer("train")
     for field in BufferData.ARRAYS:
-        assert np.array_equal(np.asarray(getattr(back, field)), np.asarray(getattr(data, field))), \
+        assert np.array_equal(np.asarray(getattr(back, field)), np.asarray(getattr(data, field))), (
             f"{name}: buffer field '{field}' does not read back as written"
+        )
     assert back.attrs.get("retriever") == {"kind": "x"}, f"{name}: buffer attrs do not read back"
     assert store.buffer_problems("train") == [], f"{name}: a buffer just written has problems"
     assert store.buffer_digest("train") == store.buffer_digest("train")
-    assert (store.stage_dir("conformance") / "out.txt").read_text() == "ok", \
+    assert (store.stage_dir("conformance") / "out.txt").read_text() == "ok", (
         f"{name}: a published stage's file does not read back"
+    )
     problems = store.verify()
     assert problems == [], f"{name}.verify() finds problems in a store just written: {problems[:3]}"
 
 
 # -- embodiments ---------------------------------------------------------------------------------
 
-def check_embodiment(cls: Any, options: Any = None, *, tasks: list[str] | None = None, steps: int = 3,
-                     render: bool = True) -> None:
+
+def check_embodiment(
+    cls: Any, options: Any = None, *, tasks: list[str] | None = None, steps: int = 3, render: bool = True
+) -> None:
     """What collect, evaluate and ``ravla run`` call: built as ``cls(options)``; ``spec()``, ``tasks()``,
     ``groups()``, and for ``tasks`` (default: the first) ``make_env(task, seed)`` whose observations match the
     spec, ``expert(env).act(obs)`` an action of the spec's width, ``steps`` steps of it, ``success()``,
@@ -569,14 +657,16 @@ def check_embodiment(cls: Any, options: Any = None, *, tasks: list[str] | None =
     for what in ("action_names", "state_names", "cameras"):
         names = list(getattr(spec, what))
         assert len(set(names)) == len(names), f"{name}.spec().{what} repeats a name: {names}"
-    assert len(spec.image_size) == 2 and all(int(s) >= 1 for s in spec.image_size), \
+    assert len(spec.image_size) == 2 and all(int(s) >= 1 for s in spec.image_size), (
         f"{name}.spec().image_size must be (H, W), got {spec.image_size}"
+    )
     assert spec.control_hz > 0, f"{name}.spec().control_hz must be positive"
     all_tasks = emb.tasks()
     assert isinstance(all_tasks, dict) and all_tasks, f"{name}.tasks() must be a non-empty dict of TaskInfo"
     for tid, info in all_tasks.items():
-        assert isinstance(info, TaskInfo) and info.id == tid, \
+        assert isinstance(info, TaskInfo) and info.id == tid, (
             f"{name}.tasks()['{tid}'] must be a TaskInfo with id '{tid}'"
+        )
         assert isinstance(info.instruction, str) and info.instruction, f"{name}: task '{tid}' has no instruction"
         assert isinstance(info.max_steps, int) and info.max_steps >= 1, f"{name}: task '{tid}' max_steps must be ≥ 1"
     groups = emb.groups()
@@ -589,38 +679,44 @@ def check_embodiment(cls: Any, options: Any = None, *, tasks: list[str] | None =
     assert version is None or isinstance(version, str), f"{name}.data_version must be a string, got {version!r}"
     robots = getattr(cls, "robots", None)
     if robots is not None:
-        assert isinstance(robots, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in robots.items()), \
+        assert isinstance(robots, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in robots.items()), (
             f"{name}.robots must map robot names to descriptions"
+        )
         assert callable(getattr(cls, "robot_options", None)), f"{name} sets robots but no robot_options classmethod"
 
     def check_obs(obs: Any, where: str) -> None:
-        assert isinstance(obs, dict) and {"images", "state", "instruction"} <= set(obs), \
-            f"{name}: {where} must be a dict with images, state and instruction, got " \
+        assert isinstance(obs, dict) and {"images", "state", "instruction"} <= set(obs), (
+            f"{name}: {where} must be a dict with images, state and instruction, got "
             f"{sorted(obs) if isinstance(obs, dict) else type(obs).__name__}"
+        )
         state = np.asarray(obs["state"])
-        assert state.shape == (spec.state_dim,) and np.isfinite(state).all(), \
+        assert state.shape == (spec.state_dim,) and np.isfinite(state).all(), (
             f"{name}: {where}'s state must be finite ({spec.state_dim},), got {state.shape}"
+        )
         assert isinstance(obs["instruction"], str), f"{name}: {where}'s instruction must be a str"
         if render:
             for cam in spec.cameras:
                 assert cam in obs["images"], f"{name}: {where} lacks camera '{cam}'"
                 img = np.asarray(obs["images"][cam])
-                assert img.dtype == np.uint8 and img.shape == (*spec.image_size, 3), \
-                    f"{name}: {where}'s image '{cam}' must be uint8 {(*spec.image_size, 3)}, " \
+                assert img.dtype == np.uint8 and img.shape == (*spec.image_size, 3), (
+                    f"{name}: {where}'s image '{cam}' must be uint8 {(*spec.image_size, 3)}, "
                     f"got {img.dtype} {img.shape}"
+                )
 
     for task in tasks or list(all_tasks)[:1]:
         env = emb.make_env(task, 0, render=render)
         try:
-            assert getattr(env, "task", None) == all_tasks[task], \
+            assert getattr(env, "task", None) == all_tasks[task], (
                 f"{name}: make_env('{task}', 0).task is not its TaskInfo"
+            )
             obs = env.reset()
             check_obs(obs, f"make_env('{task}', 0).reset()")
             expert = emb.expert(env)
             for s in range(steps):
                 action = np.asarray(expert.act(obs))
-                assert action.shape == (spec.action_dim,) and np.isfinite(action).all(), \
+                assert action.shape == (spec.action_dim,) and np.isfinite(action).all(), (
                     f"{name}: the expert's action must be finite ({spec.action_dim},), got {action.shape}"
+                )
                 obs = env.step(action.astype(np.float32))
                 check_obs(obs, f"step {s + 1} of '{task}'")
                 for pred in ("success", "subgoal"):
@@ -631,6 +727,7 @@ def check_embodiment(cls: Any, options: Any = None, *, tasks: list[str] | None =
 
 
 # -- shared --------------------------------------------------------------------------------------
+
 
 def _infer(run: Any, method: str, what: str) -> None:
     """The trained method loads from the tiny compose's store and returns a chunk for an observation."""
@@ -645,10 +742,12 @@ def _infer(run: Any, method: str, what: str) -> None:
             policy = load_policy(run.store, method, device="cpu", threads=1)
             out = policy.infer(env.reset())
         except Exception as exc:
-            raise AssertionError(f"{what}: the policy of method {method} does not load and infer: "
-                                 f"{type(exc).__name__}: {exc}") from exc
+            raise AssertionError(
+                f"{what}: the policy of method {method} does not load and infer: {type(exc).__name__}: {exc}"
+            ) from exc
     actions = np.asarray(out["actions"])
     spec = run.embodiment.spec()
-    assert actions.shape == (run.spec.head.horizon, spec.action_dim) and np.isfinite(actions).all(), \
-        f"{what}: the policy of {method} returned actions {actions.shape}, not a finite " \
+    assert actions.shape == (run.spec.head.horizon, spec.action_dim) and np.isfinite(actions).all(), (
+        f"{what}: the policy of {method} returned actions {actions.shape}, not a finite "
         f"({run.spec.head.horizon}, {spec.action_dim}) chunk"
+    )

@@ -24,8 +24,10 @@ HELD_OUT = ["reach-up"]
 UNTIL = "evaluate"
 
 BACKBONE = {"kind": "tiny", "token_dim": 32, "dim": 32, "heads": 2, "grid": 2, "resize": 16, "text_tokens": 8}
-METHODS = [{"name": "vanilla", "grounding": {"kind": "none"}},
-           {"name": "ra-vla", "grounding": {"kind": "pairwise"}, "adherence": {}}]
+METHODS = [
+    {"name": "vanilla", "grounding": {"kind": "none"}},
+    {"name": "ra-vla", "grounding": {"kind": "pairwise"}, "adherence": {}},
+]
 
 
 @contextmanager
@@ -45,26 +47,44 @@ def as_kind(group: str, plugin: Any, kind: str | None = None) -> Iterator[str]:
         reg.remove(group, name)
 
 
-def tiny_spec(*, backbone: dict[str, Any] | None = None, retriever: dict[str, Any] | None = None,
-              index: dict[str, Any] | None = None, methods: list[dict[str, Any]] | None = None,
-              **sections: Any) -> Any:
+def tiny_spec(
+    *,
+    backbone: dict[str, Any] | None = None,
+    retriever: dict[str, Any] | None = None,
+    index: dict[str, Any] | None = None,
+    methods: list[dict[str, Any]] | None = None,
+    **sections: Any,
+) -> Any:
     """A spec of the tiny compose; the plugin sections as ``{kind, ...options}`` (``methods`` as the
     spec's list), any other top-level section replacing the default one."""
     from ravla.spec import spec_from_dict
 
     steps = {"steps": 2, "batch_size": 16, "lr": 1e-3, "threads": 1}
     raw: dict[str, Any] = {
-        "name": "conformance", "seed": 0, "device": "cpu",
-        "store": {"kind": "memory"}, "embodiment": {"kind": EMBODIMENT},
+        "name": "conformance",
+        "seed": 0,
+        "device": "cpu",
+        "store": {"kind": "memory"},
+        "embodiment": {"kind": EMBODIMENT},
         "tasks": {"train": TRAIN, "held_out": HELD_OUT},
         "source": {"kind": "scripted", "demos_per_task": 2},
         "context": {"demos_per_task": 2},
-        "backbone": backbone or BACKBONE, "retriever": retriever or {"kind": "visual"},
-        "index": index or {"kind": "exact"}, "methods": methods or copy.deepcopy(METHODS),
+        "backbone": backbone or BACKBONE,
+        "retriever": retriever or {"kind": "visual"},
+        "index": index or {"kind": "exact"},
+        "methods": methods or copy.deepcopy(METHODS),
         "head": {"layers": 2, "hidden": 32, "heads": 2},
-        "pretrain": steps, "fit_retriever": steps, "fit_policy": steps,
-        "evaluate": {"trials_per_task": 1, "sctx_samples": 4, "latency_runs": 0, "videos": False, "max_steps": 16,
-                     "threads": 1},
+        "pretrain": steps,
+        "fit_retriever": steps,
+        "fit_policy": steps,
+        "evaluate": {
+            "trials_per_task": 1,
+            "sctx_samples": 4,
+            "latency_runs": 0,
+            "videos": False,
+            "max_steps": 16,
+            "threads": 1,
+        },
         **sections,
     }
     with as_kind("embodiments", ToyEmbodiment, EMBODIMENT):
@@ -95,11 +115,13 @@ def tiny_compose(spec: Any, *, until: str = UNTIL, what: str = "the plugin") -> 
             try:
                 results = compose(spec, until=stage, store=store, embodiment=run.embodiment)
             except Exception as exc:
-                raise AssertionError(f"{what}: the tiny compose failed in stage {stage}: "
-                                     f"{type(exc).__name__}: {exc}") from exc
+                raise AssertionError(
+                    f"{what}: the tiny compose failed in stage {stage}: {type(exc).__name__}: {exc}"
+                ) from exc
             last = results[-1]
-            assert last.name == stage and last.status == "ran", \
+            assert last.name == stage and last.status == "ran", (
                 f"{what}: stage {stage} did not run in the tiny compose ({last.name}: {last.status})"
+            )
             run.summaries[stage] = last.summary
     return run
 

@@ -43,13 +43,16 @@ class ToyEnv:
             top = np.full((SIZE, SIZE, 3), 30, np.uint8)
             top[self._pixel(self.target)] = (0, 220, 0)
             r, c = self._pixel(self.p)
-            top[max(0, r - 1): r + 2, max(0, c - 1): c + 2, 0] = 255
+            top[max(0, r - 1) : r + 2, max(0, c - 1) : c + 2, 0] = 255
             wrist = np.zeros((SIZE, SIZE, 3), np.uint8)
             wrist[..., 0] = int(255 * self.grip)
             wrist[..., 1] = int(np.clip(255 * (1 - np.linalg.norm(self.target - self.p)), 0, 255))
             images = {"top": top, "wrist": wrist}
-        return {"images": images, "state": np.array([*self.p, self.grip], np.float32),
-                "instruction": self.task.instruction}
+        return {
+            "images": images,
+            "state": np.array([*self.p, self.grip], np.float32),
+            "instruction": self.task.instruction,
+        }
 
     def reset(self) -> Observation:
         self.p, self.grip = self.start.copy(), 0.0

@@ -48,10 +48,20 @@ class Step(nn.Module):
         return self.fn(ids, gen, shard)
 
 
-def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples: int,
-          step: Callable[[np.ndarray, torch.Generator], dict[str, Tensor]] | None = None, *, seed: int,
-          progress: Any = None, desc: str = "train", device: torch.device | None = None,
-          precision: str = "fp32", metrics: MetricsLog | None = None, resume: Resume | None = None) -> dict[str, Any]:
+def train(
+    model: nn.Module | Iterable[nn.Parameter],
+    spec: TrainSpec,
+    n_samples: int,
+    step: Callable[[np.ndarray, torch.Generator], dict[str, Tensor]] | None = None,
+    *,
+    seed: int,
+    progress: Any = None,
+    desc: str = "train",
+    device: torch.device | None = None,
+    precision: str = "fp32",
+    metrics: MetricsLog | None = None,
+    resume: Resume | None = None,
+) -> dict[str, Any]:
     """Run ``spec.steps`` steps of ``model`` (a :class:`Step`); its forward returns losses with a
     ``"loss"`` to minimise. (``train(params, spec, n, step)`` with ``step(ids, gen)`` is the same in
     one process.)
@@ -94,8 +104,13 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
             norm = _optimise(out["loss"], opt, scaler, params, spec.grad_clip)
             now = time.perf_counter()
             history.append({k: float(v.detach()) for k, v in out.items()})
-            extra.append({"lr": float(opt.param_groups[0]["lr"]), "grad_norm": norm,
-                          "steps_per_s": 1.0 / max(now - t_last, 1e-9)})
+            extra.append(
+                {
+                    "lr": float(opt.param_groups[0]["lr"]),
+                    "grad_norm": norm,
+                    "steps_per_s": 1.0 / max(now - t_last, 1e-9),
+                }
+            )
             t_last = now
             _report(i, spec.steps, desc, history, extra, metrics, it)
             if resume and distributed.is_main() and resume.due(i + 1, spec.steps):
@@ -111,8 +126,9 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
     return summary
 
 
-def _distributed(model: nn.Module, device: torch.device, resume: Resume | None, desc: str
-                 ) -> tuple[nn.Module, Resume | None]:
+def _distributed(
+    model: nn.Module, device: torch.device, resume: Resume | None, desc: str
+) -> tuple[nn.Module, Resume | None]:
     """What the forward goes through (DDP under torchrun), and the resume location (none under torchrun)."""
     if distributed.world_size() == 1:
         return model, resume
@@ -120,12 +136,20 @@ def _distributed(model: nn.Module, device: torch.device, resume: Resume | None, 
 
     if resume is not None:
         log.warning("%s: checkpoint_every is not used under torchrun; a killed run starts again", desc)
-    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                   find_unused_parameters=True), None
+    return DistributedDataParallel(
+        model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+    ), None
 
 
-def _report(i: int, total: int, desc: str, history: list[dict[str, float]], extra: list[dict[str, float]],
-            metrics: MetricsLog | None, it: Any) -> None:
+def _report(
+    i: int,
+    total: int,
+    desc: str,
+    history: list[dict[str, float]],
+    extra: list[dict[str, float]],
+    metrics: MetricsLog | None,
+    it: Any,
+) -> None:
     """Step ``i``'s row to the metrics log, the running loss to the bar, every 10 % a log line."""
     if metrics:
         metrics.write({"step": i + 1, **history[-1], **extra[-1]})
@@ -134,8 +158,7 @@ def _report(i: int, total: int, desc: str, history: list[dict[str, float]], extr
         log.info("%s step %d/%d: %s", desc, i, total, ", ".join(f"{k} {v:.4f}" for k, v in history[-1].items()))
 
 
-def _optimise(loss: Tensor, opt: torch.optim.Optimizer, scaler: Any, params: list[nn.Parameter],
-              clip: float) -> float:
+def _optimise(loss: Tensor, opt: torch.optim.Optimizer, scaler: Any, params: list[nn.Parameter], clip: float) -> float:
     """One optimizer step on ``loss``; the gradients' total norm before clipping."""
     opt.zero_grad(set_to_none=True)
     if scaler is None:
@@ -162,9 +185,11 @@ def _summary(history: list[dict[str, float]], log_every: int) -> dict[str, Any]:
     if not history:
         return {"steps": 0}
     tenth = max(1, len(history) // 10)
-    summary: dict[str, Any] = {"steps": len(history),
-                               "loss_first": float(np.mean([h["loss"] for h in history[:tenth]])),
-                               "loss_last": float(np.mean([h["loss"] for h in history[-tenth:]]))}
+    summary: dict[str, Any] = {
+        "steps": len(history),
+        "loss_first": float(np.mean([h["loss"] for h in history[:tenth]])),
+        "loss_last": float(np.mean([h["loss"] for h in history[-tenth:]])),
+    }
     for k in history[-1]:
         if k != "loss":
             summary[f"{k}_last"] = float(np.mean([h[k] for h in history[-tenth:]]))
@@ -178,7 +203,7 @@ def curve(history: list[dict[str, float]], every: int) -> list[dict[str, float]]
     """Per window of ``every`` steps: {"step": last step of the window (1-based), entry: mean, ...}."""
     out = []
     for s in range(0, len(history), every):
-        window = history[s:s + every]
+        window = history[s : s + every]
         point: dict[str, float] = {"step": s + len(window)}
         for k in window[0]:
             point[k] = round(float(np.mean([h[k] for h in window])), 6)

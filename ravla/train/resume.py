@@ -62,25 +62,49 @@ class Resume:
     def due(self, done: int, total: int) -> bool:
         return done % self.every == 0 or done == total
 
-    def save(self, done: int, total: int, model: torch.nn.Module, opt: torch.optim.Optimizer, scaler: Any,
-             rng: np.random.Generator, gen: torch.Generator, history: list[dict[str, float]],
-             extra: list[dict[str, float]]) -> None:
+    def save(
+        self,
+        done: int,
+        total: int,
+        model: torch.nn.Module,
+        opt: torch.optim.Optimizer,
+        scaler: Any,
+        rng: np.random.Generator,
+        gen: torch.Generator,
+        history: list[dict[str, float]],
+        extra: list[dict[str, float]],
+    ) -> None:
         import torch
 
         from ravla.policy import checkpoint
 
-        payload: dict[str, Any] = {"kind": "resume", "step": done, "steps": total, "model": model.state_dict(),
-                   "optimizer": opt.state_dict(), "scaler": scaler.state_dict() if scaler is not None else None,
-                   "rng": _np_state(rng), "step_rngs": {k: _np_state(g) for k, g in _step_rngs(model).items()},
-                   "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                   "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None,
-                   "history": history, "extra": extra,
-                   "columns": [list(history[0]), list(extra[0])] if history else [[], []]}  # JSON sorts keys
+        payload: dict[str, Any] = {
+            "kind": "resume",
+            "step": done,
+            "steps": total,
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "scaler": scaler.state_dict() if scaler is not None else None,
+            "rng": _np_state(rng),
+            "step_rngs": {k: _np_state(g) for k, g in _step_rngs(model).items()},
+            "generator": gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None,
+            "history": history,
+            "extra": extra,
+            "columns": [list(history[0]), list(extra[0])] if history else [[], []],
+        }  # JSON sorts keys
         checkpoint.save(self.path, payload)
 
-    def restore(self, total: int, model: torch.nn.Module, opt: torch.optim.Optimizer, scaler: Any,
-                rng: np.random.Generator, gen: torch.Generator) -> tuple[int, list[dict[str, float]],
-                                                                          list[dict[str, float]]]:
+    def restore(
+        self,
+        total: int,
+        model: torch.nn.Module,
+        opt: torch.optim.Optimizer,
+        scaler: Any,
+        rng: np.random.Generator,
+        gen: torch.Generator,
+    ) -> tuple[int, list[dict[str, float]], list[dict[str, float]]]:
         """Load the last checkpoint into the arguments; (steps done, history, extra). (0, [], []) without one."""
         import torch
 
@@ -101,8 +125,11 @@ class Resume:
             torch.cuda.set_rng_state_all(cuda)
         log.info("resuming from step %d of %d (%s)", payload["step"], total, self.path)
         losses, metrics = payload["columns"]
-        return (int(payload["step"]), [{k: h[k] for k in losses} for h in payload["history"]],
-                [{k: e[k] for k in metrics} for e in payload["extra"]])
+        return (
+            int(payload["step"]),
+            [{k: h[k] for k in losses} for h in payload["history"]],
+            [{k: e[k] for k in metrics} for e in payload["extra"]],
+        )
 
     def _read(self, total: int) -> dict[str, Any] | None:
         from ravla.policy import checkpoint

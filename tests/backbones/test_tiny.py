@@ -14,8 +14,10 @@ torch.set_num_threads(1)
 
 def backbone(**kw):
     torch.manual_seed(0)
-    return TinyBackbone(TinyBackbone.Options(token_dim=32, dim=32, heads=2, grid=2, resize=32, text_tokens=12, **kw),
-                        cameras=["front", "wrist"]).eval()
+    return TinyBackbone(
+        TinyBackbone.Options(token_dim=32, dim=32, heads=2, grid=2, resize=32, text_tokens=12, **kw),
+        cameras=["front", "wrist"],
+    ).eval()
 
 
 def images(b=2, seed=0):

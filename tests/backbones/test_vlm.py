@@ -12,10 +12,22 @@ from ravla.errors import RavlaError
 from ravla.registry import registry
 
 CONFIG = {
-    "vision_config": {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
-                      "image_size": 32, "patch_size": 8},
-    "text_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 4, "num_attention_heads": 4,
-                    "num_key_value_heads": 2, "vocab_size": 30522},
+    "vision_config": {
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "image_size": 32,
+        "patch_size": 8,
+    },
+    "text_config": {
+        "hidden_size": 64,
+        "intermediate_size": 128,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "vocab_size": 30522,
+    },
     "scale_factor": 2,
 }
 
@@ -28,8 +40,9 @@ def tokenizer_dir() -> str:
 
 def build(**options):
     reg = registry()
-    spec = reg.options("backbones", {"kind": "vlm", "config": CONFIG, "tokenizer": tokenizer_dir(), **options},
-                       where="backbone")
+    spec = reg.options(
+        "backbones", {"kind": "vlm", "config": CONFIG, "tokenizer": tokenizer_dir(), **options}, where="backbone"
+    )
     return reg.build("backbones", spec, cameras=["agentview", "wrist"], image_size=(32, 32))
 
 
@@ -41,7 +54,7 @@ def images(b=2, seed=0):
 def test_tokens_are_image_patches_then_instruction_and_features_a_middle_layer():
     bb = build(text_tokens=12)
     tok = bb.tokens(images(), ["close the drawer", "press the pedal to open the trash can"])
-    per_camera = (32 // 8) ** 2 // 2 ** 2  # patches after the connector's 2x2 pixel shuffle
+    per_camera = (32 // 8) ** 2 // 2**2  # patches after the connector's 2x2 pixel shuffle
     assert tok.tokens.shape == (2, 2 * per_camera + 12, 64) and bb.token_dim == 64
     assert tok.is_text.tolist() == [False] * (2 * per_camera) + [True] * 12
     assert tok.mask[:, : 2 * per_camera].all() and not tok.mask[0, -1]  # the short instruction is padded
@@ -73,8 +86,11 @@ def test_the_vlm_is_frozen_and_never_saved():
 def test_missing_weights_are_one_clear_error_and_nothing_is_downloaded(tmp_path):
     reg = registry()
     with pytest.raises(RavlaError, match="cannot load a SmolVLM from .* without downloading"):
-        reg.build("backbones", reg.options("backbones", {"kind": "vlm", "model": str(tmp_path / "none")},
-                                           where="backbone"), cameras=["agentview"])
+        reg.build(
+            "backbones",
+            reg.options("backbones", {"kind": "vlm", "model": str(tmp_path / "none")}, where="backbone"),
+            cameras=["agentview"],
+        )
     with pytest.raises(RavlaError, match="exactly one of 'model'"):
         reg.build("backbones", reg.options("backbones", {"kind": "vlm"}, where="backbone"), cameras=["agentview"])
 
@@ -86,22 +102,31 @@ def test_encode_fit_policy_and_one_chunk_through_the_vlm(tmp_path):
     from ravla.policy.load import load_policy
 
     spec_path = tmp_path / "spec.yaml"
-    spec_path.write_text(yaml.safe_dump({
-        "name": "vlm",
-        "store": {"kind": "zarr", "root": str(tmp_path / "stores")},
-        "embodiment": {"kind": "ur5e", "image_size": 32},
-        "tasks": {"train": ["press-button"], "held_out": ["press-pedal"]},
-        "source": {"kind": "scripted", "demos_per_task": 2},
-        "context": {"demos_per_task": 2},
-        "backbone": {"kind": "vlm", "config": CONFIG, "tokenizer": tokenizer_dir(), "text_tokens": 12},
-        "retriever": {"kind": "action-aware", "hidden": 32, "heads": 2, "layers": 1, "intermediate": 64},
-        "methods": [{"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1},
-                     "adherence": {"weight": 0.1, "margin": 0.01}}],
-        "head": {"layers": 2, "hidden": 32, "heads": 2},
-        "pretrain": {"steps": 3, "batch_size": 4, "threads": 1},
-        "fit_retriever": {"steps": 3, "batch_size": 8, "threads": 1},
-        "fit_policy": {"steps": 3, "batch_size": 4, "threads": 1},
-    }))
+    spec_path.write_text(
+        yaml.safe_dump(
+            {
+                "name": "vlm",
+                "store": {"kind": "zarr", "root": str(tmp_path / "stores")},
+                "embodiment": {"kind": "ur5e", "image_size": 32},
+                "tasks": {"train": ["press-button"], "held_out": ["press-pedal"]},
+                "source": {"kind": "scripted", "demos_per_task": 2},
+                "context": {"demos_per_task": 2},
+                "backbone": {"kind": "vlm", "config": CONFIG, "tokenizer": tokenizer_dir(), "text_tokens": 12},
+                "retriever": {"kind": "action-aware", "hidden": 32, "heads": 2, "layers": 1, "intermediate": 64},
+                "methods": [
+                    {
+                        "name": "ra-vla",
+                        "grounding": {"kind": "pairwise", "k": 1},
+                        "adherence": {"weight": 0.1, "margin": 0.01},
+                    }
+                ],
+                "head": {"layers": 2, "hidden": 32, "heads": 2},
+                "pretrain": {"steps": 3, "batch_size": 4, "threads": 1},
+                "fit_retriever": {"steps": 3, "batch_size": 8, "threads": 1},
+                "fit_policy": {"steps": 3, "batch_size": 4, "threads": 1},
+            }
+        )
+    )
     spec = ravla.load_spec(spec_path)
     results = ravla.compose(spec, until="fit-policy")
     assert [r.status for r in results] == ["ran"] * 5
@@ -110,8 +135,11 @@ def test_encode_fit_policy_and_one_chunk_through_the_vlm(tmp_path):
     assert backbone_file.stat().st_size < 200_000  # options and no VLM weights (the LM alone is ~2.5 MB)
     policy = load_policy(store, "ra-vla")
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    obs = {"images": {c: ep.image(c)[5] for c in ep.cameras}, "state": ep.data["state"][5],
-           "instruction": ep.meta.instruction}
+    obs = {
+        "images": {c: ep.image(c)[5] for c in ep.cameras},
+        "state": ep.data["state"][5],
+        "instruction": ep.meta.instruction,
+    }
     out = policy.infer(obs)
     assert out["actions"].shape == (16, 7) and np.isfinite(out["actions"]).all()
     assert out["segment_tasks"] == ["press-pedal"]

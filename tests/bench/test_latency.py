@@ -10,11 +10,30 @@ torch.set_num_threads(1)
 
 
 def test_every_scheme_is_timed_with_the_backbone_in_the_chunk():
-    res = measure([1, 2], runs=1, warmup=0, threads=1, hidden=32, layers=4, heads=2, image_size=32, state_dim=3,
-                  action_dim=2, horizon=16, steps=2)
+    res = measure(
+        [1, 2],
+        runs=1,
+        warmup=0,
+        threads=1,
+        hidden=32,
+        layers=4,
+        heads=2,
+        image_size=32,
+        state_dim=3,
+        action_dim=2,
+        horizon=16,
+        steps=2,
+    )
     rows = {(r["scheme"], r["k"]): r for r in res["rows"]}
-    assert set(rows) == {("none", 0), ("pairwise", 1), ("pairwise", 2), ("concat", 1), ("concat", 2),
-                         ("ricl", 1), ("ricl", 2)}
+    assert set(rows) == {
+        ("none", 0),
+        ("pairwise", 1),
+        ("pairwise", 2),
+        ("concat", 1),
+        ("concat", 2),
+        ("ricl", 1),
+        ("ricl", 2),
+    }
     n = res["setup"]["obs_tokens"]
     seg = n + 1 + 16
     for scheme in ("concat", "ricl"):  # H_t = f(V_t, L, D_ret): the backbone reads K more segments
@@ -39,9 +58,34 @@ def test_the_bench_prints_and_records_the_two_sided_verdict(tmp_path):
     import sys
 
     out = tmp_path / "latency.json"
-    r = subprocess.run([sys.executable, "-m", "ravla", "bench", "latency", "--runs", "2", "--warmup", "0", "--hidden",
-                        "32", "--layers", "2", "--heads", "2", "--image-size", "32", "--ks", "1,2", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ravla",
+            "bench",
+            "latency",
+            "--runs",
+            "2",
+            "--warmup",
+            "0",
+            "--hidden",
+            "32",
+            "--layers",
+            "2",
+            "--heads",
+            "2",
+            "--image-size",
+            "32",
+            "--ks",
+            "1,2",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads(out.read_text())["pairwise_flat"]
     assert got["within"] == within(got["ratio"]) and got["tolerance"] == 0.1

@@ -11,8 +11,9 @@ from ravla.store.zarr_store import ZarrStore
 
 
 def ravla(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ravla.cli", *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "ravla.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=120
+    )
 
 
 def assert_user_error(r: subprocess.CompletedProcess, *needles: str) -> None:
@@ -36,20 +37,31 @@ def test_malformed_yaml_names_file_and_line(tmp_path):
 
 
 def test_unknown_top_level_key(tmp_path):
-    assert_user_error(ravla("validate", spec(tmp_path, "name: x\nretriver: {kind: visual}\n")),
-                      "unknown top-level key 'retriver'", "retriever")
+    assert_user_error(
+        ravla("validate", spec(tmp_path, "name: x\nretriver: {kind: visual}\n")),
+        "unknown top-level key 'retriver'",
+        "retriever",
+    )
 
 
 def test_unknown_plugin_kind_lists_the_installed_ones(tmp_path):
-    assert_user_error(ravla("validate", spec(tmp_path, "name: x\nstore: {kind: s3}\n")),
-                      "store.kind", "unknown store 's3'; installed: memory, zarr")
+    assert_user_error(
+        ravla("validate", spec(tmp_path, "name: x\nstore: {kind: s3}\n")),
+        "store.kind",
+        "unknown store 's3'; installed: memory, zarr",
+    )
 
 
 def test_wrong_option_type_and_extra_option_name_the_field(tmp_path):
-    assert_user_error(ravla("validate", spec(tmp_path, "name: x\nstore: {kind: zarr, lowdim_chunk: many}\n")),
-                      "store.lowdim_chunk", "integer")
-    assert_user_error(ravla("validate", spec(tmp_path, "name: x\nstore: {kind: zarr, chunk_size: 4}\n")),
-                      "store.chunk_size: extra field not permitted")
+    assert_user_error(
+        ravla("validate", spec(tmp_path, "name: x\nstore: {kind: zarr, lowdim_chunk: many}\n")),
+        "store.lowdim_chunk",
+        "integer",
+    )
+    assert_user_error(
+        ravla("validate", spec(tmp_path, "name: x\nstore: {kind: zarr, chunk_size: 4}\n")),
+        "store.chunk_size: extra field not permitted",
+    )
 
 
 def test_missing_spec_and_store_paths(tmp_path):
@@ -103,10 +115,15 @@ def test_verify_names_the_episode_of_a_corrupted_or_truncated_chunk(tmp_path, ep
 def test_bad_import_names_the_file_and_exits_2(tmp_path):
     bad = tmp_path / "x_demo.hdf5"
     bad.write_bytes(b"not hdf5")
-    assert_user_error(ravla("buffer", "import", str(bad), "--store", str(tmp_path / "st"), "--format",
-                            "libero-hdf5"), "x_demo.hdf5", "not a readable hdf5 file")
-    assert_user_error(ravla("buffer", "import", str(bad), "--store", str(tmp_path / "st"), "--format", "rlds"),
-                      "unknown format 'rlds'")
+    assert_user_error(
+        ravla("buffer", "import", str(bad), "--store", str(tmp_path / "st"), "--format", "libero-hdf5"),
+        "x_demo.hdf5",
+        "not a readable hdf5 file",
+    )
+    assert_user_error(
+        ravla("buffer", "import", str(bad), "--store", str(tmp_path / "st"), "--format", "rlds"),
+        "unknown format 'rlds'",
+    )
 
 
 def test_validate_prints_a_resolved_spec_that_loads_to_itself(tmp_path):
@@ -114,8 +131,11 @@ def test_validate_prints_a_resolved_spec_that_loads_to_itself(tmp_path):
 
     from ravla.spec import load_spec
 
-    p = spec(tmp_path, "name: x\nembodiment: {kind: ur5e}\nstore: {kind: zarr, lowdim_chunk: 64}\n"
-                       "tasks: {train: [stack-box]}\nmethods: [{name: ra-vla, grounding: {kind: pairwise}}]\n")
+    p = spec(
+        tmp_path,
+        "name: x\nembodiment: {kind: ur5e}\nstore: {kind: zarr, lowdim_chunk: 64}\n"
+        "tasks: {train: [stack-box]}\nmethods: [{name: ra-vla, grounding: {kind: pairwise}}]\n",
+    )
     r = ravla("validate", p)
     assert r.returncode == 0, r.stderr
     printed = yaml.safe_load(r.stdout)

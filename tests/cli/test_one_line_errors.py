@@ -39,8 +39,11 @@ def assert_one_line(r: subprocess.CompletedProcess, *needles: str) -> None:
 def digest(path: Path) -> dict[str, str]:
     if path.is_file():
         return {"": hashlib.sha256(path.read_bytes()).hexdigest()}
-    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(path.rglob("*")) if p.is_file() and p.name != ".writer.lock"}
+    return {
+        str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(path.rglob("*"))
+        if p.is_file() and p.name != ".writer.lock"
+    }
 
 
 def store(tmp_path: Path, episode_factory, name: str = "st") -> Path:
@@ -60,8 +63,11 @@ def dataset(tmp_path, episode_factory) -> Path:
 def test_a_store_path_that_is_a_file(tmp_path, dataset):
     f = tmp_path / "not-a-store"
     f.write_text("hello")
-    for args in (("buffer", "info", str(f)), ("buffer", "verify", str(f)),
-                 ("buffer", "import", str(dataset), "--store", str(f), "--format", "lerobot")):
+    for args in (
+        ("buffer", "info", str(f)),
+        ("buffer", "verify", str(f)),
+        ("buffer", "import", str(dataset), "--store", str(f), "--format", "lerobot"),
+    ):
         assert_one_line(ravla(*args), "not-a-store", "this is a file")
     assert f.read_text() == "hello"
 
@@ -87,8 +93,19 @@ def test_a_read_only_store_is_read_but_not_written(tmp_path, episode_factory, da
         ok = ravla("buffer", "verify", str(path), as_unprivileged=True)
         assert ok.returncode == 0 and "ok: 2 episodes" in ok.stdout, ok.stderr
         # a read-only parent directory: the new store cannot be made
-        assert_one_line(ravla("buffer", "import", str(dataset), "--store", str(path / "sub"), "--format", "lerobot",
-                              as_unprivileged=True), "sub")
+        assert_one_line(
+            ravla(
+                "buffer",
+                "import",
+                str(dataset),
+                "--store",
+                str(path / "sub"),
+                "--format",
+                "lerobot",
+                as_unprivileged=True,
+            ),
+            "sub",
+        )
     finally:
         for p, m in modes.items():
             p.chmod(stat.S_IMODE(m))
@@ -128,8 +145,11 @@ def test_a_truncated_parquet_file_and_a_corrupt_png(tmp_path, episode_factory, d
     data = next((dataset / "data").glob("chunk-*/file-*.parquet"))
     good = data.read_bytes()
     data.write_bytes(good[: len(good) * 2 // 3])
-    assert_one_line(ravla("buffer", "import", str(dataset), "--store", str(path), "--format", "lerobot"),
-                    "file-000.parquet", "unreadable parquet file")
+    assert_one_line(
+        ravla("buffer", "import", str(dataset), "--store", str(path), "--format", "lerobot"),
+        "file-000.parquet",
+        "unreadable parquet file",
+    )
     data.write_bytes(good)
     t = pq.read_table(data)
     import pyarrow as pa
@@ -138,8 +158,12 @@ def test_a_truncated_parquet_file_and_a_corrupt_png(tmp_path, episode_factory, d
     col[2] = {"bytes": b"\x89PNG\r\n\x1a\n" + b"\0" * 30, "path": None}
     i = t.schema.get_field_index("observation.images.wrist")
     pq.write_table(t.set_column(i, t.schema.field(i), pa.array(col, t.schema.field(i).type)), data)
-    assert_one_line(ravla("buffer", "import", str(dataset), "--store", str(path), "--format", "lerobot"),
-                    "episode 0", "camera wrist, frame 2", "corrupt image")
+    assert_one_line(
+        ravla("buffer", "import", str(dataset), "--store", str(path), "--format", "lerobot"),
+        "episode 0",
+        "camera wrist, frame 2",
+        "corrupt image",
+    )
     assert digest(path) == before
     assert json.loads((path / "manifest.json").read_text())["episodes"]["count"] == 2
 
@@ -164,8 +188,10 @@ print(json.dumps({"rc": r.returncode, "stderr": r.stderr, "n": len(after.episode
 
 def test_a_full_disk_fails_the_import_with_one_line_and_the_store_as_it_was(tmp_path, episode_factory):
     """A tmpfs of 1 MiB in a private mount namespace: the store fits, the import does not."""
-    if shutil.which("unshare") is None or subprocess.run(
-            ["unshare", "-m", "true"], capture_output=True).returncode != 0:
+    if (
+        shutil.which("unshare") is None
+        or subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode != 0
+    ):
         pytest.skip("no private mount namespace here (unshare -m)")
     write_lerobot([episode_factory(T=30, seed=20 + i, image=32) for i in range(12)], tmp_path / "big", fps=10)
     mnt = tmp_path / "small-disk"
@@ -173,9 +199,19 @@ def test_a_full_disk_fails_the_import_with_one_line_and_the_store_as_it_was(tmp_
     script = tmp_path / "full_disk.py"
     script.write_text(FULL_DISK)
     conftest_dir = str(Path(__file__).parents[1])
-    r = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t tmpfs -o size=1m tmpfs {mnt} && "
-                        f"{sys.executable} {script} {mnt} {tmp_path / 'big'} {conftest_dir}"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            "unshare",
+            "-m",
+            "sh",
+            "-c",
+            f"mount -t tmpfs -o size=1m tmpfs {mnt} && "
+            f"{sys.executable} {script} {mnt} {tmp_path / 'big'} {conftest_dir}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
     child = subprocess.CompletedProcess([], res["rc"], "", res["stderr"])

@@ -71,7 +71,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 def content_sha256(p: Path) -> str:
     """The checkpoint's own hash of its payload and tensors (``ravla.store.artifacts``)."""
     data = p.read_bytes()
-    header = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])
+    header = json.loads(data[8 : 8 + int.from_bytes(data[:8], "little")])
     return header["__metadata__"]["content_sha256"]
 
 
@@ -145,8 +145,7 @@ def test_compose_v_logs_progress_and_the_report_plots_every_stage_s_per_step_los
     # the logs are listed in the manifest but not in the outputs' digest the next stages compare
     m = json.loads((store / "fit-policy" / "manifest.json").read_text())
     assert "logs/ra-vla.csv" in m["files"]
-    assert m["outputs"] == outputs_digest(
-        {k: v for k, v in m["files"].items() if not k.startswith("logs/")})
+    assert m["outputs"] == outputs_digest({k: v for k, v in m["files"].items() if not k.startswith("logs/")})
 
 
 @pytest.mark.slow
@@ -172,9 +171,10 @@ def test_the_python_api_s_progress_callback_sees_every_training_loop_and_its_run
     store = tmp_path / "stores" / "tiny"
     trained = read_csv(store / "fit-policy" / "logs" / "ra-vla.csv")
     retriever = read_csv(store / "fit-retriever" / "logs" / "default.csv")
-    again = ravla.compose(ravla.load_spec(tmp_path / "spec.yaml", ["fit_policy.steps=30",
-                                                                    "methods.vanilla.velocity_scale=0.5"]),
-                          until="fit-policy")
+    again = ravla.compose(
+        ravla.load_spec(tmp_path / "spec.yaml", ["fit_policy.steps=30", "methods.vanilla.velocity_scale=0.5"]),
+        until="fit-policy",
+    )
     assert again[-1].status == "ran" and again[-1].summary["ra-vla"]["kept"] == "ra-vla"
     assert read_csv(store / "fit-policy" / "logs" / "ra-vla.csv") == trained
     assert again[-2].status == "ran" and again[-2].summary["default"]["reused"]  # methods changed: it re-ran, kept

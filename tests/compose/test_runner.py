@@ -46,22 +46,30 @@ def test_collect_runs_once_then_skips_until_its_sections_change(tmp_path):
     assert len(seeds) == 2 and seeds[0] >= 10_000  # context seeds are disjoint from training seeds
     assert store.manifest()["normalization"]["action"]["mean"]
     # evaluation-independent sections do not invalidate collect
-    assert ravla.compose(load(tmp_path, overrides=["context.demos_per_task=2", "evaluate.trials_per_task=2"]),
-                         until="collect")[0].status == "skipped"
+    assert (
+        ravla.compose(
+            load(tmp_path, overrides=["context.demos_per_task=2", "evaluate.trials_per_task=2"]), until="collect"
+        )[0].status
+        == "skipped"
+    )
 
 
 @pytest.mark.slow
 def test_parallel_collect_stores_what_serial_collect_stores(tmp_path):
     def collect(sub, workers):
         (tmp_path / sub).mkdir()
-        spec = load(tmp_path / sub, train="stack-box, press-button", overrides=[
-            "source.demos_per_task=2", f"collect.workers={workers}"])
+        spec = load(
+            tmp_path / sub,
+            train="stack-box, press-button",
+            overrides=["source.demos_per_task=2", f"collect.workers={workers}"],
+        )
         ravla.compose(spec, until="collect")
         return ravla.open_store(spec), spec
 
     (serial, s1), (parallel, s2) = collect("one", 1), collect("two", 2)
-    assert s1.section_hash("seed", "embodiment", "tasks", "source", "context") == \
-        s2.section_hash("seed", "embodiment", "tasks", "source", "context")
+    assert s1.section_hash("seed", "embodiment", "tasks", "source", "context") == s2.section_hash(
+        "seed", "embodiment", "tasks", "source", "context"
+    )
     a, b = serial.episodes, parallel.episodes
     assert len(a) == len(b) == 5
     assert [(m.task, m.split, m.seed) for m in a.metas()] == [(m.task, m.split, m.seed) for m in b.metas()]

@@ -29,13 +29,17 @@ def open_store(path: Path) -> ZarrStore:
 
 
 def tree_digest(path: Path) -> dict[str, str]:
-    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(path.rglob("*")) if p.is_file() and p.name != ".writer.lock"}
+    return {
+        str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(path.rglob("*"))
+        if p.is_file() and p.name != ".writer.lock"
+    }
 
 
 def dataset(tmp_path: Path, episode_factory, n: int = 3, T: int = 8, name: str = "ds") -> Path:
-    write_lerobot([episode_factory(T=T, seed=i, task=["lift", "stack"][i % 2]) for i in range(n)], tmp_path / name,
-                  fps=10)
+    write_lerobot(
+        [episode_factory(T=T, seed=i, task=["lift", "stack"][i % 2]) for i in range(n)], tmp_path / name, fps=10
+    )
     return tmp_path / name
 
 
@@ -175,8 +179,7 @@ def test_sigkill_of_a_real_import_leaves_no_partial_import_and_a_rerun_completes
     ds = tmp_path / "ds"
     write_lerobot([episode_factory(T=30, seed=i, image=32) for i in range(n)], ds, fps=10)
     store = existing_store(tmp_path, episode_factory, image=32)
-    cmd = [sys.executable, "-m", "ravla.cli", "buffer", "import", str(ds), "--store", str(store),
-           "--format", "lerobot"]
+    cmd = [sys.executable, "-m", "ravla.cli", "buffer", "import", str(ds), "--store", str(store), "--format", "lerobot"]
     wrote = store / "episodes.zarr/data/image.wrist/c"
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120

@@ -16,8 +16,13 @@ from ravla.errors import RavlaError
 from ravla.store.interchange import export_episodes, import_episodes
 from ravla.store.zarr_store import ZarrStore
 
-RECORD = {"robot_type": "ur5e", "fps": 20, "state_names": [f"s{i}" for i in range(6)],
-          "action_names": ["dx", "dy", "dz", "rx", "ry", "rz", "grip"], "cameras": ["agentview", "wrist"]}
+RECORD = {
+    "robot_type": "ur5e",
+    "fps": 20,
+    "state_names": [f"s{i}" for i in range(6)],
+    "action_names": ["dx", "dy", "dz", "rx", "ry", "rz", "grip"],
+    "cameras": ["agentview", "wrist"],
+}
 
 
 def open_store(path: Path) -> ZarrStore:
@@ -40,8 +45,15 @@ def source_store(tmp_path: Path, episode_factory, image: int = 16) -> Path:
 
 def assert_same_metas(a: ZarrStore, b: ZarrStore) -> None:
     for x, y in zip(a.episodes.metas(), b.episodes.metas(), strict=True):
-        assert (x.task, x.instruction, x.split, x.success, x.seed, x.source, x.extra) == \
-               (y.task, y.instruction, y.split, y.success, y.seed, y.source, y.extra)
+        assert (x.task, x.instruction, x.split, x.success, x.seed, x.source, x.extra) == (
+            y.task,
+            y.instruction,
+            y.split,
+            y.success,
+            y.seed,
+            y.source,
+            y.extra,
+        )
 
 
 def test_image_mode_round_trip_restores_the_store(tmp_path, episode_factory):
@@ -87,9 +99,13 @@ def test_stats_json_holds_lerobots_statistics_of_the_data(tmp_path, episode_fact
     assert np.asarray(img["mean"]).shape == (3, 1, 1) and 0 <= np.min(img["min"]) <= np.max(img["max"]) <= 1
     pixels = np.concatenate([st.episodes.get(i).data["image.wrist"] for i in range(5)]).reshape(-1, 3) / 255.0
     assert img["count"] == [len(pixels)]
-    for stat, want in (("mean", pixels.mean(0)), ("std", pixels.std(0)), ("min", pixels.min(0)),
-                       ("max", pixels.max(0)), *((q, np.quantile(pixels, float(q[1:]) / 100, axis=0))
-                                                 for q in ("q01", "q10", "q50", "q90", "q99"))):
+    for stat, want in (
+        ("mean", pixels.mean(0)),
+        ("std", pixels.std(0)),
+        ("min", pixels.min(0)),
+        ("max", pixels.max(0)),
+        *((q, np.quantile(pixels, float(q[1:]) / 100, axis=0)) for q in ("q01", "q10", "q50", "q90", "q99")),
+    ):
         np.testing.assert_allclose(np.asarray(img[stat]).ravel(), want, rtol=1e-9, atol=1e-9, err_msg=stat)
 
 
@@ -104,8 +120,10 @@ def test_video_mode_round_trip_within_codec_tolerance(tmp_path, episode_factory,
     export_episodes(src, tmp_path / "ds", video=VideoOptions(encoder=encoder, crf=18))
     info = json.loads((tmp_path / "ds/meta/info.json").read_text())
     feat = info["features"]["observation.images.agentview"]
-    assert feat["dtype"] == "video" and feat["info"]["video.codec"] == {"libsvtav1": "av1", "libx264": "h264",
-                                                                         "libx265": "hevc"}[encoder]
+    assert (
+        feat["dtype"] == "video"
+        and feat["info"]["video.codec"] == {"libsvtav1": "av1", "libx264": "h264", "libx265": "hevc"}[encoder]
+    )
     assert info["video_path"] and (tmp_path / "ds/videos/observation.images.agentview/chunk-000/file-000.mp4").is_file()
     assert "observation.images.agentview" not in pq.read_schema(tmp_path / "ds/data/chunk-000/file-000.parquet").names
 

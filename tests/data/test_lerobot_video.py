@@ -36,7 +36,7 @@ def frames_of(e: int, T: int) -> np.ndarray:
         out[t, ..., 1] = (yy * 4 + e * 30) % 256
         out[t, ..., 2] = 120
         x = 4 + 2 * t
-        out[t, 10:22, x:x + 12] = (250, 240, 30)
+        out[t, 10:22, x : x + 12] = (250, 240, 30)
     return out
 
 
@@ -68,8 +68,10 @@ def concatenate(parts: list[Path], dest: Path) -> None:
     remuxed into one MP4 (no re-encode), each part shifted by the duration of those before it."""
     listing = dest.with_suffix(".ffconcat")
     listing.write_text("ffconcat version 1.0\n" + "".join(f"file '{p.resolve()}'\n" for p in parts))
-    with av.open(str(listing), "r", format="concat", options={"safe": "0"}) as src, \
-            av.open(str(dest), "w", options={"movflags": "faststart"}) as out:
+    with (
+        av.open(str(listing), "r", format="concat", options={"safe": "0"}) as src,
+        av.open(str(dest), "w", options={"movflags": "faststart"}) as out,
+    ):
         istream = src.streams.video[0]
         ostream = out.add_stream_from_template(template=istream, opaque=True)
         ostream.time_base = istream.time_base
@@ -103,52 +105,105 @@ def lerobot_video_dataset(root: Path, encoder: str, *, lengths=(12, 9, 10), per_
         for e in eps:
             T = lengths[e]
             dur = duration_s(tmp / f"ep{e}.mp4")
-            ep_rows.append({"episode_index": e, "tasks": [f"put the cube in bin {e % 2}"], "length": T,
-                            "data/chunk_index": 0, "data/file_index": e // 2,
-                            "dataset_from_index": index, "dataset_to_index": index + T,
-                            f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": f,
-                            f"videos/{key}/from_timestamp": start, f"videos/{key}/to_timestamp": start + dur,
-                            "stats/action/mean": [0.0] * 6,  # LeRobot's per-episode stats, ignored
-                            "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+            ep_rows.append(
+                {
+                    "episode_index": e,
+                    "tasks": [f"put the cube in bin {e % 2}"],
+                    "length": T,
+                    "data/chunk_index": 0,
+                    "data/file_index": e // 2,
+                    "dataset_from_index": index,
+                    "dataset_to_index": index + T,
+                    f"videos/{key}/chunk_index": 0,
+                    f"videos/{key}/file_index": f,
+                    f"videos/{key}/from_timestamp": start,
+                    f"videos/{key}/to_timestamp": start + dur,
+                    "stats/action/mean": [0.0] * 6,  # LeRobot's per-episode stats, ignored
+                    "meta/episodes/chunk_index": 0,
+                    "meta/episodes/file_index": 0,
+                }
+            )
             start += dur
-            data.append({"observation.state": rng.normal(size=(T, 6)).astype(np.float32).tolist(),
-                         "action": rng.normal(size=(T, 6)).astype(np.float32).tolist(),
-                         "timestamp": (np.arange(T) / FPS).astype(np.float32).tolist(),
-                         "frame_index": list(range(T)), "episode_index": [e] * T,
-                         "index": list(range(index, index + T)), "task_index": [e % 2] * T})
+            data.append(
+                {
+                    "observation.state": rng.normal(size=(T, 6)).astype(np.float32).tolist(),
+                    "action": rng.normal(size=(T, 6)).astype(np.float32).tolist(),
+                    "timestamp": (np.arange(T) / FPS).astype(np.float32).tolist(),
+                    "frame_index": list(range(T)),
+                    "episode_index": [e] * T,
+                    "index": list(range(index, index + T)),
+                    "task_index": [e % 2] * T,
+                }
+            )
             index += T
     for d in sorted({e // 2 for e in range(len(lengths))}):  # episodes 0-1 in file-000, 2 in file-001
         rows = [x for x in data if x["episode_index"][0] // 2 == d]
         cols = {k: sum((r[k] for r in rows), []) for k in rows[0]}
-        table = pa.table({
-            "observation.state": pa.array(cols["observation.state"], pa.list_(pa.float32(), 6)),
-            "action": pa.array(cols["action"], pa.list_(pa.float32(), 6)),
-            "timestamp": pa.array(cols["timestamp"], pa.float32()),
-            **{k: pa.array(cols[k], pa.int64()) for k in ("frame_index", "episode_index", "index", "task_index")}})
+        table = pa.table(
+            {
+                "observation.state": pa.array(cols["observation.state"], pa.list_(pa.float32(), 6)),
+                "action": pa.array(cols["action"], pa.list_(pa.float32(), 6)),
+                "timestamp": pa.array(cols["timestamp"], pa.float32()),
+                **{k: pa.array(cols[k], pa.int64()) for k in ("frame_index", "episode_index", "index", "task_index")},
+            }
+        )
         (root / "data/chunk-000").mkdir(parents=True, exist_ok=True)
         pq.write_table(table, root / f"data/chunk-000/file-{d:03d}.parquet")
     (root / "meta/episodes/chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(ep_rows), root / "meta/episodes/chunk-000/file-000.parquet")
-    pq.write_table(pa.table({"task_index": [0, 1], "task": ["put the cube in bin 0", "put the cube in bin 1"]}),
-                   root / "meta/tasks.parquet")
-    names = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos", "wrist_roll.pos",
-             "gripper.pos"]
+    pq.write_table(
+        pa.table({"task_index": [0, 1], "task": ["put the cube in bin 0", "put the cube in bin 1"]}),
+        root / "meta/tasks.parquet",
+    )
+    names = [
+        "shoulder_pan.pos",
+        "shoulder_lift.pos",
+        "elbow_flex.pos",
+        "wrist_flex.pos",
+        "wrist_roll.pos",
+        "gripper.pos",
+    ]
     info = {
-        "codebase_version": "v3.0", "robot_type": "so100_follower", "total_episodes": len(lengths),
-        "total_frames": index, "total_tasks": 2, "chunks_size": 1000, "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200, "fps": FPS, "splits": {"train": f"0:{len(lengths)}"},
+        "codebase_version": "v3.0",
+        "robot_type": "so100_follower",
+        "total_episodes": len(lengths),
+        "total_frames": index,
+        "total_tasks": 2,
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": FPS,
+        "splits": {"train": f"0:{len(lengths)}"},
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
         "features": {
             "action": {"dtype": "float32", "shape": [6], "names": names},
             "observation.state": {"dtype": "float32", "shape": [6], "names": names},
-            key: {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
-                  "info": {"video.height": H, "video.width": W, "video.codec": CODECS[encoder],
-                           "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": FPS,
-                           "video.channels": 3, "has_audio": False}},
-            **{k: {"dtype": d, "shape": [1], "names": None} for k, d in (
-                ("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                ("index", "int64"), ("task_index", "int64"))},
+            key: {
+                "dtype": "video",
+                "shape": [H, W, 3],
+                "names": ["height", "width", "channels"],
+                "info": {
+                    "video.height": H,
+                    "video.width": W,
+                    "video.codec": CODECS[encoder],
+                    "video.pix_fmt": "yuv420p",
+                    "video.is_depth_map": False,
+                    "video.fps": FPS,
+                    "video.channels": 3,
+                    "has_audio": False,
+                },
+            },
+            **{
+                k: {"dtype": d, "shape": [1], "names": None}
+                for k, d in (
+                    ("timestamp", "float32"),
+                    ("frame_index", "int64"),
+                    ("episode_index", "int64"),
+                    ("index", "int64"),
+                    ("task_index", "int64"),
+                )
+            },
         },
     }
     (root / "meta/info.json").write_text(json.dumps(info, indent=4))
@@ -172,8 +227,9 @@ def test_a_lerobot_video_dataset_imports_with_the_encoded_frames(tmp_path, encod
     frames = lerobot_video_dataset(ds, encoder)
     eps = list(read_lerobot(ds, split="context"))
     assert [len(e) for e in eps] == [12, 9, 10]
-    ref = np.concatenate([reference_decode(ds / f"videos/observation.images.top/chunk-000/file-{f:03d}.mp4")
-                          for f in (0, 1)])
+    ref = np.concatenate(
+        [reference_decode(ds / f"videos/observation.images.top/chunk-000/file-{f:03d}.mp4") for f in (0, 1)]
+    )
     got = np.concatenate([e.data["image.top"] for e in eps])
     np.testing.assert_array_equal(got, ref)  # the frames the decoder gives, each at its own time
     for e, ep in enumerate(eps):
@@ -201,8 +257,18 @@ def test_a_codec_this_build_cannot_decode_is_one_line_naming_file_and_codec(tmp_
     lerobot_video_dataset(ds, "libx264")
     bad = ds / "videos/observation.images.top/chunk-000/file-001.mp4"
     bad.write_bytes(bad.read_bytes().replace(b"avc1", b"zzzz"))  # a codec tag FFmpeg does not know
-    cmd = [sys.executable, "-m", "ravla.cli", "buffer", "import", str(ds), "--store", str(tmp_path / "st"),
-           "--format", "lerobot"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ravla.cli",
+        "buffer",
+        "import",
+        str(ds),
+        "--store",
+        str(tmp_path / "st"),
+        "--format",
+        "lerobot",
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     lines = [x for x in r.stderr.splitlines() if x.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr

@@ -47,8 +47,9 @@ def test_reads_demos_with_task_instruction_and_flipped_images(tmp_path):
     assert ep.image("agentview")[0, -1, 0, 0] == 200 and ep.image("agentview")[0, 0, 0, 0] == 0  # now at the bottom
 
 
-@pytest.mark.parametrize("drop,match", [("agentview_rgb", "missing camera 'agentview'"),
-                                        ("gripper_states", "missing state keys")])
+@pytest.mark.parametrize(
+    "drop,match", [("agentview_rgb", "missing camera 'agentview'"), ("gripper_states", "missing state keys")]
+)
 def test_missing_keys_are_named_with_the_demo(tmp_path, drop, match):
     p = tmp_path / "task_demo.hdf5"
     write_libero(p, drop=drop)

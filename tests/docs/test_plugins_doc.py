@@ -36,8 +36,12 @@ def write_package(root: Path) -> Path:
 
 def test_the_example_package_is_complete():
     files = blocks()
-    assert {"pyproject.toml", "ravla_contrib_demo/retriever.py", "ravla_contrib_demo/grounding.py",
-            "tests/test_demo.py"} <= set(files)
+    assert {
+        "pyproject.toml",
+        "ravla_contrib_demo/retriever.py",
+        "ravla_contrib_demo/grounding.py",
+        "tests/test_demo.py",
+    } <= set(files)
     eps = tomllib.loads(files["pyproject.toml"])["project"]["entry-points"]
     assert set(eps) == {"ravla.retrievers", "ravla.grounding"}
     for group in eps.values():
@@ -68,25 +72,65 @@ def test_the_example_kinds_pass_the_kit_in_process(tmp_path):
 def test_the_doc_package_installs_conforms_and_composes(tmp_path):
     src = write_package(tmp_path / "src")
     site = tmp_path / "site"
-    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                        "--no-index", "--target", str(site), str(src)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--target",
+            str(site),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert (site / "ravla_contrib_demo" / "grounding.py").is_file()
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p),
-           "OMP_NUM_THREADS": "1"}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p),
+        "OMP_NUM_THREADS": "1",
+    }
     # run from a directory that is neither the sources nor the checkout: the package comes from the install
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "plugins"], capture_output=True, text=True, env=env,
-                       timeout=300, cwd=tmp_path)
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "plugins"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr
-    rows = {name: next((line for line in r.stdout.splitlines() if f" {name} " in line), "")
-            for name in ("random-proj", "fixed-blend")}
+    rows = {
+        name: next((line for line in r.stdout.splitlines() if f" {name} " in line), "")
+        for name in ("random-proj", "fixed-blend")
+    }
     assert "ravla-contrib-demo" in rows["random-proj"] and "dim=64" in rows["random-proj"], r.stdout
     assert "ravla-contrib-demo" in rows["fixed-blend"] and "weight=0.3" in rows["fixed-blend"], r.stdout
     assert "ravla-contrib-demo" not in r.stderr, r.stderr  # nothing of it failed to load
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(src / "tests")],
-                       capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(src / "tests")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
     assert "3 passed" in r.stdout, r.stdout[-2000:]
-    assert str(site) in subprocess.run(
-        [sys.executable, "-c", "import ravla_contrib_demo; print(ravla_contrib_demo.__file__)"],
-        capture_output=True, text=True, env=env, cwd=tmp_path).stdout
+    assert (
+        str(site)
+        in subprocess.run(
+            [sys.executable, "-c", "import ravla_contrib_demo; print(ravla_contrib_demo.__file__)"],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+        ).stdout
+    )

@@ -29,10 +29,18 @@ def toy_buffer(embodiment, tasks, seeds, horizon=16, stride=4) -> BufferData:
             starts = segment_starts(len(actions), horizon, stride)
             chunks, mask = slice_chunks(actions, starts, horizon)
             n = len(starts)
-            parts.append(BufferData(
-                keys=states[starts].astype(np.float32), features=np.zeros((n, 1, 4), np.float32),
-                states=states[starts].astype(np.float32), chunks=chunks, mask=mask,
-                episode=np.full(n, ep, np.int64), t=starts, task=np.array([task] * n, dtype=object)))
+            parts.append(
+                BufferData(
+                    keys=states[starts].astype(np.float32),
+                    features=np.zeros((n, 1, 4), np.float32),
+                    states=states[starts].astype(np.float32),
+                    chunks=chunks,
+                    mask=mask,
+                    episode=np.full(n, ep, np.int64),
+                    t=starts,
+                    task=np.array([task] * n, dtype=object),
+                )
+            )
             ep += 1
     return BufferData.concat(parts)
 
@@ -61,8 +69,11 @@ class CopyRetrieved:
 
     def infer(self, obs):
         ids = self.retrieve(obs)
-        return {"actions": self.act_with(obs, ids, seed=0), "segments": ids,
-                "segment_tasks": [str(self._buffer.task[i]) for i in ids]}
+        return {
+            "actions": self.act_with(obs, ids, seed=0),
+            "segments": ids,
+            "segment_tasks": [str(self._buffer.task[i]) for i in ids],
+        }
 
 
 class IgnoresContext(CopyRetrieved):

@@ -24,8 +24,10 @@ def test_spec_validates_and_its_tasks_exist(name):
 
 def test_leave_one_out_folds_by_override():
     for t in ("stack-box", "throw-trash", "close-drawer", "press-pedal"):
-        spec = load_spec(CONFIGS / "ur5e-leave-one-out.yaml",
-                         [f"name=ur5e-loo-{t}", f"tasks.train=[loo-{t}-train]", f"tasks.held_out=[loo-{t}-heldout]"])
+        spec = load_spec(
+            CONFIGS / "ur5e-leave-one-out.yaml",
+            [f"name=ur5e-loo-{t}", f"tasks.train=[loo-{t}-train]", f"tasks.held_out=[loo-{t}-heldout]"],
+        )
         emb = registry().build("embodiments", spec.embodiment)
         assert resolve_tasks(emb, spec.tasks.held_out, where="h") == [t]
         train = resolve_tasks(emb, spec.tasks.train, where="t")

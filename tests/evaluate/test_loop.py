@@ -57,16 +57,22 @@ def test_expert_replay_reaches_expert_rate_and_zero_reaches_none(tmp_path):
     want = {t: expert_success(emb, t, SEEDS) for t in held}
     assert 0 < want["reach-left"] < len(SEEDS)  # the clumsy seeds make this a real comparison
     ev = EvaluateSpec(trials_per_task=len(SEEDS), replan_every=8, sctx_samples=50)
-    out = evaluate_methods([("expert", ExpertPolicy, {"kind": "expert", "k": None}),
-                            ("zero", ZeroPolicy, {"kind": "method", "k": 0})],
-                           embodiment=emb, embodiment_section={}, held=held, seeds=SEEDS, groups={},
-                           ev=ev, out_dir=tmp_path)
+    out = evaluate_methods(
+        [("expert", ExpertPolicy, {"kind": "expert", "k": None}), ("zero", ZeroPolicy, {"kind": "method", "k": 0})],
+        embodiment=emb,
+        embodiment_section={},
+        held=held,
+        seeds=SEEDS,
+        groups={},
+        ev=ev,
+        out_dir=tmp_path,
+    )
     for t in held:
         got = out["methods"]["expert"]["rates"]["tasks"][t]["success"]
         assert got["successes"] == want[t] and got["trials"] == len(SEEDS)
         assert out["methods"]["zero"]["rates"]["tasks"][t]["success"]["successes"] == 0
         assert out["methods"]["zero"]["rates"]["tasks"][t]["subgoal"]["successes"] == 0
-    assert [t["seed"] for t in out["methods"]["zero"]["trials"][:len(SEEDS)]] == SEEDS
+    assert [t["seed"] for t in out["methods"]["zero"]["trials"][: len(SEEDS)]] == SEEDS
 
 
 def test_sctx_is_zero_without_context_use_and_positive_when_copying():
@@ -86,11 +92,19 @@ def test_report_files_exist_and_parse(tmp_path):
     ev = EvaluateSpec(trials_per_task=4, replan_every=4, sctx_samples=40, video_stride=1)
     copy = lambda _e: CopyRetrieved(buf)  # noqa: E731  (in-process: no pickling needed)
     evaluation = evaluate_methods(
-        [("expert", ExpertPolicy, {"kind": "expert", "k": None}),
-         ("zero", ZeroPolicy, {"kind": "method", "k": 0, "grounding": {"kind": "none"}}),
-         ("copy", copy, {"kind": "method", "k": 1, "grounding": {"kind": "ricl"}, "retriever": {"kind": "state"}})],
-        embodiment=emb, embodiment_section={}, held=held, seeds=SEEDS[:4], groups={"toy-side": held},
-        ev=ev, out_dir=tmp_path / "evaluate")
+        [
+            ("expert", ExpertPolicy, {"kind": "expert", "k": None}),
+            ("zero", ZeroPolicy, {"kind": "method", "k": 0, "grounding": {"kind": "none"}}),
+            ("copy", copy, {"kind": "method", "k": 1, "grounding": {"kind": "ricl"}, "retriever": {"kind": "state"}}),
+        ],
+        embodiment=emb,
+        embodiment_section={},
+        held=held,
+        seeds=SEEDS[:4],
+        groups={"toy-side": held},
+        ev=ev,
+        out_dir=tmp_path / "evaluate",
+    )
     assert evaluation["methods"]["copy"]["sctx"]["mean"] > 0
     assert evaluation["methods"]["copy"]["retrieval_same_task"] is not None
     assert sorted(evaluation["methods"]["copy"]["latency_by_k"], key=int) == ["1", "2", "4", "8"]
@@ -119,13 +133,25 @@ def test_report_files_exist_and_parse(tmp_path):
 def _fold(tmp_path, task, n_ctx):
     emb = ToyEmbodiment()
     ev = EvaluateSpec(trials_per_task=4, replan_every=4, sctx_samples=10, videos=False)
-    e = evaluate_methods([("expert", ExpertPolicy, {"kind": "expert", "k": None}),
-                          ("ra-vla", ZeroPolicy, {"kind": "method", "k": 1, "grounding": {"kind": "pairwise"}})],
-                         embodiment=emb, embodiment_section={}, held=[task], seeds=SEEDS[:4], groups={},
-                         ev=ev, out_dir=tmp_path / task / "evaluate")
+    e = evaluate_methods(
+        [
+            ("expert", ExpertPolicy, {"kind": "expert", "k": None}),
+            ("ra-vla", ZeroPolicy, {"kind": "method", "k": 1, "grounding": {"kind": "pairwise"}}),
+        ],
+        embodiment=emb,
+        embodiment_section={},
+        held=[task],
+        seeds=SEEDS[:4],
+        groups={},
+        ev=ev,
+        out_dir=tmp_path / task / "evaluate",
+    )
     e["context"] = {"demos_per_task": n_ctx, "seeds": {task: [10_000 + i for i in range(n_ctx)]}}
-    write_report(e, tmp_path / task / "report",
-                 info={"name": f"fold-{task}", "versions": {}, "command": f"ravla compose loo.yaml -o name={task}"})
+    write_report(
+        e,
+        tmp_path / task / "report",
+        info={"name": f"fold-{task}", "versions": {}, "command": f"ravla compose loo.yaml -o name={task}"},
+    )
     return tmp_path / task
 
 
@@ -180,7 +206,8 @@ def test_steps_inside_a_chunk_are_blind_when_the_env_can_and_nothing_else_change
     assert fast.trial == plain.trial and fast.trial.success and (fast.trial.steps, fast.trial.chunks) == (31, 4)
     assert env.observed == 3 and env.blind == 28  # one observed step per chunk (the one the next plan reads)
     vid = BlindEnv(task, 3)
-    with_video = rollout(vid, _Chunked(TARGETS["reach-left"]), seed=3, replan_every=8, max_steps=36,
-                         record_video=True, video_stride=2)
+    with_video = rollout(
+        vid, _Chunked(TARGETS["reach-left"]), seed=3, replan_every=8, max_steps=36, record_video=True, video_stride=2
+    )
     assert with_video.trial == plain.trial and vid.observed == 15  # every video frame (even steps) is rendered
     assert len(with_video.frames) == 16  # the first and 15; success came on a blind step: no stale last frame

@@ -17,8 +17,9 @@ def test_wilson_matches_reference_values():
 
 
 def test_rates_per_task_group_and_average():
-    trials = [Trial("a", s, s < 3, s < 4, 10, 2) for s in range(4)] + \
-             [Trial("b", s, s == 0, False, 10, 2) for s in range(4)]
+    trials = [Trial("a", s, s < 3, s < 4, 10, 2) for s in range(4)] + [
+        Trial("b", s, s == 0, False, 10, 2) for s in range(4)
+    ]
     r = rates(trials, ["a", "b"], {"ab": ["a", "b"], "only-b": ["b"]})
     assert r["tasks"]["a"]["success"]["rate"] == 0.75
     assert r["tasks"]["a"]["subgoal"]["rate"] == 1.0
@@ -31,8 +32,9 @@ def test_rates_per_task_group_and_average():
 
 
 def test_the_average_leaves_out_in_distribution_tasks():
-    trials = [Trial("held", s, s < 1, False, 10, 2) for s in range(4)] + \
-             [Trial("trained", s, True, True, 10, 2) for s in range(4)]
+    trials = [Trial("held", s, s < 1, False, 10, 2) for s in range(4)] + [
+        Trial("trained", s, True, True, 10, 2) for s in range(4)
+    ]
     r = rates(trials, ["held", "trained"], {"in-distribution": ["trained"]}, average=["held"])
     assert r["average"]["success"]["rate"] == 0.25 and r["average"]["success"]["trials"] == 4
     assert r["tasks"]["trained"]["success"]["rate"] == 1.0
@@ -52,6 +54,7 @@ def test_alignment_accuracy_perfect_for_phase_keys_and_low_for_shuffled():
     a = np.stack([np.minimum(np.arange(ta) / 40, 1.0), np.zeros(ta)], 1)
     b = np.stack([np.minimum(np.arange(tb) / 50, 1.0), np.zeros(tb)], 1)
     sa, sb = np.arange(0, ta, 4), np.arange(0, tb, 4)
+
     # keys that encode the phase of the motion (what an action-aware retriever learns)
     def phase(acts, s):
         return np.stack([np.cos(acts[s, 0] * 3), np.sin(acts[s, 0] * 3), (s / len(acts))], 1)
@@ -67,14 +70,20 @@ def test_buffer_alignment_reports_accuracy_and_chance():
     from ravla.evaluate.alignment import KeyedSegments, buffer_alignment
 
     ta = 64
-    acts = {0: np.stack([np.minimum(np.arange(ta) / 40, 1.0), np.zeros(ta)], 1),
-            1: np.stack([np.minimum(np.arange(ta + 16) / 50, 1.0), np.zeros(ta + 16)], 1)}
+    acts = {
+        0: np.stack([np.minimum(np.arange(ta) / 40, 1.0), np.zeros(ta)], 1),
+        1: np.stack([np.minimum(np.arange(ta + 16) / 50, 1.0), np.zeros(ta + 16)], 1),
+    }
     rows = []
     for e, a in acts.items():
         for t in range(0, len(a), 4):
             rows.append((e, t, [np.cos(a[t, 0] * 3), np.sin(a[t, 0] * 3), t / len(a)]))
-    buf = KeyedSegments(keys=np.array([r[2] for r in rows], np.float32), episode=np.array([r[0] for r in rows]),
-                        t=np.array([r[1] for r in rows]), task=np.array(["x"] * len(rows)))
+    buf = KeyedSegments(
+        keys=np.array([r[2] for r in rows], np.float32),
+        episode=np.array([r[0] for r in rows]),
+        t=np.array([r[1] for r in rows]),
+        task=np.array(["x"] * len(rows)),
+    )
     out = buffer_alignment(buf, acts, ["x", "absent"])
     assert out["tasks"]["x"]["pairs"] == 2 and "absent" not in out["tasks"]
     assert out["accuracy"] > 0.8 and 0 < out["chance"] < 0.3

@@ -21,12 +21,20 @@ def _evaluate(tmp_path, backend):
     reg = registry()
     emb = reg.build("embodiments", reg.options("embodiments", SECTION, where="embodiment"))
     ev = EvaluateSpec(trials_per_task=len(SEEDS), workers=2, backend=backend, replan_every=8, videos=False)
-    out = evaluate_methods([("expert", ExpertPolicy, {"kind": "expert", "k": None}),
-                            ("zero", ZeroPolicy, {"kind": "method", "k": 0})],
-                           embodiment=emb, embodiment_section=SECTION, held=TASKS, seeds=SEEDS, groups={},
-                           ev=ev, out_dir=tmp_path / backend)
-    return {m: sorted((t["task"], t["seed"], t["success"], t["steps"]) for t in out["methods"][m]["trials"])
-            for m in ("expert", "zero")}
+    out = evaluate_methods(
+        [("expert", ExpertPolicy, {"kind": "expert", "k": None}), ("zero", ZeroPolicy, {"kind": "method", "k": 0})],
+        embodiment=emb,
+        embodiment_section=SECTION,
+        held=TASKS,
+        seeds=SEEDS,
+        groups={},
+        ev=ev,
+        out_dir=tmp_path / backend,
+    )
+    return {
+        m: sorted((t["task"], t["seed"], t["success"], t["steps"]) for t in out["methods"][m]["trials"])
+        for m in ("expert", "zero")
+    }
 
 
 @pytest.mark.slow
@@ -47,7 +55,7 @@ def test_ray_collect_stores_what_serial_collect_stores(tmp_path):
         spec_path.parent.mkdir()
         spec_path.write_text(f"""
 name: ray-collect
-store: {{kind: zarr, root: {tmp_path / sub / 'stores'}}}
+store: {{kind: zarr, root: {tmp_path / sub / "stores"}}}
 embodiment: {{kind: ur5e, image_size: 32}}
 tasks: {{train: [press-button, lift-block], held_out: [press-pedal]}}
 source: {{kind: scripted, demos_per_task: 2}}

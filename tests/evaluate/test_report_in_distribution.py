@@ -9,8 +9,12 @@ def _rate(r):
 
 def _evaluation():
     rates = {"tasks": {"held": _rate(0.1), "trained": _rate(0.9)}, "groups": {}, "average": _rate(0.1)["success"]}
-    return {"held_out": ["held", "trained"], "in_distribution": ["trained"], "subgoals": {},
-            "methods": {"vanilla": {"kind": "method", "rates": {**rates, "average": {"success": {"rate": 0.1}}}}}}
+    return {
+        "held_out": ["held", "trained"],
+        "in_distribution": ["trained"],
+        "subgoals": {},
+        "methods": {"vanilla": {"kind": "method", "rates": {**rates, "average": {"success": {"rate": 0.1}}}}},
+    }
 
 
 def test_the_main_table_labels_in_distribution_columns_and_the_held_out_average():

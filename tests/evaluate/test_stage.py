@@ -87,9 +87,16 @@ def test_collect_refuses_an_in_distribution_task_that_is_not_trained(tmp_path):
 def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     """The README's command on configs/quickstart.yaml, cut to seconds per stage."""
     overrides = [
-        f"store.root={tmp_path}", "tasks.train=[open-drawer, press-button]", "source.demos_per_task=2",
-        "context.demos_per_task=2", "pretrain.steps=2", "fit_retriever.steps=2", "fit_policy.steps=2",
-        "evaluate.trials_per_task=1", "evaluate.sctx_samples=8", "evaluate.latency_runs=1",
+        f"store.root={tmp_path}",
+        "tasks.train=[open-drawer, press-button]",
+        "source.demos_per_task=2",
+        "context.demos_per_task=2",
+        "pretrain.steps=2",
+        "fit_retriever.steps=2",
+        "fit_policy.steps=2",
+        "evaluate.trials_per_task=1",
+        "evaluate.sctx_samples=8",
+        "evaluate.latency_runs=1",
         "evaluate.latency_ks=[1, 2]",  # the task's own max_steps: the expert at teleoperation pace needs ~140
     ]
     args = [sys.executable, "-m", "ravla.cli", "compose", str(QUICKSTART)]
@@ -106,13 +113,33 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     ev = results["evaluation"]
     # every stage's outputs check out, and an export of the evaluated store carries its results
     store = tmp_path / "quickstart"
-    ok = subprocess.run([sys.executable, "-m", "ravla.cli", "buffer", "verify", str(store)], capture_output=True,
-                        text=True, timeout=300, cwd=ROOT)
+    ok = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "buffer", "verify", str(store)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert ok.returncode == 0 and "stage output file(s)" in ok.stdout, ok.stderr
     summary = json.loads((store / "report" / "manifest.json").read_text())["summary"]
     assert summary["report"] == str(report / "report.md")  # named where it is, not where it was written
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "export", str(store), "--method", "ra-vla", "--out",
-                        str(tmp_path / "bundle")], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ravla.cli",
+            "export",
+            str(store),
+            "--method",
+            "ra-vla",
+            "--out",
+            str(tmp_path / "bundle"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert r.returncode == 0, r.stderr
     card = (tmp_path / "bundle" / "README.md").read_text()
     rate = ev["methods"]["ra-vla"]["rates"]["average"]["success"]["rate"]

@@ -36,10 +36,16 @@ def test_expert_replay_reaches_expert_rate_and_zeros_reach_none(tmp_path):
     budget = 200  # the expert needs about 100 steps (teleoperation pace)
     want = {t: expert_successes(emb, t, SEEDS, budget) for t in TASKS}
     ev = EvaluateSpec(trials_per_task=len(SEEDS), workers=2, max_steps=budget, replan_every=8)
-    out = evaluate_methods([("expert", ExpertPolicy, {"kind": "expert", "k": None}),
-                            ("zero", ZeroPolicy, {"kind": "method", "k": 0})],
-                           embodiment=emb, embodiment_section=SECTION, held=TASKS, seeds=SEEDS, groups={},
-                           ev=ev, out_dir=tmp_path)
+    out = evaluate_methods(
+        [("expert", ExpertPolicy, {"kind": "expert", "k": None}), ("zero", ZeroPolicy, {"kind": "method", "k": 0})],
+        embodiment=emb,
+        embodiment_section=SECTION,
+        held=TASKS,
+        seeds=SEEDS,
+        groups={},
+        ev=ev,
+        out_dir=tmp_path,
+    )
     for t in TASKS:
         assert out["methods"]["expert"]["rates"]["tasks"][t]["success"]["successes"] == want[t], t
         assert out["methods"]["zero"]["rates"]["tasks"][t]["success"]["successes"] == 0

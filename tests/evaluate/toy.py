@@ -26,9 +26,11 @@ class ToyEnv:
         img[j, i] = 255
         ti, tj = (np.clip((self.target + 1) / 2 * 11, 0, 11)).astype(int)
         img[tj, ti, 0] = 200
-        return {"images": {"top": img, "wrist": img[::-1].copy()} if self.render else {},
-                "state": np.array([*self.p, self.gripper], dtype=np.float32),
-                "instruction": self.task.instruction}
+        return {
+            "images": {"top": img, "wrist": img[::-1].copy()} if self.render else {},
+            "state": np.array([*self.p, self.gripper], dtype=np.float32),
+            "instruction": self.task.instruction,
+        }
 
     def reset(self):
         rng = np.random.default_rng(self.seed)

@@ -70,7 +70,9 @@ def test_memory_length_per_layer_vs_k():
     for k in (1, 2, 4, 8):
         obs, ctx = _inputs(k)
         lengths[("pairwise", k)] = {m.length for m in PairwiseGrounding().layer_memories(obs, ctx, 8)}
-        lengths[("concat", k)] = {m.length for m in ConcatGrounding(ConcatGrounding.Options(route="head")).layer_memories(obs, ctx, 8)}
+        lengths[("concat", k)] = {
+            m.length for m in ConcatGrounding(ConcatGrounding.Options(route="head")).layer_memories(obs, ctx, 8)
+        }
     assert all(lengths[("pairwise", k)] == {12} for k in (1, 2, 4, 8))
     assert [lengths[("concat", k)] for k in (1, 2, 4, 8)] == [{7 + 5 * k} for k in (1, 2, 4, 8)]
 

@@ -19,9 +19,16 @@ def buffer_and_queries(n: int = 200, seed: int = 0):
     keys = np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], 1).astype(np.float32)
     theta = rng.uniform(0.02, 0.08, n)  # off-plane tilt: the nearest key stays key i
     q = np.stack([np.cos(phi) * np.cos(theta), np.sin(phi) * np.cos(theta), np.sin(theta)], 1).astype(np.float32)
-    data = BufferData(keys=keys, features=np.ones((n, 4, 8), np.float32), states=np.zeros((n, 3), np.float32),
-                      chunks=rng.normal(size=(n, H, A)).astype(np.float32), mask=np.ones((n, H), bool),
-                      episode=np.arange(n), t=np.zeros(n, np.int64), task=np.array(["t"] * n, dtype=object))
+    data = BufferData(
+        keys=keys,
+        features=np.ones((n, 4, 8), np.float32),
+        states=np.zeros((n, 3), np.float32),
+        chunks=rng.normal(size=(n, H, A)).astype(np.float32),
+        mask=np.ones((n, H), bool),
+        episode=np.arange(n),
+        t=np.zeros(n, np.int64),
+        task=np.array(["t"] * n, dtype=object),
+    )
     table = ContextTable(data, lambda x: x, lambda x: x)
     ctx = table.gather(np.arange(n)[:, None], torch.from_numpy(q))
     return ctx, 2 * np.sin(theta / 2)

@@ -83,8 +83,7 @@ def test_faiss_on_cuda_moves_the_index_to_the_gpu_where_faiss_has_one(monkeypatc
     moved = []
     monkeypatch.setattr(faiss, "StandardGpuResources", lambda: "res", raising=False)
     monkeypatch.setattr(faiss, "get_num_gpus", lambda: 2, raising=False)
-    monkeypatch.setattr(faiss, "index_cpu_to_gpu", lambda res, i, index: moved.append((res, i)) or index,
-                        raising=False)
+    monkeypatch.setattr(faiss, "index_cpu_to_gpu", lambda res, i, index: moved.append((res, i)) or index, raising=False)
     keys = np.random.default_rng(1).standard_normal((400, 8)).astype(np.float32)
     keys /= np.linalg.norm(keys, axis=1, keepdims=True)  # unit keys: each its own nearest
     for kind in ("flat", "ivf"):

@@ -12,9 +12,11 @@ import toy_world as tw  # noqa: E402
 
 TRAIN, HELD = ["reach-left", "reach-right"], ["visit-two"]
 STAGES = ("pretrain", "encode", "fit-retriever", "fit-policy")
-METHODS = [{"name": "vanilla", "grounding": {"kind": "none"}},
-           {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}},
-           {"name": "raea", "grounding": {"kind": "concat", "k": 1}}]
+METHODS = [
+    {"name": "vanilla", "grounding": {"kind": "none"}},
+    {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}},
+    {"name": "raea", "grounding": {"kind": "concat", "k": 1}},
+]
 
 
 def spec(pretrain_steps: int = 2, fit_policy_steps: int = 2):
@@ -52,8 +54,11 @@ def copy(store_path: Path, dest: Path):
 
 def obs_of(store, t: int = 3) -> dict:
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    return {"images": {c: ep.image(c)[t] for c in ep.cameras}, "state": ep.data["state"][t].copy(),
-            "instruction": ep.meta.instruction}
+    return {
+        "images": {c: ep.image(c)[t] for c in ep.cameras},
+        "state": ep.data["state"][t].copy(),
+        "instruction": ep.meta.instruction,
+    }
 
 
 def flip(path: Path, offset: int) -> None:

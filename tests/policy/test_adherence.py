@@ -35,10 +35,18 @@ class ToyHead(nn.Module):
 def toy():
     g = torch.Generator().manual_seed(0)
     actions = torch.randn(N, H, A, generator=g)
+
     # relevant context: the sample's own target chunk; the random one: another sample's
     def ctx(chunks):
-        return Context(torch.ones(N, 1, 4, 8), torch.zeros(N, 1, 3), chunks[:, None], torch.ones(N, 1, H, dtype=bool),
-                       torch.ones(N, 1, dtype=bool), torch.zeros(N))
+        return Context(
+            torch.ones(N, 1, 4, 8),
+            torch.zeros(N, 1, 3),
+            chunks[:, None],
+            torch.ones(N, 1, H, dtype=bool),
+            torch.ones(N, 1, dtype=bool),
+            torch.zeros(N),
+        )
+
     return actions, ctx(actions), ctx(actions.roll(1, dims=0))
 
 
@@ -49,14 +57,29 @@ def hinge_share(copy: bool) -> tuple[float, list[dict[str, float]]]:
 
     def step(ids: np.ndarray, gen: torch.Generator):
         i = torch.as_tensor(ids)
-        batch = Batch(torch.ones(len(i), 4, 8), torch.ones(len(i), 4, dtype=bool), torch.zeros(len(i), 3),
-                      actions[i], torch.ones(len(i), H, dtype=bool))
-        def sub(c):
-            return Context(*(getattr(c, f)[i] for f in ("features", "states", "chunks", "chunk_mask", "valid",
-                                                        "distance")))
+        batch = Batch(
+            torch.ones(len(i), 4, 8),
+            torch.ones(len(i), 4, dtype=bool),
+            torch.zeros(len(i), 3),
+            actions[i],
+            torch.ones(len(i), H, dtype=bool),
+        )
 
-        return head_loss(head, PairwiseGrounding(), batch, sub(rel), sub(rand), AdherenceSpec(weight=0.1, margin=0.01),
-                         generator=gen, prior=PriorSpec(kind="gaussian"))
+        def sub(c):
+            return Context(
+                *(getattr(c, f)[i] for f in ("features", "states", "chunks", "chunk_mask", "valid", "distance"))
+            )
+
+        return head_loss(
+            head,
+            PairwiseGrounding(),
+            batch,
+            sub(rel),
+            sub(rand),
+            AdherenceSpec(weight=0.1, margin=0.01),
+            generator=gen,
+            prior=PriorSpec(kind="gaussian"),
+        )
 
     summary = train(head.parameters(), spec, N, step, seed=0)
     return summary["hinge_share"], summary["curve"]

@@ -39,8 +39,9 @@ def trained(tmp_path_factory):
 
 
 def ravla_cli(*args, env=None):
-    return subprocess.run(RAVLA + [str(a) for a in args], capture_output=True, text=True, timeout=240,
-                          env={**ENV, **(env or {})})
+    return subprocess.run(
+        RAVLA + [str(a) for a in args], capture_output=True, text=True, timeout=240, env={**ENV, **(env or {})}
+    )
 
 
 @pytest.mark.parametrize("method", ["ra-vla", "raea", "vanilla"])
@@ -126,8 +127,17 @@ def test_export_refuses_bad_input_with_one_line_and_writes_nothing(trained, tmp_
 
 
 def test_push_to_hub_offline_is_one_line_and_leaves_the_bundle_it_would_upload(trained, tmp_path):
-    r = ravla_cli("export", trained, "--method", "ra-vla", "--out", tmp_path / "b", "--push-to-hub", "me/ra-vla",
-                  env={"HF_HUB_OFFLINE": "1"})
+    r = ravla_cli(
+        "export",
+        trained,
+        "--method",
+        "ra-vla",
+        "--out",
+        tmp_path / "b",
+        "--push-to-hub",
+        "me/ra-vla",
+        env={"HF_HUB_OFFLINE": "1"},
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "HF_HUB_OFFLINE" in r.stderr and "--push-to-hub" in r.stderr
     # what upload_folder would send: the whole bundle, and it loads
@@ -146,8 +156,13 @@ def test_ravla_serve_of_a_bundle_answers_a_chunk(trained, tmp_path):
 
     d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
     port = _free_port()
-    proc = subprocess.Popen(RAVLA + ["serve", str(d), "--port", str(port)], env=ENV,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        RAVLA + ["serve", str(d), "--port", str(port)],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while True:

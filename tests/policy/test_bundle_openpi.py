@@ -51,15 +51,23 @@ def test_the_real_openpi_client_gets_a_chunk_from_a_served_bundle(tmp_path):
     d = bundle.export_bundle(store, "ra-vla", tmp_path / "bundle")
     obs = aw.obs_of(store)
     want = ravla.load_policy(d).infer(obs)["actions"]
-    np.savez(tmp_path / "obs.npz", state=obs["state"], instruction=obs["instruction"],
-             **{f"image.{c}": img for c, img in obs["images"].items()})
+    np.savez(
+        tmp_path / "obs.npz",
+        state=obs["state"],
+        instruction=obs["instruction"],
+        **{f"image.{c}": img for c, img in obs["images"].items()},
+    )
     python = make_venv(tmp_path / "venv", "openpi-client==0.1.2", "typing_extensions")
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "ravla.cli", "serve", str(d), "--port", str(port)],
-                            env={**os.environ, "OMP_NUM_THREADS": "1", "RAVLA_TOKEN": TOKEN},
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ravla.cli", "serve", str(d), "--port", str(port)],
+        env={**os.environ, "OMP_NUM_THREADS": "1", "RAVLA_TOKEN": TOKEN},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while True:

@@ -40,14 +40,22 @@ def trained(tmp_path_factory):
 
 
 def ravla_cli(*args, env=None):
-    return subprocess.run(RAVLA + [str(a) for a in args], capture_output=True, text=True, timeout=240,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+    return subprocess.run(
+        RAVLA + [str(a) for a in args],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
+    )
 
 
 def test_stage_outputs_are_safetensors_listed_with_their_hashes_in_the_manifest(trained):
     store = open_store(trained)
-    for stage, names in (("pretrain", {"backbone", "head"}), ("fit-retriever", {"default"}),
-                         ("fit-policy", {"vanilla", "ra-vla", "raea"})):
+    for stage, names in (
+        ("pretrain", {"backbone", "head"}),
+        ("fit-retriever", {"default"}),
+        ("fit-policy", {"vanilla", "ra-vla", "raea"}),
+    ):
         d = store.stage_dir(stage)
         m = json.loads((d / "manifest.json").read_text())
         assert {f"{n}.safetensors" for n in names} <= set(m["files"])
@@ -63,9 +71,14 @@ def test_stage_outputs_are_safetensors_listed_with_their_hashes_in_the_manifest(
     assert not list(trained.glob(".*.partial")) and not list(trained.glob(".*.old"))
 
 
-@pytest.mark.parametrize("target, offset", [("fit-policy/ra-vla.safetensors", -5),   # a weight's byte
-                                            ("fit-policy/ra-vla.safetensors", 40),   # the header
-                                            ("pretrain/backbone.safetensors", -7)])
+@pytest.mark.parametrize(
+    "target, offset",
+    [
+        ("fit-policy/ra-vla.safetensors", -5),  # a weight's byte
+        ("fit-policy/ra-vla.safetensors", 40),  # the header
+        ("pretrain/backbone.safetensors", -7),
+    ],
+)
 def test_a_byte_flipped_checkpoint_is_refused_by_load_verify_and_serve(trained, tmp_path, target, offset):
     store = aw.copy(trained, tmp_path / "toy")
     before = load_policy(store, "ra-vla").infer(aw.obs_of(store))["actions"]
@@ -91,8 +104,11 @@ def test_a_rewritten_checkpoint_that_checks_itself_is_refused_by_its_manifest(tr
     payload["state"] = {k: v * 1.01 if v.is_floating_point() else v for k, v in payload["state"].items()}
     checkpoint.save(path, payload)  # a well-formed file with its own hash right: only the manifest knows
     assert checkpoint.load(path)["state"]
-    with pytest.raises(RavlaError, match=r"fit-policy/ra-vla.safetensors: content .* is not what the fit-policy "
-                                         r"stage wrote"):
+    with pytest.raises(
+        RavlaError,
+        match=r"fit-policy/ra-vla.safetensors: content .* is not what the fit-policy "
+        r"stage wrote",
+    ):
         load_policy(store, "ra-vla")
     assert any("fit-policy/ra-vla.safetensors: hash mismatch" in p for p in store.verify())
 
@@ -102,8 +118,11 @@ def test_a_checkpoint_in_the_old_pickled_format_says_which_stage_to_rerun(traine
     fp = store.stage_dir("fit-policy")
     (fp / "ra-vla.safetensors").unlink()
     torch.save({"format": "ravla-checkpoint/1", "state": {}}, fp / "ra-vla.pt")
-    with pytest.raises(RavlaError, match=r"ra-vla.pt: checkpoint of the old pickled format.*"
-                                         r"ravla compose --force fit-policy SPEC"):
+    with pytest.raises(
+        RavlaError,
+        match=r"ra-vla.pt: checkpoint of the old pickled format.*"
+        r"ravla compose --force fit-policy SPEC",
+    ):
         load_policy(store, "ra-vla")
     assert any("ra-vla.pt" in p and "--force fit-policy" in p for p in store.verify())
 
@@ -133,8 +152,12 @@ def test_a_stale_method_checkpoint_after_a_killed_rerun_is_refused_not_served(tr
         from ravla.store import open_store
         aw.run(open_store({str(path)!r}), aw.spec(pretrain_steps=3, fit_policy_steps=100_000), stages=("fit-policy",))
     """)
-    proc = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "OMP_NUM_THREADS": "1"},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script],
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     partial = path / ".fit-policy.partial"
     deadline = time.monotonic() + 200
     while not (partial / "vanilla.safetensors").is_file():  # a method written, the next one training
@@ -146,11 +169,15 @@ def test_a_stale_method_checkpoint_after_a_killed_rerun_is_refused_not_served(tr
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert (store.stage_dir("fit-policy") / "manifest.json").read_text() == old_manifest  # nothing swapped in
-    with pytest.raises(RavlaError, match=r"fit-policy/ra-vla.safetensors: was made from another "
-                                         r"pretrain/backbone.safetensors .* stale"):
+    with pytest.raises(
+        RavlaError,
+        match=r"fit-policy/ra-vla.safetensors: was made from another "
+        r"pretrain/backbone.safetensors .* stale",
+    ):
         load_policy(store, "ra-vla")
-    assert any("fit-policy/ra-vla.safetensors: made from another pretrain/backbone.safetensors" in p
-               for p in store.verify())
+    assert any(
+        "fit-policy/ra-vla.safetensors: made from another pretrain/backbone.safetensors" in p for p in store.verify()
+    )
     r = ravla_cli("serve", path, "--method", "ra-vla", "--port", "0")
     assert r.returncode == 2 and "stale" in r.stderr and "ra-vla.safetensors" in r.stderr
     # the next run clears the partial directory and trains on the new backbone; then it loads
@@ -184,8 +211,11 @@ def test_encode_refuses_a_tampered_episode_and_keeps_its_previous_outputs(traine
     start = store.episodes.episode_start(i)
     action = zarr.open_array(tmp_path / "toy" / "episodes.zarr" / "data" / "action", mode="r+")
     action[start + 2, 0] = action[start + 2, 0] + 0.25  # one value, written behind the store's back
-    with pytest.raises(RavlaError, match=rf"episode {i} \(visit-two\): its stored content does not match its hash; "
-                                         r"stage 'encode' refuses it"):
+    with pytest.raises(
+        RavlaError,
+        match=rf"episode {i} \(visit-two\): its stored content does not match its hash; "
+        r"stage 'encode' refuses it",
+    ):
         aw.run(store, aw.spec(), stages=("encode",), force=True)
     assert json.loads((store.stage_dir("encode") / "manifest.json").read_text()) == before
     assert not (tmp_path / "toy" / ".encode.partial").exists()
@@ -214,8 +244,9 @@ def test_compose_reruns_a_stage_whose_input_stage_wrote_other_bytes_under_the_sa
     emb = aw.tw.ToyEmbodiment()
 
     def encode_up_to_date() -> bool:
-        return _up_to_date(read_manifest(store, "encode"), _stage_hash(sp, enc, _input_hash(sp, store, enc), emb),
-                           store, enc)
+        return _up_to_date(
+            read_manifest(store, "encode"), _stage_hash(sp, enc, _input_hash(sp, store, enc), emb), store, enc
+        )
 
     assert encode_up_to_date()
     old = read_manifest(store, "pretrain")

@@ -20,12 +20,16 @@ N, KEY, T, D, S, H, A = 5, 8, 3, 4, 6, 4, 7
 def buffer(n: int = N, **shapes: tuple[int, ...]) -> BufferData:
     rng = np.random.default_rng(n)
     sh = {"keys": (n, KEY), "features": (n, T, D), "states": (n, S), "chunks": (n, H, A), **shapes}
-    return BufferData(keys=rng.normal(size=sh["keys"]).astype(np.float32),
-                      features=rng.normal(size=sh["features"]).astype(np.float32),
-                      states=rng.normal(size=sh["states"]).astype(np.float32),
-                      chunks=rng.normal(size=sh["chunks"]).astype(np.float32),
-                      mask=np.ones((n, sh["chunks"][1]), bool), episode=np.arange(n), t=np.zeros(n, np.int64),
-                      task=np.array(["a"] * n, dtype=object))
+    return BufferData(
+        keys=rng.normal(size=sh["keys"]).astype(np.float32),
+        features=rng.normal(size=sh["features"]).astype(np.float32),
+        states=rng.normal(size=sh["states"]).astype(np.float32),
+        chunks=rng.normal(size=sh["chunks"]).astype(np.float32),
+        mask=np.ones((n, sh["chunks"][1]), bool),
+        episode=np.arange(n),
+        t=np.zeros(n, np.int64),
+        task=np.array(["a"] * n, dtype=object),
+    )
 
 
 def same(x):
@@ -38,8 +42,10 @@ def test_extend_appends_segments_of_the_buffers_shapes():
     assert len(table) == N + 2 and table.features.shape == (N + 2, T, D) and len(table.task) == N + 2
 
 
-@pytest.mark.parametrize("name, shape", [("features", (2, T + 1, D)), ("keys", (2, KEY + 1)),
-                                         ("states", (2, S - 1)), ("chunks", (2, H, A + 1))])
+@pytest.mark.parametrize(
+    "name, shape",
+    [("features", (2, T + 1, D)), ("keys", (2, KEY + 1)), ("states", (2, S - 1)), ("chunks", (2, H, A + 1))],
+)
 def test_extend_refuses_other_shapes_and_changes_nothing(name, shape):
     table = ContextTable(buffer(), same, same)
     before = {k: getattr(table, k).clone() for k in ("keys", "features", "states", "chunks", "mask")}
@@ -64,8 +70,16 @@ def test_checkpoint_load_names_a_torn_file(tmp_path):
 def test_checkpoint_round_trip_keeps_nested_tensors_and_json(tmp_path):
     path = tmp_path / "head.safetensors"
     state = {"w": torch.randn(3, 4), "b": torch.zeros(2, dtype=torch.bool)}
-    checkpoint.save(path, {"state": state, "prompt": {"state": {"x": torch.arange(5)}}, "dims": {"feature": 8},
-                           "image_size": (32, 32), "stat": np.float32(0.5)})
+    checkpoint.save(
+        path,
+        {
+            "state": state,
+            "prompt": {"state": {"x": torch.arange(5)}},
+            "dims": {"feature": 8},
+            "image_size": (32, 32),
+            "stat": np.float32(0.5),
+        },
+    )
     got = checkpoint.load(path)
     assert torch.equal(got["state"]["w"], state["w"]) and got["state"]["b"].dtype == torch.bool
     assert torch.equal(got["prompt"]["state"]["x"], torch.arange(5))
@@ -137,12 +151,21 @@ def test_the_same_checkpoint_has_the_same_bytes_in_every_process(tmp_path):
     import subprocess
     import sys
 
-    code = ("import hashlib, torch; from ravla.policy.checkpoint import encode, read\n"
-            "b = encode({'w': torch.arange(6.0).reshape(2, 3), 'opt': {'lr': 1e-4, 'name': 'x', 'z': [1, 2]}})\n"
-            "print(hashlib.sha256(b).hexdigest())\n")
-    digests = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                              env={**__import__("os").environ, "PYTHONHASHSEED": str(seed)}).stdout.strip()
-               for seed in range(4)}
+    code = (
+        "import hashlib, torch; from ravla.policy.checkpoint import encode, read\n"
+        "b = encode({'w': torch.arange(6.0).reshape(2, 3), 'opt': {'lr': 1e-4, 'name': 'x', 'z': [1, 2]}})\n"
+        "print(hashlib.sha256(b).hexdigest())\n"
+    )
+    digests = {
+        subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**__import__("os").environ, "PYTHONHASHSEED": str(seed)},
+        ).stdout.strip()
+        for seed in range(4)
+    }
     assert len(digests) == 1
 
 

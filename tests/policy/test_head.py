@@ -19,14 +19,21 @@ T, D, S, A, H = 6, 16, 3, 2, 16
 
 def head(layers=16, **kw):
     torch.manual_seed(0)
-    return ActionHead(HeadSpec(layers=layers, hidden=32, heads=2, **kw), feature_dim=D, state_dim=S, action_dim=A).eval()
+    return ActionHead(
+        HeadSpec(layers=layers, hidden=32, heads=2, **kw), feature_dim=D, state_dim=S, action_dim=A
+    ).eval()
 
 
 def context(k, b=1, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return Context(torch.randn(b, k, T, D, generator=g), torch.randn(b, k, S, generator=g),
-                   torch.randn(b, k, H, A, generator=g), torch.ones(b, k, H, dtype=torch.bool),
-                   torch.ones(b, k, dtype=torch.bool), torch.rand(b, generator=g))
+    return Context(
+        torch.randn(b, k, T, D, generator=g),
+        torch.randn(b, k, S, generator=g),
+        torch.randn(b, k, H, A, generator=g),
+        torch.ones(b, k, H, dtype=torch.bool),
+        torch.ones(b, k, dtype=torch.bool),
+        torch.rand(b, generator=g),
+    )
 
 
 def obs(b=1):
@@ -96,8 +103,9 @@ def test_masked_padding_is_ignored_and_mask_changes_output():
     assert not torch.allclose(h(x, k, s, f, None, moved, g), base, atol=1e-4)
     # a missing segment (valid False) is the same as not having it
     missing = Context(ctx.features, ctx.states, ctx.chunks, ctx.chunk_mask, torch.tensor([[True, False]]), ctx.distance)
-    one = Context(ctx.features[:, :1], ctx.states[:, :1], ctx.chunks[:, :1], ctx.chunk_mask[:, :1], ctx.valid[:, :1],
-                  ctx.distance)
+    one = Context(
+        ctx.features[:, :1], ctx.states[:, :1], ctx.chunks[:, :1], ctx.chunk_mask[:, :1], ctx.valid[:, :1], ctx.distance
+    )
     assert torch.allclose(h(x, k, s, f, None, missing, g), h(x, k, s, f, None, one, g), atol=1e-5)
 
 
@@ -127,8 +135,16 @@ def test_informed_prior_starts_from_the_retrieved_mean():
     assert torch.equal(traj[-1], out)
     # the Gaussian prior does not
     traj_g = []
-    h.sample(f, None, s, ctx, PairwiseGrounding(), PriorSpec(kind="gaussian"), trajectory=traj_g,
-             generator=torch.Generator().manual_seed(0))
+    h.sample(
+        f,
+        None,
+        s,
+        ctx,
+        PairwiseGrounding(),
+        PriorSpec(kind="gaussian"),
+        trajectory=traj_g,
+        generator=torch.Generator().manual_seed(0),
+    )
     assert not torch.allclose(traj_g[0], ctx.chunks[:, :2].mean(1), atol=0.1)
 
 
@@ -158,7 +174,9 @@ def test_ricl_blend_and_its_training_target():
     ctx = context(1, b=3)
     ctx.distance = torch.tensor([0.0, 1.0, 5.0])
     w = g.interpolation(ctx.distance)
-    assert torch.allclose(w, torch.tensor([0.9, float(torch.exp(torch.tensor(-0.2))), float(torch.exp(torch.tensor(-1.0)))]))
+    assert torch.allclose(
+        w, torch.tensor([0.9, float(torch.exp(torch.tensor(-0.2))), float(torch.exp(torch.tensor(-1.0)))])
+    )
     pi = torch.randn(3, H, A)
     out = blend(pi, ctx, g)
     assert torch.allclose(out, w[:, None, None] * ctx.chunks[:, 0] + (1 - w[:, None, None]) * pi)

@@ -45,19 +45,36 @@ def _setup():
     g = torch.Generator().manual_seed(0)
 
     def ctx():
-        return Context(torch.randn(B, K, 5, 8, generator=g), torch.randn(B, K, 3, generator=g),
-                       torch.randn(B, K, 16, 2, generator=g), torch.ones(B, K, 16, dtype=torch.bool),
-                       torch.ones(B, K, dtype=torch.bool), torch.zeros(B))
+        return Context(
+            torch.randn(B, K, 5, 8, generator=g),
+            torch.randn(B, K, 3, generator=g),
+            torch.randn(B, K, 16, 2, generator=g),
+            torch.ones(B, K, 16, dtype=torch.bool),
+            torch.ones(B, K, dtype=torch.bool),
+            torch.zeros(B),
+        )
 
-    batch = Batch(torch.randn(B, 5, 8), torch.ones(B, 5, dtype=torch.bool), torch.randn(B, 3), torch.randn(B, 16, 2),
-                  torch.ones(B, 16, dtype=torch.bool))
+    batch = Batch(
+        torch.randn(B, 5, 8),
+        torch.ones(B, 5, dtype=torch.bool),
+        torch.randn(B, 3),
+        torch.randn(B, 16, 2),
+        torch.ones(B, 16, dtype=torch.bool),
+    )
     return head, batch, ctx(), ctx()
 
 
 def test_head_loss_total_is_rel_plus_lambda_adhere():
     head, batch, rel_ctx, rand_ctx = _setup()
-    out = head_loss(head, PairwiseGrounding(), batch, rel_ctx, rand_ctx, AdherenceSpec(weight=0.1, margin=10.0),
-                    generator=torch.Generator().manual_seed(0))
+    out = head_loss(
+        head,
+        PairwiseGrounding(),
+        batch,
+        rel_ctx,
+        rand_ctx,
+        AdherenceSpec(weight=0.1, margin=10.0),
+        generator=torch.Generator().manual_seed(0),
+    )
     assert set(out) == {"loss", "rel", "irrel", "adhere", "hinge"}
     assert float(out["hinge"]) == 1.0  # margin 10: the hinge is active
     assert abs(out["adhere"].item() - max(0.0, 10.0 - (out["irrel"].item() - out["rel"].item()))) < 1e-5
@@ -68,8 +85,9 @@ def test_head_loss_total_is_rel_plus_lambda_adhere():
 
 def test_same_context_means_no_gap():
     head, batch, rel_ctx, _ = _setup()
-    out = head_loss(head, PairwiseGrounding(), batch, rel_ctx, rel_ctx, AdherenceSpec(),
-                    generator=torch.Generator().manual_seed(0))
+    out = head_loss(
+        head, PairwiseGrounding(), batch, rel_ctx, rel_ctx, AdherenceSpec(), generator=torch.Generator().manual_seed(0)
+    )
     assert abs(out["irrel"].item() - out["rel"].item()) < 1e-6  # same F, A^(k), k, features: only context differs
     assert abs(out["adhere"].item() - 0.01) < 1e-6
 

@@ -34,8 +34,13 @@ def _docstrings(tree: ast.AST) -> set[int]:
     out = set()
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
-        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) \
-                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+        if (
+            isinstance(body, list)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
             out.add(id(body[0].value))
     return out
 
@@ -68,8 +73,10 @@ def test_no_core_module_imports_or_names_a_plugin():
 
 def test_the_check_finds_a_plugin_name_where_there_is_one(tmp_path):
     bad = tmp_path / "bad.py"
-    bad.write_text('"""ur5e in a docstring is fine."""\nimport ravla_libero.bench\nKIND = "ur5e"\n'
-                   'ROBOT = "ur5e-rtde"  # a comment naming ravla_libero is fine too\nOK = "ur5eish"\n')
+    bad.write_text(
+        '"""ur5e in a docstring is fine."""\nimport ravla_libero.bench\nKIND = "ur5e"\n'
+        'ROBOT = "ur5e-rtde"  # a comment naming ravla_libero is fine too\nOK = "ur5eish"\n'
+    )
     found = _mentions(bad, {"ur5e", "ravla_libero"}, root=tmp_path)
     assert sorted(found) == ["bad.py:ravla_libero.bench", "bad.py:ur5e"]
 
@@ -91,13 +98,33 @@ def test_the_default_embodiment_is_the_only_installed_one(monkeypatch, tmp_path)
 
 def test_an_unknown_robot_is_one_line_naming_the_embodiments_robots(tmp_path):
     spec = Path(__file__).parents[2] / "configs" / "quickstart.yaml"
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "run", str(spec), "--robot", "franka", "--method", "ra-vla",
-                        "-o", f"store.root={tmp_path}"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ravla.cli",
+            "run",
+            str(spec),
+            "--robot",
+            "franka",
+            "--method",
+            "ra-vla",
+            "-o",
+            f"store.root={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
     said = " ".join(r.stderr.split())
     assert "unknown robot 'franka' for embodiment 'ur5e'; robots: sim, ur5e-rtde" in said and "--robot" in said
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "run", str(spec), "--method", "ra-vla",
-                        "-o", f"store.root={tmp_path}"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "run", str(spec), "--method", "ra-vla", "-o", f"store.root={tmp_path}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "--robot ur5e-rtde needs --host" in " ".join(r.stderr.split())
 
 
@@ -110,8 +137,9 @@ def test_the_robot_options_are_the_plugins_and_re_validated():
 
 
 def test_plugin_commands_come_from_the_cli_entry_point_group():
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "bench", "--help"], capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "bench", "--help"], capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0 and "libero" in r.stdout
     (ep,) = [e for e in entry_points(group="ravla.cli") if e.dist and e.dist.name == "ravla-libero"]
     assert ep.name == "bench" and ep.value == "ravla_libero.bench:register"

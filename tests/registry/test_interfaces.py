@@ -39,12 +39,15 @@ class HalfSource:
         return iter(())
 
 
-@pytest.mark.parametrize(("group", "plugin", "why"), [
-    ("retrievers", NotARetriever, "does not subclass ravla.retrievers.base.Retriever"),
-    ("retrievers", HalfRetriever, "lacks method embed of ravla.retrievers.base.Retriever"),
-    ("retrievers", NoOptions, "has no 'Options' model"),
-    ("sources", HalfSource, "lacks method stats of ravla.data.source.Source"),
-])
+@pytest.mark.parametrize(
+    ("group", "plugin", "why"),
+    [
+        ("retrievers", NotARetriever, "does not subclass ravla.retrievers.base.Retriever"),
+        ("retrievers", HalfRetriever, "lacks method embed of ravla.retrievers.base.Retriever"),
+        ("retrievers", NoOptions, "has no 'Options' model"),
+        ("sources", HalfSource, "lacks method stats of ravla.data.source.Source"),
+    ],
+)
 def test_a_kind_that_does_not_fit_is_refused_by_name(group, plugin, why):
     reg = Registry()
     info = reg.add(group, "stray", plugin, distribution="ravla-contrib-demo")
@@ -79,6 +82,9 @@ def test_a_factory_is_checked_on_what_it_builds():
     factory.Options = NotARetriever.Options
     reg = Registry()
     reg.add("retrievers", "made", factory, distribution="ravla-contrib-demo")
-    with pytest.raises(RavlaError, match=r"retriever 'made' \(ravla-contrib-demo\) built a NotARetriever, not a "
-                                         r"ravla.retrievers.base.Retriever"):
+    with pytest.raises(
+        RavlaError,
+        match=r"retriever 'made' \(ravla-contrib-demo\) built a NotARetriever, not a "
+        r"ravla.retrievers.base.Retriever",
+    ):
         reg.build("retrievers", PluginSpec("made", NotARetriever.Options()))

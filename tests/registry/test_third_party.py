@@ -74,9 +74,24 @@ def site(tmp_path_factory) -> Path:
     (pkg / "retriever.py").write_text(RETRIEVER)
     (pkg / "broken.py").write_text("import not_a_real_module_xyz\n")
     site = root / "site"
-    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                        "--no-index", "--target", str(site), str(root / "src")], capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--target",
+            str(site),
+            str(root / "src"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     return site
 
@@ -96,8 +111,10 @@ def test_listed_with_its_distribution_and_options(site):
     # the broken plugin is reported by name with its error, and the rest still load
     assert "indexes/broken (ravla-contrib-demo" in r.stderr and "not_a_real_module_xyz" in r.stderr
     # a kind that does not fit its group's interface is reported the same way, with what is wrong
-    assert ("retrievers/stray (ravla-contrib-demo, ravla_contrib_demo.retriever:Stray) failed to load: does not "
-            "subclass ravla.retrievers.base.Retriever") in " ".join(r.stderr.split())  # rich wraps long lines
+    assert (
+        "retrievers/stray (ravla-contrib-demo, ravla_contrib_demo.retriever:Stray) failed to load: does not "
+        "subclass ravla.retrievers.base.Retriever"
+    ) in " ".join(r.stderr.split())  # rich wraps long lines
     assert any("action-aware" in line and "failed" not in line for line in r.stdout.splitlines())
 
 
@@ -126,4 +143,5 @@ def test_usable_from_a_spec(site, tmp_path):
     spec.write_text("name: contrib\nembodiment: {kind: ur5e}\nretriever: {kind: stray}\n")
     r = run(site, "validate", str(spec))
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
-        "retriever.kind: retriever 'stray' (ravla-contrib-demo) does not subclass ravla.retrievers.base.Retriever")
+        "retriever.kind: retriever 'stray' (ravla-contrib-demo) does not subclass ravla.retrievers.base.Retriever"
+    )

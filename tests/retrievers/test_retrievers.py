@@ -25,8 +25,13 @@ def tokens(b=3, n=10, e=16, seed=0):
 
 def test_action_aware_defaults_and_unit_keys():
     r = ActionAwareRetriever(ActionAwareRetriever.Options(), token_dim=16)
-    assert (r.options.hidden, r.options.heads, r.options.layers, r.options.intermediate, r.options.tau) == \
-        (512, 8, 2, 1024, 0.01)  # appendix E
+    assert (r.options.hidden, r.options.heads, r.options.layers, r.options.intermediate, r.options.tau) == (
+        512,
+        8,
+        2,
+        1024,
+        0.01,
+    )  # appendix E
     assert len(r.encoder.layers) == 2
     z = r.eval().embed(tokens())
     assert z.shape == (3, 512) and torch.allclose(z.norm(dim=-1), torch.ones(3), atol=1e-5)
@@ -49,8 +54,14 @@ def test_visual_pools_image_tokens_only():
     assert not VisualRetriever.trainable
 
 
-TINY = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
-        "patch_size": 4, "num_patches": 64}
+TINY = {
+    "hidden_size": 32,
+    "intermediate_size": 64,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 2,
+    "patch_size": 4,
+    "num_patches": 64,
+}
 
 
 def test_patchify_matches_the_siglip2_processor_layout():

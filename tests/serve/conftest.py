@@ -38,8 +38,12 @@ def loopback_controller(tmp_path):
 
     host = f"127.0.0.{200 + os.getpid() % 50}"
     events = tmp_path / "events.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "ravla_ur5e.rtde.loopback", "--host", host, "--events", str(events),
-                             "--tick-hz", "125"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ravla_ur5e.rtde.loopback", "--host", host, "--events", str(events), "--tick-hz", "125"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         ready, _, _ = select.select([proc.stdout], [], [], 20.0)
         assert ready and "ready" in proc.stdout.readline(), "loopback controller did not start"
@@ -66,10 +70,17 @@ def trained():
     torch.set_num_threads(1)
     train, held = ["reach-left", "reach-right"], ["visit-two"]
     store = tw.make_store(train, held, demos=2, context_demos=2)
-    spec = tw.make_spec(train, held, steps=(2, 2, 2),
-                        methods=[{"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}])
-    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
-                      ("fit-policy", fit_policy)):
+    spec = tw.make_spec(
+        train,
+        held,
+        steps=(2, 2, 2),
+        methods=[{"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}],
+    )
+    for name, mod in (
+        ("pretrain", pretrain),
+        ("encode", encode),
+        ("fit-retriever", fit_retriever),
+        ("fit-policy", fit_policy),
+    ):
         mod.run(StageContext(spec, store, name, _embodiment=tw.ToyEmbodiment()))
     return store
-

@@ -59,16 +59,24 @@ def test_the_real_openpi_client_gets_a_chunk_from_the_default_server(tmp_path, t
     python = make_venv(tmp_path / "venv", "openpi-client==0.1.2", "typing_extensions")
     policy = load_policy(trained, "ra-vla")
     demo = tw.demo("visit-two", 10_000)
-    obs = {"images": {c: demo.image(c)[0] for c in demo.cameras}, "state": demo.data["state"][0].copy(),
-           "instruction": demo.meta.instruction}
+    obs = {
+        "images": {c: demo.image(c)[0] for c in demo.cameras},
+        "state": demo.data["state"][0].copy(),
+        "instruction": demo.meta.instruction,
+    }
     want = policy.infer(obs)["actions"]
     policy.reset()
-    np.savez(tmp_path / "obs.npz", state=obs["state"], instruction=obs["instruction"],
-             **{f"image.{c}": img for c, img in obs["images"].items()})
+    np.savez(
+        tmp_path / "obs.npz",
+        state=obs["state"],
+        instruction=obs["instruction"],
+        **{f"image.{c}": img for c, img in obs["images"].items()},
+    )
     meta = policy.metadata()
     with PolicyServer(policy, port=0, token=TOKEN, warmup=True) as s:  # what `ravla serve` builds
-        r = venv_run(python, "-c", OPENPI, "127.0.0.1", str(s.port), TOKEN, str(tmp_path / "obs.npz"),
-                     str(tmp_path / "out.npz"))
+        r = venv_run(
+            python, "-c", OPENPI, "127.0.0.1", str(s.port), TOKEN, str(tmp_path / "obs.npz"), str(tmp_path / "out.npz")
+        )
         assert r.returncode == 0, r.stderr[-3000:]
         with PolicyClient(s.url, token=TOKEN) as c:  # and ravla's own client, on the same server
             c.reset()

@@ -55,11 +55,12 @@ def test_a_bad_bare_observation_gets_a_text_frame_and_the_connection_goes_on(ser
     far = {**observation(), "state": np.full(13, 3e38, np.float32)}
     with connect(server.url) as ws:
         ws.recv(timeout=5)
-        for obs, why in ((bad_state, "obs.state has shape (5,), the policy expects (13,)"),
-                         ({"image": 1}, "observation has no 'images'"),
-                         (far, "standard deviations from the store's mean"),
-                         ({**observation(), "pad": b"\0" * server.max_infer_bytes},
-                          "the limit for the policy's observation spec")):
+        for obs, why in (
+            (bad_state, "obs.state has shape (5,), the policy expects (13,)"),
+            ({"image": 1}, "observation has no 'images'"),
+            (far, "standard deviations from the store's mean"),
+            ({**observation(), "pad": b"\0" * server.max_infer_bytes}, "the limit for the policy's observation spec"),
+        ):
             ws.send(protocol.pack(obs))
             answer = ws.recv(timeout=5)
             assert isinstance(answer, str) and why in answer, answer

@@ -20,8 +20,11 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def obs_of(ep, t: int = 0) -> dict:
-    return {"images": {c: ep.image(c)[t] for c in ep.cameras}, "state": ep.data["state"][t].copy(),
-            "instruction": ep.meta.instruction}
+    return {
+        "images": {c: ep.image(c)[t] for c in ep.cameras},
+        "state": ep.data["state"][t].copy(),
+        "instruction": ep.meta.instruction,
+    }
 
 
 def test_the_real_policy_over_the_wire(trained):

@@ -79,9 +79,11 @@ def test_under_the_old_64_mib_limit_the_instruction_is_refused_before_tokenising
 
 def test_an_instruction_over_1_kib_or_128_words_is_refused(server, policy):
     with PolicyClient(server.url) as c:
-        for text, why in (("x" * 1025, "obs.instruction is 1025 bytes; the limit is 1024"),
-                          ("é" * 600, "is 1200 bytes"),
-                          ("a " * 200, "has 200 words; the limit is 128")):
+        for text, why in (
+            ("x" * 1025, "obs.instruction is 1025 bytes; the limit is 1024"),
+            ("é" * 600, "is 1200 bytes"),
+            ("a " * 200, "has 200 words; the limit is 128"),
+        ):
             with pytest.raises(RavlaError, match=why):
                 c.infer({**observation(), "instruction": text})
         assert c.infer({**observation(), "instruction": "y" * 1024})["actions"].shape == (H, ACTION_DIM)

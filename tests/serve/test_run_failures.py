@@ -36,9 +36,11 @@ class NanAfter(NearestPolicy):
 
 
 def test_a_step_with_a_non_finite_recorded_value_ends_the_kept_episode_before_it():
-    record = {"action": [np.zeros(7, np.float32)] * 5,
-              "state": [np.zeros(13, np.float32)] * 3 + [np.full(13, np.nan, np.float32)] + [np.zeros(13, np.float32)],
-              "image.wrist": [np.zeros((4, 4, 3), np.uint8)] * 6}  # one more frame than actions: a half step
+    record = {
+        "action": [np.zeros(7, np.float32)] * 5,
+        "state": [np.zeros(13, np.float32)] * 3 + [np.full(13, np.nan, np.float32)] + [np.zeros(13, np.float32)],
+        "image.wrist": [np.zeros((4, 4, 3), np.uint8)] * 6,
+    }  # one more frame than actions: a half step
     data, dropped = _stack(record)
     assert {k: len(v) for k, v in data.items()} == {"action": 3, "state": 3, "image.wrist": 3} and dropped == 2
     data, dropped = _stack({"action": [np.full(7, np.inf, np.float32)], "state": [np.zeros(13, np.float32)]})
@@ -72,7 +74,26 @@ def test_a_store_that_refuses_the_partial_episode_does_not_hide_the_cause():
 
 
 def test_ravla_run_refuses_an_unknown_split_before_anything_moves(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "ravla.cli", "run", str(tmp_path / "no-spec.yaml"), "--robot", "sim",
-                           "--method", "ra-vla", "--split", "bogus"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ravla.cli",
+            "run",
+            str(tmp_path / "no-spec.yaml"),
+            "--robot",
+            "sim",
+            "--method",
+            "ra-vla",
+            "--split",
+            "bogus",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert proc.stderr.strip().splitlines()[-1] == "error: --split: unknown split 'bogus'; choices: train, context, eval, other"
+    assert (
+        proc.stderr.strip().splitlines()[-1]
+        == "error: --split: unknown split 'bogus'; choices: train, context, eval, other"
+    )

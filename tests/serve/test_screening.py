@@ -22,9 +22,12 @@ pytestmark = pytest.mark.timeout(60)
 
 def demo(T: int = 6, task: str = "close-drawer", action_scale: float = 1.0, cams=CAMS, **extra) -> Episode:
     rng = np.random.default_rng(3)
-    data = {"action": (action_scale * rng.normal(size=(T, ACTION_DIM))).astype(np.float32),
-            "state": rng.normal(size=(T, STATE_DIM)).astype(np.float32),
-            **{f"image.{c}": np.zeros((T, 8, 8, 3), np.uint8) for c in cams}, **extra}
+    data = {
+        "action": (action_scale * rng.normal(size=(T, ACTION_DIM))).astype(np.float32),
+        "state": rng.normal(size=(T, STATE_DIM)).astype(np.float32),
+        **{f"image.{c}": np.zeros((T, 8, 8, 3), np.uint8) for c in cams},
+        **extra,
+    }
     return Episode(data, EpisodeMeta(task=task, instruction="close the drawer", source="teleop", split="context"))
 
 
@@ -67,13 +70,16 @@ def test_a_non_finite_chunk_is_an_error_answer_never_ok(tmp_path):
     assert "non-finite action chunk" in answer["error"] and f"{H * ACTION_DIM} of {H * ACTION_DIM}" in answer["error"]
 
 
-@pytest.mark.parametrize("episode, why", [
-    (demo(T=1), r"1 step\(s\); a demonstration needs at least one segment horizon \(4 steps\)"),
-    (demo(T=H - 1), r"3 step\(s\)"),
-    (demo(joints=np.zeros((6, 6), np.float32)), "extra joints"),
-    (demo(cams=(*CAMS, "side")), "extra image.side"),
-    (demo(cams=CAMS[:1]), "missing image.wrist"),
-])
+@pytest.mark.parametrize(
+    "episode, why",
+    [
+        (demo(T=1), r"1 step\(s\); a demonstration needs at least one segment horizon \(4 steps\)"),
+        (demo(T=H - 1), r"3 step\(s\)"),
+        (demo(joints=np.zeros((6, 6), np.float32)), "extra joints"),
+        (demo(cams=(*CAMS, "side")), "extra image.side"),
+        (demo(cams=CAMS[:1]), "missing image.wrist"),
+    ],
+)
 def test_add_demo_takes_only_episodes_shaped_as_the_stores(server, policy, episode, why):
     n = len(policy.keys)
     with PolicyClient(server.url) as c, pytest.raises(RavlaError, match=why):

@@ -31,11 +31,16 @@ def _store(tmp_path):
     rng = np.random.default_rng(0)
     T = 6
     with store.writer():
-        store.episodes.append(Episode(
-            {"action": rng.normal(size=(T, ACTION_DIM)).astype(np.float32),
-             "state": rng.normal(size=(T, STATE_DIM)).astype(np.float32),
-             **{f"image.{c}": np.zeros((T, 8, 8, 3), np.uint8) for c in CAMS}},
-            EpisodeMeta(task="close-drawer", instruction="close the drawer", source="teleop", split="context")))
+        store.episodes.append(
+            Episode(
+                {
+                    "action": rng.normal(size=(T, ACTION_DIM)).astype(np.float32),
+                    "state": rng.normal(size=(T, STATE_DIM)).astype(np.float32),
+                    **{f"image.{c}": np.zeros((T, 8, 8, 3), np.uint8) for c in CAMS},
+                },
+                EpisodeMeta(task="close-drawer", instruction="close the drawer", source="teleop", split="context"),
+            )
+        )
     return tmp_path / "demos"
 
 

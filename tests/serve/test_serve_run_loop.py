@@ -62,6 +62,7 @@ def test_run_loop_records_each_episode_through_the_server(loopback_controller):
 @pytest.mark.slow
 def test_ravla_run_stops_the_arm_cleanly_on_ctrl_c(loopback_controller, tmp_path):
     import ravla_ur5e.embodiment  # noqa: F401
+
     host, events = loopback_controller
     spec = tmp_path / "run.yaml"
     spec.write_text(f"""
@@ -76,10 +77,28 @@ index: {{kind: exact}}
 """)
     policy = NearestPolicy(scale=0.005, cameras=CAMS, image_size=(16, 16))
     with PolicyServer(policy, port=0) as server:
-        proc = subprocess.Popen([sys.executable, "-m", "ravla.cli", "run", str(spec), "--robot", "ur5e-rtde",
-                                 "--host", host, "--server", server.url, "--max-steps", "1000", "--no-ask"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ravla.cli",
+                "run",
+                str(spec),
+                "--robot",
+                "ur5e-rtde",
+                "--host",
+                host,
+                "--server",
+                server.url,
+                "--max-steps",
+                "1000",
+                "--no-ask",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
         deadline = time.monotonic() + 40
         while policy.calls < 4 and time.monotonic() < deadline and proc.poll() is None:  # warm-up + 3 chunks
             time.sleep(0.05)
@@ -129,8 +148,9 @@ def test_a_non_finite_chunk_stops_the_loop_before_the_robot_gets_it_and_names_th
     stopped = []
     store = MemoryStore(MemoryStore.Options())
     with pytest.raises(RavlaError, match=r"the policy returned a NaN action at step 0 \(28 of 28 values non-finite"):
-        run_episodes(env, policy, store, max_steps=6, replan_every=4, split="other", source="rollout",
-                     on_stop=stopped.append)
+        run_episodes(
+            env, policy, store, max_steps=6, replan_every=4, split="other", source="rollout", on_stop=stopped.append
+        )
     assert stopped and "NaN action" in stopped[0]  # the robot was stopped, blaming the policy
     # no step was taken and the twin has no hold action to record, so there is nothing to store, and no NaN
     assert len(store.episodes) == 0

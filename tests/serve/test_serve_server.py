@@ -105,7 +105,19 @@ def test_malformed_requests_are_answered_while_another_client_is_served(server, 
             (protocol.pack({"type": "infer", "id": 4, "obs": missing_cam}), "cameras"),
             (protocol.pack({"type": "infer", "id": 5, "obs": {"state": 1}}), "no 'images'"),
             (protocol.pack({"type": "add_demo", "id": 6, "episode": {"data": {}, "meta": {}}}), "meta.task"),
-            (protocol.pack({"type": "infer", "id": 7, "obs": {**observation(), "state": {"__ndarray__": True, "data": b"\0" * 3, "dtype": "<f4", "shape": [13]}}}), "has 3 bytes"),
+            (
+                protocol.pack(
+                    {
+                        "type": "infer",
+                        "id": 7,
+                        "obs": {
+                            **observation(),
+                            "state": {"__ndarray__": True, "data": b"\0" * 3, "dtype": "<f4", "shape": [13]},
+                        },
+                    }
+                ),
+                "has 3 bytes",
+            ),
         ]
         with connect(server.url) as ws:
             assert protocol.unpack(ws.recv(timeout=5))["method"] == "nearest"  # the metadata frame
@@ -140,9 +152,10 @@ def test_add_demo_changes_the_next_retrieval_without_a_restart(server, policy):
     T = 6
     demo_state = (rng.normal(size=(T, STATE_DIM)) * 0.1 + 5.0).astype(np.float32)  # far from every stored key
     demo_action = rng.normal(size=(T, ACTION_DIM)).astype(np.float32)
-    episode = Episode({"action": demo_action, "state": demo_state,
-                       **{f"image.{c}": np.zeros((T, 8, 8, 3), np.uint8) for c in CAMS}},
-                      EpisodeMeta(task="close-drawer", instruction="close the drawer", source="teleop", split="context"))
+    episode = Episode(
+        {"action": demo_action, "state": demo_state, **{f"image.{c}": np.zeros((T, 8, 8, 3), np.uint8) for c in CAMS}},
+        EpisodeMeta(task="close-drawer", instruction="close the drawer", source="teleop", split="context"),
+    )
     obs = observation(state=demo_state[2] + 0.01)
     with PolicyClient(server.url) as c:
         before = c.infer(obs)
@@ -153,7 +166,7 @@ def test_add_demo_changes_the_next_retrieval_without_a_restart(server, policy):
         assert added["segments_added"] == T and c.metadata()["buffer_segments"] == n0 + T
     assert after["segment_tasks"] == ["close-drawer"]
     assert int(after["segment_ids"][0]) == added["rows"][2]
-    np.testing.assert_array_equal(after["actions"][:H], demo_action[2:2 + H])
+    np.testing.assert_array_equal(after["actions"][:H], demo_action[2 : 2 + H])
     # a new client sees the grown buffer in its metadata
     with PolicyClient(server.url) as c2:
         assert c2.metadata()["buffer_segments"] == n0 + T
@@ -178,9 +191,11 @@ def test_the_event_loop_answers_while_the_model_runs():
 
 
 def test_client_imports_without_torch():
-    code = ("import sys; import ravla.serve.client, ravla.serve.protocol; "
-            "bad = [m for m in ('torch', 'transformers', 'zarr') if m in sys.modules]; "
-            "assert not bad, bad; print('ok')")
+    code = (
+        "import sys; import ravla.serve.client, ravla.serve.protocol; "
+        "bad = [m for m in ('torch', 'transformers', 'zarr') if m in sys.modules]; "
+        "assert not bad, bad; print('ok')"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 

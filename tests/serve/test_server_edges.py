@@ -49,7 +49,9 @@ def test_the_protocol_refuses_arrays_of_dtypes_off_the_whitelist(dtype):
     with pytest.raises(protocol.ProtocolError, match="is not accepted"):
         protocol.unpack(raw)
     for ok in ("<f4", "|u1", "|b1", "<i8"):  # the whitelist itself decodes
-        assert protocol.unpack(protocol.pack({"x": _array(ok, [2], b"\1" * (2 * np.dtype(ok).itemsize))}))["x"].shape == (2,)
+        assert protocol.unpack(protocol.pack({"x": _array(ok, [2], b"\1" * (2 * np.dtype(ok).itemsize))}))[
+            "x"
+        ].shape == (2,)
 
 
 def test_a_disallowed_dtype_over_the_wire_is_an_error_answer_and_the_connection_goes_on(server):

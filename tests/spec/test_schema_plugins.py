@@ -48,24 +48,32 @@ def install(site: Path) -> None:
     info = site / "ravla_schema_demo-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: ravla-schema-demo\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[ravla.grounding]\ndropout = schema_demo:Dropout\n\n"
-                                           "[ravla.indexes]\nbroken = schema_demo_broken:Broken\n\n"
-                                           "[ravla.sources]\nkinded = schema_demo:Kinded\n")
+    (info / "entry_points.txt").write_text(
+        "[ravla.grounding]\ndropout = schema_demo:Dropout\n\n"
+        "[ravla.indexes]\nbroken = schema_demo_broken:Broken\n\n"
+        "[ravla.sources]\nkinded = schema_demo:Kinded\n"
+    )
 
 
 def test_an_installed_kind_is_in_the_schema_and_a_broken_one_is_named(tmp_path):
     install(tmp_path)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "schema"], capture_output=True, text=True, env=env,
-                       timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "schema"], capture_output=True, text=True, env=env, timeout=300
+    )
     assert r.returncode == 0, r.stderr
     schema = json.loads(r.stdout)
     grounding = schema["$defs"]["MethodSpec"]["properties"]["grounding"]
     assert grounding["discriminator"]["mapping"]["dropout"] == "#/$defs/GroundingDropout"
     dropout = schema["$defs"]["GroundingDropout"]
     assert dropout["description"] == "grounding 'dropout' (ravla-schema-demo): Drops retrieved segments at random."
-    assert dropout["properties"]["rate"] == {"default": 0.1, "maximum": 1, "minimum": 0, "title": "Rate",
-                                             "type": "number"}
+    assert dropout["properties"]["rate"] == {
+        "default": 0.1,
+        "maximum": 1,
+        "minimum": 0,
+        "title": "Rate",
+        "type": "number",
+    }
     assert "broken" not in schema["properties"]["index"]["discriminator"]["mapping"]
     assert "indexes/broken (ravla-schema-demo) failed to load" in r.stderr and "not_a_real_module_xyz" in r.stderr
     assert "kinded" not in schema["properties"]["source"]["discriminator"]["mapping"]
@@ -77,17 +85,22 @@ def test_an_installed_kind_is_in_the_schema_and_a_broken_one_is_named(tmp_path):
     assert [list(e.absolute_path) for e in validator.iter_errors(spec)] == [["methods", 0, "grounding"]]
     # and the spec itself: the new kind validates with its own options, the broken one is refused by name
     p = tmp_path / "spec.yaml"
-    p.write_text("name: x\nembodiment: {kind: ur5e}\nindex: {kind: broken}\n"
-                 "methods: [{name: d, grounding: {kind: dropout, rate: 0.5}}]\n")
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True,
-                       env=env, timeout=300)
+    p.write_text(
+        "name: x\nembodiment: {kind: ur5e}\nindex: {kind: broken}\n"
+        "methods: [{name: d, grounding: {kind: dropout, rate: 0.5}}]\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True, env=env, timeout=300
+    )
     assert r.returncode == 2 and "index.kind: indexes kind 'broken' from ravla-schema-demo failed to load" in r.stderr
     p.write_text(p.read_text().replace("index: {kind: broken}", "source: {kind: kinded}"))
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True,
-                       env=env, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True, env=env, timeout=300
+    )
     assert r.returncode == 2 and "source.kind: sources kind 'kinded' defines an option 'kind'" in r.stderr
     p.write_text(p.read_text().replace("source: {kind: kinded}\n", ""))
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True,
-                       env=env, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "validate", str(p)], capture_output=True, text=True, env=env, timeout=300
+    )
     assert r.returncode == 0, r.stderr
     assert "grounding: {kind: dropout, rate: 0.5, mode: segment}" in r.stdout

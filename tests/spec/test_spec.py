@@ -34,17 +34,27 @@ def test_defaults_are_filled_in(tmp_path):
     assert r["methods"][0]["adherence"] is None
     assert r["head"]["denoising_steps"] == 4 and "prior" not in r["head"]
     # the prior is a per-method setting: RA-VLA (pairwise) starts at the retrieved mean, the baselines at N(0, I)
-    assert [m["prior"] for m in r["methods"]] == [{"kind": "gaussian", "noise": 0.0},
-                                                  {"kind": "retrieved-mean", "noise": 0.0},
-                                                  {"kind": "gaussian", "noise": 0.0}]
+    assert [m["prior"] for m in r["methods"]] == [
+        {"kind": "gaussian", "noise": 0.0},
+        {"kind": "retrieved-mean", "noise": 0.0},
+        {"kind": "gaussian", "noise": 0.0},
+    ]
     assert all(m["velocity_scale"] == 1.0 for m in r["methods"])
     assert r["context"]["demos_per_task"] == 3
     assert "image_size" in r["embodiment"]  # the plugin's own defaults
 
 
 def test_overrides_by_path_index_and_method_name(tmp_path):
-    spec = load_spec(write(tmp_path), ["seed=7", "methods.ra-vla.grounding.k=4", "methods.0.name=plain",
-                                       "evaluate.trials_per_task=3", "store.root=/tmp/elsewhere"])
+    spec = load_spec(
+        write(tmp_path),
+        [
+            "seed=7",
+            "methods.ra-vla.grounding.k=4",
+            "methods.0.name=plain",
+            "evaluate.trials_per_task=3",
+            "store.root=/tmp/elsewhere",
+        ],
+    )
     assert spec.seed == 7 and spec.method("ra-vla").grounding.options.k == 4
     assert spec.methods[0].name == "plain" and spec.evaluate.trials_per_task == 3
     assert spec.store.options.root == "/tmp/elsewhere"
@@ -63,15 +73,21 @@ def test_section_hash_changes_only_with_its_sections(tmp_path):
     assert a.section_hash("evaluate") != b.section_hash("evaluate")
 
 
-@pytest.mark.parametrize("override,match", [
-    (["retriever.hidden_size=3"], r"retriever.hidden_size: extra field not permitted"),
-    (["retriever.kind=action_aware"], r"retriever.kind: unknown retriever 'action_aware'; installed: .*action-aware"),
-    (["methods.ra-vla.grounding.k=many"], r"methods\[1\].grounding.k: Input should be a valid integer"),
-    (["segments.horizon=8"], r"head.horizon \(16\) must equal segments.horizon \(8\)"),
-    (["tasks.held_out=[stack-box]"], r"stack-box both in train and held_out"),
-    (["methods.1.name=vanilla"], r"duplicate name\(s\) vanilla"),
-    (["nonsense"], r"not of the form path=value"),
-])
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        (["retriever.hidden_size=3"], r"retriever.hidden_size: extra field not permitted"),
+        (
+            ["retriever.kind=action_aware"],
+            r"retriever.kind: unknown retriever 'action_aware'; installed: .*action-aware",
+        ),
+        (["methods.ra-vla.grounding.k=many"], r"methods\[1\].grounding.k: Input should be a valid integer"),
+        (["segments.horizon=8"], r"head.horizon \(16\) must equal segments.horizon \(8\)"),
+        (["tasks.held_out=[stack-box]"], r"stack-box both in train and held_out"),
+        (["methods.1.name=vanilla"], r"duplicate name\(s\) vanilla"),
+        (["nonsense"], r"not of the form path=value"),
+    ],
+)
 def test_errors_name_the_field(tmp_path, override, match):
     with pytest.raises(RavlaError, match=match):
         load_spec(write(tmp_path), override)
@@ -85,9 +101,10 @@ def test_old_head_prior_names_the_new_option(tmp_path):
 
 
 def test_a_method_prior_and_velocity_scale_are_validated(tmp_path):
-    text = BASE.replace("{name: raea, grounding: {kind: concat}}",
-                        "{name: raea, grounding: {kind: concat}, prior: {kind: retrieved-mean, noise: 0.1}, "
-                        "velocity_scale: 0.5}")
+    text = BASE.replace(
+        "{name: raea, grounding: {kind: concat}}",
+        "{name: raea, grounding: {kind: concat}, prior: {kind: retrieved-mean, noise: 0.1}, velocity_scale: 0.5}",
+    )
     m = load_spec(write(tmp_path, text)).method("raea")
     assert (m.prior.kind, m.prior.noise, m.velocity_scale) == ("retrieved-mean", 0.1, 0.5)
     assert "velocity_scale" not in m.fit_dump() and "name" not in m.fit_dump()  # sampling only: no re-fit
@@ -99,8 +116,10 @@ def test_a_partial_training_section_keeps_that_stages_defaults(tmp_path):
     from ravla.spec import load_spec
 
     p = tmp_path / "s.yaml"
-    p.write_text("name: x\nembodiment: {kind: ur5e}\ntasks: {train: [stack-box]}\n"
-                 "fit_policy: {checkpoint_every: 100}\nfit_retriever: {steps: 5}\npretrain: {lr: 1.0e-3}\n")
+    p.write_text(
+        "name: x\nembodiment: {kind: ur5e}\ntasks: {train: [stack-box]}\n"
+        "fit_policy: {checkpoint_every: 100}\nfit_retriever: {steps: 5}\npretrain: {lr: 1.0e-3}\n"
+    )
     s = load_spec(p)
     assert (s.fit_policy.steps, s.fit_policy.lr, s.fit_policy.checkpoint_every) == (2000, 1e-4, 100)
     assert (s.fit_retriever.steps, s.fit_retriever.batch_size, s.fit_retriever.lr) == (5, 256, 1e-4)

@@ -103,17 +103,27 @@ def test_the_typed_model_itself_names_the_installed_kinds():
         Spec.model_validate({"name": "x", "embodiment": {"kind": "ur5e"}, "retriever": {"kind": "nope"}})
 
 
-@pytest.mark.parametrize("section,match", [
-    ("store: zarr", r"s.yaml: store: expected a mapping with 'kind', got str"),
-    ("store: {kind: 3}", r"store.kind: 'kind' must be a string, got 3"),
-    ("store: {root: x}", r"store: missing 'kind'; installed: memory, zarr"),
-    ("methods: [{name: a, grounding: {kind: ricl, lambda_w: x}}]", r"methods\[0\].grounding.lambda_w: Input should"),
-    ("methods: [{name: a, grounding: {kind: none}, retriever: {kind: visual, k: 1}}]",
-     r"methods\[0\].retriever.k: extra field not permitted"),
-    ("methods: [{name: a, grounding: {kind: concat, lambda_w: 1.0}}]",
-     r"methods\[0\].grounding.lambda_w: extra field not permitted"),  # RICL's option, not concat's
-    ("methods: [{name: a, grounding: {kind: pairwise}, prior: {kind: mean}}]", r"methods\[0\].prior.kind: Input"),
-])
+@pytest.mark.parametrize(
+    "section,match",
+    [
+        ("store: zarr", r"s.yaml: store: expected a mapping with 'kind', got str"),
+        ("store: {kind: 3}", r"store.kind: 'kind' must be a string, got 3"),
+        ("store: {root: x}", r"store: missing 'kind'; installed: memory, zarr"),
+        (
+            "methods: [{name: a, grounding: {kind: ricl, lambda_w: x}}]",
+            r"methods\[0\].grounding.lambda_w: Input should",
+        ),
+        (
+            "methods: [{name: a, grounding: {kind: none}, retriever: {kind: visual, k: 1}}]",
+            r"methods\[0\].retriever.k: extra field not permitted",
+        ),
+        (
+            "methods: [{name: a, grounding: {kind: concat, lambda_w: 1.0}}]",
+            r"methods\[0\].grounding.lambda_w: extra field not permitted",
+        ),  # RICL's option, not concat's
+        ("methods: [{name: a, grounding: {kind: pairwise}, prior: {kind: mean}}]", r"methods\[0\].prior.kind: Input"),
+    ],
+)
 def test_errors_name_the_path_without_the_kind(tmp_path, section, match):
     p = tmp_path / "s.yaml"
     p.write_text(f"name: x\nembodiment: {{kind: ur5e}}\n{section}\n")
@@ -128,16 +138,20 @@ def test_a_spec_from_a_dict_refuses_a_section_object_of_another_shape():
 
 def test_overrides_extend_absent_sections_and_reach_every_grounding(tmp_path):
     p = tmp_path / "s.yaml"
-    p.write_text("name: x\nembodiment: {kind: ur5e}\n"
-                 "methods: [{name: a, grounding: {kind: pairwise}}, {name: b, grounding: {kind: none}}]\n")
-    spec = load_spec(p, ["store.root=elsewhere", "grounding.k=4", "methods.b.retriever={kind: visual}",
-                         "embodiment.image_size=64"])
+    p.write_text(
+        "name: x\nembodiment: {kind: ur5e}\n"
+        "methods: [{name: a, grounding: {kind: pairwise}}, {name: b, grounding: {kind: none}}]\n"
+    )
+    spec = load_spec(
+        p, ["store.root=elsewhere", "grounding.k=4", "methods.b.retriever={kind: visual}", "embodiment.image_size=64"]
+    )
     assert spec.store.kind == "zarr" and spec.store.options.root == "elsewhere"
     assert spec.method("a").grounding.options.k == 4
     assert spec.method("b").retriever.kind == "visual" and spec.embodiment.options.image_size == 64
 
 
 # --- the JSON schema -------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def schema() -> dict:
@@ -154,8 +168,10 @@ def validator(schema):
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_every_config_validates_against_the_schema(validator, path):
-    errors = [f"{'.'.join(map(str, e.absolute_path))}: {e.message}" for e in validator.iter_errors(
-        yaml.safe_load(path.read_text()))]
+    errors = [
+        f"{'.'.join(map(str, e.absolute_path))}: {e.message}"
+        for e in validator.iter_errors(yaml.safe_load(path.read_text()))
+    ]
     assert errors == []
 
 
@@ -175,21 +191,25 @@ def test_the_schema_has_every_installed_kind_discriminated_on_kind(schema):
 QUICKSTART = yaml.safe_load((ROOT / "configs" / "quickstart.yaml").read_text())
 
 
-@pytest.mark.parametrize("change,where", [
-    ({"retriever": {"kind": "action-aware", "hidden": "big"}}, "retriever"),  # wrong option type
-    ({"retriever": {"kind": "action_aware"}}, "retriever"),  # unknown kind
-    ({"store": {"kind": "zarr", "chunk_size": 4}}, "store"),  # unknown option
-    ({"store": {"root": "x"}}, "store"),  # no kind
-    ({"methods": [{"name": "a", "grounding": {"kind": "concat", "lambda_w": 1.0}}]}, "methods.0.grounding"),
-    ({"methods": [{"name": "a", "grounding": {"kind": "pairwise", "k": 1.5}}]}, "methods.0.grounding"),
-    ({"head": {"prior": "retrieved-mean"}}, "head"),
-    ({"retriver": {"kind": "visual"}}, ""),
-])
+@pytest.mark.parametrize(
+    "change,where",
+    [
+        ({"retriever": {"kind": "action-aware", "hidden": "big"}}, "retriever"),  # wrong option type
+        ({"retriever": {"kind": "action_aware"}}, "retriever"),  # unknown kind
+        ({"store": {"kind": "zarr", "chunk_size": 4}}, "store"),  # unknown option
+        ({"store": {"root": "x"}}, "store"),  # no kind
+        ({"methods": [{"name": "a", "grounding": {"kind": "concat", "lambda_w": 1.0}}]}, "methods.0.grounding"),
+        ({"methods": [{"name": "a", "grounding": {"kind": "pairwise", "k": 1.5}}]}, "methods.0.grounding"),
+        ({"head": {"prior": "retrieved-mean"}}, "head"),
+        ({"retriver": {"kind": "visual"}}, ""),
+    ],
+)
 def test_a_wrong_config_fails_the_schema_and_the_spec_alike(validator, tmp_path, change, where):
     bad = {**QUICKSTART, **change}
     errors = list(validator.iter_errors(bad))
     assert errors and any(".".join(map(str, e.absolute_path)) == where for e in errors), [
-        (list(e.absolute_path), e.message) for e in errors]
+        (list(e.absolute_path), e.message) for e in errors
+    ]
     p = tmp_path / "bad.yaml"
     p.write_text(yaml.safe_dump(bad))
     with pytest.raises(RavlaError):

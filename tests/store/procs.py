@@ -64,7 +64,14 @@ def read(path: str, seconds: float) -> None:
 if __name__ == "__main__":
     cmd = sys.argv[1]
     if cmd == "write":
-        write(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6]),
-              float(sys.argv[7]), sys.argv[8] == "wait")
+        write(
+            sys.argv[2],
+            int(sys.argv[3]),
+            int(sys.argv[4]),
+            int(sys.argv[5]),
+            int(sys.argv[6]),
+            float(sys.argv[7]),
+            sys.argv[8] == "wait",
+        )
     else:
         read(sys.argv[2], float(sys.argv[3]))

@@ -22,8 +22,9 @@ sys.path.pop(0)
 
 
 def spawn(*args: object) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, PROCS, *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, PROCS, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def wait_line(proc: subprocess.Popen, prefix: str, timeout: float = 60) -> str:
@@ -72,8 +73,12 @@ def test_second_writer_gets_a_clear_error_then_waits(tmp_path):
     path = tmp_path / "locked"
     first = spawn("write", path, 0, 3, 20, 16, 2.0, "nowait")
     wait_line(first, "locked")
-    second = subprocess.run([sys.executable, PROCS, "write", str(path), "10", "1", "20", "16", "0", "nowait"],
-                            capture_output=True, text=True, timeout=60)
+    second = subprocess.run(
+        [sys.executable, PROCS, "write", str(path), "10", "1", "20", "16", "0", "nowait"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert second.returncode != 0
     assert f"another process (pid {first.pid}) is writing to this store" in second.stderr
     waiter = spawn("write", path, 10, 2, 20, 16, 0, "wait")

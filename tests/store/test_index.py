@@ -33,8 +33,11 @@ def reopen(path: Path) -> ZarrStore:
 
 def tree_digest(path: Path) -> dict[str, str]:
     """sha256 of every file under ``path``: proof that nothing was written."""
-    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(path.rglob("*")) if p.is_file() and p.name != ".writer.lock"}
+    return {
+        str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(path.rglob("*"))
+        if p.is_file() and p.name != ".writer.lock"
+    }
 
 
 def ravla(*args: str) -> subprocess.CompletedProcess:
@@ -187,7 +190,8 @@ def test_a_crash_at_any_write_of_an_append_commits_nothing_and_loses_nothing(tmp
     events = list(writes)
     assert events[-1] == "write manifest.json", events  # the commit is the last write
     assert [e for e in events if "data/" in e] and all(
-        events.index(e) < events.index("write manifest.json") for e in events if "data/" in e)
+        events.index(e) < events.index("write manifest.json") for e in events if "data/" in e
+    )
 
     for k in range(len(events)):
         path_k = make_store(tmp_path / f"k{k}", episode_factory, n=2)
@@ -230,4 +234,3 @@ def test_a_store_without_the_manifest_index_still_refuses_an_end_past_the_data(t
     set_end(path, N - 1, N * T + 9)
     problems = reopen(path).verify()
     assert len(problems) == 1 and "covers more rows than the data" in problems[0]
-

@@ -44,8 +44,13 @@ def endpoint():
     host, port = server.get_host_and_port()
     url = f"http://{host}:{port}"
     with pytest.MonkeyPatch.context() as mp:
-        for k, v in {"AWS_ENDPOINT_URL": url, "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
-                     "AWS_DEFAULT_REGION": "us-east-1", "AWS_EC2_METADATA_DISABLED": "true"}.items():
+        for k, v in {
+            "AWS_ENDPOINT_URL": url,
+            "AWS_ACCESS_KEY_ID": "testing",
+            "AWS_SECRET_ACCESS_KEY": "testing",
+            "AWS_DEFAULT_REGION": "us-east-1",
+            "AWS_EC2_METADATA_DISABLED": "true",
+        }.items():
             mp.setenv(k, v)
         mp.delenv("AWS_PROFILE", raising=False)
         yield url
@@ -64,8 +69,10 @@ def bucket(endpoint, tmp_path, monkeypatch):
 
 
 def s3_store(root: str, name: str = "st", **options) -> ZarrStore:
-    return ZarrStore(ZarrStore.Options(root=root, storage_options={"endpoint_url": os.environ["AWS_ENDPOINT_URL"]},
-                                       **options), name=name)
+    return ZarrStore(
+        ZarrStore.Options(root=root, storage_options={"endpoint_url": os.environ["AWS_ENDPOINT_URL"]}, **options),
+        name=name,
+    )
 
 
 def s3fs_(endpoint):
@@ -80,8 +87,9 @@ def ravla(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 def spawn(*args: object, lease: float = 60) -> subprocess.Popen:
     env = {**os.environ, "RAVLA_TEST_LEASE_SECONDS": str(lease)}
-    return subprocess.Popen([sys.executable, PROCS, *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+    return subprocess.Popen(
+        [sys.executable, PROCS, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
 
 
 def wait_line(proc: subprocess.Popen, prefix: str, timeout: float = 120) -> str:
@@ -97,13 +105,17 @@ def wait_line(proc: subprocess.Popen, prefix: str, timeout: float = 120) -> str:
 
 def small_buffer(n: int = 5) -> BufferData:
     rng = np.random.default_rng(3)
-    return BufferData(keys=rng.normal(size=(n, 8)).astype(np.float32),
-                      features=rng.normal(size=(n, 4, 6)).astype(np.float32),
-                      states=rng.normal(size=(n, 3)).astype(np.float32),
-                      chunks=rng.normal(size=(n, 5, 7)).astype(np.float32), mask=np.ones((n, 5), bool),
-                      episode=np.arange(n, dtype=np.int64), t=np.arange(n, dtype=np.int64) * 4,
-                      task=np.array([f"t{i % 2}" for i in range(n)], dtype=object),
-                      attrs={"normalization": {"mean": [0.5]}, "segments": {"horizon": 5}})
+    return BufferData(
+        keys=rng.normal(size=(n, 8)).astype(np.float32),
+        features=rng.normal(size=(n, 4, 6)).astype(np.float32),
+        states=rng.normal(size=(n, 3)).astype(np.float32),
+        chunks=rng.normal(size=(n, 5, 7)).astype(np.float32),
+        mask=np.ones((n, 5), bool),
+        episode=np.arange(n, dtype=np.int64),
+        t=np.arange(n, dtype=np.int64) * 4,
+        task=np.array([f"t{i % 2}" for i in range(n)], dtype=object),
+        attrs={"normalization": {"mean": [0.5]}, "segments": {"horizon": 5}},
+    )
 
 
 def test_append_read_verify_on_s3_equal_the_local_store(tmp_path, bucket, episode_factory):
@@ -148,8 +160,12 @@ def test_a_second_writer_is_refused_with_a_clear_message_then_waits(bucket):
     url = f"{bucket}/locked"
     first = spawn("write", url, 0, 3, 20, 16, 3.0, "nowait")
     wait_line(first, "locked")
-    second = subprocess.run([sys.executable, PROCS, "write", url, "10", "1", "20", "16", "0", "nowait"],
-                            capture_output=True, text=True, timeout=120)
+    second = subprocess.run(
+        [sys.executable, PROCS, "write", url, "10", "1", "20", "16", "0", "nowait"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert second.returncode != 0
     assert f"{url}: another process (" in second.stderr and f"pid {first.pid}, lease .writer.lease)" in second.stderr
     assert "is writing to this store; one writer at a time (wait for it, or pass wait=True / --wait)" in second.stderr
@@ -238,8 +254,7 @@ class Crash(Exception):
 
 
 @pytest.mark.slow
-def test_a_crash_at_any_write_of_an_s3_append_commits_nothing_and_loses_nothing(bucket, episode_factory,
-                                                                                monkeypatch):
+def test_a_crash_at_any_write_of_an_s3_append_commits_nothing_and_loses_nothing(bucket, episode_factory, monkeypatch):
     """The local test's proof, on S3: the append killed before each of its writes in turn."""
     import zarr
 
@@ -261,10 +276,12 @@ def test_a_crash_at_any_write_of_an_s3_append_commits_nothing_and_loses_nothing(
         writes.append(name)
 
     real_set, real_resize, real_write_json = zarr.Array.__setitem__, zarr.Array.resize, zs.write_json
-    monkeypatch.setattr(zarr.Array, "__setitem__", lambda self, k, v: (event(f"set {self.path}"),
-                                                                       real_set(self, k, v))[1])
-    monkeypatch.setattr(zarr.Array, "resize", lambda self, *a, **kw: (event(f"resize {self.path}"),
-                                                                      real_resize(self, *a, **kw))[1])
+    monkeypatch.setattr(
+        zarr.Array, "__setitem__", lambda self, k, v: (event(f"set {self.path}"), real_set(self, k, v))[1]
+    )
+    monkeypatch.setattr(
+        zarr.Array, "resize", lambda self, *a, **kw: (event(f"resize {self.path}"), real_resize(self, *a, **kw))[1]
+    )
     monkeypatch.setattr(zs, "write_json", lambda p, data: (event(f"write {p.name}"), real_write_json(p, data))[1])
 
     st = make("clean")
@@ -311,30 +328,38 @@ def test_verify_names_a_flipped_byte_in_an_s3_object(bucket, endpoint, episode_f
 
 def test_bad_url_missing_bucket_and_missing_extra_are_one_line_errors(bucket):
     cases = [
-        (("buffer", "verify", "s3://no-such-bucket/x/st"), "s3://no-such-bucket/x/st: bucket 'no-such-bucket' does "
-                                                           "not exist; create it first"),
+        (
+            ("buffer", "verify", "s3://no-such-bucket/x/st"),
+            "s3://no-such-bucket/x/st: bucket 'no-such-bucket' does not exist; create it first",
+        ),
         (("buffer", "info", "nosuch://a/b"), "nosuch://a/b: not a store URL"),
         (("buffer", "verify", f"{bucket}/never-written"), f"{bucket}/never-written: no ravla store here"),
-        (("compose", "configs/quickstart.yaml", "-o", "store.root=s3://no-such-bucket/runs", "--until", "collect"),
-         "bucket 'no-such-bucket' does not exist"),
+        (
+            ("compose", "configs/quickstart.yaml", "-o", "store.root=s3://no-such-bucket/runs", "--until", "collect"),
+            "bucket 'no-such-bucket' does not exist",
+        ),
     ]
     repo = Path(__file__).resolve().parents[2]
     for args, want in cases:
-        r = subprocess.run([sys.executable, "-m", "ravla.cli", *args], capture_output=True, text=True, timeout=120,
-                           cwd=repo)
+        r = subprocess.run(
+            [sys.executable, "-m", "ravla.cli", *args], capture_output=True, text=True, timeout=120, cwd=repo
+        )
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and want in lines[0], (args, r.stderr)
     # s3fs not installed: the extra is named
-    code = ("import sys; sys.modules['s3fs'] = None; from ravla.cli import main; "
-            "main(['buffer', 'verify', 's3://b/x/st'])")
+    code = (
+        "import sys; sys.modules['s3fs'] = None; from ravla.cli import main; main(['buffer', 'verify', 's3://b/x/st'])"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     lines = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and lines == ["error: s3://b/x/st: a s3:// store needs s3fs: pip install 'ravla[s3]'"], \
+    assert r.returncode == 2 and lines == ["error: s3://b/x/st: a s3:// store needs s3fs: pip install 'ravla[s3]'"], (
         r.stderr
+    )
 
 
-def test_stage_outputs_go_up_manifest_last_and_a_crash_mid_put_leaves_the_stage_undone(bucket, endpoint,
-                                                                                        tmp_path, monkeypatch):
+def test_stage_outputs_go_up_manifest_last_and_a_crash_mid_put_leaves_the_stage_undone(
+    bucket, endpoint, tmp_path, monkeypatch
+):
     from ravla.runner import read_manifest
 
     st = s3_store(bucket, "stages", staging=str(tmp_path / "a"))
@@ -394,17 +419,27 @@ def test_stage_outputs_go_up_manifest_last_and_a_crash_mid_put_leaves_the_stage_
 
 
 @pytest.mark.slow
-def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_every_stage_done(bucket, endpoint,
-                                                                                             tmp_path):
+def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_every_stage_done(
+    bucket, endpoint, tmp_path
+):
     """`ravla compose configs/quickstart.yaml -o store.root=s3://…` end to end (the full-size run is
     scripts/quickstart-s3.py), with two evaluation workers that reopen the store from its URL; then the
     same command from another staging directory (another machine) skips every stage."""
     repo = Path(__file__).resolve().parents[2]
     overrides = [
-        f"store.root={bucket}/runs", "tasks.train=[open-drawer, press-button]", "source.demos_per_task=2",
-        "context.demos_per_task=2", "pretrain.steps=2", "fit_retriever.steps=2", "fit_policy.steps=2",
-        "evaluate.trials_per_task=2", "evaluate.workers=2", "evaluate.sctx_samples=8", "evaluate.latency_runs=1",
-        "evaluate.latency_ks=[1, 2]", "evaluate.max_steps=24",
+        f"store.root={bucket}/runs",
+        "tasks.train=[open-drawer, press-button]",
+        "source.demos_per_task=2",
+        "context.demos_per_task=2",
+        "pretrain.steps=2",
+        "fit_retriever.steps=2",
+        "fit_policy.steps=2",
+        "evaluate.trials_per_task=2",
+        "evaluate.workers=2",
+        "evaluate.sctx_samples=8",
+        "evaluate.latency_runs=1",
+        "evaluate.latency_ks=[1, 2]",
+        "evaluate.max_steps=24",
     ]
     args = [sys.executable, "-m", "ravla.cli", "compose", "configs/quickstart.yaml"]
     for o in overrides:
@@ -429,5 +464,6 @@ def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_eve
     assert again.returncode == 0, again.stderr[-3000:]
     rows = [[c.strip() for c in line.split("│")[1:3]] for line in again.stdout.splitlines() if "│" in line]
     status = {stage: st for stage, st in rows if stage}  # the summary table: stage │ status │ …
-    assert status == dict.fromkeys(("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate",
-                                    "report"), "skipped"), again.stdout
+    assert status == dict.fromkeys(
+        ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report"), "skipped"
+    ), again.stdout

@@ -19,14 +19,32 @@ from ravla.testing import CHECKS, ToyEmbodiment
 torch.set_num_threads(1)
 
 VLM_CONFIG = {
-    "vision_config": {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
-                      "image_size": 32, "patch_size": 8},
-    "text_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 4, "num_attention_heads": 4,
-                    "num_key_value_heads": 2, "vocab_size": 30522},
+    "vision_config": {
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "image_size": 32,
+        "patch_size": 8,
+    },
+    "text_config": {
+        "hidden_size": 64,
+        "intermediate_size": 128,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "vocab_size": 30522,
+    },
     "scale_factor": 2,
 }
-SIGLIP2_CONFIG = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
-                  "patch_size": 4, "num_patches": 64}
+SIGLIP2_CONFIG = {
+    "hidden_size": 32,
+    "intermediate_size": 64,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 2,
+    "patch_size": 4,
+    "num_patches": 64,
+}
 
 
 def _minilm() -> str:
@@ -67,11 +85,19 @@ def _lerobot(tmp: Path) -> dict[str, Any]:
     from ravla.data.scripted import ScriptedSource
 
     emb = ToyEmbodiment()
-    eps = list(ScriptedSource(ScriptedSource.Options(), embodiment=emb).episodes(
-        ["reach-left", "reach-right", "reach-down", "reach-up"], split="train", per_task=2, seed_base=0))
+    eps = list(
+        ScriptedSource(ScriptedSource.Options(), embodiment=emb).episodes(
+            ["reach-left", "reach-right", "reach-down", "reach-up"], split="train", per_task=2, seed_base=0
+        )
+    )
     spec = emb.spec()
-    write_lerobot(eps, tmp / "lerobot", fps=spec.control_hz, state_names=list(spec.state_names),
-                  action_names=list(spec.action_names))
+    write_lerobot(
+        eps,
+        tmp / "lerobot",
+        fps=spec.control_hz,
+        state_names=list(spec.state_names),
+        action_names=list(spec.action_names),
+    )
     return {"options": {"path": str(tmp / "lerobot")}}
 
 
@@ -79,13 +105,22 @@ def _lerobot(tmp: Path) -> dict[str, Any]:
 # needs files); kinds not named get the check's defaults
 CASES: dict[str, dict[str, Callable[[Path], dict[str, Any]] | dict[str, Any]]] = {
     "stores": {"memory": {}, "zarr": lambda tmp: {"options": {"root": str(tmp)}}},
-    "sources": {"scripted": {}, "lerobot": _lerobot, "libero-hdf5": _libero_hdf5,
-                "libero-scripted": lambda tmp: _libero(options={"render": False, "precheck": False})},
+    "sources": {
+        "scripted": {},
+        "lerobot": _lerobot,
+        "libero-hdf5": _libero_hdf5,
+        "libero-scripted": lambda tmp: _libero(options={"render": False, "precheck": False}),
+    },
     "embodiments": {"ur5e": {"steps": 3}, "libero": {"steps": 2}},
-    "backbones": {"tiny": {"options": {"token_dim": 32, "dim": 32, "heads": 2, "grid": 2, "resize": 16}},
-                  "vlm": lambda tmp: {"options": {"config": VLM_CONFIG, "tokenizer": _minilm(), "text_tokens": 8}}},
-    "retrievers": {"action-aware": {"options": {"hidden": 32, "heads": 4, "intermediate": 64}}, "visual": {},
-                   "siglip2": {"options": {"config": SIGLIP2_CONFIG, "grid": 4}}},
+    "backbones": {
+        "tiny": {"options": {"token_dim": 32, "dim": 32, "heads": 2, "grid": 2, "resize": 16}},
+        "vlm": lambda tmp: {"options": {"config": VLM_CONFIG, "tokenizer": _minilm(), "text_tokens": 8}},
+    },
+    "retrievers": {
+        "action-aware": {"options": {"hidden": 32, "heads": 4, "intermediate": 64}},
+        "visual": {},
+        "siglip2": {"options": {"config": SIGLIP2_CONFIG, "grid": 4}},
+    },
     "indexes": {"exact": {}, "faiss": {}},
     "grounding": {"none": {}, "pairwise": {}, "concat": {}, "ricl": {}, "replay": {}},
 }
@@ -103,7 +138,9 @@ def installed() -> list[Any]:
 
 @pytest.mark.parametrize(("group", "kind"), installed())
 def test_installed_kind_passes_the_kit(group, kind, tmp_path):
-    assert kind in CASES.get(group, {}), f"no conformance case for the installed {group} kind '{kind}': add one to CASES"
+    assert kind in CASES.get(group, {}), (
+        f"no conformance case for the installed {group} kind '{kind}': add one to CASES"
+    )
     case = CASES[group][kind]
     kwargs = dict(case(tmp_path) if callable(case) else case)
     CHECKS[group](registry().get(group, kind), **kwargs)

@@ -79,15 +79,18 @@ class Miscounting(ScriptedSource):
         return {t: {"kept": 0, "discarded": 0} for t in super().stats()}
 
 
-@pytest.mark.parametrize(("check", "plugin", "why"), [
-    (check_retriever, Unnormalised, "must return unit-norm keys"),
-    (check_retriever, SeesPadding, "must ignore padding"),
-    (check_index, Ascending, "a key's own row is not its top hit"),
-    (check_grounding, WrongTarget, r"output\(target\(A, ctx\), ctx\) must give A back"),
-    (check_store, LeakyStore, "a failed extend must add nothing"),
-    (check_embodiment, ShortStateToy, r"state must be finite \(3,\), got \(2,\)"),
-    (check_source, Miscounting, "counts 0 kept episodes, it yielded 2"),
-])
+@pytest.mark.parametrize(
+    ("check", "plugin", "why"),
+    [
+        (check_retriever, Unnormalised, "must return unit-norm keys"),
+        (check_retriever, SeesPadding, "must ignore padding"),
+        (check_index, Ascending, "a key's own row is not its top hit"),
+        (check_grounding, WrongTarget, r"output\(target\(A, ctx\), ctx\) must give A back"),
+        (check_store, LeakyStore, "a failed extend must add nothing"),
+        (check_embodiment, ShortStateToy, r"state must be finite \(3,\), got \(2,\)"),
+        (check_source, Miscounting, "counts 0 kept episodes, it yielded 2"),
+    ],
+)
 def test_a_broken_plugin_fails_its_check_with_the_reason(check, plugin, why):
     with pytest.raises(AssertionError, match=why) as exc:
         check(plugin, compose=False) if check not in (check_store, check_embodiment) else check(plugin)
@@ -121,8 +124,11 @@ class TrainsBadly(VisualRetriever):
 def test_the_tiny_compose_names_the_stage_that_failed_and_forgets_the_kind():
     with as_kind("retrievers", TrainsBadly) as kind:
         assert kind in registry().kinds("retrievers")
-        with pytest.raises(AssertionError, match=r"TrainsBadly: the tiny compose failed in stage fit-retriever: "
-                                                 r"RuntimeError: batch too large"):
+        with pytest.raises(
+            AssertionError,
+            match=r"TrainsBadly: the tiny compose failed in stage fit-retriever: "
+            r"RuntimeError: batch too large",
+        ):
             tiny_compose(tiny_spec(retriever={"kind": kind}), what="TrainsBadly")
     assert kind not in registry().kinds("retrievers")
 

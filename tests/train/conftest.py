@@ -32,12 +32,27 @@ def ur5e_run():
     # unseen demonstrations of the train tasks, in no stage's input (split "other"): the retriever test's probe
     from ravla.embodiment import SEED_BASE
 
-    probe = [i for t in TRAIN for s in range(2)
-             if (ep := ur5e_demos.demo(emb, t, SEED_BASE["eval"] + s, "other")) is not None
-             for i in [store.episodes.append(ep)]]
+    probe = [
+        i
+        for t in TRAIN
+        for s in range(2)
+        if (ep := ur5e_demos.demo(emb, t, SEED_BASE["eval"] + s, "other")) is not None
+        for i in [store.episodes.append(ep)]
+    ]
     spec = toy_world.make_spec(TRAIN, HELD_OUT, steps=(30, 100, 30))
     summaries = {}
-    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
-                      ("fit-policy", fit_policy)):
+    for name, mod in (
+        ("pretrain", pretrain),
+        ("encode", encode),
+        ("fit-retriever", fit_retriever),
+        ("fit-policy", fit_policy),
+    ):
         summaries[name] = mod.run(StageContext(spec, store, name, _embodiment=emb))
-    return {"store": store, "spec": spec, "emb": emb, "summaries": summaries, "probe": probe, "seconds": time.perf_counter() - t0}
+    return {
+        "store": store,
+        "spec": spec,
+        "emb": emb,
+        "summaries": summaries,
+        "probe": probe,
+        "seconds": time.perf_counter() - t0,
+    }

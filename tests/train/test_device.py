@@ -84,12 +84,23 @@ def _train_head(precision: str) -> list[float]:
     head = ActionHead(HeadSpec(layers=2, hidden=32, heads=2, horizon=h), feature_dim=D, state_dim=S, action_dim=A)
 
     def step(ids, gen, shard):
-        batch = Batch(feats[ids], torch.ones(len(ids), T, dtype=torch.bool), states[ids], chunks[ids],
-                      torch.ones(len(ids), h, dtype=torch.bool))
+        batch = Batch(
+            feats[ids],
+            torch.ones(len(ids), T, dtype=torch.bool),
+            states[ids],
+            chunks[ids],
+            torch.ones(len(ids), h, dtype=torch.bool),
+        )
         return head_loss(head, NoGrounding(), batch, None, generator=gen, shard=shard)
 
-    out = train(Step(step, head=head), FitPolicySpec(steps=20, batch_size=16, lr=1e-3, log_every=1), n, seed=0,
-                device=torch.device("cpu"), precision=precision)
+    out = train(
+        Step(step, head=head),
+        FitPolicySpec(steps=20, batch_size=16, lr=1e-3, log_every=1),
+        n,
+        seed=0,
+        device=torch.device("cpu"),
+        precision=precision,
+    )
     assert all(p.dtype == torch.float32 for p in head.parameters())  # fp32 master weights
     return [p["loss"] for p in out["curve"]]
 

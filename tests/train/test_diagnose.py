@@ -27,13 +27,23 @@ def trained(context_seeds):
     for s in context_seeds:
         store.episodes.append(tw.demo(HELD[0], s, split="context"))
     store.update_manifest(normalization=compute_stats(store.episodes, store.episodes.select(split="train")))
-    spec = tw.make_spec(TRAIN, HELD, steps=(3, 3, 3), methods=[
-        {"name": "vanilla", "grounding": {"kind": "none"}},
-        {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}])
+    spec = tw.make_spec(
+        TRAIN,
+        HELD,
+        steps=(3, 3, 3),
+        methods=[
+            {"name": "vanilla", "grounding": {"kind": "none"}},
+            {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}},
+        ],
+    )
     spec = spec.model_copy(update={"context": spec.context.model_copy(update={"demos_per_task": len(context_seeds)})})
     emb = tw.ToyEmbodiment()
-    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
-                      ("fit-policy", fit_policy)):
+    for name, mod in (
+        ("pretrain", pretrain),
+        ("encode", encode),
+        ("fit-retriever", fit_retriever),
+        ("fit-policy", fit_policy),
+    ):
         mod.run(StageContext(spec, store, name, _embodiment=emb))
     return store
 
@@ -49,16 +59,23 @@ def test_a_twin_demonstration_is_retrieved_exactly_and_the_own_one_never():
     assert d["gain"] == -d["policy"] and d["policy"] > 0  # a 3-step head does not copy exactly
 
     distinct = trained([10_000, 10_001])
-    d2 = diagnose_policy(load_policy(distinct, "ra-vla"), distinct, distinct.read_buffer("context"),
-                         replan_every=8)["overall"]
+    d2 = diagnose_policy(load_policy(distinct, "ra-vla"), distinct, distinct.read_buffer("context"), replan_every=8)[
+        "overall"
+    ]
     assert d2["retrieved"] > 0.0  # its own segment (error 0) is excluded from retrieval
     assert d2["mean_action"] > 0.0
 
 
 def test_a_context_free_method_gets_only_its_own_error():
     store = trained([10_000, 10_001])
-    out = {"replan_every": 8, "methods": {
-        "vanilla": diagnose_policy(load_policy(store, "vanilla"), store, store.read_buffer("context"), replan_every=8)}}
+    out = {
+        "replan_every": 8,
+        "methods": {
+            "vanilla": diagnose_policy(
+                load_policy(store, "vanilla"), store, store.read_buffer("context"), replan_every=8
+            )
+        },
+    }
     v = out["methods"]["vanilla"]["overall"]
     assert v["policy"] > 0 and "retrieved" not in v
     line = [r for r in render(out).splitlines() if r.startswith("| vanilla")][0]

@@ -73,10 +73,16 @@ def _run(rank: int, world: int, port: int, out: str) -> None:
     nce = train(Step(nce_step, embed=embed), spec, n, seed=0)
     if rank == 0:
         params = [p.detach().flatten() for p in [*head.parameters(), *embed.parameters()]]
-        Path(out).write_text(json.dumps({"flow": [p["loss"] for p in flow["curve"]],
-                                         "nce": [p["loss"] for p in nce["curve"]],
-                                         "world_size": flow.get("world_size", 1),
-                                         "params": torch.cat(params).tolist()}))
+        Path(out).write_text(
+            json.dumps(
+                {
+                    "flow": [p["loss"] for p in flow["curve"]],
+                    "nce": [p["loss"] for p in nce["curve"]],
+                    "world_size": flow.get("world_size", 1),
+                    "params": torch.cat(params).tolist(),
+                }
+            )
+        )
     if world > 1:
         dist.destroy_process_group()
 
@@ -113,15 +119,49 @@ def _compose(root: Path, name: str, *args: str, nproc: int = 1, until: str = "fi
     import subprocess
     import sys
 
-    small = ["-o", f"name={name}", "-o", f"store.root={root}", "-o", "tasks.train=[open-drawer, press-button]",
-             "-o", "source.demos_per_task=2", "-o", "context.demos_per_task=2", "-o", "pretrain.steps=6",
-             "-o", "pretrain.batch_size=8", "-o", "fit_retriever.steps=4", "-o", "fit_policy.steps=6",
-             "-o", "fit_policy.batch_size=8", "-o", "fit_policy.log_every=1", "-o", "head.layers=2",
-             "-o", "head.hidden=32", "-o", "embodiment.image_size=64"]
+    small = [
+        "-o",
+        f"name={name}",
+        "-o",
+        f"store.root={root}",
+        "-o",
+        "tasks.train=[open-drawer, press-button]",
+        "-o",
+        "source.demos_per_task=2",
+        "-o",
+        "context.demos_per_task=2",
+        "-o",
+        "pretrain.steps=6",
+        "-o",
+        "pretrain.batch_size=8",
+        "-o",
+        "fit_retriever.steps=4",
+        "-o",
+        "fit_policy.steps=6",
+        "-o",
+        "fit_policy.batch_size=8",
+        "-o",
+        "fit_policy.log_every=1",
+        "-o",
+        "head.layers=2",
+        "-o",
+        "head.hidden=32",
+        "-o",
+        "embodiment.image_size=64",
+    ]
     cmd = [sys.executable, "-m", "ravla", "compose", "configs/quickstart.yaml", *small, *args, "--until", until]
     if nproc > 1:
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
-               "-m", "ravla", "compose", *cmd[4:]]
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            f"--nproc-per-node={nproc}",
+            "-m",
+            "ravla",
+            "compose",
+            *cmd[4:],
+        ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run(cmd, cwd=Path(__file__).parents[2], env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -152,5 +192,6 @@ def test_torchrun_compose_with_two_gloo_processes_writes_one_set_of_outputs_that
                 np.testing.assert_allclose([p["loss"] for p in b[:3]], [p["loss"] for p in a[:3]], rtol=1e-3)
     two = tmp_path / "two"
     assert sorted(p.name for p in (two / "fit-policy").iterdir()) == sorted(
-        p.name for p in (tmp_path / "one" / "fit-policy").iterdir())
+        p.name for p in (tmp_path / "one" / "fit-policy").iterdir()
+    )
     assert not list(two.rglob("*.tmp"))

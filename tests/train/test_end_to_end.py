@@ -17,8 +17,17 @@ def observations(store, n=3):
     for i in eps.select(split="context")[:n]:
         ep = eps.get(i)
         t = len(ep) // 3
-        out.append(({"images": {c: ep.image(c)[t] for c in ep.cameras}, "state": ep.data["state"][t],
-                     "instruction": ep.meta.instruction}, ep.meta.task, ep.data["action"][t: t + 16]))
+        out.append(
+            (
+                {
+                    "images": {c: ep.image(c)[t] for c in ep.cameras},
+                    "state": ep.data["state"][t],
+                    "instruction": ep.meta.instruction,
+                },
+                ep.meta.task,
+                ep.data["action"][t : t + 16],
+            )
+        )
     return out
 
 

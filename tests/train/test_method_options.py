@@ -42,8 +42,11 @@ def run():
 
 def observation(store, i=0):
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    return {"images": {c: ep.image(c)[i] for c in ep.cameras}, "state": ep.data["state"][i],
-            "instruction": ep.meta.instruction}
+    return {
+        "images": {c: ep.image(c)[i] for c in ep.cameras},
+        "state": ep.data["state"][i],
+        "instruction": ep.meta.instruction,
+    }
 
 
 def inputs(policy, store, rows):
@@ -58,11 +61,17 @@ def inputs(policy, store, rows):
 
 # -- the prior ----------------------------------------------------------------------------------
 
+
 def test_defaults_give_the_informed_prior_to_ra_vla_only(run):
     spec = run[1]
     kinds = {m.name: m.prior.kind for m in spec.methods}
-    assert kinds == {"vanilla": "gaussian", "ra-vla": "retrieved-mean", "raea": "gaussian", "ricl-r": "gaussian",
-                     "replay": "gaussian"}
+    assert kinds == {
+        "vanilla": "gaussian",
+        "ra-vla": "retrieved-mean",
+        "raea": "gaussian",
+        "ricl-r": "gaussian",
+        "replay": "gaussian",
+    }
     assert all(m.prior.noise == 0.0 for m in spec.methods)
 
 
@@ -79,8 +88,14 @@ def test_a_head_trained_with_noise_0_starts_sampling_exactly_at_the_retrieved_me
     # in training too: noise 0 adds nothing, noise 0.1 does
     a0 = p.head.initial(1, ctx, p.grounding, p.prior, train=True, generator=torch.Generator().manual_seed(5))
     assert torch.equal(a0, ctx.chunks[:, 0])
-    noisy = p.head.initial(1, ctx, p.grounding, PriorSpec(kind="retrieved-mean", noise=0.1), train=True,
-                           generator=torch.Generator().manual_seed(5))
+    noisy = p.head.initial(
+        1,
+        ctx,
+        p.grounding,
+        PriorSpec(kind="retrieved-mean", noise=0.1),
+        train=True,
+        generator=torch.Generator().manual_seed(5),
+    )
     assert not torch.equal(noisy, ctx.chunks[:, 0]) and (noisy - ctx.chunks[:, 0]).abs().max() < 1.0
 
 
@@ -97,6 +112,7 @@ def test_baselines_start_from_a_standard_normal(run):
 
 
 # -- RAEA and RICL through the backbone --------------------------------------------------------
+
 
 @torch.no_grad()
 def test_raea_and_ricl_backbones_see_the_retrieved_segments_pairwise_does_not(run):
@@ -148,6 +164,7 @@ def test_fit_policy_trains_the_prompt_encoder_of_backbone_conditioned_schemes(ru
 
 # -- RICL's distance scale, fitted in fit-policy ---------------------------------------------------
 
+
 def test_ricl_distance_scale_is_the_median_training_nearest_neighbour_distance(run):
     store, spec = run[0], run[1]
     buf = store.read_buffer("train")
@@ -161,6 +178,7 @@ def test_ricl_distance_scale_is_the_median_training_nearest_neighbour_distance(r
 
 
 # -- replay ---------------------------------------------------------------------------------------
+
 
 def test_replay_executes_the_retrieved_chunk_as_is(run):
     store = run[0]
@@ -176,6 +194,7 @@ def test_replay_executes_the_retrieved_chunk_as_is(run):
 
 # -- the fit-policy manifest's curves ---------------------------------------------------------------
 
+
 def test_fit_policy_summary_has_loss_and_adherence_curves(run):
     out = run[3]["fit-policy"]
     c = out["ra-vla"]["curve"]
@@ -186,6 +205,7 @@ def test_fit_policy_summary_has_loss_and_adherence_curves(run):
 
 
 # -- re-fitting only what changed (keep last: it re-fits ra-vla in the shared store) ----------------
+
 
 def test_changing_one_methods_prior_refits_only_that_method(run):
     store, spec, emb, _ = run

@@ -71,8 +71,15 @@ def test_the_cli_progress_bar_shows_the_running_loss():
             bar.set_postfix = spy
             return bar
 
-        s = train([w], TrainSpec(steps=20, batch_size=4), 8, lambda ids, gen: {"loss": (w ** 2).sum()}, seed=0,
-                  progress=watch, desc="fit-policy m")
+        s = train(
+            [w],
+            TrainSpec(steps=20, batch_size=4),
+            8,
+            lambda ids, gen: {"loss": (w**2).sum()},
+            seed=0,
+            progress=watch,
+            desc="fit-policy m",
+        )
     assert len(labels) == 20 and labels[0] == "fit-policy m [loss 3.0000]"
     last10 = s["curve"][-1]["loss"]  # steps 11-20: the last window is the bar's running loss
     assert labels[-1] == f"fit-policy m [loss {last10:.4f}]"

@@ -51,8 +51,9 @@ def stop_after(n: int):
 
 def run(tmp_path, name, spec, resume=None, progress=None):
     step = make_step()
-    summary = train(step, spec, len(X), seed=5, progress=progress, metrics=MetricsLog(tmp_path / name, "run"),
-                    resume=resume)
+    summary = train(
+        step, spec, len(X), seed=5, progress=progress, metrics=MetricsLog(tmp_path / name, "run"), resume=resume
+    )
     return step, summary
 
 
@@ -82,7 +83,9 @@ def test_a_finished_run_s_checkpoint_is_the_end_and_a_foreign_file_is_not_used(t
     assert checkpoint.load(res.path)["step"] == 6  # the last step is saved whatever checkpoint_every is
     second, s_second = run(tmp_path, "b", spec, res)
     assert s_second.pop("resumed_from") == 6 and s_second == s_first
-    assert all(torch.equal(a, b) for a, b in zip(first.state_dict().values(), second.state_dict().values(), strict=True))
+    assert all(
+        torch.equal(a, b) for a, b in zip(first.state_dict().values(), second.state_dict().values(), strict=True)
+    )
     longer = TrainSpec(steps=9, batch_size=8, lr=1e-2, checkpoint_every=100)
     _, s_longer = run(tmp_path, "c", longer, res)  # another run's file (6 steps of 6) is not resumed
     assert "resumed_from" not in s_longer and s_longer["steps"] == 9
@@ -92,11 +95,14 @@ def test_checkpoint_every_is_in_no_stage_hash_and_must_be_positive(tmp_path):
     from ravla.spec import load_spec
 
     p = tmp_path / "spec.yaml"
-    p.write_text("name: r\nembodiment: {kind: ur5e}\ntasks: {train: [stack-box], held_out: [close-drawer]}\n"
-                 "pretrain: {steps: 10}\nfit_retriever: {steps: 10}\nfit_policy: {steps: 10}\n")
+    p.write_text(
+        "name: r\nembodiment: {kind: ur5e}\ntasks: {train: [stack-box], held_out: [close-drawer]}\n"
+        "pretrain: {steps: 10}\nfit_retriever: {steps: 10}\nfit_policy: {steps: 10}\n"
+    )
     plain = load_spec(p)
-    every = load_spec(p, ["pretrain.checkpoint_every=50", "fit_policy.checkpoint_every=5",
-                          "fit_retriever.checkpoint_every=7"])
+    every = load_spec(
+        p, ["pretrain.checkpoint_every=50", "fit_policy.checkpoint_every=5", "fit_retriever.checkpoint_every=7"]
+    )
     assert every.fit_policy.checkpoint_every == 5
     for sections in (("pretrain",), ("fit_retriever",), ("seed", "fit_policy", "head")):
         assert plain.section_hash(*sections) == every.section_hash(*sections)

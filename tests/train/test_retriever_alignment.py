@@ -29,8 +29,12 @@ def mean_accuracy(keys, split, episodes, tolerance):
         for a in eps:
             for b in eps:
                 if a != b:
-                    pairs = aligned_pairs(episode_actions(episodes, a), episode_actions(episodes, b),
-                                          split["t"][by_ep[a]], split["t"][by_ep[b]])
+                    pairs = aligned_pairs(
+                        episode_actions(episodes, a),
+                        episode_actions(episodes, b),
+                        split["t"][by_ep[a]],
+                        split["t"][by_ep[b]],
+                    )
                     accs.append(alignment_accuracy(keys[by_ep[a]], keys[by_ep[b]], pairs, tolerance))
     return float(np.mean(accs)), len(accs)
 
@@ -45,8 +49,9 @@ def test_trained_retriever_aligns_better_than_untrained(ur5e_run):
     untrained = []
     for seed in (0, 1, 2):
         torch.manual_seed(seed)
-        untrained.append(registry().build("retrievers", spec.retriever, token_dim=r_ckpt["token_dim"],
-                                          cameras=cams).eval())
+        untrained.append(
+            registry().build("retrievers", spec.retriever, token_dim=r_ckpt["token_dim"], cameras=cams).eval()
+        )
     acc, n_pairs = mean_accuracy(embed_all(trained, store.episodes, probe, cams), probe, store.episodes, 1)
     base = [mean_accuracy(embed_all(r, store.episodes, probe, cams), probe, store.episodes, 1)[0] for r in untrained]
     assert n_pairs >= 8
@@ -56,5 +61,7 @@ def test_trained_retriever_aligns_better_than_untrained(ur5e_run):
     ctx = load_split(store.stage_dir("encode") / "context")
     held = mean_accuracy(store.read_buffer("context").keys, ctx, store.episodes, 1)[0]
     held_base = [mean_accuracy(embed_all(r, store.episodes, ctx, cams), ctx, store.episodes, 1)[0] for r in untrained]
-    print(f"alignment accuracy ±1: unseen demos trained {acc:.3f} untrained {base}; "
-          f"held-out tasks trained {held:.3f} untrained {held_base}")
+    print(
+        f"alignment accuracy ±1: unseen demos trained {acc:.3f} untrained {base}; "
+        f"held-out tasks trained {held:.3f} untrained {held_base}"
+    )

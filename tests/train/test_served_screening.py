@@ -16,8 +16,11 @@ from ravla.policy.load import load_policy
 
 
 def first_obs(ep):
-    return {"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0].copy(),
-            "instruction": ep.meta.instruction}
+    return {
+        "images": {c: ep.image(c)[0] for c in ep.cameras},
+        "state": ep.data["state"][0].copy(),
+        "instruction": ep.meta.instruction,
+    }
 
 
 @pytest.mark.slow

@@ -23,15 +23,24 @@ TRAIN, HELD = ["reach-left", "reach-right", "pick-center"], ["visit-two"]
 @pytest.fixture(scope="module")
 def run():
     store = tw.make_store(TRAIN, HELD, demos=3, context_demos=2)
-    spec = tw.make_spec(TRAIN, HELD, steps=(3, 3, 3), methods=[
-        {"name": "vanilla", "grounding": {"kind": "none"}},
-        {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 2}, "adherence": {}},
-        {"name": "raea-visual", "grounding": {"kind": "concat", "k": 2}, "retriever": {"kind": "visual"}},
-    ])
+    spec = tw.make_spec(
+        TRAIN,
+        HELD,
+        steps=(3, 3, 3),
+        methods=[
+            {"name": "vanilla", "grounding": {"kind": "none"}},
+            {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 2}, "adherence": {}},
+            {"name": "raea-visual", "grounding": {"kind": "concat", "k": 2}, "retriever": {"kind": "visual"}},
+        ],
+    )
     emb = tw.ToyEmbodiment()
     out = {}
-    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
-                      ("fit-policy", fit_policy)):
+    for name, mod in (
+        ("pretrain", pretrain),
+        ("encode", encode),
+        ("fit-retriever", fit_retriever),
+        ("fit-policy", fit_policy),
+    ):
         out[name] = mod.run(StageContext(spec, store, name, _embodiment=emb))
     return store, spec, emb, out
 
@@ -118,8 +127,13 @@ def test_policy_runs_with_k2_pairwise(run):
     store = run[0]
     p = load_policy(store, "ra-vla")
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    out = p.infer({"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0],
-                   "instruction": ep.meta.instruction})
+    out = p.infer(
+        {
+            "images": {c: ep.image(c)[0] for c in ep.cameras},
+            "state": ep.data["state"][0],
+            "instruction": ep.meta.instruction,
+        }
+    )
     assert out["actions"].shape == (16, 3) and out["segment_ids"].shape == (2,)
     assert out["scores"][0] >= out["scores"][1]
 
@@ -158,8 +172,11 @@ def test_load_policy_puts_every_parameter_on_the_device_asked_for(run, monkeypat
 
     store = run[0]
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    obs = {"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0],
-           "instruction": ep.meta.instruction}
+    obs = {
+        "images": {c: ep.image(c)[0] for c in ep.cameras},
+        "state": ep.data["state"][0],
+        "instruction": ep.meta.instruction,
+    }
     default = load_policy(store, "ra-vla").infer(obs)["actions"]
     p = load_policy(store, "ra-vla", device="cpu")
     modules = [p.backbone, p.retriever, p.head] + ([p.prompt] if p.prompt is not None else [])

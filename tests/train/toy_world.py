@@ -52,21 +52,22 @@ class ToyEmbodiment:
         raise NotImplementedError
 
 
-def _draw(pos: np.ndarray, grip: float, goals: list[np.ndarray], nxt: int, task_i: int,
-          scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _draw(
+    pos: np.ndarray, grip: float, goals: list[np.ndarray], nxt: int, task_i: int, scene: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     front = scene.copy()
     front[..., 2] = np.maximum(front[..., 2], 20 + 12 * task_i)
     for g in goals:
         gx, gy = ((g + 1) / 2 * (SIZE - 1)).astype(int)
-        front[max(0, SIZE - 1 - gy - 1): SIZE - gy + 1, max(0, gx - 1): gx + 2, 1] = 200
+        front[max(0, SIZE - 1 - gy - 1) : SIZE - gy + 1, max(0, gx - 1) : gx + 2, 1] = 200
     px, py = np.clip(((pos + 1) / 2 * (SIZE - 1)).astype(int), 0, SIZE - 1)
-    front[max(0, SIZE - 1 - py - 2): SIZE - py + 2, max(0, px - 2): px + 3, 0] = 255
+    front[max(0, SIZE - 1 - py - 2) : SIZE - py + 2, max(0, px - 2) : px + 3, 0] = 255
     d = float(np.linalg.norm(goals[min(nxt, len(goals) - 1)] - pos))
     wrist = scene[::-1].copy() // 2
     wrist[..., 0] = int(255 * grip)
     wrist[..., 1] = int(np.clip(255 * (1 - d), 0, 255))
     r = int(np.clip(14 * (1 - d), 1, 14))
-    wrist[SIZE // 2 - r: SIZE // 2 + r, SIZE // 2 - r: SIZE // 2 + r, 2] = 180
+    wrist[SIZE // 2 - r : SIZE // 2 + r, SIZE // 2 - r : SIZE // 2 + r, 2] = 180
     return front, wrist
 
 
@@ -83,7 +84,7 @@ def demo(task: str, seed: int, split: str = "train") -> Episode:
     scene[...] = rng.integers(0, 90, 3).astype(np.uint8)
     for _ in range(3):
         cx, cy = rng.integers(2, SIZE - 6, 2)
-        scene[cy: cy + 5, cx: cx + 5] = rng.integers(60, 255, 3).astype(np.uint8)
+        scene[cy : cy + 5, cx : cx + 5] = rng.integers(60, 255, 3).astype(np.uint8)
     acts, states, fronts, wrists = [], [], [], []
     while nxt < len(goals) and len(acts) < 80:
         d = goals[nxt] - pos
@@ -98,8 +99,12 @@ def demo(task: str, seed: int, split: str = "train") -> Episode:
         fronts.append(f)
         wrists.append(w)
         pos = pos + step
-    data = {"action": np.asarray(acts, np.float32), "state": np.asarray(states, np.float32),
-            "image.front": np.stack(fronts), "image.wrist": np.stack(wrists)}
+    data = {
+        "action": np.asarray(acts, np.float32),
+        "state": np.asarray(states, np.float32),
+        "image.front": np.stack(fronts),
+        "image.wrist": np.stack(wrists),
+    }
     return Episode(data, EpisodeMeta(task=task, instruction=text, source="toy", split=split, seed=seed))
 
 
@@ -119,18 +124,29 @@ def make_store(train_tasks: list[str], held_out: list[str], demos: int = 4, cont
     return store
 
 
-def make_spec(train_tasks: list[str], held_out: list[str], *, methods: list[dict] | None = None,
-              steps: tuple[int, int, int] = (30, 30, 30), retriever: dict | None = None, head: dict | None = None,
-              backbone: dict | None = None) -> Spec:
+def make_spec(
+    train_tasks: list[str],
+    held_out: list[str],
+    *,
+    methods: list[dict] | None = None,
+    steps: tuple[int, int, int] = (30, 30, 30),
+    retriever: dict | None = None,
+    head: dict | None = None,
+    backbone: dict | None = None,
+) -> Spec:
     reg = registry()
     toy = PluginSpec("toy", ToyEmbodiment.Options())
-    raw_methods = methods if methods is not None else [
-        {"name": "vanilla", "grounding": {"kind": "none"}},
-        {"name": "raea", "grounding": {"kind": "concat"}},
-        {"name": "ricl-g", "grounding": {"kind": "ricl", "lambda_w": 1.0}},
-        {"name": "ricl-r", "grounding": {"kind": "ricl", "lambda_w": 0.2}},
-        {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {"weight": 0.1, "margin": 0.01}},
-    ]
+    raw_methods = (
+        methods
+        if methods is not None
+        else [
+            {"name": "vanilla", "grounding": {"kind": "none"}},
+            {"name": "raea", "grounding": {"kind": "concat"}},
+            {"name": "ricl-g", "grounding": {"kind": "ricl", "lambda_w": 1.0}},
+            {"name": "ricl-r", "grounding": {"kind": "ricl", "lambda_w": 0.2}},
+            {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {"weight": 0.1, "margin": 0.01}},
+        ]
+    )
     ms = []
     for i, m in enumerate(raw_methods):
         m = dict(m)
@@ -139,17 +155,29 @@ def make_spec(train_tasks: list[str], held_out: list[str], *, methods: list[dict
             m["retriever"] = reg.options("retrievers", m["retriever"], where=f"methods[{i}].retriever")
         ms.append(m)
     small_head = {"layers": 4, "hidden": 64, "heads": 4, **(head or {})}
-    return Spec.model_validate({
-        "name": "toy", "seed": 0,
-        "store": PluginSpec("memory", Options()), "embodiment": toy, "source": PluginSpec("toy", Options()),
-        "tasks": {"train": train_tasks, "held_out": held_out},
-        "backbone": reg.options("backbones", {"kind": "tiny", "token_dim": 32, "dim": 32, "heads": 2, "grid": 2,
-                                              "resize": 32, **(backbone or {})}, where="backbone"),
-        "retriever": reg.options("retrievers", retriever or {"kind": "action-aware", "hidden": 64, "heads": 4,
-                                                             "intermediate": 128}, where="retriever"),
-        "index": reg.options("indexes", {"kind": "exact"}, where="index"),
-        "methods": ms, "head": small_head,
-        "pretrain": {"steps": steps[0], "batch_size": 32, "lr": 1e-3, "threads": 1},
-        "fit_retriever": {"steps": steps[1], "batch_size": 64, "lr": 1e-3, "threads": 1},
-        "fit_policy": {"steps": steps[2], "batch_size": 32, "lr": 1e-3, "threads": 1},
-    })
+    return Spec.model_validate(
+        {
+            "name": "toy",
+            "seed": 0,
+            "store": PluginSpec("memory", Options()),
+            "embodiment": toy,
+            "source": PluginSpec("toy", Options()),
+            "tasks": {"train": train_tasks, "held_out": held_out},
+            "backbone": reg.options(
+                "backbones",
+                {"kind": "tiny", "token_dim": 32, "dim": 32, "heads": 2, "grid": 2, "resize": 32, **(backbone or {})},
+                where="backbone",
+            ),
+            "retriever": reg.options(
+                "retrievers",
+                retriever or {"kind": "action-aware", "hidden": 64, "heads": 4, "intermediate": 128},
+                where="retriever",
+            ),
+            "index": reg.options("indexes", {"kind": "exact"}, where="index"),
+            "methods": ms,
+            "head": small_head,
+            "pretrain": {"steps": steps[0], "batch_size": 32, "lr": 1e-3, "threads": 1},
+            "fit_retriever": {"steps": steps[1], "batch_size": 64, "lr": 1e-3, "threads": 1},
+            "fit_policy": {"steps": steps[2], "batch_size": 32, "lr": 1e-3, "threads": 1},
+        }
+    )

@@ -40,10 +40,14 @@ def demo(emb, task: str, seed: int, split: str) -> Episode | None:
                 break
         if not env.success():
             return None
-        data = {"action": np.stack(acts), "state": np.stack(states),
-                **{f"image.{c}": np.stack(v) for c, v in imgs.items()}}
-        return Episode(data, EpisodeMeta(task=task, instruction=env.task.instruction, source="scripted",
-                                         split=split, seed=seed))
+        data = {
+            "action": np.stack(acts),
+            "state": np.stack(states),
+            **{f"image.{c}": np.stack(v) for c, v in imgs.items()},
+        }
+        return Episode(
+            data, EpisodeMeta(task=task, instruction=env.task.instruction, source="scripted", split=split, seed=seed)
+        )
     finally:
         env.close()
 

@@ -31,8 +31,14 @@ from ravla_client.policy import BasePolicy
 
 
 class PolicyClient(BasePolicy):
-    def __init__(self, url: str = "ws://127.0.0.1:8000", *, token: str | None = None, timeout: float = 30.0,
-                 max_answer_bytes: int = 64 * 1024 * 1024):
+    def __init__(
+        self,
+        url: str = "ws://127.0.0.1:8000",
+        *,
+        token: str | None = None,
+        timeout: float = 30.0,
+        max_answer_bytes: int = 64 * 1024 * 1024,
+    ):
         self.url, self.token, self.timeout = url, token, timeout
         scheme = urlsplit(url).scheme if isinstance(url, str) else ""
         if scheme not in ("ws", "wss"):
@@ -40,12 +46,15 @@ class PolicyClient(BasePolicy):
         headers = {"Authorization": f"Bearer {token}"} if token else None
         try:
             # entered here, closed by close(): the client outlives any one block
-            self._ws = connect(url, additional_headers=headers, open_timeout=timeout, max_size=max_answer_bytes,
-                               compression=None).__enter__()
+            self._ws = connect(
+                url, additional_headers=headers, open_timeout=timeout, max_size=max_answer_bytes, compression=None
+            ).__enter__()
         except InvalidStatus as exc:
             code = exc.response.status_code
             why = "missing or wrong token" if code == 401 else f"HTTP {code}"
-            raise RavlaError(f"policy server {url} refused the connection: {why}", where="--token" if code == 401 else None) from None
+            raise RavlaError(
+                f"policy server {url} refused the connection: {why}", where="--token" if code == 401 else None
+            ) from None
         except (OSError, TimeoutError) as exc:
             raise RavlaError(f"cannot reach policy server {url}: {exc}") from None
         except (InvalidURI, ValueError) as exc:
@@ -60,8 +69,10 @@ class PolicyClient(BasePolicy):
             raise RavlaError(f"{url} is not a ravla policy server (no metadata on connect: {exc})") from None
         if not isinstance(meta, dict) or not isinstance(meta.get("server"), dict) or "ravla" not in meta["server"]:
             self._ws.close()
-            raise RavlaError(f"{url} is not a ravla policy server (its first frame was not ravla's metadata; "
-                             "an openpi server speaks only openpi's form)")
+            raise RavlaError(
+                f"{url} is not a ravla policy server (its first frame was not ravla's metadata; "
+                "an openpi server speaks only openpi's form)"
+            )
         self._metadata: dict[str, Any] = meta
         self._ids = itertools.count(1)
 
@@ -105,8 +116,16 @@ class PolicyClient(BasePolicy):
         """Add an episode (ravla Episode, or {"data": {...}, "meta": {"task", "instruction"}}) to the buffer."""
         if hasattr(episode, "data") and hasattr(episode, "meta"):
             m = episode.meta
-            episode = {"data": dict(episode.data), "meta": {"task": m.task, "instruction": m.instruction,
-                                                            "source": m.source, "split": m.split, "success": m.success}}
+            episode = {
+                "data": dict(episode.data),
+                "meta": {
+                    "task": m.task,
+                    "instruction": m.instruction,
+                    "source": m.source,
+                    "split": m.split,
+                    "success": m.success,
+                },
+            }
         result = self.request("add_demo", episode=episode)["result"]
         if "metadata" in result:
             self._metadata = result["metadata"]

@@ -19,9 +19,16 @@ import numpy as np
 from ravla_client.errors import RavlaError
 
 
-def run_episode(env: Any, policy: Any, *, max_steps: int, replan_every: int = 8, hz: float | None = None,
-                on_step: Callable[[dict[str, Any], np.ndarray], None] | None = None,
-                stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+def run_episode(
+    env: Any,
+    policy: Any,
+    *,
+    max_steps: int,
+    replan_every: int = 8,
+    hz: float | None = None,
+    on_step: Callable[[dict[str, Any], np.ndarray], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
     """One episode of at most ``max_steps`` steps; returns the inference-latency stats.
 
     ``replan_every`` actions of each chunk run before the next inference (fewer if the chunk is
@@ -44,8 +51,10 @@ def run_episode(env: Any, policy: Any, *, max_steps: int, replan_every: int = 8,
             if chunk.ndim != 2 or len(chunk) == 0:
                 raise RavlaError(f"the policy returned actions of shape {chunk.shape}; a chunk is (h, A)")
             if not np.isfinite(chunk).all():  # never hand the robot NaN: stop here, naming the policy
-                raise RavlaError(f"the policy returned a non-finite action chunk at step {steps - 1}; "
-                                 "nothing of it was sent to the robot")
+                raise RavlaError(
+                    f"the policy returned a non-finite action chunk at step {steps - 1}; "
+                    "nothing of it was sent to the robot"
+                )
             used = 0
         action = chunk[used]
         used += 1
@@ -58,5 +67,9 @@ def run_episode(env: Any, policy: Any, *, max_steps: int, replan_every: int = 8,
             next_tick = max(next_tick + period, time.perf_counter())
             time.sleep(max(0.0, next_tick - time.perf_counter()))
     lat = np.array(latencies) if latencies else np.zeros(1)
-    return {"steps": steps, "infer_calls": len(latencies),
-            "infer_median_s": float(np.median(lat)), "infer_p99_s": float(np.quantile(lat, 0.99))}
+    return {
+        "steps": steps,
+        "infer_calls": len(latencies),
+        "infer_median_s": float(np.median(lat)),
+        "infer_p99_s": float(np.quantile(lat, 0.99)),
+    }

@@ -45,8 +45,20 @@ REQUESTS = ("infer", "reset", "metadata", "add_demo")
 # the policy's observation spec below this: an add_demo episode of 300 steps with two 96x96
 # cameras is about 17 MB
 MAX_REQUEST_BYTES = 64 * 1024 * 1024
-_DTYPES = {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
-           "float16", "float32", "float64"}
+_DTYPES = {
+    "bool",
+    "uint8",
+    "int8",
+    "uint16",
+    "int16",
+    "uint32",
+    "int32",
+    "uint64",
+    "int64",
+    "float16",
+    "float32",
+    "float64",
+}
 
 
 class ProtocolError(ValueError):
@@ -57,8 +69,12 @@ def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in "biuf":
             raise ProtocolError(f"cannot send an array of dtype {obj.dtype}")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}
+        return {
+            b"__ndarray__": True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     return obj
@@ -103,6 +119,7 @@ def is_envelope(message: Any) -> bool:
 
 def metadata_hash(metadata: dict[str, Any]) -> str:
     """sha256 of the metadata's JSON form, so a client can tell two servers' policies apart."""
+
     def plain(o: Any) -> Any:
         return o.tolist() if hasattr(o, "tolist") else str(o)
 
@@ -120,5 +137,8 @@ def image_hw(metadata: dict[str, Any]) -> tuple[int, int] | None:
 def blank_observation(metadata: dict[str, Any]) -> dict[str, Any]:
     """An observation of the metadata's shapes (black frames, zero state), e.g. to warm a model up."""
     hw = image_hw(metadata) or (96, 96)
-    return {"images": {c: np.zeros((*hw, 3), np.uint8) for c in metadata.get("cameras") or []},
-            "state": np.zeros(int(metadata.get("state_dim") or 0), np.float32), "instruction": "warm up"}
+    return {
+        "images": {c: np.zeros((*hw, 3), np.uint8) for c in metadata.get("cameras") or []},
+        "state": np.zeros(int(metadata.get("state_dim") or 0), np.float32),
+        "instruction": "warm up",
+    }

@@ -52,8 +52,13 @@ def expert_success(emb: Any, task: str, inits: int) -> dict[str, Any]:
                     break
         finally:
             env.close()
-    return {"task": task, "success": ok, "inits": inits, "mean_steps": round(float(np.mean(steps)), 1) if steps else None,
-            "seconds": round(time.perf_counter() - t0, 1)}
+    return {
+        "task": task,
+        "success": ok,
+        "inits": inits,
+        "mean_steps": round(float(np.mean(steps)), 1) if steps else None,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 _WORKER_EMB: Any = None
@@ -92,11 +97,13 @@ def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
     from ravla_libero.embodiment import Libero
 
     out: dict[str, Any] = {"task": task}
-    for label, opts in (("physics", dict(render=False)),
-                        ("blind", dict(image_size=image_size)),
-                        ("rendered", dict(image_size=image_size, no_reflections=True)),
-                        ("rendered_msaa", dict(image_size=image_size, no_reflections=True, multisampling=True)),
-                        ("rendered_reflections", dict(image_size=image_size, no_reflections=False))):
+    for label, opts in (
+        ("physics", dict(render=False)),
+        ("blind", dict(image_size=image_size)),
+        ("rendered", dict(image_size=image_size, no_reflections=True)),
+        ("rendered_msaa", dict(image_size=image_size, no_reflections=True, multisampling=True)),
+        ("rendered_reflections", dict(image_size=image_size, no_reflections=False)),
+    ):
         emb = Libero(Libero.Options(keep_envs=1, **opts))
         t0 = time.perf_counter()
         env = emb.make_env(task, SEED_BASE["eval"])
@@ -131,8 +138,12 @@ def register(app: typer.Typer) -> None:
         skip_speed: bool = typer.Option(False, help="Only the expert success table."),
         skip_experts: bool = typer.Option(False, help="Only the speed table."),
         pin: bool = typer.Option(True, help="Pin to one core (for per-core speed figures)."),
-        workers: int = typer.Option(1, min=1, help="Processes for the expert success (one task each at a time; "
-                                                   "speed figures are still taken in this process)."),
+        workers: int = typer.Option(
+            1,
+            min=1,
+            help="Processes for the expert success (one task each at a time; "
+            "speed figures are still taken in this process).",
+        ),
     ) -> None:
         """Scripted-expert success per LIBERO task (upstream init states) and steps/s, demos/hour."""
         from rich.console import Console
@@ -144,8 +155,12 @@ def register(app: typer.Typer) -> None:
         pinned = pin_one_core() if pin else "unpinned"
         names = [s for arg in (suites or []) for s in arg.split(",") if s] or list(SUITES)
         console = Console()
-        result: dict[str, Any] = {"pinned": pinned, "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
-                                  "machine": platform.processor() or platform.machine(), "inits": inits}
+        result: dict[str, Any] = {
+            "pinned": pinned,
+            "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
+            "machine": platform.processor() or platform.machine(),
+            "inits": inits,
+        }
         t_start = time.perf_counter()
         if not skip_experts:
             groups = Libero(Libero.Options(render=False)).groups()
@@ -159,8 +174,9 @@ def register(app: typer.Typer) -> None:
                     task = r["task"]
                     suite_rows.append(r)
                     console.print(f"{task}: {r['success']}/{r['inits']} in {r['seconds']} s", highlight=False)
-                    table.add_row(task.split(".", 1)[1], f"{r['success']}/{r['inits']}", str(r["mean_steps"]),
-                                  str(r["seconds"]))
+                    table.add_row(
+                        task.split(".", 1)[1], f"{r['success']}/{r['inits']}", str(r["mean_steps"]), str(r["seconds"])
+                    )
                 rate = float(np.mean([r["success"] / r["inits"] for r in suite_rows]))
                 per_suite[suite] = round(rate, 3)
                 table.add_row("[bold]suite average", f"{rate:.0%}", "", "")
@@ -169,8 +185,17 @@ def register(app: typer.Typer) -> None:
             result.update(experts=rows, suite_success=per_suite)
         if not skip_speed:
             table = Table(title=f"LIBERO speed, one core ({pinned}), two cameras {image_size}x{image_size}")
-            for col in ("task", "physics steps/s", "blind steps/s", "rendered steps/s", "rendered, 4x MSAA",
-                        "rendered, reflections", "build s", "reset s", "demos/hour"):
+            for col in (
+                "task",
+                "physics steps/s",
+                "blind steps/s",
+                "rendered steps/s",
+                "rendered, 4x MSAA",
+                "rendered, reflections",
+                "build s",
+                "reset s",
+                "demos/hour",
+            ):
                 table.add_column(col, justify="left" if col == "task" else "right")
             rates = {r["task"]: r["success"] / r["inits"] for r in result.get("experts", [])}
             means = {r["task"]: r["mean_steps"] for r in result.get("experts", [])}
@@ -183,10 +208,17 @@ def register(app: typer.Typer) -> None:
                 per_demo = ep / r["rendered_steps_per_s"] + r["rendered_reset_s"]
                 r["demos_per_hour"] = round(3600 / per_demo * rates.get(task, 1.0), 1)
                 speeds.append(r)
-                table.add_row(task.split(".", 1)[1][:40], str(r["physics_steps_per_s"]), str(r["blind_steps_per_s"]),
-                              str(r["rendered_steps_per_s"]), str(r["rendered_msaa_steps_per_s"]),
-                              str(r["rendered_reflections_steps_per_s"]), str(r["rendered_build_s"]),
-                              str(r["rendered_reset_s"]), str(r["demos_per_hour"]))
+                table.add_row(
+                    task.split(".", 1)[1][:40],
+                    str(r["physics_steps_per_s"]),
+                    str(r["blind_steps_per_s"]),
+                    str(r["rendered_steps_per_s"]),
+                    str(r["rendered_msaa_steps_per_s"]),
+                    str(r["rendered_reflections_steps_per_s"]),
+                    str(r["rendered_build_s"]),
+                    str(r["rendered_reset_s"]),
+                    str(r["demos_per_hour"]),
+                )
             console.print(table)
             result["speed"] = speeds
         result["seconds"] = round(time.perf_counter() - t_start, 1)

@@ -46,8 +46,13 @@ class Libero:
     # -- the Embodiment protocol -------------------------------------------------------------
     def spec(self) -> EmbodimentSpec:
         o = self.options
-        return EmbodimentSpec(action_names=ACTION_NAMES, state_names=STATE_NAMES, cameras=tuple(o.cameras),
-                              image_size=(o.image_size, o.image_size), control_hz=20.0)
+        return EmbodimentSpec(
+            action_names=ACTION_NAMES,
+            state_names=STATE_NAMES,
+            cameras=tuple(o.cameras),
+            image_size=(o.image_size, o.image_size),
+            control_hz=20.0,
+        )
 
     def _suites(self) -> tuple[str, ...]:
         return SUITES + (OPTIONAL_SUITES if self.options.include_libero_90 else ())
@@ -72,10 +77,17 @@ class Libero:
         idx = init_index(seed)
         init = init_states(t.init_states)[idx] if idx is not None else None
         control = self._take(t, render)
-        return LiberoEnv(t, seed, control, cameras=tuple(self.options.cameras) if render else (),
-                         init_state=init, settle_steps=self.options.settle_steps,
-                         no_reflections=self.options.no_reflections, multisampling=self.options.multisampling,
-                         release=lambda c, key=(task, render): self._give(key, c))
+        return LiberoEnv(
+            t,
+            seed,
+            control,
+            cameras=tuple(self.options.cameras) if render else (),
+            init_state=init,
+            settle_steps=self.options.settle_steps,
+            no_reflections=self.options.no_reflections,
+            multisampling=self.options.multisampling,
+            release=lambda c, key=(task, render): self._give(key, c),
+        )
 
     def expert(self, env: LiberoEnv) -> Expert:
         from ravla_libero.expert import LiberoExpert
@@ -92,8 +104,9 @@ class Libero:
                 del self._pool[key]
             return control
         log.debug("building LIBERO env %s (render=%s)", t.info.id, render)
-        return build_control_env(t, cameras=tuple(self.options.cameras), image_size=self.options.image_size,
-                                 render=render)
+        return build_control_env(
+            t, cameras=tuple(self.options.cameras), image_size=self.options.image_size, render=render
+        )
 
     def _give(self, key: tuple[str, bool], control: Any) -> None:
         self._pool.setdefault(key, []).append(control)

@@ -41,13 +41,21 @@ def build_control_env(task: LiberoTask, *, cameras: tuple[str, ...], image_size:
     from libero.libero.envs.env_wrapper import ControlEnv
 
     kwargs: dict[str, Any] = dict(
-        bddl_file_name=str(task.bddl), hard_reset=False, has_renderer=False, control_freq=20,
-        horizon=10_000, ignore_done=True,  # ravla counts steps itself (TaskInfo.max_steps)
+        bddl_file_name=str(task.bddl),
+        hard_reset=False,
+        has_renderer=False,
+        control_freq=20,
+        horizon=10_000,
+        ignore_done=True,  # ravla counts steps itself (TaskInfo.max_steps)
     )
     if render and cameras:
-        kwargs.update(has_offscreen_renderer=True, use_camera_obs=True,
-                      camera_names=[CAMERAS[c] for c in cameras], camera_heights=image_size,
-                      camera_widths=image_size)
+        kwargs.update(
+            has_offscreen_renderer=True,
+            use_camera_obs=True,
+            camera_names=[CAMERAS[c] for c in cameras],
+            camera_heights=image_size,
+            camera_widths=image_size,
+        )
     else:
         kwargs.update(has_offscreen_renderer=False, use_camera_obs=False, camera_names=[])
     control = ControlEnv(**kwargs)
@@ -96,8 +104,7 @@ def init_index(seed: int) -> int | None:
     return (seed - SEED_BASE["eval"]) % 50 if seed >= SEED_BASE["eval"] else None
 
 
-def _blank(camera_name: str | None = None, width: int = 0, height: int = 0, depth: bool = False,
-           **_: Any) -> Any:
+def _blank(camera_name: str | None = None, width: int = 0, height: int = 0, depth: bool = False, **_: Any) -> Any:
     """``MjSim.render``'s result shape, all zeros: what a blind step's camera sensors get."""
     img = np.zeros((height, width, 3), np.uint8)
     return (img, np.zeros((height, width), np.float32)) if depth else img
@@ -122,9 +129,19 @@ class LiberoEnv:
     """Observation: ``{"images": {cam: (H, W, 3) uint8}, "state": (8,) float32, "instruction": str}``;
     action (7,) OSC_POSE deltas in [-1, 1] (see :mod:`ravla_libero.observation`)."""
 
-    def __init__(self, task: LiberoTask, seed: int, control: Any, *, cameras: tuple[str, ...],
-                 init_state: np.ndarray | None, settle_steps: int, no_reflections: bool,
-                 release: Callable[[Any], None], multisampling: bool = False):
+    def __init__(
+        self,
+        task: LiberoTask,
+        seed: int,
+        control: Any,
+        *,
+        cameras: tuple[str, ...],
+        init_state: np.ndarray | None,
+        settle_steps: int,
+        no_reflections: bool,
+        release: Callable[[Any], None],
+        multisampling: bool = False,
+    ):
         self.libero_task = task
         self.task: TaskInfo = task.info
         self.seed = seed

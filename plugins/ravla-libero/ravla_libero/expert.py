@@ -101,8 +101,16 @@ class Motion:
     def set_axis(self, axis: np.ndarray) -> None:
         self.axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
 
-    def go(self, target: np.ndarray, *, tol: float = 0.01, steps: int = 60, gain: float = 12.0,
-           max_speed: float = 1.0, rot_tol: float = 0.1) -> Actions:
+    def go(
+        self,
+        target: np.ndarray,
+        *,
+        tol: float = 0.01,
+        steps: int = 60,
+        gain: float = 12.0,
+        max_speed: float = 1.0,
+        rot_tol: float = 0.1,
+    ) -> Actions:
         target = np.asarray(target, dtype=float)
         for _ in range(steps):
             if np.linalg.norm(target - self.s.eef()) < tol and self.rot_error() < rot_tol:
@@ -138,8 +146,9 @@ class Motion:
 # The Panda hand's collision box in the grip site's frame (x: finger axis, z: approach, down):
 # measured from robosuite's panda_gripper.xml geoms, open fingers included.
 HAND_LO, HAND_HI = np.array([-0.106, -0.033, -0.124]), np.array([0.106, 0.033, -0.02])
-_HAND_POINTS = np.stack(np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 3), np.linspace(0, 1, 4),
-                                    indexing="ij"), -1).reshape(-1, 3)
+_HAND_POINTS = np.stack(
+    np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 3), np.linspace(0, 1, 4), indexing="ij"), -1
+).reshape(-1, 3)
 
 
 def hand_collisions(s: Scene, obj: str, grasp: np.ndarray, axis: np.ndarray) -> tuple[int, int]:
@@ -176,7 +185,9 @@ def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
     if min(wx, wy) <= MAX_WIDTH:
         z = max(b.top - 0.045, b.bottom + min(0.01, height / 2))
         p = np.array([b.center[0], b.center[1], z])
-        axes = [(ax, wx, wy), (ay, wy, wx)] if max(wx, wy) <= MAX_WIDTH else [(ax, wx, wy) if wx <= wy else (ay, wy, wx)]
+        axes = (
+            [(ax, wx, wy), (ay, wy, wx)] if max(wx, wy) <= MAX_WIDTH else [(ax, wx, wy) if wx <= wy else (ay, wy, wx)]
+        )
         for axis, w_across, w_along in axes:
             for deg in range(-25, 26, 5):
                 phi = np.radians(deg)
@@ -201,13 +212,16 @@ def grasp_plan(s: Scene, obj: str) -> tuple[np.ndarray, np.ndarray]:
     # Fixture boxes count only when some grasp avoids them: an object inside a drawer touches the
     # drawer's boxes from every side, and then the preferred side is the best guess.
     fixtures_matter = min(h[1] for h in hits) == 0
-    scored = [(h[0], h[1] if fixtures_matter else 0, c[0], i) for i, (h, c) in enumerate(zip(hits, candidates, strict=True))]
+    scored = [
+        (h[0], h[1] if fixtures_matter else 0, c[0], i) for i, (h, c) in enumerate(zip(hits, candidates, strict=True))
+    ]
     best = min(scored)[-1]
     return candidates[best][1], candidates[best][2]
 
 
-def place_target(s: Scene, obj: str, target: str, relation: str,
-                 slot: tuple[int, int] = (0, 1)) -> tuple[np.ndarray, float]:
+def place_target(
+    s: Scene, obj: str, target: str, relation: str, slot: tuple[int, int] = (0, 1)
+) -> tuple[np.ndarray, float]:
     """Where the held object's reference point (its body origin in xy) goes: (xy point (3,), release z of
     the object's bottom). ``slot`` (k, n): the goal puts n objects on this target and this is the k-th."""
     if s.is_body(target):
@@ -227,8 +241,9 @@ def place_target(s: Scene, obj: str, target: str, relation: str,
     return p, p[2] + half[2] + 0.01
 
 
-def side_by_side(s: Scene, obj: str, site: str, centre: np.ndarray, half: np.ndarray,
-                 slot: tuple[int, int]) -> np.ndarray:
+def side_by_side(
+    s: Scene, obj: str, site: str, centre: np.ndarray, half: np.ndarray, slot: tuple[int, int]
+) -> np.ndarray:
     """The k-th of n evenly spaced spots across a large region (both moka pots on one stove), along the
     region's axis nearest the held object's narrow side, so neighbours stand side by side."""
     k, n = slot
@@ -244,8 +259,11 @@ def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.n
     """The point of a large region (a stove's cook region) furthest from objects already on it; the
     centre when the region is empty."""
     R = s.site_mat(site)
-    others = [s.pos(o) for o in s.rs.objects_dict
-              if np.all(np.abs(R.T @ (s.pos(o) - centre))[:2] < half[:2]) and s.box(o).bottom < centre[2] + 0.1]
+    others = [
+        s.pos(o)
+        for o in s.rs.objects_dict
+        if np.all(np.abs(R.T @ (s.pos(o) - centre))[:2] < half[:2]) and s.box(o).bottom < centre[2] + 0.1
+    ]
     held = s.eef()
     others = [o for o in others if np.linalg.norm((o - held)[:2]) > 0.06]  # not the one in the hand
     if not others:
@@ -255,8 +273,7 @@ def free_spot(s: Scene, site: str, centre: np.ndarray, half: np.ndarray) -> np.n
     return max(pts, key=lambda q: (min(np.linalg.norm((q - o)[:2]) for o in others), -np.linalg.norm(q - centre)))
 
 
-def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str,
-               slot: tuple[int, int] = (0, 1)) -> Actions:
+def pick_place(s: Scene, mo: Motion, obj: str, target: str, relation: str, slot: tuple[int, int] = (0, 1)) -> Actions:
     start = s.box(obj)
     for attempt in range(GRASP_TRIES):  # a light bowl's rim can slip out from between the pads: again
         grasp, axis = grasp_plan(s, obj)

@@ -42,10 +42,13 @@ def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
 
 def state(raw: dict[str, np.ndarray]) -> np.ndarray:
     """(8,) float32, see the module docstring."""
-    return np.concatenate([
-        raw["robot0_eef_pos"], quat_to_axis_angle(np.asarray(raw["robot0_eef_quat"], dtype=np.float64)),
-        raw["robot0_gripper_qpos"],
-    ]).astype(np.float32)
+    return np.concatenate(
+        [
+            raw["robot0_eef_pos"],
+            quat_to_axis_angle(np.asarray(raw["robot0_eef_quat"], dtype=np.float64)),
+            raw["robot0_gripper_qpos"],
+        ]
+    ).astype(np.float32)
 
 
 def observation(raw: dict[str, np.ndarray], cameras: tuple[str, ...], instruction: str) -> Observation:

@@ -127,7 +127,7 @@ class Scene:
             j = m.body_jntadr[b]
             if j >= 0 and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
                 a = m.jnt_dofadr[j]
-                speed = max(speed, float(np.linalg.norm(d.qvel[a:a + 3])))
+                speed = max(speed, float(np.linalg.norm(d.qvel[a : a + 3])))
         return speed
 
     def site_mat(self, name: str) -> np.ndarray:
@@ -178,13 +178,20 @@ class Scene:
         for jname in joints or []:
             jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jname)
             kind = {int(mujoco.mjtJoint.mjJNT_SLIDE): "slide", int(mujoco.mjtJoint.mjJNT_HINGE): "hinge"}.get(
-                int(m.jnt_type[jid]))
+                int(m.jnt_type[jid])
+            )
             if jid < 0 or kind is None:
                 continue
             art = getattr(rs.get_object(owner), "object_properties", {}).get("articulation", {}) if owner else {}
             ranges = art.get("default_open_ranges") or art.get("default_turnon_ranges") or [1.0]
-            return Joint(jid, kind, int(m.jnt_bodyid[jid]), d.xaxis[jid].copy(), d.xanchor[jid].copy(),
-                         1.0 if float(np.mean(ranges)) > 0 else -1.0)
+            return Joint(
+                jid,
+                kind,
+                int(m.jnt_bodyid[jid]),
+                d.xaxis[jid].copy(),
+                d.xanchor[jid].copy(),
+                1.0 if float(np.mean(ranges)) > 0 else -1.0,
+            )
         return None
 
     def _corners(self, g: int) -> np.ndarray:
@@ -217,8 +224,13 @@ class Scene:
         flat = max(boxes, key=lambda b: (b[1][0] - b[0][0]) * (b[1][1] - b[0][1]) / (b[1][2] - b[0][2] + 1e-3))
         floor_along = flat[2].max()
         # the front wall: thin along ``out``, taller than a handle, at the floor's front edge
-        front = [b for b in boxes if np.ptp(b[2]) < 0.02 and b[1][2] - b[0][2] > 0.03
-                 and b[2].min() - 0.01 <= floor_along <= b[2].max() + 0.01]
+        front = [
+            b
+            for b in boxes
+            if np.ptp(b[2]) < 0.02
+            and b[1][2] - b[0][2] > 0.03
+            and b[2].min() - 0.01 <= floor_along <= b[2].max() + 0.01
+        ]
         inner = min((b[2].min() for b in front), default=floor_along)
         return float(inner), float(flat[1][2])
 
@@ -257,9 +269,15 @@ class Scene:
         m, d = self.m, self.d
         skip = set(self.geoms(exclude))
         objects = {g for o in self.rs.objects_dict for g in self.geoms(o)}
-        keep = [g for g in range(m.ngeom)
-                if (m.geom_contype[g] or m.geom_conaffinity[g]) and g not in skip and (g in objects) == movable
-                and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and not self._is_robot(g)]
+        keep = [
+            g
+            for g in range(m.ngeom)
+            if (m.geom_contype[g] or m.geom_conaffinity[g])
+            and g not in skip
+            and (g in objects) == movable
+            and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE
+            and not self._is_robot(g)
+        ]
         if not keep:
             return np.zeros((0, 3)), np.zeros((0, 3))
         c, h = m.geom_aabb[keep, :3], m.geom_aabb[keep, 3:]  # (g, 3)

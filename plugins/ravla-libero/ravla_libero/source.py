@@ -22,13 +22,15 @@ class LiberoScriptedSource(ScriptedSource):
         demos_per_task: int = Field(20, ge=1)  # the 20 demonstrations per training task
         max_attempts_per_demo: int = Field(2, ge=1)  # experts succeed ≥ 80 %: two seeds per wanted demo
 
-    def __init__(self, options: LiberoScriptedSource.Options | None = None, *, embodiment: Any = None,
-                 **context: Any):
+    def __init__(self, options: LiberoScriptedSource.Options | None = None, *, embodiment: Any = None, **context: Any):
         from ravla_libero.embodiment import Libero
 
         if embodiment is None:
             embodiment = Libero()
         if not isinstance(embodiment, Libero):
-            raise RavlaError(f"libero-scripted needs the libero embodiment, got {type(embodiment).__name__}; "
-                             "use source kind 'scripted' for other embodiments", where="source.kind")
+            raise RavlaError(
+                f"libero-scripted needs the libero embodiment, got {type(embodiment).__name__}; "
+                "use source kind 'scripted' for other embodiments",
+                where="source.kind",
+            )
         super().__init__(options or LiberoScriptedSource.Options(), embodiment=embodiment, **context)

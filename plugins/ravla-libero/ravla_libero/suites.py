@@ -32,14 +32,16 @@ class LiberoTask:
     name: str  # upstream task name (the bddl file's stem)
     bddl: Path
     init_states: Path  # upstream's fixed init states, a (50, state_dim) float64 array in a torch pickle
-    goal: tuple[tuple[str, ...], ...]  # the bddl goal in execution order, e.g. (("on", "akita_black_bowl_1", "plate_1"),)
+    goal: tuple[
+        tuple[str, ...], ...
+    ]  # the bddl goal in execution order, e.g. (("on", "akita_black_bowl_1", "plate_1"),)
 
 
 def _goal(bddl: Path) -> tuple[tuple[str, ...], ...]:
     """The conjunction in the bddl ``(:goal (And ...))``, lower-cased predicate first."""
     text = bddl.read_text()
-    body = text[text.index("(:goal"):]
-    body = body[body.index("(And") + 4:]
+    body = text[text.index("(:goal") :]
+    body = body[body.index("(And") + 4 :]
     out, depth, cur = [], 0, ""
     for ch in body:
         if ch == "(":
@@ -93,7 +95,6 @@ def init_states(path: Path) -> np.ndarray:
     import torch
     from numpy._core.multiarray import _reconstruct
 
-    allowed = [(_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype,
-               type(np.dtype(np.float64))]
+    allowed = [(_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype, type(np.dtype(np.float64))]
     with torch.serialization.safe_globals(allowed):
         return np.asarray(torch.load(path, weights_only=True))

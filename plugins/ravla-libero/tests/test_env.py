@@ -32,12 +32,14 @@ def test_all_forty_tasks_load_reset_and_step():
 
 def test_eval_seeds_replay_upstream_and_other_seeds_sample(physics):
     tid = "libero_object.pick_up_the_milk_and_place_it_in_the_basket"
+
     def milk(seed):
         env = physics.make_env(tid, seed)
         env.reset()
         p = env.robosuite_env.sim.data.body_xpos[env.robosuite_env.obj_body_id["milk_1"]].copy()
         env.close()
         return p
+
     a, b = milk(EVAL + 0), milk(EVAL + 0)
     np.testing.assert_allclose(a, b, atol=1e-9)  # deterministic
     assert np.linalg.norm(milk(EVAL + 1) - a) > 1e-3  # upstream's init states differ
@@ -52,6 +54,7 @@ def test_sampled_placement_puts_objects_that_start_on_a_fixture_on_it(physics):
     judged by LIBERO's own predicate, and the same seed gives the same placement."""
     tid = "libero_spatial.pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate"
     on_stove = ("on", "akita_black_bowl_1", "flat_stove_1_cook_region")
+
     def start(seed):
         env = physics.make_env(tid, seed)
         env.reset()
@@ -60,6 +63,7 @@ def test_sampled_placement_puts_objects_that_start_on_a_fixture_on_it(physics):
         held = env.holds(on_stove)
         env.close()
         return bowl, held
+
     for seed in (SEED_BASE["train"], SEED_BASE["train"] + 1, SEED_BASE["context"]):
         bowl, held = start(seed)
         assert held, (seed, bowl)

@@ -27,8 +27,11 @@ HARD = [  # (task, init state): each failed before the expert learnt what its co
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task,init", CASES + HARD, ids=[c[0].split(".")[0] for c in CASES]
-                         + [f"{c[0].split('.')[1][:24]}-{c[1]}" for c in HARD])
+@pytest.mark.parametrize(
+    "task,init",
+    CASES + HARD,
+    ids=[c[0].split(".")[0] for c in CASES] + [f"{c[0].split('.')[1][:24]}-{c[1]}" for c in HARD],
+)
 def test_expert_succeeds(physics, task, init):
     env = physics.make_env(task, SEED_BASE["eval"] + init)
     obs = env.reset()

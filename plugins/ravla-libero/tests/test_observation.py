@@ -121,14 +121,21 @@ def test_a_process_with_live_rendering_envs_exits_without_gl_tracebacks():
     import subprocess
     import sys
 
-    code = ("from ravla.embodiment import SEED_BASE\n"
-            "from ravla_libero.embodiment import Libero\n"
-            "emb = Libero(Libero.Options(image_size=32, keep_envs=2))\n"
-            "a = emb.make_env('libero_goal.put_the_bowl_on_the_plate', SEED_BASE['eval']); a.reset(); a.close()\n"
-            "b = emb.make_env('libero_goal.put_the_bowl_on_the_plate', SEED_BASE['eval'] + 1); b.reset()\n"
-            "print('stepped', b.step(b.raw and __import__('numpy').zeros(7))['images']['agentview'].shape)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+    code = (
+        "from ravla.embodiment import SEED_BASE\n"
+        "from ravla_libero.embodiment import Libero\n"
+        "emb = Libero(Libero.Options(image_size=32, keep_envs=2))\n"
+        "a = emb.make_env('libero_goal.put_the_bowl_on_the_plate', SEED_BASE['eval']); a.reset(); a.close()\n"
+        "b = emb.make_env('libero_goal.put_the_bowl_on_the_plate', SEED_BASE['eval'] + 1); b.reset()\n"
+        "print('stepped', b.step(b.raw and __import__('numpy').zeros(7))['images']['agentview'].shape)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "stepped (32, 32, 3)" in out.stdout
     assert "Traceback" not in out.stderr and "EGLError" not in out.stderr, out.stderr[-2000:]

@@ -15,8 +15,9 @@ from ravla_libero.source import LiberoScriptedSource
 def test_libero_scripted_yields_rendered_demos():
     emb = Libero(Libero.Options(image_size=32, keep_envs=1))
     reg = registry()
-    spec = reg.options("sources", {"kind": "libero-scripted", "demos_per_task": 1, "max_attempts_per_demo": 3},
-                       where="source")
+    spec = reg.options(
+        "sources", {"kind": "libero-scripted", "demos_per_task": 1, "max_attempts_per_demo": 3}, where="source"
+    )
     src = reg.build("sources", spec, embodiment=emb)
     task = "libero_goal.turn_on_the_stove"
     eps = list(src.episodes([task], split="context", per_task=1, seed_base=SEED_BASE["context"]))
@@ -28,7 +29,9 @@ def test_libero_scripted_yields_rendered_demos():
     T = len(ep)
     assert ep.data["action"].shape == (T, 7) and ep.data["state"].shape == (T, 8)
     assert ep.image("agentview").shape == (T, 32, 32, 3) and ep.image("wrist").shape == (T, 32, 32, 3)
-    assert ep.image("wrist")[0].std() > 5 and np.abs(ep.image("wrist")[-1].astype(int) - ep.image("wrist")[0]).mean() > 2
+    assert (
+        ep.image("wrist")[0].std() > 5 and np.abs(ep.image("wrist")[-1].astype(int) - ep.image("wrist")[0]).mean() > 2
+    )
     assert src.stats()[task]["kept"] == 1
     emb.close()
 

@@ -17,8 +17,10 @@ def test_forty_tasks_in_four_suites_with_budgets():
     tasks = emb.tasks()
     assert len(tasks) == 40
     assert tasks["libero_goal.put_the_bowl_on_the_stove"].instruction == "put the bowl on the stove"
-    assert tasks["libero_10.KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"].instruction == \
-        "turn on the stove and put the moka pot on it"
+    assert (
+        tasks["libero_10.KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"].instruction
+        == "turn on the stove and put the moka pot on it"
+    )
     budgets = {s: {tasks[t].max_steps for t in ids} for s, ids in groups.items()}
     assert budgets == {"libero_spatial": {280}, "libero_object": {280}, "libero_goal": {300}, "libero_10": {520}}
     assert MAX_STEPS["libero_10"] == 520
@@ -41,16 +43,19 @@ def test_upstream_order_and_init_states():
 def test_two_stage_goals_have_subgoals_closing_last():
     tasks = {t.name: t for t in suite_tasks("libero_10")}
     drawer = tasks["KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"]
-    assert drawer.goal == (("in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"),
-                           ("close", "white_cabinet_1_bottom_region"))  # upstream lists close first
+    assert drawer.goal == (
+        ("in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"),
+        ("close", "white_cabinet_1_bottom_region"),
+    )  # upstream lists close first
     assert drawer.info.subgoal == "in akita_black_bowl_1 white_cabinet_1_bottom_region"
     assert suite_tasks("libero_goal")[0].info.subgoal is None
 
 
 def test_options_through_registry():
     reg = registry()
-    spec = reg.options("embodiments", {"kind": "libero", "image_size": 64, "cameras": ["agentview"]},
-                       where="embodiment")
+    spec = reg.options(
+        "embodiments", {"kind": "libero", "image_size": 64, "cameras": ["agentview"]}, where="embodiment"
+    )
     emb = reg.build("embodiments", spec)
     assert emb.spec().image_size == (64, 64) and emb.spec().cameras == ("agentview",)
     assert emb.spec().action_dim == 7 and emb.spec().state_dim == 8 and emb.spec().control_hz == 20.0

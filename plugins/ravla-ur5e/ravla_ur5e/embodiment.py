@@ -94,12 +94,16 @@ class UR5e:
             try:
                 rtde = importlib.import_module("ravla_ur5e.rtde")
             except ImportError as exc:
-                raise RavlaError(f"the rtde backend lives in ravla_ur5e.rtde, which failed to import: {exc}",
-                                 where="embodiment.backend") from None
+                raise RavlaError(
+                    f"the rtde backend lives in ravla_ur5e.rtde, which failed to import: {exc}",
+                    where="embodiment.backend",
+                ) from None
             make = getattr(rtde, "make_env", None)
             if make is None:
-                raise RavlaError("the rtde backend is provided by ravla_ur5e.rtde (make_env), not installed here",
-                                 where="embodiment.backend")
+                raise RavlaError(
+                    "the rtde backend is provided by ravla_ur5e.rtde (make_env), not installed here",
+                    where="embodiment.backend",
+                )
             return make(self, task, seed, render=render)
         from ravla_ur5e import env as sim_env
         from ravla_ur5e.tasks import TASKS
@@ -107,10 +111,15 @@ class UR5e:
         if task not in TASKS:
             raise RavlaError(f"unknown ur5e task '{task}'; tasks: {', '.join(TASKS)}", where="tasks")
         o = self.options
-        e = sim_env.SimEnv(TASKS[task], seed, image_size=self.options.image_size,
-                           cameras=tuple(self.options.cameras), render=render,
-                           init_joint_noise=self.options.init_joint_noise,
-                           init_tcp=(o.init_tcp_low, o.init_tcp_high, o.init_yaw))
+        e = sim_env.SimEnv(
+            TASKS[task],
+            seed,
+            image_size=self.options.image_size,
+            cameras=tuple(self.options.cameras),
+            render=render,
+            init_joint_noise=self.options.init_joint_noise,
+            init_tcp=(o.init_tcp_low, o.init_tcp_high, o.init_yaw),
+        )
         return e
 
     def expert(self, env: Env) -> Expert:

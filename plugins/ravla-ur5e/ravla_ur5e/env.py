@@ -49,17 +49,33 @@ TRACK_TOL = 0.01  # m: within this of the last target, the next delta adds to th
 INIT_TCP = ((0.30, -0.20, 0.22), (0.50, 0.20, 0.40), 0.5)
 # TCP target box, m (task frame); the lowest TCP puts the fingertips on the table
 WORKSPACE = np.array([[0.15, -0.55, 0.015], [0.9, 0.55, 0.6]])
-STATE_NAMES = (*(f"q_{j}" for j in robot.JOINT_NAMES), "tcp_x", "tcp_y", "tcp_z", "tcp_rx", "tcp_ry", "tcp_rz",
-               "gripper_width")
+STATE_NAMES = (
+    *(f"q_{j}" for j in robot.JOINT_NAMES),
+    "tcp_x",
+    "tcp_y",
+    "tcp_z",
+    "tcp_rx",
+    "tcp_ry",
+    "tcp_rz",
+    "gripper_width",
+)
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 
 
 class SimEnv:
     """One (task, seed): the scene, objects and arm perturbation are fixed by the seed."""
 
-    def __init__(self, task: TaskDef, seed: int, *, image_size: int, cameras: tuple[str, ...],
-                 render: bool = True, init_joint_noise: float = 0.06,
-                 init_tcp: tuple[tuple[float, float, float], tuple[float, float, float], float] = INIT_TCP):
+    def __init__(
+        self,
+        task: TaskDef,
+        seed: int,
+        *,
+        image_size: int,
+        cameras: tuple[str, ...],
+        render: bool = True,
+        init_joint_noise: float = 0.06,
+        init_tcp: tuple[tuple[float, float, float], tuple[float, float, float], float] = INIT_TCP,
+    ):
         self.taskdef = task
         self.task: TaskInfo = task.info
         self.seed = seed
@@ -80,15 +96,18 @@ class SimEnv:
         self._finger_act = np.array([m.actuator(f"finger_{s}").id for s in "lr"])
         self._tcp = m.site("tcp").id
         self.robot_geoms = frozenset(
-            g for g in range(m.ngeom)
-            if m.body(m.geom_bodyid[g]).name in ("link4", "link5", "link6", "hand", "finger_l", "finger_r"))
+            g
+            for g in range(m.ngeom)
+            if m.body(m.geom_bodyid[g]).name in ("link4", "link5", "link6", "hand", "finger_l", "finger_r")
+        )
         self.pad_geoms = (m.geom("pad_l").id, m.geom("pad_r").id)
         self._renderer = None
         if render:
             missing = [c for c in self.cameras if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0]
             if missing:
-                raise RavlaError(f"unknown camera(s) {', '.join(missing)}; cameras: agentview, wrist",
-                                 where="embodiment.cameras")
+                raise RavlaError(
+                    f"unknown camera(s) {', '.join(missing)}; cameras: agentview, wrist", where="embodiment.cameras"
+                )
             gl.require()
             self._renderer = mujoco.Renderer(m, image_size, image_size)
         self.render_enabled = render
@@ -267,4 +286,3 @@ class SimEnv:
 def _task_number(task_id: str) -> int:
     """A stable integer of the task id, so two tasks with one seed get different layouts."""
     return int.from_bytes(hashlib.sha256(task_id.encode()).digest()[:4], "little")
-

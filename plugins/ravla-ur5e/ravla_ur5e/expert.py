@@ -93,8 +93,11 @@ class PhaseExpert:
             reached = np.linalg.norm(err) < ph.tol and np.linalg.norm(rot_err) < 0.08
             if reached:
                 self._held += 1
-            finished = (reached and self._held > ph.hold) or (ph.until is not None and ph.until(env)) \
+            finished = (
+                (reached and self._held > ph.hold)
+                or (ph.until is not None and ph.until(env))
                 or self._steps_in_phase >= ph.max_steps
+            )
             if not finished:
                 break
             if self._steps_in_phase >= ph.max_steps and not reached:
@@ -160,13 +163,21 @@ def pick(body: str, grasp_z: float, yaw: Callable[[SimEnv], float], clear: float
         Phase("approach", at(above, yaw), -1.0, speed=TRANSIT, tol=0.015),
         Phase("descend", at(down, yaw), -1.0, speed=NEAR, tol=0.004, max_steps=80),
         Phase("close", at(down, yaw), 1.0, speed=STILL, tol=0.05, hold=GRASP_HOLD, max_steps=15),
-        Phase("lift", at(lambda env: down(env) + [0, 0, clear], current_yaw), 1.0, speed=LIFT, tol=0.015,
-              max_steps=80, abort=lambda env: not env.held(body)),
+        Phase(
+            "lift",
+            at(lambda env: down(env) + [0, 0, clear], current_yaw),
+            1.0,
+            speed=LIFT,
+            tol=0.015,
+            max_steps=80,
+            abort=lambda env: not env.held(body),
+        ),
     ]
 
 
-def place(body: str, goal: Callable[[SimEnv], np.ndarray], carry_z: float = 0.12, retreat: float = 0.1,
-          lower: float = 0.0) -> list[Phase]:
+def place(
+    body: str, goal: Callable[[SimEnv], np.ndarray], carry_z: float = 0.12, retreat: float = 0.1, lower: float = 0.0
+) -> list[Phase]:
     """Carry the held ``body`` above ``goal`` (its centre at ``carry_z`` above the goal), lower
     it to ``goal + lower`` (``lower`` > 0 drops it from that height), open, and move up."""
     # carried high enough to pass over every fixture (cabinet handles stand 0.16 m tall)

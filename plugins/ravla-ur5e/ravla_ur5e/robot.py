@@ -37,7 +37,9 @@ BASE_TO_TASK = np.diag([-1.0, -1.0, 1.0])
 TOOL_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 
 FINGER_STROKE = 0.0425  # m per finger; pad gap 0..85 mm like the 2F-85
-FINGER_FORCE = 10.0  # N per finger at full squeeze (the 2F-85 grips with 20-235 N; softer contacts of light objects here)
+FINGER_FORCE = (
+    10.0  # N per finger at full squeeze (the 2F-85 grips with 20-235 N; softer contacts of light objects here)
+)
 FINGER_SQUEEZE = 0.012  # m past closed the servo aims at when fully closed, so force saturates
 TCP_OFFSET = 0.115  # m from the flange to the grasp point, 15 mm above the fingertips
 
@@ -56,14 +58,20 @@ def _link_geoms(i: int) -> str:
     grey, blue = 'rgba="0.72 0.74 0.76 1"', 'rgba="0.25 0.45 0.75 1"'
     nc = 'contype="0" conaffinity="0"'
     if i == 0:  # shoulder: vertical column up to the shoulder-lift axis
-        return (f'<geom type="cylinder" size="0.06 0.08" pos="0 0 0.08" {grey} {nc}/>'
-                f'<geom type="cylinder" size="0.06 0.07" pos="0 0 0.1625" euler="1.5708 0 0" {blue} {nc}/>')
+        return (
+            f'<geom type="cylinder" size="0.06 0.08" pos="0 0 0.08" {grey} {nc}/>'
+            f'<geom type="cylinder" size="0.06 0.07" pos="0 0 0.1625" euler="1.5708 0 0" {blue} {nc}/>'
+        )
     if i == 1:  # upper arm along -x of its frame
-        return (f'<geom type="capsule" size="0.054" fromto="0 0 0.07 -0.425 0 0.07" {grey} {nc}/>'
-                f'<geom type="cylinder" size="0.06 0.06" pos="-0.425 0 0.02" {blue} {nc}/>')
+        return (
+            f'<geom type="capsule" size="0.054" fromto="0 0 0.07 -0.425 0 0.07" {grey} {nc}/>'
+            f'<geom type="cylinder" size="0.06 0.06" pos="-0.425 0 0.02" {blue} {nc}/>'
+        )
     if i == 2:  # forearm
-        return (f'<geom type="capsule" size="0.04" fromto="0 0 0.02 -0.3922 0 0.02" {grey} {nc}/>'
-                f'<geom type="cylinder" size="0.045 0.05" pos="-0.3922 0 0.08" {blue} {nc}/>')
+        return (
+            f'<geom type="capsule" size="0.04" fromto="0 0 0.02 -0.3922 0 0.02" {grey} {nc}/>'
+            f'<geom type="cylinder" size="0.045 0.05" pos="-0.3922 0 0.08" {blue} {nc}/>'
+        )
     if i == 3:  # wrist 1
         return f'<geom type="cylinder" size="0.045 0.055" pos="0 -0.02 0" euler="1.5708 0 0" {grey} contype="2" conaffinity="1" margin="0.003" gap="0.003"/>'
     if i == 4:  # wrist 2
@@ -93,8 +101,10 @@ def hand_xml(wrist_camera: bool = True, fingers: bool = True) -> str:
         z = -(look - eye) / np.linalg.norm(look - eye)
         x = np.array([0.0, 1.0, 0.0])
         y = np.cross(z, x)
-        cam = (f'<camera name="wrist" pos="{eye[0]} {eye[1]} {eye[2]}" '
-               f'xyaxes="{x[0]:.6f} {x[1]:.6f} {x[2]:.6f} {y[0]:.6f} {y[1]:.6f} {y[2]:.6f}" fovy="65"/>')
+        cam = (
+            f'<camera name="wrist" pos="{eye[0]} {eye[1]} {eye[2]}" '
+            f'xyaxes="{x[0]:.6f} {x[1]:.6f} {x[2]:.6f} {y[0]:.6f} {y[1]:.6f} {y[2]:.6f}" fovy="65"/>'
+        )
     hand = f"""
 <body name="hand" pos="0 0 0" gravcomp="1">
   <inertial pos="0 0 0.04" mass="0.6" diaginertia="0.0008 0.0008 0.0005"/>
@@ -125,16 +135,20 @@ def arm_xml(base_pos: str = "0 0 0", base_yaw: float = np.pi, wrist_camera: bool
     # innermost first: flange holds the hand; body i+1 sits at (a_i, 0, d_i), turned alpha_i about x
     body = f'<body name="flange" pos="0 0 {DH_D[5]}">{body}</body>'
     for i in range(5, -1, -1):
-        j = (f'<joint name="{JOINT_NAMES[i]}" axis="0 0 1" range="{-JOINT_LIMIT[i]:.6f} {JOINT_LIMIT[i]:.6f}" '
-             f'armature="0.1" damping="2"/>')
+        j = (
+            f'<joint name="{JOINT_NAMES[i]}" axis="0 0 1" range="{-JOINT_LIMIT[i]:.6f} {JOINT_LIMIT[i]:.6f}" '
+            f'armature="0.1" damping="2"/>'
+        )
         inner = f"{_inertial(i)}{j}{_link_geoms(i)}{body}"
         if i == 0:
             body = f'<body name="link1" pos="0 0 0" gravcomp="1">{inner}</body>'
         else:
             pos = f"{DH_A[i - 1]} 0 {DH_D[i - 1]}"
             body = f'<body name="link{i + 1}" pos="{pos}" quat="{_quat_x(DH_ALPHA[i - 1])}" gravcomp="1">{inner}</body>'
-    base = ('<inertial pos="0 0 0.03" mass="4.0" diaginertia="0.0044 0.0044 0.0072"/>'
-            '<geom type="cylinder" size="0.075 0.045" pos="0 0 0.045" rgba="0.25 0.45 0.75 1" contype="0" conaffinity="0"/>')
+    base = (
+        '<inertial pos="0 0 0.03" mass="4.0" diaginertia="0.0044 0.0044 0.0072"/>'
+        '<geom type="cylinder" size="0.075 0.045" pos="0 0 0.045" rgba="0.25 0.45 0.75 1" contype="0" conaffinity="0"/>'
+    )
     return f'<body name="base" pos="{base_pos}" quat="{q}">{base}{body}</body>'
 
 
@@ -143,11 +157,15 @@ def actuator_xml() -> str:
     rows = []
     for name, kp, f in zip(JOINT_NAMES, _ARM_KP, _ARM_FORCE, strict=True):
         lim = JOINT_LIMIT[JOINT_NAMES.index(name)]
-        rows.append(f'<position name="{name}" joint="{name}" kp="{kp}" dampratio="1" '
-                    f'ctrlrange="{-lim:.6f} {lim:.6f}" forcerange="{-f} {f}"/>')
+        rows.append(
+            f'<position name="{name}" joint="{name}" kp="{kp}" dampratio="1" '
+            f'ctrlrange="{-lim:.6f} {lim:.6f}" forcerange="{-f} {f}"/>'
+        )
     for side in ("l", "r"):
-        rows.append(f'<position name="finger_{side}" joint="finger_{side}" kp="{_FINGER_KP}" dampratio="1" '
-                    f'ctrlrange="{-FINGER_SQUEEZE} {FINGER_STROKE}" forcerange="{-FINGER_FORCE} {FINGER_FORCE}"/>')
+        rows.append(
+            f'<position name="finger_{side}" joint="finger_{side}" kp="{_FINGER_KP}" dampratio="1" '
+            f'ctrlrange="{-FINGER_SQUEEZE} {FINGER_STROKE}" forcerange="{-FINGER_FORCE} {FINGER_FORCE}"/>'
+        )
     return "<actuator>" + "".join(rows) + "</actuator>"
 
 
@@ -157,5 +175,7 @@ def contact_xml() -> str:
 
 def arm_only_xml() -> str:
     """The arm alone (no world objects, no camera): the model the IK solves on."""
-    return (f'<mujoco model="ur5e-ik"><compiler angle="radian"/><worldbody>{arm_xml(wrist_camera=False, fingers=False)}'
-            f"</worldbody></mujoco>")
+    return (
+        f'<mujoco model="ur5e-ik"><compiler angle="radian"/><worldbody>{arm_xml(wrist_camera=False, fingers=False)}'
+        f"</worldbody></mujoco>"
+    )

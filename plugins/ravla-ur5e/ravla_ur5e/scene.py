@@ -80,13 +80,15 @@ class Scene:
         self.bodies.append(
             f'<body name="{name}" pos="{pos[0]:.4f} {pos[1]:.4f} {hz + 0.0005:.4f}" quat="{_quat_z(yaw)}">'
             f'<freejoint name="{name}"/><geom name="{name}" type="box" size="{hx} {hy} {hz}" mass="{mass}" '
-            f'rgba="{COLOURS[colour]}" friction="1 0.01 0.001" condim="4" {WORLD}/></body>')
+            f'rgba="{COLOURS[colour]}" friction="1 0.01 0.001" condim="4" {WORLD}/></body>'
+        )
 
     def cylinder(self, name: str, pos, radius: float, half_h: float, colour: str, mass: float = 0.1) -> None:
         self.bodies.append(
             f'<body name="{name}" pos="{pos[0]:.4f} {pos[1]:.4f} {half_h + 0.0005:.4f}">'
             f'<freejoint name="{name}"/><geom name="{name}" type="cylinder" size="{radius} {half_h}" mass="{mass}" '
-            f'rgba="{COLOURS[colour]}" friction="1 0.01 0.001" condim="4" {WORLD}/></body>')
+            f'rgba="{COLOURS[colour]}" friction="1 0.01 0.001" condim="4" {WORLD}/></body>'
+        )
 
     # -- static goals ---------------------------------------------------------------------------
     def bin(self, name: str, pos, half: float, height: float, colour: str) -> None:
@@ -95,19 +97,22 @@ class Scene:
         c = COLOURS[colour]
         walls = "".join(
             f'<geom type="box" size="{sx} {sy} {h2}" pos="{px} {py} {h2}" rgba="{c}" {WORLD}/>'
-            for sx, sy, px, py in ((t, half, half, 0), (t, half, -half, 0), (half, t, 0, half), (half, t, 0, -half)))
+            for sx, sy, px, py in ((t, half, half, 0), (t, half, -half, 0), (half, t, 0, half), (half, t, 0, -half))
+        )
         floor = f'<geom type="box" size="{half} {half} 0.002" pos="0 0 0.002" rgba="{c}" {WORLD}/>'
         self.bodies.append(f'<body name="{name}" pos="{pos[0]:.4f} {pos[1]:.4f} 0">{floor}{walls}</body>')
 
     def plate(self, name: str, pos, radius: float, colour: str) -> None:
         self.bodies.append(
             f'<body name="{name}" pos="{pos[0]:.4f} {pos[1]:.4f} 0"><geom name="{name}" type="cylinder" '
-            f'size="{radius} 0.004" pos="0 0 0.004" rgba="{COLOURS[colour]}" {WORLD}/></body>')
+            f'size="{radius} 0.004" pos="0 0 0.004" rgba="{COLOURS[colour]}" {WORLD}/></body>'
+        )
 
     def mark(self, name: str, pos, half: float, colour: str) -> None:
         self.bodies.append(
             f'<body name="{name}" pos="{pos[0]:.4f} {pos[1]:.4f} 0"><geom type="box" size="{half} {half} 0.0005" '
-            f'pos="0 0 0.0005" rgba="{COLOURS[colour]}" {VISUAL}/></body>')
+            f'pos="0 0 0.0005" rgba="{COLOURS[colour]}" {VISUAL}/></body>'
+        )
 
     # -- articulated fixtures -------------------------------------------------------------------
     def drawer(self, name: str, pos, opening: float, colour: str = "brown", base: float = 0.0) -> None:
@@ -118,29 +123,40 @@ class Scene:
         """
         c, d = COLOURS[colour], COLOURS["white"]
         hd, hw, hh = DRAWER_HALF
-        plinth = (f'<geom type="box" size="{hd} {hw} {base / 2:.4f}" pos="{pos[0]:.4f} {pos[1]:.4f} {base / 2:.4f}" '
-                  f'rgba="{COLOURS["grey"]}" {WORLD}/>') if base > 0 else ""
-        cab = "".join([
-            f'<geom type="box" size="{hd} {hw} 0.006" pos="0 0 {2 * hh - 0.006}" rgba="{c}" {WORLD}/>',
-            f'<geom type="box" size="{hd} 0.006 {hh}" pos="0 {hw - 0.006} {hh}" rgba="{c}" {WORLD}/>',
-            f'<geom type="box" size="{hd} 0.006 {hh}" pos="0 {-hw + 0.006} {hh}" rgba="{c}" {WORLD}/>',
-            f'<geom type="box" size="0.006 {hw} {hh}" pos="{hd - 0.006} 0 {hh}" rgba="{c}" {WORLD}/>',
-        ])
-        tray = "".join([
-            f'<geom name="{name}_front" type="box" size="0.008 {hw - 0.008} {hh - 0.012}" pos="{-hd + 0.008} 0 {hh}" rgba="{d}" {FIXTURE}/>',
-            f'<geom type="box" size="{hd - 0.02} {hw - 0.016} 0.004" pos="0 0 0.01" rgba="{d}" {VISUAL}/>',
-            f'<geom type="box" size="{hd - 0.02} 0.004 0.03" pos="0 {hw - 0.018} 0.04" rgba="{d}" {VISUAL}/>',
-            f'<geom type="box" size="{hd - 0.02} 0.004 0.03" pos="0 {-hw + 0.018} 0.04" rgba="{d}" {VISUAL}/>',
-            # handle: a bar across the top of the front plate, standing on two posts
-            f'<geom type="box" size="0.006 0.006 0.02" pos="{-hd + 0.008} 0.05 {2 * hh - 0.012 + 0.02}" rgba="{COLOURS["dark"]}" {FIXTURE}/>',
-            f'<geom type="box" size="0.006 0.006 0.02" pos="{-hd + 0.008} -0.05 {2 * hh - 0.012 + 0.02}" rgba="{COLOURS["dark"]}" {FIXTURE}/>',
-            f'<geom name="{name}_handle" type="box" size="0.008 0.06 0.006" pos="{-hd + 0.008} 0 {HANDLE_Z}" rgba="{COLOURS["dark"]}" {FIXTURE}/>',
-        ])
+        plinth = (
+            (
+                f'<geom type="box" size="{hd} {hw} {base / 2:.4f}" pos="{pos[0]:.4f} {pos[1]:.4f} {base / 2:.4f}" '
+                f'rgba="{COLOURS["grey"]}" {WORLD}/>'
+            )
+            if base > 0
+            else ""
+        )
+        cab = "".join(
+            [
+                f'<geom type="box" size="{hd} {hw} 0.006" pos="0 0 {2 * hh - 0.006}" rgba="{c}" {WORLD}/>',
+                f'<geom type="box" size="{hd} 0.006 {hh}" pos="0 {hw - 0.006} {hh}" rgba="{c}" {WORLD}/>',
+                f'<geom type="box" size="{hd} 0.006 {hh}" pos="0 {-hw + 0.006} {hh}" rgba="{c}" {WORLD}/>',
+                f'<geom type="box" size="0.006 {hw} {hh}" pos="{hd - 0.006} 0 {hh}" rgba="{c}" {WORLD}/>',
+            ]
+        )
+        tray = "".join(
+            [
+                f'<geom name="{name}_front" type="box" size="0.008 {hw - 0.008} {hh - 0.012}" pos="{-hd + 0.008} 0 {hh}" rgba="{d}" {FIXTURE}/>',
+                f'<geom type="box" size="{hd - 0.02} {hw - 0.016} 0.004" pos="0 0 0.01" rgba="{d}" {VISUAL}/>',
+                f'<geom type="box" size="{hd - 0.02} 0.004 0.03" pos="0 {hw - 0.018} 0.04" rgba="{d}" {VISUAL}/>',
+                f'<geom type="box" size="{hd - 0.02} 0.004 0.03" pos="0 {-hw + 0.018} 0.04" rgba="{d}" {VISUAL}/>',
+                # handle: a bar across the top of the front plate, standing on two posts
+                f'<geom type="box" size="0.006 0.006 0.02" pos="{-hd + 0.008} 0.05 {2 * hh - 0.012 + 0.02}" rgba="{COLOURS["dark"]}" {FIXTURE}/>',
+                f'<geom type="box" size="0.006 0.006 0.02" pos="{-hd + 0.008} -0.05 {2 * hh - 0.012 + 0.02}" rgba="{COLOURS["dark"]}" {FIXTURE}/>',
+                f'<geom name="{name}_handle" type="box" size="0.008 0.06 0.006" pos="{-hd + 0.008} 0 {HANDLE_Z}" rgba="{COLOURS["dark"]}" {FIXTURE}/>',
+            ]
+        )
         self.bodies.append(
             f'{plinth}<body name="{name}_cabinet" pos="{pos[0]:.4f} {pos[1]:.4f} {base:.4f}">{cab}'
             f'<body name="{name}" pos="0 0 0"><inertial pos="0 0 0.04" mass="0.5" diaginertia="0.003 0.003 0.003"/>'
             f'<joint name="{name}" type="slide" axis="-1 0 0" range="0 0.18" damping="8" frictionloss="1" ref="0"/>'
-            f"{tray}</body></body>")
+            f"{tray}</body></body>"
+        )
         self.init[name] = opening
 
     def pedal_can(self, name: str, pos) -> None:
@@ -166,7 +182,8 @@ class Scene:
             f'<geom name="{name}_pedal" type="box" size="0.065 0.05 0.008" pos="-0.065 0 0" rgba="{COLOURS["red"]}" {FIXTURE}/>'
             f"</body>"
             f'<geom type="box" size="0.012 0.05 0.009" pos="{-r - 0.005} 0 0.009" rgba="{lid}" {WORLD}/>'
-            f"</body>")
+            f"</body>"
+        )
         self.equality.append(f'<joint joint1="{name}_lid" joint2="{name}_pedal" polycoef="0 4 0 0 0" solref="0.02 1"/>')
 
     def button(self, name: str, pos, colour: str = "orange") -> None:
@@ -177,7 +194,8 @@ class Scene:
             f'<body name="{name}" pos="0 0 0.04"><inertial pos="0 0 0.01" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
             f'<joint name="{name}" type="slide" axis="0 0 1" range="-0.016 0" stiffness="300" damping="3"/>'
             f'<geom name="{name}" type="cylinder" size="0.03 0.012" pos="0 0 0.012" rgba="{COLOURS[colour]}" {FIXTURE}/>'
-            f"</body></body>")
+            f"</body></body>"
+        )
 
     # -- assembly -------------------------------------------------------------------------------
     def xml(self, image_size: int) -> str:
@@ -199,7 +217,7 @@ class Scene:
   <geom type="box" size="1.6 1.6 0.01" pos="0.3 0 -0.75" rgba="0.35 0.37 0.4 1" {VISUAL}/>
   <camera name="agentview" pos="1.0 0.0 0.75" xyaxes="0 1 0 -0.8064 0.0000 0.5914" fovy="50"/>
   {robot.arm_xml()}
-  {''.join(self.bodies)}
+  {"".join(self.bodies)}
 </worldbody>
 {eq}
 {robot.actuator_xml()}

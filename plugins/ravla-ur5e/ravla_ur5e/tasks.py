@@ -118,7 +118,12 @@ def _fixture_bin(scene: Scene, lay: Layout, name: str, yr, colour: str) -> dict:
 
 
 DISTRACTORS = (  # (kind, colour): small free objects
-    ("box", "purple"), ("cyl", "yellow"), ("box", "cyan"), ("cyl", "orange"), ("box", "pink"), ("cyl", "green"),
+    ("box", "purple"),
+    ("cyl", "yellow"),
+    ("box", "cyan"),
+    ("cyl", "orange"),
+    ("box", "pink"),
+    ("cyl", "green"),
 )
 
 
@@ -171,8 +176,12 @@ def on_top(body: str, base: str, base_half: tuple[float, float, float], body_hal
         dx, dy = p[0] - b[0], p[1] - b[1]
         lx, ly = c * dx + s * dy, -s * dx + c * dy
         top = b[2] + base_half[2]
-        return (abs(lx) < base_half[0] and abs(ly) < base_half[1] and abs(p[2] - (top + body_half_z)) < 0.012
-                and released(env, body))
+        return (
+            abs(lx) < base_half[0]
+            and abs(ly) < base_half[1]
+            and abs(p[2] - (top + body_half_z)) < 0.012
+            and released(env, body)
+        )
 
     return pred
 
@@ -186,8 +195,16 @@ def in_bin(body: str, bin_name: str, half: float = 0.08, height: float = 0.1) ->
 
 
 # -- tasks --------------------------------------------------------------------------------------
-def _pick_place_task(tid: str, instruction: str, *, obj: tuple, goal: tuple, paper: bool = False,
-                     max_steps: int = 300, subgoal: str = "pick") -> TaskDef:
+def _pick_place_task(
+    tid: str,
+    instruction: str,
+    *,
+    obj: tuple,
+    goal: tuple,
+    paper: bool = False,
+    max_steps: int = 300,
+    subgoal: str = "pick",
+) -> TaskDef:
     """Pick ``obj`` and put it on / into ``goal``.
 
     obj: (name, kind "box"|"cyl", colour, half (box half edge or cylinder radius), half height)
@@ -234,8 +251,11 @@ def _pick_place_task(tid: str, instruction: str, *, obj: tuple, goal: tuple, pap
         lower = 0.0
     else:
         r = goal[3]
-        success = lambda env: (np.linalg.norm(env.body_pos(oname)[:2] - env.body_pos(gname)[:2]) < r * 0.75  # noqa: E731
-                               and abs(env.body_pos(oname)[2] - (0.008 + ohz)) < 0.01 and released(env, oname))
+        success = lambda env: (
+            np.linalg.norm(env.body_pos(oname)[:2] - env.body_pos(gname)[:2]) < r * 0.75  # noqa: E731
+            and abs(env.body_pos(oname)[2] - (0.008 + ohz)) < 0.01
+            and released(env, oname)
+        )
         goal_pos = lambda env: env.body_pos(gname) * [1, 1, 0] + [0, 0, 0.008 + ohz + 0.006]  # noqa: E731
         lower = 0.0
 
@@ -275,11 +295,25 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
             return [
                 Phase("approach", at(lambda env: start(env) + [0, 0, 0.1]), 1.0, tol=0.015),
                 Phase("descend", at(start), 1.0, speed=NEAR, tol=0.008, max_steps=80),
-                Phase("push", at(lambda env: front(env) + [0.04, 0, z]), 1.0, speed=CONTACT, tol=0.005,
-                      until=success, max_steps=150),
-                Phase("retreat", at(lambda env: env.tcp_pose()[0] * [1, 1, 0] + [-0.08, 0, 0.2]), -1.0,
-                      speed=LIFT, tol=0.02, max_steps=30),
+                Phase(
+                    "push",
+                    at(lambda env: front(env) + [0.04, 0, z]),
+                    1.0,
+                    speed=CONTACT,
+                    tol=0.005,
+                    until=success,
+                    max_steps=150,
+                ),
+                Phase(
+                    "retreat",
+                    at(lambda env: env.tcp_pose()[0] * [1, 1, 0] + [-0.08, 0, 0.2]),
+                    -1.0,
+                    speed=LIFT,
+                    tol=0.02,
+                    max_steps=30,
+                ),
             ]
+
         sub = "touch drawer"
     else:
         success = lambda env: env.joint(name) > 0.1  # noqa: E731
@@ -291,14 +325,28 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
                 Phase("approach", at(lambda env: grip(env) + [0, 0, 0.1], half_pi), -1.0, tol=0.015),
                 Phase("descend", at(grip, half_pi), -1.0, speed=NEAR, tol=0.004, max_steps=80),
                 Phase("close", at(grip, half_pi), 1.0, speed=STILL, tol=0.05, hold=GRASP_HOLD, max_steps=15),
-                Phase("pull", at(lambda env: grip(env) + [-0.05, 0, 0], half_pi), 1.0, speed=CONTACT, tol=0.005,
-                      until=lambda env: env.joint(name) > 0.13, max_steps=150),
-                Phase("release", lambda env: (env.tcp_pose()[0], current_yaw(env)), -1.0, tol=1.0,
-                      hold=RELEASE_HOLD),
+                Phase(
+                    "pull",
+                    at(lambda env: grip(env) + [-0.05, 0, 0], half_pi),
+                    1.0,
+                    speed=CONTACT,
+                    tol=0.005,
+                    until=lambda env: env.joint(name) > 0.13,
+                    max_steps=150,
+                ),
+                Phase("release", lambda env: (env.tcp_pose()[0], current_yaw(env)), -1.0, tol=1.0, hold=RELEASE_HOLD),
             ]
+
         sub = "touch drawer"
-    return TaskDef(TaskInfo(tid, instruction, 200 if close else 220, subgoal=sub), build, success, touching, plan,
-                   paper, focus=(name,))
+    return TaskDef(
+        TaskInfo(tid, instruction, 200 if close else 220, subgoal=sub),
+        build,
+        success,
+        touching,
+        plan,
+        paper,
+        focus=(name,),
+    )
 
 
 def _pedal_task() -> TaskDef:
@@ -322,13 +370,28 @@ def _pedal_task() -> TaskDef:
     def plan(env: SimEnv) -> list[Phase]:
         return [
             Phase("approach", at(lambda env: press_point(env) + [0, 0, 0.2]), 1.0, tol=0.015),  # over the can's lid
-            Phase("descend", at(lambda env: press_point(env) + [0, 0, 0.09]), 1.0, speed=NEAR, tol=0.006,
-                  hold=GRASP_HOLD, max_steps=80),  # a look that the fingers are over the pedal before pressing
+            Phase(
+                "descend",
+                at(lambda env: press_point(env) + [0, 0, 0.09]),
+                1.0,
+                speed=NEAR,
+                tol=0.006,
+                hold=GRASP_HOLD,
+                max_steps=80,
+            ),  # a look that the fingers are over the pedal before pressing
             # gently (3/4 of the contact pace): the lid swings up with the pedal
-            Phase("press", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=0.75 * CONTACT, tol=0.004,
-                  until=success, max_steps=150),
-            Phase("hold", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=CONTACT, tol=1.0,
-                  hold=RELEASE_HOLD),
+            Phase(
+                "press",
+                at(lambda env: press_point(env) + [0, 0, 0.012]),
+                1.0,
+                speed=0.75 * CONTACT,
+                tol=0.004,
+                until=success,
+                max_steps=150,
+            ),
+            Phase(
+                "hold", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=CONTACT, tol=1.0, hold=RELEASE_HOLD
+            ),
         ]
 
     info = TaskInfo("press-pedal", "press the pedal to open the trash can", 170, subgoal="touch pedal")
@@ -355,13 +418,26 @@ def _button_task() -> TaskDef:
         return [
             Phase("approach", at(lambda env: top(env) + [0, 0, 0.12]), 1.0, tol=0.015),
             Phase("descend", at(lambda env: top(env) + [0, 0, 0.03]), 1.0, speed=NEAR, tol=0.008, max_steps=80),
-            Phase("press", at(lambda env: top(env) - [0, 0, 0.02]), 1.0, speed=CONTACT, tol=0.004, until=success,
-                  max_steps=120),
+            Phase(
+                "press",
+                at(lambda env: top(env) - [0, 0, 0.02]),
+                1.0,
+                speed=CONTACT,
+                tol=0.004,
+                until=success,
+                max_steps=120,
+            ),
             Phase("hold", at(lambda env: top(env) - [0, 0, 0.02]), 1.0, tol=1.0, hold=1),
         ]
 
-    return TaskDef(TaskInfo("press-button", "press the orange button", 120, subgoal="touch button"),
-                   build, success, touching, plan, focus=(name,))
+    return TaskDef(
+        TaskInfo("press-button", "press the orange button", 120, subgoal="touch button"),
+        build,
+        success,
+        touching,
+        plan,
+        focus=(name,),
+    )
 
 
 def _push_task() -> TaskDef:
@@ -424,14 +500,35 @@ def _push_task() -> TaskDef:
         return [
             Phase("approach", at(lambda env: start(env) + [0, 0, 0.1], approach_yaw), 0.0, tol=0.015),
             Phase("descend", at(start, fixed_yaw), 0.0, speed=NEAR, tol=0.006, max_steps=80),
-            Phase("push", at(lambda env: behind(env, half + 0.005) + direction(env) * 0.02, fixed_yaw), 0.0,
-                  speed=CONTACT, tol=0.002, until=success, max_steps=200, abort=misaligned),
-            Phase("retreat", at(lambda env: env.tcp_pose()[0] - direction(env) * 0.03 * [1, 1, 0] + [0, 0, 0.03],
-                                fixed_yaw), 0.0, speed=LIFT, tol=0.01, max_steps=10),
+            Phase(
+                "push",
+                at(lambda env: behind(env, half + 0.005) + direction(env) * 0.02, fixed_yaw),
+                0.0,
+                speed=CONTACT,
+                tol=0.002,
+                until=success,
+                max_steps=200,
+                abort=misaligned,
+            ),
+            Phase(
+                "retreat",
+                at(lambda env: env.tcp_pose()[0] - direction(env) * 0.03 * [1, 1, 0] + [0, 0, 0.03], fixed_yaw),
+                0.0,
+                speed=LIFT,
+                tol=0.01,
+                max_steps=10,
+            ),
         ]
 
-    return TaskDef(TaskInfo("push-to-mark", "push the cyan block to the green mark", 300, subgoal="touch block"),
-                   build, success, touching, plan, retries=4, focus=(obj, mark))
+    return TaskDef(
+        TaskInfo("push-to-mark", "push the cyan block to the green mark", 300, subgoal="touch block"),
+        build,
+        success,
+        touching,
+        plan,
+        retries=4,
+        focus=(obj, mark),
+    )
 
 
 def _lift_task() -> TaskDef:
@@ -452,30 +549,60 @@ def _lift_task() -> TaskDef:
         yaw = lambda env: box_yaw(env, obj)  # noqa: E731
         return pick(obj, half, yaw, clear=0.15)
 
-    return TaskDef(TaskInfo("lift-block", "pick up the orange block", 170, subgoal="grasp block"), build, success,
-                   lambda env: env.held(obj), plan, focus=(obj,))
+    return TaskDef(
+        TaskInfo("lift-block", "pick up the orange block", 170, subgoal="grasp block"),
+        build,
+        success,
+        lambda env: env.held(obj),
+        plan,
+        focus=(obj,),
+    )
 
 
 def all_tasks() -> dict[str, TaskDef]:
     tasks = [
         # the paper's four (table 2)
-        _pick_place_task("stack-box", "put the small box on the large box", paper=True,
-                         obj=("small_box", "box", "blue", 0.022, 0.022),
-                         goal=("box", "large_box", "brown", (0.05, 0.05, 0.035))),
-        _pick_place_task("throw-trash", "throw the trash into the red bin", paper=True,
-                         obj=("trash", "cyl", "white", 0.022, 0.03), goal=("bin", "red_bin", "red")),
+        _pick_place_task(
+            "stack-box",
+            "put the small box on the large box",
+            paper=True,
+            obj=("small_box", "box", "blue", 0.022, 0.022),
+            goal=("box", "large_box", "brown", (0.05, 0.05, 0.035)),
+        ),
+        _pick_place_task(
+            "throw-trash",
+            "throw the trash into the red bin",
+            paper=True,
+            obj=("trash", "cyl", "white", 0.022, 0.03),
+            goal=("bin", "red_bin", "red"),
+        ),
         _drawer_task("close-drawer", "close the drawer", close=True, paper=True),
         _pedal_task(),
         # training tasks of the same motions
-        _pick_place_task("stack-cubes", "put the red cube on the green cube",
-                         obj=("red_cube", "box", "red", 0.022, 0.022),
-                         goal=("box", "green_cube", "green", (0.028, 0.028, 0.028))),
-        _pick_place_task("put-block-bin", "put the yellow block in the blue bin",
-                         obj=("yellow_block", "box", "yellow", 0.02, 0.03), goal=("bin", "blue_bin", "blue")),
-        _pick_place_task("cup-on-plate", "put the green cup on the plate",
-                         obj=("green_cup", "cyl", "green", 0.024, 0.04), goal=("plate", "plate", "pink", 0.07)),
-        _pick_place_task("block-on-plate", "put the purple block on the plate",
-                         obj=("purple_block", "box", "purple", 0.022, 0.022), goal=("plate", "plate", "white", 0.07)),
+        _pick_place_task(
+            "stack-cubes",
+            "put the red cube on the green cube",
+            obj=("red_cube", "box", "red", 0.022, 0.022),
+            goal=("box", "green_cube", "green", (0.028, 0.028, 0.028)),
+        ),
+        _pick_place_task(
+            "put-block-bin",
+            "put the yellow block in the blue bin",
+            obj=("yellow_block", "box", "yellow", 0.02, 0.03),
+            goal=("bin", "blue_bin", "blue"),
+        ),
+        _pick_place_task(
+            "cup-on-plate",
+            "put the green cup on the plate",
+            obj=("green_cup", "cyl", "green", 0.024, 0.04),
+            goal=("plate", "plate", "pink", 0.07),
+        ),
+        _pick_place_task(
+            "block-on-plate",
+            "put the purple block on the plate",
+            obj=("purple_block", "box", "purple", 0.022, 0.022),
+            goal=("plate", "plate", "white", 0.07),
+        ),
         _drawer_task("open-drawer", "open the drawer", close=False),
         _push_task(),
         _button_task(),

@@ -42,8 +42,8 @@ def test_expert_holds_still_at_the_grasp(paper_demos, task):
     for d in paper_demos[task]:
         closed = d.actions[:, 6] > 0
         first = int(np.argmax(closed))
-        moving = np.linalg.norm(d.actions[first:first + GRASP_HOLD, :3], axis=1)
-        assert not closed[:first].any() and closed[first:first + GRASP_HOLD].all()
+        moving = np.linalg.norm(d.actions[first : first + GRASP_HOLD, :3], axis=1)
+        assert not closed[:first].any() and closed[first : first + GRASP_HOLD].all()
         # the hand comes to rest within two steps of the fingers closing and waits there
         assert moving[2:].max() <= STILL + 1e-6 and moving.sum() < 0.01, moving
 

@@ -40,7 +40,9 @@ def test_failed_rollouts_are_discarded_and_counted(emb):
             env.task = self.tasks()[task]
             return env
 
-    src = ScriptedSource(ScriptedSource.Options(max_attempts_per_demo=2, render=False), embodiment=Impatient(emb.options))
+    src = ScriptedSource(
+        ScriptedSource.Options(max_attempts_per_demo=2, render=False), embodiment=Impatient(emb.options)
+    )
     assert list(src.episodes(["stack-box"], split="train", per_task=2, seed_base=0)) == []
     assert src.stats() == {"stack-box": {"kept": 0, "discarded": 4}}
 
@@ -79,9 +81,14 @@ def test_precheck_renders_only_seeds_whose_physics_only_rollout_succeeded(emb):
     assert src.stats() == {"stack-box": {"kept": 0, "discarded": 4}}
 
     checked, plain = Counting(emb), Counting(emb)
-    with_check = list(ScriptedSource(embodiment=checked).episodes(["press-button"], split="train", per_task=2, seed_base=7))
-    without = list(ScriptedSource(ScriptedSource.Options(precheck=False), embodiment=plain)
-                   .episodes(["press-button"], split="train", per_task=2, seed_base=7))
+    with_check = list(
+        ScriptedSource(embodiment=checked).episodes(["press-button"], split="train", per_task=2, seed_base=7)
+    )
+    without = list(
+        ScriptedSource(ScriptedSource.Options(precheck=False), embodiment=plain).episodes(
+            ["press-button"], split="train", per_task=2, seed_base=7
+        )
+    )
     assert checked.built == [False, True, False, True] and plain.built == [True, True]
     assert [e.meta.seed for e in with_check] == [e.meta.seed for e in without] == [7, 8]
     for a, b in zip(with_check, without, strict=True):  # the rendered rollout after the check is the same episode

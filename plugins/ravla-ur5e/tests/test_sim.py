@@ -72,7 +72,7 @@ def test_cameras_see_the_task_objects(emb, camera):
         assert img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 20
         d = env.data
         adr = env.model.joint("large_box").qposadr[0]
-        d.qpos[adr:adr + 3] = [5.0, 5.0, -5.0]
+        d.qpos[adr : adr + 3] = [5.0, 5.0, -5.0]
         import mujoco
 
         mujoco.mj_forward(env.model, d)
@@ -105,8 +105,13 @@ def test_gripper_lifts_3_to_8_cm_objects(half):
         return {}
 
     lifted = lambda env: env.held("cube") and env.body_pos("cube")[2] > half + 0.1  # noqa: E731
-    task = TaskDef(TaskInfo("lift-test", "lift the cube", 200), build, lifted, lifted,
-                   lambda env: pick("cube", max(half, 0.018), lambda env: box_yaw(env, "cube"), clear=0.15))
+    task = TaskDef(
+        TaskInfo("lift-test", "lift the cube", 200),
+        build,
+        lifted,
+        lifted,
+        lambda env: pick("cube", max(half, 0.018), lambda env: box_yaw(env, "cube"), clear=0.15),
+    )
     env = SimEnv(task, 0, image_size=32, cameras=(), render=False)
     _, ok = rollout(env, PhaseExpert(env, task.plan(env)))
     assert ok

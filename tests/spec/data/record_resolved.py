@@ -25,10 +25,14 @@ ROOT = Path(__file__).parents[3]
 
 
 def record() -> dict:
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=ROOT).stdout.strip() or "an export (no git)"
-    out: dict = {"_comment": f"written by tests/spec/data/record_resolved.py at {commit} (see its docstring)",
-                 "configs": {}}
+    commit = (
+        subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+        or "an export (no git)"
+    )
+    out: dict = {
+        "_comment": f"written by tests/spec/data/record_resolved.py at {commit} (see its docstring)",
+        "configs": {},
+    }
     for path in sorted((ROOT / "configs").glob("*.yaml")):
         spec = load_spec(path)
         resolved = spec.resolved()

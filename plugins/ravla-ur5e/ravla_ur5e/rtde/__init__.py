@@ -36,8 +36,9 @@ def make_env(embodiment: Any, task: str, seed: int, *, render: bool = True) -> A
     camera_source = _load_callable(source) if source else None
     opts = ArmOptions.model_validate(raw)
     cameras = tuple(embodiment.options.cameras) if render else ()
-    return connect_env(tasks[task], opts, cameras=cameras, image_size=embodiment.options.image_size,
-                       camera_source=camera_source)
+    return connect_env(
+        tasks[task], opts, cameras=cameras, image_size=embodiment.options.image_size, camera_source=camera_source
+    )
 
 
 def _load_callable(target: str) -> Any:

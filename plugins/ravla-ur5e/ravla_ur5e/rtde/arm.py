@@ -39,8 +39,17 @@ from ravla_ur5e.rtde.watchdog import Watchdog
 
 log = logging.getLogger(__name__)
 
-STATE_VARIABLES = ["timestamp", "actual_q", "actual_TCP_pose", "actual_TCP_speed", "runtime_state",
-                   "robot_mode", "safety_mode", "safety_status_bits", "robot_status_bits"]
+STATE_VARIABLES = [
+    "timestamp",
+    "actual_q",
+    "actual_TCP_pose",
+    "actual_TCP_speed",
+    "runtime_state",
+    "robot_mode",
+    "safety_mode",
+    "safety_status_bits",
+    "robot_status_bits",
+]
 PLAYING = 2  # runtime_state
 
 
@@ -55,7 +64,9 @@ class ArmOptions(PluginOptions):
     # workspace box in the task frame, m: the twin's table area in front of the robot, above the table
     workspace_lo: tuple[float, float, float] = (0.20, -0.40, 0.02)
     workspace_hi: tuple[float, float, float] = (0.80, 0.40, 0.55)
-    max_linear_speed: float = Field(0.25, gt=0)  # m/s at the TCP, the common collaborative limit (ISO/TS 15066 practice)
+    max_linear_speed: float = Field(
+        0.25, gt=0
+    )  # m/s at the TCP, the common collaborative limit (ISO/TS 15066 practice)
     max_angular_speed: float = Field(1.0, gt=0)  # rad/s
     action_deadline: float = Field(0.5, gt=0)  # s without a fresh action before the watchdog stops the arm (5 periods)
     call_timeout: float = Field(1.0, gt=0)  # s for one client call
@@ -104,8 +115,10 @@ class RtdeArm:
         def left(cap: float | None = None) -> float:
             rest = end - time.monotonic()
             if rest <= 0:
-                raise RavlaError(f"connecting to the UR controller {o.host} took longer than the connect_timeout "
-                                 f"of {o.connect_timeout:g} s; the attempt was abandoned")
+                raise RavlaError(
+                    f"connecting to the UR controller {o.host} took longer than the connect_timeout "
+                    f"of {o.connect_timeout:g} s; the attempt was abandoned"
+                )
             return min(rest, cap) if cap else rest
 
         self.info = probe(o.host, timeout=left(), budget=o.connect_timeout)
@@ -115,9 +128,12 @@ class RtdeArm:
             self.receive = Remote(self.session, "receive", o.call_timeout)
             self.control = Remote(self.session, "control", o.call_timeout)
             if not self._call("isProgramRunning", self.control.isProgramRunning, timeout=left(o.call_timeout)):
-                raise RavlaError(f"the ur_rtde control script is not running on {o.host}; is the arm in remote control?")
-            self._call("setTcp", self.control.setTcp, [0.0, 0.0, o.tcp_offset, 0.0, 0.0, 0.0],
-                       timeout=left(o.call_timeout))
+                raise RavlaError(
+                    f"the ur_rtde control script is not running on {o.host}; is the arm in remote control?"
+                )
+            self._call(
+                "setTcp", self.control.setTcp, [0.0, 0.0, o.tcp_offset, 0.0, 0.0, 0.0], timeout=left(o.call_timeout)
+            )
             time.sleep(3.0 / o.rtde_hz)  # the pose streamed next is the new TCP's
             if o.gripper:
                 self.gripper = Gripper(o.host, timeout=left(o.call_timeout)).connect()
@@ -159,8 +175,9 @@ class RtdeArm:
         if self.watchdog is not None and self.watchdog.tripped and self.watchdog.link_lost:
             return self.watchdog.tripped
         try:
-            up = (bool(self.control.isConnected.call((), timeout=0.5)) and
-                  bool(self.receive.isConnected.call((), timeout=0.5)))
+            up = bool(self.control.isConnected.call((), timeout=0.5)) and bool(
+                self.receive.isConnected.call((), timeout=0.5)
+            )
         except (RavlaError, AttributeError) as exc:
             return f"the connection check failed ({exc})"
         return None if up else "isConnected() is False"
@@ -211,8 +228,10 @@ class RtdeArm:
     # -- motion -------------------------------------------------------------------------------
     def _check(self) -> None:
         if self.watchdog and self.watchdog.tripped and self.watchdog.link_lost:
-            raise LinkLost(f"lost the link to the UR controller {self.o.host}:30004 (RTDE): {self.watchdog.tripped}; "
-                           "the watchdog stopped the arm")
+            raise LinkLost(
+                f"lost the link to the UR controller {self.o.host}:30004 (RTDE): {self.watchdog.tripped}; "
+                "the watchdog stopped the arm"
+            )
         if self.stopped and self.stopped.startswith("lost the link"):  # _lost() stopped it
             raise LinkLost(self.stopped)
         if self.stopped:
@@ -228,8 +247,9 @@ class RtdeArm:
         asked = np.concatenate([np.asarray(pos, dtype=np.float64), kin.matrix_to_rotvec(np.asarray(rot))])
         safe = self.safety.limit(asked, current, self.dt)  # all limits in the task frame
         target = task_to_base(safe[:3], kin.rotvec_to_matrix(safe[3:]))
-        ok = self._call("servoL", self.control.servoL, list(target), 0.5, 0.5, self.dt,
-                        self.o.servo_lookahead, self.o.servo_gain)
+        ok = self._call(
+            "servoL", self.control.servoL, list(target), 0.5, 0.5, self.dt, self.o.servo_lookahead, self.o.servo_gain
+        )
         if self.watchdog:
             self.watchdog.feed()
         if not ok:
@@ -272,7 +292,10 @@ class RtdeArm:
                 return
             self.stopped = reason
         log.warning("stopping the arm on %s: %s", self.o.host, reason)
-        for what, fn, args in (("servoStop", self.control.servoStop, (2.0,)), ("stopScript", self.control.stopScript, ())):
+        for what, fn, args in (
+            ("servoStop", self.control.servoStop, (2.0,)),
+            ("stopScript", self.control.stopScript, ()),
+        ):
             try:
                 self._call(what, fn, *args, explain=False)
             except Exception as exc:  # the link may be gone: the next step must still be tried

@@ -44,9 +44,16 @@ CameraSource = Callable[[], dict[str, np.ndarray]]
 class RtdeEnv:
     """The Env protocol (ravla.embodiment.Env) on a connected RtdeArm."""
 
-    def __init__(self, task: TaskInfo, arm: RtdeArm, *, cameras: tuple[str, ...] = (),
-                 image_size: tuple[int, int] = (96, 96), camera_source: CameraSource | None = None,
-                 move_home: bool = True):
+    def __init__(
+        self,
+        task: TaskInfo,
+        arm: RtdeArm,
+        *,
+        cameras: tuple[str, ...] = (),
+        image_size: tuple[int, int] = (96, 96),
+        camera_source: CameraSource | None = None,
+        move_home: bool = True,
+    ):
         self.task, self.arm = task, arm
         self.cameras, self.image_size = tuple(cameras), tuple(image_size)
         self.camera_source = camera_source
@@ -138,9 +145,15 @@ class RtdeEnv:
         return {c: np.zeros((*self.image_size, 3), dtype=np.uint8) for c in self.cameras}
 
 
-def connect_env(task: TaskInfo, arm_options: ArmOptions | dict[str, Any], *, cameras: tuple[str, ...] = (),
-             image_size: tuple[int, int] | int = (96, 96), camera_source: CameraSource | None = None,
-             move_home: bool = True) -> RtdeEnv:
+def connect_env(
+    task: TaskInfo,
+    arm_options: ArmOptions | dict[str, Any],
+    *,
+    cameras: tuple[str, ...] = (),
+    image_size: tuple[int, int] | int = (96, 96),
+    camera_source: CameraSource | None = None,
+    move_home: bool = True,
+) -> RtdeEnv:
     """Connect to the arm and return an Env for ``task`` (``ravla_ur5e.rtde.make_env`` calls this).
     ``env.close()`` pauses the arm; ``env.arm.close()`` disconnects it."""
     opts = arm_options if isinstance(arm_options, ArmOptions) else ArmOptions.model_validate(arm_options)

@@ -29,8 +29,10 @@ class Gripper:
         try:
             self._sock = socket.create_connection((self.host, PORT), timeout=self.timeout)
         except OSError as exc:
-            raise RavlaError(f"cannot reach the Robotiq gripper at {self.host}:{PORT}: {exc}; "
-                             "is the Robotiq URCap installed and running?") from None
+            raise RavlaError(
+                f"cannot reach the Robotiq gripper at {self.host}:{PORT}: {exc}; "
+                "is the Robotiq URCap installed and running?"
+            ) from None
         self._file = self._sock.makefile("rb")
         return self
 
@@ -46,7 +48,9 @@ class Gripper:
             self._sock.sendall(line.encode() + b"\n")
             answer = self._file.readline().decode(errors="replace").strip()
         except TimeoutError:
-            raise GripperLinkError(f"Robotiq gripper at {self.host}:{PORT} did not answer '{line}' within {self.timeout:g} s") from None
+            raise GripperLinkError(
+                f"Robotiq gripper at {self.host}:{PORT} did not answer '{line}' within {self.timeout:g} s"
+            ) from None
         except OSError as exc:
             raise GripperLinkError(f"Robotiq gripper at {self.host}:{PORT} connection lost: {exc}") from None
         if not answer:

@@ -52,12 +52,14 @@ def _frames(q: np.ndarray) -> list[np.ndarray]:
     for i in range(6):
         ct, st = np.cos(q[i]), np.sin(q[i])
         ca, sa = np.cos(ALPHA[i]), np.sin(ALPHA[i])
-        Ti = np.array([
-            [ct, -st * ca, st * sa, A[i] * ct],
-            [st, ct * ca, -ct * sa, A[i] * st],
-            [0.0, sa, ca, D[i]],
-            [0.0, 0.0, 0.0, 1.0],
-        ])
+        Ti = np.array(
+            [
+                [ct, -st * ca, st * sa, A[i] * ct],
+                [st, ct * ca, -ct * sa, A[i] * st],
+                [0.0, sa, ca, D[i]],
+                [0.0, 0.0, 0.0, 1.0],
+            ]
+        )
         T = T @ Ti
         out.append(T)
     return out
@@ -92,8 +94,9 @@ def pose_error(target: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.concatenate([target[:3] - T[:3, 3], matrix_to_rotvec(R_t @ T[:3, :3].T)])
 
 
-def ik(target: np.ndarray, q_near: np.ndarray, *, iters: int = 100, tol: float = 1e-6,
-       damping: float = 1e-3) -> tuple[np.ndarray, bool]:
+def ik(
+    target: np.ndarray, q_near: np.ndarray, *, iters: int = 100, tol: float = 1e-6, damping: float = 1e-3
+) -> tuple[np.ndarray, bool]:
     """Damped least squares from ``q_near``: (6,) pose -> ((6,) joints, converged).
 
     Starting from the current joints keeps the solution on the arm's current branch, as the

@@ -58,9 +58,21 @@ SERIAL = "20235500001"
 NO_CMD, MOVEJ, MOVEL, SPEEDJ, SPEEDL, SERVOJ, SPEED_STOP, SERVO_STOP, SERVOL = 0, 1, 3, 9, 10, 11, 15, 16, 24
 SET_TCP, STOPL, STOPJ, SET_WATCHDOG, WATCHDOG, STOP_SCRIPT = 29, 33, 34, 35, 99, 255
 REALTIME = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58}  # the script signals ready after these, never done
-NAMES = {MOVEJ: "moveJ", MOVEL: "moveL", SPEEDJ: "speedJ", SPEEDL: "speedL", SERVOJ: "servoJ",
-         SPEED_STOP: "speedStop", SERVO_STOP: "servoStop", SERVOL: "servoL", STOPL: "stopL",
-         STOPJ: "stopJ", SET_WATCHDOG: "setWatchdog", STOP_SCRIPT: "stopScript", SET_TCP: "setTcp"}
+NAMES = {
+    MOVEJ: "moveJ",
+    MOVEL: "moveL",
+    SPEEDJ: "speedJ",
+    SPEEDL: "speedL",
+    SERVOJ: "servoJ",
+    SPEED_STOP: "speedStop",
+    SERVO_STOP: "servoStop",
+    SERVOL: "servoL",
+    STOPL: "stopL",
+    STOPJ: "stopJ",
+    SET_WATCHDOG: "setWatchdog",
+    STOP_SCRIPT: "stopScript",
+    SET_TCP: "setTcp",
+}
 
 PLAYING, STOPPED = 2, 1  # runtime_state
 ROBOT_MODE_RUNNING, SAFETY_NORMAL = 7, 1
@@ -230,14 +242,25 @@ class Arm:
         playing = self.runtime_state == PLAYING
         table = {
             "timestamp": time.monotonic() - self.t0,
-            "actual_q": list(self.q), "target_q": list(self.target_q), "actual_qd": list(self.qd),
-            "target_qd": list(self.qd), "actual_TCP_pose": list(self.tcp_pose),
+            "actual_q": list(self.q),
+            "target_q": list(self.target_q),
+            "actual_qd": list(self.qd),
+            "target_qd": list(self.qd),
+            "actual_TCP_pose": list(self.tcp_pose),
             "target_TCP_pose": list(self.fk(self.target_q)) if self.mode in ("servo", "move") else list(self.tcp_pose),
-            "actual_TCP_speed": list(self.tcp_speed), "target_TCP_speed": list(self.tcp_speed),
-            "runtime_state": self.runtime_state, "robot_mode": ROBOT_MODE_RUNNING, "safety_mode": SAFETY_NORMAL,
-            "safety_status_bits": 1, "robot_status_bits": 1 | (2 if playing else 0),
-            "speed_scaling": 1.0, "target_speed_fraction": 1.0, "joint_mode": [253] * 6,
-            "joint_temperatures": [30.0] * 6, "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0,
+            "actual_TCP_speed": list(self.tcp_speed),
+            "target_TCP_speed": list(self.tcp_speed),
+            "runtime_state": self.runtime_state,
+            "robot_mode": ROBOT_MODE_RUNNING,
+            "safety_mode": SAFETY_NORMAL,
+            "safety_status_bits": 1,
+            "robot_status_bits": 1 | (2 if playing else 0),
+            "speed_scaling": 1.0,
+            "target_speed_fraction": 1.0,
+            "joint_mode": [253] * 6,
+            "joint_temperatures": [30.0] * 6,
+            "actual_main_voltage": 48.0,
+            "actual_robot_voltage": 48.0,
         }
         return table.get(name)
 
@@ -252,9 +275,17 @@ def _zero(rtde_type: str) -> Any:
 class Loopback:
     """All four servers on one address, and the tick that moves the arm."""
 
-    def __init__(self, host: str = "127.0.0.2", *, events: str | Path | None = None, silent: bool = False,
-                 silent_ports: tuple[int, ...] = (), silent_after: int | None = None, tick_hz: float = 250.0,
-                 q0: np.ndarray | None = None):
+    def __init__(
+        self,
+        host: str = "127.0.0.2",
+        *,
+        events: str | Path | None = None,
+        silent: bool = False,
+        silent_ports: tuple[int, ...] = (),
+        silent_after: int | None = None,
+        tick_hz: float = 250.0,
+        q0: np.ndarray | None = None,
+    ):
         self.host, self.silent, self.tick_hz = host, silent, tick_hz
         self.silent_ports = set(silent_ports)
         self.silent_after = silent_after  # answer this many connections per port, then be silent
@@ -266,8 +297,12 @@ class Loopback:
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> Loopback:
-        handlers = {RTDE_PORT: self._rtde, DASHBOARD_PORT: self._dashboard, SCRIPT_PORT: self._script,
-                    GRIPPER_PORT: self._gripper}
+        handlers = {
+            RTDE_PORT: self._rtde,
+            DASHBOARD_PORT: self._dashboard,
+            SCRIPT_PORT: self._script,
+            GRIPPER_PORT: self._gripper,
+        }
         for port, handler in handlers.items():
             srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -510,13 +545,24 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--events", default=None, help="append every processed command here, one JSON line each")
     p.add_argument("--silent", action="store_true", help="accept connections and never answer")
     p.add_argument("--silent-port", type=int, action="append", default=[], help="be silent on this port only")
-    p.add_argument("--silent-after", type=int, default=None, metavar="N",
-                   help="answer the first N connections per port (or per --silent-port), be silent on later ones")
+    p.add_argument(
+        "--silent-after",
+        type=int,
+        default=None,
+        metavar="N",
+        help="answer the first N connections per port (or per --silent-port), be silent on later ones",
+    )
     p.add_argument("--tick-hz", type=float, default=250.0, help="control-script / kinematics rate")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    lb = Loopback(args.host, events=args.events, silent=args.silent, silent_ports=tuple(args.silent_port),
-                  silent_after=args.silent_after, tick_hz=args.tick_hz).start()
+    lb = Loopback(
+        args.host,
+        events=args.events,
+        silent=args.silent,
+        silent_ports=tuple(args.silent_port),
+        silent_after=args.silent_after,
+        tick_hz=args.tick_hz,
+    ).start()
     print(f"loopback UR controller on {args.host} ready", flush=True)  # the line tests wait for
     parent = os.getppid()
     try:

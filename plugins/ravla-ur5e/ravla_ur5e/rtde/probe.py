@@ -40,16 +40,20 @@ def _connect(host: str, port: int, name: str, clock: _Clock) -> socket.socket:
     try:
         return socket.create_connection((host, port), timeout=clock.left())
     except TimeoutError:
-        raise RavlaError(f"UR controller {host}:{port} ({name}) did not accept a connection within the "
-                         f"connect_timeout of {clock.timeout:g} s") from None
+        raise RavlaError(
+            f"UR controller {host}:{port} ({name}) did not accept a connection within the "
+            f"connect_timeout of {clock.timeout:g} s"
+        ) from None
     except OSError as exc:
         raise RavlaError(f"cannot reach UR controller {host}:{port} ({name}): {exc.strerror or exc}") from None
 
 
 def _silent(host: str, port: int, name: str, step: str, clock: _Clock) -> RavlaError:
-    return RavlaError(f"UR controller {host}:{port} ({name}) accepted the connection but did not answer "
-                      f"{step} within the connect_timeout of {clock.timeout:g} s; check that it is a UR "
-                      f"controller and that {name} is enabled")
+    return RavlaError(
+        f"UR controller {host}:{port} ({name}) accepted the connection but did not answer "
+        f"{step} within the connect_timeout of {clock.timeout:g} s; check that it is a UR "
+        f"controller and that {name} is enabled"
+    )
 
 
 def probe(host: str, *, timeout: float = 3.0, budget: float | None = None) -> dict[str, object]:
@@ -84,7 +88,9 @@ def probe(host: str, *, timeout: float = 3.0, budget: float | None = None) -> di
             except TimeoutError:
                 raise _silent(host, RTDE_PORT, "RTDE", step, clock) from None
             except ConnectionError as exc:
-                raise RavlaError(f"UR controller {host}:{RTDE_PORT} (RTDE) dropped the connection at {step}: {exc}") from None
+                raise RavlaError(
+                    f"UR controller {host}:{RTDE_PORT} (RTDE) dropped the connection at {step}: {exc}"
+                ) from None
             if kind == wire.REQUEST_PROTOCOL_VERSION and not body[:1] == b"\x01":
                 raise RavlaError(f"UR controller {host}:{RTDE_PORT} refused RTDE protocol version 2")
             if kind == wire.GET_URCONTROL_VERSION:
@@ -98,7 +104,9 @@ def probe(host: str, *, timeout: float = 3.0, budget: float | None = None) -> di
         except TimeoutError:
             raise _silent(host, RTDE_PORT, "RTDE", "with a data package after start", clock) from None
         except ConnectionError as exc:
-            raise RavlaError(f"UR controller {host}:{RTDE_PORT} (RTDE) dropped the connection after start: {exc}") from None
+            raise RavlaError(
+                f"UR controller {host}:{RTDE_PORT} (RTDE) dropped the connection after start: {exc}"
+            ) from None
     return info
 
 

@@ -40,7 +40,7 @@ STAGES = {
     "start": "the ur_rtde session process did not start",
     "receive": "ur_rtde's RTDEReceiveInterface did not finish its handshake with {host}:30004 (RTDE)",
     "control": "ur_rtde's RTDEControlInterface did not finish its handshake with {host}:30004 (RTDE) and "
-               "the control script upload on {host}:30003",
+    "the control script upload on {host}:30003",
 }
 
 
@@ -68,13 +68,19 @@ class RtdeSession:
         """Both ur_rtde interfaces connected within ``timeout`` s, or a RavlaError and no child left.
         ``budget`` is the connect_timeout the error names (``timeout`` may be what is left of it)."""
         if importlib.util.find_spec("rtde_control") is None:
-            raise RavlaError("the rtde backend needs ur_rtde: pip install 'ur-rtde==1.6.5' "
-                             "(or pip install -e 'plugins/ravla-ur5e[rtde]')", where="embodiment.backend")
+            raise RavlaError(
+                "the rtde backend needs ur_rtde: pip install 'ur-rtde==1.6.5' "
+                "(or pip install -e 'plugins/ravla-ur5e[rtde]')",
+                where="embodiment.backend",
+            )
         end = time.monotonic() + timeout
         ours, theirs = socket.socketpair()
         try:
-            self.proc = subprocess.Popen([sys.executable, str(CHILD), str(theirs.fileno()), str(os.getpid())],
-                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+            self.proc = subprocess.Popen(
+                [sys.executable, str(CHILD), str(theirs.fileno()), str(os.getpid())],
+                pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL,
+            )
         finally:
             theirs.close()
         self.conn = Connection(ours.detach())
@@ -85,15 +91,19 @@ class RtdeSession:
             try:
                 if left <= 0 or not self.conn.poll(left):
                     self._kill()
-                    raise RavlaError(f"{STAGES[stage].format(host=self.host)} within the connect_timeout of "
-                                     f"{budget or timeout:g} s: the controller accepted the connection and stopped answering; "
-                                     "the attempt was abandoned (is it a UR controller, in remote control, "
-                                     "and not already driven by another client?)")
+                    raise RavlaError(
+                        f"{STAGES[stage].format(host=self.host)} within the connect_timeout of "
+                        f"{budget or timeout:g} s: the controller accepted the connection and stopped answering; "
+                        "the attempt was abandoned (is it a UR controller, in remote control, "
+                        "and not already driven by another client?)"
+                    )
                 msg = self.conn.recv()
             except (EOFError, OSError):
                 code = self._kill()
-                raise RavlaError(f"the ur_rtde session for {self.host} ended during {stage} "
-                                 f"(exit status {code}); ur_rtde could not connect") from None
+                raise RavlaError(
+                    f"the ur_rtde session for {self.host} ended during {stage} "
+                    f"(exit status {code}); ur_rtde could not connect"
+                ) from None
             if msg[0] == "stage":
                 stage = msg[1]
             elif msg[0] == "error":
@@ -125,7 +135,9 @@ class RtdeSession:
         if not done.wait(timeout):
             with self._lock:
                 self._pending.pop(rid, None)
-            raise ControllerTimeout(f"{what} did not return within {timeout:g} s; is the controller reachable and running?")
+            raise ControllerTimeout(
+                f"{what} did not return within {timeout:g} s; is the controller reachable and running?"
+            )
         if "lost" in box:
             raise LinkLost(f"{what}: {box['lost']}")
         if box["ok"]:
@@ -149,8 +161,11 @@ class RtdeSession:
                 code = self.proc.wait(timeout=0.5)
             except subprocess.TimeoutExpired:
                 pass
-        self.lost = "the session was closed" if self._closing else \
-            f"the ur_rtde session process ended (exit status {code}); the link to the controller is lost"
+        self.lost = (
+            "the session was closed"
+            if self._closing
+            else f"the ur_rtde session process ended (exit status {code}); the link to the controller is lost"
+        )
         if not self._closing:
             log.error("ur_rtde session for %s: %s", self.host, self.lost)
         with self._lock:

@@ -53,8 +53,10 @@ def main(argv: list[str]) -> None:
     flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
     flags |= getattr(rtde_control.RTDEControlInterface, "FLAG_NO_EXT_FT", 0)
     objects: dict[str, object] = {}
-    builders = (("receive", lambda: rtde_receive.RTDEReceiveInterface(opts["host"], opts["hz"], opts["variables"])),
-                ("control", lambda: rtde_control.RTDEControlInterface(opts["host"], opts["hz"], flags)))
+    builders = (
+        ("receive", lambda: rtde_receive.RTDEReceiveInterface(opts["host"], opts["hz"], opts["variables"])),
+        ("control", lambda: rtde_control.RTDEControlInterface(opts["host"], opts["hz"], flags)),
+    )
     for name, build in builders:
         send(("stage", name))
         try:

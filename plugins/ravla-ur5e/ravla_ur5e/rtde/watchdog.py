@@ -18,8 +18,9 @@ log = logging.getLogger(__name__)
 
 
 class Watchdog:
-    def __init__(self, deadline: float, on_trip: Callable[[str], None], connected: Callable[[], bool],
-                 poll: float = 0.02):
+    def __init__(
+        self, deadline: float, on_trip: Callable[[str], None], connected: Callable[[], bool], poll: float = 0.02
+    ):
         self.deadline, self.poll = deadline, poll
         self._on_trip, self._connected = on_trip, connected
         self._last = time.monotonic()

@@ -28,8 +28,16 @@ PAUSE = ord("P")
 
 # RTDE type name -> struct format of one value
 FORMATS = {
-    "BOOL": "?", "UINT8": "B", "UINT32": "I", "UINT64": "Q", "INT32": "i", "DOUBLE": "d",
-    "VECTOR3D": "3d", "VECTOR6D": "6d", "VECTOR6INT32": "6i", "VECTOR6UINT32": "6I",
+    "BOOL": "?",
+    "UINT8": "B",
+    "UINT32": "I",
+    "UINT64": "Q",
+    "INT32": "i",
+    "DOUBLE": "d",
+    "VECTOR3D": "3d",
+    "VECTOR6D": "6d",
+    "VECTOR6INT32": "6i",
+    "VECTOR6UINT32": "6I",
 }
 
 _OUTPUTS = {
@@ -47,15 +55,17 @@ _OUTPUTS = {
     ),
     "INT32": "robot_mode safety_mode",
     "UINT32": "runtime_state robot_status_bits safety_status_bits output_bit_registers0_to_31 "
-              "output_bit_registers32_to_63",
+    "output_bit_registers32_to_63",
     "UINT64": "actual_digital_input_bits actual_digital_output_bits",
     "VECTOR6INT32": "joint_mode",
 }
 OUTPUT_TYPES: dict[str, str] = {n: t for t, names in _OUTPUTS.items() for n in names.split()}
 INPUT_TYPES: dict[str, str] = {
     "external_force_torque": "VECTOR6D",
-    "standard_digital_output_mask": "UINT8", "standard_digital_output": "UINT8",
-    "speed_slider_mask": "UINT32", "speed_slider_fraction": "DOUBLE",
+    "standard_digital_output_mask": "UINT8",
+    "standard_digital_output": "UINT8",
+    "speed_slider_mask": "UINT32",
+    "speed_slider_fraction": "DOUBLE",
 }
 _REGISTER = re.compile(r"^(input|output)_(int|double)_register_(\d+)$")
 

@@ -51,8 +51,24 @@ def loopback(tmp_path: Path, *extra: str):
     host = next_host()
     events = tmp_path / f"events-{host}.jsonl"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PLUGIN_ROOT), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-m", "ravla_ur5e.rtde.loopback", "--host", host, "--events", str(events),
-                             "--tick-hz", "125", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ravla_ur5e.rtde.loopback",
+            "--host",
+            host,
+            "--events",
+            str(events),
+            "--tick-hz",
+            "125",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         ready, _, _ = select.select([proc.stdout], [], [], 20.0)
         line = proc.stdout.readline() if ready else ""

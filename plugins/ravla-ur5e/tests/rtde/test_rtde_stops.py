@@ -37,10 +37,20 @@ class ChunkPolicy:
         self.stall_after: int | None = None
 
     def metadata(self) -> dict:
-        return {"method": "chunks", "horizon": H, "action_dim": 7, "state_dim": 13, "cameras": list(CAMS),
-                "image_size": list(SIZE), "control_hz": 10.0, "spec_hash": "test",
-                "normalization": {"state": {"mean": [0.0] * 13, "std": [1.0] * 13},
-                                  "action": {"mean": [0.0] * 7, "std": [1.0] * 7}}}
+        return {
+            "method": "chunks",
+            "horizon": H,
+            "action_dim": 7,
+            "state_dim": 13,
+            "cameras": list(CAMS),
+            "image_size": list(SIZE),
+            "control_hz": 10.0,
+            "spec_hash": "test",
+            "normalization": {
+                "state": {"mean": [0.0] * 13, "std": [1.0] * 13},
+                "action": {"mean": [0.0] * 7, "std": [1.0] * 7},
+            },
+        }
 
     def reset(self) -> None:
         pass
@@ -60,6 +70,7 @@ def options(host: str, **kw) -> ArmOptions:
 
 
 # -- a controller that answers the probe, then goes silent ------------------------------------------
+
 
 def test_the_silent_after_probe_controller_really_hangs_ur_rtde_in_process(make_controller):
     """The reproduction holds: ur_rtde's constructor, called directly, does not return (and holds the
@@ -95,13 +106,17 @@ def test_the_silent_after_probe_controller_really_hangs_ur_rtde_in_process(make_
     assert "silent_connection" in c.names()
 
 
-@pytest.mark.parametrize("silent, port, interface", [
-    (("--silent-after", "1"), 30004, "RTDEReceiveInterface"),  # probe answered, ur_rtde's first handshake silent
-    (("--silent-port", "30004", "--silent-after", "2"), 30004, "RTDEControlInterface"),  # the second one
-    (("--silent-port", "30003", "--silent-after", "0"), 30003, "RTDEControlInterface"),  # the script never starts
-])
-def test_a_controller_silent_after_the_probe_is_abandoned_within_connect_timeout(make_controller, silent, port,
-                                                                                 interface):
+@pytest.mark.parametrize(
+    "silent, port, interface",
+    [
+        (("--silent-after", "1"), 30004, "RTDEReceiveInterface"),  # probe answered, ur_rtde's first handshake silent
+        (("--silent-port", "30004", "--silent-after", "2"), 30004, "RTDEControlInterface"),  # the second one
+        (("--silent-port", "30003", "--silent-after", "0"), 30003, "RTDEControlInterface"),  # the script never starts
+    ],
+)
+def test_a_controller_silent_after_the_probe_is_abandoned_within_connect_timeout(
+    make_controller, silent, port, interface
+):
     c = make_controller(*silent)
     arm = RtdeArm(options(c.host, connect_timeout=2.0))
     t0 = time.monotonic()
@@ -130,8 +145,10 @@ def test_ravla_run_against_a_silent_after_probe_controller_is_one_line_within_th
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
-    assert lines[-1].startswith("error: ur_rtde's RTDEReceiveInterface did not finish its handshake with "
-                                f"{c.host}:30004 (RTDE) within the connect_timeout of 2 s"), proc.stderr
+    assert lines[-1].startswith(
+        "error: ur_rtde's RTDEReceiveInterface did not finish its handshake with "
+        f"{c.host}:30004 (RTDE) within the connect_timeout of 2 s"
+    ), proc.stderr
     assert took < 60.0  # the CLI's start-up (torch, the store) dominates; the connect itself is bounded by 2 s
     import ravla
 
@@ -139,6 +156,7 @@ def test_ravla_run_against_a_silent_after_probe_controller_is_one_line_within_th
 
 
 # -- a NaN from the policy ------------------------------------------------------------------------
+
 
 def test_a_nan_action_stops_the_arm_names_the_nan_and_keeps_the_partial_episode_failed(controller):
     from ravla.serve.run_loop import EpisodeFailed, run_episodes
@@ -153,8 +171,10 @@ def test_a_nan_action_stops_the_arm_names_the_nan_and_keeps_the_partial_episode_
     finally:
         env.arm.close()
     msg = str(err.value)
-    assert msg.startswith("the policy returned a NaN action at step 8 (1 of 28 values non-finite: 1 NaN, 0 inf, "
-                          "first at chunk row 1, action dimension 3)"), msg
+    assert msg.startswith(
+        "the policy returned a NaN action at step 8 (1 of 28 values non-finite: 1 NaN, 0 inf, "
+        "first at chunk row 1, action dimension 3)"
+    ), msg
     assert "kept as episode 0, marked failed" in msg and "store" not in msg.split(";")[0]
     assert err.value.cause == "non-finite action"
     ep = store.episodes.get(0)
@@ -179,8 +199,10 @@ def test_ravla_run_with_a_nan_policy_names_the_nan_and_stores_the_failed_episode
     assert "Traceback" not in proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     # the server refuses the chunk; the client's error is the one shown, and where the episode went
-    assert last.startswith("error: the policy failed at step 8: policy server: the policy returned a non-finite "
-                           "action chunk (1 of 28 values NaN/inf)"), last
+    assert last.startswith(
+        "error: the policy failed at step 8: policy server: the policy returned a non-finite "
+        "action chunk (1 of 28 values NaN/inf)"
+    ), last
     assert "kept as episode 0, marked failed" in last
     import ravla
 
@@ -192,6 +214,7 @@ def test_ravla_run_with_a_nan_policy_names_the_nan_and_stores_the_failed_episode
 
 
 # -- the link lost mid-episode --------------------------------------------------------------------
+
 
 def test_a_link_lost_mid_episode_names_the_lost_link_and_keeps_the_partial_episode(make_controller):
     from ravla.serve.run_loop import EpisodeFailed, run_episodes
@@ -249,10 +272,12 @@ def test_ravla_run_that_loses_the_link_names_it_and_stores_the_failed_episode(ma
 
 # -- helpers ----------------------------------------------------------------------------------------
 
+
 def _spec(tmp_path: Path, **rtde: float) -> Path:
     spec = tmp_path / "run.yaml"
     opts = ", ".join(f"{k}: {v}" for k, v in {"rtde_hz": 125.0, **rtde}.items())
-    spec.write_text(textwrap.dedent(f"""
+    spec.write_text(
+        textwrap.dedent(f"""
         name: stops
         store: {{kind: zarr, root: {tmp_path}/stores}}
         embodiment: {{kind: ur5e, image_size: 16, rtde: {{{opts}}}}}
@@ -261,15 +286,36 @@ def _spec(tmp_path: Path, **rtde: float) -> Path:
         backbone: {{kind: tiny}}
         retriever: {{kind: action-aware}}
         index: {{kind: exact}}
-        """))
+        """)
+    )
     return spec
 
 
 def _ravla_run(spec: Path, host: str, url: str, *, timeout: float) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "ravla.cli", "run", str(spec), "--robot", "ur5e-rtde", "--host", host,
-                           "--server", url, "--max-steps", "40", "--no-ask"],
-                          capture_output=True, text=True, timeout=timeout, env=env, cwd=REPO)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ravla.cli",
+            "run",
+            str(spec),
+            "--robot",
+            "ur5e-rtde",
+            "--host",
+            host,
+            "--server",
+            url,
+            "--max-steps",
+            "40",
+            "--no-ask",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=REPO,
+    )
 
 
 def test_calls_reach_the_session_process_as_plain_python_values():

@@ -1,7 +1,8 @@
 """Normalisation statistics of states and actions, computed once from the train episodes.
 
 They live in the store manifest (``normalization``) and travel with every checkpoint; a policy
-whose statistics differ from its store's is refused when loaded (mismatched normalisation is a common silent failure of policies shared without their statistics).
+whose statistics differ from its store's is refused when loaded (mismatched normalisation is a
+common silent failure of policies shared without their statistics).
 """
 
 from __future__ import annotations

@@ -66,8 +66,9 @@ def buffer_alignment(
 ) -> dict[str, Any]:
     """Alignment accuracy per task and overall, from a buffer's keys and its episodes' actions.
 
-    ``buffer``: a ``BufferData`` or :class:`KeyedSegments`. ``actions`` maps episode index → (T, A) action sequence of the episodes whose segments are in
-    ``buffer``; only tasks with at least two episodes there are measured.
+    ``buffer``: a ``BufferData`` or :class:`KeyedSegments`. ``actions`` maps episode index → (T, A)
+    action sequence of the episodes whose segments are in ``buffer``; only tasks with at least two
+    episodes there are measured.
     """
     per_task: dict[str, dict[str, Any]] = {}
     total_ok = total_n = 0

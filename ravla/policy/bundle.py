@@ -241,6 +241,7 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
     method = info["method"]
     tasks = spec.get("tasks") or {}
     episodes = (parts.backbone.get("inputs") or {}).get("episodes") or {}
+    embodiment = parts.ckpt.get("embodiment", {}).get("name", spec.get("embodiment", {}).get("kind"))
     lines = [
         f"# {method} — a ravla policy",
         "",
@@ -251,7 +252,7 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
         f"- grounding: `{json.dumps(parts.ckpt['grounding'])}`",
         f"- retriever: `{json.dumps(parts.retriever.get('kind'))}` (id `{parts.ckpt['retriever_id']}`)",
         f"- backbone: `{parts.backbone.get('kind')}`; action head: `{json.dumps(parts.ckpt['head'])}`",
-        f"- embodiment: `{json.dumps(parts.ckpt.get('embodiment', {}).get('name', spec.get('embodiment', {}).get('kind')))}`",
+        f"- embodiment: `{json.dumps(embodiment)}`",
         "",
         "## Training data",
         "",

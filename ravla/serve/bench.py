@@ -22,7 +22,10 @@ import numpy as np
 from ravla.errors import RavlaError
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-SYNTHETIC = "synthetic stand-in (numpy: mean-pooled image features, cosine top-1 over 1024 keys of 512-d; not a trained ravla policy)"
+SYNTHETIC = (
+    "synthetic stand-in (numpy: mean-pooled image features, cosine top-1 over 1024 keys of 512-d; "
+    "not a trained ravla policy)"
+)
 
 
 class SyntheticPolicy:

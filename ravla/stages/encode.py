@@ -73,7 +73,8 @@ def encode_segments(
 
 
 def context_episodes(ctx: StageContext) -> dict[str, list[int]]:
-    """The buffer demonstrations per evaluated task (held-out and in-distribution): its first ``context.demos_per_task`` context episodes.
+    """The buffer demonstrations per evaluated task (held-out and in-distribution): its first
+    ``context.demos_per_task`` context episodes.
 
     A store may hold more (collected for a larger N earlier); the buffer never takes them.
     """

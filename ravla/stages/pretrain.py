@@ -35,7 +35,8 @@ PRELOAD_BYTES = 1 << 30  # segment images kept in memory up to 1 GiB
 
 
 def train_episodes(ctx: StageContext) -> list[int]:
-    """Train-split episodes of the train tasks, refusing any held-out task (docs/architecture.md, "The stages of ravla compose")."""
+    """Train-split episodes of the train tasks, refusing any held-out task (docs/architecture.md,
+    "The stages of ravla compose")."""
     tasks = ctx.tasks("train")
     ctx.check_no_leak(tasks)
     eps = ctx.store.episodes

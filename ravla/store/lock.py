@@ -1,8 +1,8 @@
 """The store's one writer: an exclusive ``flock`` on a local store, a lease object on an object store.
 
 zarr itself does not coordinate writers: two processes appending to one store silently lose data
-(measured: two writers of 50 episodes each damaged 27 of 100, both exiting 0). Both locks here make one process the writer and are re-entrant within it, so a
-stage holding the lock can call code that takes it too.
+(measured: two writers of 50 episodes each damaged 27 of 100, both exiting 0). Both locks here
+make one process the writer and are re-entrant within it, so a stage holding the lock can call code that takes it too.
 
 - :class:`WriterLock` (local directory): ``flock`` on ``<store>/.writer.lock``; the kernel drops it
   when its holder dies, even by SIGKILL, so a crashed writer never wedges the store.

@@ -128,7 +128,8 @@ def test_usable_from_a_spec(site, tmp_path):
         spec = ravla.load_spec({str(spec)!r})
         from ravla.backbones.base import TokenBatch
         r = registry().build("retrievers", spec.retriever, token_dim=16)
-        z = r.embed(TokenBatch(torch.randn(3, 5, 16), torch.ones(3, 5, dtype=torch.bool), torch.zeros(5, dtype=torch.bool)))
+        mask, is_text = torch.ones(3, 5, dtype=torch.bool), torch.zeros(5, dtype=torch.bool)
+        z = r.embed(TokenBatch(torch.randn(3, 5, 16), mask, is_text))
         print(spec.retriever.kind, spec.retriever.options.dim, tuple(z.shape))
     """)
     r = run(site, code=code)

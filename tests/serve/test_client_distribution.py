@@ -30,7 +30,8 @@ with PolicyClient(sys.argv[1]) as c:
     out = c.infer(obs)
     c.reset()
 print(json.dumps({"shape": list(out["actions"].shape), "dtype": str(out["actions"].dtype),
-                  "has_ravla": has_ravla, "modules": sorted(k for k in ("torch", "zarr", "pydantic") if k in sys.modules),
+                  "has_ravla": has_ravla,
+                  "modules": sorted(k for k in ("torch", "zarr", "pydantic") if k in sys.modules),
                   "file": ravla_client.__file__}))
 """
 

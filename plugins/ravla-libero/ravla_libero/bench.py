@@ -29,7 +29,9 @@ from ravla.bench.env import pin_one_core
 from ravla.embodiment import SEED_BASE
 
 SPEED_TASKS = {  # one per suite; libero_goal's is a kitchen scene (reflective materials)
-    "libero_spatial": "libero_spatial.pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate",
+    "libero_spatial": (
+        "libero_spatial.pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
+    ),
     "libero_object": "libero_object.pick_up_the_alphabet_soup_and_place_it_in_the_basket",
     "libero_goal": "libero_goal.put_the_bowl_on_the_plate",
     "libero_10": "libero_10.KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",

@@ -251,11 +251,14 @@ def _pick_place_task(
         lower = 0.0
     else:
         r = goal[3]
-        success = lambda env: (
-            np.linalg.norm(env.body_pos(oname)[:2] - env.body_pos(gname)[:2]) < r * 0.75  # noqa: E731
-            and abs(env.body_pos(oname)[2] - (0.008 + ohz)) < 0.01
-            and released(env, oname)
-        )
+
+        def success(env):
+            return (
+                np.linalg.norm(env.body_pos(oname)[:2] - env.body_pos(gname)[:2]) < r * 0.75
+                and abs(env.body_pos(oname)[2] - (0.008 + ohz)) < 0.01
+                and released(env, oname)
+            )
+
         goal_pos = lambda env: env.body_pos(gname) * [1, 1, 0] + [0, 0, 0.008 + ohz + 0.006]  # noqa: E731
         lower = 0.0
 

@@ -240,7 +240,8 @@ class RtdeArm:
             raise RavlaError(f"watchdog stopped the arm: {self.watchdog.tripped}")
 
     def servo(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
-        """servoL toward a task-frame position (3,), rotation (3, 3), limited by ``safety``; returns the (6,) base pose sent."""
+        """servoL toward a task-frame position (3,), rotation (3, 3), limited by ``safety``; returns the
+        (6,) base pose sent."""
         self._check()
         cur_pos, cur_rot = self.tcp()
         current = np.concatenate([cur_pos, kin.matrix_to_rotvec(cur_rot)])

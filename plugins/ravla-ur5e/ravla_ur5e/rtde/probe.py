@@ -57,7 +57,8 @@ def _silent(host: str, port: int, name: str, step: str, clock: _Clock) -> RavlaE
 
 
 def probe(host: str, *, timeout: float = 3.0, budget: float | None = None) -> dict[str, object]:
-    """Check the dashboard and RTDE of ``host`` within ``timeout`` s; returns {"polyscope": str, "controller": (4,) tuple}.
+    """Check the dashboard and RTDE of ``host`` within ``timeout`` s; returns
+    {"polyscope": str, "controller": (4,) tuple}.
     ``budget`` is the connect_timeout the errors name (``timeout`` is what is left of it)."""
     clock = _Clock(timeout, budget)
     info: dict[str, object] = {}

@@ -1,6 +1,6 @@
 """Plugin kinds, discovered through entry points.
 
-Every variable part of ravla is a *kind* in one of seven entry-point groups. A plugin is a class
+Every variable part of ravla is a *kind* in one of eight entry-point groups. A plugin is a class
 (or factory) with an ``Options`` attribute, a pydantic model with ``extra="forbid"``; it is built as
 ``plugin(options, **context)``. Built-ins are declared in ravla's own ``pyproject.toml`` exactly as
 a third-party package declares its own, so both take the same path.
@@ -33,6 +33,7 @@ GROUPS: dict[str, str] = {
     "retrievers": "ravla.retrievers",
     "indexes": "ravla.indexes",
     "grounding": "ravla.grounding",
+    "heads": "ravla.heads",
 }
 
 SINGULAR = {
@@ -43,6 +44,7 @@ SINGULAR = {
     "retrievers": "retriever",
     "indexes": "index",
     "grounding": "grounding",
+    "heads": "head",
 }
 
 

@@ -1,6 +1,6 @@
 """Print ravla's import graph by package (grimp, the graph import-linter checks its contracts on).
 
-One line per package of ravla/ (``ravla.data``, ``ravla.compose``, ...): the other packages of ravla
+One line per package of ravla/ (``ravla.data``, ``ravla.runner``, ...): the other packages of ravla
 it imports, directly, counting imports inside functions too. Cycles between packages are listed
 at the end. Usage: ``python scripts/import_graph.py``.
 """

@@ -68,7 +68,8 @@ def test_ravla_run_stops_the_arm_cleanly_on_ctrl_c(loopback_controller, tmp_path
     spec.write_text(f"""
 name: runtest
 store: {{kind: zarr, root: {tmp_path}/stores}}
-embodiment: {{kind: ur5e, image_size: 16, rtde: {{rtde_hz: 125.0, call_timeout: 5.0}}}}  # a loaded CI machine: the test is about Ctrl-C, not latency
+# call_timeout 5 s: on a loaded CI machine; the test is about Ctrl-C, not latency
+embodiment: {{kind: ur5e, image_size: 16, rtde: {{rtde_hz: 125.0, call_timeout: 5.0}}}}
 tasks: {{train: [open-drawer], held_out: [close-drawer]}}
 source: {{kind: scripted}}
 backbone: {{kind: tiny}}

@@ -24,15 +24,20 @@ import hashlib
 import logging
 from typing import TYPE_CHECKING, Any
 
-import mujoco  # noqa: E402  (after ravla_ur5e.scene chose MUJOCO_GL)
 import numpy as np
 
 from ravla.embodiment import TaskInfo
 from ravla.errors import RavlaError
 from ravla_ur5e import gl, robot
+from ravla_ur5e.scene import SUBSTEPS, Scene
+
+# mujoco only after ravla_ur5e.scene has chosen MUJOCO_GL: keep this order
+# isort: off
+import mujoco  # noqa: E402
+
 from ravla_ur5e.ik import TcpIK  # noqa: E402
 from ravla_ur5e.rotation import mat_to_rotvec, rotvec_to_mat, yaw_mat  # noqa: E402
-from ravla_ur5e.scene import SUBSTEPS, Scene
+# isort: on
 
 if TYPE_CHECKING:
     from ravla_ur5e.tasks import TaskDef

@@ -12,20 +12,31 @@ import logging
 import sys
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 import yaml
 from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn,
-                           TimeRemainingColumn)
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 from rich.text import Text
 
 from ravla.errors import RavlaError
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, no_args_is_help=True,
-                  help="Retrieval-augmented VLA policies: compose experiments from a YAML spec.")
+app = typer.Typer(
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    no_args_is_help=True,
+    help="Retrieval-augmented VLA policies: compose experiments from a YAML spec.",
+)
 buffer_app = typer.Typer(no_args_is_help=True, help="Inspect, verify, import and export stores.")
 bench_app = typer.Typer(no_args_is_help=True, help="Measurements the project reports.")
 app.add_typer(buffer_app, name="buffer")
@@ -52,7 +63,7 @@ def _version(value: bool) -> None:
 @app.callback()
 def _options(
     verbose: bool = VerboseOpt,
-    log_level: Optional[str] = LogLevelOpt,
+    log_level: str | None = LogLevelOpt,
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
     """Options that come before the command: ravla -v compose SPEC (compose takes them after it too)."""
@@ -108,7 +119,7 @@ def _logs_above(progress: Progress):
     try:
         yield
     finally:
-        for h, stream in zip(handlers, streams):
+        for h, stream in zip(handlers, streams, strict=True):
             h.setStream(stream)
 
 
@@ -120,8 +131,17 @@ def _progress_factory(progress: Progress):
 
 
 def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(bar_width=30), MofNCompleteColumn(), _PostfixColumn(),
-                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=err, transient=True)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(bar_width=30),
+        MofNCompleteColumn(),
+        _PostfixColumn(),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+    )
 
 
 @app.command()
@@ -145,8 +165,13 @@ def schema() -> None:
 
     typer.echo(json.dumps(spec_json_schema(), indent=2))
     for info in (i for g in GROUPS for i in registry().info(g) if i.plugin is None):
-        err.print(f"plugin {info.group}/{info.kind} ({info.distribution}) failed to load, left out of the schema: "
-                  f"{info.error}", markup=False, highlight=False, soft_wrap=True)
+        err.print(
+            f"plugin {info.group}/{info.kind} ({info.distribution}) failed to load, left out of the schema: "
+            f"{info.error}",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
 
 
 def _check_tasks(s: Any) -> None:
@@ -164,20 +189,24 @@ def _check_tasks(s: Any) -> None:
 def compose(
     spec: Path,
     override: list[str] = OverrideOpt,
-    until: Optional[str] = typer.Option(None, help="Stop after this stage."),
+    until: str | None = typer.Option(None, help="Stop after this stage."),
     force: list[str] = typer.Option([], help="Re-run this stage (repeatable; 'all' for every stage)."),
     verbose: bool = VerboseOpt,
-    log_level: Optional[str] = LogLevelOpt,
+    log_level: str | None = LogLevelOpt,
 ) -> None:
     """Run the stages collect → pretrain → encode → fit-retriever → fit-policy → evaluate → report."""
-    from ravla.compose import compose as run
+    from ravla.runner import compose as run
 
     _set_log_level(verbose, log_level)
     s = _load(spec, override)
     with _progress() as progress:
+
         def on_stage(r: Any) -> None:
-            mark = {"ran": "[green]ran[/]", "skipped": "[dim]skipped (up to date)[/]",
-                    "unavailable": "[yellow]not available in this installation[/]"}[r.status]
+            mark = {
+                "ran": "[green]ran[/]",
+                "skipped": "[dim]skipped (up to date)[/]",
+                "unavailable": "[yellow]not available in this installation[/]",
+            }[r.status]
             err.print(f"  {r.name:<14} {mark} {r.seconds:8.1f}s")
 
         with _logs_above(progress):
@@ -230,8 +259,11 @@ def plugins() -> None:
             table.add_row(group, info.kind, info.distribution, opts or "—")
     out.print(table)
     for info in broken:
-        err.print(f"plugin {info.group}/{info.kind} ({info.distribution}, {info.target}) failed to load: {info.error}",
-                  markup=False, highlight=False)
+        err.print(
+            f"plugin {info.group}/{info.kind} ({info.distribution}, {info.target}) failed to load: {info.error}",
+            markup=False,
+            highlight=False,
+        )
 
 
 def _default(field: Any) -> str:
@@ -254,7 +286,7 @@ def export(
     out_dir: Path = typer.Option(..., "--out", help="A new or empty directory for the bundle."),
     no_buffer: bool = typer.Option(False, "--no-buffer", help="Leave the context buffer out (an empty one)."),
     buffer: str = typer.Option("context", help="The buffer to bundle (split name or stored buffer)."),
-    push_to_hub: Optional[str] = typer.Option(None, "--push-to-hub", help="Then upload it as this Hub model repo."),
+    push_to_hub: str | None = typer.Option(None, "--push-to-hub", help="Then upload it as this Hub model repo."),
 ) -> None:
     """Write a trained method as a self-contained policy bundle (safetensors + JSON, hashed)."""
     from ravla.policy.bundle import export_bundle, upload_folder
@@ -282,7 +314,8 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
     table = Table(title=f"{store}: {len(eps)} episodes, {int(eps.episode_ends[-1]) if len(eps) else 0} frames")
     for col in ("task", "split", "episodes", "success"):
         table.add_column(col)
-    counts, ok = Counter(), Counter()
+    counts: Counter[tuple[str, str]] = Counter()
+    ok: Counter[tuple[str, str]] = Counter()
     for m in eps.metas():
         counts[(m.task, m.split)] += 1
         ok[(m.task, m.split)] += int(m.success)
@@ -293,15 +326,17 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
     for name in st.buffers():
         b = st.read_buffer(name, verify=False)
         out.print(f"buffer {name}: {len(b)} segments, keys {tuple(b.keys.shape)}, features {tuple(b.features.shape)}")
-    m = st.manifest()
-    out.print(f"layout {m.get('layout')}, written by ravla {m.get('ravla_version')}, "
-              f"normalisation: {'yes' if m.get('normalization') else 'no'}")
+    manifest = st.manifest()
+    out.print(
+        f"layout {manifest.get('layout')}, written by ravla {manifest.get('ravla_version')}, "
+        f"normalisation: {'yes' if manifest.get('normalization') else 'no'}"
+    )
 
 
 @buffer_app.command("verify")
 def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL (s3://bucket/prefix/name).")) -> None:
     """Recompute every episode, segment and checkpoint hash; name what changed (exit 2 if anything did)."""
-    from ravla.compose import STAGE_NAMES
+    from ravla.runner import STAGE_NAMES
     from ravla.store import open_store
     from ravla.store.artifacts import read_stage_manifest
 
@@ -316,11 +351,16 @@ def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL 
             err.print(p, markup=False, highlight=False, soft_wrap=True)
         raise RavlaError(f"{len(problems)} problem(s) found", where=str(store))
     root = st.stage_root()  # listed, not created: a read-only store is verified too
-    n_files = sum(len((read_stage_manifest(root / s) or {}).get("files") or {})
-                  for s in STAGE_NAMES if root is not None and (root / s).is_dir())
-    out.print(f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their "
-              f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs",
-              soft_wrap=True)
+    n_files = sum(
+        len((read_stage_manifest(root / s) or {}).get("files") or {})
+        for s in STAGE_NAMES
+        if root is not None and (root / s).is_dir()
+    )
+    out.print(
+        f"ok: {len(st.episodes)} episodes and {n_seg} segments in {len(st.buffers())} buffer(s) match their "
+        f"hashes; {n_files} stage output file(s) (checkpoints among them) match their manifests and inputs",
+        soft_wrap=True,
+    )
 
 
 @buffer_app.command("import")
@@ -328,13 +368,14 @@ def buffer_import(
     source: Path,
     store: Path = typer.Option(..., help="Store directory (created if missing), e.g. stores/my-demos."),
     format: str = typer.Option(..., help="lerobot | libero-hdf5"),
-    task: Optional[str] = typer.Option(None, help="Task id for episodes that carry none (hdf5; LeRobot data "
-                                                  "not written by ravla)."),
+    task: str | None = typer.Option(
+        None, help="Task id for episodes that carry none (hdf5; LeRobot data not written by ravla)."
+    ),
     split: str = typer.Option("train", help="Split for episodes that carry none: train | context | eval | other."),
     wait: bool = typer.Option(False, help="Wait for another writer instead of failing."),
 ) -> None:
     """Import a LeRobot v3 dataset (image or video mode) or a LIBERO/robomimic hdf5 file into a store."""
-    from ravla.data.interchange import import_episodes
+    from ravla.store.interchange import import_episodes
 
     r = import_episodes(source, store, format=format, task=task, split=split, wait=wait)
     skipped = f" ({r.skipped} already there, skipped)" if r.skipped else ""
@@ -346,17 +387,18 @@ def buffer_export(
     store: Path,
     dest: Path,
     format: str = typer.Option("lerobot", help="lerobot"),
-    split: Optional[str] = typer.Option(None, help="Only this split."),
+    split: str | None = typer.Option(None, help="Only this split."),
     mode: str = typer.Option("image", help="image (PNG frames, lossless) | video (MP4 per camera, as LeRobot)"),
-    video_codec: str = typer.Option("libsvtav1", help="Video mode encoder: libsvtav1 (AV1, LeRobot's default) | "
-                                                      "libx264 | libx265."),
+    video_codec: str = typer.Option(
+        "libsvtav1", help="Video mode encoder: libsvtav1 (AV1, LeRobot's default) | libx264 | libx265."
+    ),
     crf: int = typer.Option(30, help="Video mode quality (LeRobot's default 30; lower is closer and larger)."),
-    fps: Optional[float] = typer.Option(None, help="Frames per second, for a store that records none."),
-    robot_type: Optional[str] = typer.Option(None, help="robot_type, for a store that records none."),
+    fps: float | None = typer.Option(None, help="Frames per second, for a store that records none."),
+    robot_type: str | None = typer.Option(None, help="robot_type, for a store that records none."),
 ) -> None:
     """Export a store's episodes as a LeRobotDataset v3, in image or video mode."""
-    from ravla.data.interchange import export_episodes
     from ravla.data.lerobot import VideoOptions
+    from ravla.store.interchange import export_episodes
 
     if mode not in ("image", "video"):
         raise RavlaError(f"unknown mode '{mode}'; modes: image, video", where="--mode")
@@ -393,10 +435,15 @@ def _plugin_extensions() -> list[tuple[str, str, str, tuple[str | None, ...]]]:
         target = ep.name.split(".", 1)[0]
         module, _, fn = ep.value.partition(":")
         if target not in ("bench", "buffer", "app") or not fn:
-            logging.getLogger(__name__).warning("ignoring %s entry point '%s = %s' (expected bench|buffer|app"
-                                                "[.name] = module:function)", CLI_GROUP, ep.name, ep.value)
+            logging.getLogger(__name__).warning(
+                "ignoring %s entry point '%s = %s' (expected bench|buffer|app[.name] = module:function)",
+                CLI_GROUP,
+                ep.name,
+                ep.value,
+            )
             continue
-        out.append((module, fn, target, (target, None) if target != "app" else ()))
+        path: tuple[str | None, ...] = (target, None) if target != "app" else ()
+        out.append((module, fn, target, path))
     return out
 
 

@@ -90,13 +90,13 @@ class _AllReduceSum(torch.autograd.Function):
     gradient of the output (every process holds the same loss, so DDP's average restores it)."""
 
     @staticmethod
-    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
         y = x.clone()
         dist.all_reduce(y)
         return y
 
     @staticmethod
-    def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:
         g = g.clone()
         dist.all_reduce(g)
         return g
@@ -113,18 +113,21 @@ class Shard:
     rank: int = 0
 
     @staticmethod
-    def of(total: int, world: int | None = None, rank_: int | None = None) -> "Shard":
+    def of(total: int, world: int | None = None, rank_: int | None = None) -> Shard:
         world = world_size() if world is None else world
         r = rank() if rank_ is None else rank_
         if total < world:
-            raise RavlaError(f"a batch of {total} cannot be split over {world} processes; use batch_size >= "
-                             f"{world} or fewer processes", where="batch_size")
+            raise RavlaError(
+                f"a batch of {total} cannot be split over {world} processes; use batch_size >= "
+                f"{world} or fewer processes",
+                where="batch_size",
+            )
         bounds = np.linspace(0, total, world + 1).round().astype(int)
         return Shard(int(bounds[r]), int(bounds[r + 1]), total, world, r)
 
     def take(self, x: Any) -> Any:
         """This process's rows of ``x`` (global batch first); ``x`` itself in one process."""
-        return x if self.world == 1 else x[self.lo:self.hi]
+        return x if self.world == 1 else x[self.lo : self.hi]
 
     def sum(self, x: torch.Tensor) -> torch.Tensor:
         """The sum of ``x`` over processes (gradients flow back); ``x`` itself in one process."""
@@ -138,6 +141,6 @@ class Shard:
         pad = torch.cat([x.new_zeros((self.lo, *x.shape[1:])), x, x.new_zeros((self.total - self.hi, *x.shape[1:]))])
         return _AllReduceSum.apply(pad)
 
-    def sub(self, total: int) -> "Shard":
+    def sub(self, total: int) -> Shard:
         """The same split for a batch of ``total`` rows (a step that keeps part of its batch)."""
         return Shard.of(total, self.world, self.rank)

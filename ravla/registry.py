@@ -36,9 +36,16 @@ GROUPS: dict[str, str] = {
     "heads": "ravla.heads",
 }
 
-SINGULAR = {"stores": "store", "sources": "source", "embodiments": "embodiment", "backbones": "backbone",
-            "retrievers": "retriever", "indexes": "index", "grounding": "grounding",
-            "heads": "head"}
+SINGULAR = {
+    "stores": "store",
+    "sources": "source",
+    "embodiments": "embodiment",
+    "backbones": "backbone",
+    "retrievers": "retriever",
+    "indexes": "index",
+    "grounding": "grounding",
+    "heads": "head",
+}
 
 
 class Options(BaseModel):
@@ -75,7 +82,11 @@ class Registry:
                 if ep.name in found and found[ep.name].distribution != dist:
                     log.warning(
                         "%s kind '%s' is declared by both %s and %s; using %s",
-                        group, ep.name, found[ep.name].distribution, dist, found[ep.name].distribution,
+                        group,
+                        ep.name,
+                        found[ep.name].distribution,
+                        dist,
+                        found[ep.name].distribution,
                     )
                     continue
                 found[ep.name] = PluginInfo(group, ep.name, dist, ep.value)
@@ -106,8 +117,9 @@ class Registry:
             except Exception as exc:  # a broken plugin must not break the others
                 info.plugin = None
                 info.error = f"{type(exc).__name__}: {exc}"
-                log.debug("plugin %s '%s' (%s) failed to load: %s", info.group, info.kind,
-                            info.distribution, info.error)
+                log.debug(
+                    "plugin %s '%s' (%s) failed to load: %s", info.group, info.kind, info.distribution, info.error
+                )
         return info.plugin
 
     def get(self, group: str, kind: str, *, where: str | None = None) -> Any:
@@ -130,7 +142,7 @@ class Registry:
             )
         return plugin
 
-    def options(self, group: str, section: dict[str, Any], *, where: str) -> "PluginSpec[BaseModel]":
+    def options(self, group: str, section: dict[str, Any], *, where: str) -> PluginSpec[BaseModel]:
         """Validate a ``{kind, ...options}`` section against its plugin's options model."""
         if not isinstance(section, dict):
             raise RavlaError(f"expected a mapping with 'kind', got {type(section).__name__}", where=where)
@@ -148,7 +160,7 @@ class Registry:
             raise RavlaError(msg, where=f"{where}.{loc}" if loc else where) from None
         return PluginSpec(kind=kind, options=opts)
 
-    def build(self, group: str, spec: "PluginSpec[BaseModel]", **context: Any) -> Any:
+    def build(self, group: str, spec: PluginSpec[BaseModel], **context: Any) -> Any:
         plugin = self.get(group, spec.kind)
         obj = plugin(spec.options, **context)
         if not inspect.isclass(plugin):  # a factory: what it built is checked instead
@@ -174,16 +186,16 @@ class Registry:
         self.generation += 1
 
 
-O = TypeVar("O", bound=BaseModel)
+OptionsT = TypeVar("OptionsT", bound=BaseModel)
 
 
 @dataclass(frozen=True)
-class PluginSpec(Generic[O]):
+class PluginSpec(Generic[OptionsT]):
     """A validated ``{kind, ...options}`` section: ``options`` is an instance of the kind's own
     ``Options`` model (``PluginSpec[ZarrStore.Options]``)."""
 
     kind: str
-    options: O
+    options: OptionsT
 
     def dump(self) -> dict[str, Any]:
         return {"kind": self.kind, **self.options.model_dump(mode="json")}

@@ -22,8 +22,17 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import (BaseModel, ConfigDict, Field, GetCoreSchemaHandler, SerializerFunctionWrapHandler,
-                      ValidationError, field_validator, model_serializer, model_validator)
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    GetCoreSchemaHandler,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError, core_schema
 
 from ravla.device import Precision, check_name
@@ -73,8 +82,12 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
             continue  # failed to load: refused by name in _kind_problem
         options: type[BaseModel] = info.plugin.Options
         if "kind" in options.model_fields:
-            log.warning("%s kind '%s' (%s): its Options define 'kind', which names the kind in a spec; "
-                        "left out of the spec", group, info.kind, info.distribution)
+            log.warning(
+                "%s kind '%s' (%s): its Options define 'kind', which names the kind in a spec; left out of the spec",
+                group,
+                info.kind,
+                info.distribution,
+            )
             continue
         doc = " ".join((options.__doc__ or info.plugin.__doc__ or "").strip().split("\n\n")[0].split())
         words = re.split(r"[^A-Za-z0-9]+", info.kind)
@@ -82,11 +95,13 @@ def section_models(group: str) -> dict[str, type[BaseModel]]:
         while any(m.__name__ == name for m in models.values()):
             name += "_"
         namespace = {
-            "__module__": __name__, "__qualname__": name,
+            "__module__": __name__,
+            "__qualname__": name,
             "__doc__": f"{SINGULAR[group]} '{info.kind}' ({info.distribution})" + (f": {doc}" if doc else ""),
-            "__annotations__": {"kind": Literal[info.kind]},  # type: ignore[valid-type]
+            "__annotations__": {"kind": Literal[info.kind]},
         }
-        model = type(options)(name, (options,), namespace)
+        meta: Any = type(options)  # pydantic's model metaclass
+        model = meta(name, (options,), namespace)
         _OPTIONS_OF[model] = options
         models[info.kind] = model
     _SECTION_MODELS[group] = (reg, reg.generation, models)
@@ -126,8 +141,8 @@ class PluginField:
         choices = {kind: handler.generate_schema(model) for kind, model in section_models(self.group).items()}
         inner = core_schema.tagged_union_schema(choices, discriminator="kind") if choices else core_schema.any_schema()
         return core_schema.no_info_wrap_validator_function(
-            self._validate, inner,
-            serialization=core_schema.plain_serializer_function_ser_schema(lambda p: p.dump()))
+            self._validate, inner, serialization=core_schema.plain_serializer_function_ser_schema(lambda p: p.dump())
+        )
 
     def _validate(self, value: Any, handler: core_schema.ValidatorFunctionWrapHandler) -> PluginSpec[BaseModel]:
         if isinstance(value, PluginSpec):
@@ -154,8 +169,10 @@ def _default(section: str) -> Any:
     """The field of a plugin section: its default is found when the spec is validated (the only
     installed embodiment), and shown in the JSON schema where it is fixed."""
     fixed = PLUGIN_SECTIONS[section][1]
-    return Field(default_factory=lambda: section_default(section),
-                 json_schema_extra={"default": fixed} if fixed is not None else None)
+    return Field(
+        default_factory=lambda: section_default(section),
+        json_schema_extra={"default": fixed} if fixed is not None else None,
+    )
 
 
 class Section(BaseModel):
@@ -223,7 +240,7 @@ class MethodSpec(Section):
     head: Head | None = None
 
     @model_validator(mode="after")
-    def _default_prior(self) -> "MethodSpec":
+    def _default_prior(self) -> MethodSpec:
         if self.prior is None:  # the grounding scheme's default (Grounding.prior_spec)
             self.prior = registry().get("grounding", self.grounding.kind).prior_spec()
         return self
@@ -260,9 +277,11 @@ class HeadSpec(Section):
         if isinstance(data, dict):
             moved = [k for k in ("prior", "prior_noise") if k in data]
             if moved:
-                raise ValueError(f"head.{moved[0]} is now a per-method option: write methods[i].prior: "
-                                 "{kind: retrieved-mean | gaussian, noise: 0.0} (the default: retrieved-mean "
-                                 "without noise for pairwise grounding, gaussian for every other method)")
+                raise ValueError(
+                    f"head.{moved[0]} is now a per-method option: write methods[i].prior: "
+                    "{kind: retrieved-mean | gaussian, noise: 0.0} (the default: retrieved-mean "
+                    "without noise for pairwise grounding, gaussian for every other method)"
+                )
         return data
 
 
@@ -352,9 +371,11 @@ class Spec(Section):
         return check_name(v)
 
     @model_validator(mode="after")
-    def _consistent(self) -> "Spec":
+    def _consistent(self) -> Spec:
         if self.head.horizon != self.segments.horizon:
-            raise ValueError(f"head.horizon ({self.head.horizon}) must equal segments.horizon ({self.segments.horizon})")
+            raise ValueError(
+                f"head.horizon ({self.head.horizon}) must equal segments.horizon ({self.segments.horizon})"
+            )
         names = [m.name for m in self.methods]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -364,8 +385,9 @@ class Spec(Section):
                 m.head = None  # the spec's own head, spelled out: the same method as without it
             horizon = getattr(m.head.options, "horizon", self.head.horizon) if m.head is not None else self.head.horizon
             if horizon != self.segments.horizon:
-                raise ValueError(f"methods.{m.name}.head.horizon ({horizon}) must equal segments.horizon "
-                                 f"({self.segments.horizon})")
+                raise ValueError(
+                    f"methods.{m.name}.head.horizon ({horizon}) must equal segments.horizon ({self.segments.horizon})"
+                )
         both = set(self.tasks.train) & set(self.tasks.held_out)
         if both:
             raise ValueError(f"tasks: {', '.join(sorted(both))} both in train and held_out")
@@ -487,7 +509,12 @@ def _error(exc: ValidationError, raw: Any) -> tuple[str, str]:
             node = node[part] if isinstance(node, list) and -len(node) <= part < len(node) else None
         elif isinstance(node, dict) and part not in node and node.get("kind") == part:
             pass  # the union's tag
-        elif node is None and prev in _PLUGIN_FIELDS and part in registry().kinds(_PLUGIN_FIELDS[prev]):
+        elif (
+            node is None
+            and prev is not None
+            and prev in _PLUGIN_FIELDS
+            and part in registry().kinds(_PLUGIN_FIELDS[prev])
+        ):
             pass  # the tag of a section filled in by its default
         else:
             path += f".{part}" if path else str(part)
@@ -532,9 +559,12 @@ def spec_json_schema() -> dict[str, Any]:
             d = schema["$defs"].get(model.__name__)
             if d is not None and "kind" in d.get("properties", {}):
                 d["properties"] = {"kind": d["properties"].pop("kind"), **d["properties"]}
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
-            "title": "ravla spec", "description": "An experiment: ravla validate SPEC, ravla compose SPEC "
-            "(docs/spec.md).", **{k: v for k, v in schema.items() if k not in ("title", "description")}}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "ravla spec",
+        "description": "An experiment: ravla validate SPEC, ravla compose SPEC (docs/spec.md).",
+        **{k: v for k, v in schema.items() if k not in ("title", "description")},
+    }
 
 
 def load_spec(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Spec:

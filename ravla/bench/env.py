@@ -32,7 +32,7 @@ import sys
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import typer
@@ -157,15 +157,16 @@ def replay(emb: Any, task: str, seed: int, actions: np.ndarray) -> bool:
 def replay_reference(emb: Any, task: str, demos: list[Demo]) -> tuple[int, int]:
     """(successes, trials) of replaying each seed's nearest other demonstration open-loop."""
     wins, trials = 0, 0
-    for d, j in zip(demos, nearest_other(demos)):
+    for d, j in zip(demos, nearest_other(demos), strict=True):
         if j is not None:
             trials += 1
             wins += replay(emb, task, d.seed, demos[j].actions)
     return wins, trials
 
 
-def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int,
-            seed_base: int = 0) -> dict[str, Any]:
+def measure(
+    emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int, seed_base: int = 0
+) -> dict[str, Any]:
     from ravla.data.scripted import rollout
 
     rows = []
@@ -194,26 +195,31 @@ def measure(emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos:
         r["demos_per_min"] = round(60 * kept / (time.perf_counter() - t0), 1)
         r["demos_per_cpu_min"] = round(60 * kept / (time.process_time() - c0), 1)
         rows.append(r)
+
     def overall(key: str) -> float:  # total steps / total time, over the tasks
         return round(len(rows) * steps / sum(steps / r[key] for r in rows), 1) if rows else 0.0
 
-    summary = {k: overall(k) for k in ("steps_per_s_rendered", "steps_per_cpu_s_rendered", "steps_per_s_physics",
-                                       "steps_per_cpu_s_physics")}
-    summary.update({
-        "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
-        "replay_success_max": max((r["replay_success"] / max(r["replay_trials"], 1) for r in rows), default=0.0),
-        "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
-        "demos_per_cpu_min": round(float(np.mean([r["demos_per_cpu_min"] for r in rows])), 1) if rows else 0.0,
-    })
+    summary = {
+        k: overall(k)
+        for k in ("steps_per_s_rendered", "steps_per_cpu_s_rendered", "steps_per_s_physics", "steps_per_cpu_s_physics")
+    }
+    summary.update(
+        {
+            "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
+            "replay_success_max": max((r["replay_success"] / max(r["replay_trials"], 1) for r in rows), default=0.0),
+            "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
+            "demos_per_cpu_min": round(float(np.mean([r["demos_per_cpu_min"] for r in rows])), 1) if rows else 0.0,
+        }
+    )
     return {"tasks": rows, "summary": summary}
 
 
 def register(app: typer.Typer) -> None:
     @app.command("env")
     def bench_env(
-        embodiment: Optional[str] = typer.Option(None, help="Embodiment kind (default: the only one installed)."),
+        embodiment: str | None = typer.Option(None, help="Embodiment kind (default: the only one installed)."),
         option: list[str] = typer.Option([], "--option", "-o", help="Embodiment option key=value, e.g. image_size=64."),
-        tasks: Optional[list[str]] = typer.Option(None, "--tasks", help="Tasks or task groups (default: all)."),
+        tasks: list[str] | None = typer.Option(None, "--tasks", help="Tasks or task groups (default: all)."),
         steps: int = typer.Option(200, help="Env steps timed per task, rendered and physics-only each."),
         expert_seeds: int = typer.Option(50, help="Seeds per task for the expert's success rate."),
         demos: int = typer.Option(3, help="Rendered demonstrations per task timed for demos/min."),
@@ -231,28 +237,52 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         result = measure(emb, task_ids, steps=steps, expert_seeds=expert_seeds, demos=demos)
         result.update(
-            embodiment=embodiment, options=option, cameras=list(spec.cameras), image_size=list(spec.image_size),
-            control_hz=spec.control_hz, steps_per_task=steps, pinned=pinned, mujoco_gl=os.environ.get("MUJOCO_GL"),
-            machine=platform.processor() or platform.machine(), seconds=round(time.perf_counter() - t0, 1),
+            embodiment=embodiment,
+            options=option,
+            cameras=list(spec.cameras),
+            image_size=list(spec.image_size),
+            control_hz=spec.control_hz,
+            steps_per_task=steps,
+            pinned=pinned,
+            mujoco_gl=os.environ.get("MUJOCO_GL"),
+            machine=platform.processor() or platform.machine(),
+            seconds=round(time.perf_counter() - t0, 1),
         )
         h, w = spec.image_size
-        table = Table(title=f"ravla bench env: {embodiment}, {len(spec.cameras)} cameras {h}x{w}, one core "
-                            f"({pinned}, MUJOCO_GL={result['mujoco_gl']})")
-        for col in ("task", "steps/s rendered (wall | cpu)", "steps/s physics (wall | cpu)", "expert success",
-                    "steps mean (min-max)", "replay success", "demos/min (wall | cpu)"):
+        table = Table(
+            title=f"ravla bench env: {embodiment}, {len(spec.cameras)} cameras {h}x{w}, one core "
+            f"({pinned}, MUJOCO_GL={result['mujoco_gl']})"
+        )
+        for col in (
+            "task",
+            "steps/s rendered (wall | cpu)",
+            "steps/s physics (wall | cpu)",
+            "expert success",
+            "steps mean (min-max)",
+            "replay success",
+            "demos/min (wall | cpu)",
+        ):
             table.add_column(col, justify="left" if col == "task" else "right")
         for r in result["tasks"]:
-            table.add_row(r["task"], f"{r['steps_per_s_rendered']} | {r['steps_per_cpu_s_rendered']}",
-                          f"{r['steps_per_s_physics']} | {r['steps_per_cpu_s_physics']}",
-                          f"{r['expert_success']}/{r['expert_seeds']}",
-                          f"{r['mean_steps']} ({r['min_steps']}-{r['max_steps']})",
-                          f"{r['replay_success']}/{r['replay_trials']}",
-                          f"{r['demos_per_min']} | {r['demos_per_cpu_min']}")
+            table.add_row(
+                r["task"],
+                f"{r['steps_per_s_rendered']} | {r['steps_per_cpu_s_rendered']}",
+                f"{r['steps_per_s_physics']} | {r['steps_per_cpu_s_physics']}",
+                f"{r['expert_success']}/{r['expert_seeds']}",
+                f"{r['mean_steps']} ({r['min_steps']}-{r['max_steps']})",
+                f"{r['replay_success']}/{r['replay_trials']}",
+                f"{r['demos_per_min']} | {r['demos_per_cpu_min']}",
+            )
         s = result["summary"]
-        table.add_row("[bold]all", f"{s['steps_per_s_rendered']} | {s['steps_per_cpu_s_rendered']}",
-                      f"{s['steps_per_s_physics']} | {s['steps_per_cpu_s_physics']}",
-                      f"min {s['expert_success_min']:.0%}", "", f"max {s['replay_success_max']:.0%}",
-                      f"{s['demos_per_min']} | {s['demos_per_cpu_min']}")
+        table.add_row(
+            "[bold]all",
+            f"{s['steps_per_s_rendered']} | {s['steps_per_cpu_s_rendered']}",
+            f"{s['steps_per_s_physics']} | {s['steps_per_cpu_s_physics']}",
+            f"min {s['expert_success_min']:.0%}",
+            "",
+            f"max {s['replay_success_max']:.0%}",
+            f"{s['demos_per_min']} | {s['demos_per_cpu_min']}",
+        )
         console = Console(width=132)
         console.print(table)
         typer.echo(json.dumps(result))

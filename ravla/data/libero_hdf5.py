@@ -96,7 +96,7 @@ def _demo(g: Any, where: str, path: Path, instruction: str, flip: bool, task: st
         if all(k in obs for k in keys):
             parts = [np.asarray(obs[k], dtype=np.float32) for k in keys]
             T = len(data["action"])
-            for k, part in zip(keys, parts):
+            for k, part in zip(keys, parts, strict=True):
                 if len(part) != T:
                     raise RavlaError(f"'obs/{k}' has {len(part)} steps but 'actions' has {T}", where=where)
             if "robot0_eef_quat" in keys:  # robomimic: quaternion → axis-angle, as LIBERO's ee_states
@@ -104,16 +104,21 @@ def _demo(g: Any, where: str, path: Path, instruction: str, flip: bool, task: st
             data["state"] = np.concatenate(parts, axis=1)
             break
     else:
-        raise RavlaError(f"missing state keys (need {' + '.join(STATE[0])} or {' + '.join(STATE[1])})",
-                         where=f"{where}/obs")
+        raise RavlaError(
+            f"missing state keys (need {' + '.join(STATE[0])} or {' + '.join(STATE[1])})", where=f"{where}/obs"
+        )
     for cam, candidates in CAMERAS.items():
         key = next((k for k in candidates if k in obs), None)
         if key is None:
             raise RavlaError(f"missing camera '{cam}' (one of {', '.join(candidates)})", where=f"{where}/obs")
         img = np.asarray(obs[key], dtype=np.uint8)
         data[IMAGE_PREFIX + cam] = np.ascontiguousarray(img[:, ::-1, ::-1]) if flip else img
-    meta = EpisodeMeta(task=task or task_of(path), instruction=instruction, source="libero-hdf5",
-                       extra={"file": str(path), "demo": g.name.rsplit("/", 1)[-1]})
+    meta = EpisodeMeta(
+        task=task or task_of(path),
+        instruction=instruction,
+        source="libero-hdf5",
+        extra={"file": str(path), "demo": g.name.rsplit("/", 1)[-1]},
+    )
     return Episode(data, meta)
 
 
@@ -124,7 +129,7 @@ class LiberoHdf5Source:
         paths: list[str]  # hdf5 files or directories of them
         flip: bool = True  # rotate images 180°: LIBERO renders upside down
 
-    def __init__(self, options: "LiberoHdf5Source.Options", **_: Any):
+    def __init__(self, options: LiberoHdf5Source.Options, **_: Any):
         self.options = options
         self._stats: dict[str, dict[str, int]] = {}
 

@@ -1,17 +1,8 @@
-"""The ``report`` stage: the evaluation rendered as the paper's tables, plots and rollout videos.
+"""The report's rendering: the evaluation as the paper's tables, plots and rollout videos.
 
-Writes under ``stores/<name>/report/``:
-
-- ``results.json``: every number of the evaluation, the spec hash, seeds, versions, stage timings;
-- ``report.md``: tables in the paper's layout (methods as rows, tasks as columns: table 2 with
-  sub-goal and success per task, groups as table 1, S_ctx as table 3), trial counts and Wilson
-  95% intervals, retrieval alignment, latency, the seeds;
-- ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``, ``training.png`` (fit-policy's
-  loss and adherence curves, from its manifest), ``losses.png`` (every training stage's per-step
-  loss, from the CSVs under its ``logs/``);
-- ``videos/<method>__<task>__<success|failure>.gif``.
-
-Its summary carries the main table as text (``table``), which ``ravla compose`` prints last.
+``write_report`` writes ``results.json``, ``report.md``, the plots and the videos into a directory;
+the ``report`` stage (``ravla.stages.report``) calls it on the store's evaluation, and
+``ravla evaluate merge`` (``ravla.evaluate.merge``) on folds merged into one.
 """
 
 from __future__ import annotations
@@ -21,71 +12,33 @@ import logging
 import platform
 import shlex
 import sys
-import time
 from importlib import metadata as md
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ravla.compose import STAGE_NAMES, StageContext, read_manifest
-from ravla.errors import RavlaError
 from ravla.evaluate import plots
-from ravla.evaluate.run import EVALUATION
 from ravla.evaluate.video import write_gif
 from ravla.registry import registry
 
 log = logging.getLogger(__name__)
 
 # the libraries whose versions a report records; the plugin distributions come from the registry
-DISTRIBUTIONS = ("ravla", "torch", "numpy", "mujoco", "mink", "zarr", "faiss-cpu",
-                 "transformers", "dtaidistance", "matplotlib", "imageio", "pillow")
-
-
-def run(ctx: StageContext) -> dict[str, Any]:
-    src = ctx.stage_dir("evaluate") / EVALUATION
-    if not src.is_file():
-        raise RavlaError("no evaluation to report; run the evaluate stage first", where=str(src))
-    evaluation = json.loads(src.read_text())
-    timings = {}
-    for stage in STAGE_NAMES:
-        m = read_manifest(ctx.store, stage)
-        if m and stage != "report":
-            timings[stage] = m.get("seconds")
-    info = {
-        "name": ctx.spec.name,
-        "spec_hash": ctx.spec.section_hash(*[k for k in type(ctx.spec).model_fields if k != "store"]),
-        "command": _command(),
-        "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-        "versions": versions(),
-        "plugin_distributions": [d for d in registry().distributions() if d != "ravla"],
-        "stage_seconds": timings,
-        "training": training_record(read_manifest(ctx.store, "fit-policy")),
-        "training_logs": training_logs(ctx),
-    }
-    return write_report(evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(),
-                        evaluation_dir=ctx.stage_dir("evaluate"))
-
-
-def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
-    """Per method: fit-policy's curves and last values (loss, L_rel, L_irrel, hinge share)."""
-    out = {}
-    for name, m in ((manifest or {}).get("summary") or {}).items():
-        if isinstance(m, dict):
-            out[name] = {k: m.get(k) for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last",
-                                                "hinge_share", "prior", "samples") if m.get(k) is not None}
-    return out
-
-
-def training_logs(ctx: StageContext) -> dict[str, dict[str, str]]:
-    """{stage: {run: its per-step metrics CSV}} of the training stages (``ravla.train.metrics``)."""
-    from ravla.train.metrics import LOGS
-
-    out = {}
-    for stage in ("pretrain", "fit-retriever", "fit-policy"):
-        d = ctx.stage_dir(stage) / LOGS
-        out[stage] = {p.stem: str(p) for p in sorted(d.glob("*.csv"))} if d.is_dir() else {}
-    return out
+DISTRIBUTIONS = (
+    "ravla",
+    "torch",
+    "numpy",
+    "mujoco",
+    "mink",
+    "zarr",
+    "faiss-cpu",
+    "transformers",
+    "dtaidistance",
+    "matplotlib",
+    "imageio",
+    "pillow",
+)
 
 
 def _command() -> str | None:
@@ -117,17 +70,28 @@ def _git_commit() -> str | None:
     if not (root / ".git").exists():
         return None
     try:
-        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                             text=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
     return (rev + ("+dirty" if dirty else "")) if rev else None
 
 
-def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, Any], spec: dict[str, Any] | None = None,
-                 evaluation_dir: Path | None = None) -> dict[str, Any]:
+def write_report(
+    evaluation: dict[str, Any],
+    out_dir: Path,
+    *,
+    info: dict[str, Any],
+    spec: dict[str, Any] | None = None,
+    evaluation_dir: Path | None = None,
+) -> dict[str, Any]:
     """Render ``evaluation`` (as the evaluate stage wrote it) into ``out_dir``; the stage summary."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {**info, "spec": spec, "evaluation": evaluation}
@@ -137,9 +101,10 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
         "latency_vs_k": plots.latency_vs_k(evaluation, out_dir / "latency_vs_k.png"),
         "sctx_vs_success": plots.sctx_vs_success(evaluation, out_dir / "sctx_vs_success.png"),
         "training": plots.training_curves(info.get("training") or {}, out_dir / "training.png"),
-        "losses": plots.training_steps({s: {n: Path(p) for n, p in runs.items()}
-                                        for s, runs in (info.get("training_logs") or {}).items()},
-                                       out_dir / "losses.png"),
+        "losses": plots.training_steps(
+            {s: {n: Path(p) for n, p in runs.items()} for s, runs in (info.get("training_logs") or {}).items()},
+            out_dir / "losses.png",
+        ),
     }
     videos = []
     for old in (out_dir / "videos").glob("*.gif"):
@@ -168,14 +133,17 @@ def write_report(evaluation: dict[str, Any], out_dir: Path, *, info: dict[str, A
 
 # -- tables -----------------------------------------------------------------------------------------
 
+
 def _task_sets(evaluation: dict[str, Any]) -> str:
-    """"Held-out tasks: …." and, where there are any, the in-distribution (training) tasks."""
+    """ "Held-out tasks: …." and, where there are any, the in-distribution (training) tasks."""
     inside = evaluation.get("in_distribution") or []
     held = [t for t in evaluation["held_out"] if t not in inside]
     text = f"Held-out tasks: {', '.join(held) or 'none'}."
     if inside:
-        text += (f" In distribution (training tasks, with context demonstrations never trained on; "
-                 f"outside the average): {', '.join(inside)}.")
+        text += (
+            f" In distribution (training tasks, with context demonstrations never trained on; "
+            f"outside the average): {', '.join(inside)}."
+        )
     return text
 
 
@@ -240,8 +208,9 @@ def ci_table(evaluation: dict[str, Any]) -> str:
     for name, m in evaluation["methods"].items():
         r = m["rates"]
         cells = [r["tasks"][t]["success"] for t in tasks] + [r["average"]["success"]]
-        rows.append([name] + [f"{c['successes']}/{c['trials']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
-                              for c in cells])
+        rows.append(
+            [name] + [f"{c['successes']}/{c['trials']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]" for c in cells]
+        )
     return _md(header, rows)
 
 
@@ -263,8 +232,15 @@ def sctx_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
         s = m.get("sctx") or {}
-        rows.append([name, _f(s.get("mean"), 4), _f(s.get("median"), 4), str(s.get("n", "–")),
-                     _f(m["rates"]["average"]["success"]["rate"])])
+        rows.append(
+            [
+                name,
+                _f(s.get("mean"), 4),
+                _f(s.get("median"), 4),
+                str(s.get("n", "–")),
+                _f(m["rates"]["average"]["success"]["rate"]),
+            ]
+        )
     return _md(["Method", "S_ctx (mean)", "median", "samples", "Average success"], rows)
 
 
@@ -273,8 +249,18 @@ def interpolation_table(evaluation: dict[str, Any]) -> str | None:
     for name, m in evaluation["methods"].items():
         w = m.get("interpolation") or {}
         if w.get("n"):
-            rows.append([name, _f(w.get("mean")), _f(w.get("p10")), _f(w.get("p90")), _f(w.get("below_half")),
-                         _f(w.get("cap"), 2), _f(w.get("at_cap")), str(w["n"])])
+            rows.append(
+                [
+                    name,
+                    _f(w.get("mean")),
+                    _f(w.get("p10")),
+                    _f(w.get("p90")),
+                    _f(w.get("below_half")),
+                    _f(w.get("cap"), 2),
+                    _f(w.get("at_cap")),
+                    str(w["n"]),
+                ]
+            )
     if not rows:
         return None
     return _md(["Method", "w mean", "p10", "p90", "share w < 0.5", "cap", "share at cap", "chunks"], rows)
@@ -284,8 +270,16 @@ def training_table(training: dict[str, Any]) -> str | None:
     rows = []
     for name, t in training.items():
         if t.get("steps"):
-            rows.append([name, str(t["steps"]), _f(t.get("loss_last"), 4), _f(t.get("rel_last"), 4),
-                         _f(t.get("irrel_last"), 4), _f(t.get("hinge_share"))])
+            rows.append(
+                [
+                    name,
+                    str(t["steps"]),
+                    _f(t.get("loss_last"), 4),
+                    _f(t.get("rel_last"), 4),
+                    _f(t.get("irrel_last"), 4),
+                    _f(t.get("hinge_share")),
+                ]
+            )
     if not rows:
         return None
     return _md(["Method", "steps", "loss (last 10 %)", "L_rel", "L_irrel", "hinge active (share of steps)"], rows)
@@ -297,18 +291,37 @@ def retrieval_table(evaluation: dict[str, Any]) -> str:
         a = m.get("alignment") or {}
         same = m.get("retrieval_same_task")
         retriever = (m.get("retriever") or {}).get("kind", "–")
-        rows.append([name, retriever if m.get("k") else "–", _f(a.get("accuracy")), _f(a.get("chance")),
-                     str(a.get("segments", "–")), _f(same)])
-    return _md(["Method", "Retriever", "Alignment accuracy (±1 stride)", "chance", "segments",
-                "retrieved from the same task"], rows, ["l", "l", "r", "r", "r", "r"])
+        rows.append(
+            [
+                name,
+                retriever if m.get("k") else "–",
+                _f(a.get("accuracy")),
+                _f(a.get("chance")),
+                str(a.get("segments", "–")),
+                _f(same),
+            ]
+        )
+    return _md(
+        ["Method", "Retriever", "Alignment accuracy (±1 stride)", "chance", "segments", "retrieved from the same task"],
+        rows,
+        ["l", "l", "r", "r", "r", "r"],
+    )
 
 
 def latency_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
         lat = m["latency_ms"]
-        rows.append([name, "–" if m.get("k") is None else str(m["k"]), _f(lat.get("median"), 2),
-                     _f(lat.get("p10"), 2), _f(lat.get("p90"), 2), str(lat.get("n", 0))])
+        rows.append(
+            [
+                name,
+                "–" if m.get("k") is None else str(m["k"]),
+                _f(lat.get("median"), 2),
+                _f(lat.get("p10"), 2),
+                _f(lat.get("p90"), 2),
+                str(lat.get("n", 0)),
+            ]
+        )
     return _md(["Method", "K", "median ms", "p10", "p90", "chunks"], rows)
 
 
@@ -327,8 +340,9 @@ def latency_k_table(evaluation: dict[str, Any]) -> str | None:
     return _md(["Method", *[f"K={k} ms" for k in ks]], rows)
 
 
-def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: dict[str, Path],
-                    videos: list[dict[str, Any]], main: str) -> str:
+def render_markdown(
+    evaluation: dict[str, Any], info: dict[str, Any], figures: dict[str, Path], videos: list[dict[str, Any]], main: str
+) -> str:
     tasks = evaluation["held_out"]
     v = info.get("versions", {})
     total = sum(s for s in (info.get("stage_seconds") or {}).values() if s)
@@ -352,7 +366,8 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
         "",
         f"{_task_sets(evaluation)} {evaluation['trials_per_task']} trials per task and method, "
         f"re-planning every {evaluation['replan_every']} steps of each chunk, step budget "
-        + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items()) + "."
+        + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items())
+        + "."
         + "".join(f" Not evaluated: {t} ({why})." for t, why in (evaluation.get("not_evaluated") or {}).items()),
         "",
         "## Success on held-out tasks (paper table 2 layout)",
@@ -383,22 +398,38 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     ]
     wt = interpolation_table(evaluation)
     if wt:
-        parts += ["", "### RICL's interpolation weight", "",
-                  "w(d) = exp(−λ_w·d) of the nearest segment's chunk, per chunk of every rollout (RICL_G should "
-                  "sit mostly below 0.5, RICL_R mostly above); the share at the cap is where w was clipped.",
-                  "", wt]
+        parts += [
+            "",
+            "### RICL's interpolation weight",
+            "",
+            "w(d) = exp(−λ_w·d) of the nearest segment's chunk, per chunk of every rollout (RICL_G should "
+            "sit mostly below 0.5, RICL_R mostly above); the share at the cap is where w was clipped.",
+            "",
+            wt,
+        ]
     tt = training_table(info.get("training") or {})
     if tt:
-        parts += ["", "## Training (fit-policy)", "",
-                  "Loss and, for methods with the contextual adherence loss, L_rel, L_irrel and the share of "
-                  "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps; "
-                  "curves in `training.png`.", "", tt]
+        parts += [
+            "",
+            "## Training (fit-policy)",
+            "",
+            "Loss and, for methods with the contextual adherence loss, L_rel, L_irrel and the share of "
+            "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps; "
+            "curves in `training.png`.",
+            "",
+            tt,
+        ]
         if figures.get("training"):
             parts += ["", f"![training curves]({Path(figures['training']).name})"]
     if figures.get("losses"):
-        parts += ["", "Per-step training loss of every training stage (faint: each step; solid: moving average; "
-                  "dashed: L_irrel), from the CSVs under each stage's `logs/` (`step, loss, …, lr, grad_norm, "
-                  "steps_per_s`):", "", f"![per-step training losses]({Path(figures['losses']).name})"]
+        parts += [
+            "",
+            "Per-step training loss of every training stage (faint: each step; solid: moving average; "
+            "dashed: L_irrel), from the CSVs under each stage's `logs/` (`step, loss, …, lr, grad_norm, "
+            "steps_per_s`):",
+            "",
+            f"![per-step training losses]({Path(figures['losses']).name})",
+        ]
     parts += [
         "",
         "## Retrieval",
@@ -418,8 +449,13 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     ]
     lk = latency_k_table(evaluation)
     if lk:
-        parts += ["", "Median latency per chunk with K segments given explicitly (figure 6; random buffer "
-                  "segments, one process, after a warm-up call):", "", lk]
+        parts += [
+            "",
+            "Median latency per chunk with K segments given explicitly (figure 6; random buffer "
+            "segments, one process, after a warm-up call):",
+            "",
+            lk,
+        ]
     parts += [
         "",
         "## Figures",
@@ -428,13 +464,19 @@ def render_markdown(evaluation: dict[str, Any], info: dict[str, Any], figures: d
     ]
     if videos:
         parts += ["", "## Rollout videos", ""]
-        parts += [f"- {x['method']} · {x['task']} · {x['outcome']} (seed {x['seed']}, {x['steps']} steps): "
-                  f"[{x['gif']}]({x['gif']})" for x in videos]
+        parts += [
+            f"- {x['method']} · {x['task']} · {x['outcome']} (seed {x['seed']}, {x['steps']} steps): "
+            f"[{x['gif']}]({x['gif']})"
+            for x in videos
+        ]
     parts += ["", "## Seeds", ""]
     for t in tasks:
         s = evaluation["seeds"][t]
-        parts.append(f"- {t}: evaluation seeds {s[0]}–{s[-1]} ({len(s)})" if s == list(range(s[0], s[0] + len(s)))
-                     else f"- {t}: evaluation seeds {s}")
+        parts.append(
+            f"- {t}: evaluation seeds {s[0]}–{s[-1]} ({len(s)})"
+            if s == list(range(s[0], s[0] + len(s)))
+            else f"- {t}: evaluation seeds {s}"
+        )
     ctxinfo = evaluation.get("context") or {}
     for t, s in (ctxinfo.get("seeds") or {}).items():
         parts.append(f"- {t}: context demonstrations' seeds {s}")

@@ -13,6 +13,7 @@ them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -67,8 +68,9 @@ class Attention(nn.Module):
 
     def forward(self, x: Tensor, kv: KV) -> Tensor:  # x (B, Lq, C) → (B, Lq, C)
         q = self._split(self.q(x))
-        o = F.scaled_dot_product_attention(q, kv.k, kv.v, attn_mask=kv.mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        o = F.scaled_dot_product_attention(
+            q, kv.k, kv.v, attn_mask=kv.mask, dropout_p=self.dropout if self.training else 0.0
+        )
         B, H, L, d = o.shape
         return self.out(o.transpose(1, 2).reshape(B, L, H * d))
 
@@ -105,7 +107,8 @@ class DiT(nn.Module):
         """One Memory per cross block (lowest first) → its projected keys/values."""
         if len(memories) != self.n_cross:
             raise ValueError(f"{len(memories)} memories for {self.n_cross} cross-attention blocks")
-        return [self.blocks[i].attn.kv(m.tokens, m.mask) for i, m in zip(self.cross_blocks, memories)]
+        blocks = cast(list[Block], list(self.blocks))
+        return [blocks[i].attn.kv(m.tokens, m.mask) for i, m in zip(self.cross_blocks, memories, strict=True)]
 
     def forward(self, x: Tensor, temb: Tensor, kv: list[KV]) -> Tensor:
         it = iter(kv)

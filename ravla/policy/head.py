@@ -29,9 +29,9 @@ from torch import Tensor, nn
 from ravla.backbones.base import feature_mask
 from ravla.distributed import Shard
 from ravla.grounding.base import Grounding, Memory, SegmentMemory
+from ravla.policy import head_base
 from ravla.policy.context import Context
 from ravla.policy.dit import KV, DiT
-from ravla.policy import head_base
 from ravla.spec import AdherenceSpec, HeadSpec, PriorSpec
 
 
@@ -48,8 +48,7 @@ class DiTHead(head_base.ActionHead):
 
     Options = HeadSpec
 
-    def __init__(self, spec: HeadSpec | None = None, *, feature_dim: int, state_dim: int, action_dim: int,
-                 **_: object):
+    def __init__(self, spec: HeadSpec | None = None, *, feature_dim: int, state_dim: int, action_dim: int, **_: object):
         super().__init__()
         spec = self.spec = self.options = spec or HeadSpec()
         self.default_steps = spec.denoising_steps
@@ -84,8 +83,9 @@ class DiTHead(head_base.ActionHead):
         mask = torch.cat([fmask, ctx.valid[..., None], ctx.chunk_mask & ctx.valid[..., None]], dim=2)
         return SegmentMemory(torch.cat([f, s, a], dim=2), mask)
 
-    def memory_cache(self, features: Tensor, mask: Tensor | None, ctx: Context | None,
-                     grounding: Grounding) -> list[KV]:
+    def memory_cache(
+        self, features: Tensor, mask: Tensor | None, ctx: Context | None, grounding: Grounding
+    ) -> list[KV]:
         """Keys/values of every cross-attention layer, computed once per chunk."""
         obs = self.obs_memory(features, mask)
         # a scheme that prompts the backbone with the segments gives the head none of them directly
@@ -102,13 +102,30 @@ class DiTHead(head_base.ActionHead):
         out = self.dit(tokens, temb, cache)
         return self.decoder(out[:, 1:])
 
-    def forward(self, x: Tensor, k: Tensor, state: Tensor, features: Tensor, mask: Tensor | None,
-                ctx: Context | None, grounding: Grounding) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        k: Tensor,
+        state: Tensor,
+        features: Tensor,
+        mask: Tensor | None,
+        ctx: Context | None,
+        grounding: Grounding,
+    ) -> Tensor:
         """One velocity prediction (training): (B, h, A)."""
         return self.velocity(x, k, state, self.memory_cache(features, mask, ctx, grounding))
 
-    def initial(self, batch: int, ctx: Context | None, grounding: Grounding, prior: PriorSpec | None = None, *,
-                train: bool, generator: torch.Generator | None = None, rows: Shard | None = None) -> Tensor:
+    def initial(
+        self,
+        batch: int,
+        ctx: Context | None,
+        grounding: Grounding,
+        prior: PriorSpec | None = None,
+        *,
+        train: bool,
+        generator: torch.Generator | None = None,
+        rows: Shard | None = None,
+    ) -> Tensor:
         """A^(0) (B, h, A): ``grounding.initial`` of ε ~ N(0, I) and the method's prior (None: the
         grounding's default). ε is drawn on the CPU generator (the same numbers on every device),
         whatever the prior; with ``rows``, as this process's rows of the global batch's draw (torchrun)."""
@@ -117,20 +134,40 @@ class DiTHead(head_base.ActionHead):
         eps = (rows.take(eps) if rows is not None else eps).to(self.action_pos.device)
         return grounding.initial(eps, ctx, prior, train=train)
 
-    def loss(self, grounding: Grounding, batch: Any, ctx: Context | None, rand_ctx: Context | None = None,
-             adherence: AdherenceSpec | None = None, *, generator: torch.Generator | None = None,
-             prior: PriorSpec | None = None, shard: Shard | None = None) -> dict[str, Tensor]:
+    def loss(
+        self,
+        grounding: Grounding,
+        batch: Any,
+        ctx: Context | None,
+        rand_ctx: Context | None = None,
+        adherence: AdherenceSpec | None = None,
+        *,
+        generator: torch.Generator | None = None,
+        prior: PriorSpec | None = None,
+        shard: Shard | None = None,
+    ) -> dict[str, Tensor]:
         """The flow-matching losses of ``ravla.policy.losses.head_loss`` (L_rel, + λ·L_adhere)."""
         from ravla.policy.losses import head_loss
 
-        return head_loss(self, grounding, batch, ctx, rand_ctx, adherence, generator=generator, prior=prior,
-                         shard=shard)
+        return head_loss(
+            self, grounding, batch, ctx, rand_ctx, adherence, generator=generator, prior=prior, shard=shard
+        )
 
     @torch.no_grad()
-    def sample(self, features: Tensor, mask: Tensor | None, state: Tensor, ctx: Context | None,
-               grounding: Grounding, prior: PriorSpec | None = None, *, steps: int | None = None,
-               velocity_scale: float = 1.0, generator: torch.Generator | None = None,
-               trajectory: list[Tensor] | None = None) -> Tensor:
+    def sample(
+        self,
+        features: Tensor,
+        mask: Tensor | None,
+        state: Tensor,
+        ctx: Context | None,
+        grounding: Grounding,
+        prior: PriorSpec | None = None,
+        *,
+        steps: int | None = None,
+        velocity_scale: float = 1.0,
+        generator: torch.Generator | None = None,
+        trajectory: list[Tensor] | None = None,
+    ) -> Tensor:
         """An action chunk in normalised units (B, h, A). ``trajectory`` collects A^(0), …, A^(1)."""
         B = features.shape[0]
         if not grounding.needs_head:  # replay: the retrieved chunk as it is
@@ -151,4 +188,4 @@ class DiTHead(head_base.ActionHead):
 
 # the built-in head's name before heads became a plugin group (ravla.policy.head_base.ActionHead is
 # the group's base class): the stages and the latency bench build it by this name
-ActionHead = DiTHead  # type: ignore[misc]
+ActionHead = DiTHead

@@ -24,7 +24,9 @@ import torch
 from pydantic import BaseModel
 from torch import Tensor, nn
 
-from ravla.spec import BUILTIN_HEAD as BUILTIN  # "dit": the spec's top-level ``head`` section, ravla.policy.head.DiTHead
+from ravla.spec import (
+    BUILTIN_HEAD as BUILTIN,  # "dit": the spec's top-level ``head`` section, ravla.policy.head.DiTHead
+)
 
 
 class ActionHead(nn.Module, ABC):
@@ -36,8 +38,18 @@ class ActionHead(nn.Module, ABC):
     default_steps: int | None = None  # sampling steps when the policy is given none (flow heads)
 
     @abstractmethod
-    def loss(self, grounding: Any, batch: Any, ctx: Any, rand_ctx: Any = None, adherence: Any = None, *,
-             generator: torch.Generator | None = None, prior: Any = None, shard: Any = None) -> dict[str, Tensor]:
+    def loss(
+        self,
+        grounding: Any,
+        batch: Any,
+        ctx: Any,
+        rand_ctx: Any = None,
+        adherence: Any = None,
+        *,
+        generator: torch.Generator | None = None,
+        prior: Any = None,
+        shard: Any = None,
+    ) -> dict[str, Tensor]:
         """One training step's losses on ``batch`` (``ravla.policy.losses.Batch``, normalised) with its
         retrieved context ``ctx`` (a ``Context`` or None) and, for the contextual adherence loss, a
         random context ``rand_ctx`` and the method's ``adherence`` (an ``AdherenceSpec`` or None):
@@ -45,15 +57,32 @@ class ActionHead(nn.Module, ABC):
         from ``generator``; ``shard`` is this process's part of a global batch (torchrun)."""
 
     @abstractmethod
-    def sample(self, features: Tensor, mask: Tensor | None, state: Tensor, ctx: Any, grounding: Any,
-               prior: Any = None, *, steps: int | None = None, velocity_scale: float = 1.0,
-               generator: torch.Generator | None = None) -> Tensor:
+    def sample(
+        self,
+        features: Tensor,
+        mask: Tensor | None,
+        state: Tensor,
+        ctx: Any,
+        grounding: Any,
+        prior: Any = None,
+        *,
+        steps: int | None = None,
+        velocity_scale: float = 1.0,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
         """The executed chunk (B, h, A) in normalised units for H_t (B, T, D) with its mask (B, T),
         s_t (B, S) and the context; ``prior``, ``steps`` and ``velocity_scale`` are the method's."""
 
 
-def build_head(kind: str, options: dict[str, Any] | BaseModel, *, feature_dim: int, state_dim: int,
-               action_dim: int, where: str = "head") -> ActionHead:
+def build_head(
+    kind: str,
+    options: dict[str, Any] | BaseModel,
+    *,
+    feature_dim: int,
+    state_dim: int,
+    action_dim: int,
+    where: str = "head",
+) -> ActionHead:
     """A head of ``kind`` from its options (a dict, as a checkpoint keeps them, or the Options).
 
     The built-in ``dit`` is ravla's own class, built without the registry (a checkpoint of every
@@ -68,6 +97,9 @@ def build_head(kind: str, options: dict[str, Any] | BaseModel, *, feature_dim: i
         opts = options if isinstance(options, BaseModel) else DiTHead.Options.model_validate(options)
         return DiTHead(opts, **dims)
     reg = registry()
-    spec = PluginSpec(kind, options) if isinstance(options, BaseModel) else \
-        reg.options("heads", {"kind": kind, **options}, where=where)
+    spec = (
+        PluginSpec(kind, options)
+        if isinstance(options, BaseModel)
+        else reg.options("heads", {"kind": kind, **options}, where=where)
+    )
     return reg.build("heads", spec, **dims)

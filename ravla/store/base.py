@@ -26,6 +26,8 @@ from ravla.data.episode import Episode, EpisodeMeta
 from ravla.errors import RavlaError
 
 LAYOUT = "ravla/1"  # bumped when the on-disk layout changes; a store of another layout is refused
+# the stage directories of a store, in the order compose runs them (ravla.stages.STAGE_NAMES, checked by a test)
+STAGE_DIRS = ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report")
 
 
 class EpisodeStore(ABC):
@@ -91,7 +93,8 @@ class EpisodeStore(ABC):
     def select(self, *, split: str | None = None, tasks: list[str] | None = None) -> list[int]:
         """Indices of the episodes of a split and/or a set of tasks."""
         return [
-            i for i, m in enumerate(self.metas())
+            i
+            for i, m in enumerate(self.metas())
             if (split is None or m.split == split) and (tasks is None or m.task in tasks)
         ]
 
@@ -126,13 +129,15 @@ class BufferData:
             out.append(h.hexdigest())
         return np.array(out, dtype=object)
 
-    def subset(self, idx: np.ndarray) -> "BufferData":
+    def subset(self, idx: np.ndarray) -> BufferData:
         return BufferData(**{n: getattr(self, n)[idx] for n in self.ARRAYS}, attrs=dict(self.attrs))
 
     @classmethod
-    def concat(cls, parts: list["BufferData"]) -> "BufferData":
-        return cls(**{n: np.concatenate([getattr(p, n) for p in parts]) for n in cls.ARRAYS},
-                   attrs=dict(parts[0].attrs) if parts else {})
+    def concat(cls, parts: list[BufferData]) -> BufferData:
+        return cls(
+            **{n: np.concatenate([getattr(p, n) for p in parts]) for n in cls.ARRAYS},
+            attrs=dict(parts[0].attrs) if parts else {},
+        )
 
 
 class Store(ABC):
@@ -169,7 +174,7 @@ class Store(ABC):
     def stage_dir(self, stage: str) -> Path:
         """A directory for a stage's files (checkpoints, reports), created on demand."""
 
-    def publish_stage(self, stage: str) -> None:
+    def publish_stage(self, stage: str) -> None:  # noqa: B027  (a no-op for a local store)
         """Make what a stage wrote under ``stage_dir(stage)`` part of the store, its manifest.json last.
 
         A no-op where ``stage_dir`` is the store itself (a local directory, memory); on an object
@@ -236,8 +241,10 @@ def buffer_problems(name: str, data: BufferData, stored: np.ndarray, stored_attr
         return [f"buffer '{name}': {len(data)} segments but {len(stored)} hashes"]
     problems = []
     if stored_attrs is not None and attrs_hash(data.attrs) != stored_attrs:
-        problems.append(f"buffer '{name}': its attrs (normalisation, segments, retriever) changed since it "
-                        "was written: hash mismatch")
+        problems.append(
+            f"buffer '{name}': its attrs (normalisation, segments, retriever) changed since it "
+            "was written: hash mismatch"
+        )
     got = data.segment_hashes()
     bad = np.flatnonzero(got != stored)
     return problems + [

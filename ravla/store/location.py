@@ -19,8 +19,14 @@ from urllib.parse import urlsplit
 from ravla.errors import RavlaError
 
 # protocol -> the package that implements it, for the "missing extra" message
-_EXTRAS = {"s3": ("s3fs", "ravla[s3]"), "s3a": ("s3fs", "ravla[s3]"), "gs": ("gcsfs", "gcsfs"),
-           "gcs": ("gcsfs", "gcsfs"), "az": ("adlfs", "adlfs"), "abfs": ("adlfs", "adlfs")}
+_EXTRAS = {
+    "s3": ("s3fs", "ravla[s3]"),
+    "s3a": ("s3fs", "ravla[s3]"),
+    "gs": ("gcsfs", "gcsfs"),
+    "gcs": ("gcsfs", "gcsfs"),
+    "az": ("adlfs", "adlfs"),
+    "abfs": ("adlfs", "adlfs"),
+}
 _BUCKETED = {"s3", "s3a", "gs", "gcs", "az", "abfs"}  # the URL's first component is a bucket
 
 
@@ -33,7 +39,7 @@ def join(root: str, name: str) -> str:
     return f"{root.rstrip('/')}/{name}" if is_url(root) else str(Path(root) / name)
 
 
-def location(target: str | Path, storage_options: dict[str, Any] | None = None) -> "Local | Remote":
+def location(target: str | Path, storage_options: dict[str, Any] | None = None) -> Local | Remote:
     """The location of ``target``: a local path (``file://`` URLs included) or an fsspec URL."""
     if isinstance(target, Path) or not is_url(target):
         return Local(Path(target))
@@ -48,7 +54,7 @@ class Local:
     def __init__(self, path: Path):
         self.path = Path(path)
 
-    def __truediv__(self, name: str) -> "Local":
+    def __truediv__(self, name: str) -> Local:
         return Local(self.path / name)
 
     def __str__(self) -> str:
@@ -105,7 +111,7 @@ class Remote:
         self.fs, self.path, self.url, self.storage_options = fs, path.rstrip("/"), url.rstrip("/"), storage_options
 
     @classmethod
-    def open(cls, url: str, storage_options: dict[str, Any]) -> "Remote":
+    def open(cls, url: str, storage_options: dict[str, Any]) -> Remote:
         import fsspec
 
         protocol = url.split("://", 1)[0]
@@ -115,8 +121,9 @@ class Remote:
             package, extra = _EXTRAS.get(protocol, (protocol, protocol))
             raise RavlaError(f"a {protocol}:// store needs {package}: pip install '{extra}'", where=url) from None
         except ValueError as exc:  # fsspec: "Protocol not known"
-            raise RavlaError(f"not a store URL ({exc}); use a directory or an fsspec URL such as "
-                             "s3://bucket/prefix", where=url) from None
+            raise RavlaError(
+                f"not a store URL ({exc}); use a directory or an fsspec URL such as s3://bucket/prefix", where=url
+            ) from None
         except TypeError as exc:
             raise RavlaError(f"bad storage_options for {protocol}:// ({exc})", where="store.storage_options") from None
         loc = cls(fs, path, url, storage_options)
@@ -135,7 +142,7 @@ class Remote:
         except Exception as exc:  # unreachable endpoint, no credentials: botocore's many types
             raise RavlaError(f"cannot reach the object store ({type(exc).__name__}: {exc})", where=self.url) from None
 
-    def __truediv__(self, name: str) -> "Remote":
+    def __truediv__(self, name: str) -> Remote:
         return Remote(self.fs, f"{self.path}/{name}", f"{self.url}/{name}", self.storage_options)
 
     def __str__(self) -> str:

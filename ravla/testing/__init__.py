@@ -33,5 +33,18 @@ CHECKS = {
     "heads": check_head,
 }
 
-__all__ = ["CHECKS", "ToyEmbodiment", "as_kind", "check_backbone", "check_embodiment", "check_grounding",
-           "check_head", "check_index", "check_retriever", "check_source", "check_store", "tiny_compose", "tiny_spec"]
+__all__ = [
+    "CHECKS",
+    "ToyEmbodiment",
+    "as_kind",
+    "check_backbone",
+    "check_embodiment",
+    "check_grounding",
+    "check_head",
+    "check_index",
+    "check_retriever",
+    "check_source",
+    "check_store",
+    "tiny_compose",
+    "tiny_spec",
+]

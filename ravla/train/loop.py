@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -48,10 +48,20 @@ class Step(nn.Module):
         return self.fn(ids, gen, shard)
 
 
-def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples: int,
-          step: Callable[[np.ndarray, torch.Generator], dict[str, Tensor]] | None = None, *, seed: int,
-          progress: Any = None, desc: str = "train", device: torch.device | None = None,
-          precision: str = "fp32", metrics: MetricsLog | None = None, resume: Resume | None = None) -> dict[str, Any]:
+def train(
+    model: nn.Module | Iterable[nn.Parameter],
+    spec: TrainSpec,
+    n_samples: int,
+    step: Callable[[np.ndarray, torch.Generator], dict[str, Tensor]] | None = None,
+    *,
+    seed: int,
+    progress: Any = None,
+    desc: str = "train",
+    device: torch.device | None = None,
+    precision: str = "fp32",
+    metrics: MetricsLog | None = None,
+    resume: Resume | None = None,
+) -> dict[str, Any]:
     """Run ``spec.steps`` steps of ``model`` (a :class:`Step`); its forward returns losses with a
     ``"loss"`` to minimise. (``train(params, spec, n, step)`` with ``step(ids, gen)`` is the same in
     one process.)
@@ -68,7 +78,7 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
     if not isinstance(model, nn.Module):
         if distributed.world_size() > 1:
             raise TypeError("train(params, ..., step) runs in one process; hand train a Step module under torchrun")
-        plain = step
+        plain = cast(Callable[..., Any], step)  # train(params, ..., step): the step is given
         model = Step(lambda ids, gen, shard: plain(ids, gen), params=nn.ParameterList(list(model)))
     device = device or torch.device("cpu")
     params = [p for p in model.parameters() if p.requires_grad]
@@ -79,8 +89,9 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
     rng = np.random.default_rng(seed)  # the batch sampler: its state is part of a resume checkpoint
     gen = torch.Generator().manual_seed(seed)
     start, history, extra = resume.restore(spec.steps, model, opt, scaler, rng, gen) if resume else (0, [], [])
-    for j in range(start if metrics else 0):  # a resumed run's log starts with the steps done before
-        metrics.write({"step": j + 1, **history[j], **extra[j]})
+    if metrics is not None:  # a resumed run's log starts with the steps done before
+        for j in range(start):
+            metrics.write({"step": j + 1, **history[j], **extra[j]})
     steps = range(start, spec.steps)
     it = progress(steps, total=len(steps), desc=desc) if progress else steps
     t_last = time.perf_counter()
@@ -93,8 +104,13 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
             norm = _optimise(out["loss"], opt, scaler, params, spec.grad_clip)
             now = time.perf_counter()
             history.append({k: float(v.detach()) for k, v in out.items()})
-            extra.append({"lr": float(opt.param_groups[0]["lr"]), "grad_norm": norm,
-                          "steps_per_s": 1.0 / max(now - t_last, 1e-9)})
+            extra.append(
+                {
+                    "lr": float(opt.param_groups[0]["lr"]),
+                    "grad_norm": norm,
+                    "steps_per_s": 1.0 / max(now - t_last, 1e-9),
+                }
+            )
             t_last = now
             _report(i, spec.steps, desc, history, extra, metrics, it)
             if resume and distributed.is_main() and resume.due(i + 1, spec.steps):
@@ -110,8 +126,9 @@ def train(model: nn.Module | Iterable[nn.Parameter], spec: TrainSpec, n_samples:
     return summary
 
 
-def _distributed(model: nn.Module, device: torch.device, resume: Resume | None, desc: str
-                 ) -> tuple[nn.Module, Resume | None]:
+def _distributed(
+    model: nn.Module, device: torch.device, resume: Resume | None, desc: str
+) -> tuple[nn.Module, Resume | None]:
     """What the forward goes through (DDP under torchrun), and the resume location (none under torchrun)."""
     if distributed.world_size() == 1:
         return model, resume
@@ -119,12 +136,20 @@ def _distributed(model: nn.Module, device: torch.device, resume: Resume | None, 
 
     if resume is not None:
         log.warning("%s: checkpoint_every is not used under torchrun; a killed run starts again", desc)
-    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                   find_unused_parameters=True), None
+    return DistributedDataParallel(
+        model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+    ), None
 
 
-def _report(i: int, total: int, desc: str, history: list[dict[str, float]], extra: list[dict[str, float]],
-            metrics: MetricsLog | None, it: Any) -> None:
+def _report(
+    i: int,
+    total: int,
+    desc: str,
+    history: list[dict[str, float]],
+    extra: list[dict[str, float]],
+    metrics: MetricsLog | None,
+    it: Any,
+) -> None:
     """Step ``i``'s row to the metrics log, the running loss to the bar, every 10 % a log line."""
     if metrics:
         metrics.write({"step": i + 1, **history[-1], **extra[-1]})
@@ -133,8 +158,7 @@ def _report(i: int, total: int, desc: str, history: list[dict[str, float]], extr
         log.info("%s step %d/%d: %s", desc, i, total, ", ".join(f"{k} {v:.4f}" for k, v in history[-1].items()))
 
 
-def _optimise(loss: Tensor, opt: torch.optim.Optimizer, scaler: Any, params: list[nn.Parameter],
-              clip: float) -> float:
+def _optimise(loss: Tensor, opt: torch.optim.Optimizer, scaler: Any, params: list[nn.Parameter], clip: float) -> float:
     """One optimizer step on ``loss``; the gradients' total norm before clipping."""
     opt.zero_grad(set_to_none=True)
     if scaler is None:
@@ -161,9 +185,11 @@ def _summary(history: list[dict[str, float]], log_every: int) -> dict[str, Any]:
     if not history:
         return {"steps": 0}
     tenth = max(1, len(history) // 10)
-    summary: dict[str, Any] = {"steps": len(history),
-                               "loss_first": float(np.mean([h["loss"] for h in history[:tenth]])),
-                               "loss_last": float(np.mean([h["loss"] for h in history[-tenth:]]))}
+    summary: dict[str, Any] = {
+        "steps": len(history),
+        "loss_first": float(np.mean([h["loss"] for h in history[:tenth]])),
+        "loss_last": float(np.mean([h["loss"] for h in history[-tenth:]])),
+    }
     for k in history[-1]:
         if k != "loss":
             summary[f"{k}_last"] = float(np.mean([h[k] for h in history[-tenth:]]))
@@ -177,8 +203,8 @@ def curve(history: list[dict[str, float]], every: int) -> list[dict[str, float]]
     """Per window of ``every`` steps: {"step": last step of the window (1-based), entry: mean, ...}."""
     out = []
     for s in range(0, len(history), every):
-        window = history[s:s + every]
-        point = {"step": s + len(window)}
+        window = history[s : s + every]
+        point: dict[str, float] = {"step": s + len(window)}
         for k in window[0]:
             point[k] = round(float(np.mean([h[k] for h in window])), 6)
         out.append(point)

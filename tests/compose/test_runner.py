@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import ravla
-from ravla.compose import StageContext
 from ravla.errors import RavlaError
+from ravla.stages.context import StageContext
 
 SPEC = """
 name: runner
@@ -46,22 +46,30 @@ def test_collect_runs_once_then_skips_until_its_sections_change(tmp_path):
     assert len(seeds) == 2 and seeds[0] >= 10_000  # context seeds are disjoint from training seeds
     assert store.manifest()["normalization"]["action"]["mean"]
     # evaluation-independent sections do not invalidate collect
-    assert ravla.compose(load(tmp_path, overrides=["context.demos_per_task=2", "evaluate.trials_per_task=2"]),
-                         until="collect")[0].status == "skipped"
+    assert (
+        ravla.compose(
+            load(tmp_path, overrides=["context.demos_per_task=2", "evaluate.trials_per_task=2"]), until="collect"
+        )[0].status
+        == "skipped"
+    )
 
 
 @pytest.mark.slow
 def test_parallel_collect_stores_what_serial_collect_stores(tmp_path):
     def collect(sub, workers):
         (tmp_path / sub).mkdir()
-        spec = load(tmp_path / sub, train="stack-box, press-button", overrides=[
-            "source.demos_per_task=2", f"collect.workers={workers}"])
+        spec = load(
+            tmp_path / sub,
+            train="stack-box, press-button",
+            overrides=["source.demos_per_task=2", f"collect.workers={workers}"],
+        )
         ravla.compose(spec, until="collect")
         return ravla.open_store(spec), spec
 
     (serial, s1), (parallel, s2) = collect("one", 1), collect("two", 2)
-    assert s1.section_hash("seed", "embodiment", "tasks", "source", "context") == \
-        s2.section_hash("seed", "embodiment", "tasks", "source", "context")
+    assert s1.section_hash("seed", "embodiment", "tasks", "source", "context") == s2.section_hash(
+        "seed", "embodiment", "tasks", "source", "context"
+    )
     a, b = serial.episodes, parallel.episodes
     assert len(a) == len(b) == 5
     assert [(m.task, m.split, m.seed) for m in a.metas()] == [(m.task, m.split, m.seed) for m in b.metas()]
@@ -90,8 +98,8 @@ def test_a_held_out_task_in_training_data_is_refused(tmp_path):
 
 
 def test_a_new_embodiment_data_version_reruns_collect_and_refuses_the_old_episodes(tmp_path, monkeypatch):
-    from ravla.compose import STAGES, _input_hash, _stage_hash
     from ravla.registry import registry
+    from ravla.runner import STAGES, _input_hash, _stage_hash
 
     spec = load(tmp_path, train="press-button", held="press-pedal", overrides=["source.render=false"])
     ravla.compose(spec, until="collect")
@@ -107,3 +115,18 @@ def test_a_new_embodiment_data_version_reruns_collect_and_refuses_the_old_episod
     with pytest.raises(RavlaError, match="made by ur5e data version 2, this ur5e is data version 99"):
         ravla.compose(spec, until="collect")
     assert len(ravla.open_store(spec).episodes) == n  # nothing stored was touched
+
+
+def test_the_store_layout_names_the_stages_the_runner_runs():
+    """store.base.STAGE_DIRS (the store's stage directories, what the store layer may know) is
+    ravla.stages.STAGE_NAMES, in the same order."""
+    from ravla.stages import STAGE_NAMES
+    from ravla.store.base import STAGE_DIRS
+
+    assert STAGE_DIRS == STAGE_NAMES
+
+
+def test_ravla_compose_is_the_api_function_after_the_runner_is_imported():
+    import ravla.runner  # noqa: F401  (importing the runner leaves the API function in place)
+
+    assert callable(ravla.compose) and ravla.compose.__module__ == "ravla"

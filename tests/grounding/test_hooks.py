@@ -27,14 +27,26 @@ B, K, T, D, S, H, A = 3, 2, 4, 8, 3, 16, 2
 
 def context(seed: int = 0) -> Context:
     g = torch.Generator().manual_seed(seed)
-    return Context(torch.randn(B, K, T, D, generator=g), torch.randn(B, K, S, generator=g),
-                   torch.randn(B, K, H, A, generator=g), torch.ones(B, K, H, dtype=torch.bool),
-                   torch.ones(B, K, dtype=torch.bool), torch.rand(B, generator=g))
+    return Context(
+        torch.randn(B, K, T, D, generator=g),
+        torch.randn(B, K, S, generator=g),
+        torch.randn(B, K, H, A, generator=g),
+        torch.ones(B, K, H, dtype=torch.bool),
+        torch.ones(B, K, dtype=torch.bool),
+        torch.rand(B, generator=g),
+    )
 
 
-@pytest.mark.parametrize(("grounding", "kind"), [(PairwiseGrounding(), "retrieved-mean"), (NoGrounding(), "gaussian"),
-                                                 (ConcatGrounding(), "gaussian"), (RiclGrounding(), "gaussian"),
-                                                 (ReplayGrounding(), "gaussian")])
+@pytest.mark.parametrize(
+    ("grounding", "kind"),
+    [
+        (PairwiseGrounding(), "retrieved-mean"),
+        (NoGrounding(), "gaussian"),
+        (ConcatGrounding(), "gaussian"),
+        (RiclGrounding(), "gaussian"),
+        (ReplayGrounding(), "gaussian"),
+    ],
+)
 def test_the_default_prior_is_the_informed_one_for_pairwise_only(grounding, kind):
     assert grounding.prior_spec() == PriorSpec(kind=kind, noise=0.0)
     mine = PriorSpec(kind="gaussian" if kind == "retrieved-mean" else "retrieved-mean")
@@ -74,18 +86,28 @@ def test_the_head_starts_from_the_schemes_initial():
 
 def prompt(query, ctx):  # stands in for the prompt encoder: appends one token per segment
     extra = ctx.states.new_ones(B, K, query.tokens.shape[-1])
-    return TokenBatch(torch.cat([query.tokens, extra], 1), torch.cat([query.mask, torch.ones(B, K, dtype=torch.bool)], 1),
-                      torch.cat([query.is_text, torch.zeros(K, dtype=torch.bool)]))
+    return TokenBatch(
+        torch.cat([query.tokens, extra], 1),
+        torch.cat([query.mask, torch.ones(B, K, dtype=torch.bool)], 1),
+        torch.cat([query.is_text, torch.zeros(K, dtype=torch.bool)]),
+    )
 
 
 def test_backbone_input_is_the_prompt_only_for_schemes_that_condition_the_backbone():
-    query, ctx = TokenBatch(torch.randn(B, 5, 6), torch.ones(B, 5, dtype=torch.bool), torch.zeros(5, dtype=torch.bool)), context()
+    query, ctx = (
+        TokenBatch(torch.randn(B, 5, 6), torch.ones(B, 5, dtype=torch.bool), torch.zeros(5, dtype=torch.bool)),
+        context(),
+    )
     raea, ricl = ConcatGrounding(), RiclGrounding()
     assert raea.backbone_input(query, ctx, prompt).tokens.shape == (B, 5 + K, 6)
     assert ricl.backbone_input(query, ctx, prompt).tokens.shape == (B, 5 + K, 6)
-    for g, c, p in ((PairwiseGrounding(), ctx, prompt), (NoGrounding(), ctx, prompt),
-                    (ConcatGrounding(ConcatGrounding.Options(route="head")), ctx, prompt),
-                    (raea, None, prompt), (raea, ctx, None)):
+    for g, c, p in (
+        (PairwiseGrounding(), ctx, prompt),
+        (NoGrounding(), ctx, prompt),
+        (ConcatGrounding(ConcatGrounding.Options(route="head")), ctx, prompt),
+        (raea, None, prompt),
+        (raea, ctx, None),
+    ):
         assert g.backbone_input(query, c, p) is query
 
 
@@ -110,6 +132,6 @@ def test_a_trainable_retriever_owns_its_loss():
     default = ActionAwareRetriever(ActionAwareRetriever.Options(hidden=16, heads=2, intermediate=32), token_dim=8)
     assert torch.equal(default.alignment_loss(za, zb), info_nce(za, zb, 0.01))  # appendix E's τ
     # the base's default, for a trainable retriever that brings no loss of its own: InfoNCE at τ = 0.01
-    assert torch.equal(VisualRetriever(VisualRetriever.Options(), token_dim=8).alignment_loss(za, zb),
-                       info_nce(za, zb, 0.01))
-
+    assert torch.equal(
+        VisualRetriever(VisualRetriever.Options(), token_dim=8).alignment_loss(za, zb), info_nce(za, zb, 0.01)
+    )

@@ -1,5 +1,5 @@
 """A small trained store on disk (zarr, toy-world demonstrations), its stages run as compose runs them
-(``ravla.compose.run_stage``: fresh directory, manifest, swap), for the checkpoint and bundle tests."""
+(``ravla.runner.run_stage``: fresh directory, manifest, swap), for the checkpoint and bundle tests."""
 
 from __future__ import annotations
 
@@ -12,9 +12,11 @@ import toy_world as tw  # noqa: E402
 
 TRAIN, HELD = ["reach-left", "reach-right"], ["visit-two"]
 STAGES = ("pretrain", "encode", "fit-retriever", "fit-policy")
-METHODS = [{"name": "vanilla", "grounding": {"kind": "none"}},
-           {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}},
-           {"name": "raea", "grounding": {"kind": "concat", "k": 1}}]
+METHODS = [
+    {"name": "vanilla", "grounding": {"kind": "none"}},
+    {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}},
+    {"name": "raea", "grounding": {"kind": "concat", "k": 1}},
+]
 
 
 def spec(pretrain_steps: int = 2, fit_policy_steps: int = 2):
@@ -38,7 +40,7 @@ def make_store(root: Path):
 
 
 def run(store, sp, stages=STAGES, **kw):
-    from ravla.compose import run_stage
+    from ravla.runner import run_stage
 
     return {name: run_stage(sp, store, name, embodiment=tw.ToyEmbodiment(), **kw) for name in stages}
 
@@ -52,8 +54,11 @@ def copy(store_path: Path, dest: Path):
 
 def obs_of(store, t: int = 3) -> dict:
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    return {"images": {c: ep.image(c)[t] for c in ep.cameras}, "state": ep.data["state"][t].copy(),
-            "instruction": ep.meta.instruction}
+    return {
+        "images": {c: ep.image(c)[t] for c in ep.cameras},
+        "state": ep.data["state"][t].copy(),
+        "instruction": ep.meta.instruction,
+    }
 
 
 def flip(path: Path, offset: int) -> None:

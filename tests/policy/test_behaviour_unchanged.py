@@ -46,8 +46,13 @@ def now():
         for m in METHODS:
             policy = load_policy(run.store, m["name"], device="cpu", threads=1)
             first, second = policy.infer(obs), policy.infer(obs)
-            chunks[m["name"]] = {"a1": first["actions"], "a2": second["actions"], "w": first["weight"],
-                                 "d": first["distance"], "ids": first["segment_ids"].tolist()}
+            chunks[m["name"]] = {
+                "a1": first["actions"],
+                "a2": second["actions"],
+                "w": first["weight"],
+                "d": first["distance"],
+                "ids": first["segment_ids"].tolist(),
+            }
     return run, chunks
 
 
@@ -88,7 +93,7 @@ def _same(got, want, where):
             _same(got[k], want[k], f"{where}.{k}")
     elif isinstance(want, list):
         assert isinstance(got, list) and len(got) == len(want), where
-        for i, (g, w) in enumerate(zip(got, want)):
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
             _same(g, w, f"{where}[{i}]")
     elif isinstance(want, float):
         assert got == pytest.approx(want, rel=0, abs=1e-6), where

@@ -8,9 +8,9 @@ from torch.utils.flop_counter import FlopCounterMode
 from ravla.grounding.concat import ConcatGrounding
 from ravla.grounding.none import NoGrounding
 from ravla.grounding.pairwise import PairwiseGrounding
+from ravla.grounding.prior import retrieved_mean
 from ravla.grounding.ricl import RiclGrounding
 from ravla.policy.context import Context
-from ravla.grounding.prior import retrieved_mean
 from ravla.policy.head import DiTHead, timestep_embedding
 from ravla.spec import HeadSpec, PriorSpec
 
@@ -25,9 +25,14 @@ def head(layers=16, **kw):
 
 def context(k, b=1, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return Context(torch.randn(b, k, T, D, generator=g), torch.randn(b, k, S, generator=g),
-                   torch.randn(b, k, H, A, generator=g), torch.ones(b, k, H, dtype=torch.bool),
-                   torch.ones(b, k, dtype=torch.bool), torch.rand(b, generator=g))
+    return Context(
+        torch.randn(b, k, T, D, generator=g),
+        torch.randn(b, k, S, generator=g),
+        torch.randn(b, k, H, A, generator=g),
+        torch.ones(b, k, H, dtype=torch.bool),
+        torch.ones(b, k, dtype=torch.bool),
+        torch.rand(b, generator=g),
+    )
 
 
 def obs(b=1):
@@ -44,7 +49,7 @@ def per_layer_flops(h, grounding, k):
     temb = torch.randn(1, 32)
     out = []
     with torch.no_grad(), sdpa_kernel(SDPBackend.MATH):  # the math kernel, whose matmuls the counter sees
-        for i, mem in zip(h.dit.cross_blocks, memories):
+        for i, mem in zip(h.dit.cross_blocks, memories, strict=True):
             with FlopCounterMode(display=False) as fc:
                 block = h.dit.blocks[i]
                 block(x, temb, block.attn.kv(mem.tokens, mem.mask))
@@ -97,8 +102,9 @@ def test_masked_padding_is_ignored_and_mask_changes_output():
     assert not torch.allclose(h(x, k, s, f, None, moved, g), base, atol=1e-4)
     # a missing segment (valid False) is the same as not having it
     missing = Context(ctx.features, ctx.states, ctx.chunks, ctx.chunk_mask, torch.tensor([[True, False]]), ctx.distance)
-    one = Context(ctx.features[:, :1], ctx.states[:, :1], ctx.chunks[:, :1], ctx.chunk_mask[:, :1], ctx.valid[:, :1],
-                  ctx.distance)
+    one = Context(
+        ctx.features[:, :1], ctx.states[:, :1], ctx.chunks[:, :1], ctx.chunk_mask[:, :1], ctx.valid[:, :1], ctx.distance
+    )
     assert torch.allclose(h(x, k, s, f, None, missing, g), h(x, k, s, f, None, one, g), atol=1e-5)
 
 
@@ -128,13 +134,21 @@ def test_informed_prior_starts_from_the_retrieved_mean():
     assert torch.equal(traj[-1], out)
     # the Gaussian prior does not
     traj_g = []
-    h.sample(f, None, s, ctx, PairwiseGrounding(), PriorSpec(kind="gaussian"), trajectory=traj_g,
-             generator=torch.Generator().manual_seed(0))
+    h.sample(
+        f,
+        None,
+        s,
+        ctx,
+        PairwiseGrounding(),
+        PriorSpec(kind="gaussian"),
+        trajectory=traj_g,
+        generator=torch.Generator().manual_seed(0),
+    )
     assert not torch.allclose(traj_g[0], ctx.chunks[:, :2].mean(1), atol=0.1)
 
 
 def test_padded_steps_stay_out_of_the_mean():
-    h = head(layers=4)
+    head(layers=4)  # seeds torch as in the other tests
     ctx = context(2)
     ctx.chunk_mask[0, 1, 10:] = False  # segment 2 ends at step 10: its padding must not count
     ctx.chunks[0, 1, 10:] = 100.0
@@ -159,7 +173,9 @@ def test_ricl_blend_and_its_training_target():
     ctx = context(1, b=3)
     ctx.distance = torch.tensor([0.0, 1.0, 5.0])
     w = g.interpolation(ctx.distance)
-    assert torch.allclose(w, torch.tensor([0.9, float(torch.exp(torch.tensor(-0.2))), float(torch.exp(torch.tensor(-1.0)))]))
+    assert torch.allclose(
+        w, torch.tensor([0.9, float(torch.exp(torch.tensor(-0.2))), float(torch.exp(torch.tensor(-1.0)))])
+    )
     pi = torch.randn(3, H, A)
     out = g.output(pi, ctx)
     assert torch.allclose(out, w[:, None, None] * ctx.chunks[:, 0] + (1 - w[:, None, None]) * pi)

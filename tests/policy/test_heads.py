@@ -36,8 +36,11 @@ class MeanStateHead(ActionHead):
         super().__init__()
         self.options, self.horizon = options, options.horizon
         self.feature_dim, self.state_dim, self.action_dim = feature_dim, state_dim, action_dim
-        self.net = nn.Sequential(nn.Linear(feature_dim + state_dim, options.hidden), nn.SiLU(),
-                                 nn.Linear(options.hidden, options.horizon * action_dim))
+        self.net = nn.Sequential(
+            nn.Linear(feature_dim + state_dim, options.hidden),
+            nn.SiLU(),
+            nn.Linear(options.hidden, options.horizon * action_dim),
+        )
 
     def _chunk(self, features, mask, state):
         w = (features.abs().sum(-1) > 0).float() if mask is None else mask.float()
@@ -47,12 +50,14 @@ class MeanStateHead(ActionHead):
     def loss(self, grounding, batch, ctx, rand_ctx=None, adherence=None, *, generator=None, prior=None, shard=None):
         target = grounding.target(batch.actions, ctx)
         m = batch.action_mask.float()[..., None]
-        mse = (((self._chunk(batch.features, batch.mask, batch.state) - target) ** 2) * m).sum() / \
-            (m.sum() * self.action_dim).clamp_min(1.0)
+        mse = (((self._chunk(batch.features, batch.mask, batch.state) - target) ** 2) * m).sum() / (
+            m.sum() * self.action_dim
+        ).clamp_min(1.0)
         return {"loss": mse, "rel": mse.detach()}
 
-    def sample(self, features, mask, state, ctx, grounding, prior=None, *, steps=None, velocity_scale=1.0,
-               generator=None):
+    def sample(
+        self, features, mask, state, ctx, grounding, prior=None, *, steps=None, velocity_scale=1.0, generator=None
+    ):
         return grounding.output(self._chunk(features, mask, state), ctx)
 
 
@@ -128,10 +133,15 @@ def test_a_third_party_head_passes_the_kit_and_trains_in_a_tiny_compose():
 @pytest.mark.slow
 def test_a_third_party_head_beside_ricl_and_the_vanilla_vla():
     with as_kind("heads", MeanStateHead, "mean-state"):
-        run = tiny_compose(tiny_spec(methods=[
-            {"name": "vanilla", "grounding": {"kind": "none"}},
-            {"name": "regress", "grounding": {"kind": "ricl"}, "head": {"kind": "mean-state"}},
-            {"name": "regress-vanilla", "grounding": {"kind": "none"}, "head": {"kind": "mean-state"}}]))
+        run = tiny_compose(
+            tiny_spec(
+                methods=[
+                    {"name": "vanilla", "grounding": {"kind": "none"}},
+                    {"name": "regress", "grounding": {"kind": "ricl"}, "head": {"kind": "mean-state"}},
+                    {"name": "regress-vanilla", "grounding": {"kind": "none"}, "head": {"kind": "mean-state"}},
+                ]
+            )
+        )
         fp = run.summaries["fit-policy"]
         assert fp["vanilla"].get("reused") == "pretrain" and "head" not in fp["vanilla"]
         # a head of its own is trained even for the context-free method (there is no pretrained one)
@@ -143,8 +153,13 @@ def test_ravla_plugins_lists_the_dit_with_its_options():
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "ravla.cli", "plugins"], capture_output=True, text=True, timeout=300,
-                       env={**__import__("os").environ, "COLUMNS": "200"})
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "plugins"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**__import__("os").environ, "COLUMNS": "200"},
+    )
     assert r.returncode == 0, r.stderr
     row = next(line for line in r.stdout.splitlines() if "heads" in line and "dit" in line)
     assert "layers=16" in row and "hidden=256" in row and "ravla" in row

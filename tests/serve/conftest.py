@@ -28,17 +28,22 @@ def server(policy):
 @pytest.fixture
 def loopback_controller(tmp_path):
     """A loopback UR controller process on its own 127.0.0.x address (needs ravla-ur5e and ur-rtde)."""
-    import rtde_control  # noqa: F401  (the real client; part of the test install, never skipped)
-
-    import ravla_ur5e.rtde.loopback  # noqa: F401
     import os
     import select
     import subprocess
 
+    import rtde_control  # noqa: F401  (the real client; part of the test install, never skipped)
+
+    import ravla_ur5e.rtde.loopback  # noqa: F401
+
     host = f"127.0.0.{200 + os.getpid() % 50}"
     events = tmp_path / "events.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "ravla_ur5e.rtde.loopback", "--host", host, "--events", str(events),
-                             "--tick-hz", "125"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ravla_ur5e.rtde.loopback", "--host", host, "--events", str(events), "--tick-hz", "125"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         ready, _, _ = select.select([proc.stdout], [], [], 20.0)
         assert ready and "ready" in proc.stdout.readline(), "loopback controller did not start"
@@ -56,19 +61,26 @@ def trained():
     sys.path.insert(0, str(Path(__file__).parents[1] / "train"))
     import toy_world as tw  # small structured demonstrations, no simulator
 
-    import ravla.train.encode as encode
-    import ravla.train.fit_policy as fit_policy
-    import ravla.train.fit_retriever as fit_retriever
-    import ravla.train.pretrain as pretrain
-    from ravla.compose import StageContext
+    import ravla.stages.encode as encode
+    import ravla.stages.fit_policy as fit_policy
+    import ravla.stages.fit_retriever as fit_retriever
+    import ravla.stages.pretrain as pretrain
+    from ravla.stages.context import StageContext
 
     torch.set_num_threads(1)
     train, held = ["reach-left", "reach-right"], ["visit-two"]
     store = tw.make_store(train, held, demos=2, context_demos=2)
-    spec = tw.make_spec(train, held, steps=(2, 2, 2),
-                        methods=[{"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}])
-    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
-                      ("fit-policy", fit_policy)):
+    spec = tw.make_spec(
+        train,
+        held,
+        steps=(2, 2, 2),
+        methods=[{"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 1}, "adherence": {}}],
+    )
+    for name, mod in (
+        ("pretrain", pretrain),
+        ("encode", encode),
+        ("fit-retriever", fit_retriever),
+        ("fit-policy", fit_policy),
+    ):
         mod.run(StageContext(spec, store, name, _embodiment=tw.ToyEmbodiment()))
     return store
-

@@ -49,7 +49,7 @@ def test_the_spec_takes_device_and_precision_and_refuses_a_misspelt_device(tmp_p
 
 
 def test_fp32_leaves_every_stage_hash_as_it_was_and_bf16_changes_the_training_stages(tmp_path):
-    from ravla.compose import STAGES, _stage_hash
+    from ravla.runner import STAGES, _stage_hash
     from ravla.spec import load_spec
 
     p = tmp_path / "s.yaml"
@@ -84,12 +84,23 @@ def _train_head(precision: str) -> list[float]:
     head = ActionHead(HeadSpec(layers=2, hidden=32, heads=2, horizon=h), feature_dim=D, state_dim=S, action_dim=A)
 
     def step(ids, gen, shard):
-        batch = Batch(feats[ids], torch.ones(len(ids), T, dtype=torch.bool), states[ids], chunks[ids],
-                      torch.ones(len(ids), h, dtype=torch.bool))
+        batch = Batch(
+            feats[ids],
+            torch.ones(len(ids), T, dtype=torch.bool),
+            states[ids],
+            chunks[ids],
+            torch.ones(len(ids), h, dtype=torch.bool),
+        )
         return head_loss(head, NoGrounding(), batch, None, generator=gen, shard=shard)
 
-    out = train(Step(step, head=head), FitPolicySpec(steps=20, batch_size=16, lr=1e-3, log_every=1), n, seed=0,
-                device=torch.device("cpu"), precision=precision)
+    out = train(
+        Step(step, head=head),
+        FitPolicySpec(steps=20, batch_size=16, lr=1e-3, log_every=1),
+        n,
+        seed=0,
+        device=torch.device("cpu"),
+        precision=precision,
+    )
     assert all(p.dtype == torch.float32 for p in head.parameters())  # fp32 master weights
     return [p["loss"] for p in out["curve"]]
 

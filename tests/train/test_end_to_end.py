@@ -17,8 +17,17 @@ def observations(store, n=3):
     for i in eps.select(split="context")[:n]:
         ep = eps.get(i)
         t = len(ep) // 3
-        out.append(({"images": {c: ep.image(c)[t] for c in ep.cameras}, "state": ep.data["state"][t],
-                     "instruction": ep.meta.instruction}, ep.meta.task, ep.data["action"][t: t + 16]))
+        out.append(
+            (
+                {
+                    "images": {c: ep.image(c)[t] for c in ep.cameras},
+                    "state": ep.data["state"][t],
+                    "instruction": ep.meta.instruction,
+                },
+                ep.meta.task,
+                ep.data["action"][t : t + 16],
+            )
+        )
     return out
 
 
@@ -46,7 +55,7 @@ def test_action_chunks_have_the_right_shape_and_scale(ur5e_run):
     span = hi - lo
     for m in METHODS:
         policy = load_policy(store, m)
-        for obs, task, expert in observations(store):
+        for obs, _task, _expert in observations(store):
             out = policy.infer(obs)
             a = out["actions"]
             assert a.shape == (16, 7) and a.dtype == np.float32 and np.isfinite(a).all()

@@ -4,16 +4,17 @@ write, own-demonstration exclusion, DTW pairs, and the held-out leak check."""
 import numpy as np
 import pytest
 import torch
-
 import toy_world as tw
-import ravla.train.encode as encode
-import ravla.train.fit_policy as fit_policy
-import ravla.train.fit_retriever as fit_retriever
-import ravla.train.pretrain as pretrain
-from ravla.compose import StageContext
+
+import ravla.stages.encode as encode
+import ravla.stages.fit_policy as fit_policy
+import ravla.stages.fit_retriever as fit_retriever
+import ravla.stages.pretrain as pretrain
 from ravla.errors import RavlaError
 from ravla.registry import registry
+from ravla.stages.context import StageContext
 from ravla.store.base import BufferData
+from ravla.store.cache import load_split
 
 torch.set_num_threads(1)
 TRAIN, HELD = ["reach-left", "reach-right", "pick-center"], ["visit-two"]
@@ -22,15 +23,24 @@ TRAIN, HELD = ["reach-left", "reach-right", "pick-center"], ["visit-two"]
 @pytest.fixture(scope="module")
 def run():
     store = tw.make_store(TRAIN, HELD, demos=3, context_demos=2)
-    spec = tw.make_spec(TRAIN, HELD, steps=(3, 3, 3), methods=[
-        {"name": "vanilla", "grounding": {"kind": "none"}},
-        {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 2}, "adherence": {}},
-        {"name": "raea-visual", "grounding": {"kind": "concat", "k": 2}, "retriever": {"kind": "visual"}},
-    ])
+    spec = tw.make_spec(
+        TRAIN,
+        HELD,
+        steps=(3, 3, 3),
+        methods=[
+            {"name": "vanilla", "grounding": {"kind": "none"}},
+            {"name": "ra-vla", "grounding": {"kind": "pairwise", "k": 2}, "adherence": {}},
+            {"name": "raea-visual", "grounding": {"kind": "concat", "k": 2}, "retriever": {"kind": "visual"}},
+        ],
+    )
     emb = tw.ToyEmbodiment()
     out = {}
-    for name, mod in (("pretrain", pretrain), ("encode", encode), ("fit-retriever", fit_retriever),
-                      ("fit-policy", fit_policy)):
+    for name, mod in (
+        ("pretrain", pretrain),
+        ("encode", encode),
+        ("fit-retriever", fit_retriever),
+        ("fit-policy", fit_policy),
+    ):
         out[name] = mod.run(StageContext(spec, store, name, _embodiment=emb))
     return store, spec, emb, out
 
@@ -57,9 +67,9 @@ def test_stage_outputs(run):
 
 def test_features_are_cached_not_recomputed(run):
     store = run[0]
-    split = encode.load_split(store.stage_dir("encode") / "train")
+    split = load_split(store.stage_dir("encode") / "train")
     backbone, _ = encode.load_backbone(store)
-    from ravla.train.segments import read_images, segments_of
+    from ravla.store.segments import read_images, segments_of
 
     seg = segments_of(store.episodes, store.episodes.select(split="train"), 16, 4)
     ids = np.arange(3)
@@ -89,7 +99,7 @@ def test_context_excludes_the_samples_own_demonstration():
 
 def test_dtw_pairs_stay_within_a_task(run):
     store = run[0]
-    split = encode.load_split(store.stage_dir("encode") / "train")
+    split = load_split(store.stage_dir("encode") / "train")
     pairs = fit_retriever.dtw_pairs(store.episodes, split, np.random.default_rng(0))
     assert len(pairs) > 0
     assert (split["task"][pairs[:, 0]] == split["task"][pairs[:, 1]]).all()
@@ -117,8 +127,13 @@ def test_policy_runs_with_k2_pairwise(run):
     store = run[0]
     p = load_policy(store, "ra-vla")
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    out = p.infer({"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0],
-                   "instruction": ep.meta.instruction})
+    out = p.infer(
+        {
+            "images": {c: ep.image(c)[0] for c in ep.cameras},
+            "state": ep.data["state"][0],
+            "instruction": ep.meta.instruction,
+        }
+    )
     assert out["actions"].shape == (16, 3) and out["segment_ids"].shape == (2,)
     assert out["scores"][0] >= out["scores"][1]
 
@@ -134,7 +149,7 @@ def test_encode_buffers_only_the_first_n_context_demonstrations():
     out = encode.run(StageContext(spec, store, "encode", _embodiment=emb))
     ctx_eps = store.episodes.select(split="context", tasks=HELD)
     assert len(ctx_eps) == 3
-    split = encode.load_split(store.stage_dir("encode") / "context")
+    split = load_split(store.stage_dir("encode") / "context")
     assert set(np.unique(split["episode"]).tolist()) == set(ctx_eps[:2])
     assert out["context"]["episodes"] == 2
 
@@ -157,8 +172,11 @@ def test_load_policy_puts_every_parameter_on_the_device_asked_for(run, monkeypat
 
     store = run[0]
     ep = store.episodes.get(store.episodes.select(split="context")[0])
-    obs = {"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0],
-           "instruction": ep.meta.instruction}
+    obs = {
+        "images": {c: ep.image(c)[0] for c in ep.cameras},
+        "state": ep.data["state"][0],
+        "instruction": ep.meta.instruction,
+    }
     default = load_policy(store, "ra-vla").infer(obs)["actions"]
     p = load_policy(store, "ra-vla", device="cpu")
     modules = [p.backbone, p.retriever, p.head] + ([p.prompt] if p.prompt is not None else [])

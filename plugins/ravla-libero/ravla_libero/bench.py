@@ -20,7 +20,7 @@ import os
 import platform
 import time
 from collections.abc import Iterator
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import typer
@@ -29,7 +29,9 @@ from ravla.bench.env import pin_one_core
 from ravla.embodiment import SEED_BASE
 
 SPEED_TASKS = {  # one per suite; libero_goal's is a kitchen scene (reflective materials)
-    "libero_spatial": "libero_spatial.pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate",
+    "libero_spatial": (
+        "libero_spatial.pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
+    ),
     "libero_object": "libero_object.pick_up_the_alphabet_soup_and_place_it_in_the_basket",
     "libero_goal": "libero_goal.put_the_bowl_on_the_plate",
     "libero_10": "libero_10.KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
@@ -52,8 +54,13 @@ def expert_success(emb: Any, task: str, inits: int) -> dict[str, Any]:
                     break
         finally:
             env.close()
-    return {"task": task, "success": ok, "inits": inits, "mean_steps": round(float(np.mean(steps)), 1) if steps else None,
-            "seconds": round(time.perf_counter() - t0, 1)}
+    return {
+        "task": task,
+        "success": ok,
+        "inits": inits,
+        "mean_steps": round(float(np.mean(steps)), 1) if steps else None,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 _WORKER_EMB: Any = None
@@ -92,11 +99,13 @@ def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
     from ravla_libero.embodiment import Libero
 
     out: dict[str, Any] = {"task": task}
-    for label, opts in (("physics", dict(render=False)),
-                        ("blind", dict(image_size=image_size)),
-                        ("rendered", dict(image_size=image_size, no_reflections=True)),
-                        ("rendered_msaa", dict(image_size=image_size, no_reflections=True, multisampling=True)),
-                        ("rendered_reflections", dict(image_size=image_size, no_reflections=False))):
+    for label, opts in (
+        ("physics", dict(render=False)),
+        ("blind", dict(image_size=image_size)),
+        ("rendered", dict(image_size=image_size, no_reflections=True)),
+        ("rendered_msaa", dict(image_size=image_size, no_reflections=True, multisampling=True)),
+        ("rendered_reflections", dict(image_size=image_size, no_reflections=False)),
+    ):
         emb = Libero(Libero.Options(keep_envs=1, **opts))
         t0 = time.perf_counter()
         env = emb.make_env(task, SEED_BASE["eval"])
@@ -124,15 +133,19 @@ def speed(task: str, *, image_size: int, steps: int) -> dict[str, Any]:
 def register(app: typer.Typer) -> None:
     @app.command("libero")
     def bench_libero(
-        suites: Optional[list[str]] = typer.Option(None, "--suites", help="Suites (default: the four)."),
+        suites: list[str] | None = typer.Option(None, "--suites", help="Suites (default: the four)."),
         inits: int = typer.Option(20, help="Upstream init states per task for the expert's success."),
         image_size: int = typer.Option(128, help="Camera size for the rendered timings."),
         steps: int = typer.Option(60, help="Control steps timed per speed measurement."),
         skip_speed: bool = typer.Option(False, help="Only the expert success table."),
         skip_experts: bool = typer.Option(False, help="Only the speed table."),
         pin: bool = typer.Option(True, help="Pin to one core (for per-core speed figures)."),
-        workers: int = typer.Option(1, min=1, help="Processes for the expert success (one task each at a time; "
-                                                   "speed figures are still taken in this process)."),
+        workers: int = typer.Option(
+            1,
+            min=1,
+            help="Processes for the expert success (one task each at a time; "
+            "speed figures are still taken in this process).",
+        ),
     ) -> None:
         """Scripted-expert success per LIBERO task (upstream init states) and steps/s, demos/hour."""
         from rich.console import Console
@@ -144,8 +157,12 @@ def register(app: typer.Typer) -> None:
         pinned = pin_one_core() if pin else "unpinned"
         names = [s for arg in (suites or []) for s in arg.split(",") if s] or list(SUITES)
         console = Console()
-        result: dict[str, Any] = {"pinned": pinned, "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
-                                  "machine": platform.processor() or platform.machine(), "inits": inits}
+        result: dict[str, Any] = {
+            "pinned": pinned,
+            "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
+            "machine": platform.processor() or platform.machine(),
+            "inits": inits,
+        }
         t_start = time.perf_counter()
         if not skip_experts:
             groups = Libero(Libero.Options(render=False)).groups()
@@ -159,8 +176,9 @@ def register(app: typer.Typer) -> None:
                     task = r["task"]
                     suite_rows.append(r)
                     console.print(f"{task}: {r['success']}/{r['inits']} in {r['seconds']} s", highlight=False)
-                    table.add_row(task.split(".", 1)[1], f"{r['success']}/{r['inits']}", str(r["mean_steps"]),
-                                  str(r["seconds"]))
+                    table.add_row(
+                        task.split(".", 1)[1], f"{r['success']}/{r['inits']}", str(r["mean_steps"]), str(r["seconds"])
+                    )
                 rate = float(np.mean([r["success"] / r["inits"] for r in suite_rows]))
                 per_suite[suite] = round(rate, 3)
                 table.add_row("[bold]suite average", f"{rate:.0%}", "", "")
@@ -169,8 +187,17 @@ def register(app: typer.Typer) -> None:
             result.update(experts=rows, suite_success=per_suite)
         if not skip_speed:
             table = Table(title=f"LIBERO speed, one core ({pinned}), two cameras {image_size}x{image_size}")
-            for col in ("task", "physics steps/s", "blind steps/s", "rendered steps/s", "rendered, 4x MSAA",
-                        "rendered, reflections", "build s", "reset s", "demos/hour"):
+            for col in (
+                "task",
+                "physics steps/s",
+                "blind steps/s",
+                "rendered steps/s",
+                "rendered, 4x MSAA",
+                "rendered, reflections",
+                "build s",
+                "reset s",
+                "demos/hour",
+            ):
                 table.add_column(col, justify="left" if col == "task" else "right")
             rates = {r["task"]: r["success"] / r["inits"] for r in result.get("experts", [])}
             means = {r["task"]: r["mean_steps"] for r in result.get("experts", [])}
@@ -183,10 +210,17 @@ def register(app: typer.Typer) -> None:
                 per_demo = ep / r["rendered_steps_per_s"] + r["rendered_reset_s"]
                 r["demos_per_hour"] = round(3600 / per_demo * rates.get(task, 1.0), 1)
                 speeds.append(r)
-                table.add_row(task.split(".", 1)[1][:40], str(r["physics_steps_per_s"]), str(r["blind_steps_per_s"]),
-                              str(r["rendered_steps_per_s"]), str(r["rendered_msaa_steps_per_s"]),
-                              str(r["rendered_reflections_steps_per_s"]), str(r["rendered_build_s"]),
-                              str(r["rendered_reset_s"]), str(r["demos_per_hour"]))
+                table.add_row(
+                    task.split(".", 1)[1][:40],
+                    str(r["physics_steps_per_s"]),
+                    str(r["blind_steps_per_s"]),
+                    str(r["rendered_steps_per_s"]),
+                    str(r["rendered_msaa_steps_per_s"]),
+                    str(r["rendered_reflections_steps_per_s"]),
+                    str(r["rendered_build_s"]),
+                    str(r["rendered_reset_s"]),
+                    str(r["demos_per_hour"]),
+                )
             console.print(table)
             result["speed"] = speeds
         result["seconds"] = round(time.perf_counter() - t_start, 1)

@@ -61,7 +61,7 @@ class UR5e:
     robots = {"ur5e-rtde": "a UR5e (or a controller speaking RTDE) at --host, through ur_rtde"}
 
     @classmethod
-    def robot_options(cls, options: "UR5e.Options", robot: str, host: str | None) -> "UR5e.Options":
+    def robot_options(cls, options: UR5e.Options, robot: str, host: str | None) -> UR5e.Options:
         """The spec's options, re-validated, for driving ``robot`` (a key of ``robots``)."""
         if not host:
             raise RavlaError(f"--robot {robot} needs --host (the controller's address)", where="--host")
@@ -69,7 +69,7 @@ class UR5e:
         data.update(backend="rtde", rtde={**data["rtde"], "host": host})
         return cls.Options.model_validate(data)
 
-    def __init__(self, options: "UR5e.Options | None" = None, **context: Any):
+    def __init__(self, options: UR5e.Options | None = None, **context: Any):
         self.options = options or UR5e.Options()
 
     def spec(self) -> EmbodimentSpec:
@@ -94,12 +94,16 @@ class UR5e:
             try:
                 rtde = importlib.import_module("ravla_ur5e.rtde")
             except ImportError as exc:
-                raise RavlaError(f"the rtde backend lives in ravla_ur5e.rtde, which failed to import: {exc}",
-                                 where="embodiment.backend") from None
+                raise RavlaError(
+                    f"the rtde backend lives in ravla_ur5e.rtde, which failed to import: {exc}",
+                    where="embodiment.backend",
+                ) from None
             make = getattr(rtde, "make_env", None)
             if make is None:
-                raise RavlaError("the rtde backend is provided by ravla_ur5e.rtde (make_env), not installed here",
-                                 where="embodiment.backend")
+                raise RavlaError(
+                    "the rtde backend is provided by ravla_ur5e.rtde (make_env), not installed here",
+                    where="embodiment.backend",
+                )
             return make(self, task, seed, render=render)
         from ravla_ur5e import env as sim_env
         from ravla_ur5e.tasks import TASKS
@@ -107,10 +111,15 @@ class UR5e:
         if task not in TASKS:
             raise RavlaError(f"unknown ur5e task '{task}'; tasks: {', '.join(TASKS)}", where="tasks")
         o = self.options
-        e = sim_env.SimEnv(TASKS[task], seed, image_size=self.options.image_size,
-                           cameras=tuple(self.options.cameras), render=render,
-                           init_joint_noise=self.options.init_joint_noise,
-                           init_tcp=(o.init_tcp_low, o.init_tcp_high, o.init_yaw))
+        e = sim_env.SimEnv(
+            TASKS[task],
+            seed,
+            image_size=self.options.image_size,
+            cameras=tuple(self.options.cameras),
+            render=render,
+            init_joint_noise=self.options.init_joint_noise,
+            init_tcp=(o.init_tcp_low, o.init_tcp_high, o.init_yaw),
+        )
         return e
 
     def expert(self, env: Env) -> Expert:

@@ -31,10 +31,13 @@ from ravla.errors import RavlaError
 from ravla_ur5e import gl, robot
 from ravla_ur5e.scene import SUBSTEPS, Scene
 
-import mujoco  # noqa: E402  (after ravla_ur5e.scene chose MUJOCO_GL)
+# mujoco only after ravla_ur5e.scene has chosen MUJOCO_GL: keep this order
+# isort: off
+import mujoco  # noqa: E402
 
 from ravla_ur5e.ik import TcpIK  # noqa: E402
 from ravla_ur5e.rotation import mat_to_rotvec, rotvec_to_mat, yaw_mat  # noqa: E402
+# isort: on
 
 if TYPE_CHECKING:
     from ravla_ur5e.tasks import TaskDef
@@ -51,17 +54,33 @@ TRACK_TOL = 0.01  # m: within this of the last target, the next delta adds to th
 INIT_TCP = ((0.30, -0.20, 0.22), (0.50, 0.20, 0.40), 0.5)
 # TCP target box, m (task frame); the lowest TCP puts the fingertips on the table
 WORKSPACE = np.array([[0.15, -0.55, 0.015], [0.9, 0.55, 0.6]])
-STATE_NAMES = (*(f"q_{j}" for j in robot.JOINT_NAMES), "tcp_x", "tcp_y", "tcp_z", "tcp_rx", "tcp_ry", "tcp_rz",
-               "gripper_width")
+STATE_NAMES = (
+    *(f"q_{j}" for j in robot.JOINT_NAMES),
+    "tcp_x",
+    "tcp_y",
+    "tcp_z",
+    "tcp_rx",
+    "tcp_ry",
+    "tcp_rz",
+    "gripper_width",
+)
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 
 
 class SimEnv:
     """One (task, seed): the scene, objects and arm perturbation are fixed by the seed."""
 
-    def __init__(self, task: "TaskDef", seed: int, *, image_size: int, cameras: tuple[str, ...],
-                 render: bool = True, init_joint_noise: float = 0.06,
-                 init_tcp: tuple[tuple[float, float, float], tuple[float, float, float], float] = INIT_TCP):
+    def __init__(
+        self,
+        task: TaskDef,
+        seed: int,
+        *,
+        image_size: int,
+        cameras: tuple[str, ...],
+        render: bool = True,
+        init_joint_noise: float = 0.06,
+        init_tcp: tuple[tuple[float, float, float], tuple[float, float, float], float] = INIT_TCP,
+    ):
         self.taskdef = task
         self.task: TaskInfo = task.info
         self.seed = seed
@@ -82,15 +101,18 @@ class SimEnv:
         self._finger_act = np.array([m.actuator(f"finger_{s}").id for s in "lr"])
         self._tcp = m.site("tcp").id
         self.robot_geoms = frozenset(
-            g for g in range(m.ngeom)
-            if m.body(m.geom_bodyid[g]).name in ("link4", "link5", "link6", "hand", "finger_l", "finger_r"))
+            g
+            for g in range(m.ngeom)
+            if m.body(m.geom_bodyid[g]).name in ("link4", "link5", "link6", "hand", "finger_l", "finger_r")
+        )
         self.pad_geoms = (m.geom("pad_l").id, m.geom("pad_r").id)
         self._renderer = None
         if render:
             missing = [c for c in self.cameras if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0]
             if missing:
-                raise RavlaError(f"unknown camera(s) {', '.join(missing)}; cameras: agentview, wrist",
-                                 where="embodiment.cameras")
+                raise RavlaError(
+                    f"unknown camera(s) {', '.join(missing)}; cameras: agentview, wrist", where="embodiment.cameras"
+                )
             gl.require()
             self._renderer = mujoco.Renderer(m, image_size, image_size)
         self.render_enabled = render
@@ -231,7 +253,7 @@ class SimEnv:
     def contacts(self) -> list[tuple[int, int]]:
         c = self.data.contact
         n = self.data.ncon
-        return list(zip(c.geom1[:n].tolist(), c.geom2[:n].tolist()))
+        return list(zip(c.geom1[:n].tolist(), c.geom2[:n].tolist(), strict=True))
 
     def geoms_of(self, body: str) -> frozenset[int]:
         """Geom ids of ``body`` and its descendants."""
@@ -269,4 +291,3 @@ class SimEnv:
 def _task_number(task_id: str) -> int:
     """A stable integer of the task id, so two tasks with one seed get different layouts."""
     return int.from_bytes(hashlib.sha256(task_id.encode()).digest()[:4], "little")
-

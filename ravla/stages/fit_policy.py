@@ -52,10 +52,9 @@ import torch
 
 from ravla import distributed
 from ravla.backbones.base import TokenBatch, feature_mask
-from ravla.compose import StageContext, read_manifest
+from ravla.data.normalize import check_stats
 from ravla.device import to as to_device
 from ravla.distributed import Shard
-from ravla.data.normalize import check_stats
 from ravla.errors import RavlaError
 from ravla.grounding.base import Grounding
 from ravla.policy import checkpoint
@@ -67,8 +66,11 @@ from ravla.policy.normalize import Normalizer, read_stats
 from ravla.policy.prompt import PromptEncoder
 from ravla.registry import PluginSpec, registry
 from ravla.spec import HeadSpec, MethodSpec
-from ravla.train.encode import load_backbone, load_split
-from ravla.train.fit_retriever import buffer_name, method_retriever
+from ravla.stages.context import StageContext
+from ravla.stages.encode import load_backbone
+from ravla.stages.fit_retriever import method_retriever
+from ravla.store.artifacts import read_manifest
+from ravla.store.cache import buffer_name, load_split
 from ravla.train.loop import Step, train
 from ravla.train.metrics import carry_log
 from ravla.version import __version__
@@ -79,8 +81,9 @@ NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 QUERY_BLOCK = 1024
 
 
-def retrieve_excluding_own(index_spec: PluginSpec, keys: np.ndarray, episode: np.ndarray, k: int
-                           ) -> tuple[np.ndarray, np.ndarray]:
+def retrieve_excluding_own(
+    index_spec: PluginSpec, keys: np.ndarray, episode: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Top-k rows (N, k) for every row's key among rows of *other* episodes; −1 where fewer exist.
 
     Returns (ids (N, k) int64, scores (N, k) float32).
@@ -121,8 +124,12 @@ def random_other(episode: np.ndarray, own: np.ndarray, k: int, rng: np.random.Ge
 def load_head(ctx: StageContext) -> tuple[dict[str, Any], DiTHead]:
     payload = checkpoint.read_checked(checkpoint.path(ctx.stage_dir("pretrain"), "head")).payload
     dims = payload["dims"]
-    head = DiTHead(HeadSpec.model_validate(payload["head"]), feature_dim=dims["feature"], state_dim=dims["state"],
-                      action_dim=dims["action"])
+    head = DiTHead(
+        HeadSpec.model_validate(payload["head"]),
+        feature_dim=dims["feature"],
+        state_dim=dims["state"],
+        action_dim=dims["action"],
+    )
     head.load_state_dict(payload["state"])
     return payload, head
 
@@ -146,16 +153,24 @@ class Samples:
 
 def segment_samples(table: ContextTable) -> Samples:
     """The train buffer's own segments (segment starts, every ``stride``-th frame) as samples."""
-    return Samples(table.features, table.keys, table.states, table.chunks, table.mask, table.episode,
-                   table.tokens, table.token_mask)
+    return Samples(
+        table.features,
+        table.keys,
+        table.states,
+        table.chunks,
+        table.mask,
+        table.episode,
+        table.tokens,
+        table.token_mask,
+    )
 
 
 def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Normalizer) -> Samples:
     """Every frame of the train episodes, encoded by the frozen backbone and keyed by the retriever."""
-    from ravla.train.encode import encode_segments
-    from ravla.train.fit_retriever import tokens_of
-    from ravla.train.pretrain import train_episodes
-    from ravla.train.segments import segments_of
+    from ravla.stages.encode import encode_segments
+    from ravla.stages.fit_retriever import tokens_of
+    from ravla.stages.pretrain import train_episodes
+    from ravla.store.segments import segments_of
 
     spec, eps = ctx.spec, ctx.store.episodes
     backbone, _ = load_backbone(ctx)
@@ -171,9 +186,16 @@ def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Norma
             if retriever.needs_images:
                 imgs = {c: torch.from_numpy(eps.read(f"image.{c}", seg.frame[ids])) for c in seg.cameras}
             keys.append(retriever.embed(tokens_of(arrays, ids), imgs))
-    return Samples(torch.from_numpy(arrays["features"]), torch.cat(keys), norm_s(torch.from_numpy(seg.states)),
-                   norm_a(torch.from_numpy(seg.chunks)), torch.from_numpy(seg.mask), seg.episode,
-                   torch.from_numpy(arrays["tokens"]), torch.from_numpy(arrays["token_mask"]))
+    return Samples(
+        torch.from_numpy(arrays["features"]),
+        torch.cat(keys),
+        norm_s(torch.from_numpy(seg.states)),
+        norm_a(torch.from_numpy(seg.chunks)),
+        torch.from_numpy(seg.mask),
+        seg.episode,
+        torch.from_numpy(arrays["tokens"]),
+        torch.from_numpy(arrays["token_mask"]),
+    )
 
 
 def retrieve_for(index_spec: PluginSpec, table: ContextTable, samples: Samples, k: int) -> np.ndarray:
@@ -208,14 +230,15 @@ def method_inputs(ctx: StageContext, rid: str, train_buffer: str, grounding: Gro
             f = ctx.stage_dir("encode") / "train" / name
             out[f"encode/train/{name}"] = checkpoint.file_sha256(f) if f.is_file() else "missing"
     if ctx.spec.fit_policy.samples != "segment-starts":  # every frame: read from the episodes themselves
-        from ravla.train.pretrain import train_episodes
+        from ravla.stages.pretrain import train_episodes
 
         out["episodes"] = ctx.episodes_record(train_episodes(ctx))
     return out
 
 
-def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any,
-                    inputs: dict[str, Any] | None = None) -> str:
+def method_fit_hash(
+    ctx: StageContext, method: MethodSpec, rid: str, buf: Any, inputs: dict[str, Any] | None = None
+) -> str:
     """What the method's head is trained from (module docstring, plus the train buffer's contents
     and ``inputs``, the hashes of the files it is made from)."""
     spec = ctx.spec
@@ -227,10 +250,15 @@ def method_fit_hash(ctx: StageContext, method: MethodSpec, rid: str, buf: Any,
     h = hashlib.sha256()
     for a in (buf.keys, buf.chunks, buf.episode, buf.task.astype(str)):
         h.update(np.ascontiguousarray(a).tobytes())
-    payload = {"method": method.fit_dump(), "retriever": r_hash, "version": __version__, "buffer": h.hexdigest(),
-               "sections": spec.section_hash("seed", "segments", "index", "head", "fit_policy"),
-               "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")},
-               "files": inputs or {}}
+    payload = {
+        "method": method.fit_dump(),
+        "retriever": r_hash,
+        "version": __version__,
+        "buffer": h.hexdigest(),
+        "sections": spec.section_hash("seed", "segments", "index", "head", "fit_policy"),
+        "inputs": {s: (read_manifest(ctx.store, s) or {}).get("hash", "missing") for s in ("pretrain", "encode")},
+        "files": inputs or {},
+    }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
@@ -267,9 +295,15 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
             return {}
         kept, kept_path = found
         carry_log(kept_path.parent, kept["method"]["name"], ctx.dir, method.name)
-        checkpoint.save(checkpoint.path(ctx.dir, method.name), {**kept, "method": spec.resolved()["methods"][index],
-                                                         "spec_hash": checkpoint.spec_hash(spec),
-                                                         "spec": spec.resolved()})
+        checkpoint.save(
+            checkpoint.path(ctx.dir, method.name),
+            {
+                **kept,
+                "method": spec.resolved()["methods"][index],
+                "spec_hash": checkpoint.spec_hash(spec),
+                "spec": spec.resolved(),
+            },
+        )
         return {**kept.get("summary", {}), "kept": kept["method"]["name"]}
     stats = read_stats(store.manifest())
     norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
@@ -283,10 +317,21 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(spec.seed + index)
             dims = head_ckpt["dims"]
-            head = build_head(method.head.kind, method.head.options, feature_dim=dims["feature"],
-                              state_dim=dims["state"], action_dim=dims["action"], where=f"methods[{index}].head")
-    out: dict[str, Any] = {"grounding": method.grounding.kind, "k": grounding.k, "retriever": rid,
-                           "adherence": method.adherence is not None, "prior": method.prior.model_dump()}
+            head = build_head(
+                method.head.kind,
+                method.head.options,
+                feature_dim=dims["feature"],
+                state_dim=dims["state"],
+                action_dim=dims["action"],
+                where=f"methods[{index}].head",
+            )
+    out: dict[str, Any] = {
+        "grounding": method.grounding.kind,
+        "k": grounding.k,
+        "retriever": rid,
+        "adherence": method.adherence is not None,
+        "prior": method.prior.model_dump(),
+    }
     if method.head is not None:
         out["head"] = head_kind
     prompt = None
@@ -299,21 +344,46 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     if not ctx.main:
         return out
     resolved = spec.resolved()["methods"][index]
-    checkpoint.save(checkpoint.path(ctx.dir, method.name), {
-        "method": resolved, "inputs": inputs, "spec": spec.resolved(), "grounding": method.grounding.dump(), "head": head_options, "head_kind": head_kind, "dims": head_ckpt["dims"],
-        "state": head.state_dict(), "retriever_id": rid, "index": spec.index.dump(),
-        "normalization": stats, "embodiment": head_ckpt["embodiment"], "spec_hash": checkpoint.spec_hash(spec),
-        "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),
-        "train_buffer": buffer_name("train", rid), "fit_hash": digest, "grounding_state": grounding.state(),
-        "prompt": None if prompt is None else {"token_dim": prompt.token_dim, "state": prompt.state_dict()},
-        "summary": {k: v for k, v in out.items() if k != "resumed_from"},  # the bytes of an uninterrupted run
-    })
+    checkpoint.save(
+        checkpoint.path(ctx.dir, method.name),
+        {
+            "method": resolved,
+            "inputs": inputs,
+            "spec": spec.resolved(),
+            "grounding": method.grounding.dump(),
+            "head": head_options,
+            "head_kind": head_kind,
+            "dims": head_ckpt["dims"],
+            "state": head.state_dict(),
+            "retriever_id": rid,
+            "index": spec.index.dump(),
+            "normalization": stats,
+            "embodiment": head_ckpt["embodiment"],
+            "spec_hash": checkpoint.spec_hash(spec),
+            "stage_hash": spec.section_hash("seed", "segments", "index", "methods", "head", "fit_policy"),
+            "train_buffer": buffer_name("train", rid),
+            "fit_hash": digest,
+            "grounding_state": grounding.state(),
+            "prompt": None if prompt is None else {"token_dim": prompt.token_dim, "state": prompt.state_dict()},
+            "summary": {k: v for k, v in out.items() if k != "resumed_from"},  # the bytes of an uninterrupted run
+        },
+    )
     return out
 
 
-def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: Grounding, head: ActionHead,
-                 table: ContextTable, rid: str, norm_s: Normalizer, norm_a: Normalizer, out: dict[str, Any],
-                 fit_hash: str = "") -> tuple[dict[str, Any], PromptEncoder | None]:
+def train_method(
+    ctx: StageContext,
+    method: MethodSpec,
+    index: int,
+    grounding: Grounding,
+    head: ActionHead,
+    table: ContextTable,
+    rid: str,
+    norm_s: Normalizer,
+    norm_a: Normalizer,
+    out: dict[str, Any],
+    fit_hash: str = "",
+) -> tuple[dict[str, Any], PromptEncoder | None]:
     """Train one method's head (and prompt encoder); returns its summary and the encoder. ``fit_hash``
     (what the head is trained from) names its resume checkpoint."""
     spec, dev = ctx.spec, ctx.device
@@ -327,8 +397,11 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
         prompt = PromptEncoder(backbone.token_dim, head.state_dim, head.action_dim, head.horizon).to(dev)
         backbone.to(dev)
         is_text = is_text.to(dev)
-    samples = segment_samples(table) if spec.fit_policy.samples == "segment-starts" else \
-        frame_samples(ctx, rid, norm_s, norm_a)
+    samples = (
+        segment_samples(table)
+        if spec.fit_policy.samples == "segment-starts"
+        else frame_samples(ctx, rid, norm_s, norm_a)
+    )
     k = max(grounding.k, 1)
     ids = retrieve_for(spec.index, table, samples, k)
     out["samples"], out["context_found"] = len(samples), float((ids >= 0).all(axis=1).mean())
@@ -363,10 +436,18 @@ def train_method(ctx: StageContext, method: MethodSpec, index: int, grounding: G
         return head.loss(grounding, batch, c, rc, method.adherence, generator=gen, prior=method.prior, shard=shard)
 
     head.to(dev).train()
-    summary = train(Step(step, rngs={"adherence": rng}, head=head, prompt=prompt), spec.fit_policy, len(samples),
-                    seed=spec.seed + index, progress=ctx.progress, desc=f"fit-policy {method.name}", device=dev,
-                    precision=spec.precision, metrics=ctx.metrics(method.name),
-                    resume=ctx.resume(method.name, spec.fit_policy.checkpoint_every, fit_hash))
+    summary = train(
+        Step(step, rngs={"adherence": rng}, head=head, prompt=prompt),
+        spec.fit_policy,
+        len(samples),
+        seed=spec.seed + index,
+        progress=ctx.progress,
+        desc=f"fit-policy {method.name}",
+        device=dev,
+        precision=spec.precision,
+        metrics=ctx.metrics(method.name),
+        resume=ctx.resume(method.name, spec.fit_policy.checkpoint_every, fit_hash),
+    )
     head.cpu().eval()  # checkpoints are written from the CPU; they load onto any device
     if prompt is not None:
         prompt.cpu()

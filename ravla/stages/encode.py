@@ -16,29 +16,32 @@ from typing import Any
 import numpy as np
 import torch
 
-from ravla.compose import StageContext
 from ravla.device import autocast
 from ravla.device import of as device_of
 from ravla.policy import checkpoint
-from ravla.train.pretrain import train_episodes
-from ravla.train.segments import Segments, read_images, segments_of
+from ravla.stages.context import StageContext
+from ravla.stages.pretrain import train_episodes
+from ravla.store.cache import save_split
+from ravla.store.segments import Segments, read_images, segments_of
 
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "context")
 BATCH = 64
-ARRAYS = ("tokens", "token_mask", "is_text", "features", "states", "chunks", "mask", "episode", "t", "task", "frame")
 
 
 def load_backbone(ctx_or_dir: Any) -> tuple[Any, dict[str, Any]]:
     d = ctx_or_dir.stage_dir("pretrain") if hasattr(ctx_or_dir, "stage_dir") else Path(ctx_or_dir)
     payload = checkpoint.read_checked(checkpoint.path(d, "backbone")).payload
-    return checkpoint.build_plugin(payload, cameras=payload["cameras"], image_size=tuple(payload["image_size"])), payload
+    return checkpoint.build_plugin(
+        payload, cameras=payload["cameras"], image_size=tuple(payload["image_size"])
+    ), payload
 
 
 @torch.no_grad()
-def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode",
-                    precision: str = "fp32") -> dict[str, np.ndarray]:
+def encode_segments(
+    backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode", precision: str = "fp32"
+) -> dict[str, np.ndarray]:
     """The backbone's tokens and features of every segment, batch by batch on the backbone's device."""
     dev = device_of(backbone)
     tokens, tmask, feats = [], [], []
@@ -54,27 +57,24 @@ def encode_segments(backbone: Any, episodes: Any, seg: Segments, progress: Any =
         tmask.append(tok.mask.cpu().numpy())
         feats.append(h.float().cpu().numpy())
         is_text = tok.is_text.cpu().numpy()
-    return {"tokens": np.concatenate(tokens).astype(np.float32), "token_mask": np.concatenate(tmask),
-            "is_text": is_text, "features": np.concatenate(feats).astype(np.float32), "states": seg.states,
-            "chunks": seg.chunks, "mask": seg.mask, "episode": seg.episode, "t": seg.t,
-            "task": seg.task.astype(str), "frame": seg.frame}
-
-
-def save_split(d: Path, arrays: dict[str, np.ndarray], instructions: list[str]) -> None:
-    d.mkdir(parents=True, exist_ok=True)
-    for name in ARRAYS:
-        np.save(d / f"{name}.npy", arrays[name])
-    (d / "instructions.txt").write_text("\n".join(instructions))
-
-
-def load_split(d: Path) -> dict[str, np.ndarray]:
-    """The cached arrays of one split; ``task`` as str. Memory-mapped where large."""
-    out = {n: np.load(d / f"{n}.npy", mmap_mode="r" if n in ("tokens", "features") else None) for n in ARRAYS}
-    return out
+    return {
+        "tokens": np.concatenate(tokens).astype(np.float32),
+        "token_mask": np.concatenate(tmask),
+        "is_text": is_text,
+        "features": np.concatenate(feats).astype(np.float32),
+        "states": seg.states,
+        "chunks": seg.chunks,
+        "mask": seg.mask,
+        "episode": seg.episode,
+        "t": seg.t,
+        "task": seg.task.astype(str),
+        "frame": seg.frame,
+    }
 
 
 def context_episodes(ctx: StageContext) -> dict[str, list[int]]:
-    """The buffer demonstrations per evaluated task (held-out and in-distribution): its first ``context.demos_per_task`` context episodes.
+    """The buffer demonstrations per evaluated task (held-out and in-distribution): its first
+    ``context.demos_per_task`` context episodes.
 
     A store may hold more (collected for a larger N earlier); the buffer never takes them.
     """
@@ -103,9 +103,12 @@ def run(ctx: StageContext) -> dict[str, Any]:
                     f.unlink()
             continue
         seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
-        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}",
-                                 precision=spec.precision)
+        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}", precision=spec.precision)
         save_split(d, arrays, seg.instruction)
-        summary[split] = {"segments": len(seg), "episodes": len(idx),
-                          "features": list(arrays["features"].shape[1:]), "tokens": list(arrays["tokens"].shape[1:])}
+        summary[split] = {
+            "segments": len(seg),
+            "episodes": len(idx),
+            "features": list(arrays["features"].shape[1:]),
+            "tokens": list(arrays["tokens"].shape[1:]),
+        }
     return summary

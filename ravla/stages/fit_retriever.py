@@ -3,8 +3,8 @@
 1. Behavioural pairs: for each train task, pairs of its demonstrations are aligned by DTW on their
    action sequences (``ravla.data.dtw.aligned_pairs``); aligned segments are positives.
 2. A trainable retriever (``action-aware``) is trained with its own ``alignment_loss`` (InfoNCE, τ
-   from its options) on batches of positive pairs, every other segment of the batch a negative. Others (``visual``, ``siglip2``)
-   are used as they are.
+   from its options) on batches of positive pairs, every other segment of the batch a negative.
+   Others (``visual``, ``siglip2``) are used as they are.
 3. Keys z' for every segment of the train and context splits; the context buffers are written with
    ``store.write_buffer``: ``train`` and ``context`` for the spec's retriever, ``train@<id>`` and
    ``context@<id>`` for a method's own retriever (``methods[i].retriever``).
@@ -31,7 +31,6 @@ import torch
 
 from ravla import distributed
 from ravla.backbones.base import TokenBatch
-from ravla.compose import StageContext, read_manifest
 from ravla.data.dtw import aligned_pairs
 from ravla.device import to as to_device
 from ravla.distributed import Shard
@@ -40,17 +39,18 @@ from ravla.policy import checkpoint
 from ravla.registry import PluginSpec, registry
 from ravla.retrievers.alignment import alignment_accuracy
 from ravla.spec import MethodSpec, Spec
+from ravla.stages.context import StageContext
+from ravla.store.artifacts import read_manifest
 from ravla.store.base import BufferData
-from ravla.train.encode import load_split
+from ravla.store.cache import DEFAULT, buffer_name, load_split
+from ravla.store.segments import episode_actions
 from ravla.train.loop import Step, train
 from ravla.train.metrics import carry_log
-from ravla.train.segments import episode_actions
 
 log = logging.getLogger(__name__)
 
 MAX_PAIRS_PER_TASK = 256  # demonstration pairs aligned per task (all of them when fewer)
 BATCH = 256  # segments embedded at once when writing keys
-DEFAULT = "default"
 
 
 def retriever_id(spec: Spec, rs: PluginSpec | None) -> str:
@@ -62,11 +62,9 @@ def retriever_id(spec: Spec, rs: PluginSpec | None) -> str:
 
 def method_retriever(spec: Spec, method: MethodSpec) -> tuple[str, PluginSpec]:
     rid = retriever_id(spec, method.retriever)
-    return rid, spec.retriever if rid == DEFAULT else method.retriever
-
-
-def buffer_name(split: str, rid: str) -> str:
-    return split if rid == DEFAULT else f"{split}@{rid}"
+    if rid == DEFAULT or method.retriever is None:  # retriever_id is DEFAULT when it is None
+        return rid, spec.retriever
+    return rid, method.retriever
 
 
 def retrievers(spec: Spec) -> dict[str, PluginSpec]:
@@ -81,8 +79,13 @@ def fit_hash(spec: Spec, rs: PluginSpec, encode_hash: str, inputs: dict[str, Any
     """What a retriever's weights and keys are made from (``inputs``: the files' and episodes' hashes)."""
     from ravla.version import __version__
 
-    payload = {"retriever": rs.dump(), "sections": spec.section_hash("seed", "segments", "fit_retriever"),
-               "encode": encode_hash, "version": __version__, "inputs": inputs or {}}
+    payload = {
+        "retriever": rs.dump(),
+        "sections": spec.section_hash("seed", "segments", "fit_retriever"),
+        "encode": encode_hash,
+        "version": __version__,
+        "inputs": inputs or {},
+    }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
@@ -98,8 +101,9 @@ def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> di
         if old.get("fit_hash") != digest or not all(buffer_name(s, rid) in have for s in splits):
             return None
         made = old.get("outputs") or {}
-        if any(made.get(f"buffer:{buffer_name(s, rid)}") != ctx.store.buffer_digest(buffer_name(s, rid))
-               for s in splits):
+        if any(
+            made.get(f"buffer:{buffer_name(s, rid)}") != ctx.store.buffer_digest(buffer_name(s, rid)) for s in splits
+        ):
             return None
     except RavlaError:
         return None
@@ -110,11 +114,16 @@ def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> di
 
 
 def tokens_of(split: dict[str, np.ndarray], ids: np.ndarray) -> TokenBatch:
-    return TokenBatch(torch.from_numpy(np.asarray(split["tokens"][ids])), torch.from_numpy(split["token_mask"][ids]),
-                      torch.from_numpy(split["is_text"]))
+    return TokenBatch(
+        torch.from_numpy(np.asarray(split["tokens"][ids])),
+        torch.from_numpy(split["token_mask"][ids]),
+        torch.from_numpy(split["is_text"]),
+    )
 
 
-def images_of(episodes: Any, split: dict[str, np.ndarray], ids: np.ndarray, cameras: list[str]) -> dict[str, torch.Tensor]:
+def images_of(
+    episodes: Any, split: dict[str, np.ndarray], ids: np.ndarray, cameras: list[str]
+) -> dict[str, torch.Tensor]:
     frames = split["frame"][ids]
     return {c: torch.from_numpy(episodes.read(f"image.{c}", frames)) for c in cameras}
 
@@ -137,8 +146,9 @@ def episode_segments(split: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
     return {e: np.asarray(sorted(rows, key=lambda r: split["t"][r]), dtype=np.int64) for e, rows in out.items()}
 
 
-def dtw_pairs(episodes: Any, split: dict[str, np.ndarray], rng: np.random.Generator,
-              max_pairs_per_task: int = MAX_PAIRS_PER_TASK) -> np.ndarray:
+def dtw_pairs(
+    episodes: Any, split: dict[str, np.ndarray], rng: np.random.Generator, max_pairs_per_task: int = MAX_PAIRS_PER_TASK
+) -> np.ndarray:
     """Positive pairs (P, 2) of segment rows, from DTW over pairs of demonstrations of one task."""
     by_ep = episode_segments(split)
     by_task: dict[str, list[int]] = {}
@@ -146,7 +156,7 @@ def dtw_pairs(episodes: Any, split: dict[str, np.ndarray], rng: np.random.Genera
         by_task.setdefault(str(split["task"][rows[0]]), []).append(e)
     actions = {e: episode_actions(episodes, e) for e in by_ep}
     pairs = []
-    for task, eps in sorted(by_task.items()):
+    for _task, eps in sorted(by_task.items()):
         combos = [(a, b) for a in eps for b in eps if a != b]
         if len(combos) > max_pairs_per_task:
             combos = [combos[i] for i in rng.choice(len(combos), max_pairs_per_task, replace=False)]
@@ -157,8 +167,13 @@ def dtw_pairs(episodes: Any, split: dict[str, np.ndarray], rng: np.random.Genera
     return np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
 
 
-def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarray] | None,
-                       cameras: list[str], keys: np.ndarray | None = None) -> dict[str, float]:
+def held_out_alignment(
+    retriever: Any,
+    episodes: Any,
+    split: dict[str, np.ndarray] | None,
+    cameras: list[str],
+    keys: np.ndarray | None = None,
+) -> dict[str, float]:
     """Per held-out task: alignment accuracy between its first two context demonstrations."""
     if split is None:
         return {}
@@ -172,17 +187,29 @@ def held_out_alignment(retriever: Any, episodes: Any, split: dict[str, np.ndarra
         if len(eps) < 2:
             continue
         ra, rb = by_ep[eps[0]], by_ep[eps[1]]
-        pairs = aligned_pairs(episode_actions(episodes, eps[0]), episode_actions(episodes, eps[1]),
-                              split["t"][ra], split["t"][rb])
+        pairs = aligned_pairs(
+            episode_actions(episodes, eps[0]), episode_actions(episodes, eps[1]), split["t"][ra], split["t"][rb]
+        )
         out[task] = round(alignment_accuracy(keys[ra], keys[rb], pairs), 4)
     return out
 
 
-def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.ndarray, spec: Any, *, seed: int,
-        progress: Any = None, device: torch.device | None = None, precision: str = "fp32", metrics: Any = None,
-        resume: Any = None) -> dict[str, Any]:
-    """Train a retriever with its ``alignment_loss`` (InfoNCE) on positive pairs (P, 2) of rows of ``split`` (``metrics``,
-    ``resume``: as :func:`ravla.train.loop.train` takes them).
+def fit(
+    retriever: Any,
+    episodes: Any,
+    split: dict[str, np.ndarray],
+    pairs: np.ndarray,
+    spec: Any,
+    *,
+    seed: int,
+    progress: Any = None,
+    device: torch.device | None = None,
+    precision: str = "fp32",
+    metrics: Any = None,
+    resume: Any = None,
+) -> dict[str, Any]:
+    """Train a retriever with its ``alignment_loss`` (InfoNCE) on positive pairs (P, 2) of rows of
+    ``split`` (``metrics``, ``resume``: as :func:`ravla.train.loop.train` takes them).
 
     Under torchrun each process embeds its share of the batch's pairs and InfoNCE sees every
     process's embeddings (``Shard.gather``), so the negatives are the whole batch's, as in one process."""
@@ -204,18 +231,36 @@ def fit(retriever: Any, episodes: Any, split: dict[str, np.ndarray], pairs: np.n
         rows = np.concatenate([p[:, 0], p[:, 1]])
         imgs = images_of(episodes, split, rows, cameras) if retriever.needs_images else None
         z = retriever.embed(to_device(tokens_of(split, rows), dev), to_device(imgs, dev))
-        return {"loss": retriever.alignment_loss(mine.gather(z[: len(p)]), mine.gather(z[len(p):]))}
+        return {"loss": retriever.alignment_loss(mine.gather(z[: len(p)]), mine.gather(z[len(p) :]))}
 
-    summary = train(Step(step, retriever=retriever), spec, len(pairs), seed=seed, progress=progress,
-                    desc="fit-retriever", device=dev, precision=precision, metrics=metrics, resume=resume)
+    summary = train(
+        Step(step, retriever=retriever),
+        spec,
+        len(pairs),
+        seed=seed,
+        progress=progress,
+        desc="fit-retriever",
+        device=dev,
+        precision=precision,
+        metrics=metrics,
+        resume=resume,
+    )
     retriever.cpu().eval()  # keys are embedded, and the checkpoint written, from the CPU
     return summary
 
 
 def buffer_data(split: dict[str, np.ndarray], keys: np.ndarray, attrs: dict[str, Any]) -> BufferData:
-    return BufferData(keys=keys, features=np.asarray(split["features"]), states=split["states"],
-                      chunks=split["chunks"], mask=split["mask"], episode=split["episode"], t=split["t"],
-                      task=split["task"].astype(object), attrs=attrs)
+    return BufferData(
+        keys=keys,
+        features=np.asarray(split["features"]),
+        states=split["states"],
+        chunks=split["chunks"],
+        mask=split["mask"],
+        episode=split["episode"],
+        t=split["t"],
+        task=split["task"].astype(object),
+        attrs=attrs,
+    )
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -262,14 +307,30 @@ def run(ctx: StageContext) -> dict[str, Any]:
             info["pairs"] = int(len(pairs))
             info["alignment_untrained"] = held_out_alignment(retriever, eps, context_split, cameras)
             if len(pairs):
-                info.update(fit(retriever, eps, train_split, pairs, spec.fit_retriever, seed=spec.seed,
-                                progress=ctx.progress, device=ctx.device, precision=spec.precision,
-                                metrics=ctx.metrics(rid),
-                                resume=ctx.resume(rid, spec.fit_retriever.checkpoint_every, digest)))
+                info.update(
+                    fit(
+                        retriever,
+                        eps,
+                        train_split,
+                        pairs,
+                        spec.fit_retriever,
+                        seed=spec.seed,
+                        progress=ctx.progress,
+                        device=ctx.device,
+                        precision=spec.precision,
+                        metrics=ctx.metrics(rid),
+                        resume=ctx.resume(rid, spec.fit_retriever.checkpoint_every, digest),
+                    )
+                )
         if not ctx.main:  # rank 0 alone embeds the buffers and writes them
             continue
-        attrs = {"retriever": rs.dump(), "retriever_id": rid, "spec_hash": checkpoint.spec_hash(spec),
-                 "normalization": store.manifest().get("normalization"), "segments": spec.segments.model_dump()}
+        attrs = {
+            "retriever": rs.dump(),
+            "retriever_id": rid,
+            "spec_hash": checkpoint.spec_hash(spec),
+            "normalization": store.manifest().get("normalization"),
+            "segments": spec.segments.model_dump(),
+        }
         for split_name, split in (("train", train_split), ("context", context_split)):
             if split is None:
                 continue
@@ -279,10 +340,19 @@ def run(ctx: StageContext) -> dict[str, Any]:
                 info["alignment"] = held_out_alignment(retriever, eps, split, cameras, keys)
             info[f"{split_name}_segments"] = int(len(keys))
             outputs[f"buffer:{buffer_name(split_name, rid)}"] = store.buffer_digest(buffer_name(split_name, rid))
-        checkpoint.save(checkpoint.path(ctx.dir, rid), {
-            **checkpoint.plugin_payload("retrievers", rs.kind, retriever), "token_dim": token_dim, "cameras": cameras,
-            "normalization": store.manifest().get("normalization"), "spec_hash": checkpoint.spec_hash(spec),
-            "fit_hash": digest, "info": info, "inputs": inputs, "outputs": outputs})
+        checkpoint.save(
+            checkpoint.path(ctx.dir, rid),
+            {
+                **checkpoint.plugin_payload("retrievers", rs.kind, retriever),
+                "token_dim": token_dim,
+                "cameras": cameras,
+                "normalization": store.manifest().get("normalization"),
+                "spec_hash": checkpoint.spec_hash(spec),
+                "fit_hash": digest,
+                "info": info,
+                "inputs": inputs,
+                "outputs": outputs,
+            },
+        )
         summary[rid] = info
     return summary
-

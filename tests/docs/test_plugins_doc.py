@@ -43,7 +43,7 @@ def test_the_example_package_is_complete():
         "tests/test_demo.py",
     } <= set(files)
     eps = tomllib.loads(files["pyproject.toml"])["project"]["entry-points"]
-    assert set(eps) == {"ravla.retrievers", "ravla.grounding"}
+    assert set(eps) == {"ravla.retrievers", "ravla.grounding", "ravla.heads"}
     for group in eps.values():
         for target in group.values():
             module, _, attr = target.partition(":")
@@ -53,15 +53,17 @@ def test_the_example_package_is_complete():
 
 def test_the_example_kinds_pass_the_kit_in_process(tmp_path):
     """The quick half (no compose): the doc's classes, imported from where the doc's blocks were written."""
-    from ravla.testing import check_grounding, check_retriever
+    from ravla.testing import check_grounding, check_head, check_retriever
 
     write_package(tmp_path)
     sys.path.insert(0, str(tmp_path))
     try:
         retriever = importlib.import_module("ravla_contrib_demo.retriever")
         grounding = importlib.import_module("ravla_contrib_demo.grounding")
+        head = importlib.import_module("ravla_contrib_demo.head")
         check_retriever(retriever.RandomProjection, {"dim": 16}, compose=False)
         check_grounding(grounding.FixedBlend, {"k": 2}, compose=False)
+        check_head(head.MeanStateHead, {"hidden": 8}, compose=False)
     finally:
         sys.path.remove(str(tmp_path))
         for name in [m for m in sys.modules if m.split(".")[0] == "ravla_contrib_demo"]:
@@ -109,10 +111,11 @@ def test_the_doc_package_installs_conforms_and_composes(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = {
         name: next((line for line in r.stdout.splitlines() if f" {name} " in line), "")
-        for name in ("random-proj", "fixed-blend")
+        for name in ("random-proj", "fixed-blend", "mean-state")
     }
     assert "ravla-contrib-demo" in rows["random-proj"] and "dim=64" in rows["random-proj"], r.stdout
     assert "ravla-contrib-demo" in rows["fixed-blend"] and "weight=0.3" in rows["fixed-blend"], r.stdout
+    assert "ravla-contrib-demo" in rows["mean-state"] and "hidden=32" in rows["mean-state"], r.stdout
     assert "ravla-contrib-demo" not in r.stderr, r.stderr  # nothing of it failed to load
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(src / "tests")],
@@ -123,7 +126,7 @@ def test_the_doc_package_installs_conforms_and_composes(tmp_path):
         cwd=tmp_path,
     )
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
-    assert "3 passed" in r.stdout, r.stdout[-2000:]
+    assert "4 passed" in r.stdout, r.stdout[-2000:]  # three kinds conform, all three in one compose
     assert (
         str(site)
         in subprocess.run(

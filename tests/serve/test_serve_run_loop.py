@@ -105,7 +105,8 @@ index: {{kind: exact}}
             time.sleep(0.05)
         assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signal.SIGINT)
-        _, stderr = proc.communicate(timeout=30)
+        # the stop is bounded call by call (call_timeout each); on a loaded CI run once it took over 30 s
+        _, stderr = proc.communicate(timeout=90)
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr
     names = _events(events)

@@ -301,6 +301,23 @@ class TrainSpec(Section):
 # section (e.g. `fit_policy: {checkpoint_every: 100}`) keeps the stage's steps / lr for the rest.
 class PretrainSpec(TrainSpec):
     steps: int = Field(2000, ge=0)
+    # training samples every `stride`-th frame of the train episodes; None: the segments' stride
+    # (segment starts, as fit-policy). 1 trains on every frame: the same demonstrations, 4x the
+    # distinct images for the backbone (the CPU-sized one overfits the segment starts)
+    stride: int | None = Field(None, ge=1)
+    # random shift of the training images by up to this many pixels (edge-padded, cropped back;
+    # DrQ / Diffusion Policy style); 0: none. Training only: features are computed unshifted
+    shift: int = Field(0, ge=0)
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # left out at their defaults, so every spec written before them keeps its hashes
+        d = handler(self)
+        if d.get("stride", 0) is None:
+            d.pop("stride")
+        if d.get("shift") == 0:
+            d.pop("shift")
+        return d
 
 
 class FitRetrieverSpec(TrainSpec):

@@ -27,6 +27,7 @@ from ravla.policy.normalize import Normalizer, read_stats
 from ravla.registry import registry
 from ravla.stages.context import StageContext
 from ravla.store.segments import read_images, segments_of
+from ravla.train.augment import random_shift
 from ravla.train.loop import Step, train
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     torch.manual_seed(spec.seed)
     idx = ctx.read_episodes(train_episodes(ctx), verify=True)
     eps = store.episodes
-    seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
+    # training samples: every pretrain.stride-th frame (the segments' stride unless set)
+    seg = segments_of(eps, idx, spec.segments.horizon, spec.pretrain.stride or spec.segments.stride)
     stats = read_stats(store.manifest())
     norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
     cams = {c: eps.read(f"image.{c}", seg.frame[:1]) for c in seg.cameras}
@@ -75,7 +77,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         own = shard.take(ids)  # this process's rows of the batch (all of them in one process)
         imgs = {c: images[c][own] for c in seg.cameras} if images is not None else read_images(eps, seg, own)
-        _, h, m = backbone({c: torch.from_numpy(a).to(dev) for c, a in imgs.items()}, [seg.instruction[i] for i in own])
+        shifted = {c: random_shift(torch.from_numpy(a), spec.pretrain.shift, gen) for c, a in imgs.items()}
+        _, h, m = backbone({c: a.to(dev) for c, a in shifted.items()}, [seg.instruction[i] for i in own])
         batch = to_device(Batch(h, m, states[own], chunks[own], masks[own]), dev)
         return head_loss(head, grounding, batch, None, generator=gen, shard=shard)
 

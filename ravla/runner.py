@@ -97,12 +97,46 @@ def _input_outputs(store: Store, stage: StageDef) -> dict[str, str | None]:
     return out
 
 
-def _up_to_date(old: dict[str, Any] | None, digest: str, store: Store, stage: StageDef) -> bool:
+def _up_to_date(
+    old: dict[str, Any] | None,
+    digest: str,
+    store: Store,
+    stage: StageDef,
+    spec: Spec | None = None,
+    embodiment: Any = None,
+) -> bool:
+    if not old or "files" not in old:
+        return False
+    if old.get("hash") == digest and old.get("input_outputs") == _input_outputs(store, stage):
+        return True
+    return spec is not None and _same_reads(old, spec, store, stage, embodiment)
+
+
+def _same_reads(old: dict[str, Any], spec: Spec, store: Store, stage: StageDef, embodiment: Any) -> bool:
+    """A stage that names what it reads (``StageDef.reads``, pretrain) and whose only changed input
+    is ``collect`` is up to date when it would read the same episodes, by content, with the same
+    normalisation: adding a held-out task or changing N does not re-train the backbone."""
+    if stage.reads is None or "collect" not in stage.inputs:
+        return False
+    recorded = dict(old.get("inputs") or {})
+    inputs = {**_input_hash(spec, store, stage), "collect": recorded.get("collect", "missing")}
+    if _stage_hash(spec, stage, inputs, embodiment) != old.get("hash"):
+        return False  # its own sections (or another input) changed
+    others = {k: v for k, v in _input_outputs(store, stage).items() if k != "collect"}
+    if others != {k: v for k, v in (old.get("input_outputs") or {}).items() if k != "collect"}:
+        return False
+    from ravla.store.artifacts import episodes_record, stats_sha256
+
+    module, _, fn = stage.reads.partition(":")
+    try:
+        ctx = StageContext(spec, store, stage.name, _embodiment=embodiment)
+        ids = getattr(importlib.import_module(module), fn)(ctx)
+    except RavlaError:
+        return False  # it cannot run as things are: let it run and say why
+    stats = store.manifest().get("normalization")
     return bool(
-        old
-        and old.get("hash") == digest
-        and "files" in old
-        and old.get("input_outputs") == _input_outputs(store, stage)
+        episodes_record(store.episodes, list(ids)) == old.get("episodes")
+        and (stats_sha256(stats) if stats is not None else None) == old.get("normalization_sha256")
     )
 
 
@@ -174,7 +208,8 @@ def compose(
         old = read_manifest(store, stage.name)
         fn = _load(stage)
         if world > 1:  # rank 0's view decides, so every process runs (or skips) the same stages
-            skip = distributed.broadcast(_up_to_date(old, digest, store, stage) and stage.name not in force)
+            fresh = _up_to_date(old, digest, store, stage, spec, embodiment)
+            skip = distributed.broadcast(fresh and stage.name not in force)
             if not main and stage.name not in DISTRIBUTED_STAGES and fn is not None:
                 distributed.barrier()  # rank 0 runs it and writes; then read its manifest
                 m = read_manifest(open_store(spec) if spec.store.kind != "memory" else store, stage.name) or {}
@@ -194,7 +229,7 @@ def compose(
             break
         if world > 1 and skip:
             result = StageResult(stage.name, "skipped", 0.0, (old or {}).get("summary", {}))
-        elif world == 1 and _up_to_date(old, digest, store, stage) and stage.name not in force:
+        elif world == 1 and _up_to_date(old, digest, store, stage, spec, embodiment) and stage.name not in force:
             result = StageResult(stage.name, "skipped", 0.0, (old or {}).get("summary", {}))
         elif not main:  # a training stage: compute with rank 0, write nothing
             ctx = StageContext(spec, store, stage.name, progress, force=stage.name in force, device=device)

@@ -32,6 +32,10 @@ class StageDef:
     target: str  # "module:function"
     sections: tuple[str, ...]  # spec sections the output depends on
     inputs: tuple[str, ...]  # stages whose outputs it reads
+    # "module:function" (ctx -> episode ids) naming the episodes the stage reads. With it, a change
+    # of the collect stage alone (another held-out task, another buffer size N) leaves the stage up
+    # to date as long as the episodes it read, by content, and the normalisation are the same
+    reads: str | None = None
 
 
 STAGES: tuple[StageDef, ...] = (
@@ -41,6 +45,7 @@ STAGES: tuple[StageDef, ...] = (
         "ravla.stages.pretrain:run",
         ("seed", "embodiment", "segments", "backbone", "head", "pretrain"),
         ("collect",),
+        reads="ravla.stages.pretrain:train_episodes",
     ),
     StageDef("encode", "ravla.stages.encode:run", ("segments", "backbone", "context"), ("collect", "pretrain")),
     StageDef(

@@ -130,3 +130,45 @@ def test_ravla_compose_is_the_api_function_after_the_runner_is_imported():
     import ravla.runner  # noqa: F401  (importing the runner leaves the API function in place)
 
     assert callable(ravla.compose) and ravla.compose.__module__ == "ravla"
+
+
+PRETRAIN_SPEC = (
+    SPEC
+    + """
+backbone: {{kind: tiny, token_dim: 16, dim: 16, heads: 2, layers: 1, resize: 16, grid: 2}}
+head: {{layers: 2, hidden: 16, heads: 2, horizon: 16, denoising_steps: 2}}
+pretrain: {{steps: 2, batch_size: 4, threads: 1}}
+"""
+)
+
+
+@pytest.mark.slow
+def test_pretrain_is_kept_when_collect_changes_but_its_train_episodes_do_not(tmp_path):
+    """Another held-out task or a larger N re-runs collect; the backbone, trained on the same train
+    episodes with the same normalisation, is not trained again. Another training task is."""
+
+    def spec(held="close-drawer", train="stack-box", more=()):
+        p = tmp_path / "spec.yaml"
+        p.write_text(PRETRAIN_SPEC.format(root=tmp_path / "stores", train=train, held=held))
+        return ravla.load_spec(p, list(more))
+
+    def statuses(s):
+        return [(r.name, r.status) for r in ravla.compose(s, until="pretrain")]
+
+    assert statuses(spec()) == [("collect", "ran"), ("pretrain", "ran")]
+    head = tmp_path / "stores/runner/pretrain/head.safetensors"
+    before = head.read_bytes()
+    assert statuses(spec(held="close-drawer, press-pedal")) == [("collect", "ran"), ("pretrain", "skipped")]
+    assert statuses(spec(held="close-drawer, press-pedal", more=["context.demos_per_task=2"])) == [
+        ("collect", "ran"),
+        ("pretrain", "skipped"),
+    ]
+    assert head.read_bytes() == before
+    # its own sections still count, and so do other training episodes
+    assert statuses(spec(held="close-drawer, press-pedal", more=["pretrain.steps=3"]))[1] == ("pretrain", "ran")
+    assert statuses(
+        spec(held="close-drawer, press-pedal", train="stack-box, throw-trash", more=["pretrain.steps=3"])
+    ) == [
+        ("collect", "ran"),
+        ("pretrain", "ran"),
+    ]

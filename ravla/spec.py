@@ -354,6 +354,20 @@ class EvaluateSpec(Section):
     latency_runs: int = Field(20, ge=0)  # chunks timed per K (0: no curve; the rollouts' latency is still kept)
     threads: int = Field(1, ge=1)  # torch threads per rollout process: batch-1 inference beside the renderer
     # gains nothing from more, and oversubscribed cores made chunks ~10x slower here (docs/evaluation.md)
+    # the buffer size N of the rollouts: the first n context demonstrations of each task in the
+    # buffer (table 4's N sweep without re-fitting anything); None: all context.demos_per_task
+    context_demos: int | None = Field(None, ge=1)
+    # evaluate only these methods (by name; the expert reference row too when it is on); None: all
+    methods: list[str] | None = None
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # left out at their defaults, so every spec written before them keeps its hashes
+        d = handler(self)
+        for key in ("context_demos", "methods"):
+            if key in d and d[key] is None:
+                d.pop(key)
+        return d
 
 
 class Spec(Section):
@@ -397,6 +411,17 @@ class Spec(Section):
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(f"methods: duplicate name(s) {', '.join(sorted(dup))}")
+        unknown = [n for n in self.evaluate.methods or [] if n not in names]
+        if unknown:
+            raise ValueError(
+                f"evaluate.methods: unknown method(s) {', '.join(unknown)}; methods: {', '.join(names) or 'none'}"
+            )
+        n_ctx = self.evaluate.context_demos
+        if n_ctx is not None and n_ctx > self.context.demos_per_task:
+            raise ValueError(
+                f"evaluate.context_demos ({n_ctx}) exceeds context.demos_per_task ({self.context.demos_per_task}),"
+                " the demonstrations the buffer holds"
+            )
         for m in self.methods:
             if m.head is not None and m.head.kind == BUILTIN_HEAD and m.head.options == self.head:
                 m.head = None  # the spec's own head, spelled out: the same method as without it

@@ -50,18 +50,21 @@ def load_policy(
     threads: int | None = None,
     device: str | Any = "auto",
     precision: str = "fp32",
+    demos_per_task: int | None = None,
 ) -> Policy:
     """The policy of ``method``, retrieving from ``buffer`` (``context``: the held-out tasks' demos).
 
     store: a store (or its directory), or a policy bundle written by ``ravla export`` (its method
     is the bundle's; ``method`` may name it). buffer: split name (``context``/``train``; the
     method's retriever picks the stored buffer) or a stored buffer's exact name. tasks: keep only
-    these tasks' segments. index: ``{kind, ...}`` overriding the spec's index. steps: denoising
-    steps (default: the head's, 4). Every checkpoint is checked against its own hash, its stage's
-    manifest and the files and buffer it was made from; the store's normalisation statistics must
-    equal the checkpoints' (else RavlaError, naming the file). device: where the models run
-    (``auto``: CUDA when present, else the CPU; a torch.device or a name as the spec's ``device``);
-    checkpoints load straight onto it. precision: the autocast dtype of inference (fp32, bf16, fp16).
+    these tasks' segments. demos_per_task: keep only the segments of the first n demonstrations
+    (lowest episode ids) of each task, a smaller buffer N. index: ``{kind, ...}`` overriding the
+    spec's index. steps: denoising steps (default: the head's, 4). Every checkpoint is checked
+    against its own hash, its stage's manifest and the files and buffer it was made from; the
+    store's normalisation statistics must equal the checkpoints' (else RavlaError, naming the
+    file). device: where the models run (``auto``: CUDA when present, else the CPU; a
+    torch.device or a name as the spec's ``device``); checkpoints load straight onto it.
+    precision: the autocast dtype of inference (fp32, bf16, fp16).
     """
     import torch
 
@@ -88,6 +91,7 @@ def load_policy(
         seed=seed,
         device=dev,
         precision=precision,
+        demos_per_task=demos_per_task,
     )
 
 
@@ -161,6 +165,7 @@ def assemble(
     seed: int = 0,
     device: Any = "cpu",
     precision: str = "fp32",
+    demos_per_task: int | None = None,
 ) -> Policy:
     """The policy from its checked parts, on ``device``."""
     import torch
@@ -212,6 +217,9 @@ def assemble(
                 )
             rows = np.flatnonzero(np.isin(data.task.astype(str), list(tasks))).astype(np.int64)
             data = data.subset(rows)
+        if demos_per_task is not None:
+            keep = first_demos(data.episode, data.task.astype(str), demos_per_task)
+            rows, data = rows[keep], data.subset(keep)
         data_tokens = None
         if grounding.conditions_backbone:
             if parts.tokens is None:
@@ -220,7 +228,7 @@ def assemble(
                     where="buffer",
                 )
             tok, tmask = parts.tokens
-            data_tokens = (tok[rows], tmask[rows]) if tasks is not None else (tok, tmask)
+            data_tokens = (tok[rows], tmask[rows]) if len(rows) != len(tok) else (tok, tmask)
         idx_spec = reg.options("indexes", index or ckpt["index"], where="index")
         idx = reg.build("indexes", idx_spec, dim=int(data.keys.shape[1]))
         idx.add(np.asarray(data.keys, dtype=np.float32))
@@ -316,3 +324,14 @@ def _buffer_tokens(store: Store, name: str, expect: int, made_from: dict[str, An
             f"encode/{split} has {len(tok)} segments, buffer '{name}' {expect}; re-run compose", where="buffer"
         )
     return tok, mask
+
+
+def first_demos(episode: np.ndarray, task: np.ndarray, n: int) -> np.ndarray:
+    """Rows (ascending) of the segments that belong to the first ``n`` episodes (lowest ids) of
+    each task."""
+    keep = np.zeros(len(episode), dtype=bool)
+    for t in np.unique(task):
+        rows = task == t
+        kept = np.unique(episode[rows])[:n]
+        keep |= rows & np.isin(episode, kept)
+    return np.flatnonzero(keep).astype(np.int64)

@@ -113,15 +113,17 @@ def load_method(
     store: Any = None,
     device: str = "cpu",
     precision: str = "fp32",
+    demos_per_task: int | None = None,
 ) -> Policy:
     """A trained method's policy, adapted to the evaluation protocol (picklable as a partial);
-    ``device`` / ``precision``: the spec's (the device resolved)."""
+    ``device`` / ``precision``: the spec's (the device resolved); ``demos_per_task``: the buffer
+    cut to the first n demonstrations of each task (``evaluate.context_demos``)."""
     from ravla.evaluate.adapter import adapt
     from ravla.policy.load import load_policy
     from ravla.store import open_store
 
     store = store if store is not None else open_store(store_path)
-    return adapt(load_policy(store, method, device=device, precision=precision))
+    return adapt(load_policy(store, method, device=device, precision=precision, demos_per_task=demos_per_task))
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -135,6 +137,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         )
     seeds = eval_seeds(ev.trials_per_task)
     context, short = check_context(ctx, held, seeds)
+    if ev.context_demos is not None:  # the buffer the policies load is cut the same way (load_policy)
+        context = {t: sorted(idx)[: ev.context_demos] for t, idx in context.items()}
     held = [t for t in held if t not in short]
     groups = {g: [t for t in members if t in held] for g, members in report_groups(ctx, embodiment, held).items()}
     in_dist = [t for t in ctx.tasks("in_distribution") if t in held]
@@ -144,8 +148,15 @@ def run(ctx: StageContext) -> dict[str, Any]:
     entries: list[tuple[str, PolicyFactory, dict[str, Any]]] = []
     if ev.expert_reference:
         entries.append(("expert", ExpertPolicy, {"kind": "expert", "k": None}))
+    chosen = ev.methods
     for m in spec.methods:
-        where = {"device": str(ctx.device), "precision": spec.precision}
+        if chosen is not None and m.name not in chosen:
+            continue
+        where: dict[str, Any] = {
+            "device": str(ctx.device),
+            "precision": spec.precision,
+            "demos_per_task": ev.context_demos,
+        }
         factory = partial(load_method, str(store_path) if store_path else None, m.name, **where)
         if store_path is None:
             factory = partial(load_method, None, m.name, store=ctx.store, **where)
@@ -192,7 +203,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
             "not_evaluated": short,
             "spec_hash": spec.section_hash(*_SECTIONS),
             "context": {
-                "demos_per_task": spec.context.demos_per_task,
+                "demos_per_task": ev.context_demos or spec.context.demos_per_task,
                 "episodes": context,
                 "seeds": {t: [ctx.store.episodes.meta(i).seed for i in idx] for t, idx in context.items()},
             },

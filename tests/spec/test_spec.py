@@ -86,6 +86,8 @@ def test_section_hash_changes_only_with_its_sections(tmp_path):
         (["tasks.held_out=[stack-box]"], r"stack-box both in train and held_out"),
         (["methods.1.name=vanilla"], r"duplicate name\(s\) vanilla"),
         (["nonsense"], r"not of the form path=value"),
+        (["evaluate.methods=[ra-vla, nope]"], r"evaluate.methods: unknown method\(s\) nope"),
+        (["evaluate.context_demos=4"], r"evaluate.context_demos \(4\) exceeds context.demos_per_task \(3\)"),
     ],
 )
 def test_errors_name_the_field(tmp_path, override, match):
@@ -124,3 +126,13 @@ def test_a_partial_training_section_keeps_that_stages_defaults(tmp_path):
     assert (s.fit_policy.steps, s.fit_policy.lr, s.fit_policy.checkpoint_every) == (2000, 1e-4, 100)
     assert (s.fit_retriever.steps, s.fit_retriever.batch_size, s.fit_retriever.lr) == (5, 256, 1e-4)
     assert (s.pretrain.steps, s.pretrain.lr) == (2000, 1e-3)
+
+
+def test_evaluate_buffer_size_and_method_choice_change_only_the_evaluate_hash(tmp_path):
+    base = load_spec(write(tmp_path))
+    assert "context_demos" not in base.resolved()["evaluate"] and "methods" not in base.resolved()["evaluate"]
+    cut = load_spec(write(tmp_path), ["evaluate.context_demos=1", "evaluate.methods=[ra-vla]"])
+    assert cut.evaluate.context_demos == 1 and cut.evaluate.methods == ["ra-vla"]
+    for sections in (("context",), ("methods",), ("fit_policy",), ("tasks",)):
+        assert cut.section_hash(*sections) == base.section_hash(*sections)
+    assert cut.section_hash("evaluate") != base.section_hash("evaluate")

@@ -187,3 +187,25 @@ def test_load_policy_puts_every_parameter_on_the_device_asked_for(run, monkeypat
         load_policy(store, "ra-vla", device="cuda:1")
     bf16 = load_policy(store, "ra-vla", device="cpu", precision="bf16").infer(obs)["actions"]
     assert np.isfinite(bf16).all() and bf16.shape == default.shape
+
+
+def test_a_smaller_buffer_keeps_the_first_demonstrations_of_each_task(run):
+    """evaluate.context_demos / load_policy(demos_per_task=n): table 4's N without re-fitting."""
+    from ravla.policy.load import first_demos, load_policy
+
+    store = run[0]
+    full = load_policy(store, "ra-vla")
+    one = load_policy(store, "ra-vla", demos_per_task=1)
+    per_task_full = {t: set(full.table.episode[full.table.task == t].tolist()) for t in set(full.table.task)}
+    assert all(len(e) == 2 for e in per_task_full.values())  # the fixture buffers 2 per task
+    kept = {t: set(one.table.episode[one.table.task == t].tolist()) for t in set(one.table.task)}
+    assert kept == {t: {min(e)} for t, e in per_task_full.items()}
+    assert len(one.table) == sum((full.table.episode == min(e)).sum() for e in per_task_full.values())
+    # it still retrieves: only from what it kept
+    ep = store.episodes.get(store.episodes.select(split="context")[-1])
+    out = one.infer(
+        {"images": {c: ep.image(c)[0] for c in ep.cameras}, "state": ep.data["state"][0], "instruction": "x"}
+    )
+    assert set(out["segment_episodes"].tolist()) <= set().union(*kept.values())
+    rows = first_demos(np.array([5, 5, 3, 9, 3, 7]), np.array(["a", "a", "a", "b", "a", "b"]), 1)
+    assert rows.tolist() == [2, 4, 5]

@@ -1,5 +1,6 @@
-"""Small structured demonstrations for the stage tests (the UR5e twin's scripted experts were not
-ready when these tests were written; swap them in through ``make_store`` when they are).
+"""Small structured demonstrations for the fast stage tests: no simulator, a store in well under a
+second. The same stages run on the UR5e twin's real MuJoCo demonstrations in the slow tests
+(``ur5e_demos.py``, tests/compose); this world is kept for the contracts that need many cheap runs.
 
 A planar point robot with a gripper: state (x, y, grip), action (dx, dy, grip) at 10 Hz. Each task
 visits its own waypoints, closing the gripper at one of them; every demonstration perturbs the

@@ -4,7 +4,13 @@ tests/policy/data/behaviour-before-hooks.json was recorded on main (7bfa274) bef
 same tiny compose as here: the memory store, a trained action-aware retriever (InfoNCE with its τ),
 every grounding kind with and without adherence, both priors and a noisy one; then two chunks per
 method from the loaded policy. The same numbers must come out now: the fit-policy and fit-retriever
-losses, RICL's fitted distance scale and weights, and every action chunk (within 1e-6)."""
+losses, RICL's fitted distance scale and weights, and every action chunk (within float32 drift).
+
+Tolerance: the same code drifts by up to ~1e-5 relative when the libraries under it change (a
+clean install on 2026-12-18 — numpy 2.4.6, transformers 5.27.1 for the MiniLM instruction
+embeddings — gave 8e-6 relative on the retriever's loss and 2.8e-6 absolute on one chunk entry
+against the recording); a moved behaviour (another prior, weight or target) differs by 1e-2 and
+more. So numbers must agree to RTOL relative / ATOL absolute."""
 
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ from ravla.testing import ToyEmbodiment, as_kind, tiny_compose, tiny_spec
 from ravla.testing.compose import EMBODIMENT
 
 torch.set_num_threads(1)
+RTOL, ATOL = 1e-4, 1e-5  # float32 drift across library builds (module docstring)
 
 BEFORE = json.loads((Path(__file__).parent / "data" / "behaviour-before-hooks.json").read_text())
 METHODS = [
@@ -64,10 +71,10 @@ def test_the_recording_covers_every_method():
 def test_a_method_executes_the_same_chunks(now, method):
     _, chunks = now
     got, want = chunks[method], BEFORE["infer"][method]
-    np.testing.assert_allclose(got["a1"], np.asarray(want["a1"], np.float32), rtol=0, atol=1e-6)
-    np.testing.assert_allclose(got["a2"], np.asarray(want["a2"], np.float32), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got["a1"], np.asarray(want["a1"], np.float32), rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(got["a2"], np.asarray(want["a2"], np.float32), rtol=RTOL, atol=ATOL)
     assert got["ids"] == want["ids"]
-    np.testing.assert_allclose([got["w"], got["d"]], [want["w"], want["d"]], rtol=0, atol=1e-6)  # NaN == NaN
+    np.testing.assert_allclose([got["w"], got["d"]], [want["w"], want["d"]], rtol=RTOL, atol=ATOL)  # NaN == NaN
 
 
 @pytest.mark.parametrize("method", [m["name"] for m in METHODS])
@@ -86,7 +93,7 @@ def test_the_retriever_trains_to_the_same_loss(now):
 
 
 def _same(got, want, where):
-    """Equal structure; numbers within 1e-6."""
+    """Equal structure; numbers within RTOL / ATOL."""
     if isinstance(want, dict):
         assert isinstance(got, dict) and sorted(got) == sorted(want), where
         for k in want:
@@ -96,6 +103,6 @@ def _same(got, want, where):
         for i, (g, w) in enumerate(zip(got, want, strict=True)):
             _same(g, w, f"{where}[{i}]")
     elif isinstance(want, float):
-        assert got == pytest.approx(want, rel=0, abs=1e-6), where
+        assert got == pytest.approx(want, rel=RTOL, abs=ATOL), where
     else:
         assert got == want, where

@@ -68,8 +68,10 @@ def test_ravla_run_stops_the_arm_cleanly_on_ctrl_c(loopback_controller, tmp_path
     spec.write_text(f"""
 name: runtest
 store: {{kind: zarr, root: {tmp_path}/stores}}
-# call_timeout 5 s: on a loaded CI machine; the test is about Ctrl-C, not latency
-embodiment: {{kind: ur5e, image_size: 16, rtde: {{rtde_hz: 125.0, call_timeout: 5.0}}}}
+# call_timeout 5 s, action_deadline 10 s: on a loaded CI machine (once the 0.5 s watchdog stopped
+# the arm mid-run when the policy server stalled, and the run ended before the Ctrl-C); the test
+# is about Ctrl-C, not latency or the watchdog (tests of their own)
+embodiment: {{kind: ur5e, image_size: 16, rtde: {{rtde_hz: 125.0, call_timeout: 5.0, action_deadline: 10.0}}}}
 tasks: {{train: [open-drawer], held_out: [close-drawer]}}
 source: {{kind: scripted}}
 backbone: {{kind: tiny}}

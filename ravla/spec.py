@@ -175,6 +175,15 @@ def _default(section: str) -> Any:
     )
 
 
+def _left_out(dump: dict[str, Any], **defaults: Any) -> dict[str, Any]:
+    """``dump`` without the keys that hold the given default: options added after specs were
+    written stay out of the resolved spec at their defaults, so those specs keep their hashes."""
+    for key, default in defaults.items():
+        if key in dump and dump[key] == default:
+            dump.pop(key)
+    return dump
+
+
 class Section(BaseModel):
     # defer_build: the plugin unions are built from the registry when the spec is first used, not
     # when this module is imported (which would load every plugin)
@@ -248,10 +257,7 @@ class MethodSpec(Section):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # a method without a head of its own dumps as before heads were a group (same hashes)
-        d = handler(self)
-        if d.get("head", 0) is None:
-            d.pop("head")
-        return d
+        return _left_out(handler(self), head=None)
 
     def fit_dump(self) -> dict[str, Any]:
         """What the method's head is trained from: everything but its name and the sampling options."""
@@ -312,12 +318,7 @@ class PretrainSpec(TrainSpec):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # left out at their defaults, so every spec written before them keeps its hashes
-        d = handler(self)
-        if d.get("stride", 0) is None:
-            d.pop("stride")
-        if d.get("shift") == 0:
-            d.pop("shift")
-        return d
+        return _left_out(handler(self), stride=None, shift=0)
 
 
 class FitRetrieverSpec(TrainSpec):
@@ -363,11 +364,7 @@ class EvaluateSpec(Section):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # left out at their defaults, so every spec written before them keeps its hashes
-        d = handler(self)
-        for key in ("context_demos", "methods"):
-            if key in d and d[key] is None:
-                d.pop(key)
-        return d
+        return _left_out(handler(self), context_demos=None, methods=None)
 
 
 class Spec(Section):

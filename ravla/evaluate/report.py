@@ -42,8 +42,10 @@ DISTRIBUTIONS = (
 
 
 def _command() -> str | None:
-    """The ``ravla ...`` command line that is running, when it is the CLI (``ravla`` or ``-m ravla.cli``)."""
-    if Path(sys.argv[0]).name in ("ravla", "cli.py"):
+    """The ``ravla ...`` command line that is running, when it is the CLI (``ravla``, ``-m ravla`` or
+    ``-m ravla.cli``)."""
+    argv0 = Path(sys.argv[0])
+    if argv0.name in ("ravla", "cli.py") or (argv0.name == "__main__.py" and argv0.parent.name == "ravla"):
         return shlex.join(["ravla", *sys.argv[1:]])  # quoted: the line can be pasted into a shell
     return None
 

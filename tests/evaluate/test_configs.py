@@ -26,12 +26,16 @@ def test_leave_one_out_folds_by_override():
     for t in ("stack-box", "throw-trash", "close-drawer", "press-pedal"):
         spec = load_spec(
             CONFIGS / "ur5e-leave-one-out.yaml",
-            [f"name=ur5e-loo-{t}", f"tasks.train=[loo-{t}-train]", f"tasks.held_out=[loo-{t}-heldout]"],
+            [f"name=ur5e-loo-{t}", f"tasks.train=[loo-{t}-train]", f"tasks.held_out=[loo-{t}-heldout]"]
+            + ([] if t == "stack-box" else ["tasks.in_distribution=[stack-box]"]),
         )
         emb = registry().build("embodiments", spec.embodiment)
         assert resolve_tasks(emb, spec.tasks.held_out, where="h") == [t]
         train = resolve_tasks(emb, spec.tasks.train, where="t")
         assert t not in train and len(train) >= 3 + 8
+        # the in-distribution row is a pick task the fold trains on (the file's comment says how to override it)
+        in_dist = resolve_tasks(emb, spec.tasks.in_distribution, where="i")
+        assert in_dist and set(in_dist) <= set(train) & {"stack-box", "throw-trash"}
         # table 2's methods and the replay reference
         assert [m.name for m in spec.methods] == ["vanilla", "raea", "ricl-r", "ra-vla", "replay"]
         assert spec.context.demos_per_task == 4 and spec.evaluate.trials_per_task >= 12

@@ -31,33 +31,48 @@ def load_results(path: Path) -> dict[str, Any]:
 
 
 def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """One evaluation record from folds with disjoint held-out tasks and the same method names."""
+    """One evaluation record from folds with disjoint held-out tasks and the same method names.
+
+    A fold's in-distribution tasks (training tasks it also rolled out) stay that fold's: they are
+    keyed ``<task> [<fold>]`` (a task held out by one fold is a training task of another) and left
+    out of the average, which is over the held-out tasks only."""
     if not results:
         raise RavlaError("nothing to merge")
     evs = [r["evaluation"] for r in results]
+    keys = [_fold_keys(r, i) for i, r in enumerate(results)]
     held: list[str] = []
-    for e in evs:
-        dup = [t for t in e["held_out"] if t in held]
+    inside: list[str] = []
+    for e, key in zip(evs, keys, strict=True):
+        in_dist = set(e.get("in_distribution") or [])
+        own = [t for t in e["held_out"] if t not in in_dist]
+        dup = [t for t in own if t in held]
         if dup:
             raise RavlaError(f"task(s) {', '.join(dup)} held out in more than one fold")
-        held += e["held_out"]
+        held += own
+        inside += [key[t] for t in e["held_out"] if t in in_dist]
     names = list(evs[0]["methods"])
     for r, e in zip(results, evs, strict=True):
         missing = [n for n in names if n not in e["methods"]]
         if missing:
             raise RavlaError(f"fold '{r.get('name')}' lacks method(s) {', '.join(missing)}")
     groups: dict[str, list[str]] = {}
-    for e in evs:
+    for e, key in zip(evs, keys, strict=True):
         for g, members in (e.get("groups") or {}).items():
-            groups.setdefault(g, list(members))
+            mine = groups.setdefault(g, [])
+            mine += [key.get(t, t) for t in members if key.get(t, t) not in mine]
+    tasks = held + inside
     methods: dict[str, Any] = {}
     for name in names:
         parts = [e["methods"][name] for e in evs]
-        trials = [Trial(**t) for p in parts for t in p["trials"]]
+        trials = [
+            Trial(**{**t, "task": key.get(t["task"], t["task"])})
+            for p, key in zip(parts, keys, strict=True)
+            for t in p["trials"]
+        ]
         first = parts[0]
         methods[name] = {
             **{k: first.get(k) for k in ("kind", "grounding", "retriever", "k", "metadata")},
-            "rates": rates(trials, held, groups),
+            "rates": rates(trials, tasks, groups, average=held),
             "trials": [t.dump() for t in trials],
             "latency_ms": _merge_stats([p["latency_ms"] for p in parts]),
             "sctx": _merge_stats([p["sctx"] for p in parts if p.get("sctx")]) or None,
@@ -71,11 +86,12 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
             "seconds": sum(p.get("seconds") or 0 for p in parts),
         }
     merged = {
-        k: {t: v for e in evs for t, v in (e.get(k) or {}).items()}
+        k: {key.get(t, t): v for e, key in zip(evs, keys, strict=True) for t, v in (e.get(k) or {}).items()}
         for k in ("seeds", "instructions", "subgoals", "max_steps")
     }
     return {
-        "held_out": held,
+        "held_out": tasks,
+        "in_distribution": inside,
         "groups": groups,
         **merged,
         "replan_every": evs[0]["replan_every"],
@@ -89,6 +105,12 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
             "seeds": {t: s for e in evs for t, s in ((e.get("context") or {}).get("seeds") or {}).items()},
         },
     }
+
+
+def _fold_keys(result: dict[str, Any], index: int) -> dict[str, str]:
+    """A fold's in-distribution task → its key in the merged record (``<task> [<fold>]``)."""
+    fold = result.get("name") or f"fold {index + 1}"
+    return {t: f"{t} [{fold}]" for t in result["evaluation"].get("in_distribution") or []}
 
 
 def _merge_stats(stats: list[dict[str, Any]]) -> dict[str, Any]:

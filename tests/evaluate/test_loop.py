@@ -130,7 +130,7 @@ def test_report_files_exist_and_parse(tmp_path):
     assert summary["videos"] == len(gifs)
 
 
-def _fold(tmp_path, task, n_ctx):
+def _fold(tmp_path, task, n_ctx, in_distribution=()):
     emb = ToyEmbodiment()
     ev = EvaluateSpec(trials_per_task=4, replan_every=4, sctx_samples=10, videos=False)
     e = evaluate_methods(
@@ -140,11 +140,12 @@ def _fold(tmp_path, task, n_ctx):
         ],
         embodiment=emb,
         embodiment_section={},
-        held=[task],
+        held=[task, *in_distribution],
         seeds=SEEDS[:4],
-        groups={},
+        groups={"in-distribution": list(in_distribution)} if in_distribution else {},
         ev=ev,
         out_dir=tmp_path / task / "evaluate",
+        in_distribution=in_distribution,
     )
     e["context"] = {"demos_per_task": n_ctx, "seeds": {task: [10_000 + i for i in range(n_ctx)]}}
     write_report(
@@ -168,6 +169,30 @@ def test_leave_one_out_folds_merge_into_one_table(tmp_path):
     assert "- `ravla compose loo.yaml -o name=reach-left`" in md and "name=reach-right`" in md
     table = sizes_table([load_results(f) for f in folds])
     assert table.splitlines()[0] == "| | 1 | 2 |"
+
+
+def test_folds_that_roll_out_each_others_held_out_task_in_distribution_merge(tmp_path):
+    """Fold A holds reach-left out and trains on reach-right, fold B the other way round; each also
+    rolls out a training task in distribution. The merged table keeps those per fold, outside the
+    average, instead of refusing a task 'held out in more than one fold'."""
+    from ravla.evaluate.merge import write_merged
+
+    folds = [
+        _fold(tmp_path / "a", "reach-left", 1, in_distribution=["reach-right"]),
+        _fold(tmp_path / "b", "reach-right", 1, in_distribution=["reach-left"]),
+    ]
+    summary = write_merged(folds, tmp_path / "merged", name="toy-loo")
+    merged = json.loads((tmp_path / "merged" / "results.json").read_text())["evaluation"]
+    inside = ["reach-right [fold-reach-left]", "reach-left [fold-reach-right]"]
+    assert merged["held_out"] == ["reach-left", "reach-right", *inside]
+    assert merged["in_distribution"] == inside
+    expert = merged["methods"]["expert"]["rates"]
+    assert expert["average"]["success"]["trials"] == 8  # the two held-out tasks, not the in-distribution rows
+    assert {t: expert["tasks"][t]["success"]["trials"] for t in inside} == dict.fromkeys(inside, 4)
+    assert merged["groups"]["in-distribution"] == inside
+    assert sum(t["task"] in inside for t in merged["methods"]["ra-vla"]["trials"]) == 8
+    assert "reach-left [fold-reach-right] (in distribution): success" in summary["table"]
+    assert "Average (held-out)" in summary["table"]
 
 
 class _Chunked:

@@ -386,7 +386,7 @@ def _evaluate_one(
         avg["rate"],
         avg["trials"],
         f", in distribution {inside['success']['rate']:.3f} over {inside['success']['trials']}"
-        if inside and avg["trials"] != inside["success"]["trials"]
+        if inside and set(groups.get(IN_DISTRIBUTION, ())) != set(average or held)
         else "",
         record["seconds"],
     )

@@ -2,6 +2,7 @@
 versions are in test_ur5e.py)."""
 
 import json
+import re
 
 import numpy as np
 from PIL import Image
@@ -236,3 +237,13 @@ def test_steps_inside_a_chunk_are_blind_when_the_env_can_and_nothing_else_change
     )
     assert with_video.trial == plain.trial and vid.observed == 15  # every video frame (even steps) is rendered
     assert len(with_video.frames) == 16  # the first and 15; success came on a blind step: no stale last frame
+
+
+def test_the_log_line_gives_the_in_distribution_rate_when_it_has_as_many_trials_as_the_held_out(tmp_path, caplog):
+    """One held-out and one in-distribution task: the same trial count, different tasks."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="ravla.stages.evaluate"):
+        _fold(tmp_path, "reach-left", 1, in_distribution=["reach-right"])
+    line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("method expert:"))
+    assert re.search(r"success [01]\.\d{3} over 4 trials, in distribution [01]\.\d{3} over 4 ", line), line

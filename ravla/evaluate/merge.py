@@ -43,13 +43,12 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
     held: list[str] = []
     inside: list[str] = []
     for e, key in zip(evs, keys, strict=True):
-        in_dist = set(e.get("in_distribution") or [])
-        own = [t for t in e["held_out"] if t not in in_dist]
+        own = [t for t in e["held_out"] if t not in key]  # key: this fold's in-distribution tasks
         dup = [t for t in own if t in held]
         if dup:
             raise RavlaError(f"task(s) {', '.join(dup)} held out in more than one fold")
         held += own
-        inside += [key[t] for t in e["held_out"] if t in in_dist]
+        inside += [key[t] for t in e["held_out"] if t in key]
     names = list(evs[0]["methods"])
     for r, e in zip(results, evs, strict=True):
         missing = [n for n in names if n not in e["methods"]]

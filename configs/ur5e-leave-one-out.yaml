@@ -21,8 +21,10 @@
 #   ravla report merge stores/ur5e-loo-stack-box stores/ur5e-loo-throw-trash \
 #     stores/ur5e-loo-close-drawer stores/ur5e-loo-press-pedal --out docs/results/ur5e-table2 --name ur5e-table2
 #
-# A fold takes about 85 minutes on one core of this 2-core CPU machine (two folds side by side,
-# `-o evaluate.workers=1` each); the model is the tiny backbone, not GR00T N1.5. On a GPU machine
+# A fold took about 102 minutes (6133 s, 6150 s) on one core of this 2-core CPU machine (two folds
+# side by side, `-o evaluate.workers=1` each); the model is the tiny backbone, not GR00T N1.5. At
+# this size the policy does not learn the pick tasks even in distribution (0/20; docs/results,
+# "Table 2 at the sized configuration"): the held-out rows need a longer pretrain. On a GPU machine
 # use appendix E's sizes: retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 /
 # hidden 256 / heads 8, pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at
 # batch 256.

@@ -301,6 +301,15 @@ class TrainSpec(Section):
     # steps between resume checkpoints (model, optimizer, RNG states; ravla.train.resume); None: none.
     # Not part of any hash: a resumed run ends with the bytes of an uninterrupted one
     checkpoint_every: int | None = Field(None, ge=1)
+    # learning rate over the steps: constant `lr`, or a half cosine from `lr` at the first step to 0
+    # at the last (Diffusion Policy's decay, without its warm-up); a function of the step alone, so
+    # a resumed run follows the same curve
+    schedule: Literal["constant", "cosine"] = "constant"
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # left out at its default, so every spec written before it keeps its hashes
+        return _left_out(handler(self), schedule="constant")
 
 
 # Each training stage's own defaults are its section's: a spec that gives only some fields of a
@@ -318,7 +327,7 @@ class PretrainSpec(TrainSpec):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # left out at their defaults, so every spec written before them keeps its hashes
-        return _left_out(handler(self), stride=None, shift=0)
+        return _left_out(handler(self), stride=None, shift=0, schedule="constant")
 
 
 class FitRetrieverSpec(TrainSpec):

@@ -11,6 +11,7 @@ fp32 weights; fp16 on CUDA scales the loss.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Iterable
 from typing import Any, cast
@@ -97,6 +98,8 @@ def train(
     t_last = time.perf_counter()
     try:
         for i in it:
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(spec, i)
             ids = rng.choice(n_samples, size=min(spec.batch_size, n_samples), replace=False)
             shard = Shard.of(len(ids)) if world > 1 else Shard(0, len(ids), len(ids))
             with autocast(device, precision):
@@ -124,6 +127,13 @@ def train(
     if world > 1:
         summary["world_size"] = world
     return summary
+
+
+def learning_rate(spec: TrainSpec, step: int) -> float:
+    """The learning rate of (0-based) ``step`` under ``spec.schedule``."""
+    if spec.schedule == "cosine" and spec.steps > 1:
+        return spec.lr * 0.5 * (1.0 + math.cos(math.pi * step / (spec.steps - 1)))
+    return spec.lr
 
 
 def _distributed(

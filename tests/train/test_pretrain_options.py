@@ -42,6 +42,17 @@ def test_pretrain_options_are_left_out_of_the_dump_at_their_defaults():
         "checkpoint_every",
     }
     assert PretrainSpec(stride=1, shift=4).model_dump()["stride"] == 1
+    assert PretrainSpec(schedule="cosine").model_dump()["schedule"] == "cosine"
+
+
+def test_the_lr_schedule_is_hashed_only_when_it_is_not_constant():
+    spec = tw.make_spec(TRAIN, HELD, steps=(2, 2, 2))
+    for section in ("pretrain", "fit_retriever", "fit_policy"):
+        constant = spec.model_copy(update={section: getattr(spec, section).model_copy(update={"schedule": "constant"})})
+        cosine = spec.model_copy(update={section: getattr(spec, section).model_copy(update={"schedule": "cosine"})})
+        assert "schedule" not in constant.resolved()[section]
+        assert constant.section_hash(section) == spec.section_hash(section)
+        assert cosine.section_hash(section) != spec.section_hash(section)
 
 
 def _pretrain(**options):

@@ -109,3 +109,23 @@ def test_checkpoint_every_is_in_no_stage_hash_and_must_be_positive(tmp_path):
     assert plain.section_hash("pretrain") != load_spec(p, ["pretrain.steps=7"]).section_hash("pretrain")
     with pytest.raises(RavlaError, match=r"fit_policy\.checkpoint_every"):
         load_spec(p, ["fit_policy.checkpoint_every=0"])
+
+
+def test_a_cosine_schedule_decays_the_logged_lr_to_zero_and_a_resumed_run_follows_it(tmp_path):
+    spec = TrainSpec(steps=11, batch_size=8, lr=1e-2, checkpoint_every=4, schedule="cosine")
+    whole, s_whole = run(tmp_path, "whole", spec)
+    lr = read_csv(tmp_path / "whole/logs/run.csv")["lr"]
+    assert lr[0] == pytest.approx(1e-2) and lr[5] == pytest.approx(5e-3) and lr[-1] == pytest.approx(0.0, abs=1e-12)
+    assert all(a > b for a, b in zip(lr, lr[1:], strict=False))  # strictly decreasing
+    res = Resume(tmp_path / ".resume" / "run.safetensors", spec.checkpoint_every)
+    with pytest.raises(Stop):
+        run(tmp_path, "cut", spec, res, progress=stop_after(6))  # 4 steps saved
+    again, s_again = run(tmp_path, "cut", spec, res)
+    assert s_again.pop("resumed_from") == 4 and s_again == s_whole
+    assert read_csv(tmp_path / "cut/logs/run.csv")["lr"] == lr
+    for (k, a), (_, b) in zip(whole.state_dict().items(), again.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    constant, _ = run(tmp_path, "constant", TrainSpec(steps=11, batch_size=8, lr=1e-2))
+    assert read_csv(tmp_path / "constant/logs/run.csv")["lr"] == [pytest.approx(1e-2)] * 11
+    pairs = zip(whole.state_dict().values(), constant.state_dict().values(), strict=True)
+    assert any(not torch.equal(a, b) for a, b in pairs)

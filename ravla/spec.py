@@ -305,11 +305,15 @@ class TrainSpec(Section):
     # at the last (Diffusion Policy's decay, without its warm-up); a function of the step alone, so
     # a resumed run follows the same curve
     schedule: Literal["constant", "cosine"] = "constant"
+    # exponential moving average of the trained weights with this decay (Diffusion Policy's 0.9999 at
+    # its step counts), warmed up as min(ema, (1 + t) / (10 + t)); the stage keeps the averaged
+    # weights. None: the last step's weights
+    ema: float | None = Field(None, gt=0, lt=1)
 
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        # left out at its default, so every spec written before it keeps its hashes
-        return _left_out(handler(self), schedule="constant")
+        # left out at their defaults, so every spec written before them keeps its hashes
+        return _left_out(handler(self), schedule="constant", ema=None)
 
 
 # Each training stage's own defaults are its section's: a spec that gives only some fields of a
@@ -327,7 +331,7 @@ class PretrainSpec(TrainSpec):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # left out at their defaults, so every spec written before them keeps its hashes
-        return _left_out(handler(self), stride=None, shift=0, schedule="constant")
+        return _left_out(handler(self), stride=None, shift=0, schedule="constant", ema=None)
 
 
 class FitRetrieverSpec(TrainSpec):

@@ -89,7 +89,8 @@ def train(
     scaler = grad_scaler(device, precision)
     rng = np.random.default_rng(seed)  # the batch sampler: its state is part of a resume checkpoint
     gen = torch.Generator().manual_seed(seed)
-    start, history, extra = resume.restore(spec.steps, model, opt, scaler, rng, gen) if resume else (0, [], [])
+    ema = Ema(params, spec.ema) if spec.ema else None
+    start, history, extra = resume.restore(spec.steps, model, opt, scaler, rng, gen, ema=ema) if resume else (0, [], [])
     if metrics is not None:  # a resumed run's log starts with the steps done before
         for j in range(start):
             metrics.write({"step": j + 1, **history[j], **extra[j]})
@@ -105,6 +106,8 @@ def train(
             with autocast(device, precision):
                 out = forward(ids, gen, shard)
             norm = _optimise(out["loss"], opt, scaler, params, spec.grad_clip)
+            if ema is not None:
+                ema.update(params, i)
             now = time.perf_counter()
             history.append({k: float(v.detach()) for k, v in out.items()})
             extra.append(
@@ -117,16 +120,38 @@ def train(
             t_last = now
             _report(i, spec.steps, desc, history, extra, metrics, it)
             if resume and distributed.is_main() and resume.due(i + 1, spec.steps):
-                resume.save(i + 1, spec.steps, model, opt, scaler, rng, gen, history, extra)
+                resume.save(i + 1, spec.steps, model, opt, scaler, rng, gen, history, extra, ema=ema)
     finally:
         if metrics:
             metrics.close()
+    if ema is not None:
+        ema.copy_to(params)  # the stage keeps the averaged weights
     summary = _summary(history, int(getattr(spec, "log_every", 10)))
     if start:
         summary["resumed_from"] = start
     if world > 1:
         summary["world_size"] = world
     return summary
+
+
+class Ema:
+    """An exponential moving average of ``params`` (``spec.ema``), warmed up as
+    min(decay, (1 + t) / (10 + t)) so that the first steps' weights do not linger."""
+
+    def __init__(self, params: list[nn.Parameter], decay: float):
+        self.decay = decay
+        self.shadow = [p.detach().clone() for p in params]
+
+    @torch.no_grad()
+    def update(self, params: list[nn.Parameter], step: int) -> None:
+        d = min(self.decay, (1.0 + step) / (10.0 + step))
+        for s, p in zip(self.shadow, params, strict=True):
+            s.mul_(d).add_(p.detach(), alpha=1.0 - d)
+
+    @torch.no_grad()
+    def copy_to(self, params: list[nn.Parameter]) -> None:
+        for s, p in zip(self.shadow, params, strict=True):
+            p.copy_(s)
 
 
 def learning_rate(spec: TrainSpec, step: int) -> float:

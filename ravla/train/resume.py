@@ -2,10 +2,11 @@
 
 Every ``checkpoint_every`` steps (and after the last) :func:`ravla.train.loop.train` writes what
 the remaining steps depend on: the trained module's state, the optimizer's (and the grad scaler's),
-every random generator the loop and the step draw from (the batch sampler's numpy generator, the
-step's torch generator, torch's global one, the step's own numpy generators: ``Step.rngs``) and
-the per-step losses and metrics so far. A re-run restores it and goes on, so it ends with the
-weights, summary and logs of an uninterrupted run, bit for bit on the CPU.
+the weights' moving average (``ema``), every random generator the loop and the step draw from (the
+batch sampler's numpy generator, the step's torch generator, torch's global one, the step's own
+numpy generators: ``Step.rngs``) and the per-step losses and metrics so far. A re-run restores it
+and goes on, so it ends with the weights, summary and logs of an uninterrupted run, bit for bit
+on the CPU.
 
 The file is a checkpoint like the stages' own (``ravla.policy.checkpoint``: safetensors tensors,
 JSON for the rest, nothing pickled), written atomically, outside the stage's directory so that it
@@ -73,6 +74,7 @@ class Resume:
         gen: torch.Generator,
         history: list[dict[str, float]],
         extra: list[dict[str, float]],
+        ema: Any = None,
     ) -> None:
         import torch
 
@@ -93,6 +95,7 @@ class Resume:
             "history": history,
             "extra": extra,
             "columns": [list(history[0]), list(extra[0])] if history else [[], []],
+            "ema": {str(i): t for i, t in enumerate(ema.shadow)} if ema is not None else None,
         }  # JSON sorts keys
         checkpoint.save(self.path, payload)
 
@@ -104,14 +107,22 @@ class Resume:
         scaler: Any,
         rng: np.random.Generator,
         gen: torch.Generator,
+        ema: Any = None,
     ) -> tuple[int, list[dict[str, float]], list[dict[str, float]]]:
-        """Load the last checkpoint into the arguments; (steps done, history, extra). (0, [], []) without one."""
+        """Load the last checkpoint into the arguments (and the weights' moving average into
+        ``ema``); (steps done, history, extra). (0, [], []) without one."""
         import torch
 
         payload = self._read(total)
         if payload is None:
             return 0, [], []
+        if ema is not None and not payload.get("ema"):
+            log.warning("ignoring the resume checkpoint %s: it has no moving average of the weights", self.path)
+            return 0, [], []
         model.load_state_dict(payload["model"])
+        if ema is not None:
+            for i, s in enumerate(ema.shadow):
+                s.copy_(payload["ema"][str(i)])
         opt.load_state_dict(_optimizer_state(payload["optimizer"]))
         if scaler is not None and payload["scaler"] is not None:
             scaler.load_state_dict(payload["scaler"])

@@ -43,16 +43,19 @@ def test_pretrain_options_are_left_out_of_the_dump_at_their_defaults():
     }
     assert PretrainSpec(stride=1, shift=4).model_dump()["stride"] == 1
     assert PretrainSpec(schedule="cosine").model_dump()["schedule"] == "cosine"
+    assert PretrainSpec(ema=0.999).model_dump()["ema"] == 0.999
 
 
-def test_the_lr_schedule_is_hashed_only_when_it_is_not_constant():
+def test_the_lr_schedule_and_ema_are_hashed_only_when_set():
     spec = tw.make_spec(TRAIN, HELD, steps=(2, 2, 2))
     for section in ("pretrain", "fit_retriever", "fit_policy"):
-        constant = spec.model_copy(update={section: getattr(spec, section).model_copy(update={"schedule": "constant"})})
-        cosine = spec.model_copy(update={section: getattr(spec, section).model_copy(update={"schedule": "cosine"})})
-        assert "schedule" not in constant.resolved()[section]
-        assert constant.section_hash(section) == spec.section_hash(section)
-        assert cosine.section_hash(section) != spec.section_hash(section)
+        for field, default, other in (("schedule", "constant", "cosine"), ("ema", None, 0.999)):
+            train = getattr(spec, section)
+            same = spec.model_copy(update={section: train.model_copy(update={field: default})})
+            changed = spec.model_copy(update={section: train.model_copy(update={field: other})})
+            assert field not in same.resolved()[section]
+            assert same.section_hash(section) == spec.section_hash(section)
+            assert changed.section_hash(section) != spec.section_hash(section)
 
 
 def _pretrain(**options):

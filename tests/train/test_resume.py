@@ -129,3 +129,36 @@ def test_a_cosine_schedule_decays_the_logged_lr_to_zero_and_a_resumed_run_follow
     assert read_csv(tmp_path / "constant/logs/run.csv")["lr"] == [pytest.approx(1e-2)] * 11
     pairs = zip(whole.state_dict().values(), constant.state_dict().values(), strict=True)
     assert any(not torch.equal(a, b) for a, b in pairs)
+
+
+def test_ema_keeps_the_averaged_weights_and_a_resumed_run_ends_with_the_same_average(tmp_path):
+    spec = TrainSpec(steps=23, batch_size=8, lr=1e-2, checkpoint_every=5, ema=0.9)
+    last, _ = run(tmp_path, "last", TrainSpec(steps=23, batch_size=8, lr=1e-2))
+    whole, s_whole = run(tmp_path, "whole", spec)
+    # the same steps (the average does not feed back into training), other kept weights
+    assert read_csv(tmp_path / "whole/logs/run.csv")["loss"] == read_csv(tmp_path / "last/logs/run.csv")["loss"]
+    pairs = zip(whole.state_dict().values(), last.state_dict().values(), strict=True)
+    assert any(not torch.equal(a, b) for a, b in pairs)
+    res = Resume(tmp_path / ".resume" / "run.safetensors", spec.checkpoint_every)
+    with pytest.raises(Stop):
+        run(tmp_path, "cut", spec, res, progress=stop_after(13))
+    again, s_again = run(tmp_path, "cut", spec, res)
+    assert s_again.pop("resumed_from") == 10 and s_again == s_whole
+    for (k, a), (_, b) in zip(whole.state_dict().items(), again.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+
+
+def test_ema_at_the_first_steps_is_the_plain_average_and_then_the_decay():
+    from ravla.train.loop import Ema
+
+    p = nn.Parameter(torch.zeros(3))
+    ema = Ema([p], 0.99)
+    with torch.no_grad():
+        p.fill_(1.0)
+    ema.update([p], 0)  # decay min(0.99, 1/10): 0.1 of the old, 0.9 of the new
+    assert torch.allclose(ema.shadow[0], torch.full((3,), 0.9))
+    for t in range(1, 2000):
+        ema.update([p], t)
+    assert torch.allclose(ema.shadow[0], torch.ones(3))
+    ema.copy_to([p])
+    assert torch.equal(p.detach(), ema.shadow[0])

@@ -33,11 +33,22 @@ def register(app: typer.Typer) -> None:
         method: list[str] = typer.Option([], "--method", help="Method to diagnose (repeatable; default: all)."),
         seed: int = typer.Option(0, help="Denoising seed."),
         replan_every: int = typer.Option(None, help="Steps of the chunk compared (default: the evaluation's)."),
+        queries: str = typer.Option(
+            "context", help="Buffer whose demonstrations are the queries: context (unseen) or train (trained on)."
+        ),
+        max_queries: int = typer.Option(None, help="At most this many queries per task, evenly spread."),
     ) -> None:
         """Offline, leave one demonstration out: retrieval error vs the head's error per method."""
         from ravla.evaluate.diagnose import diagnose_store, render
 
-        out = diagnose_store(store, methods=method or None, seed=seed, replan_every=replan_every)
+        out = diagnose_store(
+            store,
+            methods=method or None,
+            seed=seed,
+            replan_every=replan_every,
+            queries=queries,
+            max_queries_per_task=max_queries,
+        )
         print(render(out))
         print(json.dumps({m: d["overall"] for m, d in out["methods"].items()}))
 

@@ -155,10 +155,15 @@ def diagnose_store(
     seed: int = 0,
     replan_every: int | None = None,
     max_queries_per_task: int | None = None,
+    queries: str = "context",
 ) -> dict[str, Any]:
-    """Every trained method of a store (or ``methods``), diagnosed; written to ``report/diagnosis.*``.
+    """Every trained method of a store (or ``methods``), diagnosed; written to ``report/diagnosis.*``
+    (``report/diagnosis-<queries>.*`` for another buffer than the context one).
 
-    replan_every: default the evaluation's (``evaluate/evaluation.json``), else 8.
+    replan_every: default the evaluation's (``evaluate/evaluation.json``), else 8. queries: the
+    buffer whose demonstrations are the queries: ``context`` (never trained on), or ``train`` (the
+    demonstrations fit-policy trained on: how well the policy fits what it saw, against how well it
+    does on unseen demonstrations of the same tasks).
     """
     from ravla.policy.load import load_policy
     from ravla.store import open_store
@@ -167,9 +172,13 @@ def diagnose_store(
     if replan_every is None:
         ev = store.stage_dir("evaluate") / "evaluation.json"
         replan_every = int(json.loads(ev.read_text()).get("replan_every", 8)) if ev.is_file() else 8
-    if "context" not in store.buffers():
-        raise RavlaError("the store has no context buffer (run the stages up to fit-retriever)", where=str(store_path))
-    queries = store.read_buffer("context")
+    if queries not in store.buffers():
+        raise RavlaError(
+            f"the store has no '{queries}' buffer (buffers: {', '.join(store.buffers()) or 'none'}; "
+            "run the stages up to fit-retriever)",
+            where=str(store_path),
+        )
+    query_data = store.read_buffer(queries)
     trained = sorted(p.stem for p in store.stage_dir("fit-policy").glob("*.safetensors"))
     names = methods or trained
     unknown = [m for m in names if m not in trained]
@@ -177,16 +186,23 @@ def diagnose_store(
         raise RavlaError(
             f"no trained method(s) {', '.join(unknown)}; trained: {', '.join(trained) or 'none'}", where="--method"
         )
-    out: dict[str, Any] = {"store": str(store_path), "replan_every": replan_every, "seed": seed, "methods": {}}
+    out: dict[str, Any] = {
+        "store": str(store_path),
+        "queries": queries,
+        "replan_every": replan_every,
+        "seed": seed,
+        "methods": {},
+    }
     for name in names:
         policy = load_policy(store, name, seed=seed)
         out["methods"][name] = diagnose_policy(
-            policy, store, queries, replan_every=replan_every, seed=seed, max_queries_per_task=max_queries_per_task
+            policy, store, query_data, replan_every=replan_every, seed=seed, max_queries_per_task=max_queries_per_task
         )
     report = store.stage_dir("report")
     report.mkdir(parents=True, exist_ok=True)
-    (report / "diagnosis.json").write_text(json.dumps(out, indent=1))
-    (report / "diagnosis.md").write_text(render(out))
+    stem = "diagnosis" if queries == "context" else f"diagnosis-{queries}"
+    (report / f"{stem}.json").write_text(json.dumps(out, indent=1))
+    (report / f"{stem}.md").write_text(render(out))
     store.publish_stage("report")
     return out
 
@@ -223,16 +239,43 @@ def render(out: dict[str, Any]) -> str:
             if pd.get("policy"):
                 dim_rows.append(f"| {name}: policy | " + " | ".join(f(x) for x in pd["policy"]) + " |")
     per_dim = ["", "Per action dimension (MSE, normalised units):", "", *dim_rows] if dim_rows else []
+    tasks = list(dict.fromkeys(t for d in out["methods"].values() for t in d["tasks"]))
+    per_task = ["", "Per task (policy MSE; top-1 retrieved MSE in brackets):", ""] if tasks else []
+    if tasks:
+        names_m = list(out["methods"])
+        per_task += [
+            "| task | mean action | " + " | ".join(names_m) + " |",
+            "| --- | ---: |" + " ---: |" * len(names_m),
+        ]
+        for t in tasks:
+            cells = []
+            for d in out["methods"].values():
+                ts = d["tasks"].get(t)
+                cell = "–" if ts is None else f(ts["policy"])
+                if ts is not None and ts.get("retrieved") is not None:
+                    cell += f" [{f(ts['retrieved'])}]"
+                cells.append(cell)
+            ref = next((d["tasks"][t]["mean_action"] for d in out["methods"].values() if t in d["tasks"]), None)
+            per_task.append(f"| {t} | {f(ref)} | " + " | ".join(cells) + " |")
+    source = out.get("queries", "context")
+    where = (
+        "the context buffer's demonstrations (never trained on)"
+        if source == "context"
+        else f"the {source} buffer's demonstrations"
+        + (" (the ones the policy was trained on)" if source == "train" else "")
+    )
     return "\n".join(
         [
             "## Offline diagnosis: leave one demonstration out",
             "",
-            f"Each held-out demonstration's segments queried against the buffer without that demonstration; "
+            f"Queries: {where}. "
+            f"Each demonstration's segments queried against the context buffer without that demonstration; "
             f"errors in normalised action units over the first {_steps(out)} steps of the chunk "
             "(what a rollout executes). *gain* = retrieved − policy: > 0 the head improves on copying its "
             "retrieval, < 0 it moves away from it. *mean-action*: predicting the training mean action (reference).",
             "",
             *rows,
+            *per_task,
             *per_dim,
             "",
         ]

@@ -81,3 +81,30 @@ def test_a_context_free_method_gets_only_its_own_error():
     line = [r for r in render(out).splitlines() if r.startswith("| vanilla")][0]
     assert line.split("|")[4].strip() == "–"
     assert np.isfinite(v["mean_action"])
+
+
+def test_train_queries_cover_the_trained_tasks_and_the_report_names_its_queries():
+    store = trained([10_000, 10_001])
+    vanilla = load_policy(store, "vanilla")
+    train = diagnose_policy(vanilla, store, store.read_buffer("train"), replan_every=8)
+    unseen = diagnose_policy(vanilla, store, store.read_buffer("context"), replan_every=8)
+    assert set(train["tasks"]) == set(TRAIN) and set(unseen["tasks"]) == set(HELD)
+    text = render({"queries": "train", "replan_every": 8, "methods": {"vanilla": train}})
+    assert "Queries: the train buffer's demonstrations (the ones the policy was trained on)." in text
+    for task in TRAIN:
+        row = [r for r in text.splitlines() if r.startswith(f"| {task} |")][0]
+        assert row.split("|")[3].strip() == f"{train['tasks'][task]['policy']:.4f}"
+    assert "never trained on" in render({"replan_every": 8, "methods": {"vanilla": unseen}})
+
+
+def test_an_unknown_query_buffer_is_one_error_naming_the_store_s_buffers(monkeypatch):
+    import pytest
+
+    import ravla.store
+    from ravla.errors import RavlaError
+    from ravla.evaluate.diagnose import diagnose_store
+
+    store = trained([10_000, 10_001])
+    monkeypatch.setattr(ravla.store, "open_store", lambda path: store)
+    with pytest.raises(RavlaError, match=r"no 'held' buffer \(buffers: .*context.*train"):
+        diagnose_store("stores/x", queries="held", replan_every=8)

@@ -32,7 +32,18 @@ import torch
 from ravla.errors import RavlaError
 
 # per-query values collected per task, then summarised per task and over all tasks
-_ACC = ("policy", "retrieved", "same_task", "mean_action", "gain", "policy_dims", "retrieved_dims", "mean_action_dims")
+_ACC = (
+    "policy",
+    "retrieved",
+    "same_task",
+    "mean_action",
+    "gain",
+    "policy_dims",
+    "retrieved_dims",
+    "mean_action_dims",
+    "fifth",
+)
+FIFTHS = 5  # errors are also given per fifth of the demonstration the query comes from (its phase)
 
 
 def _query(store: Any, episode: int, t: int, cameras: list[str], cache: dict[int, Any]) -> dict[str, Any]:
@@ -105,6 +116,8 @@ def diagnose_policy(
             if uses_context:  # retrieved − policy on the same query (NaN where the retrieval had no common step)
                 acc["gain"].append(acc["retrieved"][-1] - acc["policy"][-1])
             acc["policy_dims"].append(((pred - truth)[valid] ** 2).mean(0).numpy())
+            length = len(cache[ep].data["state"])
+            acc["fifth"].append(min(FIFTHS - 1, FIFTHS * t // max(length, 1)))
         per_task[task] = acc
     out = _summarise(per_task, uses_context)
     out["action_names"] = list(policy.metadata().get("action_names") or [])
@@ -126,6 +139,11 @@ def _summarise(per_task: dict[str, dict[str, list[Any]]], uses_context: bool) ->
             out["gain"] = _mean(acc["gain"])
             dims["retrieved"] = _dims(acc["retrieved_dims"])
         out["per_dim"] = dims
+        fifth = np.asarray(acc["fifth"], dtype=int)
+        out["by_fifth"] = {
+            key: [_mean([x for x, f in zip(acc[key], fifth, strict=True) if f == k]) for k in range(FIFTHS)]
+            for key in (("policy", "retrieved") if uses_context else ("policy",))
+        }
         return out
 
     merged: dict[str, list[Any]] = {k: [] for k in _ACC}
@@ -257,6 +275,21 @@ def render(out: dict[str, Any]) -> str:
                 cells.append(cell)
             ref = next((d["tasks"][t]["mean_action"] for d in out["methods"].values() if t in d["tasks"]), None)
             per_task.append(f"| {t} | {f(ref)} | " + " | ".join(cells) + " |")
+    fifths = []
+    for t in tasks:
+        for name, d in out["methods"].items():
+            bf = (d["tasks"].get(t) or {}).get("by_fifth")
+            if bf:
+                fifths.append(f"| {t} | {name} | " + " | ".join(f(x) for x in bf["policy"]) + " |")
+    if fifths:
+        fifths = [
+            "",
+            "Per fifth of the demonstration the query comes from (policy MSE; the first fifth is the approach):",
+            "",
+            "| task | method | " + " | ".join(f"{k + 1}/{FIFTHS}" for k in range(FIFTHS)) + " |",
+            "| --- | --- |" + " ---: |" * FIFTHS,
+            *fifths,
+        ]
     source = out.get("queries", "context")
     where = (
         "the context buffer's demonstrations (never trained on)"
@@ -276,6 +309,7 @@ def render(out: dict[str, Any]) -> str:
             "",
             *rows,
             *per_task,
+            *fifths,
             *per_dim,
             "",
         ]

@@ -95,6 +95,12 @@ def test_train_queries_cover_the_trained_tasks_and_the_report_names_its_queries(
         row = [r for r in text.splitlines() if r.startswith(f"| {task} |")][0]
         assert row.split("|")[3].strip() == f"{train['tasks'][task]['policy']:.4f}"
     assert "never trained on" in render({"replan_every": 8, "methods": {"vanilla": unseen}})
+    for task, d in train["tasks"].items():  # the task's error, split by the phase its queries come from
+        fifths = [x for x in d["by_fifth"]["policy"] if x is not None]
+        assert len(d["by_fifth"]["policy"]) == 5 and len(fifths) >= 3
+        assert min(fifths) <= d["policy"] <= max(fifths)
+        row = [r for r in text.splitlines() if r.startswith(f"| {task} | vanilla |")][0]
+        assert len(row.split("|")) == 5 + 4
 
 
 def test_an_unknown_query_buffer_is_one_error_naming_the_store_s_buffers(monkeypatch):

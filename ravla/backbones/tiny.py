@@ -14,9 +14,11 @@ frozen. The MiniLM encoder itself is never trained.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
-from pydantic import Field
+from pydantic import Field, SerializerFunctionWrapHandler, model_serializer
 from torch import Tensor, nn
 
 from ravla.backbones.base import Backbone, TokenBatch
@@ -34,6 +36,16 @@ class TinyBackbone(Backbone):
         grid: int = Field(4, ge=1)  # patch tokens per side per camera
         resize: int = Field(64, ge=16)  # images are resized to resize × resize before the stem
         text_tokens: int = Field(16, ge=2)  # MiniLM tokens kept (CLS/SEP included), padded and masked
+        # two coordinate channels (x, y in [-1, 1]) beside RGB at the stem's input (CoordConv): the
+        # patch features can then say where in their cell something is, which average pooling loses
+        coords: bool = False
+
+        @model_serializer(mode="wrap")
+        def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+            out = handler(self)
+            if out.get("coords") is False:  # left out at its default: specs written before it keep their hashes
+                out.pop("coords")
+            return out
 
     def __init__(
         self,
@@ -53,7 +65,7 @@ class TinyBackbone(Backbone):
         self.token_dim, self.feature_dim = o.token_dim, o.dim
         E = o.token_dim
         self.stem = nn.Sequential(
-            nn.Conv2d(3, 32, 5, stride=2, padding=2),
+            nn.Conv2d(5 if o.coords else 3, 32, 5, stride=2, padding=2),
             nn.GELU(),
             nn.Conv2d(32, 64, 3, stride=2, padding=1),
             nn.GELU(),
@@ -107,7 +119,10 @@ class TinyBackbone(Backbone):
                 torch.as_tensor(images[cam], device=self.cam_emb.device).permute(0, 3, 1, 2).float() / 255.0
             )  # (B, 3, H, W)
             x = F.interpolate(x, size=(o.resize, o.resize), mode="bilinear", align_corners=False, antialias=True)
-            f = F.adaptive_avg_pool2d(self.stem(x * 2.0 - 1.0), o.grid)  # (B, E, g, g)
+            x = x * 2.0 - 1.0
+            if o.coords:
+                x = torch.cat([x, _coords(x)], dim=1)  # (B, 5, H, W)
+            f = F.adaptive_avg_pool2d(self.stem(x), o.grid)  # (B, E, g, g)
             patches.append(f.flatten(2).transpose(1, 2) + self.patch_pos + self.cam_emb[c])  # (B, g², E)
         img = torch.cat(patches, dim=1)  # (B, cams·g², E)
         text, tmask = self._text(list(instructions))
@@ -121,3 +136,12 @@ class TinyBackbone(Backbone):
         x = self.in_proj(tokens.tokens)
         h = self.out_norm(self.fusion(x, src_key_padding_mask=~tokens.mask))
         return h * tokens.mask[..., None], tokens.mask
+
+
+def _coords(x: Tensor) -> Tensor:
+    """(B, 2, H, W): each pixel's column and row, from -1 to 1, for images ``x`` (B, C, H, W)."""
+    b, _, h, w = x.shape
+    ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)
+    xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)
+    grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), dim=0)  # (2, H, W): x then y
+    return grid.expand(b, -1, -1, -1)

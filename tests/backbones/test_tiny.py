@@ -65,3 +65,35 @@ def test_gradients_reach_the_stem():
     _, h, m = bb(images(), ["a", "b"])
     h.sum().backward()
     assert bb.stem[0].weight.grad.abs().sum() > 0
+
+
+def test_coords_add_two_position_channels_and_are_left_out_of_the_dump_at_their_default():
+    plain, coord = backbone(), backbone(coords=True)
+    assert plain.stem[0].in_channels == 3 and coord.stem[0].in_channels == 5
+    assert "coords" not in TinyBackbone.Options().model_dump()
+    assert TinyBackbone.Options(coords=True).model_dump()["coords"] is True
+    seen = []
+    coord.stem[0].register_forward_pre_hook(lambda mod, args: seen.append(args[0].detach().clone()))
+    with torch.no_grad():
+        before = coord.tokens(images(), ["x", "y"]).tokens
+    x = seen[0]  # (B, 5, 32, 32): RGB in [-1, 1], then column and row
+    assert x.shape[1] == 5
+    assert torch.allclose(x[0, 3, 0], torch.linspace(-1, 1, 32)) and torch.allclose(
+        x[0, 4, :, 0], torch.linspace(-1, 1, 32)
+    )
+    assert torch.equal(x[0, 3:], x[1, 3:])  # the same for every image
+    with torch.no_grad():
+        coord.stem[0].weight[:, 3:] += 0.5  # the coordinate channels' weights are used
+        after = coord.tokens(images(), ["x", "y"]).tokens
+    assert not torch.allclose(before[:, :8], after[:, :8])
+
+
+def test_a_spec_with_coords_hashes_its_backbone_differently():
+    from pathlib import Path
+
+    from ravla.spec import load_spec
+
+    path = Path(__file__).parents[2] / "configs" / "quickstart.yaml"
+    a, b = load_spec(path), load_spec(path, ["backbone.coords=true"])
+    assert "coords" not in a.resolved()["backbone"] and b.resolved()["backbone"]["coords"] is True
+    assert a.section_hash("backbone") != b.section_hash("backbone")

@@ -24,7 +24,10 @@
 # A fold took about 102 minutes (6133 s, 6150 s) on one core of this 2-core CPU machine (two folds
 # side by side, `-o evaluate.workers=1` each); the model is the tiny backbone, not GR00T N1.5. At
 # this size the policy does not learn the pick tasks even in distribution (0/20; docs/results,
-# "Table 2 at the sized configuration"): the held-out rows need a longer pretrain. On a GPU machine
+# "Table 2 at the sized configuration"): it never learns the approach to the object. Trained on one
+# pick task, it took 240 demonstrations and 6000 steps with `pretrain.schedule: cosine` and
+# `pretrain.ema: 0.999` to solve it in 8/20 (docs/results, "Why the CPU policy does not learn a
+# pick"): the held-out rows need a pretrain of that size per pick task. On a GPU machine
 # use appendix E's sizes: retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 /
 # hidden 256 / heads 8, pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at
 # batch 256.

@@ -19,7 +19,7 @@ import json
 import logging
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import yaml
 from pydantic import (
@@ -175,7 +175,7 @@ def _default(section: str) -> Any:
     )
 
 
-def _left_out(dump: dict[str, Any], **defaults: Any) -> dict[str, Any]:
+def left_out(dump: dict[str, Any], **defaults: Any) -> dict[str, Any]:
     """``dump`` without the keys that hold the given default: options added after specs were
     written stay out of the resolved spec at their defaults, so those specs keep their hashes."""
     for key, default in defaults.items():
@@ -257,7 +257,7 @@ class MethodSpec(Section):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # a method without a head of its own dumps as before heads were a group (same hashes)
-        return _left_out(handler(self), head=None)
+        return left_out(handler(self), head=None)
 
     def fit_dump(self) -> dict[str, Any]:
         """What the method's head is trained from: everything but its name and the sampling options."""
@@ -309,11 +309,13 @@ class TrainSpec(Section):
     # its step counts), warmed up as min(ema, (1 + t) / (10 + t)); the stage keeps the averaged
     # weights. None: the last step's weights
     ema: float | None = Field(None, gt=0, lt=1)
+    # options added after specs were written, with their defaults: left out of the dump at those,
+    # so every spec written before them keeps its hashes (a subclass adds its own)
+    LEFT_OUT: ClassVar[dict[str, Any]] = {"schedule": "constant", "ema": None}
 
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        # left out at their defaults, so every spec written before them keeps its hashes
-        return _left_out(handler(self), schedule="constant", ema=None)
+        return left_out(handler(self), **type(self).LEFT_OUT)
 
 
 # Each training stage's own defaults are its section's: a spec that gives only some fields of a
@@ -327,11 +329,7 @@ class PretrainSpec(TrainSpec):
     # random shift of the training images by up to this many pixels (edge-padded, cropped back;
     # DrQ / Diffusion Policy style); 0: none. Training only: features are computed unshifted
     shift: int = Field(0, ge=0)
-
-    @model_serializer(mode="wrap")
-    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        # left out at their defaults, so every spec written before them keeps its hashes
-        return _left_out(handler(self), stride=None, shift=0, schedule="constant", ema=None)
+    LEFT_OUT: ClassVar[dict[str, Any]] = {**TrainSpec.LEFT_OUT, "stride": None, "shift": 0}
 
 
 class FitRetrieverSpec(TrainSpec):
@@ -377,7 +375,7 @@ class EvaluateSpec(Section):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # left out at their defaults, so every spec written before them keeps its hashes
-        return _left_out(handler(self), context_demos=None, methods=None)
+        return left_out(handler(self), context_demos=None, methods=None)
 
 
 class Spec(Section):

@@ -25,6 +25,7 @@ from ravla.backbones.base import Backbone, TokenBatch
 from ravla.backbones.text import TEXT_DIM, MiniLMText
 from ravla.errors import RavlaError
 from ravla.registry import Options as _Options
+from ravla.spec import left_out
 
 
 class TinyBackbone(Backbone):
@@ -42,10 +43,7 @@ class TinyBackbone(Backbone):
 
         @model_serializer(mode="wrap")
         def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-            out = handler(self)
-            if out.get("coords") is False:  # left out at its default: specs written before it keep their hashes
-                out.pop("coords")
-            return out
+            return left_out(handler(self), coords=False)  # specs written before it keep their hashes
 
     def __init__(
         self,

@@ -26,9 +26,8 @@ from ravla_ur5e.tasks import TASKS
 EVAL_SEED = 100000  # the evaluate stage's first seed
 
 
-def focus_pixels(env: SimEnv, body: str, camera: str) -> int:
-    """Pixels of ``body`` (and its descendants) in a segmentation render of ``camera``."""
-    geoms = np.array(sorted(env.geoms_of(body)))
+def focus_pixels(env: SimEnv, bodies: list[str] | tuple[str, ...], camera: str) -> dict[str, int]:
+    """Pixels of each of ``bodies`` (and its descendants) in one segmentation render of ``camera``."""
     r = mujoco.Renderer(env.model, env.image_size, env.image_size)
     try:
         r.enable_segmentation_rendering()
@@ -36,8 +35,8 @@ def focus_pixels(env: SimEnv, body: str, camera: str) -> int:
         seg = r.render()
     finally:
         r.close()
-    is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
-    return int((is_geom & np.isin(seg[..., 0], geoms)).sum())
+    geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+    return {b: int(np.isin(geom, sorted(env.geoms_of(b))).sum()) for b in bodies}
 
 
 def measure(tasks: list[str], image_size: int, resize: int, grid: int, seeds: int) -> list[dict[str, Any]]:
@@ -46,15 +45,15 @@ def measure(tasks: list[str], image_size: int, resize: int, grid: int, seeds: in
     token = (resize / grid) ** 2  # pixels of one patch token at the backbone's input
     emb = UR5e(UR5e.Options(image_size=image_size, cameras=list(CAMERAS)))  # the twin as evaluate makes it
     for task in tasks:
-        counts: dict[tuple[str, str], list[int]] = {}
+        counts: dict[tuple[str, str], list[int]] = {(b, c): [] for b in TASKS[task].focus for c in CAMERAS}
         for seed in range(EVAL_SEED, EVAL_SEED + seeds):
             env = emb.make_env(task, seed)
             assert isinstance(env, SimEnv)
             try:
                 env.reset()
-                for body in TASKS[task].focus:
-                    for cam in CAMERAS:
-                        counts.setdefault((body, cam), []).append(focus_pixels(env, body, cam))
+                for cam in CAMERAS:
+                    for body, n in focus_pixels(env, TASKS[task].focus, cam).items():
+                        counts[body, cam].append(n)
             finally:
                 env.close()
         for (body, cam), c in counts.items():

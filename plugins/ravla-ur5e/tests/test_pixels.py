@@ -11,7 +11,8 @@ def test_a_small_object_covers_few_pixels_and_a_fixture_many_and_both_scale_with
     env = emb.make_env("throw-trash", 100000)
     try:
         env.reset()
-        trash, bin_ = focus_pixels(env, "trash", "agentview"), focus_pixels(env, "red_bin", "agentview")
+        counts = focus_pixels(env, ("trash", "red_bin"), "agentview")
+        trash, bin_ = counts["trash"], counts["red_bin"]
         # the segmentation render is of the same scene the camera sees: the trash's pixels are white
         img = env.render("agentview")
     finally:

@@ -152,7 +152,7 @@ def _mean(xs: list[float | None]) -> float | None:
 
 def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, Any]:
     """Merge folds' results and write a report (results.json, report.md, plots, the folds' GIFs)."""
-    from ravla.evaluate.report import _command, versions, write_report
+    from ravla.evaluate.report import cli_command, versions, write_report
 
     results = [load_results(p) for p in paths]
     evaluation = merge_folds(results)
@@ -161,7 +161,7 @@ def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, An
         "spec_hash": [r.get("spec_hash") for r in results],
         "versions": versions(),
         "generated": results[-1].get("generated"),
-        "command": _command(),
+        "command": cli_command(),
         "fold_commands": [r.get("command") for r in results],
         "stage_seconds": {
             f"{r.get('name')}": sum(v for v in (r.get("stage_seconds") or {}).values() if v) for r in results

@@ -41,7 +41,7 @@ DISTRIBUTIONS = (
 )
 
 
-def _command() -> str | None:
+def cli_command() -> str | None:
     """The ``ravla ...`` command line that is running, when it is the CLI (``ravla``, ``-m ravla`` or
     ``-m ravla.cli``)."""
     argv0 = Path(sys.argv[0])

@@ -22,7 +22,7 @@ from typing import Any
 
 from ravla.errors import RavlaError
 from ravla.evaluate.metrics import EVALUATION
-from ravla.evaluate.report import _command, versions, write_report
+from ravla.evaluate.report import cli_command, versions, write_report
 from ravla.registry import registry
 from ravla.stages import STAGE_NAMES
 from ravla.stages.context import StageContext
@@ -42,7 +42,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     info = {
         "name": ctx.spec.name,
         "spec_hash": ctx.spec.section_hash(*[k for k in type(ctx.spec).model_fields if k != "store"]),
-        "command": _command(),
+        "command": cli_command(),
         "generated": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "versions": versions(),
         "plugin_distributions": [d for d in registry().distributions() if d != "ravla"],

@@ -31,7 +31,7 @@ from ravla.grounding.none import NoGrounding
 from ravla.grounding.pairwise import PairwiseGrounding
 from ravla.grounding.ricl import RiclGrounding
 from ravla.policy.context import Context
-from ravla.policy.head import ActionHead
+from ravla.policy.head import DiTHead
 from ravla.policy.prompt import PromptEncoder, conditioned_features
 from ravla.spec import HeadSpec
 
@@ -85,7 +85,7 @@ def measure(
     backbone = TinyBackbone(TinyBackbone.Options(), cameras=list(CAMERAS), image_size=(image_size, image_size)).eval()
     backbone.prepare()
     spec = HeadSpec(layers=layers, hidden=hidden, heads=heads, horizon=horizon, denoising_steps=steps)
-    head = ActionHead(spec, feature_dim=backbone.feature_dim, state_dim=state_dim, action_dim=action_dim).eval()
+    head = DiTHead(spec, feature_dim=backbone.feature_dim, state_dim=state_dim, action_dim=action_dim).eval()
     prompt = PromptEncoder(backbone.token_dim, state_dim, action_dim, horizon).eval()
     rng = np.random.default_rng(seed)
     images = {

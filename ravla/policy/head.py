@@ -184,8 +184,3 @@ class DiTHead(head_base.ActionHead):
             if trajectory is not None:
                 trajectory.append(x.clone())
         return grounding.output(x, ctx)  # the executed chunk (RICL: w·A'_1 + (1 − w)·π)
-
-
-# the built-in head's name before heads became a plugin group (ravla.policy.head_base.ActionHead is
-# the group's base class): the stages and the latency bench build it by this name
-ActionHead = DiTHead

@@ -21,7 +21,7 @@ from ravla.distributed import Shard
 from ravla.errors import RavlaError
 from ravla.grounding.none import NoGrounding
 from ravla.policy import checkpoint
-from ravla.policy.head import ActionHead
+from ravla.policy.head import DiTHead
 from ravla.policy.losses import Batch, head_loss
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.registry import registry
@@ -67,7 +67,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     masks = torch.from_numpy(seg.mask)
     emb = ctx.embodiment().spec()
     backbone = registry().build("backbones", spec.backbone, cameras=seg.cameras, image_size=tuple(emb.image_size))
-    head = ActionHead(
+    head = DiTHead(
         spec.head, feature_dim=backbone.feature_dim, state_dim=seg.states.shape[1], action_dim=seg.chunks.shape[2]
     )
     grounding = NoGrounding()

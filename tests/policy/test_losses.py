@@ -5,7 +5,7 @@ import torch
 from ravla.grounding.pairwise import PairwiseGrounding
 from ravla.policy.context import Context
 from ravla.policy.flow import sample_time
-from ravla.policy.head import ActionHead
+from ravla.policy.head import DiTHead
 from ravla.policy.losses import Batch, adherence_loss, flow_mse, head_loss
 from ravla.spec import AdherenceSpec, HeadSpec
 
@@ -40,7 +40,7 @@ def test_flow_mse_ignores_padded_steps():
 
 def _setup():
     torch.manual_seed(0)
-    head = ActionHead(HeadSpec(layers=4, hidden=32, heads=2), feature_dim=8, state_dim=3, action_dim=2)
+    head = DiTHead(HeadSpec(layers=4, hidden=32, heads=2), feature_dim=8, state_dim=3, action_dim=2)
     B, K = 4, 1
     g = torch.Generator().manual_seed(0)
 

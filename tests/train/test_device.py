@@ -71,7 +71,7 @@ def test_fp16_needs_a_gpu_and_scales_the_loss_only_there():
 
 def _train_head(precision: str) -> list[float]:
     from ravla.grounding.none import NoGrounding
-    from ravla.policy.head import ActionHead
+    from ravla.policy.head import DiTHead
     from ravla.policy.losses import Batch, head_loss
     from ravla.spec import FitPolicySpec, HeadSpec
     from ravla.train.loop import Step, train
@@ -81,7 +81,7 @@ def _train_head(precision: str) -> list[float]:
     feats, states = torch.randn(n, T, D, generator=g), torch.randn(n, S, generator=g)
     chunks = torch.randn(n, h, A, generator=g)
     torch.manual_seed(0)
-    head = ActionHead(HeadSpec(layers=2, hidden=32, heads=2, horizon=h), feature_dim=D, state_dim=S, action_dim=A)
+    head = DiTHead(HeadSpec(layers=2, hidden=32, heads=2, horizon=h), feature_dim=D, state_dim=S, action_dim=A)
 
     def step(ids, gen, shard):
         batch = Batch(

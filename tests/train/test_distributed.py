@@ -34,7 +34,7 @@ def _run(rank: int, world: int, port: int, out: str) -> None:
     import torch.distributed as dist
 
     from ravla.grounding.none import NoGrounding
-    from ravla.policy.head import ActionHead
+    from ravla.policy.head import DiTHead
     from ravla.policy.losses import Batch, head_loss
     from ravla.retrievers.alignment import info_nce
     from ravla.spec import FitPolicySpec, HeadSpec
@@ -51,7 +51,7 @@ def _run(rank: int, world: int, port: int, out: str) -> None:
     mask = torch.ones(n, h, dtype=torch.bool)
     mask[::3, 2:] = False  # padded chunks, unevenly over the processes' halves
     torch.manual_seed(0)
-    head = ActionHead(HeadSpec(layers=2, hidden=16, heads=2, horizon=h), feature_dim=D, state_dim=S, action_dim=A)
+    head = DiTHead(HeadSpec(layers=2, hidden=16, heads=2, horizon=h), feature_dim=D, state_dim=S, action_dim=A)
     grounding = NoGrounding()
 
     def flow_step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:

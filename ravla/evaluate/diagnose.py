@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ravla.errors import RavlaError
+from ravla.store.location import Local
 
 # per-query values collected per task, then summarised per task and over all tasks
 _ACC = (
@@ -218,9 +219,7 @@ def diagnose_store(
         )
     report = store.stage_dir("report")
     report.mkdir(parents=True, exist_ok=True)
-    stem = "diagnosis" if queries == "context" else f"diagnosis-{queries}"
-    (report / f"{stem}.json").write_text(json.dumps(out, indent=1))
-    (report / f"{stem}.md").write_text(render(out))
+    write_diagnosis(report, "diagnosis" if queries == "context" else f"diagnosis-{queries}", out)
     store.publish_stage("report")
     return out
 
@@ -314,3 +313,13 @@ def render(out: dict[str, Any]) -> str:
             "",
         ]
     )
+
+
+def write_diagnosis(report: Path, stem: str, out: dict[str, Any]) -> None:
+    """``report/<stem>.json`` and ``.md``, each replaced (temporary file + rename), never rewritten in
+    place: a copy of the store made with hard links (``cp -al``) keeps its own diagnosis."""
+    for path, text in ((report / f"{stem}.json", json.dumps(out, indent=1)), (report / f"{stem}.md", render(out))):
+        try:
+            Local(path).write_bytes(text.encode())
+        except OSError as exc:
+            raise RavlaError(f"cannot write ({exc.strerror or exc})", where=str(path)) from None

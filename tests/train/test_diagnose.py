@@ -10,7 +10,7 @@ import ravla.stages.fit_policy as fit_policy
 import ravla.stages.fit_retriever as fit_retriever
 import ravla.stages.pretrain as pretrain
 from ravla.data.normalize import compute_stats
-from ravla.evaluate.diagnose import diagnose_policy, render
+from ravla.evaluate.diagnose import diagnose_policy, render, write_diagnosis
 from ravla.policy.load import load_policy
 from ravla.stages.context import StageContext
 from ravla.store.memory import MemoryStore
@@ -101,6 +101,29 @@ def test_train_queries_cover_the_trained_tasks_and_the_report_names_its_queries(
         assert min(fifths) <= d["policy"] <= max(fifths)
         row = [r for r in text.splitlines() if r.startswith(f"| {task} | vanilla |")][0]
         assert len(row.split("|")) == 5 + 4
+
+
+def test_a_rewritten_diagnosis_leaves_a_hard_linked_copy_of_the_store_alone(tmp_path):
+    store = trained([10_000, 10_001])
+    vanilla = load_policy(store, "vanilla")
+    runs = [
+        {
+            "queries": "context",
+            "replan_every": 8,
+            "methods": {"vanilla": diagnose_policy(vanilla, store, buf, replan_every=8)},
+        }
+        for buf in (store.read_buffer("context"), store.read_buffer("train"))
+    ]
+    original, copy = tmp_path / "store" / "report", tmp_path / "copy" / "report"
+    write_diagnosis(original, "diagnosis", runs[0])
+    copy.mkdir(parents=True)
+    for f in original.iterdir():  # the copy as `cp -al store copy` makes it: the same inodes
+        (copy / f.name).hardlink_to(f)
+    kept = {f.name: f.read_bytes() for f in copy.iterdir()}
+    write_diagnosis(original, "diagnosis", runs[1])  # another diagnosis written into the original
+    assert (original / "diagnosis.md").read_text() == render(runs[1]) != kept["diagnosis.md"].decode()
+    assert {f.name: f.read_bytes() for f in copy.iterdir()} == kept
+    assert sorted(f.name for f in original.iterdir()) == ["diagnosis.json", "diagnosis.md"]  # no temporary left
 
 
 def test_an_unknown_query_buffer_is_one_error_naming_the_store_s_buffers(monkeypatch):

@@ -70,7 +70,8 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
         ]
         first = parts[0]
         methods[name] = {
-            **{k: first.get(k) for k in ("kind", "grounding", "retriever", "k", "metadata")},
+            **{k: first.get(k) for k in ("kind", "grounding", "retriever", "k", "metadata", "prior", "velocity_scale")},
+            "reference": bool(first.get("reference")),  # replay: a reference row, not a learned method
             "rates": rates(trials, tasks, groups, average=held),
             "trials": [t.dump() for t in trials],
             "latency_ms": _merge_stats([p["latency_ms"] for p in parts]),
@@ -79,6 +80,7 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
                 k: _merge_stats([(p.get("latency_by_k") or {}).get(k) for p in parts])
                 for k in sorted({k for p in parts for k in (p.get("latency_by_k") or {})}, key=int)
             },
+            "interpolation": _merge_weights([p.get("interpolation") for p in parts]),
             "alignment": _merge_alignment([p["alignment"] for p in parts if p.get("alignment")]),
             "retrieval_same_task": _mean([p.get("retrieval_same_task") for p in parts]),
             "videos": [{**v, "fold": i} for i, p in enumerate(parts) for v in p.get("videos", [])],
@@ -126,6 +128,18 @@ def _merge_stats(stats: list[dict[str, Any]]) -> dict[str, Any]:
         vals = [s[k] for s in stats if s.get(k) is not None]
         if vals:
             out[k] = pick(vals)
+    return out
+
+
+def _merge_weights(stats: list[dict[str, Any] | None]) -> dict[str, Any]:
+    """RICL's w over the folds' chunks: as :func:`_merge_stats`, with the shares below 0.5 and at the
+    cap weighted by each fold's count."""
+    stats = [s for s in stats if s and s.get("n")]
+    out = _merge_stats(stats)
+    if stats:
+        for k in ("below_half", "at_cap"):
+            out[k] = sum((s.get(k) or 0.0) * s["n"] for s in stats) / out["n"]
+        out["cap"] = stats[0].get("cap")
     return out
 
 

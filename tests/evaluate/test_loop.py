@@ -138,6 +138,8 @@ def _fold(tmp_path, task, n_ctx, in_distribution=()):
         [
             ("expert", ExpertPolicy, {"kind": "expert", "k": None}),
             ("ra-vla", ZeroPolicy, {"kind": "method", "k": 1, "grounding": {"kind": "pairwise"}}),
+            # a reference row that succeeds (replay's place): never the bold "best learned method"
+            ("replay", ExpertPolicy, {"kind": "method", "k": 1, "grounding": {"kind": "replay"}, "reference": True}),
         ],
         embodiment=emb,
         embodiment_section={},
@@ -170,6 +172,28 @@ def test_leave_one_out_folds_merge_into_one_table(tmp_path):
     assert "- `ravla compose loo.yaml -o name=reach-left`" in md and "name=reach-right`" in md
     table = sizes_table([load_results(f) for f in folds])
     assert table.splitlines()[0] == "| | 1 | 2 |"
+    assert merged["methods"]["replay"]["reference"] is True and "**" not in summary["table"]
+
+
+def test_merged_folds_keep_ricl_s_weight_distribution(tmp_path):
+    from ravla.evaluate.merge import write_merged
+    from ravla.evaluate.metrics import weight_stats
+
+    weights = [[0.1, 0.2, 0.95, 0.6], [0.3, 0.7, 0.95, 0.95, 0.8, 0.4]]
+    folds = [_fold(tmp_path, "reach-left", 1), _fold(tmp_path, "reach-right", 1)]
+    for fold, w in zip(folds, weights, strict=True):
+        f = fold / "report" / "results.json"
+        r = json.loads(f.read_text())
+        r["evaluation"]["methods"]["ra-vla"]["interpolation"] = weight_stats(w, 0.95)
+        f.write_text(json.dumps(r))
+    write_merged(folds, tmp_path / "merged", name="toy-loo")
+    got = json.loads((tmp_path / "merged" / "results.json").read_text())["evaluation"]["methods"]["ra-vla"]
+    want = weight_stats(weights[0] + weights[1], 0.95)
+    w = got["interpolation"]
+    assert w["n"] == 10 and w["cap"] == 0.95
+    for k in ("mean", "below_half", "at_cap", "min", "max"):
+        assert abs(w[k] - want[k]) < 1e-12, k
+    assert "### RICL's interpolation weight" in (tmp_path / "merged" / "report.md").read_text()
 
 
 def test_folds_that_roll_out_each_others_held_out_task_in_distribution_merge(tmp_path):

@@ -165,7 +165,8 @@ def _mean(xs: list[float | None]) -> float | None:
 
 
 def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, Any]:
-    """Merge folds' results and write a report (results.json, report.md, plots, the folds' GIFs)."""
+    """Merge folds' results and write a report (results.json, report.md, plots; the folds' GIFs under
+    ``videos/<fold name>/``)."""
     from ravla.evaluate.report import cli_command, versions, write_report
 
     results = [load_results(p) for p in paths]
@@ -182,10 +183,10 @@ def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, An
         },
     }
     summary = write_report(evaluation, Path(out_dir), info=info)
-    for p in paths:
+    for i, (p, r) in enumerate(zip(paths, results, strict=True)):
         src = _report_dir(Path(p)) / "videos"
-        if src.is_dir():
-            dst = Path(out_dir) / "videos"
+        if src.is_dir():  # one folder per fold: two folds' GIFs of the same task and method differ
+            dst = Path(out_dir) / "videos" / str(r.get("name") or f"fold-{i}")
             dst.mkdir(parents=True, exist_ok=True)
             for gif in src.glob("*.gif"):
                 shutil.copy2(gif, dst / gif.name)

@@ -175,6 +175,27 @@ def test_leave_one_out_folds_merge_into_one_table(tmp_path):
     assert merged["methods"]["replay"]["reference"] is True and "**" not in summary["table"]
 
 
+def test_merged_folds_keep_each_fold_s_videos_apart(tmp_path):
+    from ravla.evaluate.merge import write_merged
+
+    folds = [
+        _fold(tmp_path / "a", "reach-left", 1, in_distribution=["reach-right"]),
+        _fold(tmp_path / "b", "reach-right", 1, in_distribution=["reach-left"]),
+    ]
+    for fold in folds:  # both folds roll out ra-vla on both tasks: the same GIF names, other rollouts
+        (fold / "report" / "videos").mkdir()
+        (fold / "report" / "videos" / "ra-vla__reach-left__failure.gif").write_bytes(str(fold).encode())
+    write_merged(folds, tmp_path / "merged", name="toy-loo")
+    got = {
+        p.relative_to(tmp_path / "merged" / "videos").as_posix(): p.read_bytes()
+        for p in (tmp_path / "merged" / "videos").rglob("*.gif")
+    }
+    assert got == {
+        "fold-reach-left/ra-vla__reach-left__failure.gif": str(folds[0]).encode(),
+        "fold-reach-right/ra-vla__reach-left__failure.gif": str(folds[1]).encode(),
+    }
+
+
 def test_merged_folds_keep_ricl_s_weight_distribution(tmp_path):
     from ravla.evaluate.merge import write_merged
     from ravla.evaluate.metrics import weight_stats

@@ -26,8 +26,12 @@
 # this size the policy does not learn the pick tasks even in distribution (0/20; docs/results,
 # "Table 2 at the sized configuration"): it never learns the approach to the object. Trained on one
 # pick task, it took 240 demonstrations and 6000 steps with `pretrain.schedule: cosine` and
-# `pretrain.ema: 0.999` to solve it in 8/20 (docs/results, "Why the CPU policy does not learn a
-# pick"): the held-out rows need a pretrain of that size per pick task. On a GPU machine
+# `pretrain.ema: 0.999` to solve it in 8/20; the same per task on the paper's three training tasks
+# alone (`-o "tasks.train=[...the other three...]" -o source.demos_per_task=240 -o
+# pretrain.steps=6000 ...`, about 87 minutes a fold) still learns no pick (docs/results, "Table 2 at
+# the pick's size"); 18 000 steps, the single-task recipe's passes per frame, is the next size to try
+# (not measured yet; `-o pretrain.checkpoint_every=500` makes it resumable across sessions). On a
+# GPU machine
 # use appendix E's sizes: retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 /
 # hidden 256 / heads 8, pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at
 # batch 256.

@@ -134,12 +134,12 @@ def _merge_stats(stats: list[dict[str, Any]]) -> dict[str, Any]:
 def _merge_weights(stats: list[dict[str, Any] | None]) -> dict[str, Any]:
     """RICL's w over the folds' chunks: as :func:`_merge_stats`, with the shares below 0.5 and at the
     cap weighted by each fold's count."""
-    stats = [s for s in stats if s and s.get("n")]
-    out = _merge_stats(stats)
-    if stats:
+    kept: list[dict[str, Any]] = [s for s in stats if s and s.get("n")]
+    out = _merge_stats(kept)
+    if kept:
         for k in ("below_half", "at_cap"):
-            out[k] = sum((s.get(k) or 0.0) * s["n"] for s in stats) / out["n"]
-        out["cap"] = stats[0].get("cap")
+            out[k] = sum((s.get(k) or 0.0) * s["n"] for s in kept) / out["n"]
+        out["cap"] = kept[0].get("cap")
     return out
 
 

@@ -189,6 +189,7 @@ def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, An
             dst = Path(out_dir) / "videos" / str(r.get("name") or f"fold-{i}")
             dst.mkdir(parents=True, exist_ok=True)
             for gif in src.glob("*.gif"):
+                (dst / gif.name).unlink(missing_ok=True)  # a new inode: never write into a hard-linked copy's file
                 shutil.copy2(gif, dst / gif.name)
     return summary
 

@@ -18,9 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from ravla.errors import RavlaError
 from ravla.evaluate import plots
 from ravla.evaluate.video import write_gif
 from ravla.registry import registry
+from ravla.store.location import Local
 
 log = logging.getLogger(__name__)
 
@@ -94,18 +96,22 @@ def write_report(
     spec: dict[str, Any] | None = None,
     evaluation_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Render ``evaluation`` (as the evaluate stage wrote it) into ``out_dir``; the stage summary."""
+    """Render ``evaluation`` (as the evaluate stage wrote it) into ``out_dir``; the stage summary.
+
+    Every file is written anew, never into the file already there: a copy of the store made with
+    hard links (``cp -al``) keeps its own report (text by temporary file + rename, figures and
+    GIFs after unlinking the old name)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {**info, "spec": spec, "evaluation": evaluation}
-    (out_dir / "results.json").write_text(json.dumps(results, indent=1))
+    _replace(out_dir / "results.json", json.dumps(results, indent=1))
     figures = {
-        "success_per_task": plots.success_per_task(evaluation, out_dir / "success_per_task.png"),
-        "latency_vs_k": plots.latency_vs_k(evaluation, out_dir / "latency_vs_k.png"),
-        "sctx_vs_success": plots.sctx_vs_success(evaluation, out_dir / "sctx_vs_success.png"),
-        "training": plots.training_curves(info.get("training") or {}, out_dir / "training.png"),
+        "success_per_task": plots.success_per_task(evaluation, _unlinked(out_dir / "success_per_task.png")),
+        "latency_vs_k": plots.latency_vs_k(evaluation, _unlinked(out_dir / "latency_vs_k.png")),
+        "sctx_vs_success": plots.sctx_vs_success(evaluation, _unlinked(out_dir / "sctx_vs_success.png")),
+        "training": plots.training_curves(info.get("training") or {}, _unlinked(out_dir / "training.png")),
         "losses": plots.training_steps(
             {s: {n: Path(p) for n, p in runs.items()} for s, runs in (info.get("training_logs") or {}).items()},
-            out_dir / "losses.png",
+            _unlinked(out_dir / "losses.png"),
         ),
     }
     videos = []
@@ -123,7 +129,7 @@ def write_report(
                 videos.append({**v, "method": name, "gif": str(gif.relative_to(out_dir))})
     main = main_table(evaluation)
     md_text = render_markdown(evaluation, info, figures, videos, main)
-    (out_dir / "report.md").write_text(md_text)
+    _replace(out_dir / "report.md", md_text)
     return {
         "methods": len(evaluation["methods"]),
         "tasks": len(evaluation["held_out"]),
@@ -131,6 +137,19 @@ def write_report(
         "report": str(out_dir / "report.md"),
         "table": main,
     }
+
+
+def _replace(path: Path, text: str) -> None:
+    try:
+        Local(path).write_bytes(text.encode())
+    except OSError as exc:
+        raise RavlaError(f"cannot write ({exc.strerror or exc})", where=str(path)) from None
+
+
+def _unlinked(path: Path) -> Path:
+    """``path`` with whatever file was there removed, so that a writer creates a new inode."""
+    path.unlink(missing_ok=True)
+    return path
 
 
 # -- tables -----------------------------------------------------------------------------------------

@@ -175,6 +175,21 @@ def test_leave_one_out_folds_merge_into_one_table(tmp_path):
     assert merged["methods"]["replay"]["reference"] is True and "**" not in summary["table"]
 
 
+def test_a_rewritten_report_leaves_a_hard_linked_copy_of_the_store_alone(tmp_path):
+    fold = _fold(tmp_path / "store", "reach-left", 1)
+    original, copy = fold / "report", tmp_path / "copy" / "report"
+    copy.mkdir(parents=True)
+    for f in original.iterdir():  # the copy as `cp -al store copy` makes it: the same inodes
+        if f.is_file():
+            (copy / f.name).hardlink_to(f)
+    kept = {f.name: f.read_bytes() for f in copy.iterdir()}
+    assert "results.json" in kept and "report.md" in kept and "success_per_task.png" in kept
+    _fold(tmp_path / "store", "reach-left", 2)  # the report written again into the original
+    assert json.loads((original / "results.json").read_text())["evaluation"]["context"]["demos_per_task"] == 2
+    assert {f.name: f.read_bytes() for f in copy.iterdir()} == kept
+    assert not [f.name for f in original.iterdir() if f.name.startswith(".")]  # no temporary left
+
+
 def test_merged_folds_keep_each_fold_s_videos_apart(tmp_path):
     from ravla.evaluate.merge import write_merged
 
@@ -194,6 +209,14 @@ def test_merged_folds_keep_each_fold_s_videos_apart(tmp_path):
         "fold-reach-left/ra-vla__reach-left__failure.gif": str(folds[0]).encode(),
         "fold-reach-right/ra-vla__reach-left__failure.gif": str(folds[1]).encode(),
     }
+    linked = tmp_path / "linked.gif"  # a hard-linked copy of the merged folder keeps its GIF on a re-merge
+    linked.hardlink_to(tmp_path / "merged" / "videos" / "fold-reach-left" / "ra-vla__reach-left__failure.gif")
+    (folds[0] / "report" / "videos" / "ra-vla__reach-left__failure.gif").write_bytes(b"another rollout")
+    write_merged(folds, tmp_path / "merged", name="toy-loo")
+    assert (tmp_path / "merged" / "videos" / "fold-reach-left" / "ra-vla__reach-left__failure.gif").read_bytes() == (
+        b"another rollout"
+    )
+    assert linked.read_bytes() == str(folds[0]).encode()
 
 
 def test_merged_folds_keep_ricl_s_weight_distribution(tmp_path):

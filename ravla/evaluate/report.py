@@ -196,12 +196,13 @@ def main_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
         r = m["rates"]
+        learned = m.get("kind") != "expert" and not m.get("reference")  # a reference tying the best is not bold
         row = [name]
         for t in tasks:
             if subgoals.get(t):
                 row.append(_f(r["tasks"][t]["subgoal"]["rate"]))
-            row.append(_mark(r["tasks"][t]["success"]["rate"], best.get(t)))
-        row.append(_mark(r["average"]["success"]["rate"], best.get("__average__"), digits=4))
+            row.append(_mark(r["tasks"][t]["success"]["rate"], best.get(t) if learned else None))
+        row.append(_mark(r["average"]["success"]["rate"], best.get("__average__") if learned else None, digits=4))
         rows.append(row)
     return _md(header, rows)
 

@@ -175,6 +175,30 @@ def test_leave_one_out_folds_merge_into_one_table(tmp_path):
     assert merged["methods"]["replay"]["reference"] is True and "**" not in summary["table"]
 
 
+def test_only_learned_methods_are_bold_when_a_reference_ties_the_best(tmp_path):
+    from ravla.evaluate.report import main_table
+
+    ev = EvaluateSpec(trials_per_task=2, replan_every=4, sctx_samples=10, videos=False)
+    evaluation = evaluate_methods(
+        [
+            ("expert", ExpertPolicy, {"kind": "expert", "k": None}),
+            ("vanilla", ZeroPolicy, {"kind": "method", "k": 0, "grounding": {"kind": "none"}}),
+            ("ricl-r", ExpertPolicy, {"kind": "method", "k": 1, "grounding": {"kind": "ricl"}}),
+            ("replay", ExpertPolicy, {"kind": "method", "k": 1, "grounding": {"kind": "replay"}, "reference": True}),
+        ],
+        embodiment=ToyEmbodiment(),
+        embodiment_section={},
+        held=["reach-left"],
+        seeds=SEEDS[:2],
+        groups={},
+        ev=ev,
+        out_dir=tmp_path / "evaluate",
+    )
+    rows = {line.split(" | ")[0][2:]: line for line in main_table(evaluation).splitlines() if line.startswith("| ")}
+    assert "**1.000**" in rows["ricl-r"] and "**" not in rows["replay"] and "**" not in rows["expert"]
+    assert "**" not in rows["vanilla"]
+
+
 def test_a_rewritten_report_leaves_a_hard_linked_copy_of_the_store_alone(tmp_path):
     fold = _fold(tmp_path / "store", "reach-left", 1)
     original, copy = fold / "report", tmp_path / "copy" / "report"

@@ -29,12 +29,12 @@
 # `pretrain.ema: 0.999` to solve it in 8/20; the same per task on the paper's three training tasks
 # alone (`-o "tasks.train=[...the other three...]" -o source.demos_per_task=240 -o
 # pretrain.steps=6000 ...`, about 87 minutes a fold) still learns no pick (docs/results, "Table 2 at
-# the pick's size"); 18 000 steps, the single-task recipe's passes per frame, is the next size to try
-# (not measured yet; `-o pretrain.checkpoint_every=500` makes it resumable across sessions). On a
-# GPU machine
-# use appendix E's sizes: retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 /
-# hidden 256 / heads 8, pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at
-# batch 256.
+# the pick's size"); 18 000 steps, the single-task recipe's passes per frame, learns them
+# (`-o pretrain.steps=18000 -o pretrain.checkpoint_every=500`, resumable across sessions; vanilla
+# 54/80 on the picks in distribution over two folds, about 2 h of pretrain a fold on one core;
+# docs/results, "Table 2 at 18 000 pretrain steps"). On a GPU machine use appendix E's sizes:
+# retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 / hidden 256 / heads 8,
+# pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at batch 256.
 name: ur5e-loo-stack-box
 seed: 0
 store: {kind: zarr, root: stores}

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ravla.errors import RavlaError
-from ravla.store.location import Local
+from ravla.evaluate.report import replace_text
 
 # per-query values collected per task, then summarised per task and over all tasks
 _ACC = (
@@ -318,8 +318,5 @@ def render(out: dict[str, Any]) -> str:
 def write_diagnosis(report: Path, stem: str, out: dict[str, Any]) -> None:
     """``report/<stem>.json`` and ``.md``, each replaced (temporary file + rename), never rewritten in
     place: a copy of the store made with hard links (``cp -al``) keeps its own diagnosis."""
-    for path, text in ((report / f"{stem}.json", json.dumps(out, indent=1)), (report / f"{stem}.md", render(out))):
-        try:
-            Local(path).write_bytes(text.encode())
-        except OSError as exc:
-            raise RavlaError(f"cannot write ({exc.strerror or exc})", where=str(path)) from None
+    replace_text(report / f"{stem}.json", json.dumps(out, indent=1))
+    replace_text(report / f"{stem}.md", render(out))

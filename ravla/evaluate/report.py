@@ -103,7 +103,7 @@ def write_report(
     GIFs after unlinking the old name)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {**info, "spec": spec, "evaluation": evaluation}
-    _replace(out_dir / "results.json", json.dumps(results, indent=1))
+    replace_text(out_dir / "results.json", json.dumps(results, indent=1))
     figures = {
         "success_per_task": plots.success_per_task(evaluation, _unlinked(out_dir / "success_per_task.png")),
         "latency_vs_k": plots.latency_vs_k(evaluation, _unlinked(out_dir / "latency_vs_k.png")),
@@ -129,7 +129,7 @@ def write_report(
                 videos.append({**v, "method": name, "gif": str(gif.relative_to(out_dir))})
     main = main_table(evaluation)
     md_text = render_markdown(evaluation, info, figures, videos, main)
-    _replace(out_dir / "report.md", md_text)
+    replace_text(out_dir / "report.md", md_text)
     return {
         "methods": len(evaluation["methods"]),
         "tasks": len(evaluation["held_out"]),
@@ -139,7 +139,9 @@ def write_report(
     }
 
 
-def _replace(path: Path, text: str) -> None:
+def replace_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` by temporary file + rename (a new inode); a one-line error naming
+    the path when it cannot be written."""
     try:
         Local(path).write_bytes(text.encode())
     except OSError as exc:
@@ -196,7 +198,7 @@ def main_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
         r = m["rates"]
-        learned = m.get("kind") != "expert" and not m.get("reference")  # a reference tying the best is not bold
+        learned = _learned(m)  # a reference tying the best is not bold
         row = [name]
         for t in tasks:
             if subgoals.get(t):
@@ -209,13 +211,18 @@ def main_table(evaluation: dict[str, Any]) -> str:
 
 def _best(evaluation: dict[str, Any]) -> dict[str, float]:
     out: dict[str, float] = {}
-    learned = {n: m for n, m in evaluation["methods"].items() if m.get("kind") != "expert" and not m.get("reference")}
+    learned = {n: m for n, m in evaluation["methods"].items() if _learned(m)}
     if len(learned) < 2:
         return out
     for t in evaluation["held_out"]:
         out[t] = max(m["rates"]["tasks"][t]["success"]["rate"] for m in learned.values())
     out["__average__"] = max(m["rates"]["average"]["success"]["rate"] for m in learned.values())
     return out
+
+
+def _learned(m: dict[str, Any]) -> bool:
+    """A method the table ranks: not the expert, not a reference row (replay)."""
+    return m.get("kind") != "expert" and not m.get("reference")
 
 
 def _mark(x: float, best: float | None, digits: int = 3) -> str:

@@ -167,7 +167,7 @@ def _mean(xs: list[float | None]) -> float | None:
 def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, Any]:
     """Merge folds' results and write a report (results.json, report.md, plots; the folds' GIFs under
     ``videos/<fold name>/``)."""
-    from ravla.evaluate.report import cli_command, versions, write_report
+    from ravla.evaluate.report import cli_command, unlinked, versions, write_report
 
     results = [load_results(p) for p in paths]
     evaluation = merge_folds(results)
@@ -189,8 +189,7 @@ def write_merged(paths: list[Path], out_dir: Path, *, name: str) -> dict[str, An
             dst = Path(out_dir) / "videos" / str(r.get("name") or f"fold-{i}")
             dst.mkdir(parents=True, exist_ok=True)
             for gif in src.glob("*.gif"):
-                (dst / gif.name).unlink(missing_ok=True)  # a new inode: never write into a hard-linked copy's file
-                shutil.copy2(gif, dst / gif.name)
+                shutil.copy2(gif, unlinked(dst / gif.name))  # a new inode: a hard-linked copy keeps its GIF
     return summary
 
 

@@ -105,13 +105,13 @@ def write_report(
     results = {**info, "spec": spec, "evaluation": evaluation}
     replace_text(out_dir / "results.json", json.dumps(results, indent=1))
     figures = {
-        "success_per_task": plots.success_per_task(evaluation, _unlinked(out_dir / "success_per_task.png")),
-        "latency_vs_k": plots.latency_vs_k(evaluation, _unlinked(out_dir / "latency_vs_k.png")),
-        "sctx_vs_success": plots.sctx_vs_success(evaluation, _unlinked(out_dir / "sctx_vs_success.png")),
-        "training": plots.training_curves(info.get("training") or {}, _unlinked(out_dir / "training.png")),
+        "success_per_task": plots.success_per_task(evaluation, unlinked(out_dir / "success_per_task.png")),
+        "latency_vs_k": plots.latency_vs_k(evaluation, unlinked(out_dir / "latency_vs_k.png")),
+        "sctx_vs_success": plots.sctx_vs_success(evaluation, unlinked(out_dir / "sctx_vs_success.png")),
+        "training": plots.training_curves(info.get("training") or {}, unlinked(out_dir / "training.png")),
         "losses": plots.training_steps(
             {s: {n: Path(p) for n, p in runs.items()} for s, runs in (info.get("training_logs") or {}).items()},
-            _unlinked(out_dir / "losses.png"),
+            unlinked(out_dir / "losses.png"),
         ),
     }
     videos = []
@@ -148,7 +148,7 @@ def replace_text(path: Path, text: str) -> None:
         raise RavlaError(f"cannot write ({exc.strerror or exc})", where=str(path)) from None
 
 
-def _unlinked(path: Path) -> Path:
+def unlinked(path: Path) -> Path:
     """``path`` with whatever file was there removed, so that a writer creates a new inode."""
     path.unlink(missing_ok=True)
     return path

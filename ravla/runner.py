@@ -346,7 +346,8 @@ def _run_stage(
             "inputs": inputs,
             "version": __version__,
             "sections": list(stage.sections),
-            "seconds": round(time.perf_counter() - t0, 3),
+            "seconds": round(time.perf_counter() - t0 + ctx.earlier_seconds, 3),  # every part of a resumed run
+            "resumed_seconds": round(ctx.earlier_seconds, 3) or None,  # of them, the earlier processes'
             "world_size": world,
             "summary": summary,
             "input_outputs": _input_outputs(store, stage),

@@ -389,7 +389,12 @@ def render_markdown(
     if info.get("command"):
         parts += ["", f"Command: `{info['command']}`"]
     if total:
-        stages = ", ".join(f"{k} {s:.0f} s" for k, s in info["stage_seconds"].items() if s is not None)
+        earlier = info.get("resumed_seconds") or {}
+        stages = ", ".join(
+            f"{k} {s:.0f} s" + (f" ({earlier[k]:.0f} s of it before a resume)" if earlier.get(k) else "")
+            for k, s in info["stage_seconds"].items()
+            if s is not None
+        )
         parts += ["", f"Wall time of the stages: {total:.0f} s ({stages})."]
     parts += [
         "",

@@ -41,6 +41,7 @@ class StageContext:
     out_dir: Path | None = None  # where this run writes (compose: a fresh directory swapped in at the end)
     episodes_read: set[int] = field(default_factory=set)
     resume_key: str | None = None  # the stage's hash and its inputs' outputs: names its resume checkpoints
+    resumes: list[Any] = field(default_factory=list)  # the resume locations handed out (their earlier seconds)
 
     def __post_init__(self) -> None:
         if self.device is None:
@@ -115,7 +116,15 @@ class StageContext:
         if every is None or self.resume_key is None or root is None:
             return None
         file = f"{name}-{salt[:16]}{resume.EXT}" if salt else f"{name}{resume.EXT}"
-        return resume.Resume(root / self.resume_key[:16] / file, every)
+        res = resume.Resume(root / self.resume_key[:16] / file, every)
+        self.resumes.append(res)
+        return res
+
+    @property
+    def earlier_seconds(self) -> float:
+        """Training seconds of this stage spent in earlier, interrupted processes (what its resume
+        checkpoints recorded): part of the stage's wall time that this process did not see."""
+        return sum(r.earlier_seconds for r in self.resumes)
 
     def embodiment(self) -> Any:
         if self._embodiment is None:

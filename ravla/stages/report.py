@@ -34,11 +34,13 @@ def run(ctx: StageContext) -> dict[str, Any]:
     if not src.is_file():
         raise RavlaError("no evaluation to report; run the evaluate stage first", where=str(src))
     evaluation = json.loads(src.read_text())
-    timings = {}
+    timings, resumed = {}, {}
     for stage in STAGE_NAMES:
         m = read_manifest(ctx.store, stage)
         if m and stage != "report":
             timings[stage] = m.get("seconds")
+            if m.get("resumed_seconds"):
+                resumed[stage] = m["resumed_seconds"]
     info = {
         "name": ctx.spec.name,
         "spec_hash": ctx.spec.section_hash(*[k for k in type(ctx.spec).model_fields if k != "store"]),
@@ -47,6 +49,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "versions": versions(),
         "plugin_distributions": [d for d in registry().distributions() if d != "ravla"],
         "stage_seconds": timings,
+        "resumed_seconds": resumed,
         "training": training_record(read_manifest(ctx.store, "fit-policy")),
         "training_logs": training_logs(ctx),
     }

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import logging
 import shutil
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -55,10 +56,16 @@ def clear(store: Any, stage: str) -> None:
 
 @dataclass
 class Resume:
-    """Where one training run's resume checkpoint goes, and how often."""
+    """Where one training run's resume checkpoint goes, and how often.
+
+    ``earlier_seconds``: the training seconds that the checkpoint restored by :meth:`restore` took in
+    earlier processes (0 without one); every checkpoint saved adds this process's seconds to it, so
+    a run resumed twice still reports all of its parts (up to each part's last checkpoint)."""
 
     path: Path
     every: int
+    earlier_seconds: float = 0.0
+    _t0: float = field(default_factory=time.perf_counter, repr=False)
 
     def due(self, done: int, total: int) -> bool:
         return done % self.every == 0 or done == total
@@ -96,6 +103,7 @@ class Resume:
             "extra": extra,
             "columns": [list(history[0]), list(extra[0])] if history else [[], []],
             "ema": {str(i): t for i, t in enumerate(ema.shadow)} if ema is not None else None,
+            "seconds": self.earlier_seconds + time.perf_counter() - self._t0,
         }  # JSON sorts keys
         checkpoint.save(self.path, payload)
 
@@ -113,6 +121,7 @@ class Resume:
         ``ema``); (steps done, history, extra). (0, [], []) without one."""
         import torch
 
+        self._t0, self.earlier_seconds = time.perf_counter(), 0.0
         payload = self._read(total)
         if payload is None:
             return 0, [], []
@@ -134,6 +143,7 @@ class Resume:
         cuda = payload.get("cuda_rng")
         if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(cuda)
+        self.earlier_seconds = float(payload.get("seconds") or 0.0)  # written before it was saved: 0
         log.info("resuming from step %d of %d (%s)", payload["step"], total, self.path)
         losses, metrics = payload["columns"]
         return (

@@ -106,8 +106,12 @@ def test_a_sigkilled_fit_policy_resumes_from_its_last_checkpoint_and_ends_as_an_
     assert again.returncode == 0, again.stderr[-3000:]
     said = re.findall(r"resuming from step (\d+) of 300", again.stderr)
     assert said and int(said[0]) == saved["step"], again.stderr[-3000:]
-    summary = json.loads((store / "fit-policy" / "manifest.json").read_text())["summary"]["ra-vla"]
+    manifest = json.loads((store / "fit-policy" / "manifest.json").read_text())
+    summary = manifest["summary"]["ra-vla"]
     assert summary["resumed_from"] == int(said[0])
+    # the stage's wall time counts the killed process's training up to its checkpoint too
+    assert json.loads(whole_manifest)["resumed_seconds"] is None
+    assert 0 < manifest["resumed_seconds"] < manifest["seconds"]
     resumed = store / "fit-policy" / "ra-vla.safetensors"
     # weights, summary and all, bit for bit (safetensors orders the header's metadata differently from
     # one process to the next, so the content hash compares, not the file's bytes)

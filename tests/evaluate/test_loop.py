@@ -111,7 +111,13 @@ def test_report_files_exist_and_parse(tmp_path):
     assert sorted(evaluation["methods"]["copy"]["latency_by_k"], key=int) == ["1", "2", "4", "8"]
     assert evaluation["methods"]["zero"]["latency_by_k"] == {}  # no context hooks, no curve
     out = tmp_path / "report"
-    summary = write_report(evaluation, out, info={"name": "toy", "versions": {}}, evaluation_dir=tmp_path / "evaluate")
+    info = {
+        "name": "toy",
+        "versions": {},
+        "stage_seconds": {"pretrain": 5000.0, "evaluate": 60.0},
+        "resumed_seconds": {"pretrain": 2000.0},  # the run went on from a checkpoint an earlier process wrote
+    }
+    summary = write_report(evaluation, out, info=info, evaluation_dir=tmp_path / "evaluate")
     results = json.loads((out / "results.json").read_text())
     assert set(results["evaluation"]["methods"]) == {"expert", "zero", "copy"}
     for png in ("success_per_task.png", "latency_vs_k.png", "sctx_vs_success.png"):
@@ -128,6 +134,7 @@ def test_report_files_exist_and_parse(tmp_path):
     for name in ("expert", "zero", "copy"):
         assert any(line.startswith(f"| {name} |") for line in rows), name
     assert "| Method | reach-left: *approach* | reach-left: success" in summary["table"]
+    assert "Wall time of the stages: 5060 s (pretrain 5000 s (2000 s of it before a resume), evaluate 60 s)." in md
     assert summary["videos"] == len(gifs)
 
 

@@ -3,6 +3,8 @@ uninterrupted one does (weights, summary, per-step log); checkpoint_every is in 
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -74,6 +76,33 @@ def test_an_interrupted_run_resumed_ends_with_an_uninterrupted_run_s_weights_sum
     for col in ("loss", "rel", "lr", "grad_norm"):
         assert log_again[col] == log_whole[col], col
     assert all(v > 0 for v in log_again["steps_per_s"]) and len(log_again["steps_per_s"]) == 23
+
+
+def slow_steps(pause: float, stop: int | None = None):
+    def progress(it, total=None, desc=""):
+        for k, x in enumerate(it):
+            if k == stop:
+                raise Stop
+            time.sleep(pause)
+            yield x
+
+    return progress
+
+
+def test_a_resumed_run_s_checkpoints_count_the_seconds_of_every_part(tmp_path):
+    spec = TrainSpec(steps=20, batch_size=8, lr=1e-2, checkpoint_every=5)
+    res = Resume(tmp_path / "r.safetensors", spec.checkpoint_every)
+    with pytest.raises(Stop):
+        run(tmp_path, "cut", spec, res, progress=slow_steps(0.02, stop=13))  # 10 steps saved
+    first = checkpoint.load(res.path)["seconds"]
+    assert first >= 10 * 0.02
+    again = Resume(res.path, spec.checkpoint_every)  # a new process
+    run(tmp_path, "cut", spec, again, progress=slow_steps(0.02))
+    assert again.earlier_seconds == pytest.approx(first)  # what the stage adds to its own wall time
+    assert checkpoint.load(res.path)["seconds"] >= first + 10 * 0.02  # and the next part adds its own
+    fresh = Resume(tmp_path / "other.safetensors", spec.checkpoint_every)
+    run(tmp_path, "fresh", spec, fresh)
+    assert fresh.earlier_seconds == 0.0  # nothing before it
 
 
 def test_a_finished_run_s_checkpoint_is_the_end_and_a_foreign_file_is_not_used(tmp_path):

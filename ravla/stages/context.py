@@ -42,6 +42,7 @@ class StageContext:
     episodes_read: set[int] = field(default_factory=set)
     resume_key: str | None = None  # the stage's hash and its inputs' outputs: names its resume checkpoints
     resumes: list[Any] = field(default_factory=list)  # the resume locations handed out (their earlier seconds)
+    kept_seconds: float = 0.0  # seconds of parts kept from an interrupted run (evaluate's finished methods)
 
     def __post_init__(self) -> None:
         if self.device is None:
@@ -112,19 +113,27 @@ class StageContext:
         the run is made from (a method's fit hash)."""
         from ravla.train import resume
 
-        root = resume.stage_dir(self.store, self.stage)
-        if every is None or self.resume_key is None or root is None:
+        root = self.resume_root()
+        if every is None or root is None:
             return None
         file = f"{name}-{salt[:16]}{resume.EXT}" if salt else f"{name}{resume.EXT}"
-        res = resume.Resume(root / self.resume_key[:16] / file, every)
+        res = resume.Resume(root / file, every)
         self.resumes.append(res)
         return res
 
+    def resume_root(self) -> Path | None:
+        """The directory of this run's resume files (``.resume/<stage>/<key>``, cleared by the stage
+        runner when the stage finishes); None outside the stage runner."""
+        from ravla.train import resume
+
+        root = resume.stage_dir(self.store, self.stage)
+        return None if root is None or self.resume_key is None else root / self.resume_key[:16]
+
     @property
     def earlier_seconds(self) -> float:
-        """Training seconds of this stage spent in earlier, interrupted processes (what its resume
-        checkpoints recorded): part of the stage's wall time that this process did not see."""
-        return sum(r.earlier_seconds for r in self.resumes)
+        """Seconds of this stage spent in earlier, interrupted processes (what its resume
+        checkpoints and kept parts recorded): part of its wall time that this process did not see."""
+        return self.kept_seconds + sum(r.earlier_seconds for r in self.resumes)
 
     def embodiment(self) -> Any:
         if self._embodiment is None:

@@ -9,6 +9,8 @@ chunk, S_ctx (table 3) and retrieval alignment accuracy (docs/evaluation.md), an
 one failure per task for the report's videos.
 
 Writes ``evaluation.json`` and ``videos/*.npz`` under the stage directory; ``report`` renders them.
+A run stopped during a method goes on with that method when it runs again: the finished methods'
+records are kept in the stage's resume directory (:class:`Kept`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import json
 import logging
 import math
 import pickle
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from functools import partial
@@ -180,6 +183,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     if not entries:
         raise RavlaError("no methods to evaluate", where="methods")
     threads = _torch_threads(ev.threads)
+    kept = Kept(ctx.resume_root() if ctx.main else None, fresh=ctx.force)
     try:
         out = evaluate_methods(
             entries,
@@ -194,9 +198,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
             seed=spec.seed,
             alignment=lambda policy: _alignment(ctx, policy, held),
             in_distribution=in_dist,
+            kept=kept,
         )
     finally:
         _torch_threads(threads)
+        ctx.kept_seconds += kept.seconds
     out.update(
         {
             "name": spec.name,
@@ -237,9 +243,12 @@ def evaluate_methods(
     seed: int = 0,
     alignment: Callable[[Policy], dict[str, Any] | None] | None = None,
     in_distribution: Sequence[str] = (),
+    kept: Kept | None = None,
 ) -> dict[str, Any]:
     """Roll out every (name, factory, info) entry on ``held`` × ``seeds``; the evaluation record.
-    Tasks in ``in_distribution`` (training tasks) are rolled out too but left out of the average."""
+    Tasks in ``in_distribution`` (training tasks) are rolled out too but left out of the average.
+    ``kept``: where each finished method's record goes, and those of an interrupted run come from."""
+    kept = kept or Kept(None)
     tasks = embodiment.tasks()
     settings = RolloutSettings(ev.replan_every, ev.max_steps, ev.video_stride, ev.threads)
     n_trials = len(held) * len(seeds)
@@ -260,6 +269,10 @@ def evaluate_methods(
             else None
         )
         for name, factory, info in entries:
+            record = kept.load(name, video_dir)
+            if record is not None:
+                methods[name] = record
+                continue
             methods[name] = _evaluate_one(
                 name,
                 factory,
@@ -278,6 +291,7 @@ def evaluate_methods(
                 alignment=alignment,
                 average=[t for t in held if t not in set(in_distribution)] or held,
             )
+            kept.save(name, methods[name], video_dir)
     return {
         "held_out": held,
         "in_distribution": list(in_distribution),
@@ -292,6 +306,56 @@ def evaluate_methods(
         "sctx_samples": ev.sctx_samples,
         "methods": methods,
     }
+
+
+class Kept:
+    """The finished methods of an evaluate run, kept until the stage ends so that a run killed
+    during one method goes on with the next when compose runs again: ``<root>/<method>.json`` (the
+    method's record, written by rename once it is complete) and ``<root>/videos/`` (its npz clips).
+    The root is the stage's resume directory, whose key is the stage hash and its inputs' outputs,
+    so a record is only taken by the run that would have made it; the runner deletes it when the
+    stage finishes. ``root`` None: nothing is kept; ``fresh`` (a forced stage): earlier records go."""
+
+    def __init__(self, root: Path | None, fresh: bool = False):
+        self.root = root
+        self.seconds = 0.0  # what the kept methods took in the runs that made them
+        if root is not None and fresh:
+            shutil.rmtree(root / "methods", ignore_errors=True)
+
+    def _file(self, name: str) -> Path | None:
+        return None if self.root is None else self.root / "methods" / f"{name}.json"
+
+    def load(self, name: str, video_dir: Path) -> dict[str, Any] | None:
+        """The record of ``name`` from an interrupted run (its clips copied into ``video_dir``), or None."""
+        f = self._file(name)
+        if f is None or not f.is_file():
+            return None
+        try:
+            record = json.loads(f.read_text())
+            clips = [f.parent / "videos" / Path(v["file"]).name for v in record.get("videos", [])]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            log.warning("method %s: not keeping the record of an interrupted run (%s: %s)", name, f, exc)
+            return None
+        missing = [c for c in clips if not c.is_file()]
+        if missing:
+            log.warning("method %s: not keeping the record of an interrupted run: %s is missing", name, missing[0])
+            return None
+        for c in clips:
+            shutil.copyfile(c, video_dir / c.name)
+        self.seconds += float(record.get("seconds") or 0.0)
+        log.info("method %s: kept from an interrupted run of this stage (%s)", name, f)
+        return dict(record)
+
+    def save(self, name: str, record: dict[str, Any], video_dir: Path) -> None:
+        f = self._file(name)
+        if f is None:
+            return
+        (f.parent / "videos").mkdir(parents=True, exist_ok=True)
+        for v in record.get("videos", []):
+            shutil.copyfile(video_dir.parent / v["file"], f.parent / "videos" / Path(v["file"]).name)
+        tmp = f.with_name(f".{f.name}.tmp")
+        tmp.write_text(json.dumps(record, default=_json_default))
+        tmp.replace(f)  # complete or absent
 
 
 def _evaluate_one(

@@ -1,7 +1,8 @@
 """Logs you can read and runs that resume, through real ``ravla compose`` processes on a tiny UR5e-twin
 store: per-step CSVs of every training stage, the evaluation's progress lines under ``-v``, the
-report's per-step loss figure, the Python API's progress callback; and a fit-policy SIGKILLed after
-a resume checkpoint, re-run, ends with the bytes of an uninterrupted run."""
+report's per-step loss figure, the Python API's progress callback; a fit-policy SIGKILLed after
+a resume checkpoint, re-run, ends with the bytes of an uninterrupted run; an evaluate stopped during
+a method keeps the methods it finished."""
 
 from __future__ import annotations
 
@@ -183,3 +184,37 @@ def test_the_python_api_s_progress_callback_sees_every_training_loop_and_its_run
     assert read_csv(store / "fit-policy" / "logs" / "ra-vla.csv") == trained
     assert again[-2].status == "ran" and again[-2].summary["default"]["reused"]  # methods changed: it re-ran, kept
     assert read_csv(store / "fit-retriever" / "logs" / "default.csv") == retriever
+
+
+@pytest.mark.slow
+def test_an_evaluate_stopped_during_a_method_goes_on_with_it_and_keeps_the_methods_it_finished(prepared, tmp_path):
+    spec = ravla.load_spec(copy_of(prepared, tmp_path), ["fit_policy.steps=30"])
+    store = tmp_path / "stores" / "tiny"
+    ravla.compose(spec, until="fit-policy")
+    started: list[str] = []
+
+    def stop_at_ra_vla(it, total=None, desc=""):
+        started.append(desc)
+        if desc == "evaluate ra-vla":
+            raise KeyboardInterrupt  # Ctrl-C while ra-vla rolls out
+        return it
+
+    with pytest.raises(KeyboardInterrupt):
+        ravla.compose(spec, until="evaluate", progress=stop_at_ra_vla)
+    assert started == ["evaluate vanilla", "evaluate ra-vla"] and not (store / "evaluate" / "manifest.json").exists()
+    again = ravla.compose(spec, until="evaluate", progress=None)  # the same command again: vanilla is kept
+    assert again[-1].name == "evaluate" and again[-1].status == "ran"
+    now = json.loads((store / "evaluate" / "evaluation.json").read_text())
+    manifest = json.loads((store / "evaluate" / "manifest.json").read_text())
+    assert not (store / ".resume").exists()  # finished: nothing left to resume
+    kept = now["methods"]["vanilla"]["seconds"]  # what vanilla took in the stopped run
+    assert manifest["resumed_seconds"] == pytest.approx(kept, abs=1e-3) and manifest["seconds"] > kept
+
+    whole = ravla.compose(spec, until="evaluate", force=["evaluate"])  # uninterrupted
+    assert whole[-1].status == "ran"
+    ref = json.loads((store / "evaluate" / "evaluation.json").read_text())
+    assert list(now["methods"]) == list(ref["methods"]) == ["vanilla", "ra-vla"]
+    for m in now["methods"]:
+        assert now["methods"][m]["trials"] == ref["methods"][m]["trials"], m
+        assert now["methods"][m]["rates"] == ref["methods"][m]["rates"], m
+    assert json.loads((store / "evaluate" / "manifest.json").read_text())["resumed_seconds"] is None

@@ -346,3 +346,64 @@ def test_the_log_line_gives_the_in_distribution_rate_when_it_has_as_many_trials_
         _fold(tmp_path, "reach-left", 1, in_distribution=["reach-right"])
     line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("method expert:"))
     assert re.search(r"success [01]\.\d{3} over 4 trials, in distribution [01]\.\d{3} over 4 ", line), line
+
+
+class Killed(Exception):
+    """What a kill is to the stage: it stops during a method's rollouts."""
+
+
+def test_an_evaluate_run_killed_during_a_method_goes_on_with_it_and_keeps_the_finished_ones(tmp_path):
+    from ravla.stages.evaluate import Kept
+
+    emb = ToyEmbodiment()
+    held = ["reach-left", "reach-right"]
+    buf = toy_buffer(emb, held + ["reach-down"], [5, 6])
+    ev = EvaluateSpec(trials_per_task=3, replan_every=4, sctx_samples=20, video_stride=1)
+    built: list[str] = []
+
+    def factory(name, cls, fail=False):
+        def make(_emb):
+            built.append(name)
+            if fail:
+                raise Killed
+            return cls(buf) if cls is CopyRetrieved else cls(_emb)
+
+        return make
+
+    def entries(fail=False):
+        return [
+            ("expert", factory("expert", ExpertPolicy), {"kind": "expert", "k": None}),
+            ("zero", factory("zero", ZeroPolicy), {"kind": "method", "k": 0, "grounding": {"kind": "none"}}),
+            (
+                "copy",
+                factory("copy", CopyRetrieved, fail),
+                {"kind": "method", "k": 1, "grounding": {"kind": "ricl"}, "retriever": {"kind": "state"}},
+            ),
+        ]
+
+    def evaluate(out, kept, fail=False):
+        kw = dict(embodiment=emb, embodiment_section={}, held=held, seeds=SEEDS[:3], groups={"toy": held}, ev=ev)
+        return evaluate_methods(entries(fail), out_dir=out, kept=kept, **kw)
+
+    whole = evaluate(tmp_path / "whole", None)
+    root = tmp_path / ".resume" / "evaluate" / "key"
+    try:
+        evaluate(tmp_path / "cut", Kept(root), fail=True)
+    except Killed:
+        pass
+    assert sorted(p.name for p in (root / "methods").glob("*.json")) == ["expert.json", "zero.json"]
+    built.clear()
+    again_kept = Kept(root)
+    again = evaluate(tmp_path / "again", again_kept)  # a fresh directory, as the stage runner makes
+    assert built == ["copy"]  # the finished methods are not rolled out again
+    assert again_kept.seconds == sum(again["methods"][m]["seconds"] for m in ("expert", "zero")) > 0
+    for m in ("expert", "zero", "copy"):
+        assert again["methods"][m]["trials"] == whole["methods"][m]["trials"], m
+        assert again["methods"][m]["rates"] == whole["methods"][m]["rates"], m
+        assert again["methods"][m]["videos"] == whole["methods"][m]["videos"], m
+        for v in whole["methods"][m]["videos"]:  # the kept clips are back where the report reads them
+            a, b = np.load(tmp_path / "again" / v["file"]), np.load(tmp_path / "whole" / v["file"])
+            assert np.array_equal(a["frames"], b["frames"]), v["file"]
+    built.clear()
+    evaluate(tmp_path / "forced", Kept(root, fresh=True))  # --force evaluate: nothing is kept
+    assert built[:2] == ["expert", "zero"]

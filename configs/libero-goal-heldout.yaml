@@ -9,8 +9,10 @@
 # plugin's privileged-state scripted experts (failed rollouts are discarded); with the upstream
 # human demonstrations on disk, use `source: {kind: libero-hdf5, ...}` instead. Rendering on CPU is a
 # few steps/s with two 128x128 cameras (evaluation renders only the observed step of each chunk):
-# the 5-trial check is under two hours on 2 cores (docs/results/libero-goal-heldout); 50 trials and
-# appendix E's sizes are GPU-machine work.
+# the 5-trial check is about two and a half hours on 2 cores (docs/results/libero-goal-heldout); every
+# stage resumes where it stopped when it runs again (collect per task, the training loops with
+# -o pretrain.checkpoint_every=250 -o fit_policy.checkpoint_every=250, evaluate per method). 50 trials
+# and appendix E's sizes are GPU-machine work.
 name: libero-goal-heldout
 seed: 0
 store: {kind: zarr, root: stores}
@@ -18,6 +20,11 @@ embodiment: {kind: libero, image_size: 128, cameras: [agentview, wrist]}   # LIB
 tasks:
   train: [libero_spatial, libero_object, libero_10]
   held_out: [libero_goal]
+  # two training tasks also rolled out in distribution (with 3 context demonstrations of their own):
+  # what the CPU-sized policy learnt at all, so that a held-out table at 0 says whether it measures anything
+  in_distribution:
+    - libero_object.pick_up_the_ketchup_and_place_it_in_the_basket
+    - libero_spatial.pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate
 source: {kind: libero-scripted, demos_per_task: 2}   # 30 tasks x 2 rendered demos: the CPU-sized set (20 on a GPU machine)
 collect: {workers: 2}                        # two tasks' demonstrations rendered at once
 context: {demos_per_task: 3}                 # three demonstrations per held-out task (table 1)
@@ -36,7 +43,9 @@ methods:                                     # the comparison matrix of the pape
   # reference: the nearest retrieved chunk executed as it is, no head (how far copying gets)
   - {name: replay, grounding: {kind: replay}}
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
-pretrain: {steps: 1500, batch_size: 32, threads: 1}
+# the backbone on every frame with images shifted by up to 4 px, as configs/ur5e-sized.yaml (the UR5e sizing
+# runs in docs/results/README.md: 0.575 -> 0.825 in distribution at the same steps)
+pretrain: {steps: 4000, batch_size: 32, threads: 1, stride: 1, shift: 4}
 fit_retriever: {steps: 400, batch_size: 128, lr: 1.0e-4, threads: 1}
 fit_policy: {steps: 1000, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:

@@ -183,7 +183,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     if not entries:
         raise RavlaError("no methods to evaluate", where="methods")
     threads = _torch_threads(ev.threads)
-    kept = Kept(ctx.resume_root() if ctx.main else None, fresh=ctx.force)
+    kept = Kept(ctx.resume_root() if ctx.main else None, device=str(ctx.device))
     try:
         out = evaluate_methods(
             entries,
@@ -256,8 +256,10 @@ def evaluate_methods(
     video_dir.mkdir(parents=True, exist_ok=True)
     for old in video_dir.glob("*.npz"):
         old.unlink()  # frames of an earlier run must not pass for this one's
+    done = {name: r for name, _, _ in entries if (r := kept.load(name, video_dir)) is not None}
+    todo = [e for e in entries if e[0] not in done]
     methods: dict[str, Any] = {}
-    parallel = ev.workers > 1 and n_trials > 1 and any(_picklable(f) for _, f, _ in entries)
+    parallel = ev.workers > 1 and n_trials > 1 and any(_picklable(f) for _, f, _ in todo)
     with contextlib.ExitStack() as stack:
         pool = (
             stack.enter_context(
@@ -269,9 +271,8 @@ def evaluate_methods(
             else None
         )
         for name, factory, info in entries:
-            record = kept.load(name, video_dir)
-            if record is not None:
-                methods[name] = record
+            if name in done:
+                methods[name] = done[name]
                 continue
             methods[name] = _evaluate_one(
                 name,
@@ -310,17 +311,17 @@ def evaluate_methods(
 
 class Kept:
     """The finished methods of an evaluate run, kept until the stage ends so that a run killed
-    during one method goes on with the next when compose runs again: ``<root>/<method>.json`` (the
-    method's record, written by rename once it is complete) and ``<root>/videos/`` (its npz clips).
+    during one method goes on with it when compose runs again: ``<root>/methods/<method>.json``
+    (the method's record, written by rename once its clips are in ``<root>/methods/videos/``).
     The root is the stage's resume directory, whose key is the stage hash and its inputs' outputs,
     so a record is only taken by the run that would have made it; the runner deletes it when the
-    stage finishes. ``root`` None: nothing is kept; ``fresh`` (a forced stage): earlier records go."""
+    stage finishes. Like the training loops' checkpoints, a forced run keeps them too (delete
+    ``.resume/evaluate`` to start afresh). A record made on another device (its latency would not
+    compare) is not taken. ``root`` None: nothing is kept."""
 
-    def __init__(self, root: Path | None, fresh: bool = False):
-        self.root = root
+    def __init__(self, root: Path | None, device: str = "cpu"):
+        self.root, self.device = root, device
         self.seconds = 0.0  # what the kept methods took in the runs that made them
-        if root is not None and fresh:
-            shutil.rmtree(root / "methods", ignore_errors=True)
 
     def _file(self, name: str) -> Path | None:
         return None if self.root is None else self.root / "methods" / f"{name}.json"
@@ -331,10 +332,19 @@ class Kept:
         if f is None or not f.is_file():
             return None
         try:
-            record = json.loads(f.read_text())
+            saved = json.loads(f.read_text())
+            record = dict(saved["record"])
             clips = [f.parent / "videos" / Path(v["file"]).name for v in record.get("videos", [])]
         except (OSError, ValueError, KeyError, TypeError) as exc:
             log.warning("method %s: not keeping the record of an interrupted run (%s: %s)", name, f, exc)
+            return None
+        if saved.get("device") != self.device:
+            log.warning(
+                "method %s: not keeping the record of an interrupted run: it ran on %s, this run on %s",
+                name,
+                saved.get("device"),
+                self.device,
+            )
             return None
         missing = [c for c in clips if not c.is_file()]
         if missing:
@@ -344,7 +354,7 @@ class Kept:
             shutil.copyfile(c, video_dir / c.name)
         self.seconds += float(record.get("seconds") or 0.0)
         log.info("method %s: kept from an interrupted run of this stage (%s)", name, f)
-        return dict(record)
+        return record
 
     def save(self, name: str, record: dict[str, Any], video_dir: Path) -> None:
         f = self._file(name)
@@ -354,8 +364,8 @@ class Kept:
         for v in record.get("videos", []):
             shutil.copyfile(video_dir.parent / v["file"], f.parent / "videos" / Path(v["file"]).name)
         tmp = f.with_name(f".{f.name}.tmp")
-        tmp.write_text(json.dumps(record, default=_json_default))
-        tmp.replace(f)  # complete or absent
+        tmp.write_text(json.dumps({"device": self.device, "record": record}, default=_json_default))
+        tmp.replace(f)  # the clips are in place before it: the record is complete or absent
 
 
 def _evaluate_one(

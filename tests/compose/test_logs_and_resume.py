@@ -202,7 +202,14 @@ def test_an_evaluate_stopped_during_a_method_goes_on_with_it_and_keeps_the_metho
     with pytest.raises(KeyboardInterrupt):
         ravla.compose(spec, until="evaluate", progress=stop_at_ra_vla)
     assert started == ["evaluate vanilla", "evaluate ra-vla"] and not (store / "evaluate" / "manifest.json").exists()
-    again = ravla.compose(spec, until="evaluate", progress=None)  # the same command again: vanilla is kept
+    other = ravla.load_spec(tmp_path / "spec.yaml", ["fit_policy.steps=30", "evaluate.sctx_samples=5"])
+    started.clear()
+    with pytest.raises(KeyboardInterrupt):  # another evaluation (another stage hash): nothing of the first is taken
+        ravla.compose(other, until="evaluate", progress=stop_at_ra_vla)
+    assert started == ["evaluate vanilla", "evaluate ra-vla"]
+    started.clear()
+    again = ravla.compose(spec, until="evaluate", progress=lambda it, total=None, desc="": started.append(desc) or it)
+    assert started == ["evaluate ra-vla"]  # the first command again: vanilla is kept
     assert again[-1].name == "evaluate" and again[-1].status == "ran"
     now = json.loads((store / "evaluate" / "evaluation.json").read_text())
     manifest = json.loads((store / "evaluate" / "manifest.json").read_text())

@@ -5,6 +5,7 @@ import json
 import re
 
 import numpy as np
+import pytest
 from PIL import Image
 from scripted_policies import CopyRetrieved, IgnoresContext, toy_buffer
 from toy import ToyEmbodiment
@@ -387,10 +388,8 @@ def test_an_evaluate_run_killed_during_a_method_goes_on_with_it_and_keeps_the_fi
 
     whole = evaluate(tmp_path / "whole", None)
     root = tmp_path / ".resume" / "evaluate" / "key"
-    try:
+    with pytest.raises(Killed):
         evaluate(tmp_path / "cut", Kept(root), fail=True)
-    except Killed:
-        pass
     assert sorted(p.name for p in (root / "methods").glob("*.json")) == ["expert.json", "zero.json"]
     built.clear()
     again_kept = Kept(root)
@@ -405,5 +404,5 @@ def test_an_evaluate_run_killed_during_a_method_goes_on_with_it_and_keeps_the_fi
             a, b = np.load(tmp_path / "again" / v["file"]), np.load(tmp_path / "whole" / v["file"])
             assert np.array_equal(a["frames"], b["frames"]), v["file"]
     built.clear()
-    evaluate(tmp_path / "forced", Kept(root, fresh=True))  # --force evaluate: nothing is kept
-    assert built[:2] == ["expert", "zero"]
+    evaluate(tmp_path / "elsewhere", Kept(root, device="cuda:0"))  # made on another device: not taken
+    assert built == ["expert", "zero", "copy"]

@@ -32,7 +32,8 @@
 # the pick's size"); 18 000 steps, the single-task recipe's passes per frame, learns them
 # (`-o pretrain.steps=18000 -o pretrain.checkpoint_every=500`, resumable across sessions; vanilla
 # 54/80 on the picks in distribution over two folds, about 2 h of pretrain a fold on one core;
-# docs/results, "Table 2 at 18 000 pretrain steps"). On a GPU machine use appendix E's sizes:
+# docs/results, "Table 2 at 18 000 pretrain steps"; all four folds at that size, vanilla 123/160 in
+# distribution: "Table 2, all four folds at 18 000 pretrain steps"). On a GPU machine use appendix E's sizes:
 # retriever hidden 512 / heads 8 / intermediate 1024, head layers 16 / hidden 256 / heads 8,
 # pretrain and fit_policy 2000 steps at batch 64, fit_retriever 1000 at batch 256.
 name: ur5e-loo-stack-box

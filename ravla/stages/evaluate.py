@@ -41,6 +41,7 @@ from ravla.evaluate.sensitivity import contextual_sensitivity
 from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSettings, run_trials
 from ravla.registry import registry
 from ravla.stages.context import StageContext
+from ravla.store.location import Local
 
 log = logging.getLogger(__name__)
 IN_DISTRIBUTION = "in-distribution"  # the report group of tasks.in_distribution
@@ -363,9 +364,8 @@ class Kept:
         (f.parent / "videos").mkdir(parents=True, exist_ok=True)
         for v in record.get("videos", []):
             shutil.copyfile(video_dir.parent / v["file"], f.parent / "videos" / Path(v["file"]).name)
-        tmp = f.with_name(f".{f.name}.tmp")
-        tmp.write_text(json.dumps({"device": self.device, "record": record}, default=_json_default))
-        tmp.replace(f)  # the clips are in place before it: the record is complete or absent
+        # by rename, after the clips: the record is complete or absent
+        Local(f).write_bytes(json.dumps({"device": self.device, "record": record}, default=_json_default).encode())
 
 
 def _evaluate_one(

@@ -209,8 +209,13 @@ def compose(
             }[r.status]
             err.print(f"  {r.name:<14} {mark} {r.seconds:8.1f}s")
 
-        with _logs_above(progress):
-            results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
+        try:
+            with _logs_above(progress):
+                results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
+        except KeyboardInterrupt:
+            _quiet_teardown()
+            err.print(_interrupted(s), markup=False, highlight=False, soft_wrap=True)
+            raise typer.Exit(130) from None
     from ravla import distributed
 
     main = distributed.is_main()
@@ -226,6 +231,28 @@ def compose(
     for r in results:
         if r.name == "report" and r.summary.get("table"):
             out.print(r.summary["table"], markup=False, highlight=False)
+
+
+def _interrupted(s: Any) -> str:
+    """The one line a Ctrl-C'd compose ends with: what the same command keeps when it runs again."""
+    from ravla.spec import TRAIN_SECTIONS
+
+    line = (
+        "interrupted: the same command goes on from where it stopped (finished stages, collect's finished"
+        " tasks, evaluate's finished methods, the training stages' last checkpoints)"
+    )
+    lost = [name for name in TRAIN_SECTIONS if getattr(s, name).checkpoint_every is None]
+    if lost:
+        line += "; " + ", ".join(lost) + " start over (no checkpoint_every: -o " + lost[0] + ".checkpoint_every=N)"
+    return line
+
+
+def _quiet_teardown() -> None:
+    """A Ctrl-C during a zarr read leaves zarr's event-loop thread with reads pending; at exit asyncio
+    would report each one (a traceback per chunk). They are cancelled first (``ravla.store.interrupted``)."""
+    from ravla.store.interrupted import settle_zarr_reads
+
+    settle_zarr_reads()
 
 
 def _load(spec: Path, override: list[str]) -> Any:

@@ -10,6 +10,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -124,6 +125,34 @@ def test_a_sigkilled_fit_policy_resumes_from_its_last_checkpoint_and_ends_as_an_
     assert log["step"] == whole_log["step"] and log["loss"] == whole_log["loss"] and log["irrel"] == whole_log["irrel"]
     assert summary["curve"] == json.loads(whole_manifest)["summary"]["ra-vla"]["curve"]
     assert not (store / ".resume").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_ends_compose_with_one_line_saying_what_the_same_command_keeps(prepared, tmp_path):
+    spec = copy_of(prepared, tmp_path)
+    store = tmp_path / "stores" / "tiny"
+    cmd = ravla_cmd("compose", str(spec), "--until", "fit-policy")
+    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not list((store / ".resume" / "fit-policy").glob("*/*.safetensors")):
+            assert proc.poll() is None, "compose ended before writing a resume checkpoint"
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)  # what Ctrl-C in the terminal sends
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr and "asyncio" not in stderr and "never awaited" not in stderr, stderr[-3000:]
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("interrupted: the same command goes on from where it stopped"), last
+    assert last.endswith("pretrain, fit_retriever start over (no checkpoint_every: -o pretrain.checkpoint_every=N)")
+    assert not (store / "fit-policy" / "manifest.json").exists()  # the stage did not finish
+    again = subprocess.run([*cmd, "-v"], env=ENV, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert re.search(r"resuming from step \d+ of 300", again.stderr), again.stderr[-3000:]  # as it said
+    assert (store / "fit-policy" / "manifest.json").exists()
 
 
 @pytest.mark.slow

@@ -213,7 +213,9 @@ def compose(
             with _logs_above(progress):
                 results = run(s, until=until, force=force, progress=_progress_factory(progress), on_stage=on_stage)
         except KeyboardInterrupt:
-            _quiet_teardown()
+            from ravla.store.interrupted import settle_zarr_reads
+
+            settle_zarr_reads()  # zarr's reads pending at the Ctrl-C would each print a traceback at exit
             err.print(_interrupted(s), markup=False, highlight=False, soft_wrap=True)
             raise typer.Exit(130) from None
     from ravla import distributed
@@ -245,14 +247,6 @@ def _interrupted(s: Any) -> str:
     if lost:
         line += "; " + ", ".join(lost) + " start over (no checkpoint_every: -o " + lost[0] + ".checkpoint_every=N)"
     return line
-
-
-def _quiet_teardown() -> None:
-    """A Ctrl-C during a zarr read leaves zarr's event-loop thread with reads pending; at exit asyncio
-    would report each one (a traceback per chunk). They are cancelled first (``ravla.store.interrupted``)."""
-    from ravla.store.interrupted import settle_zarr_reads
-
-    settle_zarr_reads()
 
 
 def _load(spec: Path, override: list[str]) -> Any:

@@ -70,6 +70,15 @@ def ravla_cmd(*args: str) -> list[str]:
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
+def wait_for_checkpoint(proc: subprocess.Popen, store: Path, pattern: str) -> None:
+    """Until fit-policy has written a resume checkpoint matching ``pattern`` (the compose still running)."""
+    deadline = time.monotonic() + 300
+    while not list((store / ".resume" / "fit-policy").glob(pattern)):
+        assert proc.poll() is None, "compose ended before writing a resume checkpoint"
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+
+
 def content_sha256(p: Path) -> str:
     """The checkpoint's own hash of its payload and tensors (``ravla.store.artifacts``)."""
     data = p.read_bytes()
@@ -91,11 +100,7 @@ def test_a_sigkilled_fit_policy_resumes_from_its_last_checkpoint_and_ends_as_an_
     cmd = ravla_cmd("compose", str(spec), "--until", "fit-policy", "--force", "fit-policy", "-v")
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 300
-        while not list((store / ".resume" / "fit-policy").glob("*/ra-vla-*.safetensors")):
-            assert proc.poll() is None, "compose ended before writing a resume checkpoint"
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        wait_for_checkpoint(proc, store, "*/ra-vla-*.safetensors")
     finally:
         proc.kill()  # SIGKILL: no handler runs, the partial directory stays as it was
         proc.wait()
@@ -134,11 +139,7 @@ def test_ctrl_c_ends_compose_with_one_line_saying_what_the_same_command_keeps(pr
     cmd = ravla_cmd("compose", str(spec), "--until", "fit-policy")
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 300
-        while not list((store / ".resume" / "fit-policy").glob("*/*.safetensors")):
-            assert proc.poll() is None, "compose ended before writing a resume checkpoint"
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        wait_for_checkpoint(proc, store, "*/*.safetensors")
         proc.send_signal(signal.SIGINT)  # what Ctrl-C in the terminal sends
         _, stderr = proc.communicate(timeout=120)
     finally:

@@ -5,8 +5,15 @@ a Ray cluster, behind one interface.
 unsafe beside torch's and MuJoCo's threads). ``backend: ray`` is Ray's drop-in
 ``ray.util.multiprocessing.Pool`` — the same initializer / ``imap`` contract, one actor per worker,
 each reserving one CPU — on the cluster at ``address``: ``"auto"`` (a running cluster this machine
-belongs to), ``"ray://host:10001"`` (Ray Client), or ``None`` to start a local Ray for the run,
-bound to 127.0.0.1, and stop it afterwards. Ray is an optional extra (``pip install 'ravla[ray]'``).
+belongs to), ``"ray://host:10001"`` (Ray Client), or ``None`` to start a local Ray bound to
+127.0.0.1. Ray is an optional extra (``pip install 'ravla[ray]'``).
+
+One Ray session per process: the Ray a pool connects to (or starts) stays up for the pools after it
+— collect's and then evaluate's in one ``ravla compose`` — and Ray stops it when the process exits.
+Ray does not support starting again in a process that shut it down (remote classes registered with
+the first session, background threads of the last pool: ray-project/ray#3045, #31145); a second
+local Ray in one test process hung CI. Only a pool that names another address than the live
+session's replaces it; one that wants more workers than the local Ray has CPUs is refused.
 
 Nothing leaves the machine that the user did not point at: Ray's usage statistics are off
 (``RAY_USAGE_STATS_ENABLED=0``, set before Ray is imported) and no dashboard is started.
@@ -43,14 +50,13 @@ class WorkerPool:
         self.workers, self.backend, self.address, self.where = workers, backend, address, where
         self._init = (initializer, initargs)
         self._pool: Any = None
-        self._started_ray = False
 
     def __enter__(self) -> WorkerPool:
         initializer, initargs = self._init
         if self.backend == "ray":
             from ray.util.multiprocessing import Pool as RayPool
 
-            self._started_ray = _connect_ray(self.address, self.workers, self.where)
+            _connect_ray(self.address, self.workers, self.where)
             self._pool = RayPool(self.workers, initializer=initializer, initargs=initargs)
         else:
             self._pool = mp.get_context("spawn").Pool(self.workers, initializer=initializer, initargs=initargs)
@@ -62,8 +68,6 @@ class WorkerPool:
         else:
             self._pool.close()
         self._pool.join()
-        if self._started_ray:
-            _stop_ray()
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
         """Results in the order of ``items``."""
@@ -75,7 +79,9 @@ class WorkerPool:
 
 
 def _connect_ray(address: str | None, workers: int, where: str) -> bool:
-    """Connect to Ray (or start a local one); True when this call started it."""
+    """Connect to Ray at ``address`` (``None``: a local Ray with a CPU per core, or per worker where
+    there are more), or keep the session this process already has there; True when this call
+    started a new session."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         import ray
@@ -83,15 +89,26 @@ def _connect_ray(address: str | None, workers: int, where: str) -> bool:
     except ImportError:
         raise RavlaError("backend 'ray' needs Ray: pip install 'ravla[ray]'", where=where) from None
     if ray.is_initialized():
-        return False
+        if _session.get("address", address) != address:
+            _stop_ray()  # another cluster was asked for: the one case that starts Ray again
+        elif workers > _session.get("cpus", workers):
+            raise RavlaError(
+                f"{workers} workers, but the local Ray an earlier stage started in this process has "
+                f"{_session['cpus']} CPUs (Ray cannot be started again in one process); give the stages "
+                "no more workers than this machine's cores, or a running cluster (address: auto)",
+                where=where,
+            )
+        else:
+            return False  # the session of the pools before this one (or the user's own ray.init)
     opts: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
     if address is None:
-        # A Ray of our own on this machine, for this run, reachable on loopback only. On Linux Ray
-        # replaces 127.0.0.1 by the address of the default route's interface unless its
-        # single-machine mode is on (the switch it uses on macOS/Windows, read once at import).
-        _saved["cluster"] = ray_constants.ENABLE_RAY_CLUSTER
+        # A Ray of our own on this machine, reachable on loopback only. On Linux Ray replaces
+        # 127.0.0.1 by the address of the default route's interface unless its single-machine mode
+        # is on (the switch it uses on macOS/Windows, read once at import).
+        _session["cluster"] = ray_constants.ENABLE_RAY_CLUSTER
         ray_constants.ENABLE_RAY_CLUSTER = False
-        opts.update(num_cpus=workers, _node_ip_address="127.0.0.1")
+        _session["cpus"] = max(workers, os.cpu_count() or 1)  # room for every later stage's workers
+        opts.update(num_cpus=_session["cpus"], _node_ip_address="127.0.0.1")
     try:
         ray.init(address=address, **opts)
     except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -99,18 +116,23 @@ def _connect_ray(address: str | None, workers: int, where: str) -> bool:
         raise RavlaError(
             f"cannot reach the Ray cluster at {address!r}: {str(exc).splitlines()[0]}", where=f"{where} address"
         ) from None
+    _session["address"] = address  # Ray's own exit hook stops the session with the process
     log.info("ray: %s", "started a local cluster" if address is None else f"connected to {address}")
     return True
 
 
-_saved: dict[str, bool] = {}  # Ray's cluster mode as it was before a local Ray of ours
+# The session ravla connected: "address" it was asked for (None: local), "cpus" of a local one,
+# "cluster" Ray's cluster mode before a local Ray of ours.
+_session: dict[str, Any] = {}
 
 
 def _stop_ray() -> None:
-    """Stop the Ray this process started and give Ray its cluster mode back."""
+    """Stop the Ray session this process has and give Ray its cluster mode back."""
     import ray
     from ray._private import ray_constants
 
     ray.shutdown()
-    if "cluster" in _saved:
-        ray_constants.ENABLE_RAY_CLUSTER = _saved.pop("cluster")
+    _session.pop("address", None)
+    _session.pop("cpus", None)
+    if "cluster" in _session:
+        ray_constants.ENABLE_RAY_CLUSTER = _session.pop("cluster")

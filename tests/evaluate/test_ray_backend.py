@@ -1,13 +1,16 @@
 """Rollouts and collection on a local Ray of 2 CPUs give what the local process pool gives for the
-same seeds, and the Ray that ravla starts listens on loopback only, without a dashboard."""
+same seeds; the pools of one process share one Ray session (Ray does not start reliably again in a
+process that shut it down: that hung CI); the Ray that ravla starts listens on loopback only,
+without a dashboard."""
 
 import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray", reason="the ray extra is installed by scripts/setup.sh --test")
 
+from ravla.errors import RavlaError  # noqa: E402
 from ravla.evaluate.scripted import ExpertPolicy, ZeroPolicy  # noqa: E402
-from ravla.pool import _connect_ray, _stop_ray  # noqa: E402
+from ravla.pool import WorkerPool, _connect_ray  # noqa: E402
 from ravla.registry import registry  # noqa: E402
 from ravla.spec import EvaluateSpec  # noqa: E402
 from ravla.stages.evaluate import evaluate_methods  # noqa: E402
@@ -15,6 +18,10 @@ from ravla.stages.evaluate import evaluate_methods  # noqa: E402
 SECTION = {"kind": "ur5e", "image_size": 32}
 TASKS = ["press-button", "press-pedal"]
 SEEDS = [100_000, 100_001]
+
+# A hang inside Ray's C++ core never reaches the signal-based timeout: end the run with every
+# thread's stack instead of waiting out CI's clock.
+pytestmark = pytest.mark.timeout(300, method="thread")
 
 
 def _evaluate(tmp_path, backend):
@@ -43,7 +50,7 @@ def test_ray_rollouts_equal_the_process_pool_s(tmp_path):
     assert on_ray == local
     assert sum(s for _, _, s, _ in local["expert"]) == len(TASKS) * len(SEEDS)  # the expert solves them
     assert not any(s for _, _, s, _ in local["zero"])
-    assert not ray.is_initialized()  # the Ray started for the run is stopped with it
+    assert ray.is_initialized()  # kept for the next pool of this process (collect's, then evaluate's)
 
 
 @pytest.mark.slow
@@ -74,23 +81,42 @@ context: {{demos_per_task: 1}}
         assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a), i
 
 
+def _node(_: int) -> str:
+    return ray.get_runtime_context().get_node_id()
+
+
+def _nothing() -> None:
+    pass
+
+
+def test_pools_of_one_process_share_one_ray_session():
+    def nodes(workers):
+        with WorkerPool(workers, _nothing, (), backend="ray", where="evaluate.backend") as pool:
+            return set(pool.imap(_node, range(4))), ray.get_runtime_context().get_node_id()
+
+    first, driver = nodes(2)
+    assert first == {driver} and ray.is_initialized()
+    assert nodes(2) == (first, driver)  # the same node: Ray was not started again
+    assert _connect_ray(None, 2, "collect.backend") is False
+    cpus = int(ray.cluster_resources()["CPU"])
+    with pytest.raises(RavlaError, match=f"{cpus + 1} workers, but the local Ray .* has {cpus} CPUs"):
+        _connect_ray(None, cpus + 1, "evaluate.backend")  # Ray is not started again
+    assert ray.get_runtime_context().get_node_id() == driver
+
+
 def test_the_ray_ravla_starts_is_on_loopback_without_a_dashboard():
-    assert not ray.is_initialized()
-    try:
-        assert _connect_ray(None, 2, "evaluate.backend") is True
-        nodes = ray.nodes()
-        assert [n["NodeManagerAddress"] for n in nodes] == ["127.0.0.1"]
-        assert ray.cluster_resources()["CPU"] == 2
-        assert ray.get_runtime_context().get_node_id()  # connected
-        assert not ray._private.worker.global_worker.node.address_info.get("webui_url")
-    finally:
-        _stop_ray()
-    assert ray._private.ray_constants.ENABLE_RAY_CLUSTER  # cluster mode is Ray's again
+    _connect_ray(None, 2, "evaluate.backend")  # ours, started here or by the tests before
+    assert ray.is_initialized()
+    assert [n["NodeManagerAddress"] for n in ray.nodes()] == ["127.0.0.1"]
+    assert ray.cluster_resources()["CPU"] >= 2
+    assert ray.get_runtime_context().get_node_id()  # connected
+    assert not ray._private.worker.global_worker.node.address_info.get("webui_url")
+    assert ray._private.ray_constants.ENABLE_RAY_CLUSTER is False  # single-machine mode while ours runs
 
 
 def test_an_unreachable_ray_cluster_is_one_clear_error():
-    from ravla.errors import RavlaError
-
+    _connect_ray(None, 2, "evaluate.backend")  # a local session of ours is up: asking for another replaces it
     with pytest.raises(RavlaError, match="cannot reach the Ray cluster at 'ray://127.0.0.1:1'"):
         _connect_ray("ray://127.0.0.1:1", 2, "evaluate.backend")
     assert not ray.is_initialized()
+    assert ray._private.ray_constants.ENABLE_RAY_CLUSTER  # cluster mode is Ray's again

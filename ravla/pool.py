@@ -63,7 +63,10 @@ class WorkerPool:
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if exc[0] is not None:
+        # Ray's pool actors are killed, not asked to exit, even when every result is in: an actor
+        # that exits by itself can spin in gRPC's shutdown with its CPU still held (seen with
+        # ray 2.61 / grpcio 1.86 on collect's workers), and the next pool then waits for that CPU.
+        if exc[0] is not None or self.backend == "ray":
             self._pool.terminate()
         else:
             self._pool.close()

@@ -3,6 +3,9 @@ same seeds; the pools of one process share one Ray session (Ray does not start r
 process that shut it down: that hung CI); the Ray that ravla starts listens on loopback only,
 without a dashboard."""
 
+import faulthandler
+import time
+
 import numpy as np
 import pytest
 
@@ -19,9 +22,15 @@ SECTION = {"kind": "ur5e", "image_size": 32}
 TASKS = ["press-button", "press-pedal"]
 SEEDS = [100_000, 100_001]
 
-# A hang inside Ray's C++ core never reaches the signal-based timeout: end the run with every
-# thread's stack instead of waiting out CI's clock.
-pytestmark = pytest.mark.timeout(300, method="thread")
+
+@pytest.fixture(autouse=True)
+def _watchdog():
+    """A hang inside Ray's C++ core reaches neither the signal nor the thread timeout (it held the
+    GIL in a CI run): faulthandler's C watchdog ends the run with every thread's stack instead of
+    waiting out CI's clock."""
+    faulthandler.dump_traceback_later(300, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
 
 
 def _evaluate(tmp_path, backend):
@@ -96,6 +105,10 @@ def test_pools_of_one_process_share_one_ray_session():
 
     first, driver = nodes(2)
     assert first == {driver} and ray.is_initialized()
+    total, deadline = ray.cluster_resources()["CPU"], time.monotonic() + 10
+    while ray.available_resources().get("CPU", 0) < total and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert ray.available_resources().get("CPU", 0) == total  # the pool's actors gave their CPUs back
     assert nodes(2) == (first, driver)  # the same node: Ray was not started again
     assert _connect_ray(None, 2, "collect.backend") is False
     cpus = int(ray.cluster_resources()["CPU"])

@@ -9,7 +9,9 @@ from __future__ import annotations
 import contextlib
 import importlib
 import logging
+import signal
 import sys
+import threading
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -199,6 +201,7 @@ def compose(
 
     _set_log_level(verbose, log_level)
     s = _load(spec, override)
+    terminated = _term_as_interrupt()
     with _progress() as progress:
 
         def on_stage(r: Any) -> None:
@@ -217,7 +220,7 @@ def compose(
 
             settle_zarr_reads()  # zarr's reads pending at the Ctrl-C would each print a traceback at exit
             err.print(_interrupted(s), markup=False, highlight=False, soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(128 + (terminated[0] if terminated else signal.SIGINT)) from None
     from ravla import distributed
 
     main = distributed.is_main()
@@ -235,8 +238,22 @@ def compose(
             out.print(r.summary["table"], markup=False, highlight=False)
 
 
+def _term_as_interrupt() -> list[int]:
+    """``kill PID`` (SIGTERM) stops compose as Ctrl-C does — the usual way to stop a run started with
+    ``nohup ... &``, whose SIGINT the shell ignores. The signal taken is appended to the list returned."""
+    got: list[int] = []
+
+    def on_term(signum: int, frame: Any) -> None:
+        got.append(signum)
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_term)
+    return got
+
+
 def _interrupted(s: Any) -> str:
-    """The one line a Ctrl-C'd compose ends with: what the same command keeps when it runs again."""
+    """The one line a Ctrl-C'd (or SIGTERMed) compose ends with: what the same command keeps when it runs again."""
     from ravla.spec import TRAIN_SECTIONS
 
     line = (

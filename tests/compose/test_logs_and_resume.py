@@ -133,18 +133,20 @@ def test_a_sigkilled_fit_policy_resumes_from_its_last_checkpoint_and_ends_as_an_
 
 
 @pytest.mark.slow
-def test_ctrl_c_ends_compose_with_one_line_saying_what_the_same_command_keeps(prepared, tmp_path):
+# SIGINT: what Ctrl-C in the terminal sends; SIGTERM: what `kill PID` sends to a run in the background
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
+def test_ctrl_c_or_kill_ends_compose_with_one_line_saying_what_the_same_command_keeps(prepared, tmp_path, sig):
     spec = copy_of(prepared, tmp_path)
     store = tmp_path / "stores" / "tiny"
     cmd = ravla_cmd("compose", str(spec), "--until", "fit-policy")
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_checkpoint(proc, store, "*/*.safetensors")
-        proc.send_signal(signal.SIGINT)  # what Ctrl-C in the terminal sends
+        proc.send_signal(sig)
         _, stderr = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    assert proc.returncode == 130, stderr[-3000:]
+    assert proc.returncode == 128 + sig, stderr[-3000:]  # 130, 143: the shell's convention
     assert "Traceback" not in stderr and "asyncio" not in stderr and "never awaited" not in stderr, stderr[-3000:]
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("interrupted: the same command goes on from where it stopped"), last

@@ -10,10 +10,9 @@ belongs to), ``"ray://host:10001"`` (Ray Client), or ``None`` to start a local R
 
 One Ray session per process: the Ray a pool connects to (or starts) stays up for the pools after it
 — collect's and then evaluate's in one ``ravla compose`` — and Ray stops it when the process exits.
-Ray does not support starting again in a process that shut it down (remote classes registered with
-the first session, background threads of the last pool: ray-project/ray#3045, #31145); a second
-local Ray in one test process hung CI. Only a pool that names another address than the live
-session's replaces it; one that wants more workers than the local Ray has CPUs is refused.
+Starting Ray again in a process that shut it down is fragile (ray-project/ray#3045, #31145), so
+ravla does it only for a pool that names another address than the live session's; one that wants
+more workers than the local Ray has CPUs is refused.
 
 Nothing leaves the machine that the user did not point at: Ray's usage statistics are off
 (``RAY_USAGE_STATS_ENABLED=0``, set before Ray is imported) and no dashboard is started.

@@ -1,6 +1,6 @@
 """Rollouts and collection on a local Ray of 2 CPUs give what the local process pool gives for the
-same seeds; the pools of one process share one Ray session (Ray does not start reliably again in a
-process that shut it down: that hung CI); the Ray that ravla starts listens on loopback only,
+same seeds; the pools of one process share one Ray session and give their CPUs back when they end
+(a pool whose actors held theirs hung CI); the Ray that ravla starts listens on loopback only,
 without a dashboard."""
 
 import faulthandler

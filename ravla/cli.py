@@ -12,7 +12,7 @@ import logging
 import signal
 import sys
 import threading
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -201,8 +201,7 @@ def compose(
 
     _set_log_level(verbose, log_level)
     s = _load(spec, override)
-    terminated = _term_as_interrupt()
-    with _progress() as progress:
+    with _term_as_interrupt() as terminated, _progress() as progress:
 
         def on_stage(r: Any) -> None:
             mark = {
@@ -238,18 +237,25 @@ def compose(
             out.print(r.summary["table"], markup=False, highlight=False)
 
 
-def _term_as_interrupt() -> list[int]:
+@contextlib.contextmanager
+def _term_as_interrupt() -> Iterator[list[int]]:
     """``kill PID`` (SIGTERM) stops compose as Ctrl-C does — the usual way to stop a run started with
-    ``nohup ... &``, whose SIGINT the shell ignores. The signal taken is appended to the list returned."""
+    ``nohup ... &``, whose SIGINT the shell ignores. The signal taken is appended to the list given;
+    the previous handler is back afterwards (compose may run inside a caller's process)."""
     got: list[int] = []
 
     def on_term(signum: int, frame: Any) -> None:
         got.append(signum)
         raise KeyboardInterrupt
 
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, on_term)
-    return got
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    before = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield got
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def _interrupted(s: Any) -> str:

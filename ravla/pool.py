@@ -96,7 +96,7 @@ def _connect_ray(address: str | None, workers: int, where: str) -> bool:
         elif workers > _session.get("cpus", workers):
             raise RavlaError(
                 f"{workers} workers, but the local Ray an earlier stage started in this process has "
-                f"{_session['cpus']} CPUs (Ray cannot be started again in one process); give the stages "
+                f"{_session['cpus']} CPUs (ravla does not start Ray twice in one process); give the stages "
                 "no more workers than this machine's cores, or a running cluster (address: auto)",
                 where=where,
             )

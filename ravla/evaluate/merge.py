@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ravla.errors import RavlaError
+from ravla.evaluate import closed_loop
 from ravla.evaluate.metrics import Trial, rates
 
 
@@ -83,6 +84,7 @@ def merge_folds(results: list[dict[str, Any]]) -> dict[str, Any]:
             "interpolation": _merge_weights([p.get("interpolation") for p in parts]),
             "alignment": _merge_alignment([p["alignment"] for p in parts if p.get("alignment")]),
             "retrieval_same_task": _mean([p.get("retrieval_same_task") for p in parts]),
+            "retrieval_over_time": closed_loop.merge([p.get("retrieval_over_time") for p in parts], keys),
             "videos": [{**v, "fold": i} for i, p in enumerate(parts) for v in p.get("videos", [])],
             "seconds": sum(p.get("seconds") or 0 for p in parts),
         }

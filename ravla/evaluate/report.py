@@ -337,6 +337,34 @@ def retrieval_table(evaluation: dict[str, Any]) -> str:
     )
 
 
+def closed_loop_table(evaluation: dict[str, Any]) -> str | None:
+    """Each chunk's top-1 retrieval in the rollouts, by fifth of the step budget (closed_loop)."""
+    rows = []
+    for name, m in evaluation["methods"].items():
+        t = m.get("retrieval_over_time")
+        if not t:
+            continue
+        cells = [
+            f"{_f(b.get('same_task'), 2)} ({_f(b.get('abs_lag'), 0)})" if b.get("chunks") else "–"
+            for b in t["by_fifth"]
+        ]
+        out = t.get("by_outcome") or {}
+        rows.append(
+            [
+                name,
+                _f(t.get("first_chunk_same_task"), 2),
+                *cells,
+                _f((out.get("success") or {}).get("same_task"), 2),
+                _f((out.get("failure") or {}).get("same_task"), 2),
+                str(t["chunks"]),
+            ]
+        )
+    if not rows:
+        return None
+    fifths = [f"{i}/5" for i in range(1, 6)]
+    return _md(["Method", "first chunk", *fifths, "successes", "failures", "chunks"], rows)
+
+
 def latency_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
@@ -474,6 +502,21 @@ def render_markdown(
         "",
         retrieval_table(evaluation),
         "",
+    ]
+    cl = closed_loop_table(evaluation)
+    if cl:
+        parts += [
+            "### Retrieval in the rollouts, over time",
+            "",
+            "Each chunk's top-1 segment: the share from the running task, for the first chunk of each "
+            "trial, per fifth of the step budget (in brackets: the mean |segment start − rollout step| in "
+            "control steps over those from the running task) and in successful / failed trials. "
+            "`ravla report diagnose` gives the same share for queries from demonstration frames.",
+            "",
+            cl,
+            "",
+        ]
+    parts += [
         "## Latency per action chunk (retrieval included)",
         "",
         f"Timed inside the rollouts ({evaluation.get('workers', 1)} rollout process(es) sharing the machine's "

@@ -20,6 +20,7 @@ import numpy as np
 
 from ravla.embodiment import Env, Observation
 from ravla.errors import RavlaError
+from ravla.evaluate.closed_loop import Retrieval
 from ravla.evaluate.metrics import Trial
 from ravla.evaluate.policy import Attachable, Policy
 
@@ -35,6 +36,8 @@ class RolloutResult:
     retrieved: int = 0  # retrieved segments seen, over all chunks
     retrieved_same_task: int = 0  # of those, from the task being run
     weights: list[float] = field(default_factory=list)  # RICL's interpolation weight w per chunk
+    retrievals: list[Retrieval] = field(default_factory=list)  # each chunk's top-1 retrieval (closed_loop)
+    budget: int = 0  # the step budget the rollout ran under
 
 
 def frame(obs: Observation) -> np.ndarray | None:
@@ -76,7 +79,7 @@ def rollout(
         if keep_observations > 0
         else set()
     )
-    result = RolloutResult(Trial(task.id, seed, False, False, 0, 0))
+    result = RolloutResult(Trial(task.id, seed, False, False, 0, 0), budget=budget)
     steps = chunks = 0
     success = subgoal = False
     blind = getattr(env, "step_blind", None)
@@ -95,6 +98,16 @@ def rollout(
             names = list(out["segment_tasks"])
             result.retrieved += len(names)
             result.retrieved_same_task += sum(n == task.id for n in names)
+            if names and names[0]:
+                seg_t = out.get("segment_t")
+                result.retrievals.append(
+                    Retrieval(
+                        step=steps,
+                        same_task=names[0] == task.id,
+                        segment_t=int(np.asarray(seg_t).reshape(-1)[0]) if seg_t is not None else -1,
+                        distance=float(out.get("distance", float("nan"))),
+                    )
+                )
         w = out.get("weight")
         if w is not None and np.isfinite(w):
             result.weights.append(float(w))

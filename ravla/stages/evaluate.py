@@ -31,6 +31,7 @@ import numpy as np
 
 from ravla.embodiment import SEED_BASE, Embodiment
 from ravla.errors import RavlaError
+from ravla.evaluate import closed_loop
 from ravla.evaluate.alignment import buffer_alignment
 from ravla.evaluate.latency import latency_by_k
 from ravla.evaluate.metrics import EVALUATION, rates, summary_stats, weight_stats
@@ -427,6 +428,10 @@ def _evaluate_one(
         "latency_by_k": {},
         "alignment": None,
         "retrieval_same_task": _same_task(results),
+        # each chunk's top-1 retrieval over the rollouts' time, outcome and task (ravla.evaluate.closed_loop)
+        "retrieval_over_time": closed_loop.summarise(
+            closed_loop.Trace(r.trial.task, r.budget, r.trial.success, r.retrievals) for r in results
+        ),
         # RICL's w(d) over every chunk of every rollout (mean, p10, p90, share below 0.5 and at the cap)
         "interpolation": weight_stats(
             [w for r in results for w in r.weights], (info.get("grounding") or {}).get("max_weight")

@@ -73,6 +73,8 @@ class CopyRetrieved:
             "actions": self.act_with(obs, ids, seed=0),
             "segments": ids,
             "segment_tasks": [str(self._buffer.task[i]) for i in ids],
+            "segment_t": self._buffer.t[ids],
+            "distance": float(np.linalg.norm(self._buffer.keys[ids[0]] - obs["state"])),
         }
 
 

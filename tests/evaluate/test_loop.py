@@ -109,6 +109,14 @@ def test_report_files_exist_and_parse(tmp_path):
     )
     assert evaluation["methods"]["copy"]["sctx"]["mean"] > 0
     assert evaluation["methods"]["copy"]["retrieval_same_task"] is not None
+    over_time = evaluation["methods"]["copy"]["retrieval_over_time"]
+    copy_trials = evaluation["methods"]["copy"]["trials"]
+    assert over_time["chunks"] == sum(t["chunks"] for t in copy_trials)  # one top-1 retrieval per chunk
+    assert over_time["trials"] == len(copy_trials) and set(over_time["tasks"]) == set(held)
+    assert sum(f["chunks"] for f in over_time["by_fifth"]) == over_time["chunks"]
+    assert over_time["same_task"] == pytest.approx(evaluation["methods"]["copy"]["retrieval_same_task"])
+    assert over_time["abs_lag"] is not None and over_time["distance"] is not None
+    assert evaluation["methods"]["zero"]["retrieval_over_time"] is None  # it retrieves nothing
     assert sorted(evaluation["methods"]["copy"]["latency_by_k"], key=int) == ["1", "2", "4", "8"]
     assert evaluation["methods"]["zero"]["latency_by_k"] == {}  # no context hooks, no curve
     out = tmp_path / "report"
@@ -135,6 +143,8 @@ def test_report_files_exist_and_parse(tmp_path):
     for name in ("expert", "zero", "copy"):
         assert any(line.startswith(f"| {name} |") for line in rows), name
     assert "| Method | reach-left: *approach* | reach-left: success" in summary["table"]
+    assert "### Retrieval in the rollouts, over time" in md
+    assert any(line.startswith("| copy | ") and line.count("(") == 5 for line in rows)  # five fifths with lags
     assert "Wall time of the stages: 5060 s (pretrain 5000 s (2000 s of it before a resume), evaluate 60 s)." in md
     assert summary["videos"] == len(gifs)
 

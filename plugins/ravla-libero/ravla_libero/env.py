@@ -161,8 +161,23 @@ class LiberoEnv:
             raise RuntimeError("LiberoEnv used after close()")
         return self._control.env
 
+    def _render_here(self) -> None:
+        """Make this env's GL context the current one before anything renders.
+
+        robosuite's ``MjRenderContext.render`` never does: with several envs in one process (the
+        embodiment keeps ``keep_envs`` built ones), the context current is the last one created or
+        used, and an env rendering inside another's drew black frames or the other scene (measured:
+        a kept env's reset after another env was built, tests/test_render_contexts.py).
+        """
+        if not self._cameras:
+            return
+        ctx = getattr(self._control.env.sim, "_render_context_offscreen", None)
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
     def reset(self) -> Observation:
         c = self._control
+        self._render_here()  # a soft reset renders its observation with the present sim
         c.seed(self.seed)  # LIBERO seeds numpy's global RNG; fixtures are placed from it even for init states
         c.env.hard_reset = self._init_state is None  # a sampled placement needs the fresh model (module doc)
         raw = c.reset()
@@ -171,6 +186,7 @@ class LiberoEnv:
             c.env.sim.model.mat_reflectance[:] = 0
         if not self._multisampling:
             single_sample(c.env.sim)
+        self._render_here()  # a hard reset built a new sim (and context)
         if self._init_state is not None:
             raw = c.set_init_state(self._init_state)
         for _ in range(self._settle_steps):  # let objects settle, as upstream evaluations do
@@ -183,6 +199,7 @@ class LiberoEnv:
         self.raw, _, _, _ = self._control.step(a)
 
     def step(self, action: np.ndarray) -> Observation:
+        self._render_here()  # another env may have rendered since this one's last step
         self._advance(action)
         return observation(self.raw, self._cameras, self.task.instruction)
 

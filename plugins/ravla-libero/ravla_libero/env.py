@@ -58,10 +58,42 @@ def build_control_env(task: LiberoTask, *, cameras: tuple[str, ...], image_size:
         )
     else:
         kwargs.update(has_offscreen_renderer=False, use_camera_obs=False, camera_names=[])
+    if render and cameras:
+        render_in_own_context()
     control = ControlEnv(**kwargs)
     if render and cameras:
         _track_gl(control)
     return control
+
+
+def render_in_own_context() -> None:
+    """Make robosuite's offscreen render contexts current before they render or read pixels.
+
+    robosuite's ``MjRenderContext.render`` / ``read_pixels`` run in whatever GL context is current
+    (MuJoCo's own ``mujoco.Renderer`` makes its context current first), and the current one changes
+    behind an env's back: building another env makes the new context current, and a context
+    garbage-collected or freed anywhere in the process calls ``eglReleaseThread``, which leaves
+    none current. An env rendering then drew black frames, or the previous camera's image (the
+    wrist view in the agentview image), for the rest of its rollout (tests/test_render_contexts.py).
+    Patched once per process, on the class, for every env.
+    """
+    from robosuite.utils import binding_utils
+
+    cls = binding_utils.MjRenderContext
+    if getattr(cls, "_ravla_own_context", False):
+        return
+    render, read_pixels = cls.render, cls.read_pixels
+
+    def render_current(self: Any, *args: Any, **kwargs: Any) -> Any:
+        self.gl_ctx.make_current()
+        return render(self, *args, **kwargs)
+
+    def read_pixels_current(self: Any, *args: Any, **kwargs: Any) -> Any:
+        self.gl_ctx.make_current()
+        return read_pixels(self, *args, **kwargs)
+
+    cls.render, cls.read_pixels = render_current, read_pixels_current
+    cls._ravla_own_context = True
 
 
 _RENDERING: weakref.WeakSet[Any] = weakref.WeakSet()  # built envs that hold an EGL/OSMesa context
@@ -161,23 +193,8 @@ class LiberoEnv:
             raise RuntimeError("LiberoEnv used after close()")
         return self._control.env
 
-    def _render_here(self) -> None:
-        """Make this env's GL context the current one before anything renders.
-
-        robosuite's ``MjRenderContext.render`` never does: with several envs in one process (the
-        embodiment keeps ``keep_envs`` built ones), the context current is the last one created or
-        used, and an env rendering inside another's drew black frames or the other scene (measured:
-        a kept env's reset after another env was built, tests/test_render_contexts.py).
-        """
-        if not self._cameras:
-            return
-        ctx = getattr(self._control.env.sim, "_render_context_offscreen", None)
-        if ctx is not None:
-            ctx.gl_ctx.make_current()
-
     def reset(self) -> Observation:
         c = self._control
-        self._render_here()  # a soft reset renders its observation with the present sim
         c.seed(self.seed)  # LIBERO seeds numpy's global RNG; fixtures are placed from it even for init states
         c.env.hard_reset = self._init_state is None  # a sampled placement needs the fresh model (module doc)
         raw = c.reset()
@@ -186,7 +203,6 @@ class LiberoEnv:
             c.env.sim.model.mat_reflectance[:] = 0
         if not self._multisampling:
             single_sample(c.env.sim)
-        self._render_here()  # a hard reset built a new sim (and context)
         if self._init_state is not None:
             raw = c.set_init_state(self._init_state)
         for _ in range(self._settle_steps):  # let objects settle, as upstream evaluations do
@@ -199,7 +215,6 @@ class LiberoEnv:
         self.raw, _, _, _ = self._control.step(a)
 
     def step(self, action: np.ndarray) -> Observation:
-        self._render_here()  # another env may have rendered since this one's last step
         self._advance(action)
         return observation(self.raw, self._cameras, self.task.instruction)
 

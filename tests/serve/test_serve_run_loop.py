@@ -102,13 +102,17 @@ index: {{kind: exact}}
             text=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
-        deadline = time.monotonic() + 40
-        while policy.calls < 4 and time.monotonic() < deadline and proc.poll() is None:  # warm-up + 3 chunks
-            time.sleep(0.05)
-        assert proc.poll() is None, proc.stderr.read()
-        proc.send_signal(signal.SIGINT)
-        # the stop is bounded call by call (call_timeout each); on a loaded CI run once it took over 30 s
-        _, stderr = proc.communicate(timeout=90)
+        try:
+            deadline = time.monotonic() + 40
+            while policy.calls < 4 and time.monotonic() < deadline and proc.poll() is None:  # warm-up + 3 chunks
+                time.sleep(0.05)
+            assert proc.poll() is None, proc.stderr.read()
+            proc.send_signal(signal.SIGINT)
+            # the stop is bounded call by call (call_timeout each); on a loaded CI run once it took over 30 s
+            _, stderr = proc.communicate(timeout=90)
+        finally:  # never leave the client running after a timeout
+            proc.kill()
+            proc.wait()
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr
     names = _events(events)

@@ -35,9 +35,13 @@ def test_a_ctrl_c_during_zarr_reads_ends_without_asyncio_reports(tmp_path: Path)
         proc = subprocess.Popen(
             [sys.executable, "-c", READER, str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
-        assert proc.stdout is not None and proc.stdout.readline() == "reading\n"
-        time.sleep(1.0)  # a few whole-array reads in
-        proc.send_signal(signal.SIGINT)
-        _, stderr = proc.communicate(timeout=60)
+        try:
+            assert proc.stdout is not None and proc.stdout.readline() == "reading\n"
+            time.sleep(1.0)  # a few whole-array reads in
+            proc.send_signal(signal.SIGINT)
+            _, stderr = proc.communicate(timeout=60)
+        finally:  # a reader left behind on a timeout spins on both cores for the rest of the run
+            proc.kill()
+            proc.wait()
         assert proc.returncode == 130, stderr[-2000:]
         assert stderr == "interrupted\n", stderr[-2000:]

@@ -75,14 +75,17 @@ def render_in_own_context() -> None:
     garbage-collected or freed anywhere in the process calls ``eglReleaseThread``, which leaves
     none current. An env rendering then drew black frames, or the previous camera's image (the
     wrist view in the agentview image), for the rest of its rollout (tests/test_render_contexts.py).
-    Patched once per process, on the class, for every env.
+    Freeing a context has the same trap: its ``MjrContext.free`` deletes GL objects by name in the
+    current context, so closing a kept env while another env's context was current destroyed that
+    env's framebuffers, and it rendered black in every later trial. Freeing makes its own context
+    current first. Patched once per process, on the class, for every env.
     """
     from robosuite.utils import binding_utils
 
     cls = binding_utils.MjRenderContext
     if getattr(cls, "_ravla_own_context", False):
         return
-    render, read_pixels = cls.render, cls.read_pixels
+    render, read_pixels, free = cls.render, cls.read_pixels, cls.__del__
 
     def render_current(self: Any, *args: Any, **kwargs: Any) -> Any:
         self.gl_ctx.make_current()
@@ -92,7 +95,16 @@ def render_in_own_context() -> None:
         self.gl_ctx.make_current()
         return read_pixels(self, *args, **kwargs)
 
-    cls.render, cls.read_pixels = render_current, read_pixels_current
+    def free_current(self: Any) -> None:
+        # MjrContext.free deletes its framebuffers and textures by GL name in the *current* context:
+        # with another env's context current, it deleted that env's (the same names), and the other
+        # env rendered black from then on
+        gl = getattr(self, "gl_ctx", None)
+        if gl is not None and getattr(gl, "_context", True):
+            gl.make_current()
+        free(self)
+
+    cls.render, cls.read_pixels, cls.__del__ = render_current, read_pixels_current, free_current
     cls._ravla_own_context = True
 
 

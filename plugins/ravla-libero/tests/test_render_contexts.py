@@ -2,10 +2,12 @@
 
 robosuite's ``MjRenderContext.render`` never makes its context current, and the current one
 changes behind an env's back (another env built; any context freed or garbage-collected calls
-``eglReleaseThread``). Measured before the fix: a kept env reset after another env was built drew
-black frames; after three tasks in one process, the agentview image of a kept env was the wrist
-camera's. Each case here compares a frame with the same init state rendered by a fresh process-
-local env, built last (its context current), which is right by construction.
+``eglReleaseThread``), and freeing a context deleted the current one's framebuffers. Measured
+before the fixes: a kept env reset after another env was built drew black frames; after three tasks
+in one process, the agentview image of a kept env was the wrist camera's; a kept env reused after
+another env was closed while its context was current drew black in every later trial. Each case
+here compares a frame with the same init state rendered by a fresh process-local env, built last
+(its context current), which is right by construction.
 """
 
 import gc
@@ -48,23 +50,28 @@ def test_kept_envs_render_their_own_scene_and_camera():
         first = _frames(emb, KETCHUP, 0)
         stove = _frames(emb, STOVE, 0)  # a second env: its context is the current one now
         again = _frames(emb, KETCHUP, 0)  # the kept ketchup env, soft reset to the same state
-        _frames(emb, BOWL, 0)  # a third task: the oldest kept env is closed, its context freed
+        _frames(emb, BOWL, 0)  # a third task: the oldest kept env (stove) is closed, its context freed
+        # while the bowl env's context is current
+        bowl_kept = _frames(emb, BOWL, 1)  # the bowl env reused
         gc.collect()  # and anything unreachable collected (a freed context releases the current one)
-        tomato_kept = _frames(emb, TOMATO, 0)
-        stove_kept = _frames(emb, STOVE, 1)
+        tomato_new = _frames(emb, TOMATO, 0)
+        stove_new = _frames(emb, STOVE, 1)  # built again: the first stove env was closed
     finally:
         emb.close()
     fresh = Libero(Libero.Options(keep_envs=0, settle_steps=1))
     try:
         stove_fresh = _frames(fresh, STOVE, 1)
         tomato_fresh = _frames(fresh, TOMATO, 0)
+        bowl_fresh = _frames(fresh, BOWL, 1)
     finally:
         fresh.close()
     for a, b, s in zip(first, again, stove, strict=True):
         _same_scene(a, b, "ketchup kept")
         for cam in a:
             assert np.abs(a[cam].astype(int) - s[cam]).mean() > 5, cam  # and not the other env's
-    for a, b in zip(stove_kept, stove_fresh, strict=True):
-        _same_scene(a, b, "stove kept")
-    for a, b in zip(tomato_kept, tomato_fresh, strict=True):
+    for a, b in zip(bowl_kept, bowl_fresh, strict=True):
+        _same_scene(a, b, "bowl kept, after another env was closed")
+    for a, b in zip(stove_new, stove_fresh, strict=True):
+        _same_scene(a, b, "stove built again")
+    for a, b in zip(tomato_new, tomato_fresh, strict=True):
         _same_scene(a, b, "tomato")

@@ -34,6 +34,9 @@ from ravla_libero.suites import LiberoTask
 log = logging.getLogger(__name__)
 
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)  # hold still, gripper open
+# a frame darker than this is a failed render, not a scene: the lost-framebuffer frames measured
+# 0.0-0.1, LIBERO's scenes 100-125 (agentview) and the wrist camera's close-ups far above 1
+BLACK = 1.0
 
 
 def build_control_env(task: LiberoTask, *, cameras: tuple[str, ...], image_size: int, render: bool) -> Any:
@@ -220,7 +223,7 @@ class LiberoEnv:
         for _ in range(self._settle_steps):  # let objects settle, as upstream evaluations do
             raw, _, _, _ = c.step(NOOP)
         self.raw = raw
-        return observation(raw, self._cameras, self.task.instruction)
+        return self._observed()
 
     def _advance(self, action: np.ndarray) -> None:
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)  # (7,)
@@ -228,7 +231,18 @@ class LiberoEnv:
 
     def step(self, action: np.ndarray) -> Observation:
         self._advance(action)
-        return observation(self.raw, self._cameras, self.task.instruction)
+        return self._observed()
+
+    def _observed(self) -> Observation:
+        obs = observation(self.raw, self._cameras, self.task.instruction)
+        for cam, img in obs["images"].items():
+            if img.mean() < BLACK:
+                # not a user mistake but a rendering bug: loud, instead of a rollout that runs blind
+                raise RuntimeError(
+                    f"LIBERO task {self.task.id}, seed {self.seed}: camera {cam} rendered a black frame (mean "
+                    f"intensity {img.mean():.2f} of 255), a failed GL render (docs/embodiments/libero.md, traps)"
+                )
+        return obs
 
     def step_blind(self, action: np.ndarray) -> None:
         """A step whose observation nobody reads: physics and privileged state, no camera renders.

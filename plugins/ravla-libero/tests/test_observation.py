@@ -87,6 +87,23 @@ def test_offscreen_buffer_single_sampled_unless_asked(rendered):
 
 
 @pytest.mark.slow
+def test_a_black_render_stops_the_rollout_with_the_task_and_camera(rendered):
+    from ravla_libero.env import _blank
+
+    env, _ = rendered
+    sim = env.robosuite_env.sim
+    sim.render = _blank  # every camera comes back black, as after the lost framebuffers
+    try:
+        with pytest.raises(RuntimeError, match="camera agentview rendered a black frame") as e:
+            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        assert "libero_goal.put_the_bowl_on_the_plate" in str(e.value)
+    finally:
+        del sim.render
+    obs = env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))  # rendering again: accepted
+    assert obs["images"]["agentview"].mean() > 20
+
+
+@pytest.mark.slow
 def test_blind_steps_render_nothing_and_change_nothing_else():
     emb = Libero(Libero.Options(image_size=SIZE, keep_envs=0))
     task, seed = "libero_goal.put_the_bowl_on_the_plate", SEED_BASE["eval"] + 1

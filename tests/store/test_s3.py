@@ -229,12 +229,17 @@ def test_sigkill_mid_append_on_s3_leaves_the_committed_episodes_intact(bucket):
 
     url = f"{bucket}/crash"
     mid_append_kills = 0
-    for attempt in range(3):
+    # kill at a fraction of the append time this writer just measured: fixed delays (0.1-0.5 s)
+    # missed every append in a CI run whose appends took longer than that before their first row
+    for attempt, fraction in enumerate((0.5, 0.75, 0.9, 0.3)):
         start = 100 * attempt
         proc = spawn("write", url, start, 30, 40, 16, 0, "wait", lease=2)
+        wait_line(proc, f"begin {start + 1}")
+        t0 = time.monotonic()
         wait_line(proc, f"committed {start + 1}")
+        append_s = time.monotonic() - t0
         wait_line(proc, f"begin {start + 2}")
-        time.sleep(0.1 + 0.2 * attempt)
+        time.sleep(fraction * append_s)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
         st = s3_store(bucket, "crash", lease_seconds=2)

@@ -8,7 +8,10 @@ turns a method's rollouts into counts and shares:
 
 * ``by_fifth``: chunks planned in each fifth of the step budget, the share retrieved from the
   running task, the mean |segment start − rollout step| over those (``abs_lag``, in control steps:
-  how far the retrieved phase is from the rollout's elapsed time) and the mean distance;
+  how far the retrieved phase is from the rollout's elapsed time), the mean distance and the mean
+  ``deviation`` (per executed step, the ℓ2 distance in normalised action units between the chunk the
+  policy executed and the top-1 retrieved chunk A'_1: 0 for ``replay``, how far a head moves off the
+  behaviour it retrieved);
 * ``first_chunk_same_task``: the share of trials whose first chunk retrieved the running task;
 * ``by_outcome``: the same-task share in successful and in failed trials;
 * ``tasks``: per task, the same-task share and its first-chunk share.
@@ -31,6 +34,8 @@ class Retrieval:
     same_task: bool  # the top-1 segment is from the task being run
     segment_t: int  # that segment's start frame in its demonstration (−1: unknown)
     distance: float  # its ℓ2 distance to the query in retrieval space (NaN: unknown)
+    # mean ℓ2 distance (normalised action units) between the executed steps and that segment's chunk
+    deviation: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -51,8 +56,8 @@ class _Acc:
     """Counts and sums of one cell; ``dump`` gives means with their counts."""
 
     def __init__(self) -> None:
-        self.chunks = self.same = self.lagged = self.measured = 0
-        self.lag_sum = self.dist_sum = 0.0
+        self.chunks = self.same = self.lagged = self.measured = self.deviated = 0
+        self.lag_sum = self.dist_sum = self.dev_sum = 0.0
 
     def add(self, r: Retrieval) -> None:
         self.chunks += 1
@@ -64,6 +69,9 @@ class _Acc:
         if r.distance == r.distance:  # not NaN
             self.measured += 1
             self.dist_sum += r.distance
+        if r.deviation == r.deviation:
+            self.deviated += 1
+            self.dev_sum += r.deviation
 
     def dump(self) -> dict[str, Any]:
         return {
@@ -73,6 +81,8 @@ class _Acc:
             "lagged": self.lagged,
             "distance": self.dist_sum / self.measured if self.measured else None,
             "measured": self.measured,
+            "deviation": self.dev_sum / self.deviated if self.deviated else None,
+            "deviated": self.deviated,
         }
 
 
@@ -114,6 +124,7 @@ def _merge_cells(cells: Sequence[dict[str, Any]]) -> dict[str, Any]:
     chunks = sum(c.get("chunks", 0) for c in cells)
     lagged = sum(c.get("lagged", 0) for c in cells)
     measured = sum(c.get("measured", 0) for c in cells)
+    deviated = sum(c.get("deviated", 0) for c in cells)
     same = sum((c.get("same_task") or 0.0) * c.get("chunks", 0) for c in cells)
     out: dict[str, Any] = {
         "chunks": chunks,
@@ -124,6 +135,10 @@ def _merge_cells(cells: Sequence[dict[str, Any]]) -> dict[str, Any]:
             sum((c.get("distance") or 0.0) * c.get("measured", 0) for c in cells) / measured if measured else None
         ),
         "measured": measured,
+        "deviation": (
+            sum((c.get("deviation") or 0.0) * c.get("deviated", 0) for c in cells) / deviated if deviated else None
+        ),
+        "deviated": deviated,
     }
     if any("trials" in c for c in cells):
         trials = sum(c.get("trials", 0) for c in cells)

@@ -365,6 +365,30 @@ def closed_loop_table(evaluation: dict[str, Any]) -> str | None:
     return _md(["Method", "first chunk", *fifths, "successes", "failures", "chunks"], rows)
 
 
+def deviation_table(evaluation: dict[str, Any]) -> str | None:
+    """How far each executed chunk is from the top-1 retrieved chunk, by fifth of the step budget."""
+    rows = []
+    for name, m in evaluation["methods"].items():
+        t = m.get("retrieval_over_time")
+        if not t or not t.get("deviated"):
+            continue
+        out = t.get("by_outcome") or {}
+        rows.append(
+            [
+                name,
+                _f(t.get("deviation"), 3),
+                *[_f(b.get("deviation"), 3) if b.get("deviated") else "–" for b in t["by_fifth"]],
+                _f((out.get("success") or {}).get("deviation"), 3),
+                _f((out.get("failure") or {}).get("deviation"), 3),
+                str(t["deviated"]),
+            ]
+        )
+    if not rows:
+        return None
+    fifths = [f"{i}/5" for i in range(1, 6)]
+    return _md(["Method", "all", *fifths, "successes", "failures", "chunks"], rows)
+
+
 def latency_table(evaluation: dict[str, Any]) -> str:
     rows = []
     for name, m in evaluation["methods"].items():
@@ -514,6 +538,18 @@ def render_markdown(
             "`ravla report diagnose` gives the same share for queries from demonstration frames.",
             "",
             cl,
+            "",
+        ]
+    dev = deviation_table(evaluation)
+    if dev:
+        parts += [
+            "### Executed chunk against the retrieved chunk",
+            "",
+            "Per executed step, the ℓ2 distance in normalised action units (z-scores) between the action "
+            "the policy executed and the same step of its top-1 retrieved chunk A'_1, averaged over chunks: "
+            "0 for `replay`; how far a head moves the rollout off the behaviour it retrieved.",
+            "",
+            dev,
             "",
         ]
     parts += [

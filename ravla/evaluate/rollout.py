@@ -40,6 +40,16 @@ class RolloutResult:
     budget: int = 0  # the step budget the rollout ran under
 
 
+def _executed_deviation(deviation: object, replan_every: int) -> float:
+    """The policy's per-step deviation from its top-1 retrieved chunk, averaged over the steps that
+    are executed (the first ``replan_every``); NaN when the policy reports none."""
+    if deviation is None:
+        return float("nan")
+    d = np.asarray(deviation, dtype=np.float64).reshape(-1)[:replan_every]
+    d = d[np.isfinite(d)]
+    return float(d.mean()) if d.size else float("nan")
+
+
 def frame(obs: Observation) -> np.ndarray | None:
     """The cameras of one observation side by side: uint8 (H, n_cams * W, 3), None without images."""
     images = obs.get("images") or {}
@@ -106,6 +116,7 @@ def rollout(
                         same_task=names[0] == task.id,
                         segment_t=int(np.asarray(seg_t).reshape(-1)[0]) if seg_t is not None else -1,
                         distance=float(out.get("distance", float("nan"))),
+                        deviation=_executed_deviation(out.get("deviation"), replan_every),
                     )
                 )
         w = out.get("weight")

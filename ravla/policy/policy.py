@@ -8,6 +8,8 @@
     out["segment_tasks"], out["segment_episodes"], out["segment_t"]   # provenance of those rows
     out["distance"]       # ℓ2 distance to the nearest segment in retrieval space (RICL's d)
     out["weight"]         # RICL's interpolation weight w(d) of that segment's chunk (NaN: no blending)
+    out["deviation"]      # (h,) per step, ℓ2 distance (normalised action units) between A_t and the
+                          # top-1 retrieved chunk A'_1; NaN past that segment's end (absent: no context)
 
     policy.infer(obs, context=ids)                   # explicit context: buffer rows (K,), e.g.
     policy.infer(obs, context=policy.random_context(rng))   # random context, for S_ctx (table 3)
@@ -198,6 +200,8 @@ class Policy:
             "weight": float(w.reshape(-1)[0]) if w is not None else float("nan"),
             "timing": {"total_s": time.perf_counter() - t0, "retrieval_s": t_ret},
         }
+        if ctx is not None and bool(ctx.valid[0, 0]):
+            out["deviation"] = _deviation(a[0].float(), ctx.chunks[0, 0].float(), ctx.chunk_mask[0, 0])
         if self.table is not None and self.k:
             safe = np.maximum(local[0], 0)
             out["segment_tasks"] = [str(self.table.task[i]) if v else "" for i, v in zip(safe, valid, strict=True)]
@@ -236,3 +240,12 @@ class Policy:
             generator=self._gen,
         )
         return a, ctx, local, scores, t_ret
+
+
+def _deviation(chunk: torch.Tensor, retrieved: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
+    """Per step, ‖A_t − A'_1‖₂ in normalised units (h,); NaN where the retrieved segment had ended."""
+    n = min(chunk.shape[0], retrieved.shape[0])
+    d = torch.full((chunk.shape[0],), float("nan"))
+    step = (chunk[:n] - retrieved[:n]).norm(dim=-1).cpu()
+    d[:n] = torch.where(mask[:n].cpu(), step, torch.full_like(step, float("nan")))
+    return d.numpy().astype(np.float32)

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,25 +14,9 @@ from ravla.store.zarr_store import ZarrStore
 PROCS = str(Path(__file__).with_name("procs.py"))
 sys.path.insert(0, str(Path(PROCS).parent))
 import procs  # noqa: E402  (the same episodes the writer processes make)
+from writers import kill_mid_append, spawn, wait_line  # noqa: E402
 
 sys.path.pop(0)
-
-
-def spawn(*args: object) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, PROCS, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-
-
-def wait_line(proc: subprocess.Popen, prefix: str, timeout: float = 60) -> str:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if line.startswith(prefix):
-            return line.strip()
-        if not line and proc.poll() is not None:
-            raise AssertionError(f"process ended before '{prefix}': {proc.stderr.read()}")
-    raise AssertionError(f"no '{prefix}' within {timeout}s")
 
 
 def open_store(path: Path) -> ZarrStore:
@@ -46,14 +27,10 @@ def open_store(path: Path) -> ZarrStore:
 def test_sigkill_mid_append_leaves_committed_episodes_intact(tmp_path):
     path = tmp_path / "crash"
     mid_append_kills = 0
-    for attempt in range(4):
+    for attempt, fraction in enumerate((0.5, 0.75, 0.9, 0.3)):
         start = 100 * attempt
         proc = spawn("write", path, start, 50, 120, 24, 0, "nowait")
-        wait_line(proc, f"committed {start + 1}")
-        wait_line(proc, f"begin {start + 2}")
-        time.sleep(0.02 + 0.03 * attempt)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
+        kill_mid_append(proc, start, fraction)
         st = open_store(path)
         n = len(st.episodes)
         # every committed episode verifies; nothing half-written is visible

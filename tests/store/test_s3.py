@@ -30,6 +30,8 @@ from ravla.store.zarr_store import ZarrStore  # noqa: E402
 PROCS = str(Path(__file__).with_name("procs.py"))
 sys.path.insert(0, str(Path(PROCS).parent))
 import procs  # noqa: E402
+import writers  # noqa: E402
+from writers import wait_line  # noqa: E402
 
 sys.path.pop(0)
 
@@ -86,21 +88,7 @@ def ravla(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 
 def spawn(*args: object, lease: float = 60) -> subprocess.Popen:
-    env = {**os.environ, "RAVLA_TEST_LEASE_SECONDS": str(lease)}
-    return subprocess.Popen(
-        [sys.executable, PROCS, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
-    )
-
-
-def wait_line(proc: subprocess.Popen, prefix: str, timeout: float = 120) -> str:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if line.startswith(prefix):
-            return line.strip()
-        if not line and proc.poll() is not None:
-            raise AssertionError(f"process ended before '{prefix}': {proc.stderr.read()}")
-    raise AssertionError(f"no '{prefix}' within {timeout}s")
+    return writers.spawn(*args, lease=lease)
 
 
 def small_buffer(n: int = 5) -> BufferData:
@@ -229,19 +217,10 @@ def test_sigkill_mid_append_on_s3_leaves_the_committed_episodes_intact(bucket):
 
     url = f"{bucket}/crash"
     mid_append_kills = 0
-    # kill at a fraction of the append time this writer just measured: fixed delays (0.1-0.5 s)
-    # missed every append in a CI run whose appends took longer than that before their first row
-    for attempt, fraction in enumerate((0.5, 0.75, 0.9, 0.3)):
+    for attempt, fraction in enumerate((0.5, 0.75, 0.9, 0.3)):  # of the append time just measured
         start = 100 * attempt
         proc = spawn("write", url, start, 30, 40, 16, 0, "wait", lease=2)
-        wait_line(proc, f"begin {start + 1}")
-        t0 = time.monotonic()
-        wait_line(proc, f"committed {start + 1}")
-        append_s = time.monotonic() - t0
-        wait_line(proc, f"begin {start + 2}")
-        time.sleep(fraction * append_s)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
+        writers.kill_mid_append(proc, start, fraction)
         st = s3_store(bucket, "crash", lease_seconds=2)
         n = len(st.episodes)
         assert st.verify() == []  # every committed episode whole; nothing half-written visible

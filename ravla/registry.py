@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ravla.errors import RavlaError
 from ravla.interfaces import instance_problem, plugin_problem
@@ -52,6 +52,16 @@ class Options(BaseModel):
     """Base of every plugin's options model: unknown keys are an error, not ignored."""
 
     model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+DATA_NEUTRAL = "data_neutral"  # json_schema_extra key of an option that does not change what a stage makes
+
+
+def data_neutral(default: Any, **field: Any) -> Any:
+    """A ``Field`` for an option that changes how a stage runs, not what it makes (a pool size, a
+    cache): stage hashes read it at its default, so overriding it on an existing store neither
+    re-runs a stage nor refuses the store. ``keep_envs: int = data_neutral(2, ge=0)``."""
+    return Field(default, json_schema_extra={DATA_NEUTRAL: True}, **field)
 
 
 @dataclass

@@ -28,6 +28,7 @@ from pydantic import (
     Field,
     GetCoreSchemaHandler,
     SerializerFunctionWrapHandler,
+    TypeAdapter,
     ValidationError,
     field_validator,
     model_serializer,
@@ -37,7 +38,7 @@ from pydantic_core import PydanticCustomError, core_schema
 
 from ravla.device import Precision, check_name
 from ravla.errors import RavlaError
-from ravla.registry import SINGULAR, PluginSpec, Registry, registry
+from ravla.registry import DATA_NEUTRAL, SINGULAR, PluginSpec, Registry, registry
 
 log = logging.getLogger(__name__)
 
@@ -453,6 +454,7 @@ class Spec(Section):
         for name in TRAIN_SECTIONS:  # how often a stage checkpoints does not change what it makes
             for key in UNHASHED_TRAIN_FIELDS:
                 full[name].pop(key, None)
+        _neutral_at_defaults(self, full)
         picked = {s: _get(full, s.split(".")) for s in sorted(sections)}
         return hashlib.sha256(json.dumps(picked, sort_keys=True).encode()).hexdigest()
 
@@ -465,6 +467,34 @@ class Spec(Section):
 
 TRAIN_SECTIONS = ("pretrain", "fit_retriever", "fit_policy")
 UNHASHED_TRAIN_FIELDS = ("checkpoint_every",)
+
+
+def hashed_dump(section: PluginSpec) -> dict[str, Any]:
+    """A plugin section as plain data for a hash: its data-neutral options at their defaults."""
+    dumped = section.dump()
+    _neutral_at_defaults(section, dumped)
+    return dumped
+
+
+def _neutral_at_defaults(model: Any, dumped: Any) -> None:
+    """In ``dumped`` (``model`` as plain data), every data-neutral option at its default, in every
+    section and plugin section, however deep (the hash stays what it was before the option was set)."""
+    if isinstance(model, PluginSpec):
+        model = model.options
+    if isinstance(model, BaseModel) and isinstance(dumped, dict):
+        for name, info in type(model).model_fields.items():
+            key = info.alias or name
+            if key not in dumped:
+                continue
+            extra = info.json_schema_extra
+            if isinstance(extra, dict) and extra.get(DATA_NEUTRAL):
+                default = info.get_default(call_default_factory=True)
+                dumped[key] = TypeAdapter(info.annotation or Any).dump_python(default, mode="json")
+            else:
+                _neutral_at_defaults(getattr(model, name, None), dumped[key])
+    elif isinstance(model, list | tuple) and isinstance(dumped, list):
+        for m, d in zip(model, dumped, strict=False):
+            _neutral_at_defaults(m, d)
 
 
 def _get(d: Any, path: list[str]) -> Any:

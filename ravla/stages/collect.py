@@ -25,6 +25,7 @@ from ravla.embodiment import SEED_BASE, data_version
 from ravla.errors import RavlaError
 from ravla.pool import WorkerPool
 from ravla.registry import registry
+from ravla.spec import hashed_dump
 from ravla.stages.context import StageContext
 
 log = logging.getLogger(__name__)
@@ -35,7 +36,7 @@ def _origin(ctx: StageContext) -> tuple[str, str | None]:
     and the embodiment's data version on its own."""
     spec = ctx.spec
     version = data_version(spec.embodiment.kind)
-    d: dict[str, Any] = {"embodiment": spec.embodiment.dump(), "source": spec.source.kind}
+    d: dict[str, Any] = {"embodiment": hashed_dump(spec.embodiment), "source": spec.source.kind}
     if version is not None:
         d["data_version"] = version
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16], version

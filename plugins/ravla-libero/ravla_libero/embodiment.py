@@ -16,6 +16,7 @@ from pydantic import Field
 from ravla.embodiment import EmbodimentSpec, Expert, TaskInfo
 from ravla.errors import RavlaError
 from ravla.registry import Options as BaseOptions
+from ravla.registry import data_neutral
 from ravla_libero.env import LiberoEnv, build_control_env, init_index
 from ravla_libero.observation import ACTION_NAMES, STATE_NAMES
 from ravla_libero.suites import OPTIONAL_SUITES, SUITES, LiberoTask, init_states, suite_tasks
@@ -34,7 +35,8 @@ class Libero:
         no_reflections: bool = True  # mat_reflectance = 0: faster renders in the kitchen scenes
         multisampling: bool = False  # robosuite's 4x MSAA offscreen buffer; off renders ~2x faster on CPU (docs)
         include_libero_90: bool = False  # also offer the 90 tasks of LIBERO-90 as a group
-        keep_envs: int = Field(2, ge=0)  # built envs kept for reuse (building one takes seconds)
+        # built envs kept for reuse (building one takes seconds); not in stage hashes: the data are the same
+        keep_envs: int = data_neutral(2, ge=0)
 
     def __init__(self, options: Libero.Options | None = None, **_context: Any):
         self.options = options or Libero.Options()

@@ -9,7 +9,7 @@
 # plugin's privileged-state scripted experts (failed rollouts are discarded); with the upstream
 # human demonstrations on disk, use `source: {kind: libero-hdf5, ...}` instead. Rendering on CPU is a
 # few steps/s with two 128x128 cameras (evaluation renders only the observed step of each chunk):
-# the 5-trial check is about three and a half hours on 2 cores (docs/results/README.md, 2026-12-20); every
+# the 5-trial check is 6302 s of stages (1 h 45 min) on 2 cores (docs/results/README.md, 2026-12-23); every
 # stage resumes where it stopped when it runs again (collect per task, the training loops with
 # -o pretrain.checkpoint_every=250 -o fit_policy.checkpoint_every=250, evaluate per method). 50 trials
 # and appendix E's sizes are GPU-machine work.

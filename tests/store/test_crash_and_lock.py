@@ -18,6 +18,8 @@ from writers import kill_mid_append, spawn, wait_line  # noqa: E402
 
 sys.path.pop(0)
 
+LINE_TIMEOUT = 60  # seconds for a local writer's next progress line (S3's get 120)
+
 
 def open_store(path: Path) -> ZarrStore:
     return ZarrStore(ZarrStore.Options(root=str(path.parent)), path=path)
@@ -30,7 +32,7 @@ def test_sigkill_mid_append_leaves_committed_episodes_intact(tmp_path):
     for attempt, fraction in enumerate((0.5, 0.75, 0.9, 0.3)):
         start = 100 * attempt
         proc = spawn("write", path, start, 50, 120, 24, 0, "nowait")
-        kill_mid_append(proc, start, fraction)
+        kill_mid_append(proc, start, fraction, LINE_TIMEOUT)
         st = open_store(path)
         n = len(st.episodes)
         # every committed episode verifies; nothing half-written is visible
@@ -49,7 +51,7 @@ def test_sigkill_mid_append_leaves_committed_episodes_intact(tmp_path):
 def test_second_writer_gets_a_clear_error_then_waits(tmp_path):
     path = tmp_path / "locked"
     first = spawn("write", path, 0, 3, 20, 16, 2.0, "nowait")
-    wait_line(first, "locked")
+    wait_line(first, "locked", LINE_TIMEOUT)
     second = subprocess.run(
         [sys.executable, PROCS, "write", str(path), "10", "1", "20", "16", "0", "nowait"],
         capture_output=True,
@@ -69,7 +71,7 @@ def test_second_writer_gets_a_clear_error_then_waits(tmp_path):
 def test_reader_never_sees_a_partial_episode(tmp_path):
     path = tmp_path / "live"
     writer = spawn("write", path, 0, 12, 80, 24, 0, "nowait")
-    wait_line(writer, "begin 0")
+    wait_line(writer, "begin 0", LINE_TIMEOUT)
     reader = spawn("read", path, 4.0)
     out, errs = reader.communicate(timeout=60)
     assert writer.wait(60) == 0

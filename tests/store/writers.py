@@ -31,15 +31,15 @@ def wait_line(proc: subprocess.Popen, prefix: str, timeout: float = 120) -> str:
     raise AssertionError(f"no '{prefix}' within {timeout}s")
 
 
-def kill_mid_append(proc: subprocess.Popen, start: int, fraction: float) -> float:
+def kill_mid_append(proc: subprocess.Popen, start: int, fraction: float, timeout: float = 120) -> float:
     """Time the writer's append of episode ``start + 1``, then SIGKILL it ``fraction`` of that
     time into its next append (fixed delays miss appends that run slower or faster than assumed:
     a CI run's S3 appends took ~1 s, longer than every delay tried). Returns the measured seconds."""
-    wait_line(proc, f"begin {start + 1}")
+    wait_line(proc, f"begin {start + 1}", timeout)
     t0 = time.monotonic()
-    wait_line(proc, f"committed {start + 1}")
+    wait_line(proc, f"committed {start + 1}", timeout)
     append_s = time.monotonic() - t0
-    wait_line(proc, f"begin {start + 2}")
+    wait_line(proc, f"begin {start + 2}", timeout)
     time.sleep(fraction * append_s)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(10)

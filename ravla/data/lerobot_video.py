@@ -12,8 +12,10 @@ neither, refused with the file and codec named.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -38,6 +40,25 @@ def _av() -> Any:
         raise RavlaError("reading or writing video needs PyAV: pip install av") from None
     logging.getLogger("libav").setLevel(logging.ERROR)
     return av
+
+
+@contextlib.contextmanager
+def scheduling_kept() -> Iterator[None]:
+    """Run the block and put the calling thread back to the scheduling policy it had before.
+
+    SVT-AV1, run as root, switches the thread that calls its encoder to SCHED_FIFO priority 99, and
+    every thread and process started afterwards inherits it: one busy loop then owns a core and
+    starves everything else, watchdogs included. Lowering a policy back needs no privilege.
+    """
+    if not hasattr(os, "sched_getscheduler"):  # not Linux: nothing to keep
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) != (policy, param.sched_priority):
+            os.sched_setscheduler(0, policy, param)
 
 
 def has_codec(name: str, mode: str) -> bool:
@@ -185,7 +206,8 @@ class VideoWriter:
             options["x265-params"] = "log-level=error"
         self.container = av.open(str(self.path), "w")
         rate = Fraction(fps).limit_denominator(1001)
-        self.stream = self.container.add_stream(encoder, rate=rate, options=options)
+        with scheduling_kept():
+            self.stream = self.container.add_stream(encoder, rate=rate, options=options)
         self.stream.pix_fmt = pix_fmt
         self.stream.height, self.stream.width = size
         self.stream.time_base = 1 / rate
@@ -195,18 +217,20 @@ class VideoWriter:
         """Append frames uint8 (T, H, W, 3); the (first, end) frame numbers they got in the file."""
         av = _av()
         first = self.n
-        for f in frames:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
-            frame.pts = self.n
-            self.n += 1
-            for p in self.stream.encode(frame):
-                self.container.mux(p)
+        with scheduling_kept():  # the encoder is opened on the first frame
+            for f in frames:
+                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+                frame.pts = self.n
+                self.n += 1
+                for p in self.stream.encode(frame):
+                    self.container.mux(p)
         return first, self.n
 
     def close(self) -> None:
-        for p in self.stream.encode():
-            self.container.mux(p)
-        self.container.close()
+        with scheduling_kept():
+            for p in self.stream.encode():
+                self.container.mux(p)
+            self.container.close()
 
     def info(self) -> dict[str, Any]:
         """The feature's ``info`` block, with LeRobot's keys."""

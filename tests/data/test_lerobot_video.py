@@ -6,6 +6,7 @@ with the frames that were encoded; what cannot be decoded is a one-line error na
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -47,7 +48,7 @@ def encode_episode(frames: np.ndarray, path: Path, encoder: str, crf: int) -> No
         options["preset"] = "12"  # LeRobot's default
     if encoder == "libx265":
         options["x265-params"] = "log-level=error"
-    with av.open(str(path), "w") as out:
+    with lerobot_video.scheduling_kept(), av.open(str(path), "w") as out:
         s = out.add_stream(encoder, FPS, options=options)
         s.pix_fmt, s.width, s.height = "yuv420p", W, H
         for f in frames:
@@ -275,6 +276,20 @@ def test_a_codec_this_build_cannot_decode_is_one_line_naming_file_and_codec(tmp_
     assert str(bad) in " ".join(r.stderr.split()) or str(bad) in r.stderr.replace("\n", "")
     assert "no decoder" in lines[0] and "h264" in lines[0] and "episode 2, camera top" in lines[0]
     assert not (tmp_path / "st").exists()
+
+
+def test_av1_encoding_leaves_the_callers_scheduling_as_it_was(tmp_path):
+    """SVT-AV1 run as root makes its caller SCHED_FIFO 99 unless ravla puts it back (a CI hang)."""
+    if "libsvtav1" not in lerobot_video.available_encoders():
+        pytest.skip("this PyAV build has no AV1 encoder")
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    w = lerobot_video.VideoWriter(tmp_path / "a.mp4", fps=10, size=(H, W))
+    w.add(frames_of(0, 6))
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    w.close()
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    with av.open(str(tmp_path / "a.mp4")) as c:
+        assert c.streams.video[0].codec_context.name in ("libdav1d", "libaom-av1", "av1")
 
 
 def test_av1_without_a_software_decoder_is_refused_naming_the_codec(tmp_path, monkeypatch):

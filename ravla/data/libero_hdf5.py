@@ -111,7 +111,7 @@ def _demo(g: Any, where: str, path: Path, instruction: str, flip: bool, task: st
         key = next((k for k in candidates if k in obs), None)
         if key is None:
             raise RavlaError(f"missing camera '{cam}' (one of {', '.join(candidates)})", where=f"{where}/obs")
-        img = np.asarray(obs[key], dtype=np.uint8)
+        img = _uint8_image(np.asarray(obs[key]), f"{where}/obs/{key}")
         data[IMAGE_PREFIX + cam] = np.ascontiguousarray(img[:, ::-1, ::-1]) if flip else img
     meta = EpisodeMeta(
         task=task or task_of(path),
@@ -120,6 +120,32 @@ def _demo(g: Any, where: str, path: Path, instruction: str, flip: bool, task: st
         extra={"file": str(path), "demo": g.name.rsplit("/", 1)[-1]},
     )
     return Episode(data, meta)
+
+
+def _uint8_image(img: np.ndarray, where: str) -> np.ndarray:
+    """Frames as uint8 RGB. Floats in [0, 1] (some LIBERO conversions store them so) are scaled by 255
+    and rounded: cast as they are they would all be 0, a black image. Any other float or integer range
+    is refused, never clipped into a plausible-looking but wrong image."""
+    if img.dtype == np.uint8:
+        return img
+    if img.dtype.kind == "f":
+        if not img.size:
+            return img.astype(np.uint8)
+        lo, hi = float(np.min(img)), float(np.max(img))
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo >= 0.0 and hi <= 1.0):
+            raise RavlaError(
+                f"images are {img.dtype} in [{lo:g}, {hi:g}]; ravla reads uint8 (0-255) or floats in [0, 1]",
+                where=where,
+            )
+        return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+    if img.dtype.kind in "iu":
+        if img.size and (int(np.min(img)) < 0 or int(np.max(img)) > 255):
+            raise RavlaError(
+                f"images are {img.dtype} in [{int(np.min(img))}, {int(np.max(img))}]; ravla reads 0-255",
+                where=where,
+            )
+        return img.astype(np.uint8)
+    raise RavlaError(f"images are {img.dtype}; ravla reads uint8 (0-255) or floats in [0, 1]", where=where)
 
 
 class LiberoHdf5Source:

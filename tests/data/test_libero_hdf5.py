@@ -94,3 +94,36 @@ def test_robomimic_layout_gives_the_same_8d_state_as_libero(tmp_path):
     ep = next(read_hdf5(p))
     assert ep.data["state"].shape == (T, 8)
     np.testing.assert_allclose(ep.data["state"][:, 3:6], rotvec, atol=1e-5)
+
+
+def _float_images(path, scale: float = 1.0):
+    """The file's camera frames rewritten as float32 in [0, scale] (as some LIBERO conversions store them)."""
+    with h5py.File(path, "r+") as f:
+        for d in f["data"]:
+            obs = f["data"][d]["obs"]
+            for key in ("agentview_rgb", "eye_in_hand_rgb"):
+                img = np.asarray(obs[key]).astype(np.float32) / 255.0 * scale
+                del obs[key]
+                obs[key] = img
+
+
+def test_float_images_in_0_1_are_scaled_to_uint8_not_stored_black(tmp_path):
+    p = tmp_path / "task_demo.hdf5"
+    write_libero(p)
+    want = [ep.image("agentview") for ep in read_hdf5(p)]
+    _float_images(p)
+    assert import_episodes(p, tmp_path / "st", format="libero-hdf5").imported == 2
+    st = ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="st")
+    got = st.episodes.get(0).image("agentview")
+    assert got.dtype == np.uint8 and got.max() == 200  # the bright rows survive, not all-black frames
+    np.testing.assert_array_equal(got, want[0])
+
+
+def test_float_images_outside_0_1_are_refused_naming_the_file_and_key(tmp_path):
+    p = tmp_path / "task_demo.hdf5"
+    write_libero(p)
+    _float_images(p, scale=255.0)
+    match = r"task_demo.hdf5:data/demo_0/obs/agentview_rgb: images are float32 in \[0, 200\]"
+    with pytest.raises(RavlaError, match=match):
+        import_episodes(p, tmp_path / "st", format="libero-hdf5")
+    assert not (tmp_path / "st").exists()

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -538,7 +539,7 @@ def _video_frames(
         raise RavlaError(
             f"camera {cam}: no video file for it ({type(exc).__name__}: {exc})", where=f"{root} (episode {e})"
         ) from None
-    path = root / rel
+    path = _inside(root, rel, f"'video_path' (episode {e}, camera {cam})", root / "meta/info.json")
     times = start + np.asarray(part.column("timestamp").to_numpy(), dtype=np.float64)
     try:
         reader = readers.get(cam)
@@ -552,6 +553,20 @@ def _video_frames(
     except RavlaError as exc:  # name the episode and camera beside the file
         said = str(exc)[len(exc.where) + 2 :] if exc.where else str(exc)
         raise RavlaError(f"episode {e}, camera {cam}: {said}", where=exc.where) from None
+
+
+def _inside(root: Path, rel: str, field: str, where: Path) -> Path:
+    """``root / rel`` for a path read from the dataset's metadata, refused if it leads outside the
+    dataset (absolute, or climbing out with ``..``): an import reads the dataset and nothing else.
+    Checked on the path as written, not resolved, so a dataset whose files are symlinks (a Hugging
+    Face cache snapshot) still reads."""
+    parts = Path(rel).parts
+    if Path(rel).is_absolute() or os.path.normpath(rel).split(os.sep)[0] == ".." or not parts:
+        raise RavlaError(
+            f"{field} gives {rel!r}, a path outside the dataset; paths in the metadata are relative to its root",
+            where=str(where),
+        )
+    return root / rel
 
 
 def _check_episode_index(

@@ -323,3 +323,20 @@ def test_a_missing_video_file_or_frame_imports_nothing(tmp_path):
     with pytest.raises(RavlaError, match=r"file-001.mp4: episode 2, camera top: missing video file"):
         import_episodes(ds2, tmp_path / "st", format="lerobot")
     assert _tree(tmp_path / "st") == before and len(st.episodes) == 3
+
+
+@pytest.mark.parametrize("outside", ["relative", "absolute"])
+def test_a_video_path_leading_outside_the_dataset_is_refused_naming_the_field(tmp_path, outside):
+    ds = tmp_path / "ds"
+    lerobot_video_dataset(ds, "libx264")
+    # the same videos, but outside the dataset: an import that followed the template would succeed
+    (tmp_path / "elsewhere").mkdir()
+    (ds / "videos").rename(tmp_path / "elsewhere/videos")
+    info = json.loads((ds / "meta/info.json").read_text())
+    template = info["video_path"]
+    base = "../elsewhere/" if outside == "relative" else f"{tmp_path}/elsewhere/"
+    info["video_path"] = base + template
+    (ds / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(RavlaError, match=r"meta/info.json: 'video_path' \(episode 0, camera top\) gives .*outside"):
+        import_episodes(ds, tmp_path / "st", format="lerobot")
+    assert not (tmp_path / "st").exists()

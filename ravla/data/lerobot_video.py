@@ -115,6 +115,15 @@ class VideoReader:
         if found.extradata:
             self.ctx.extradata = found.extradata
         self.time_base = self.stream.time_base
+        self.duration = self._duration()
+
+    def _duration(self) -> float | None:
+        """The file's length in seconds (its video stream's, else the container's); None if unrecorded."""
+        if self.stream.duration is not None and self.time_base is not None:
+            return float(self.stream.duration * self.time_base)
+        if self.container.duration is not None:
+            return float(self.container.duration) / 1e6  # AV_TIME_BASE
+        return None
 
     def close(self) -> None:
         self.container.close()
@@ -123,6 +132,10 @@ class VideoReader:
         av = _av()
         try:
             return list(self.ctx.decode(packet))
+        except av.error.EOFError:
+            if packet is None:  # flushing a decoder that has nothing left: the end of the file, not a codec failure
+                return []
+            raise
         except (av.error.FFmpegError, NotImplementedError) as exc:
             raise RavlaError(
                 f"cannot decode codec '{self.codec}' with {self.decoder_name} "
@@ -136,6 +149,12 @@ class VideoReader:
         out: list[np.ndarray] = []
         if not len(times):
             return np.zeros((0, *(size or (0, 0)), 3), np.uint8)
+        past = np.flatnonzero(times >= self.duration - TOLERANCE_S) if self.duration is not None else []
+        if len(past):  # a frame there cannot exist: say so, rather than let the decoder fail at the end of the file
+            raise RavlaError(
+                f"timestamp {times[past[0]]:.4f} s is past the end of the file (its duration is {self.duration:.4f} s)",
+                where=str(self.path),
+            )
         # seek to the keyframe at or before the first frame wanted, then decode forward
         target = max(0, int(round(times[0] / self.time_base)) - 1)
         self.container.seek(target, stream=self.stream, backward=True, any_frame=False)

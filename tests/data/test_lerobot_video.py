@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -339,4 +340,23 @@ def test_a_video_path_leading_outside_the_dataset_is_refused_naming_the_field(tm
     (ds / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(RavlaError, match=r"meta/info.json: 'video_path' \(episode 0, camera top\) gives .*outside"):
         import_episodes(ds, tmp_path / "st", format="lerobot")
+    assert not (tmp_path / "st").exists()
+
+
+@pytest.mark.parametrize("encoder", ["libx264", "libsvtav1"])
+def test_a_timestamp_past_the_end_of_a_video_is_named_as_such_not_as_a_codec_failure(tmp_path, encoder):
+    ds = tmp_path / "ds"
+    lerobot_video_dataset(ds, encoder)
+    eps = ds / "meta/episodes/chunk-000/file-000.parquet"
+    rows = pq.read_table(eps).to_pylist()
+    rows[1]["videos/observation.images.top/from_timestamp"] += 100.0
+    pq.write_table(pa.Table.from_pylist(rows), eps)
+    duration = duration_s(ds / "videos/observation.images.top/chunk-000/file-000.mp4")
+    with pytest.raises(RavlaError) as exc:
+        import_episodes(ds, tmp_path / "st", format="lerobot")
+    assert re.search(
+        rf"file-000.mp4: episode 1, camera top: timestamp 10\d\.\d+ s is past the end of the file "
+        rf"\(its duration is {duration:.4f} s\)$",
+        str(exc.value),
+    ), str(exc.value)
     assert not (tmp_path / "st").exists()

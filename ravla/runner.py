@@ -107,9 +107,47 @@ def _up_to_date(
 ) -> bool:
     if not old or "files" not in old:
         return False
-    if old.get("hash") == digest and old.get("input_outputs") == _input_outputs(store, stage):
-        return True
-    return spec is not None and _same_reads(old, spec, store, stage, embodiment)
+    fresh = old.get("hash") == digest and old.get("input_outputs") == _input_outputs(store, stage)
+    if not (fresh or (spec is not None and _same_reads(old, spec, store, stage, embodiment))):
+        return False
+    return _outputs_intact(store, stage.name, old)
+
+
+def _outputs_intact(store: Store, name: str, manifest: dict[str, Any]) -> bool:
+    """A stage is skipped only if its outputs are the bytes its manifest lists (every file hashed:
+    checkpoints and reports, megabytes); otherwise it runs again, and says why."""
+    from ravla.store.artifacts import outputs_problems
+
+    problems = outputs_problems(store.stage_dir(name), manifest)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        log.warning("%s: %s%s; running %s again", name, problems[0], more, name)
+    return not problems
+
+
+def _check_episodes(store: Store) -> None:
+    """Refuse a store whose committed episodes no longer match their content hashes (a damaged chunk):
+    no stage trains or evaluates on them unnoticed. Decodes and hashes every episode once (measured in
+    ``ravla bench store``: ``verify_s``)."""
+    episodes = store.episodes
+    where = str(getattr(episodes, "path", "episodes"))
+    for i in range(len(episodes)):
+        meta = episodes.meta(i)
+        damaged = f"episode {i} ({meta.task})"
+        try:
+            same = episodes.stored_hash(i) == meta.sha256
+        except RavlaError as exc:
+            raise RavlaError(f"{damaged} is unreadable ({exc}); {_NOTHING_RAN}", where=where) from None
+        except Exception as exc:  # a damaged chunk that no longer decodes
+            raise RavlaError(f"{damaged} is unreadable ({type(exc).__name__}); {_NOTHING_RAN}", where=where) from None
+        if not same:
+            raise RavlaError(
+                f"{damaged} no longer matches its content hash: its data changed since it was written; {_NOTHING_RAN}",
+                where=where,
+            )
+
+
+_NOTHING_RAN = "nothing ran (`ravla buffer verify` names every damaged episode)"
 
 
 def _same_reads(old: dict[str, Any], spec: Spec, store: Store, stage: StageDef, embodiment: Any) -> bool:
@@ -199,6 +237,9 @@ def compose(
     if main:
         with store.writer():
             _recover(store)
+        t0 = time.perf_counter()
+        _check_episodes(store)
+        log.info("episodes checked against their content hashes in %.2f s", time.perf_counter() - t0)
     results: list[StageResult] = []
     for stage in STAGES:
         if not main:

@@ -141,10 +141,11 @@ def load(path: Path, map_location: Any = "cpu") -> dict[str, Any]:
     return read(path, map_location).payload
 
 
-def read_checked(path: Path, map_location: Any = "cpu") -> Loaded:
-    """:func:`read`, and the file must be what its stage's manifest recorded (where there is one)."""
+def read_checked(path: Path, map_location: Any = "cpu", *, required: bool = True) -> Loaded:
+    """:func:`read`, and the file must be what its stage's manifest recorded (``required``: refused
+    where there is none; ``store.durable`` says whether a store's stages always write one)."""
     got = read(path, map_location)
-    artifacts.check_listed(path, got.sha256)
+    artifacts.check_listed(path, got.sha256, required=required)
     return got
 
 

@@ -106,7 +106,7 @@ def store_parts(store: Store, method: str, *, buffer: str = "context", map_locat
         raise RavlaError(
             f"no trained method '{method}'; trained: {', '.join(have) or 'none (run fit-policy)'}", where="method"
         )
-    ckpt = checkpoint.read_checked(path, map_location).payload
+    ckpt = checkpoint.read_checked(path, map_location, required=store.durable).payload
     made_from = ckpt.get("inputs") or {}
     stats = read_stats(store.manifest())
     check_stats(ckpt["normalization"], stats, where=str(path))
@@ -116,7 +116,7 @@ def store_parts(store: Store, method: str, *, buffer: str = "context", map_locat
         ("backbone", checkpoint.path(store.stage_dir("pretrain"), "backbone")),
         ("retriever", checkpoint.path(store.stage_dir("fit-retriever"), rid)),
     ):
-        loaded = checkpoint.read_checked(f, map_location)
+        loaded = checkpoint.read_checked(f, map_location, required=store.durable)
         artifacts.check_input(path, made_from, checkpoint.input_key(f), loaded.sha256, f)
         parts[part] = loaded.payload
     check_stats(

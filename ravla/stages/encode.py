@@ -32,7 +32,8 @@ BATCH = 64
 
 def load_backbone(ctx_or_dir: Any) -> tuple[Any, dict[str, Any]]:
     d = ctx_or_dir.stage_dir("pretrain") if hasattr(ctx_or_dir, "stage_dir") else Path(ctx_or_dir)
-    payload = checkpoint.read_checked(checkpoint.path(d, "backbone")).payload
+    store = getattr(ctx_or_dir, "store", ctx_or_dir)  # a StageContext, a Store, or a directory
+    payload = checkpoint.read_checked(checkpoint.path(d, "backbone"), required=getattr(store, "durable", True)).payload
     return checkpoint.build_plugin(
         payload, cameras=payload["cameras"], image_size=tuple(payload["image_size"])
     ), payload

@@ -122,7 +122,9 @@ def random_other(episode: np.ndarray, own: np.ndarray, k: int, rng: np.random.Ge
 
 
 def load_head(ctx: StageContext) -> tuple[dict[str, Any], DiTHead]:
-    payload = checkpoint.read_checked(checkpoint.path(ctx.stage_dir("pretrain"), "head")).payload
+    payload = checkpoint.read_checked(
+        checkpoint.path(ctx.stage_dir("pretrain"), "head"), required=ctx.store.durable
+    ).payload
     dims = payload["dims"]
     head = DiTHead(
         HeadSpec.model_validate(payload["head"]),
@@ -176,7 +178,9 @@ def frame_samples(ctx: StageContext, rid: str, norm_s: Normalizer, norm_a: Norma
     backbone, _ = load_backbone(ctx)
     seg = segments_of(eps, ctx.read_episodes(train_episodes(ctx)), spec.segments.horizon, 1)
     arrays = encode_segments(backbone, eps, seg, ctx.progress, desc="fit-policy encode frames")
-    r_payload = checkpoint.read_checked(checkpoint.path(ctx.stage_dir("fit-retriever"), rid)).payload
+    r_payload = checkpoint.read_checked(
+        checkpoint.path(ctx.stage_dir("fit-retriever"), rid), required=ctx.store.durable
+    ).payload
     retriever = checkpoint.build_plugin(r_payload, token_dim=r_payload["token_dim"], cameras=r_payload["cameras"])
     keys = []
     with torch.no_grad():
@@ -271,7 +275,8 @@ def kept_checkpoint(ctx: StageContext, method: MethodSpec, digest: str) -> tuple
     dirs = [ctx.previous] + ([ctx.dir] if ctx.dir != ctx.previous else [])
     for path in [own] + sorted(p for d in dirs for p in d.glob(f"*{checkpoint.EXT}") if p != own):
         try:
-            payload = checkpoint.read_checked(path).payload
+            # this run's own directory has no manifest yet: what it wrote there is its own
+            payload = checkpoint.read_checked(path, required=ctx.store.durable and path.parent != ctx.dir).payload
         except RavlaError:
             continue
         if payload.get("fit_hash") == digest:

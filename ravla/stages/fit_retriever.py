@@ -96,7 +96,7 @@ def _reusable(ctx: StageContext, rid: str, digest: str, splits: list[str]) -> di
     if getattr(ctx, "force", False) or not path.is_file():
         return None
     try:
-        old = checkpoint.read_checked(path).payload
+        old = checkpoint.read_checked(path, required=ctx.store.durable).payload
         have = set(ctx.store.buffers())
         if old.get("fit_hash") != digest or not all(buffer_name(s, rid) in have for s in splits):
             return None
@@ -274,7 +274,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     if context_split is not None and len(context_split["episode"]) == 0:
         context_split = None
     bb_path = checkpoint.path(ctx.stage_dir("pretrain"), "backbone")
-    backbone_ckpt, bb_sha = checkpoint.read_checked(bb_path)
+    backbone_ckpt, bb_sha = checkpoint.read_checked(bb_path, required=ctx.store.durable)
     cameras = list(backbone_ckpt["cameras"])
     # what every retriever here is made from: the backbone, the cached tokens, the episodes (DTW)
     ctx.read_episodes(np.unique(train_split["episode"]).tolist())

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ravla.errors import RavlaError
+from ravla.store.base import STAGE_DIRS
 
 if TYPE_CHECKING:
     from ravla.store.base import Store
@@ -86,8 +87,6 @@ def outputs_digest(files: dict[str, dict[str, Any]]) -> str:
 
 
 def old_format_error(path: Path) -> RavlaError:
-    from ravla.store.base import STAGE_DIRS
-
     stage = Path(path).parent.name if Path(path).parent.name in STAGE_DIRS else "<stage>"
     return RavlaError(
         f"checkpoint of the old pickled format, which ravla no longer loads; re-run the stage: "
@@ -176,12 +175,25 @@ def read_stage_manifest(d: Path) -> dict[str, Any] | None:
     return m if isinstance(m, dict) else None
 
 
-def check_listed(path: Path, sha: str) -> None:
-    """``path`` (a stage output) must be what its stage's manifest recorded, where there is one."""
+def no_manifest_error(d: Path) -> RavlaError:
+    return RavlaError(
+        f"the {Path(d).name} stage has no manifest.json, so its outputs are not a finished stage's "
+        f"(the stage was interrupted, or the manifest was deleted): nothing there is loaded; re-run "
+        f"ravla compose SPEC (or --force {Path(d).name})",
+        where=str(d),
+    )
+
+
+def check_listed(path: Path, sha: str, *, required: bool = True) -> None:
+    """``path`` (a stage output) must be what its stage's manifest recorded; a stage directory
+    without a manifest holds nothing a finished stage wrote, and is refused (``required``: False only
+    for a store whose stages may run without the runner, the memory store)."""
     path = Path(path)
     m = read_stage_manifest(path.parent)
     if m is None or "files" not in m:
-        return  # a stage run outside compose (the Python API, tests): the file's own hash was checked
+        if required:
+            raise no_manifest_error(path.parent)
+        return  # stages called directly on an in-process store: the file's own hash was checked
     rec = m["files"].get(path.name)
     if rec is None:
         raise RavlaError(
@@ -242,6 +254,29 @@ def stats_sha256(stats: Any) -> str:
     return bytes_sha256(json.dumps(json.loads(json.dumps(stats, default=str)), sort_keys=True).encode())
 
 
+def outputs_problems(d: Path, m: dict[str, Any] | None) -> list[str]:
+    """What in stage directory ``d`` is not what its manifest ``m`` lists: a file missing or changed, a
+    checkpoint it does not list; and outputs with no manifest at all. Hashes every listed file (the
+    checkpoints, the stage's reports), which costs what reading them once does."""
+    d = Path(d)
+    if m is None or "files" not in m:
+        files = [p for p in d.rglob("*") if p.is_file() and p.name != MANIFEST]
+        return [str(no_manifest_error(d))] if files and d.name in STAGE_DIRS else []
+    listed = m["files"]
+    problems = []
+    for rel, rec in sorted(listed.items()):
+        p = d / rel
+        if not p.is_file():
+            problems.append(f"{d.name}/{rel}: listed in its manifest but missing")
+        elif file_sha256(p) != rec.get("sha256"):
+            problems.append(f"{d.name}/{rel}: hash mismatch (changed since the {d.name} stage wrote it)")
+    for p in sorted(d.rglob("*")):
+        rel = p.relative_to(d).as_posix()
+        if p.is_file() and p.suffix == EXT and rel not in listed:
+            problems.append(f"{d.name}/{rel}: not among the outputs its manifest lists")
+    return problems
+
+
 def stage_problems(store: Any) -> list[str]:
     """For ``verify``: every stage output whose bytes, own hash or inputs do not check out, named."""
     from ravla.data.normalize import check_stats
@@ -263,18 +298,7 @@ def stage_problems(store: Any) -> list[str]:
         except RavlaError as exc:
             problems.append(str(exc))
             m = None
-        listed = (m or {}).get("files")
-        if listed is not None:
-            for rel, rec in sorted(listed.items()):
-                p = d / rel
-                if not p.is_file():
-                    problems.append(f"{d.name}/{rel}: listed in its manifest but missing")
-                elif file_sha256(p) != rec.get("sha256"):
-                    problems.append(f"{d.name}/{rel}: hash mismatch (changed since the {d.name} stage wrote it)")
-            for p in sorted(d.rglob("*")):
-                rel = p.relative_to(d).as_posix()
-                if p.is_file() and p.suffix == EXT and rel not in listed:
-                    problems.append(f"{d.name}/{rel}: not among the outputs its manifest lists")
+        problems.extend(outputs_problems(d, m))
         if (
             m is not None
             and m.get("normalization_sha256")

@@ -144,6 +144,9 @@ class Store(ABC):
     """Everything a spec's stages read and write."""
 
     episodes: EpisodeStore
+    # its stage directories outlive the process: an output there counts only with its stage's manifest
+    # (the memory store's do not; stages called directly on it, in tests and notebooks, write none)
+    durable: bool = True
 
     @abstractmethod
     def writer(self, *, wait: bool = False, timeout: float | None = None) -> AbstractContextManager[None]:

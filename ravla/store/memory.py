@@ -86,6 +86,8 @@ class MemoryEpisodes(EpisodeStore):
 
 
 class MemoryStore(Store):
+    durable = False
+
     class Options(Options):
         pass
 

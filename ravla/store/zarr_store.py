@@ -139,7 +139,20 @@ class ZarrEpisodes(EpisodeStore):
         return rows[inverse]
 
     def stored_hash(self, i: int) -> str:
-        return episode_hash(self.get(i).data)
+        # contiguous slices: zarr decodes each chunk once, far faster than the point reads of ``read``
+        if not 0 <= i < len(self):
+            raise IndexError(f"episode {i} out of range ({len(self)} episodes)")
+        a, b = self.episode_start(i), int(self.episode_ends[i])
+        data = self._group()["data"]
+        rows = {}
+        for key in self.keys():
+            try:
+                rows[key] = data[key][a:b]
+            except Exception as exc:
+                raise RavlaError(
+                    f"corrupted data in '{key}' ({type(exc).__name__}: {exc})", where=str(self.path / "data" / key)
+                ) from None
+        return episode_hash(rows)
 
     # -- writing -----------------------------------------------------------------------------
 

@@ -172,3 +172,47 @@ def test_pretrain_is_kept_when_collect_changes_but_its_train_episodes_do_not(tmp
         ("collect", "ran"),
         ("pretrain", "ran"),
     ]
+
+
+@pytest.mark.slow
+def test_compose_reruns_a_stage_whose_checkpoint_changed_and_refuses_damaged_episodes(tmp_path, caplog):
+    """What compose skips it checks: a byte flipped in a checkpoint makes that stage run again (saying
+    which file), one flipped in an episode chunk refuses the store before any stage runs."""
+    import logging
+    import subprocess
+    import sys
+
+    p = tmp_path / "spec.yaml"
+    p.write_text(PRETRAIN_SPEC.format(root=tmp_path / "stores", train="stack-box", held="close-drawer"))
+    spec = ravla.load_spec(p, [])
+
+    def statuses():
+        return [(r.name, r.status) for r in ravla.compose(spec, until="pretrain")]
+
+    assert statuses() == [("collect", "ran"), ("pretrain", "ran")]
+    assert statuses() == [("collect", "skipped"), ("pretrain", "skipped")]
+    head = tmp_path / "stores/runner/pretrain/head.safetensors"
+    good = head.read_bytes()
+    data = bytearray(good)
+    data[-5] ^= 0x10
+    head.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING, logger="ravla.runner"):
+        assert statuses() == [("collect", "skipped"), ("pretrain", "ran")]
+    assert "pretrain/head.safetensors: hash mismatch" in caplog.text and "running pretrain again" in caplog.text
+    assert head.read_bytes() == good  # seeded: the re-run wrote what the first run did
+    # an episode chunk: nothing can re-make it, so nothing runs
+    chunk = sorted((tmp_path / "stores/runner/episodes.zarr/data/action/c").rglob("*"))
+    chunk = [c for c in chunk if c.is_file()][0]
+    raw = bytearray(chunk.read_bytes())
+    raw[len(raw) // 2] ^= 0x10
+    chunk.write_bytes(bytes(raw))
+    with pytest.raises(RavlaError, match=r"episode \d+ \(.*\) (no longer matches its content hash|is unreadable)"):
+        ravla.compose(spec, until="pretrain")
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "compose", str(p), "--until", "pretrain"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "ravla buffer verify" in r.stderr

@@ -113,6 +113,26 @@ def test_a_rewritten_checkpoint_that_checks_itself_is_refused_by_its_manifest(tr
     assert any("fit-policy/ra-vla.safetensors: hash mismatch" in p for p in store.verify())
 
 
+def test_a_deleted_stage_manifest_leaves_nothing_loadable_and_verify_names_it(trained, tmp_path):
+    """Outputs count only with their manifest: without it, swapped checkpoints would serve one method's
+    weights under another's name."""
+    store = aw.copy(trained, tmp_path / "toy")
+    fp = store.stage_dir("fit-policy")
+    (fp / "manifest.json").unlink()
+    a, b = fp / "ra-vla.safetensors", fp / "raea.safetensors"
+    a_bytes, b_bytes = a.read_bytes(), b.read_bytes()
+    a.write_bytes(b_bytes)
+    b.write_bytes(a_bytes)
+    with pytest.raises(RavlaError, match=r"fit-policy: the fit-policy stage has no manifest.json"):
+        load_policy(store, "ra-vla")
+    assert any("the fit-policy stage has no manifest.json" in p for p in store.verify())
+    r = ravla_cli("buffer", "verify", tmp_path / "toy")
+    assert r.returncode == 2 and "fit-policy stage has no manifest.json" in r.stderr, r.stderr
+    r = ravla_cli("serve", tmp_path / "toy", "--method", "ra-vla", "--port", "0")
+    assert r.returncode == 2 and "no manifest.json" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
 def test_a_checkpoint_in_the_old_pickled_format_says_which_stage_to_rerun(trained, tmp_path):
     store = aw.copy(trained, tmp_path / "toy")
     fp = store.stage_dir("fit-policy")

@@ -202,11 +202,14 @@ class Store(ABC):
         except RavlaError as exc:  # the index itself: nothing past it can be trusted
             problems.append(str(exc))
             n = 0
+        damaged: set[str] = set()  # an unreadable metadata chunk fails every episode in it: named once
         for i in range(n):
             try:
                 want = self.episodes.meta(i).sha256
             except RavlaError as exc:
-                problems.append(f"episode {i}: {exc}")
+                if str(exc) not in damaged:
+                    damaged.add(str(exc))
+                    problems.append(f"episode {i}: {exc}")
                 continue
             try:
                 got = self.episodes.stored_hash(i)

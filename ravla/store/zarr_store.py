@@ -114,7 +114,8 @@ class ZarrEpisodes(EpisodeStore):
             raise IndexError(f"episode {i} out of range ({len(self)} episodes)")
         if i not in self._meta_cache:
             if self._raw_info is None:  # first access: read every committed entry at once
-                self._raw_info = list(self._group()["meta/episode_info"][: len(self)])
+                info = _member(self._group(), "meta/episode_info", self.path)
+                self._raw_info = list(_read_1d(info, "meta/episode_info", self.path, len(self)))
             self._meta_cache[i] = _load_meta(self._raw_info[i], i, self.path)
         return self._meta_cache[i]
 
@@ -280,15 +281,11 @@ def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Location) -
     append overwrite its frames.
     """
     where = str(path)
-    try:
-        ends_all = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
-        n_info = int(root["meta/episode_info"].shape[0])
-        rows = {k: int(a.shape[0]) for k, a in root["data"].arrays()}
-    except Exception as exc:
-        raise RavlaError(
-            f"unreadable episode index meta/episode_ends ({type(exc).__name__}: {exc}); run `ravla buffer verify`",
-            where=where,
-        ) from None
+    # each read on its own, so that an error names the file that is damaged, not the index as a whole
+    ends_all = np.asarray(_read_1d(_member(root, "meta/episode_ends", path), "meta/episode_ends", path), dtype=np.int64)
+    n_info = int(_member(root, "meta/episode_info", path).shape[0])
+    data = _member(root, "data", path)
+    rows = {k: int(_member(data, k, path / "data").shape[0]) for k in (path / "data").dirs("")}
     if index is not None:
         n = int(index.get("count", -1))
         if not 0 <= n <= len(ends_all):
@@ -335,6 +332,42 @@ def _committed(root: zarr.Group, index: dict[str, Any] | None, path: Location) -
                 where=where,
             )
     return ends
+
+
+def _member(group: zarr.Group, name: str, path: Location) -> Any:
+    """``group[name]``, an array or group of the episode store; a RavlaError names its metadata file
+    (``name/zarr.json``) if that is missing or unreadable."""
+    try:
+        return group[name]
+    except Exception as exc:
+        meta = path / name / "zarr.json"
+        what = "missing" if not meta.is_file() else f"unreadable ({type(exc).__name__}: {exc})"
+        raise RavlaError(f"{what}; the episode store is damaged (run `ravla buffer verify`)", where=str(meta)) from None
+
+
+def _read_1d(arr: zarr.Array, name: str, path: Location, stop: int | None = None) -> np.ndarray:
+    """``arr[:stop]`` of a 1-D index array (episode_ends, episode_info); a chunk that does not decode
+    (truncated, bit-flipped) is a RavlaError naming that chunk's file."""
+    try:
+        return arr[:stop]
+    except Exception as exc:
+        chunk = _bad_chunk(arr, stop)
+        raise RavlaError(
+            f"unreadable chunk of {name} ({type(exc).__name__}: {exc}); the episode store is damaged "
+            "(run `ravla buffer verify`)",
+            where=str(path / name / chunk if chunk else path / name),
+        ) from None
+
+
+def _bad_chunk(arr: zarr.Array, stop: int | None) -> str | None:
+    """The key (``c/<i>``) of the first chunk of a 1-D array that fails to read, if one does alone."""
+    size, n = int(arr.chunks[0]), int(arr.shape[0] if stop is None else min(stop, arr.shape[0]))
+    for i in range(-(-n // size)):
+        try:
+            arr[i * size : min(n, (i + 1) * size)]
+        except Exception:
+            return str(arr.metadata.encode_chunk_key((i,)))
+    return None
 
 
 def _first_past(ends: np.ndarray, index: dict[str, Any]) -> str:

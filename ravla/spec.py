@@ -512,7 +512,7 @@ def apply_override(raw: dict[str, Any], override: str) -> None:
     if not keys:
         raise RavlaError(f"override '{override}' has an empty path", where="-o")
     try:
-        value = yaml.safe_load(text)
+        value = _yaml(text, f"-o {path.strip()}")
     except yaml.YAMLError:
         value = text
     if keys[0] == "grounding" and "grounding" not in raw:
@@ -620,6 +620,7 @@ def spec_from_dict(raw: Any, *, source: str = "spec") -> Spec:
         raise RavlaError(
             f"unknown top-level key '{sorted(unknown)[0]}'; keys: {', '.join(Spec.model_fields)}", where=source
         )
+    _check_depth(raw, source)  # before deepcopy and pydantic, which recurse
     _current_models()
     raw = copy.deepcopy(raw)
     try:
@@ -647,13 +648,51 @@ def spec_json_schema() -> dict[str, Any]:
     }
 
 
+MAX_DEPTH = 64  # a spec is a few levels of mappings and lists; past this it is refused before parsing or validating
+
+
+def _yaml(text: str, where: str) -> Any:
+    """``yaml.safe_load(text)``, nesting checked first on the event stream (which the parser produces
+    without recursing): a document nested thousands deep would exhaust Python's recursion in the
+    composer, then in deepcopy and pydantic."""
+    depth = 0
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.MappingStartEvent | yaml.SequenceStartEvent):
+            depth += 1
+            if depth > MAX_DEPTH:
+                mark = event.start_mark
+                raise RavlaError(
+                    f"nested more than {MAX_DEPTH} levels deep; a spec is a few levels of mappings and lists",
+                    where=f"{where}:{mark.line + 1}:{mark.column + 1}",
+                )
+        elif isinstance(event, yaml.MappingEndEvent | yaml.SequenceEndEvent):
+            depth -= 1
+    return yaml.safe_load(text)
+
+
+def _check_depth(raw: Any, source: str) -> None:
+    """Refuse data nested deeper than MAX_DEPTH (walked without recursion), naming the top-level key."""
+    stack: list[tuple[Any, int, str]] = [(raw, 0, "")]
+    while stack:
+        value, depth, top = stack.pop()
+        if not isinstance(value, dict | list | tuple):
+            continue
+        if depth >= MAX_DEPTH:
+            raise RavlaError(
+                f"nested more than {MAX_DEPTH} levels deep; a spec is a few levels of mappings and lists",
+                where=f"{source}: {top}" if top else source,
+            )
+        items = value.items() if isinstance(value, dict) else enumerate(value)
+        stack.extend((v, depth + 1, top or str(k)) for k, v in items)
+
+
 def load_spec(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Spec:
     """Read a YAML spec, apply ``-o`` overrides, validate. Every failure is a one-line RavlaError."""
     path = Path(path)
     if not path.is_file():
         raise RavlaError("spec file not found", where=str(path))
     try:
-        raw = yaml.safe_load(path.read_bytes().decode("utf-8"))
+        raw = _yaml(path.read_bytes().decode("utf-8"), str(path))
     except UnicodeDecodeError as exc:
         raise RavlaError(f"not UTF-8 text (byte {exc.start})", where=str(path)) from None
     except yaml.YAMLError as exc:

@@ -269,6 +269,9 @@ def bench_serve(
     clients: int = typer.Option(4, min=1, help="Concurrent clients for the throughput measurement."),
     threads: int = typer.Option(1, help="torch and BLAS threads of the policy, in-process and served alike."),
     port: int = typer.Option(0, help="Server port (0: a free one)."),
+    attacks: bool = typer.Option(
+        False, "--attacks", help="Also one client's latency while 1 and 4 others send crafted 64 MiB frames."
+    ),
 ) -> None:
     """Round-trip latency on loopback vs in-process inference (median, p99), and throughput with N clients."""
     from ravla.serve.bench import bench
@@ -277,7 +280,7 @@ def bench_serve(
         raise RavlaError(
             "give both SPEC_OR_STORE and --method, or neither (synthetic stand-in policy)", where="--method"
         )
-    res = bench(spec_or_store, method, requests=requests, clients=clients, threads=threads, port=port)
+    res = bench(spec_or_store, method, requests=requests, clients=clients, threads=threads, port=port, attacks=attacks)
     table = Table("measure", "median ms", "p99 ms", "requests/s")
     for row in res["rows"]:
         table.add_row(
@@ -290,6 +293,8 @@ def bench_serve(
         f"policy: {res['policy']}; {res['requests']} requests, {res['clients']} clients, {res['threads']} thread(s)"
     )
     out.print(table)
+    for name, answers in res.get("attack_answers", {}).items():
+        out.print(f"{name}: answered {'; '.join(answers)}", soft_wrap=True)
 
 
 def register_buffer(app_buffer: typer.Typer) -> None:

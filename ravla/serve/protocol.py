@@ -17,6 +17,7 @@ import numpy as np
 from ravla_client.protocol import (
     MAX_REQUEST_BYTES,
     REQUESTS,
+    DecodeLimits,
     ProtocolError,
     blank_observation,
     image_hw,
@@ -29,6 +30,7 @@ from ravla_client.protocol import (
 __all__ = [
     "MAX_REQUEST_BYTES",
     "REQUESTS",
+    "DecodeLimits",
     "ProtocolError",
     "blank_observation",
     "is_envelope",
@@ -39,6 +41,7 @@ __all__ = [
     "check_range",
     "check_finite_chunk",
     "request_limits",
+    "decode_limits",
     "check_observation",
     "check_episode",
 ]
@@ -136,6 +139,37 @@ def request_limits(
     infer = step + 4 * max_instruction_bytes + 64 * 1024  # msgpack framing, a few extra fields
     demo = max_demo_steps * step + 64 * 1024 if add_demo else 0
     return infer, min(max(infer, demo), MAX_REQUEST_BYTES)
+
+
+def decode_limits(
+    metadata: dict[str, Any],
+    *,
+    add_demo: bool,
+    max_request_bytes: int,
+    max_infer_bytes: int,
+    max_demo_steps: int = MAX_DEMO_STEPS,
+    max_instruction_bytes: int = MAX_INSTRUCTION_BYTES,
+) -> DecodeLimits:
+    """What decoding one request may cost, sized to the observation spec; msgpack checks each
+    container's and string's length in its header, before building it (``DecodeLimits``).
+
+    A request's maps are few and small (the envelope, the observation or episode, one key per
+    camera, an array's four keys, an episode's meta); its lists are arrays' shapes; its strings an
+    instruction and short names; its binaries the arrays' data, at most one camera's frames of the
+    longest add_demo episode (or, without add_demo, of the largest inference request).
+    """
+    cams = len(metadata.get("cameras") or [])
+    dims = max(int(metadata.get("state_dim") or 0), int(metadata.get("action_dim") or 0))
+    hw = image_hw(metadata)
+    step = max(hw[0] * hw[1] * 3, 8 * dims) if hw is not None else max_request_bytes
+    largest = min(max_request_bytes, max_demo_steps * step) if add_demo else max_infer_bytes
+    return DecodeLimits(
+        max_map_len=64 + cams,
+        max_array_len=max(64, dims),
+        max_str_len=4 * max_instruction_bytes,  # an instruction over max_instruction_bytes is named later
+        max_bin_len=max(largest, max_infer_bytes),
+        max_containers=256 + 8 * cams,  # a valid request makes about 10 + 4 per camera
+    )
 
 
 def check_observation(

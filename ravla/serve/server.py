@@ -22,7 +22,11 @@
   ``Authorization: Bearer <token>``, ``Authorization: Api-Key <token>`` (openpi's client) or
   ``?token=``, and a handshake without it gets 401;
 - bounded cost per request: a request over the limit sized to the observation spec (an
-  inference; an add_demo episode of ``max_demo_steps``) closes that connection (1009); an
+  inference; an add_demo episode of ``max_demo_steps``) closes that connection (1009); what
+  decoding a frame may build is bounded before it is built (``protocol.decode_limits``: keys per
+  map, items per list, bytes per string and binary, maps and lists per frame, all sized to the
+  spec; a map of 11 M keys is refused at its header), and frames are decoded on threads of their
+  own, never on the event loop, so one client's frame does not stall the others; an
   instruction over 1 KiB or 128 words is refused before anything tokenises it; at most
   ``max_connections`` connections at once (503 past it), so memory is bounded without a token too;
 - arrays are checked against the metadata's shapes and dtypes, and values against the store's
@@ -101,8 +105,19 @@ class PolicyServer:
         )
         self.max_request_bytes = limit if max_request_bytes is None else int(max_request_bytes)
         self.max_infer_bytes = min(infer_limit, self.max_request_bytes)
+        self.decode_limits = protocol.decode_limits(
+            dict(policy.metadata()),
+            add_demo=callable(getattr(policy, "add_episode", None)),
+            max_request_bytes=self.max_request_bytes,
+            max_infer_bytes=self.max_infer_bytes,
+            max_demo_steps=max_demo_steps,
+        )
         self.warmup = warmup  # one inference before listening: the first client does not pay for lazy init
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ravla-policy")
+        # requests are decoded here, not on the event loop (their cost is bounded by decode_limits,
+        # but a 64 MiB frame's copy still takes milliseconds); apart from the model's thread, so a
+        # decode never waits behind an inference
+        self._decoder = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ravla-decode")
         self._refresh_metadata()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -161,6 +176,7 @@ class PolicyServer:
             ) from None
         finally:
             self._executor.shutdown(wait=False, cancel_futures=True)
+            self._decoder.shutdown(wait=False, cancel_futures=True)
 
     def start(self, timeout: float = 10.0) -> PolicyServer:
         """Serve on a background thread; returns once listening (``self.port`` is then the bound port)."""
@@ -184,6 +200,7 @@ class PolicyServer:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         self._executor.shutdown(wait=False, cancel_futures=True)
+        self._decoder.shutdown(wait=False, cancel_futures=True)
 
     def __enter__(self) -> PolicyServer:
         return self.start()
@@ -249,7 +266,8 @@ class PolicyServer:
         try:
             if isinstance(message, str):
                 raise protocol.ProtocolError("requests are binary msgpack, got a text frame")
-            req = protocol.unpack(message)
+            loop = asyncio.get_running_loop()
+            req = await loop.run_in_executor(self._decoder, protocol.unpack, message, self.decode_limits)
             if not isinstance(req, dict):
                 raise protocol.ProtocolError(f"a request is a map, got {type(req).__name__}")
             bare = not protocol.is_envelope(req)

@@ -72,7 +72,8 @@ def test_under_the_old_64_mib_limit_the_instruction_is_refused_before_tokenising
     with PolicyServer(policy, port=0, max_request_bytes=64 * 2**20) as s:
         outcome, took = huge_instruction_while_another_client_is_timed(s)
     assert isinstance(outcome, dict) and outcome["ok"] is False
-    assert "request of" in outcome["error"] and "limit for the policy's observation spec" in outcome["error"]
+    # refused at the string's header, before it is even decoded (the decode limits of the observation spec)
+    assert "declares a string of" in outcome["error"] and "refused before decoding" in outcome["error"]
     assert max(took) < 2.0, max(took)
     assert policy.calls == len(took)  # the model never saw it
 

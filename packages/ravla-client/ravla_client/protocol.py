@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -103,13 +105,74 @@ def pack(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_encode, use_bin_type=True)
 
 
-def unpack(data: bytes) -> Any:
+@dataclass(frozen=True)
+class DecodeLimits:
+    """What decoding one frame may cost, enforced as msgpack reads each header -- before it builds
+    the object the header announces. A map of 11 M keys or an array of 67 M nils in a 64 MiB frame
+    is refused at its first bytes rather than built on the receiver's thread for seconds.
+
+    The lengths bound each container, ``max_containers`` how many there are (each map and array
+    counts as it completes; open ones are bounded by msgpack's nesting depth), so the objects one
+    frame can make are at most about ``max_containers * (2 * max_map_len + max_array_len)``, however
+    many bytes it has. Strings and binaries cost a copy of their bytes, which the frame size bounds.
+    """
+
+    max_map_len: int = 64  # keys of any one map
+    max_array_len: int = 64  # items of any one list (an array's shape is one)
+    max_str_len: int = 4096  # bytes of any one string (an instruction, a key, a dtype)
+    max_bin_len: int = MAX_REQUEST_BYTES  # bytes of any one binary (an array's data)
+    max_containers: int = 1024  # maps and lists in the whole frame
+
+
+_LIMIT_NAMES = {"map": "map of", "array": "list of", "str": "string of", "bin": "binary of", "ext": "extension of"}
+_UNITS = {"map": "keys", "array": "items", "str": "bytes", "bin": "bytes", "ext": "bytes"}
+
+
+def unpack(data: bytes, limits: DecodeLimits | None = None) -> Any:
+    """A message's object; with ``limits``, a message that declares more than they allow is a
+    ProtocolError before that part of it is built."""
+    kwargs: dict[str, Any] = {"object_hook": _decode}
+    if limits is not None:
+        kwargs.update(
+            _bounded_hooks(len(data), limits.max_containers),
+            max_map_len=limits.max_map_len,
+            max_array_len=limits.max_array_len,
+            max_str_len=limits.max_str_len,
+            max_bin_len=limits.max_bin_len,
+            max_ext_len=0,  # no extension types on this wire
+        )
     try:
-        return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=False)
+        return msgpack.unpackb(data, raw=False, strict_map_key=False, **kwargs)
     except ProtocolError:
         raise
+    except ValueError as exc:
+        m = re.fullmatch(r"(\d+) exceeds max_(\w+)_len\((\d+)\)", str(exc))
+        if m is None:
+            raise ProtocolError(f"not a msgpack message ({type(exc).__name__})") from None
+        n, kind, limit = int(m[1]), m[2], int(m[3])
+        raise ProtocolError(
+            f"a message of {len(data)} bytes declares a {_LIMIT_NAMES.get(kind, kind)} {n} "
+            f"{_UNITS.get(kind, 'bytes')}, over the limit of {limit}; refused before decoding it"
+        ) from None
     except Exception as exc:  # msgpack raises several types for garbage
         raise ProtocolError(f"not a msgpack message ({type(exc).__name__})") from None
+
+
+def _bounded_hooks(size: int, max_containers: int) -> dict[str, Any]:
+    """msgpack hooks that count the maps and lists a message makes, and stop it past ``max_containers``."""
+    made = 0
+
+    def counted(obj: Any) -> Any:
+        nonlocal made
+        made += 1
+        if made > max_containers:
+            raise ProtocolError(
+                f"a message of {size} bytes holds more than {max_containers} maps and lists; "
+                "refused before decoding the rest"
+            )
+        return obj
+
+    return {"list_hook": counted, "object_hook": lambda obj: _decode(counted(obj))}
 
 
 def is_envelope(message: Any) -> bool:

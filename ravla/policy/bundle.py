@@ -16,8 +16,13 @@ Files (nothing pickled; weights safetensors, the rest JSON / YAML / Markdown):
     hashes.json             sha256 of every file above
 
 The checkpoints are byte copies of the store's, so each still checks itself and names the files
-it was made from by hash; loading a bundle checks every file against ``hashes.json``, the
-checkpoints against each other, and the buffer against the digest its retriever recorded.
+it was made from by hash. A bundle is exactly its listed files: loading one refuses, naming it,
+anything else in the directory (a file, a directory, a symlink, listed or not), an entry of
+``hashes.json`` that is not a plain file name, and a file whose hash differs; then it checks the
+parts against each other -- the checkpoints by the hashes they recorded, ``ravla-bundle.json``'s
+method, grounding, retriever and spec hash and ``spec.yaml`` against the head checkpoint,
+``normalization.json`` against the statistics the checkpoints were trained with, and the buffer
+against the digest its retriever recorded.
 """
 
 from __future__ import annotations
@@ -55,6 +60,40 @@ def is_bundle(path: Path) -> bool:
     return Path(path).is_dir() and (Path(path) / INFO).is_file()
 
 
+def _partial_pid(name: str, out: str) -> int | None:
+    """The PID in ``.<out>.partial-<PID>``, the name an export writes under; None for any other name."""
+    prefix = f".{out}.partial-"
+    tail = name[len(prefix) :] if name.startswith(prefix) else ""
+    return int(tail) if tail.isdigit() else None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def clean_stale_partials(out: Path) -> list[Path]:
+    """Remove what a killed export to ``out`` left beside it (``.<name>.partial-<PID>`` of a PID that
+    is no longer running), as a stage's next run removes its ``.<stage>.partial``; an export under
+    way in another process keeps its own. Returns what was removed."""
+    out = Path(out)
+    removed: list[Path] = []
+    if not out.parent.is_dir():
+        return removed
+    for p in sorted(out.parent.iterdir()):
+        pid = _partial_pid(p.name, out.name)
+        if pid is None or pid == os.getpid() or _alive(pid) or p.is_symlink() or not p.is_dir():
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
+
+
 def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context", include_buffer: bool = True) -> Path:
     """Write ``method`` of ``store`` as a bundle at ``out`` (a new or empty directory); returns ``out``.
 
@@ -71,6 +110,7 @@ def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context"
         raise RavlaError("the export destination is not empty; give a new or empty directory", where=str(out))
     store = open_store(store, create=False) if not hasattr(store, "episodes") else store
     parts = store_parts(store, method, buffer=buffer)
+    clean_stale_partials(out)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
@@ -99,7 +139,8 @@ def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context"
             )
         spec = parts.ckpt.get("spec") or {}
         (tmp / SPEC).write_text(yaml.safe_dump(spec, sort_keys=False, default_flow_style=None, width=110))
-        (tmp / NORMALIZATION).write_text(json.dumps(parts.stats, indent=1))
+        # the statistics the head was trained with (store_parts checked the store's agree with them)
+        (tmp / NORMALIZATION).write_text(json.dumps(parts.ckpt["normalization"], indent=1))
         info = {
             "format": FORMAT,
             "method": method,
@@ -166,21 +207,61 @@ def decode_buffer(path: Path) -> tuple[BufferData, tuple[np.ndarray, np.ndarray]
     return data, tokens, meta
 
 
+def _plain_name(name: Any) -> bool:
+    """A file name directly inside the bundle: no directory part, no ``..``, not absolute."""
+    return (
+        isinstance(name, str)
+        and name not in ("", ".", "..")
+        and not any(c in name for c in "/\\\0")
+        and Path(name).name == name
+        and not Path(name).is_absolute()
+    )
+
+
 def verify_bundle(d: Path) -> dict[str, Any]:
-    """Every file of ``hashes.json`` present and matching; returns the bundle's info."""
+    """The bundle is exactly the files of ``hashes.json``, each a regular file matching its hash;
+    returns the bundle's info. Whether the parts agree with each other is :func:`read_parts`'."""
     d = Path(d)
+    if (d / HASHES).is_symlink():
+        raise RavlaError("is a symlink; a bundle holds regular files only", where=str(d / HASHES))
     try:
         listed = json.loads((d / HASHES).read_text())["sha256"]
+        if not isinstance(listed, dict):
+            raise TypeError("sha256")
     except FileNotFoundError:
         raise RavlaError(f"not a ravla bundle (no {HASHES})", where=str(d)) from None
     except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
         raise RavlaError("corrupted bundle hashes", where=str(d / HASHES)) from None
+    for name in sorted(listed, key=str):
+        if not _plain_name(name) or name == HASHES:
+            raise RavlaError(
+                f"invalid path {name!r} in {HASHES}: a bundle lists only the names of the files directly inside it",
+                where=str(d / HASHES),
+            )
     missing = [f for f in REQUIRED if f not in listed]
     if missing:
         raise RavlaError(f"bundle hashes list no {', '.join(missing)}", where=str(d / HASHES))
+    try:
+        entries = sorted(os.scandir(d), key=lambda e: e.name)
+    except OSError as exc:
+        raise RavlaError(f"cannot list the bundle ({exc.strerror or exc})", where=str(d)) from None
+    for entry in entries:
+        p = d / entry.name
+        if entry.is_symlink():
+            raise RavlaError(
+                "is a symlink; a bundle holds regular files only (a link may point outside it)", where=str(p)
+            )
+        if entry.name not in listed and entry.name != HASHES:
+            what = "a directory" if entry.is_dir(follow_symlinks=False) else "a file"
+            raise RavlaError(
+                f"{what} not listed in {HASHES}; a bundle is exactly its listed files (remove it, or export again)",
+                where=str(p),
+            )
+        if not entry.is_file(follow_symlinks=False):
+            raise RavlaError("listed in the bundle's hashes but not a regular file", where=str(p))
     for name, want in sorted(listed.items()):
         p = d / name
-        if Path(name).name != name or not p.is_file():
+        if not p.is_file():
             raise RavlaError("listed in the bundle's hashes but missing", where=str(p))
         if artifacts.file_sha256(p) != want:
             raise RavlaError(
@@ -188,10 +269,70 @@ def verify_bundle(d: Path) -> dict[str, Any]:
                 f"{artifacts.file_sha256(p)[:12]}…, {HASHES} says {str(want)[:12]}…)",
                 where=str(p),
             )
-    info = json.loads((d / INFO).read_text())
-    if info.get("format") != FORMAT:
+    try:
+        info = json.loads((d / INFO).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        raise RavlaError("unreadable bundle info", where=str(d / INFO)) from None
+    if not isinstance(info, dict) or info.get("format") != FORMAT:
         raise RavlaError(f"not a {FORMAT} bundle", where=str(d / INFO))
     return info
+
+
+def _spec_hash_of(path: Path) -> str | None:
+    """sha256 of ``spec.yaml``'s spec as :func:`ravla.policy.checkpoint.spec_hash` computes it; None if unreadable."""
+    import hashlib
+
+    try:
+        spec = yaml.safe_load(path.read_text())
+        return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+    except (OSError, ValueError, TypeError, yaml.YAMLError):
+        return None
+
+
+def check_consistent(d: Path, info: dict[str, Any], head: dict[str, Any], stats: Any) -> None:
+    """The bundle's descriptions agree with its head checkpoint (hashed files can still be re-hashed
+    together): ravla-bundle.json's method, grounding, retriever and spec hash, spec.yaml, and
+    normalization.json, which must be the statistics the head was trained with."""
+    trained = (head.get("method") or {}).get("name")
+    for key, want in (
+        ("method", trained),
+        ("grounding", head.get("grounding")),
+        ("retriever_id", head.get("retriever_id")),
+        ("spec_hash", head.get("spec_hash")),
+    ):
+        if info.get(key) != want:
+            raise RavlaError(
+                f"'{key}' is {json.dumps(info.get(key))}, but {HEAD} was trained as {json.dumps(want)}; "
+                "the bundle's parts do not belong together (export it again)",
+                where=str(d / INFO),
+            )
+    got = _spec_hash_of(d / SPEC)
+    if got != head.get("spec_hash"):
+        raise RavlaError(
+            f"is not the spec {HEAD} was trained with (its hash {str(got)[:12]}…, the checkpoint's "
+            f"{str(head.get('spec_hash'))[:12]}…); export the bundle again",
+            where=str(d / SPEC),
+        )
+    trained_stats = head.get("normalization")
+    if stats != trained_stats:
+        differ = _differing(stats, trained_stats)
+        raise RavlaError(
+            f"is not the normalisation statistics {HEAD} was trained with"
+            + (f" ({', '.join(differ[:4])} differ{'s' if len(differ) == 1 else ''})" if differ else "")
+            + "; export the bundle again",
+            where=str(d / NORMALIZATION),
+        )
+
+
+def _differing(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """The dotted keys at which two JSON values differ (``state.mean``); [prefix] where they are not both maps."""
+    if not isinstance(a, dict) or not isinstance(b, dict):
+        return [] if a == b else [prefix or "the whole"]
+    return [
+        k
+        for key in sorted(set(a) | set(b), key=str)
+        for k in _differing(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else str(key))
+    ]
 
 
 def read_parts(d: Path, method: str | None, *, buffer: str = "context", map_location: Any = "cpu") -> Any:
@@ -215,7 +356,11 @@ def read_parts(d: Path, method: str | None, *, buffer: str = "context", map_loca
         loaded = checkpoint.read(d / name, map_location)
         artifacts.check_input(d / HEAD, made_from, key, loaded.sha256, d / name)
         got[part] = loaded.payload
-    stats = json.loads((d / NORMALIZATION).read_text())
+    try:
+        stats = json.loads((d / NORMALIZATION).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        raise RavlaError("unreadable normalisation statistics", where=str(d / NORMALIZATION)) from None
+    check_consistent(d, info, head.payload, stats)
     for f, payload in ((HEAD, head.payload), (BACKBONE, got["backbone"])):
         check_stats(payload["normalization"], stats, where=str(d / f))
     parts = Parts(head.payload, got["backbone"], got["retriever"], stats, where={"method": str(d / HEAD)})
@@ -224,6 +369,13 @@ def read_parts(d: Path, method: str | None, *, buffer: str = "context", map_loca
         if not (d / BUFFER).is_file():
             raise RavlaError("the bundle has no context buffer", where=str(d))
         data, tokens, meta = decode_buffer(d / BUFFER)
+        said = (info.get("buffer"), int(info.get("buffer_segments") or 0))
+        if said[1] != len(data) or (len(data) and said[0] != meta.get("name")):
+            raise RavlaError(
+                f"says buffer {said[0]!r} of {said[1]} segments; {BUFFER} holds {meta.get('name')!r} of "
+                f"{len(data)}; the bundle's parts do not belong together (export it again)",
+                where=str(d / INFO),
+            )
         if meta.get("digest"):  # the buffer fit-retriever keyed with this retriever, as stored
             digest = buffer_digest(data.segment_hashes(), attrs_hash(data.attrs))
             want = (got["retriever"].get("outputs") or {}).get(f"buffer:{meta['name']}", meta["digest"])

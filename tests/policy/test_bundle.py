@@ -184,3 +184,123 @@ def test_ravla_serve_of_a_bundle_answers_a_chunk(trained, tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def _rehash(d: Path) -> None:
+    """What a forger does after changing files: hashes.json recomputed for every listed file."""
+    hashes = json.loads((d / bundle.HASHES).read_text())
+    hashes["sha256"] = {n: bundle.artifacts.file_sha256(d / n) for n in hashes["sha256"]}
+    (d / bundle.HASHES).write_text(json.dumps(hashes))
+
+
+@pytest.mark.parametrize(
+    "case, name, says",
+    [
+        ("extra model.pkl", "model.pkl", "a file not listed in hashes.json"),
+        ("extra head.pt", "head.pt", "a file not listed in hashes.json"),
+        ("extra directory", "extras", "a directory not listed in hashes.json"),
+        ("unlisted symlink", "passwd", "is a symlink"),
+        ("listed weight is a symlink out", "head.safetensors", "is a symlink"),
+        ("hashes.json is a symlink", "hashes.json", "is a symlink"),
+    ],
+)
+def test_a_bundle_is_exactly_its_listed_files_and_refuses_anything_else_by_name(trained, tmp_path, case, name, says):
+    """Before, an extra model.pkl or head.pt was accepted, a weight symlinked out of the bundle was
+    followed, and an unlisted symlink to /etc/passwd ignored."""
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    if case.startswith("extra") and "directory" not in case:
+        (d / name).write_bytes(b"\x80\x04not a pickle anyone will run")
+    elif case == "extra directory":
+        (d / name).mkdir()
+        (d / name / "notes.txt").write_text("x")
+    elif case == "unlisted symlink":
+        (d / name).symlink_to("/etc/passwd")
+    else:  # a listed file replaced by a link to a copy outside the bundle: same bytes, same hash
+        outside = tmp_path / "other"
+        outside.mkdir()
+        (outside / name).write_bytes((d / name).read_bytes())
+        (d / name).unlink()
+        (d / name).symlink_to(Path("..") / "other" / name)
+        if name != bundle.HASHES:
+            listed = json.loads((d / bundle.HASHES).read_text())["sha256"]
+            assert bundle.artifacts.file_sha256(d / name) == listed[name]
+    with pytest.raises(RavlaError, match=rf"{name}: {says}"):
+        load_policy(d)
+    if case == "extra model.pkl":  # and ravla serve refuses it in one line, before listening
+        r = ravla_cli("serve", d, "--port", "0")
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and name in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("entry", ["../other/head.safetensors", "/etc/passwd", "sub/x.json", ".."])
+def test_a_hashes_entry_outside_the_bundle_is_named_as_an_invalid_path_not_as_missing(trained, tmp_path, entry):
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    hashes = json.loads((d / bundle.HASHES).read_text())
+    hashes["sha256"][entry] = "0" * 64
+    (d / bundle.HASHES).write_text(json.dumps(hashes))
+    with pytest.raises(RavlaError, match=rf"hashes.json: invalid path {entry!r} in hashes.json") as info:
+        load_policy(d)
+    assert "missing" not in str(info.value)
+
+
+def _edit_json(path: Path, **changes) -> None:
+    data = json.loads(path.read_text())
+    for key, value in changes.items():
+        target = data
+        *parents, last = key.split("__")
+        for k in parents:
+            target = target[k]
+        target[last] = value
+    path.write_text(json.dumps(data, indent=1))
+
+
+@pytest.mark.parametrize(
+    "case, file, says",
+    [
+        ("method", "ravla-bundle.json", '\'method\' is "raea", but head.safetensors was trained as "ra-vla"'),
+        ("grounding", "ravla-bundle.json", "'grounding' is"),
+        ("spec hash", "ravla-bundle.json", "'spec_hash' is"),
+        ("buffer size", "ravla-bundle.json", "says buffer 'context' of 5 segments"),
+        ("spec", "spec.yaml", "is not the spec head.safetensors was trained with"),
+        ("normalisation min", "normalization.json", r"is not the normalisation statistics .* \(state.min differs\)"),
+        ("normalisation mean", "normalization.json", r"is not the normalisation statistics .* \(action.mean differs\)"),
+    ],
+)
+def test_re_hashed_parts_that_do_not_belong_together_are_refused_naming_the_file(trained, tmp_path, case, file, says):
+    """Before, a re-hashed ravla-bundle.json naming another method served ra-vla's weights as 'raea', and a
+    re-hashed normalization.json (other min/max, a mean within the 1e-5 tolerance) loaded silently."""
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    norm = json.loads((d / bundle.NORMALIZATION).read_text())
+    if case == "method":
+        _edit_json(d / file, method="raea")
+    elif case == "grounding":
+        _edit_json(d / file, grounding={"kind": "pairwise", "k": 2})
+    elif case == "spec hash":
+        _edit_json(d / file, spec_hash="0" * 64)
+    elif case == "buffer size":
+        _edit_json(d / file, buffer_segments=5)
+    elif case == "spec":
+        (d / file).write_text((d / file).read_text().replace("name: toy", "name: another"))
+    elif case == "normalisation min":
+        _edit_json(d / file, state__min=[v - 1.0 for v in norm["state"]["min"]])
+    else:
+        _edit_json(d / file, action__mean=[v * (1 + 1e-6) for v in norm["action"]["mean"]])
+    _rehash(d)
+    with pytest.raises(RavlaError, match=rf"{file}: {says}"):
+        load_policy(d, "raea" if case == "method" else None)
+
+
+def test_an_export_removes_what_a_killed_export_left_and_keeps_a_running_ones(trained, tmp_path):
+    """A killed ``ravla export`` leaves ``.NAME.partial-PID``; the next export to that destination removes
+    it when PID is no longer running (as a stage's next run removes its ``.<stage>.partial``)."""
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(done.stdout)  # a process that has exited
+    stale, running = tmp_path / f".b.partial-{dead}", tmp_path / f".b.partial-{os.getppid()}"
+    other = tmp_path / f".c.partial-{dead}"  # another destination's: not this export's to remove
+    for d in (stale, running, other):
+        d.mkdir()
+        (d / "head.safetensors").write_bytes(b"half written")
+    r = ravla_cli("export", trained, "--method", "ra-vla", "--out", tmp_path / "b")
+    assert r.returncode == 0, r.stderr
+    assert not stale.exists() and running.is_dir() and other.is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".c.partial-" + str(dead), running.name, "b"])
+    bundle.verify_bundle(tmp_path / "b")

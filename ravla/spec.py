@@ -348,6 +348,9 @@ class FitPolicySpec(TrainSpec):
     log_every: int = Field(10, ge=1)  # steps averaged into one point of the loss / adherence curves
 
 
+KEEP_ROLLOUTS = 3  # evaluate.keep_rollouts' default (left out of the resolved spec at it)
+
+
 class EvaluateSpec(Section):
     trials_per_task: int = Field(50, ge=1)  # 50 on LIBERO, 12 on the UR5e (sec. 4.1)
     replan_every: int = Field(8, ge=1)  # actions of each 16-step chunk executed before re-planning
@@ -358,6 +361,9 @@ class EvaluateSpec(Section):
     videos: bool = True
     max_steps: int | None = Field(None, ge=1)  # overrides every task's step budget (None: the task's own)
     video_stride: int = Field(2, ge=1)  # record every n-th control step for the rollout videos
+    # rollouts kept for `ravla report view` per task and method (frames and per-chunk retrievals): the
+    # first n seeds, the same for every method; 0: none (docs/evaluation.md gives the bytes per rollout)
+    keep_rollouts: int = Field(KEEP_ROLLOUTS, ge=0)
     alignment_tolerance: int = Field(1, ge=0)  # retrieval alignment counts a hit within ± this many strides (§9)
     # a held-out task with fewer than context.demos_per_task demonstrations (e.g. its scripted expert
     # failed every attempt): "error" stops the stage, "skip" leaves the task out and the report says so
@@ -376,7 +382,7 @@ class EvaluateSpec(Section):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # left out at their defaults, so every spec written before them keeps its hashes
-        return left_out(handler(self), context_demos=None, methods=None)
+        return left_out(handler(self), context_demos=None, methods=None, keep_rollouts=KEEP_ROLLOUTS)
 
 
 class Spec(Section):

@@ -52,6 +52,27 @@ def register(app: typer.Typer) -> None:
         print(render(out))
         print(json.dumps({m: d["overall"] for m, d in out["methods"].items()}))
 
+    @report_app.command("view")
+    def view(
+        store: Path = typer.Argument(..., help="Store directory of an evaluated run."),
+        out: Path = typer.Option(None, help="Folder for the page (default: STORE/report/view)."),
+        buffer: str = typer.Option(None, help="Also browse this buffer's episodes and segments, e.g. context."),
+        serve: bool = typer.Option(False, help="Serve the page on 127.0.0.1 until Ctrl-C."),
+        port: int = typer.Option(8765, help="Port for --serve (0: any free one)."),
+    ) -> None:
+        """A static page of every kept rollout: frames, each chunk's retrieved segments, the actions."""
+        from ravla.evaluate.viewer import serve_view, write_view
+
+        summary = write_view(store, out, buffer=buffer)
+        for note in summary["notes"]:
+            print(f"note: {note}")
+        print(
+            f"wrote {summary['index']}: {summary['rollouts']} rollouts, {summary['episodes']} buffer episodes, "
+            f"{summary['bytes'] / 1e6:.1f} MB"
+        )
+        if serve:
+            serve_view(Path(summary["index"]).parent, port, on_ready=lambda url: print(f"serving {url} (Ctrl-C stops)"))
+
     @report_app.command("sizes")
     def sizes(
         stores: list[Path] = typer.Argument(..., help="Store directories of the N sweep (one per N)."),

@@ -582,6 +582,17 @@ def render_markdown(
             f"[{x['gif']}]({x['gif']})"
             for x in videos
         ]
+    view = info.get("view") or {}
+    if view.get("index"):
+        parts += [
+            "",
+            "## Rollout viewer",
+            "",
+            f"[{view['index']}]({view['index']}) ({view.get('rollouts', 0)} rollouts, "
+            f"{(view.get('bytes') or 0) / 1e6:.1f} MB; opens from disk): every kept rollout frame by frame, "
+            "the methods side by side on each seed, each chunk's retrieved segments and its actions against "
+            "the retrieved chunk. `ravla report view STORE --buffer context` adds the buffer's episodes.",
+        ]
     parts += ["", "## Seeds", ""]
     for t in tasks:
         s = evaluation["seeds"][t]

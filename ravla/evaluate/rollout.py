@@ -38,6 +38,9 @@ class RolloutResult:
     weights: list[float] = field(default_factory=list)  # RICL's interpolation weight w per chunk
     retrievals: list[Retrieval] = field(default_factory=list)  # each chunk's top-1 retrieval (closed_loop)
     budget: int = 0  # the step budget the rollout ran under
+    chunks: list[dict] = field(default_factory=list)  # what each policy call returned (:func:`chunk_record`)
+    subgoal_step: int | None = None  # the first step after which the sub-goal held (None: never)
+    keep_frames: bool = False  # frames kept whatever the outcome (the rollout viewer's), set by the worker
 
 
 def _executed_deviation(deviation: object, replan_every: int) -> float:
@@ -48,6 +51,32 @@ def _executed_deviation(deviation: object, replan_every: int) -> float:
     d = np.asarray(deviation, dtype=np.float64).reshape(-1)[:replan_every]
     d = d[np.isfinite(d)]
     return float(d.mean()) if d.size else float("nan")
+
+
+def chunk_record(step: int, out: dict, executed: int) -> dict:
+    """One policy call as the rollout viewer shows it: the step it was planned at, the chunk
+    (h, A) in embodiment units and how many of its actions were executed, and, for a policy that
+    retrieves, its top-K buffer rows (best first) with their scores and provenance, the distance,
+    RICL's w and the per-step deviation from A'_1 (lists, so the record is plain JSON)."""
+
+    def floats(x: object) -> list[float | None]:
+        return [round(float(v), 6) if np.isfinite(v) else None for v in np.asarray(x, dtype=np.float64).reshape(-1)]
+
+    actions = np.asarray(out["actions"], dtype=np.float64).round(5)  # (h, A)
+    rec: dict = {"step": step, "executed": executed, "actions": actions.tolist()}
+    if out.get("segment_ids") is not None and out.get("segment_tasks") is not None:
+        rec["segments"] = [int(r) for r in np.asarray(out["segment_ids"]).reshape(-1)]
+        rec["scores"] = floats(out.get("scores", []))
+        rec["tasks"] = [str(t) for t in out["segment_tasks"]]
+        for key in ("segment_episodes", "segment_t"):
+            if out.get(key) is not None:
+                rec[key[len("segment_") :]] = [int(v) for v in np.asarray(out[key]).reshape(-1)]
+    for key in ("distance", "weight"):
+        if out.get(key) is not None:
+            rec[key] = floats(out[key])[0]
+    if out.get("deviation") is not None:
+        rec["deviation"] = floats(out["deviation"])[:executed]
+    return rec
 
 
 def frame(obs: Observation) -> np.ndarray | None:
@@ -123,6 +152,7 @@ def rollout(
         if w is not None and np.isfinite(w):
             result.weights.append(float(w))
         executed = actions[:replan_every]
+        result.chunks.append(chunk_record(steps, out, len(executed)))
         for i, a in enumerate(executed):
             needed = (
                 blind is None
@@ -137,12 +167,16 @@ def rollout(
             last_blind = not needed
             steps += 1
             subgoal = subgoal or bool(env.subgoal())
+            if subgoal and result.subgoal_step is None:
+                result.subgoal_step = steps
             if record_video and steps % video_stride == 0 and (f := frame(obs)) is not None:
                 frames.append(f)
             if env.success():
                 success = True
+                result.chunks[-1]["executed"] = i + 1  # the episode ended inside this chunk
                 break
             if steps >= budget:
+                result.chunks[-1]["executed"] = i + 1
                 break
     if record_video and frames and not last_blind and (f := frame(obs)) is not None and steps % video_stride != 0:
         frames.append(f)  # the last frame, so a video ends where the episode did (not a stale one)

@@ -32,6 +32,7 @@ class Job:
     seed: int
     record_video: bool = False
     keep_observations: int = 0  # observations kept for S_ctx
+    keep_frames: bool = False  # keep its frames whatever the outcome (the rollout viewer's rollouts)
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ def build_embodiment(section: dict[str, Any]) -> Embodiment:
 def run_job(embodiment: Embodiment, policy: Policy, job: Job, settings: RolloutSettings) -> RolloutResult:
     env = embodiment.make_env(job.task, job.seed, render=True)
     try:
-        return rollout(
+        result = rollout(
             env,
             policy,
             seed=job.seed,
@@ -64,6 +65,8 @@ def run_job(embodiment: Embodiment, policy: Policy, job: Job, settings: RolloutS
         )
     finally:
         env.close()
+    result.keep_frames = job.keep_frames
+    return result
 
 
 # -- worker processes (spawn): one embodiment per process, the policy of the method at hand ---------
@@ -182,16 +185,14 @@ def _collect(
 
 def _keep_video_candidates(out: list[RolloutResult | None], i: int) -> None:
     """Frames are kept only for the lowest-seed success and failure of each task (the report's
-    videos); the others are dropped as results arrive, so memory stays small for long evaluations."""
+    videos) and for the rollouts the viewer keeps (``keep_frames``); the others are dropped as results
+    arrive, so memory stays small for long evaluations."""
     new = out[i]
     if new is None or new.frames is None:
         return
     key = (new.trial.task, new.trial.success)
-    for j, old in enumerate(out):
-        if j == i or old is None or old.frames is None or (old.trial.task, old.trial.success) != key:
-            continue
-        if old.trial.seed < new.trial.seed:
-            new.frames = None
-        else:
-            old.frames = None
-        return
+    same = [r for r in out if r is not None and r.frames is not None and (r.trial.task, r.trial.success) == key]
+    lowest = min(same, key=lambda r: r.trial.seed)
+    for r in same:
+        if r is not lowest and not r.keep_frames:
+            r.frames = None

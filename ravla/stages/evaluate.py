@@ -336,7 +336,7 @@ class Kept:
         try:
             saved = json.loads(f.read_text())
             record = dict(saved["record"])
-            clips = [f.parent / "videos" / Path(v["file"]).name for v in record.get("videos", [])]
+            clips = [f.parent / "videos" / Path(v["file"]).name for v in _files(record)]
         except (OSError, ValueError, KeyError, TypeError) as exc:
             log.warning("method %s: not keeping the record of an interrupted run (%s: %s)", name, f, exc)
             return None
@@ -363,7 +363,7 @@ class Kept:
         if f is None:
             return
         (f.parent / "videos").mkdir(parents=True, exist_ok=True)
-        for v in record.get("videos", []):
+        for v in _files(record):
             shutil.copyfile(video_dir.parent / v["file"], f.parent / "videos" / Path(v["file"]).name)
         # by rename, after the clips: the record is complete or absent
         Local(f).write_bytes(json.dumps({"device": self.device, "record": record}, default=_json_default).encode())
@@ -394,7 +394,12 @@ def _evaluate_one(
     policy = factory(embodiment)  # in this process: S_ctx, alignment, and the rollouts when workers == 1
     context_hooks = has_context(policy)
     keep = math.ceil(min(ev.sctx_samples, MAX_SCTX_OBSERVATIONS) / n_trials) if context_hooks else 0
-    jobs = [Job(t, s, record_video=ev.videos, keep_observations=keep) for t in held for s in seeds]
+    viewed = set(seeds[: ev.keep_rollouts])  # the same seeds for every method: the viewer shows them side by side
+    jobs = [
+        Job(t, s, record_video=ev.videos or s in viewed, keep_observations=keep, keep_frames=s in viewed)
+        for t in held
+        for s in seeds
+    ]
     use_pool = pool
     if pool is not None and not _picklable(factory):
         log.warning(
@@ -437,6 +442,8 @@ def _evaluate_one(
             [w for r in results for w in r.weights], (info.get("grounding") or {}).get("max_weight")
         ),
         "videos": _save_videos(name, results, video_dir) if ev.videos else [],
+        # frames and per-chunk records of the first keep_rollouts seeds, for ``ravla report view``
+        "rollouts": _save_rollouts(name, [r for r in results if r.keep_frames], video_dir, ev.video_stride),
     }
     w = record["interpolation"]
     if w.get("n") and w.get("at_cap", 0) > MAX_AT_CAP:
@@ -526,6 +533,48 @@ def _save_videos(method: str, results: list[RolloutResult], video_dir: Path) -> 
                 "frames": int(len(r.frames)),
                 "file": str(path.relative_to(video_dir.parent)),
             }
+        )
+    return out
+
+
+def _files(record: dict[str, Any]) -> list[dict[str, Any]]:
+    """The entries of a method's record that name a file under the stage directory."""
+    return [*record.get("videos", []), *record.get("rollouts", [])]
+
+
+def _save_rollouts(method: str, results: list[RolloutResult], video_dir: Path, stride: int) -> list[dict[str, Any]]:
+    """Each rollout the viewer keeps as one npz: ``frames`` uint8 (F, H, n_cams * W, 3), every
+    ``stride`` steps and the last, and ``record``, the trial with each chunk's record (JSON bytes)."""
+    out = []
+    for r in sorted(results, key=lambda r: (r.trial.task, r.trial.seed)):
+        path = video_dir / f"rollout__{method}__{r.trial.task}__{r.trial.seed}.npz"
+        record = {
+            **r.trial.dump(),
+            "method": method,
+            "budget": r.budget,
+            "subgoal_step": r.subgoal_step,
+            "video_stride": stride,
+            "chunks": r.chunks,
+        }
+        frames = r.frames if r.frames is not None else np.zeros((0, 1, 1, 3), np.uint8)
+        text = json.dumps(record, default=_json_default).encode()
+        np.savez_compressed(path, frames=frames, record=np.frombuffer(text, dtype=np.uint8))
+        out.append(
+            {
+                "task": r.trial.task,
+                "seed": r.trial.seed,
+                "success": r.trial.success,
+                "frames": int(len(frames)),
+                "bytes": path.stat().st_size,
+                "file": str(path.relative_to(video_dir.parent)),
+            }
+        )
+    if out:
+        log.info(
+            "rollouts kept for the viewer: %s %d, %.0f kB each",
+            method,
+            len(out),
+            sum(o["bytes"] for o in out) / len(out) / 1e3,
         )
     return out
 

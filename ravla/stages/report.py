@@ -9,7 +9,8 @@ Writes under ``stores/<name>/report/``:
 - ``success_per_task.png``, ``latency_vs_k.png``, ``sctx_vs_success.png``, ``training.png`` (fit-policy's
   loss and adherence curves, from its manifest), ``losses.png`` (every training stage's per-step
   loss, from the CSVs under its ``logs/``);
-- ``videos/<method>__<task>__<success|failure>.gif``.
+- ``videos/<method>__<task>__<success|failure>.gif``;
+- ``view/index.html``: the rollout viewer (``ravla.evaluate.viewer``; ``ravla report view`` makes it again).
 
 Its summary carries the main table as text (``table``), which ``ravla compose`` prints last.
 """
@@ -23,6 +24,7 @@ from typing import Any
 from ravla.errors import RavlaError
 from ravla.evaluate.metrics import EVALUATION
 from ravla.evaluate.report import cli_command, versions, write_report
+from ravla.evaluate.viewer import VIEW, write_view
 from ravla.registry import registry
 from ravla.stages import STAGE_NAMES
 from ravla.stages.context import StageContext
@@ -53,6 +55,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "training": training_record(read_manifest(ctx.store, "fit-policy")),
         "training_logs": training_logs(ctx),
     }
+    # the rollout viewer (ravla.evaluate.viewer) over the rollouts evaluate kept; report.md links it
+    view = write_view(ctx.store, ctx.dir / VIEW, evaluation=evaluation, evaluate_dir=ctx.stage_dir("evaluate"))
+    info["view"] = {"index": f"{VIEW}/index.html", "rollouts": view["rollouts"], "bytes": view["bytes"]}
     return write_report(
         evaluation, ctx.dir, info=info, spec=ctx.spec.resolved(), evaluation_dir=ctx.stage_dir("evaluate")
     )

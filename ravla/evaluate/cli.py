@@ -71,7 +71,11 @@ def register(app: typer.Typer) -> None:
             f"{summary['bytes'] / 1e6:.1f} MB"
         )
         if serve:
-            serve_view(Path(summary["index"]).parent, port, on_ready=lambda url: print(f"serving {url} (Ctrl-C stops)"))
+            serve_view(
+                Path(summary["index"]).parent,
+                port,
+                on_ready=lambda url: print(f"serving {url} (Ctrl-C stops)", flush=True),
+            )
 
     @report_app.command("sizes")
     def sizes(

@@ -285,3 +285,22 @@ def test_the_command_writes_the_page_and_names_a_wrong_buffer_in_one_line(store,
     bad = subprocess.run([*cmd, "--buffer", "nope"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2
     assert bad.stderr.strip() == "error: --buffer: no buffer 'nope' in the store; buffers: context, train"
+
+
+def test_serve_hands_the_page_to_a_browser_on_localhost(store, tmp_path):
+    import urllib.request
+
+    cmd = [sys.executable, "-m", "ravla.cli", "report", "view", str(store), "--out", str(tmp_path / "s")]
+    proc = subprocess.Popen([*cmd, "--serve", "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = None
+        for line in proc.stdout:
+            if line.startswith("serving "):
+                url = line.split()[1]
+                break
+        assert url and url.startswith("http://127.0.0.1:"), proc.stderr.read() if proc.poll() is not None else url
+        with urllib.request.urlopen(url, timeout=30) as r:
+            assert r.status == 200 and b"id=data" in r.read()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

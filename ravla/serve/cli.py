@@ -7,7 +7,9 @@
 
 from __future__ import annotations
 
+import functools
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -141,6 +143,20 @@ def _robot(reg: Any, section: Any, robot: str | None, host: str | None) -> tuple
     return robot, PluginSpec(kind=section.kind, options=options)
 
 
+def _under_stop_signals(fn: Any) -> Any:
+    """``fn`` run under ``run_loop.stop_on_signals`` (typer reads ``fn``'s own signature through the wrapper)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from ravla.serve.run_loop import stop_on_signals
+
+        with stop_on_signals():
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@_under_stop_signals
 def run(
     spec: Path = typer.Argument(..., help="The spec whose store records the episodes."),
     robot: str | None = typer.Option(
@@ -160,10 +176,12 @@ def run(
     ask: bool | None = typer.Option(None, "--ask/--no-ask", help="Ask the operator for success (default on a tty)."),
     override: list[str] = OverrideOpt,
 ) -> None:
-    """Control loop robot → policy → robot, recording every episode into the store."""
+    """Control loop robot → policy → robot, recording every episode into the store.
+
+    Ctrl-C, kill -INT PID or kill -TERM PID stops the arm and keeps the partial episode (exit 130 / 143)."""
     from ravla.embodiment import resolve_tasks
     from ravla.registry import registry
-    from ravla.serve.run_loop import check_compatible, run_episodes
+    from ravla.serve.run_loop import Stopped, check_compatible, run_episodes
     from ravla.spec import load_spec
     from ravla.store import open_store
 
@@ -214,9 +232,11 @@ def run(
             on_stop=arm.stop if arm is not None else None,
             extra={"robot": robot, "server": server, "host": host},
         )
-    except KeyboardInterrupt:
-        err.print("[yellow]interrupted: the arm was stopped and the partial episode recorded[/]")
-        raise typer.Exit(130) from None
+    except KeyboardInterrupt as exc:
+        signum = exc.signum if isinstance(exc, Stopped) else int(signal.SIGINT)
+        name = signal.Signals(signum).name
+        err.print(f"[yellow]interrupted ({name}): the arm was stopped and the partial episode recorded[/]")
+        raise typer.Exit(128 + signum) from None
     finally:
         if arm is not None:
             arm.close()

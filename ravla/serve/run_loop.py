@@ -7,7 +7,9 @@ recording every episode into the episode store.
 ``metadata()``: a loaded ``ravla`` Policy or a ``PolicyClient``. Each episode is appended as
 ``Episode(action (T, A), state (T, S), image.<cam> (T, H, W, 3))`` with ``source`` and ``split``
 as given, so real runs become demonstrations or evaluation data. Ctrl-C stops the robot, records
-the partial episode (``success=False``, ``extra.interrupted``) and re-raises.
+the partial episode (``success=False``, ``extra.interrupted``) and re-raises. Under
+``stop_on_signals()`` (what ``ravla run`` runs in) SIGTERM and SIGINT do the same, also in a run
+started in the background, where a non-interactive shell leaves SIGINT ignored.
 
 Any other stop -- the policy answered a NaN/inf action or failed, the link to the robot was lost,
 the watchdog stopped the arm -- stops the robot, keeps the partial episode marked failed
@@ -24,7 +26,10 @@ fails all the same, the error still names the cause, and says the episode was no
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -49,6 +54,48 @@ def check_compatible(metadata: dict[str, Any], action_dim: int, state_dim: int, 
         raise RavlaError(
             f"the policy sees cameras {list(pc)}, the robot has {list(cameras)}", where="embodiment.cameras"
         )
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived: the loop stops the arm and keeps the partial episode, as on Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`Stopped` in the main thread while the block runs; the handlers
+    before it come back after.
+
+    Installed explicitly, whatever was there: a job started in the background by a non-interactive
+    shell (``ravla run … &`` in a script, nohup, a systemd unit's shell) starts with SIGINT ignored,
+    so Ctrl-C's KeyboardInterrupt never came and ``kill -INT`` did nothing; SIGTERM's default ends the
+    process with no arm stop at all. Only the first signal raises: the ones after it, while the arm
+    is being stopped and the episode stored, are logged and ignored, so the stop is not cut short.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread; a caller's own thread keeps its way
+        return
+    first: list[int] = []
+
+    def handler(signum: int, frame: Any) -> None:
+        if first:
+            log.warning("%s while stopping: the arm stop goes on", signal.Signals(signum).name)
+            return
+        first.append(signum)
+        raise Stopped(signum)
+
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
 class NonFiniteAction(RavlaError):
@@ -206,13 +253,14 @@ def run_episodes(
         record: dict[str, list] = {}
         stats: dict[str, Any] = {}
         interrupted, failure = False, None
+        stopped_by: KeyboardInterrupt | None = None
         screened: list[_Screened] = []
         try:
             stats = run_episode(env, policy, record, max_steps=max_steps, replan_every=replan_every, screened=screened)
-        except KeyboardInterrupt:
-            interrupted = True
+        except KeyboardInterrupt as exc:  # Ctrl-C, or SIGINT/SIGTERM under stop_on_signals (Stopped)
+            interrupted, stopped_by = True, exc
             if on_stop is not None:
-                on_stop("interrupted (Ctrl-C)")
+                on_stop(f"interrupted ({exc.args[0] if isinstance(exc, Stopped) else 'Ctrl-C'})")
             log.warning("episode %d interrupted after %d steps", i, len(record.get("action", [])))
         except Exception as exc:  # e.g. the watchdog stopped the arm: keep what was recorded, then raise
             interrupted, failure = True, exc
@@ -283,5 +331,5 @@ def run_episodes(
                 raise failure  # a bug keeps its traceback; the episode is stored all the same
             raise EpisodeFailed(f"{failure}; {where}", cause=cause or "error", episode=index) from None
         if interrupted:
-            raise KeyboardInterrupt
+            raise stopped_by or KeyboardInterrupt()
     return results

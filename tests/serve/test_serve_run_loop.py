@@ -59,8 +59,9 @@ def test_run_loop_records_each_episode_through_the_server(loopback_controller):
     assert names[-2:] == ["stopScript", "program_stopped"]
 
 
-@pytest.mark.slow
-def test_ravla_run_stops_the_arm_cleanly_on_ctrl_c(loopback_controller, tmp_path):
+def _ravla_run_then_signal(loopback_controller, tmp_path, sig, *, sigint_ignored=False):
+    """``ravla run`` on the loopback UR controller through a policy server, sent ``sig`` once a few
+    chunks ran; (exit status, stderr, the controller's events, the store)."""
     import ravla_ur5e.embodiment  # noqa: F401
 
     host, events = loopback_controller
@@ -78,6 +79,10 @@ backbone: {{kind: tiny}}
 retriever: {{kind: action-aware}}
 index: {{kind: exact}}
 """)
+
+    def background_job() -> None:  # what a non-interactive shell does to `ravla run … &`
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     policy = NearestPolicy(scale=0.005, cameras=CAMS, image_size=(16, 16))
     with PolicyServer(policy, port=0) as server:
         proc = subprocess.Popen(
@@ -101,26 +106,43 @@ index: {{kind: exact}}
             stderr=subprocess.PIPE,
             text=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            preexec_fn=background_job if sigint_ignored else None,
         )
         try:
             deadline = time.monotonic() + 40
             while policy.calls < 4 and time.monotonic() < deadline and proc.poll() is None:  # warm-up + 3 chunks
                 time.sleep(0.05)
             assert proc.poll() is None, proc.stderr.read()
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             # the stop is bounded call by call (call_timeout each); on a loaded CI run once it took over 30 s
             _, stderr = proc.communicate(timeout=90)
         finally:  # never leave the client running after a timeout
             proc.kill()
             proc.wait()
-    assert proc.returncode == 130, stderr
-    assert "interrupted" in stderr
-    names = _events(events)
-    i = names.index("servoStop")
-    assert names[i + 1] == "stopScript"
     import ravla
 
-    store = ravla.open_store(ravla.load_spec(spec))
+    return proc.returncode, stderr, _events(events), ravla.open_store(ravla.load_spec(spec))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "sig, sigint_ignored, status",
+    [(signal.SIGINT, False, 130), (signal.SIGTERM, False, 143), (signal.SIGINT, True, 130)],
+    ids=["ctrl-c", "sigterm", "sigint-to-a-background-job"],
+)
+def test_ravla_run_stops_the_arm_cleanly_on_ctrl_c_and_sigterm(
+    loopback_controller, tmp_path, sig, sigint_ignored, status
+):
+    """Before, SIGTERM ended the process with the arm still running its program, and SIGINT to a run
+    started in the background (SIGINT ignored, as a non-interactive shell starts jobs) did nothing:
+    the arm ran all its steps."""
+    code, stderr, names, store = _ravla_run_then_signal(
+        loopback_controller, tmp_path, sig, sigint_ignored=sigint_ignored
+    )
+    assert code == status, stderr
+    assert f"interrupted ({signal.Signals(sig).name})" in stderr
+    i = names.index("servoStop")
+    assert names[i + 1] == "stopScript"
     assert len(store.episodes) == 1
     meta = store.episodes.meta(0)
     assert meta.extra["interrupted"] is True and meta.success is False
@@ -142,6 +164,44 @@ def test_run_loop_in_process_on_the_twin():
     ep = store.episodes.get(0)
     assert ep.data["image.wrist"].shape == (6, 16, 16, 3) and ep.meta.split == "other"
     assert ep.meta.success == env.success()
+
+
+class _SignalAt(NearestPolicy):
+    """Sends this process ``sig`` from inside its third inference, as ``kill -TERM PID`` would."""
+
+    def __init__(self, sig, **kw):
+        super().__init__(**kw)
+        self.sig = sig
+
+    def infer(self, obs):
+        out = super().infer(obs)
+        if self.calls == 3:
+            os.kill(os.getpid(), self.sig)
+        return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_under_stop_on_signals_sigterm_and_an_ignored_sigint_stop_the_arm_as_ctrl_c_does(sig):
+    """SIGINT is ignored here first (a background job's way): stop_on_signals installs its own handlers
+    all the same, the loop calls on_stop, the partial episode is kept, and the handlers come back after."""
+    from ravla.registry import registry
+    from ravla.serve.run_loop import Stopped, stop_on_signals
+    from ravla.store.memory import MemoryStore
+
+    cls = registry().get("embodiments", "ur5e")
+    env = cls(cls.Options(image_size=16)).make_env("close-drawer", 0)
+    policy = _SignalAt(sig, scale=0.005, cameras=CAMS, image_size=(16, 16))
+    store, stopped = MemoryStore(MemoryStore.Options()), []
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN), signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(Stopped) as info, stop_on_signals():
+            run_episodes(env, policy, store, max_steps=40, replan_every=4, split="other", on_stop=stopped.append)
+        assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == (signal.SIG_IGN, before[1])
+    finally:
+        signal.signal(signal.SIGINT, before[0])
+    assert info.value.signum == sig and stopped == [f"interrupted ({signal.Signals(sig).name})"]
+    meta = store.episodes.meta(0)
+    assert meta.extra["interrupted"] is True and meta.success is False and 8 <= len(store.episodes.get(0)) < 40
 
 
 def test_a_non_finite_chunk_stops_the_loop_before_the_robot_gets_it_and_names_the_policy():

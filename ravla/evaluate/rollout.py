@@ -99,8 +99,11 @@ def rollout(
     record_video: bool = False,
     video_stride: int = 2,
     keep_observations: int = 0,
+    record_chunks: bool = False,
 ) -> RolloutResult:
-    """Run one episode of ``env`` under ``policy``; the env must be freshly made for ``seed``."""
+    """Run one episode of ``env`` under ``policy``; the env must be freshly made for ``seed``.
+    ``record_chunks``: keep every policy call's :func:`chunk_record` (the viewer's rollouts only:
+    a few kB per chunk)."""
     task = env.task
     budget = int(max_steps or task.max_steps)
     obs = env.reset()
@@ -152,7 +155,8 @@ def rollout(
         if w is not None and np.isfinite(w):
             result.weights.append(float(w))
         executed = actions[:replan_every]
-        result.chunks.append(chunk_record(steps, out, len(executed)))
+        if record_chunks:
+            result.chunks.append(chunk_record(steps, out, len(executed)))
         for i, a in enumerate(executed):
             needed = (
                 blind is None
@@ -173,10 +177,12 @@ def rollout(
                 frames.append(f)
             if env.success():
                 success = True
-                result.chunks[-1]["executed"] = i + 1  # the episode ended inside this chunk
+                if record_chunks:
+                    result.chunks[-1]["executed"] = i + 1  # the episode ended inside this chunk
                 break
             if steps >= budget:
-                result.chunks[-1]["executed"] = i + 1
+                if record_chunks:
+                    result.chunks[-1]["executed"] = i + 1
                 break
     if record_video and frames and not last_blind and (f := frame(obs)) is not None and steps % video_stride != 0:
         frames.append(f)  # the last frame, so a video ends where the episode did (not a stale one)

@@ -32,7 +32,7 @@ class Job:
     seed: int
     record_video: bool = False
     keep_observations: int = 0  # observations kept for S_ctx
-    keep_frames: bool = False  # keep its frames whatever the outcome (the rollout viewer's rollouts)
+    keep_frames: bool = False  # a rollout the viewer keeps: its frames whatever the outcome, its chunk records
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,7 @@ def run_job(embodiment: Embodiment, policy: Policy, job: Job, settings: RolloutS
             record_video=job.record_video,
             video_stride=settings.video_stride,
             keep_observations=job.keep_observations,
+            record_chunks=job.keep_frames,
         )
     finally:
         env.close()

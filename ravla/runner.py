@@ -125,31 +125,6 @@ def _outputs_intact(store: Store, name: str, manifest: dict[str, Any]) -> bool:
     return not problems
 
 
-def _check_episodes(store: Store) -> None:
-    """Refuse a store whose committed episodes no longer match their content hashes (a damaged chunk):
-    no stage trains or evaluates on them unnoticed. Decodes and hashes every episode once (measured in
-    ``ravla bench store``: ``verify_s``)."""
-    episodes = store.episodes
-    where = str(getattr(episodes, "path", "episodes"))
-    for i in range(len(episodes)):
-        meta = episodes.meta(i)
-        damaged = f"episode {i} ({meta.task})"
-        try:
-            same = episodes.stored_hash(i) == meta.sha256
-        except RavlaError as exc:
-            raise RavlaError(f"{damaged} is unreadable ({exc}); {_NOTHING_RAN}", where=where) from None
-        except Exception as exc:  # a damaged chunk that no longer decodes
-            raise RavlaError(f"{damaged} is unreadable ({type(exc).__name__}); {_NOTHING_RAN}", where=where) from None
-        if not same:
-            raise RavlaError(
-                f"{damaged} no longer matches its content hash: its data changed since it was written; {_NOTHING_RAN}",
-                where=where,
-            )
-
-
-_NOTHING_RAN = "nothing ran (`ravla buffer verify` names every damaged episode)"
-
-
 def _same_reads(old: dict[str, Any], spec: Spec, store: Store, stage: StageDef, embodiment: Any) -> bool:
     """A stage that names what it reads (``StageDef.reads``, pretrain) and whose only changed input
     is ``collect`` is up to date when it would read the same episodes, by content, with the same
@@ -237,9 +212,14 @@ def compose(
     if main:
         with store.writer():
             _recover(store)
-        t0 = time.perf_counter()
-        _check_episodes(store)
-        log.info("episodes checked against their content hashes in %.2f s", time.perf_counter() - t0)
+        from ravla.store.integrity import check_episodes
+
+        checked = check_episodes(store)  # a damaged episode: nothing runs
+        log.info(
+            "episodes checked against their content hashes: %(episodes)d (%(decoded)d decoded, %(files)d files "
+            "hashed) in %(seconds).2f s",
+            checked,
+        )
     results: list[StageResult] = []
     for stage in STAGES:
         if not main:

@@ -1,4 +1,6 @@
-"""``ravla bench store``: episode appends per second and random segment-batch reads per second.
+"""``ravla bench store``: episode appends per second, random segment-batch reads per second, and
+the time to check every episode against its content hash (what ``ravla compose`` does first:
+``ravla.store.integrity``).
 
 A batch is what training reads: for each of 256 random segments, its action chunk (h rows), the
 state at its first step and that step's image from every camera. The main measurement runs on a
@@ -89,7 +91,19 @@ def measure(
         for cam in CAMERAS:
             reader.episodes.read(f"image.{cam}", first)
         times.append(time.perf_counter() - t1)
+    # what compose does before it runs anything: the episodes checked against their hashes — the first
+    # time by decoding every one (and sealing the files), then by the files' bytes, and after one more
+    # append by those bytes and the one new episode decoded
+    from ravla.store.integrity import SEAL, check_episodes
+
     disk = sum(f.stat().st_size for f in (root / "bench").rglob("*") if f.is_file())
+
+    (root / "bench" / SEAL).unlink(missing_ok=True)
+    check1 = check_episodes(reader)
+    again = check_episodes(reader)
+    with st.writer():
+        st.episodes.append(eps[0])
+    appended = check_episodes(ZarrStore(ZarrStore.Options(root=str(root), **store_options), name="bench"))
     raw = sum(a.nbytes for a in eps[0].data.values()) * episodes
     return {
         "episodes": episodes,
@@ -104,6 +118,10 @@ def measure(
         "batch_read_p90_ms": round(1000 * float(np.percentile(times, 90)), 2),
         "batches_per_s": round(1 / float(np.median(times)), 2),
         "segments_per_s": round(batch / float(np.median(times)), 1),
+        "check_first_s": check1["seconds"],
+        "check_again_s": again["seconds"],
+        "check_after_append_s": appended["seconds"],
+        "check_after_append_decoded": appended["decoded"],
         "disk_mb": round(disk / 2**20, 1),
         "compression_ratio": round(raw / max(disk, 1), 2),
     }
@@ -161,6 +179,7 @@ def register(app: typer.Typer) -> None:
             "256-seg batch ms (p50/p90)",
             "batches/s",
             "segments/s",
+            "check s (first / again / +1 ep)",
             "disk MB",
             "ratio",
         ):
@@ -179,6 +198,7 @@ def register(app: typer.Typer) -> None:
                 f"{r['batch_read_median_ms']} / {r['batch_read_p90_ms']}",
                 str(r["batches_per_s"]),
                 str(r["segments_per_s"]),
+                f"{r['check_first_s']} / {r['check_again_s']} / {r['check_after_append_s']}",
                 str(r["disk_mb"]),
                 str(r["compression_ratio"]),
             )

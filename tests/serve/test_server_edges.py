@@ -39,6 +39,41 @@ def test_only_the_exact_token_is_accepted_never_a_prefix_or_extension(policy, gi
     assert policy.calls == 1
 
 
+@pytest.mark.parametrize("how", ["--token", "RAVLA_TOKEN"])
+def test_ravla_serve_refuses_a_token_under_8_characters_before_loading_anything(tmp_path, monkeypatch, how):
+    """The CLI's own check, before a model is loaded for nothing: the store named does not even exist."""
+    import typer
+    from typer.testing import CliRunner
+
+    from ravla.serve.cli import register
+
+    app = typer.Typer()
+    register(app)
+    monkeypatch.delenv("RAVLA_TOKEN", raising=False)
+    args = ["serve", str(tmp_path / "no-such-store"), "--method", "ra-vla", "--port", "0"]
+    if how == "--token":
+        r = CliRunner().invoke(app, [*args, "--token", "1234567"])
+    else:
+        r = CliRunner().invoke(app, args, env={"RAVLA_TOKEN": "1234567"})
+    assert isinstance(r.exception, RavlaError), (r.output, r.exception)
+    assert "at least 8 characters" in str(r.exception) and r.exception.where == "--token"
+
+
+@pytest.mark.parametrize("given", [TOKEN[:-1], TOKEN + "x"])
+def test_the_health_check_names_the_policy_only_for_the_exact_token(policy, given):
+    import json
+    import urllib.request
+
+    def health(token: str) -> dict:
+        req = urllib.request.Request(f"http://127.0.0.1:{s.port}/healthz", headers={"Authorization": f"Bearer {token}"})
+        with urllib.request.urlopen(req, timeout=5) as r:
+            return json.loads(r.read())
+
+    with PolicyServer(policy, host="127.0.0.1", port=0, token=TOKEN) as s:
+        assert "method" not in health(given)
+        assert health(TOKEN)["method"] == "nearest"
+
+
 def _array(dtype: str, shape: list[int], data: bytes) -> dict:
     return {"__ndarray__": True, "data": data, "dtype": dtype, "shape": shape}
 

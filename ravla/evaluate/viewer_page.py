@@ -149,6 +149,11 @@ function notes() {
 function showIndex() {
   app.append(el("h1", { text: `Rollouts of ${D.title}` }),
     el("p", { class: "legend", text: `store ${D.store} \u00b7 page made ${D.generated}` }), ...notes());
+  if (D.buffer) {
+    const B = D.buffer;
+    app.append(el("p", {}, el("a", { href: "#/buffer", id: "to-buffer",
+      text: `Browse the buffer ${B.name}: ${B.episodes.length} episodes, ${B.segments || 0} segments` })));
+  }
   const E = D.evaluation;
   if (!E) return;
   app.append(el("h2", { text: "Success per method and task" }),

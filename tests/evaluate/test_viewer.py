@@ -245,7 +245,8 @@ def test_the_buffer_view_browses_its_episodes_and_segments(browser, page, store,
 
     buffer = open_store(store, create=False).read_buffer("context")
     episodes = sorted({int(e) for e in buffer.episode})
-    _open(browser, page["index"], "#/buffer")
+    _open(browser, page["index"])
+    browser.find_element("id", "to-buffer").click()
     rows = browser.find_elements("css selector", "table#episodes tr")[1:]
     assert [int(r.find_element("tag name", "a").text) for r in rows] == episodes
     rows[0].find_element("tag name", "a").click()

@@ -38,3 +38,4 @@ evaluate:
   sctx_samples: 200
   latency_runs: 10
   expert_reference: true
+  random_reference: true                   # uniformly random actions: what chance reaches on these tasks

@@ -68,3 +68,4 @@ evaluate:
   workers: 2
   sctx_samples: 500
   expert_reference: true
+  random_reference: true                   # uniformly random actions: what chance reaches on these tasks

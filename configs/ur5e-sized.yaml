@@ -42,3 +42,4 @@ evaluate:
   sctx_samples: 500
   latency_runs: 10
   expert_reference: true
+  random_reference: true                   # uniformly random actions: what chance reaches on these tasks

@@ -35,3 +35,4 @@ evaluate:
   workers: 1
   sctx_samples: 500
   expert_reference: true
+  random_reference: true                   # uniformly random actions: what chance reaches on these tasks

@@ -48,6 +48,11 @@ class EmbodimentSpec:
     cameras: tuple[str, ...]
     image_size: tuple[int, int]  # (H, W)
     control_hz: float
+    # per action dimension, the (low, high) an action is taken in unclipped; None: not declared.
+    # The ``random`` reference draws uniformly inside it (ravla.evaluate.scripted.RandomPolicy)
+    action_range: tuple[tuple[float, float], ...] | None = None
+    # action dimensions that are on/off commands (a gripper): the random reference draws low or high
+    binary_actions: tuple[int, ...] = ()
 
     @property
     def action_dim(self) -> int:

@@ -369,6 +369,8 @@ class EvaluateSpec(Section):
     # failed every attempt): "error" stops the stage, "skip" leaves the task out and the report says so
     short_context: Literal["error", "skip"] = "error"
     expert_reference: bool = False  # add an "expert" row: the scripted expert on the same seeds (upper bound)
+    # add a "random" row: uniformly random actions in the embodiment's action space, seeded per trial (chance)
+    random_reference: bool = False
     latency_ks: list[int] = Field(default_factory=lambda: [1, 2, 4, 8])  # K of the latency-vs-K curve (figure 6)
     latency_runs: int = Field(20, ge=0)  # chunks timed per K (0: no curve; the rollouts' latency is still kept)
     threads: int = Field(1, ge=1)  # torch threads per rollout process: batch-1 inference beside the renderer
@@ -382,7 +384,9 @@ class EvaluateSpec(Section):
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # left out at their defaults, so every spec written before them keeps its hashes
-        return left_out(handler(self), context_demos=None, methods=None, keep_rollouts=KEEP_ROLLOUTS)
+        return left_out(
+            handler(self), context_demos=None, methods=None, random_reference=False, keep_rollouts=KEEP_ROLLOUTS
+        )
 
 
 class Spec(Section):

@@ -14,6 +14,10 @@ For each task (any embodiment, built through the registry):
   ``layout()`` (the poses that define the task instance), each dimension scaled by its spread
   over the seeds. It says how far copying one demonstration gets on a new instance; a twin where
   it gets as far as the expert cannot tell retrieval-guided policies from replay.
+- the ``random`` reference: uniformly random actions in the embodiment's action space, a fresh
+  draw per step, seeded per trial (``ravla.evaluate.scripted.RandomPolicy``, the evaluation's
+  ``random`` row), over the same seeds and each task's own step budget (physics only). A task it
+  solves is solved by chance: bumping into things is not the task.
 - demonstrations per minute: successful rendered rollouts through the ``scripted`` source's
   rollout, building and resetting environments included.
 
@@ -164,6 +168,29 @@ def replay_reference(emb: Any, task: str, demos: list[Demo]) -> tuple[int, int]:
     return wins, trials
 
 
+def random_reference(emb: Any, task: str, seeds: Iterable[int]) -> tuple[int, int]:
+    """(successes, trials) of the random reference at each seed, within the task's step budget."""
+    from ravla.evaluate.scripted import RandomPolicy
+
+    policy = RandomPolicy(emb)
+    wins = trials = 0
+    for seed in seeds:
+        env = emb.make_env(task, seed, render=False)
+        try:
+            obs = env.reset()
+            policy.start_trial(task, seed)
+            trials += 1
+            for _ in range(env.task.max_steps):
+                for a in policy.infer(obs)["actions"]:
+                    obs = env.step(a)
+                if env.success():
+                    wins += 1
+                    break
+        finally:
+            env.close()
+    return wins, trials
+
+
 def measure(
     emb: Any, tasks: list[str], *, steps: int, expert_seeds: int, demos: int, seed_base: int = 0
 ) -> dict[str, Any]:
@@ -183,6 +210,9 @@ def measure(
         r["mean_steps"] = round(float(np.mean(lengths)), 1) if lengths else 0.0
         r["min_steps"], r["max_steps"] = (min(lengths), max(lengths)) if lengths else (0, 0)
         r["replay_success"], r["replay_trials"] = replay_reference(emb, task, runs)
+        r["random_success"], r["random_trials"] = random_reference(
+            emb, task, range(seed_base, seed_base + expert_seeds)
+        )
         t0, c0, kept, seed = time.perf_counter(), time.process_time(), 0, seed_base
         while kept < demos and seed < seed_base + 3 * demos:
             env = emb.make_env(task, seed, render=True)
@@ -207,6 +237,7 @@ def measure(
         {
             "expert_success_min": min((r["expert_success"] / max(r["expert_seeds"], 1) for r in rows), default=0.0),
             "replay_success_max": max((r["replay_success"] / max(r["replay_trials"], 1) for r in rows), default=0.0),
+            "random_success_max": max((r["random_success"] / max(r["random_trials"], 1) for r in rows), default=0.0),
             "demos_per_min": round(float(np.mean([r["demos_per_min"] for r in rows])), 1) if rows else 0.0,
             "demos_per_cpu_min": round(float(np.mean([r["demos_per_cpu_min"] for r in rows])), 1) if rows else 0.0,
         }
@@ -224,7 +255,8 @@ def register(app: typer.Typer) -> None:
         expert_seeds: int = typer.Option(50, help="Seeds per task for the expert's success rate."),
         demos: int = typer.Option(3, help="Rendered demonstrations per task timed for demos/min."),
     ) -> None:
-        """Env steps/s (rendered and physics-only), expert success and demos/min, on one core."""
+        """Env steps/s (rendered and physics-only), expert success, the replay and random references and
+        demos/min, on one core."""
         from ravla.embodiment import resolve_tasks
         from ravla.spec import section_default
 
@@ -260,6 +292,7 @@ def register(app: typer.Typer) -> None:
             "expert success",
             "steps mean (min-max)",
             "replay success",
+            "random success",
             "demos/min (wall | cpu)",
         ):
             table.add_column(col, justify="left" if col == "task" else "right")
@@ -271,6 +304,7 @@ def register(app: typer.Typer) -> None:
                 f"{r['expert_success']}/{r['expert_seeds']}",
                 f"{r['mean_steps']} ({r['min_steps']}-{r['max_steps']})",
                 f"{r['replay_success']}/{r['replay_trials']}",
+                f"{r['random_success']}/{r['random_trials']}",
                 f"{r['demos_per_min']} | {r['demos_per_cpu_min']}",
             )
         s = result["summary"]
@@ -281,8 +315,9 @@ def register(app: typer.Typer) -> None:
             f"min {s['expert_success_min']:.0%}",
             "",
             f"max {s['replay_success_max']:.0%}",
+            f"max {s['random_success_max']:.0%}",
             f"{s['demos_per_min']} | {s['demos_per_cpu_min']}",
         )
-        console = Console(width=132)
+        console = Console(width=150)
         console.print(table)
         typer.echo(json.dumps(result))

@@ -6,7 +6,8 @@ buffer rows of the retrieved segments, best first) and ``"scores"`` ((K,) float3
 relative contextual sensitivity S_ctx (paper table 3) it also exposes :class:`ContextHooks`:
 retrieval alone, acting on explicitly given context, and the size of the buffer random context
 is drawn from. Scripted reference policies that need privileged access to the environment (the
-expert) implement ``attach(env)``, which the rollout calls after each reset.
+expert) implement ``attach(env)``, which the rollout calls after each reset; one that draws its own
+randomness per trial (the random reference) implements ``start_trial(task, seed)``, called then too.
 """
 
 from __future__ import annotations
@@ -47,6 +48,11 @@ class ContextHooks(Protocol):
 @runtime_checkable
 class Attachable(Protocol):
     def attach(self, env: Env) -> None: ...
+
+
+@runtime_checkable
+class TrialSeeded(Protocol):
+    def start_trial(self, task: str, seed: int) -> None: ...
 
 
 def has_context(policy: Any) -> bool:

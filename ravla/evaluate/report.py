@@ -102,7 +102,8 @@ def write_report(
     hard links (``cp -al``) keeps its own report (text by temporary file + rename, figures and
     GIFs after unlinking the old name)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    results = {**info, "spec": spec, "evaluation": evaluation}
+    short = short_successes(evaluation)  # successes in under half the expert's steps on the same seed
+    results = {**info, "spec": spec, "evaluation": evaluation, "short_successes": short}
     replace_text(out_dir / "results.json", json.dumps(results, indent=1))
     figures = {
         "success_per_task": plots.success_per_task(evaluation, unlinked(out_dir / "success_per_task.png")),
@@ -127,8 +128,14 @@ def write_report(
                 gif = out_dir / "videos" / (Path(v["file"]).stem + ".gif")
                 write_gif(np.load(src)["frames"], gif, success=v["outcome"] == "success")
                 videos.append({**v, "method": name, "gif": str(gif.relative_to(out_dir))})
+    short = [dict(x) for x in short]
+    if evaluation_dir is not None:
+        for old in (out_dir / "short").glob("*.png"):
+            old.unlink()
+        for x in short:
+            x["strip"] = _short_strip(evaluation, x, evaluation_dir, out_dir)
     main = main_table(evaluation)
-    md_text = render_markdown(evaluation, info, figures, videos, main)
+    md_text = render_markdown(evaluation, info, figures, videos, main, short)
     replace_text(out_dir / "report.md", md_text)
     return {
         "methods": len(evaluation["methods"]),
@@ -152,6 +159,97 @@ def unlinked(path: Path) -> Path:
     """``path`` with whatever file was there removed, so that a writer creates a new inode."""
     path.unlink(missing_ok=True)
     return path
+
+
+# -- successes much shorter than the expert's -----------------------------------------------------------
+
+SHORT = 0.5  # a success in fewer than this share of the expert's steps on the same seed is flagged
+STRIP_FRAMES = 8  # frames in a flagged success's strip
+
+
+def short_successes(evaluation: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each success of a method other than the expert that took fewer than ``SHORT`` of the expert's
+    steps on the same task and seed (the expert row has to be there): a task reached by a shortcut,
+    or by chance, rather than by doing it. Sorted by method, task and seed."""
+    expert = next((m for m in evaluation["methods"].values() if m.get("kind") == "expert"), None)
+    if expert is None:
+        return []
+    steps = {(t["task"], t["seed"]): t["steps"] for t in expert.get("trials", []) if t["success"]}
+    out = []
+    for name, m in evaluation["methods"].items():
+        if m.get("kind") == "expert":
+            continue
+        for t in m.get("trials", []):
+            e = steps.get((t["task"], t["seed"]))
+            if t["success"] and e and t["steps"] < SHORT * e:
+                out.append({"method": name, "task": t["task"], "seed": t["seed"], "steps": t["steps"], "expert": e})
+    return sorted(out, key=lambda x: (x["method"], x["task"], x["seed"]))
+
+
+def _frames_of(m: dict[str, Any], task: str, seed: int, evaluation_dir: Path) -> np.ndarray | None:
+    """The frames evaluate kept of ``m``'s trial (task, seed): its success video or a kept rollout."""
+    kept = [v for v in m.get("videos", []) if v.get("outcome") == "success"] + list(m.get("rollouts", []))
+    for v in kept:
+        f = evaluation_dir / v["file"]
+        if v.get("task") == task and v.get("seed") == seed and f.is_file():
+            frames = np.load(f)["frames"]
+            if len(frames) > 1:
+                return frames
+    return None
+
+
+def _short_strip(evaluation: dict[str, Any], x: dict[str, Any], evaluation_dir: Path, out_dir: Path) -> str | None:
+    """A PNG of ``STRIP_FRAMES`` frames of the flagged success, first to last, side by side (each
+    upscaled like the videos); its path relative to ``out_dir``, None when no frames were kept."""
+    import imageio.v3 as iio
+
+    from ravla.evaluate.video import MIN_HEIGHT
+
+    frames = _frames_of(evaluation["methods"][x["method"]], x["task"], x["seed"], evaluation_dir)
+    if frames is None:
+        return None
+    pick = np.unique(np.linspace(0, len(frames) - 1, STRIP_FRAMES).round().astype(int))
+    strip = np.concatenate([frames[i] for i in pick], axis=1)  # (H, n * W', 3): time runs left to right
+    scale = max(1, -(-MIN_HEIGHT // strip.shape[0]))
+    strip = strip.repeat(scale, axis=0).repeat(scale, axis=1)
+    path = out_dir / "short" / f"{x['method']}__{x['task']}__{x['seed']}.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(unlinked(path), strip)
+    return str(path.relative_to(out_dir))
+
+
+def short_section(short: list[dict[str, Any]]) -> list[str]:
+    if not short:
+        return []
+    lines = [
+        "",
+        "## Successes in under half the expert's steps",
+        "",
+        f"A success in fewer than {SHORT:.0%} of the steps the expert took on the same task and seed: a "
+        "shortcut or a lucky bump rather than the task done, unless the frames show otherwise (frames "
+        "first to last, left to right; both cameras side by side).",
+        "",
+        _md(
+            ["Method", "Task", "Seed", "Steps", "Expert's steps", "Frames"],
+            [
+                [
+                    x["method"],
+                    x["task"],
+                    str(x["seed"]),
+                    str(x["steps"]),
+                    str(x["expert"]),
+                    f"[strip]({x['strip']})" if x.get("strip") else "not kept",
+                ]
+                for x in short
+            ],
+            ["l", "l", "r", "r", "r", "l"],
+        ),
+    ]
+    for x in short:
+        if x.get("strip"):
+            lines += ["", f"{x['method']} · {x['task']} · seed {x['seed']} ({x['steps']} steps, expert {x['expert']}):"]
+            lines += ["", f"![{x['method']} {x['task']} {x['seed']}]({x['strip']})"]
+    return lines
 
 
 # -- tables -----------------------------------------------------------------------------------------
@@ -422,7 +520,12 @@ def latency_k_table(evaluation: dict[str, Any]) -> str | None:
 
 
 def render_markdown(
-    evaluation: dict[str, Any], info: dict[str, Any], figures: dict[str, Path], videos: list[dict[str, Any]], main: str
+    evaluation: dict[str, Any],
+    info: dict[str, Any],
+    figures: dict[str, Path],
+    videos: list[dict[str, Any]],
+    main: str,
+    short: list[dict[str, Any]] | None = None,
 ) -> str:
     tasks = evaluation["held_out"]
     v = info.get("versions", {})
@@ -459,14 +562,16 @@ def render_markdown(
         "## Success on held-out tasks (paper table 2 layout)",
         "",
         "Sub-goal rate (italic column names) and success rate per task; Average is the mean of the "
-        "per-task success rates. Bold: best learned method (the expert and replay, which executes the "
-        "retrieved chunk as it is, are references).",
+        "per-task success rates. Bold: best learned method (the expert, replay, which executes the "
+        "retrieved chunk as it is, and random, uniformly random actions in the action space, are "
+        "references: a learned method at the random row's level has learned nothing the table can show).",
         "",
         main,
         "",
         "### Trials and Wilson 95% intervals",
         "",
         ci_table(evaluation),
+        *short_section(short or []),
     ]
     g = group_table(evaluation)
     if g:

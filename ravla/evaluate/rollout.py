@@ -22,7 +22,7 @@ from ravla.embodiment import Env, Observation
 from ravla.errors import RavlaError
 from ravla.evaluate.closed_loop import Retrieval
 from ravla.evaluate.metrics import Trial
-from ravla.evaluate.policy import Attachable, Policy
+from ravla.evaluate.policy import Attachable, Policy, TrialSeeded
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +110,8 @@ def rollout(
     policy.reset()
     if isinstance(policy, Attachable):
         policy.attach(env)
+    if isinstance(policy, TrialSeeded):
+        policy.start_trial(task.id, seed)
     frames: list[np.ndarray] = []
     if record_video and (f := frame(obs)) is not None:
         frames.append(f)

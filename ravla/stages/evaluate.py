@@ -37,7 +37,7 @@ from ravla.evaluate.latency import latency_by_k
 from ravla.evaluate.metrics import EVALUATION, rates, summary_stats, weight_stats
 from ravla.evaluate.policy import Policy, has_context
 from ravla.evaluate.rollout import RolloutResult
-from ravla.evaluate.scripted import ExpertPolicy
+from ravla.evaluate.scripted import ExpertPolicy, RandomPolicy
 from ravla.evaluate.sensitivity import contextual_sensitivity
 from ravla.evaluate.workers import Job, PolicyFactory, RolloutPool, RolloutSettings, run_trials
 from ravla.registry import registry
@@ -153,6 +153,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     entries: list[tuple[str, PolicyFactory, dict[str, Any]]] = []
     if ev.expert_reference:
         entries.append(("expert", ExpertPolicy, {"kind": "expert", "k": None}))
+    if ev.random_reference:  # what chance reaches on these tasks and seeds: a reference row, no model
+        entries.append(("random", RandomPolicy, {"kind": "random", "k": None, "reference": True}))
     chosen = ev.methods
     for m in spec.methods:
         if chosen is not None and m.name not in chosen:

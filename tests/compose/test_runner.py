@@ -106,15 +106,35 @@ def test_a_new_embodiment_data_version_reruns_collect_and_refuses_the_old_episod
     store = ravla.open_store(spec)
     before = {s.name: _stage_hash(spec, s, _input_hash(spec, store, s)) for s in STAGES}
     n = len(store.episodes)
+    current = registry().get("embodiments", "ur5e").data_version
     monkeypatch.setattr(registry().get("embodiments", "ur5e"), "data_version", "99")
     after = {s.name: _stage_hash(spec, s, _input_hash(spec, store, s)) for s in STAGES}
     # the stages that read the embodiment no longer match; the others only through their inputs
     reading = {"collect", "pretrain", "evaluate"}
     assert {k for k in reading if before[k] != after[k]} == reading
     assert before["fit-retriever"] == after["fit-retriever"] and before["report"] == after["report"]
-    with pytest.raises(RavlaError, match="made by ur5e data version 2, this ur5e is data version 99"):
+    with pytest.raises(RavlaError, match=f"made by ur5e data version {current}, this ur5e is data version 99"):
         ravla.compose(spec, until="collect")
     assert len(ravla.open_store(spec).episodes) == n  # nothing stored was touched
+
+
+@pytest.mark.slow
+def test_a_store_of_the_version_2_twin_is_refused_in_one_line(tmp_path, monkeypatch):
+    """Version 3 (contact tasks that chance does not solve) changed what a demonstration is: episodes
+    collected by the version-2 twin are refused, not mixed with new ones."""
+    from ravla.registry import registry
+
+    ur5e = registry().get("embodiments", "ur5e")
+    assert ur5e.data_version == "3"
+    spec = load(tmp_path, train="press-button", held="press-pedal", overrides=["source.render=false"])
+    with monkeypatch.context() as m:
+        m.setattr(ur5e, "data_version", "2")
+        ravla.compose(spec, until="collect")
+    n = len(ravla.open_store(spec).episodes)
+    with pytest.raises(RavlaError, match="made by ur5e data version 2, this ur5e is data version 3 ") as e:
+        ravla.compose(spec, until="collect")
+    assert "\n" not in str(e.value)
+    assert len(ravla.open_store(spec).episodes) == n
 
 
 def test_the_store_layout_names_the_stages_the_runner_runs():

@@ -72,7 +72,15 @@ class ToyExpert:
 
 class ToyEmbodiment:
     def spec(self):
-        return EmbodimentSpec(("dx", "dy", "grip"), ("x", "y", "grip"), ("top", "wrist"), (12, 12), 10.0)
+        return EmbodimentSpec(
+            ("dx", "dy", "grip"),
+            ("x", "y", "grip"),
+            ("top", "wrist"),
+            (12, 12),
+            10.0,
+            action_range=((-0.05, 0.05), (-0.05, 0.05), (-1.0, 1.0)),
+            binary_actions=(2,),
+        )
 
     def tasks(self):
         return {t: TaskInfo(t, f"move to the {t.split('-')[1]}", 40, "approach") for t in TARGETS}

@@ -54,6 +54,8 @@ class Libero:
             cameras=tuple(o.cameras),
             image_size=(o.image_size, o.image_size),
             control_hz=20.0,
+            action_range=((-1.0, 1.0),) * len(ACTION_NAMES),  # OSC_POSE deltas, clipped to [-1, 1] by the env
+            binary_actions=(ACTION_NAMES.index("gripper"),),
         )
 
     def _suites(self) -> tuple[str, ...]:

@@ -33,8 +33,10 @@ CAMERAS = ("agentview", "wrist")
 
 class UR5e:
     # what demonstrations and rollouts depend on beyond the options (ravla.embodiment.data_version):
-    # 1 the first twin (10-35-step experts); 2 experts at teleoperation pace, wider layouts and start poses
-    data_version = "2"
+    # 1 the first twin (10-35-step experts); 2 experts at teleoperation pace, wider layouts and start poses;
+    # 3 contact tasks that chance does not solve (held final states, damped drawers, the pedal pressed
+    # by the gripper, longer budgets)
+    data_version = "3"
 
     class Options(PluginOptions):
         backend: Literal["sim", "rtde"] = "sim"
@@ -73,11 +75,19 @@ class UR5e:
         self.options = options or UR5e.Options()
 
     def spec(self) -> EmbodimentSpec:
-        from ravla_ur5e.env import ACTION_NAMES, STATE_NAMES
+        from ravla_ur5e.env import ACTION_NAMES, ACTION_RANGE, STATE_NAMES
         from ravla_ur5e.scene import CONTROL_HZ
 
         s = self.options.image_size
-        return EmbodimentSpec(ACTION_NAMES, STATE_NAMES, tuple(self.options.cameras), (s, s), CONTROL_HZ)
+        return EmbodimentSpec(
+            ACTION_NAMES,
+            STATE_NAMES,
+            tuple(self.options.cameras),
+            (s, s),
+            CONTROL_HZ,
+            action_range=ACTION_RANGE,
+            binary_actions=(ACTION_NAMES.index("gripper"),),
+        )
 
     def tasks(self) -> dict[str, TaskInfo]:
         from ravla_ur5e.tasks import TASKS

@@ -65,6 +65,13 @@ STATE_NAMES = (
     "gripper_width",
 )
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
+# per dimension, where an action is taken unclipped: translation up to MAX_DPOS per axis, rotation in
+# the largest cube inside the MAX_DROT ball, the gripper open ... closed (what the random reference draws)
+ACTION_RANGE = (
+    *((-MAX_DPOS, MAX_DPOS),) * 3,
+    *((-MAX_DROT / 3**0.5, MAX_DROT / 3**0.5),) * 3,
+    (-1.0, 1.0),
+)
 
 
 class SimEnv:
@@ -105,6 +112,9 @@ class SimEnv:
             for g in range(m.ngeom)
             if m.body(m.geom_bodyid[g]).name in ("link4", "link5", "link6", "hand", "finger_l", "finger_r")
         )
+        self.gripper_geoms = frozenset(
+            g for g in self.robot_geoms if m.body(m.geom_bodyid[g]).name in ("hand", "finger_l", "finger_r")
+        )
         self.pad_geoms = (m.geom("pad_l").id, m.geom("pad_r").id)
         self._renderer = None
         if render:
@@ -118,6 +128,7 @@ class SimEnv:
         self.render_enabled = render
         self.steps = 0
         self._subgoal_reached = False
+        self._held = 0  # steps in a row the task's success predicate has held
         self._gripper_cmd = -1.0
         self._target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # last (pos, rot, joints)
         self._geom_cache: dict[str, frozenset[int]] = {}
@@ -155,6 +166,7 @@ class SimEnv:
             mujoco.mj_step(m, d)
         self.steps = 0
         self._subgoal_reached = False
+        self._held = 0
         self._gripper_cmd = -1.0
         self._target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # last (pos, rot, joints)
 
@@ -194,10 +206,12 @@ class SimEnv:
         self.steps += 1
         if not self._subgoal_reached and self.taskdef.subgoal(self):
             self._subgoal_reached = True
+        self._held = self._held + 1 if self.taskdef.success(self) else 0
         return self.observe()
 
     def success(self) -> bool:
-        return bool(self.taskdef.success(self))
+        """Whether the task's success predicate has held for its last ``hold`` control steps."""
+        return self._held >= self.taskdef.hold
 
     def subgoal(self) -> bool:
         """Whether the sub-goal was reached at any step so far (the paper's table 2 counts it so)."""
@@ -271,9 +285,9 @@ class SimEnv:
         self._geom_cache[body] = frozenset(ids)
         return self._geom_cache[body]
 
-    def touching(self, geoms: frozenset[int]) -> bool:
-        """Whether any robot geom touches any of ``geoms``."""
-        rg = self.robot_geoms
+    def touching(self, geoms: frozenset[int], by: frozenset[int] | None = None) -> bool:
+        """Whether any robot geom (any of ``by``: e.g. ``gripper_geoms``) touches any of ``geoms``."""
+        rg = self.robot_geoms if by is None else by
         return any((a in rg and b in geoms) or (b in rg and a in geoms) for a, b in self.contacts())
 
     def held(self, body: str) -> bool:

@@ -115,9 +115,11 @@ class Scene:
         )
 
     # -- articulated fixtures -------------------------------------------------------------------
-    def drawer(self, name: str, pos, opening: float, colour: str = "brown", base: float = 0.0) -> None:
-        """A cabinet whose drawer slides out toward the robot (-x) by ``opening`` m (0..0.18),
-        standing on a plinth ``base`` m high (0 for none).
+    def drawer(
+        self, name: str, pos, opening: float, colour: str = "brown", base: float = 0.0, damping: float = 8.0
+    ) -> None:
+        """A cabinet whose drawer slides out toward the robot (-x) by ``opening`` m (0..0.22),
+        standing on a plinth ``base`` m high (0 for none); ``damping`` N s/m on its runners.
 
         Joint ``<name>`` is the drawer's travel; the handle is a bar on top of the front plate.
         """
@@ -154,7 +156,7 @@ class Scene:
         self.bodies.append(
             f'{plinth}<body name="{name}_cabinet" pos="{pos[0]:.4f} {pos[1]:.4f} {base:.4f}">{cab}'
             f'<body name="{name}" pos="0 0 0"><inertial pos="0 0 0.04" mass="0.5" diaginertia="0.003 0.003 0.003"/>'
-            f'<joint name="{name}" type="slide" axis="-1 0 0" range="0 0.18" damping="8" frictionloss="1" ref="0"/>'
+            f'<joint name="{name}" type="slide" axis="-1 0 0" range="0 0.22" damping="{damping}" frictionloss="1" ref="0"/>'
             f"{tray}</body></body>"
         )
         self.init[name] = opening

@@ -59,12 +59,23 @@ class TaskDef:
     paper: bool = False  # one of the paper's four (table 2)
     retries: int = 2  # times the expert may start its plan again (a lost grasp, a block off the line)
     focus: tuple[str, ...] = ()  # bodies whose start poses make the instance (SimEnv.layout)
+    # control steps in a row the success predicate must hold before the episode succeeds: a final
+    # state that stays (a drawer closed and let go), not one a passing bump touches for a moment
+    hold: int = 1
 
 
 # -- layout ---------------------------------------------------------------------------------------
 FRONT = ((0.33, 0.56), (-0.26, 0.26))  # x, y ranges of free objects, m
 SLOTS = ((0.10, 0.28), (-0.28, -0.10))  # y ranges of the two back fixture slots
 CLEARANCE = 0.035  # m kept free around a free object for the open fingers
+HOLD = 10  # control steps (1 s) a contact task's final state must hold, the arm clear of the fixture
+# close-drawer: how far the drawer starts open (m), how closed counts (m), its runners' damping (N s/m),
+# where the cabinet stands (x, m)
+CLOSE_OPENING = (0.10, 0.18)
+DRAWER_CLOSED = 0.005
+DRAWER_DAMPING = 3000.0
+DRAWER_X = (0.60, 0.72)
+OPEN_DAMPING = 600.0  # open-drawer's runners, N s/m: pulled through a grasp, so softer than close-drawer's
 
 
 class Layout:
@@ -95,10 +106,19 @@ class Layout:
         return [SLOTS[i] for i in self.rng.permutation(2)]
 
 
-def _fixture_drawer(scene: Scene, lay: Layout, name: str, yr, opening: float, base: float = 0.0) -> dict:
-    x, y = lay.rng.uniform(0.60, 0.72), lay.rng.uniform(*yr)
+def _fixture_drawer(
+    scene: Scene,
+    lay: Layout,
+    name: str,
+    yr,
+    opening: float,
+    base: float = 0.0,
+    damping: float = 8.0,
+    x_range=(0.60, 0.72),
+) -> dict:
+    x, y = lay.rng.uniform(*x_range), lay.rng.uniform(*yr)
     hd, hw, _ = DRAWER_HALF
-    scene.drawer(name, (x, y), opening, base=base)
+    scene.drawer(name, (x, y), opening, base=base, damping=damping)
     lay.reserve(x - hd - opening - 0.09, x + hd, y - hw - 0.02, y + hw + 0.02)
     return {"pos": (x, y)}
 
@@ -276,9 +296,18 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
     def build(scene: Scene, rng: np.random.Generator) -> dict:
         lay = Layout(rng)
         slots = lay.slots()
-        opening = float(rng.uniform(0.06, 0.16)) if close else float(rng.uniform(0.0, 0.01))
+        opening = float(rng.uniform(*CLOSE_OPENING)) if close else float(rng.uniform(0.0, 0.01))
         # a plinth up to 8 cm: the front plate's height varies by more than the pads' margin on it
-        _fixture_drawer(scene, lay, name, slots[0], opening, base=float(rng.uniform(0.0, 0.08)))
+        _fixture_drawer(
+            scene,
+            lay,
+            name,
+            slots[0],
+            opening,
+            base=float(rng.uniform(0.0, 0.08)),
+            damping=DRAWER_DAMPING if close else OPEN_DAMPING,
+            x_range=DRAWER_X,
+        )
         _distractor_fixture(scene, lay, {"drawer"}, slots[1])
         _distractors(scene, lay, set())
         return {}
@@ -290,7 +319,8 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
 
     touching = lambda env: env.touching(env.geoms_of(name))  # noqa: E731
     if close:
-        success = lambda env: env.joint(name) < 0.02  # noqa: E731
+        closed = lambda env: env.joint(name) < DRAWER_CLOSED  # noqa: E731
+        success = lambda env: closed(env) and not touching(env)  # noqa: E731
 
         def plan(env: SimEnv) -> list[Phase]:
             z = 0.07  # pads across the front plate (0.012-0.108 m)
@@ -304,7 +334,7 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
                     1.0,
                     speed=CONTACT,
                     tol=0.005,
-                    until=success,
+                    until=closed,
                     max_steps=150,
                 ),
                 Phase(
@@ -319,7 +349,8 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
 
         sub = "touch drawer"
     else:
-        success = lambda env: env.joint(name) > 0.1  # noqa: E731
+        pulled = lambda env: env.joint(name) > 0.1  # noqa: E731
+        success = lambda env: pulled(env) and not touching(env)  # noqa: E731
 
         def plan(env: SimEnv) -> list[Phase]:
             grip = lambda env: front(env) + [0, 0, HANDLE_Z - 0.002]  # noqa: E731
@@ -338,17 +369,26 @@ def _drawer_task(tid: str, instruction: str, *, close: bool, paper: bool = False
                     max_steps=150,
                 ),
                 Phase("release", lambda env: (env.tcp_pose()[0], current_yaw(env)), -1.0, tol=1.0, hold=RELEASE_HOLD),
+                Phase(
+                    "retreat",
+                    at(lambda env: env.tcp_pose()[0] * [1, 1, 0] + [-0.04, 0, HANDLE_Z + 0.1], half_pi),
+                    -1.0,
+                    speed=LIFT,
+                    tol=0.02,
+                    max_steps=30,
+                ),
             ]
 
         sub = "touch drawer"
     return TaskDef(
-        TaskInfo(tid, instruction, 200 if close else 220, subgoal=sub),
+        TaskInfo(tid, instruction, 300 if close else 330, subgoal=sub),
         build,
         success,
         touching,
         plan,
         paper,
         focus=(name,),
+        hold=HOLD,
     )
 
 
@@ -363,8 +403,17 @@ def _pedal_task() -> TaskDef:
         _distractors(scene, lay, set())
         return {}
 
-    success = lambda env: env.joint(f"{name}_lid") > 0.6  # noqa: E731
     touching = lambda env: env.touching(env.geoms_of(f"{name}_pedalbody"))  # noqa: E731
+
+    def success(env: SimEnv) -> bool:
+        """The gripper holds the pedal down (0.14 of its 0.25 rad) and the lid is open: a lid flung up by
+        a knock on the pedal swings open for a while after the pedal sprang back, and an arm link
+        falling across the pedal is no press."""
+        return (
+            env.joint(f"{name}_lid") > 0.6
+            and env.joint(f"{name}_pedal") > 0.14
+            and env.touching(env.geoms_of(f"{name}_pedalbody"), by=env.gripper_geoms)
+        )
 
     def press_point(env: SimEnv) -> np.ndarray:
         c = env.body_pos(name)
@@ -398,7 +447,7 @@ def _pedal_task() -> TaskDef:
         ]
 
     info = TaskInfo("press-pedal", "press the pedal to open the trash can", 170, subgoal="touch pedal")
-    return TaskDef(info, build, success, touching, plan, paper=True, focus=(name,))
+    return TaskDef(info, build, success, touching, plan, paper=True, focus=(name,), hold=HOLD)
 
 
 def _button_task() -> TaskDef:
@@ -434,12 +483,13 @@ def _button_task() -> TaskDef:
         ]
 
     return TaskDef(
-        TaskInfo("press-button", "press the orange button", 120, subgoal="touch button"),
+        TaskInfo("press-button", "press the orange button", 150, subgoal="touch button"),
         build,
         success,
         touching,
         plan,
         focus=(name,),
+        hold=HOLD,
     )
 
 

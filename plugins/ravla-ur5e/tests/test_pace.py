@@ -49,8 +49,8 @@ def test_expert_holds_still_at_the_grasp(paper_demos, task):
 
 
 # the success check's tolerance for each paper task, m: how far an instance may move before a
-# copied motion misses (drawer closed within 2 cm; the pedal plate's and the boxes' half widths)
-TOLERANCE = {"close-drawer": 0.02, "press-pedal": 0.05, "stack-box": 0.05, "throw-trash": 0.08}
+# copied motion misses (drawer closed within 5 mm; the pedal plate's and the boxes' half widths)
+TOLERANCE = {"close-drawer": 0.005, "press-pedal": 0.05, "stack-box": 0.05, "throw-trash": 0.08}
 
 
 @pytest.mark.parametrize("task", PAPER_FOUR)
@@ -88,3 +88,5 @@ def test_bench_env_reports_lengths_and_the_replay_reference(emb):
     assert row["expert_success"] == 3 and row["replay_trials"] == 3 and 0 <= row["replay_success"] <= 3
     assert row["min_steps"] <= row["mean_steps"] <= row["max_steps"] and row["min_steps"] > 20
     assert out["summary"]["replay_success_max"] == row["replay_success"] / 3
+    assert row["random_trials"] == 3 and row["random_success"] == 0  # random actions do not press it
+    assert out["summary"]["random_success_max"] == 0

@@ -113,6 +113,16 @@ def _up_to_date(
     return _outputs_intact(store, stage.name, old)
 
 
+def _say_what_changed(old: dict[str, Any], spec: Spec, stage: StageDef, inputs: dict[str, str]) -> None:
+    """Log which spec sections and input stages differ from what the stage's outputs were made from."""
+    recorded = old.get("section_hashes") or {}
+    sections = [s for s in stage.sections if s in recorded and recorded[s] != spec.section_hash(s)]
+    stages = [n for n, h in inputs.items() if (old.get("inputs") or {}).get(n) != h]
+    what = [f"spec section {s}" for s in sections] + [f"the outputs of {n}" for n in stages]
+    if what:
+        log.warning("%s: %s changed since its outputs were made; running it again", stage.name, ", ".join(what))
+
+
 def _outputs_intact(store: Store, name: str, manifest: dict[str, Any]) -> bool:
     """A stage is skipped only if its outputs are the bytes its manifest lists (every file hashed:
     checkpoints and reports, megabytes); otherwise it runs again, and says why."""
@@ -258,6 +268,8 @@ def compose(
             summary = fn(ctx) or {}
             result = StageResult(stage.name, "ran", time.perf_counter() - t0, summary)
         else:
+            if old and old.get("hash") != digest and stage.name not in force:
+                _say_what_changed(old, spec, stage, inputs)
             t0 = time.perf_counter()
             with store.writer():
                 summary = _run_stage(
@@ -367,6 +379,7 @@ def _run_stage(
             "inputs": inputs,
             "version": __version__,
             "sections": list(stage.sections),
+            "section_hashes": {name: spec.section_hash(name) for name in stage.sections},  # to say what changed
             "seconds": round(time.perf_counter() - t0 + ctx.earlier_seconds, 3),  # every part of a resumed run
             "resumed_seconds": round(ctx.earlier_seconds, 3) or None,  # of them, the earlier processes'
             "world_size": world,

@@ -42,6 +42,9 @@ class Backbone(nn.Module, ABC):
 
     token_dim: int  # E
     feature_dim: int  # D
+    # True: nothing of f_φ is trained, in pretrain or later. pretrain then computes the backbone's
+    # outputs for every training sample once (its cache) and trains only the head on them.
+    frozen: bool = False
 
     @abstractmethod
     def tokens(self, images: dict[str, Tensor], instructions: list[str]) -> TokenBatch:

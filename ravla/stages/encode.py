@@ -5,6 +5,11 @@ it caches, under ``encode/<split>/``, per segment: the backbone's input tokens (
 reads), the features H' (padding rows zero), s', A' in raw units, the chunk mask and provenance.
 ``fit-retriever`` turns these into the context buffers; no later stage runs the backbone on a
 buffer segment again.
+
+With a frozen backbone, pretrain has already computed these outputs for its training samples
+(``pretrain/cache/``); the train split takes them from there when the cache holds every train
+segment (the same episodes, ``pretrain.stride`` left to the segments' or dividing it) instead of
+running the backbone again. The context split is computed here.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from ravla.device import of as device_of
 from ravla.policy import checkpoint
 from ravla.stages.context import StageContext
 from ravla.stages.pretrain import train_episodes
-from ravla.store.cache import save_split
+from ravla.store.cache import load_split, save_split
 from ravla.store.segments import Segments, read_images, segments_of
 
 log = logging.getLogger(__name__)
@@ -104,7 +109,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
                     f.unlink()
             continue
         seg = segments_of(eps, idx, spec.segments.horizon, spec.segments.stride)
-        arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}", precision=spec.precision)
+        arrays = from_pretrain_cache(ctx, seg) if split == "train" and backbone.frozen else None
+        reused = arrays is not None
+        if arrays is None:
+            arrays = encode_segments(backbone, eps, seg, ctx.progress, desc=f"encode {split}", precision=spec.precision)
         save_split(d, arrays, seg.instruction)
         summary[split] = {
             "segments": len(seg),
@@ -112,4 +120,43 @@ def run(ctx: StageContext) -> dict[str, Any]:
             "features": list(arrays["features"].shape[1:]),
             "tokens": list(arrays["tokens"].shape[1:]),
         }
+        if reused:
+            summary[split]["from"] = "pretrain/cache"
     return summary
+
+
+def from_pretrain_cache(ctx: StageContext, seg: Segments) -> dict[str, np.ndarray] | None:
+    """The encode arrays of ``seg`` taken from pretrain's cache of a frozen backbone's outputs, or
+    None when the cache does not hold every one of its segments."""
+    from ravla.stages.pretrain import CACHE
+
+    d = ctx.stage_dir("pretrain") / CACHE
+    if not (d / "frame.npy").is_file():
+        return None
+    cache = load_split(d)
+    frames = np.asarray(cache["frame"])
+    order = np.argsort(frames, kind="stable")
+    pos = np.minimum(np.searchsorted(frames[order], seg.frame), len(frames) - 1)
+    rows = order[pos]
+    if not (
+        len(frames)
+        and np.array_equal(frames[rows], seg.frame)
+        and np.array_equal(np.asarray(cache["episode"])[rows], seg.episode)
+        and np.array_equal(np.asarray(cache["t"])[rows], seg.t)
+    ):
+        log.info("encode: pretrain's cache does not hold every train segment; encoding them")
+        return None
+    log.info("encode: the train split's %d segments from pretrain's cache", len(seg))
+    return {
+        "tokens": np.asarray(cache["tokens"][rows]),
+        "token_mask": np.asarray(cache["token_mask"])[rows],
+        "is_text": np.asarray(cache["is_text"]),
+        "features": np.asarray(cache["features"][rows]),
+        "states": seg.states,
+        "chunks": seg.chunks,
+        "mask": seg.mask,
+        "episode": seg.episode,
+        "t": seg.t,
+        "task": seg.task.astype(str),
+        "frame": seg.frame,
+    }

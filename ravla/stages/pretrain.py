@@ -6,16 +6,26 @@ method's head in ``fit-policy``.
 
 Writes ``pretrain/backbone.safetensors`` and ``pretrain/head.safetensors``; both record the train
 episodes they were made from (``inputs.episodes``), which this stage verifies before reading.
+
+A **frozen** backbone (``Backbone.frozen``: nothing of f_φ is trained, as in the paper) is run once
+over every training sample, without gradients, batch by batch; its outputs are kept in
+``pretrain/cache/`` (the arrays of an encode split, ``ravla.store.cache``: listed and hashed in the
+stage's manifest like its checkpoints, checked by ``ravla buffer verify``), and only the head is
+trained, on those cached features: no image is decoded in the training loop. ``encode`` reuses the
+cache for the train split. Image augmentation (``pretrain.shift``) cannot apply to cached outputs
+and is refused with such a backbone.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 import numpy as np
 import torch
 
+from ravla.backbones.base import Backbone, feature_mask
 from ravla.device import to as to_device
 from ravla.distributed import Shard
 from ravla.errors import RavlaError
@@ -26,13 +36,15 @@ from ravla.policy.losses import Batch, head_loss
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.registry import registry
 from ravla.stages.context import StageContext
-from ravla.store.segments import read_images, segments_of
+from ravla.store.cache import save_split
+from ravla.store.segments import Segments, read_images, segments_of
 from ravla.train.augment import random_shift
 from ravla.train.loop import Step, train
 
 log = logging.getLogger(__name__)
 
 PRELOAD_BYTES = 1 << 30  # segment images kept in memory up to 1 GiB
+CACHE = "cache"  # pretrain/cache/: a frozen backbone's outputs of every training sample
 
 
 def train_episodes(ctx: StageContext) -> list[int]:
@@ -58,10 +70,6 @@ def run(ctx: StageContext) -> dict[str, Any]:
     seg = segments_of(eps, idx, spec.segments.horizon, spec.pretrain.stride or spec.segments.stride)
     stats = read_stats(store.manifest())
     norm_s, norm_a = Normalizer(stats["state"]), Normalizer(stats["action"])
-    cams = {c: eps.read(f"image.{c}", seg.frame[:1]) for c in seg.cameras}
-    image_bytes = len(seg) * sum(a.nbytes for a in cams.values())
-    # first frames of every segment: in memory when they fit comfortably, else read per batch
-    images = read_images(eps, seg, np.arange(len(seg))) if image_bytes <= PRELOAD_BYTES else None
     states = norm_s(torch.from_numpy(seg.states))
     chunks = norm_a(torch.from_numpy(seg.chunks))
     masks = torch.from_numpy(seg.mask)
@@ -73,17 +81,36 @@ def run(ctx: StageContext) -> dict[str, Any]:
     grounding = NoGrounding()
     dev = ctx.device
     backbone.to(dev).train(), head.to(dev).train()
+    images, cached, cache_summary = None, None, None
+    if backbone.frozen:
+        if spec.pretrain.shift:
+            raise RavlaError(
+                f"backbone '{spec.backbone.kind}' is frozen: its outputs are computed once and cached, so image "
+                "augmentation cannot apply; set pretrain.shift to 0",
+                where="pretrain.shift",
+            )
+        cached, cache_summary = build_cache(ctx, backbone, seg)
+    else:
+        cams = {c: eps.read(f"image.{c}", seg.frame[:1]) for c in seg.cameras}
+        image_bytes = len(seg) * sum(a.nbytes for a in cams.values())
+        # first frames of every segment: in memory when they fit comfortably, else read per batch
+        images = read_images(eps, seg, np.arange(len(seg))) if image_bytes <= PRELOAD_BYTES else None
 
     def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         own = shard.take(ids)  # this process's rows of the batch (all of them in one process)
-        imgs = {c: images[c][own] for c in seg.cameras} if images is not None else read_images(eps, seg, own)
-        shifted = {c: random_shift(torch.from_numpy(a), spec.pretrain.shift, gen) for c, a in imgs.items()}
-        _, h, m = backbone({c: a.to(dev) for c, a in shifted.items()}, [seg.instruction[i] for i in own])
+        if cached is not None:  # a frozen backbone: its cached outputs, no image read
+            h = torch.from_numpy(np.ascontiguousarray(cached[own])).to(dev)
+            m = feature_mask(h)
+        else:
+            imgs = {c: images[c][own] for c in seg.cameras} if images is not None else read_images(eps, seg, own)
+            shifted = {c: random_shift(torch.from_numpy(a), spec.pretrain.shift, gen) for c, a in imgs.items()}
+            _, h, m = backbone({c: a.to(dev) for c, a in shifted.items()}, [seg.instruction[i] for i in own])
         batch = to_device(Batch(h, m, states[own], chunks[own], masks[own]), dev)
         return head_loss(head, grounding, batch, None, generator=gen, shard=shard)
 
     summary = train(
-        Step(step, backbone=backbone, head=head),
+        # a frozen backbone is no part of the step: no parameter of f_φ reaches the optimiser
+        Step(step, head=head) if backbone.frozen else Step(step, backbone=backbone, head=head),
         spec.pretrain,
         len(seg),
         seed=spec.seed,
@@ -122,7 +149,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
             **common,
         },
     )
-    return {
+    out = {
         **summary,
         "segments": len(seg),
         "episodes": len(idx),
@@ -131,3 +158,31 @@ def run(ctx: StageContext) -> dict[str, Any]:
             "head": sum(p.numel() for p in head.parameters()),
         },
     }
+    if cache_summary is not None:
+        out["cache"] = cache_summary
+    return out
+
+
+def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[np.ndarray, dict[str, Any]]:
+    """A frozen backbone's tokens and features of every training sample, computed once (no grad,
+    batched) and written to ``pretrain/cache/``; returns the features (N, T, D) and a summary."""
+    from ravla.stages.encode import encode_segments  # encode builds on this stage
+
+    t0 = time.perf_counter()
+    backbone.eval()
+    arrays = encode_segments(
+        backbone, ctx.store.episodes, seg, ctx.progress, desc="pretrain cache", precision=ctx.spec.precision
+    )
+    seconds = time.perf_counter() - t0
+    if ctx.main:
+        save_split(ctx.dir / CACHE, arrays, seg.instruction)
+    per = (arrays["tokens"].nbytes + arrays["features"].nbytes + arrays["token_mask"].nbytes) / max(len(seg), 1)
+    summary = {
+        "samples": len(seg),
+        "tokens": list(arrays["tokens"].shape[1:]),
+        "features": list(arrays["features"].shape[1:]),
+        "bytes_per_sample": int(per),
+        "seconds": round(seconds, 3),
+    }
+    log.info("pretrain: cached the frozen backbone's outputs of %d samples in %.1f s", len(seg), seconds)
+    return arrays["features"], summary

@@ -115,6 +115,7 @@ CASES: dict[str, dict[str, Callable[[Path], dict[str, Any]] | dict[str, Any]]] =
     "backbones": {
         "tiny": {"options": {"token_dim": 32, "dim": 32, "heads": 2, "grid": 2, "resize": 16}},
         "vlm": lambda tmp: {"options": {"config": VLM_CONFIG, "tokenizer": _minilm(), "text_tokens": 8}},
+        "efficientnet-lite0": {"options": {"resize": 32, "text_tokens": 8}},
     },
     "retrievers": {
         "action-aware": {"options": {"hidden": 32, "heads": 4, "intermediate": 64}},
@@ -127,6 +128,7 @@ CASES: dict[str, dict[str, Callable[[Path], dict[str, Any]] | dict[str, Any]]] =
     "heads": {"dit": {"options": {"layers": 2, "hidden": 16, "heads": 2}}},
 }
 SLOW = {("sources", "libero-scripted"), ("embodiments", "libero")}  # LIBERO's simulator: seconds to start, a rollout
+SLOW |= {("backbones", "efficientnet-lite0")}  # a pretrained encoder in every stage of the compose
 
 
 def installed() -> list[Any]:

@@ -55,7 +55,9 @@ def register(app: typer.Typer) -> None:
     @report_app.command("view")
     def view(
         store: Path = typer.Argument(..., help="Store directory of an evaluated run."),
-        out: Path = typer.Option(None, help="Folder for the page (default: STORE/report/view)."),
+        out: Path = typer.Option(
+            None, help="Folder for the page (default: STORE/view; the report stage's is STORE/report/view)."
+        ),
         buffer: str = typer.Option(None, help="Also browse this buffer's episodes and segments, e.g. context."),
         serve: bool = typer.Option(False, help="Serve the page on 127.0.0.1 until Ctrl-C."),
         port: int = typer.Option(8765, help="Port for --serve (0: any free one)."),

@@ -1,6 +1,6 @@
 """The rollout viewer: a static page of what each rollout saw, retrieved and did.
 
-    ravla report view stores/quickstart                    # writes stores/quickstart/report/view/index.html
+    ravla report view stores/quickstart                    # writes stores/quickstart/view/index.html
     ravla report view stores/quickstart --buffer context   # and browses the context buffer's episodes
     write_view("stores/quickstart", buffer="context")      # the same from Python; returns a summary
 
@@ -44,7 +44,10 @@ from ravla.store.location import Local
 
 log = logging.getLogger(__name__)
 
-VIEW = "view"  # the page's folder under the store's report/
+# the page's folder: under report/ when the report stage writes it (one of its outputs, in its
+# manifest); ``<store>/view`` when ``ravla report view`` does, so that making the page again (with a
+# buffer, say) never changes a file a stage's manifest lists and ``ravla buffer verify`` checks
+VIEW = "view"
 SPRITE_COLUMNS = 16  # frames per row of a sprite sheet
 MAX_SIDE = 16383  # pixels: the most a WebP image may have on a side
 BUFFER_STRIDE = 2  # every n-th step of a buffer episode goes into its sprite
@@ -59,10 +62,10 @@ def write_view(
     evaluation: dict[str, Any] | None = None,
     evaluate_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Write the page for ``store`` (a path or a Store) into ``out_dir`` (default
-    ``<store>/report/view``); ``buffer``: also browse that buffer's episodes; ``evaluation``: the
-    evaluation to show (default: the store's), ``evaluate_dir`` the files it names are under
-    (default: ``<store>/evaluate``). Returns ``{"index", "rollouts", "episodes", "bytes",
+    """Write the page for ``store`` (a path or a Store) into ``out_dir`` (default ``<store>/view``;
+    the report stage writes ``<store>/report/view``); ``buffer``: also browse that buffer's episodes;
+    ``evaluation``: the evaluation to show (default: the store's), ``evaluate_dir`` the files it
+    names are under (default: ``<store>/evaluate``). Returns ``{"index", "rollouts", "episodes", "bytes",
     "notes"}``."""
     from ravla.store import open_store
 
@@ -71,7 +74,7 @@ def write_view(
     if root is None:
         raise RavlaError("this store keeps no stage outputs, nothing to view", where=str(store))
     root = Path(root)
-    out = Path(out_dir) if out_dir is not None else root / "report" / VIEW
+    out = Path(out_dir) if out_dir is not None else root / VIEW
     img = out / "img"
     img.mkdir(parents=True, exist_ok=True)
     for old in img.iterdir():

@@ -156,6 +156,16 @@ def test_the_report_links_the_viewer(store):
     assert (store / "report" / "view" / "index.html").is_file()
 
 
+def test_making_the_page_again_leaves_every_stage_output_as_its_manifest_lists_it(page, store):
+    """The report stage's own page (report/view) is one of its outputs; ``ravla report view`` writes
+    beside it, so a page made again, with a buffer, does not pass for a damaged report."""
+    assert Path(page["index"]) == store / "view" / "index.html"
+    ok = subprocess.run(
+        [sys.executable, "-m", "ravla.cli", "buffer", "verify", str(store)], capture_output=True, text=True, timeout=300
+    )
+    assert ok.returncode == 0, ok.stdout[-2000:] + ok.stderr[-2000:]
+
+
 def test_the_page_loads_from_disk_without_console_errors(browser, page, tmp_path):
     _open(browser, page["index"])
     assert browser.find_element("id", "results")

@@ -325,7 +325,7 @@ def _default(field: Any) -> str:
 
 @app.command()
 def export(
-    store: Path = typer.Argument(..., help="A store directory (stores/<name>) with the trained method."),
+    store: str = typer.Argument(..., help="A store directory or URL (stores/<name>) with the trained method."),
     method: str = typer.Option(..., "--method", "-m", help="The trained method to export, e.g. ra-vla."),
     out_dir: Path = typer.Option(..., "--out", help="A new or empty directory for the bundle."),
     no_buffer: bool = typer.Option(False, "--no-buffer", help="Leave the context buffer out (an empty one)."),
@@ -335,9 +335,11 @@ def export(
     """Write a trained method as a self-contained policy bundle (safetensors + JSON, hashed)."""
     from ravla.policy.bundle import export_bundle, upload_folder
     from ravla.store import open_store
+    from ravla.store.location import local_path
 
     st = open_store(store, create=False)
-    d = export_bundle(st, method, out_dir, buffer=buffer, include_buffer=not no_buffer)
+    # a bundle is a local directory: s3:/x (a URL that lost its //) is refused, not made a directory
+    d = export_bundle(st, method, local_path(out_dir), buffer=buffer, include_buffer=not no_buffer)
     files = sorted(p.name for p in d.iterdir())
     size = sum(p.stat().st_size for p in d.iterdir()) / 2**20
     out.print(f"exported {method} to {d}: {len(files)} files, {size:.1f} MiB ({', '.join(files)})", soft_wrap=True)
@@ -409,8 +411,10 @@ def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL 
 
 @buffer_app.command("import")
 def buffer_import(
-    source: Path,
-    store: Path = typer.Option(..., help="Store directory (created if missing), e.g. stores/my-demos."),
+    source: str = typer.Argument(..., help="The dataset: a LeRobot v3 directory, or hdf5 file(s)."),
+    store: str = typer.Option(
+        ..., help="Store directory or URL (created if missing), e.g. stores/my-demos or s3://bucket/prefix/name."
+    ),
     format: str = typer.Option(..., help="lerobot | libero-hdf5"),
     task: str | None = typer.Option(
         None, help="Task id for episodes that carry none (hdf5; LeRobot data not written by ravla)."
@@ -428,8 +432,8 @@ def buffer_import(
 
 @buffer_app.command("export")
 def buffer_export(
-    store: Path,
-    dest: Path,
+    store: str = typer.Argument(..., help="Store directory or URL (s3://bucket/prefix/name)."),
+    dest: str = typer.Argument(..., help="A new or empty local directory for the dataset."),
     format: str = typer.Option("lerobot", help="lerobot"),
     split: str | None = typer.Option(None, help="Only this split."),
     mode: str = typer.Option("image", help="image (PNG frames, lossless) | video (MP4 per camera, as LeRobot)"),

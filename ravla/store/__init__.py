@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from ravla.errors import RavlaError
@@ -21,7 +20,7 @@ def open_store(target: Any, *, create: bool = True) -> Store:
         return target
     if isinstance(target, Spec):
         return registry().build("stores", target.store, name=target.name)
-    from ravla.store.location import is_url
+    from ravla.store.location import is_url, local_path
 
     if is_url(target) and not str(target).startswith("file://"):
         from ravla.store.zarr_store import ZarrStore
@@ -32,9 +31,7 @@ def open_store(target: Any, *, create: bool = True) -> Store:
             path=str(target).rstrip("/"),
             create=False,
         )
-    if is_url(target):
-        target = str(target)[len("file://") :]
-    path = Path(target)
+    path = local_path(target)  # file:// URLs; s3:/x (a URL that lost its //) is refused, not made a directory
     if not path.exists():
         raise RavlaError("store path does not exist", where=str(path))
     if not path.is_dir():

@@ -33,6 +33,7 @@ from ravla.data.episode import Episode, episode_hash
 from ravla.data.lerobot import VideoOptions, embodiment_of, read_info, read_lerobot, write_lerobot
 from ravla.data.libero_hdf5 import read_hdf5
 from ravla.errors import RavlaError
+from ravla.store.location import Local, Remote, is_url, local_path
 from ravla.store.zarr_store import ZarrStore
 
 FORMATS = ("lerobot", "libero-hdf5")
@@ -45,13 +46,27 @@ class Imported:
     skipped: int  # episodes the store already held (same content hash)
 
 
-def _store(path: Path, *, create: bool) -> ZarrStore:
-    path = Path(path)
+def _store(target: str | Path, *, create: bool) -> ZarrStore:
+    """The store at a directory or a store URL (``s3://bucket/prefix/name``, as ``store.root`` takes;
+    storage options from the environment: AWS_ENDPOINT_URL, AWS_PROFILE, …)."""
+    if is_url(str(target)) and not str(target).startswith("file://"):
+        url = str(target).rstrip("/").removesuffix("/episodes.zarr")
+        return ZarrStore(ZarrStore.Options(root=url.rsplit("/", 1)[0]), path=url, create=create)
+    path = local_path(target)
     if path.exists() and not path.is_dir():
         raise RavlaError("a store is a directory; this is a file", where=str(path))
     if path.name == "episodes.zarr":
         path = path.parent
     return ZarrStore(ZarrStore.Options(root=str(path.parent)), path=path, create=create)
+
+
+def _local(target: str | Path, what: str) -> Path:
+    """A dataset to import from or export to: a local path (``file://`` too); a URL is refused."""
+    if is_url(str(target)) and not str(target).startswith("file://"):
+        raise RavlaError(
+            f"{what} must be a local directory (or file:// URL), not an object-store URL", where=str(target)
+        )
+    return local_path(target)
 
 
 def _signature(ep: Episode) -> dict[str, tuple[str, tuple[int, ...]]]:
@@ -70,11 +85,19 @@ def _describe(sig: dict[str, tuple[str, tuple[int, ...]]]) -> str:
 
 
 def import_episodes(
-    source: Path, store: Path, *, format: str, task: str | None = None, split: str = "train", wait: bool = False
+    source: str | Path,
+    store: str | Path,
+    *,
+    format: str,
+    task: str | None = None,
+    split: str = "train",
+    wait: bool = False,
 ) -> Imported:
     if format not in FORMATS:
         raise RavlaError(f"unknown format '{format}'; formats: {', '.join(FORMATS)}", where="--format")
-    source = Path(source)
+    source = _local(source, "the dataset to import")
+    st = _store(store, create=True)  # a store location that cannot be is refused before the dataset is read
+    existed = st.loc.exists()
     if not source.exists():
         raise RavlaError("no such file or directory", where=str(source))
 
@@ -94,17 +117,21 @@ def import_episodes(
                     ep.meta.split = split
                     yield ep
 
-    st = _store(store, create=True)
-    existed = Path(store).exists()
     try:
         return _import(st, source, episodes, store, wait, record)
     except BaseException:
-        if not existed:  # leave no empty store behind (only the lock file was made)
-            _remove_if_empty(Path(store))
+        if not existed:  # leave no empty store behind (only the lock file or lease was made)
+            _remove_if_empty(st.loc)
         raise
 
 
-def _remove_if_empty(path: Path) -> None:
+def _remove_if_empty(loc: Local | Remote) -> None:
+    if isinstance(loc, Remote):
+        objects = loc.fs.find(loc.path)
+        if all(o.rsplit("/", 1)[-1] == ".writer.lease" for o in objects):
+            loc.rmtree()
+        return
+    path = loc.path
     if path.is_dir() and all(p.name == ".writer.lock" for p in path.iterdir()):
         for p in path.iterdir():
             p.unlink()
@@ -129,7 +156,7 @@ def _check_embodiment(st: ZarrStore, record: dict[str, Any] | None, source: Path
 
 
 def _import(
-    st: ZarrStore, source: Path, episodes: Any, store: Path, wait: bool, record: dict[str, Any] | None
+    st: ZarrStore, source: Path, episodes: Any, store: str | Path, wait: bool, record: dict[str, Any] | None
 ) -> Imported:
     with st.writer(wait=wait):
         have = st.episodes.hashes()  # the store's index checks out, or this is a RavlaError
@@ -190,8 +217,8 @@ class _Episodes(Sequence[Episode]):
 
 
 def export_episodes(
-    store: Path,
-    dest: Path,
+    store: str | Path,
+    dest: str | Path,
     *,
     format: str = "lerobot",
     split: str | None = None,
@@ -203,7 +230,7 @@ def export_episodes(
     feature names come from the store's embodiment record, or ``fps``/``robot_type`` where given."""
     if format != "lerobot":
         raise RavlaError(f"unknown export format '{format}'; formats: lerobot", where="--format")
-    dest = Path(dest)
+    dest = _local(dest, "the export destination")
     if dest.exists() and not dest.is_dir():
         raise RavlaError("the export destination is a file; give a new or empty directory", where=str(dest))
     st = _store(store, create=False)

@@ -12,6 +12,7 @@ Both kinds offer the handful of operations the zarr backend needs, so it is writ
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -30,6 +31,9 @@ _EXTRAS = {
 _BUCKETED = {"s3", "s3a", "gs", "gcs", "az", "abfs"}  # the URL's first component is a bucket
 
 
+_SCHEME = re.compile(r"[A-Za-z][A-Za-z0-9+.-]+:")  # a path's first part that is a URL scheme (not a drive: C:)
+
+
 def is_url(target: Any) -> bool:
     return isinstance(target, str) and "://" in target
 
@@ -41,11 +45,28 @@ def join(root: str, name: str) -> str:
 
 def location(target: str | Path, storage_options: dict[str, Any] | None = None) -> Local | Remote:
     """The location of ``target``: a local path (``file://`` URLs included) or an fsspec URL."""
-    if isinstance(target, Path) or not is_url(target):
-        return Local(Path(target))
-    if target.startswith("file://"):
-        return Local(Path(urlsplit(target).path))
+    if isinstance(target, Path) or not is_url(target) or target.startswith("file://"):
+        return Local(local_path(target))
     return Remote.open(target, dict(storage_options or {}))
+
+
+def local_path(target: str | Path) -> Path:
+    """``target`` as a local path (a ``file://`` URL's path). A path that starts like a URL whose
+    ``//`` was lost (``s3:/bucket/x``: what ``pathlib.Path("s3://bucket/x")`` makes of a URL) is
+    refused: taken as a path it would create a local directory named ``s3:``."""
+    text = str(target)
+    if text.startswith("file://"):
+        return Path(urlsplit(text).path)
+    if is_url(text):
+        raise RavlaError("a URL where a local directory is needed", where=text)
+    first = text.split("/", 1)[0]  # as written: ./s3:/x is a local directory named s3:
+    if _SCHEME.fullmatch(first):
+        raise RavlaError(
+            f"looks like a URL with its '//' lost ({first}/…); write {first}//… for an object store, "
+            f"or ./{text} for a local directory of that name",
+            where=text,
+        )
+    return Path(text)
 
 
 class Local:

@@ -451,3 +451,59 @@ def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_eve
     assert status == dict.fromkeys(
         ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report"), "skipped"
     ), again.stdout
+
+
+def test_buffer_import_info_verify_and_export_honour_a_store_url(bucket, endpoint, tmp_path, episode_factory):
+    """`--store s3://…` imports into the bucket (it made a local directory `./s3:/…` before), and the
+    commands that read a store take the same URL; none of them leaves a local `s3:` directory."""
+    from ravla.data.episode import episode_hash
+    from ravla.data.lerobot import write_lerobot
+
+    eps = [episode_factory(T=8 + i, seed=i) for i in range(3)]
+    write_lerobot(eps, tmp_path / "ds", fps=10)
+    url = f"{bucket}/runs/demos"
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        r = subprocess.run(
+            [sys.executable, "-m", "ravla.cli", *args], capture_output=True, text=True, timeout=180, cwd=tmp_path
+        )
+        r.stdout = " ".join(r.stdout.split())  # the console wraps long lines
+        return r
+
+    r = run("buffer", "import", str(tmp_path / "ds"), "--store", url, "--format", "lerobot")
+    assert r.returncode == 0 and f"imported 3 episodes from {tmp_path / 'ds'} into {url}" in r.stdout, r.stderr
+    assert not (tmp_path / "s3:").exists()
+    assert s3fs_(endpoint).exists(f"{url[len('s3://') :]}/manifest.json")
+    st = s3_store(f"{bucket}/runs", "demos")
+    assert st.episodes.hashes() == {episode_hash(e.data) for e in eps}
+    r = run("buffer", "info", url)
+    assert r.returncode == 0 and f"{url}: 3 episodes" in r.stdout, r.stdout + r.stderr
+    r = run("buffer", "verify", url)
+    assert r.returncode == 0 and "ok: 3 episodes" in r.stdout, r.stderr
+    r = run("buffer", "export", url, str(tmp_path / "out"), "--format", "lerobot")
+    assert r.returncode == 0 and (tmp_path / "out/meta/info.json").is_file(), r.stderr
+    # an import again into the URL skips all three: it reads the same store
+    r = run("buffer", "import", str(tmp_path / "ds"), "--store", url, "--format", "lerobot")
+    assert r.returncode == 0 and "imported 0 episodes" in r.stdout and "3 already there" in r.stdout, r.stderr
+    assert not (tmp_path / "s3:").exists()
+
+
+def test_a_url_where_a_local_directory_is_needed_or_one_that_lost_its_slashes_is_one_line(bucket, tmp_path):
+    cases = [
+        (("buffer", "import", f"{bucket}/ds", "--store", "st", "--format", "lerobot"), "must be a local directory"),
+        (("buffer", "export", "st", f"{bucket}/out"), "must be a local directory"),
+        (("buffer", "info", "s3:/bucket/st"), "looks like a URL with its '//' lost"),
+        (("buffer", "import", "ds", "--store", "s3:/bucket/st", "--format", "lerobot"), "its '//' lost"),
+        (("export", "s3:/bucket/st", "-m", "ra-vla", "--out", "b"), "its '//' lost"),
+        (("export", "st", "-m", "ra-vla", "--out", f"{bucket}/bundle"), "its '//' lost"),
+    ]
+    (tmp_path / "ds").mkdir()
+    (tmp_path / "st").mkdir()
+    ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="st").update_manifest(note="x")
+    for args, want in cases:
+        r = subprocess.run(
+            [sys.executable, "-m", "ravla.cli", *args], capture_output=True, text=True, timeout=120, cwd=tmp_path
+        )
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and want in lines[0], (args, r.stderr)
+        assert not (tmp_path / "s3:").exists(), args

@@ -149,7 +149,7 @@ class VideoReader:
         out: list[np.ndarray] = []
         if not len(times):
             return np.zeros((0, *(size or (0, 0)), 3), np.uint8)
-        past = np.flatnonzero(times >= self.duration - TOLERANCE_S) if self.duration is not None else []
+        past = np.flatnonzero(times >= self.duration - TOLERANCE_S) if self.duration is not None else np.zeros(0, int)
         if len(past):  # a frame there cannot exist: say so, rather than let the decoder fail at the end of the file
             raise RavlaError(
                 f"timestamp {times[past[0]]:.4f} s is past the end of the file (its duration is {self.duration:.4f} s)",

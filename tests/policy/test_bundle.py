@@ -226,9 +226,15 @@ def test_a_bundle_is_exactly_its_listed_files_and_refuses_anything_else_by_name(
             assert bundle.artifacts.file_sha256(d / name) == listed[name]
     with pytest.raises(RavlaError, match=rf"{name}: {says}"):
         load_policy(d)
-    if case == "extra model.pkl":  # and ravla serve refuses it in one line, before listening
-        r = ravla_cli("serve", d, "--port", "0")
-        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and name in r.stderr, r.stderr
+
+
+@pytest.mark.slow
+def test_ravla_serve_refuses_a_bundle_with_an_unlisted_file_in_one_line_before_listening(trained, tmp_path):
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    (d / "model.pkl").write_bytes(b"\x80\x04not a pickle anyone will run")
+    r = ravla_cli("serve", d, "--port", "0")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "model.pkl: a file not listed in hashes.json" in r.stderr
 
 
 @pytest.mark.parametrize("entry", ["../other/head.safetensors", "/etc/passwd", "sub/x.json", ".."])
@@ -299,8 +305,7 @@ def test_an_export_removes_what_a_killed_export_left_and_keeps_a_running_ones(tr
     for d in (stale, running, other):
         d.mkdir()
         (d / "head.safetensors").write_bytes(b"half written")
-    r = ravla_cli("export", trained, "--method", "ra-vla", "--out", tmp_path / "b")
-    assert r.returncode == 0, r.stderr
+    bundle.export_bundle(trained, "ra-vla", tmp_path / "b")  # what `ravla export` runs
     assert not stale.exists() and running.is_dir() and other.is_dir()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".c.partial-" + str(dead), running.name, "b"])
     bundle.verify_bundle(tmp_path / "b")

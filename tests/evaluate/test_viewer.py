@@ -186,6 +186,19 @@ def test_the_index_table_counts_equal_results_json(browser, page, store):
         assert got[key].text.startswith(f"{c['successes']}/{c['trials']} "), key
 
 
+def test_the_filters_show_only_the_rollouts_asked_for(browser, page, store):
+    from selenium.webdriver.support.ui import Select
+
+    ev = _results(store)
+    _open(browser, page["index"])
+    Select(browser.find_element("id", "f-outcome")).select_by_value("success")
+    Select(browser.find_element("id", "f-method")).select_by_value("expert")
+    shown = [r for r in browser.find_elements("css selector", "table#rollouts tr[data-task]") if r.is_displayed()]
+    want = [r for r in ev["methods"]["expert"]["rollouts"] if r["success"]]
+    assert want and len(shown) == len(want)
+    assert {(r.get_attribute("data-method"), r.get_attribute("data-outcome")) for r in shown} == {("expert", "success")}
+
+
 def test_clicking_a_cell_opens_that_rollout(browser, page, store):
     seed = _results(store)["seeds"]["reach-up"][0]
     _open(browser, page["index"])

@@ -7,7 +7,10 @@ to match its hash, the sha256 of each file of ``episodes.zarr`` is recorded, the
 (``.episodes-seal.json`` in the store's directory). The next check hashes the files as they lie (a
 read each, no decoding) and decodes only the episodes that own a chunk file that differs from the
 seal, is new, or is gone — an append rewrites the chunks its rows share and adds new ones, damage
-changes any — and, if they match, records the seal again.
+changes any — and, if they match, records the seal again. A file whose size and modification time
+(ns) are those the seal recorded, and which was last written well before the seal, is taken as
+sealed without reading it (writing a file changes its mtime; a change made to look untouched is what
+``ravla buffer verify`` is for): on a sized store the unchanged check is then a stat per file.
 
 Array metadata (``zarr.json``) is sealed without its ``shape`` (which every append grows): any other
 change to it decodes every episode. ``meta/`` (the index and the per-episode metadata) is not
@@ -33,6 +36,7 @@ from ravla.errors import RavlaError
 log = logging.getLogger(__name__)
 
 SEAL = ".episodes-seal.json"
+MTIME_MARGIN_NS = 2_000_000_000
 NOTHING_RAN = "nothing ran (`ravla buffer verify` names every damaged episode)"
 
 
@@ -46,13 +50,14 @@ def check_episodes(store: Any) -> dict[str, Any]:
     if root is None:
         _decode(episodes, range(n))
         return {"episodes": n, "decoded": n, "files": 0, "seconds": round(time.perf_counter() - t0, 3)}
-    files = _hash_files(root)
     seal_path = root.parent / SEAL
     seal = _read_seal(seal_path, root)
+    stats = _stat_files(root)
+    files = _hash_files(root, stats, seal)
     todo = _episodes_to_decode(episodes, root, files, seal, n)
     _decode(episodes, todo)
-    if todo or seal is None or seal.get("files") != files or seal.get("count") != n:
-        _write_seal(seal_path, root, files, n)
+    if todo or seal is None or seal.get("files") != files or seal.get("count") != n or seal.get("stats") != stats:
+        _write_seal(seal_path, root, files, stats, n)
     return {
         "episodes": n,
         "decoded": len(todo),
@@ -69,23 +74,38 @@ def _local_root(episodes: Any) -> Path | None:
     return p if p.is_dir() else None
 
 
-def _hash_files(root: Path) -> dict[str, str]:
-    """sha256 of every file under ``root`` (``zarr.json``: without its ``shape``)."""
+def _stat_files(root: Path) -> dict[str, list[int]]:
+    """[size, mtime_ns] of every file under ``root``."""
     out = {}
     for dirpath, _, names in os.walk(root):
         for name in names:
             p = Path(dirpath) / name
-            rel = p.relative_to(root).as_posix()
-            data = p.read_bytes()
-            if name == "zarr.json":
-                try:
-                    meta = json.loads(data)
-                except (json.JSONDecodeError, UnicodeDecodeError):
-                    meta = None  # hashed as it lies: any change shows, and the store names it on open
-                if isinstance(meta, dict):
-                    meta.pop("shape", None)
-                    data = json.dumps(meta, sort_keys=True).encode()
-            out[rel] = hashlib.sha256(data).hexdigest()
+            st = p.stat()
+            out[p.relative_to(root).as_posix()] = [st.st_size, st.st_mtime_ns]
+    return out
+
+
+def _hash_files(root: Path, stats: dict[str, list[int]], seal: dict[str, Any] | None) -> dict[str, str]:
+    """sha256 of every file under ``root`` (``zarr.json``: without its ``shape``); a file the seal
+    recorded with the same size and mtime keeps its sealed hash unread."""
+    sealed, sealed_stats = (seal or {}).get("files", {}), (seal or {}).get("stats", {})
+    # mtimes tick coarsely (a few ms): a file written close to when the seal was is read again
+    trusted_before = int((seal or {}).get("written_ns", 0)) - MTIME_MARGIN_NS
+    out = {}
+    for rel, st in stats.items():
+        if rel in sealed and sealed_stats.get(rel) == st and st[1] < trusted_before:
+            out[rel] = sealed[rel]
+            continue
+        data = (root / rel).read_bytes()
+        if rel.endswith("zarr.json"):
+            try:
+                meta = json.loads(data)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                meta = None  # hashed as it lies: any change shows, and the store names it on open
+            if isinstance(meta, dict):
+                meta.pop("shape", None)
+                data = json.dumps(meta, sort_keys=True).encode()
+        out[rel] = hashlib.sha256(data).hexdigest()
     return out
 
 
@@ -96,13 +116,16 @@ def _read_seal(path: Path, root: Path) -> dict[str, Any] | None:
         return None  # none yet, or torn: decode everything once
     if not isinstance(seal, dict) or seal.get("root") != root.name or not isinstance(seal.get("files"), dict):
         return None
+    if not isinstance(seal.get("stats"), dict):
+        seal["stats"] = {}
     return seal
 
 
-def _write_seal(path: Path, root: Path, files: dict[str, str], count: int) -> None:
+def _write_seal(path: Path, root: Path, files: dict[str, str], stats: dict[str, list[int]], count: int) -> None:
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     try:
-        tmp.write_text(json.dumps({"root": root.name, "count": count, "files": files}))
+        seal = {"root": root.name, "count": count, "written_ns": time.time_ns(), "files": files, "stats": stats}
+        tmp.write_text(json.dumps(seal))
         tmp.replace(path)
     except OSError as exc:  # a read-only store: the next check decodes again
         log.info("episode seal not written (%s)", exc.strerror or exc)

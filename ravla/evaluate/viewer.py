@@ -75,12 +75,6 @@ def write_view(
         raise RavlaError("this store keeps no stage outputs, nothing to view", where=str(store))
     root = Path(root)
     out = Path(out_dir) if out_dir is not None else root / VIEW
-    img = out / "img"
-    img.mkdir(parents=True, exist_ok=True)
-    for old in img.iterdir():
-        if old.is_file() and old.name.startswith(("rollout-", "episode-")):
-            old.unlink()  # a page made again names only its own images
-    notes: list[str] = []
     buffers = store.buffers()
     if buffer is not None and buffer not in buffers:
         raise RavlaError(
@@ -88,6 +82,15 @@ def write_view(
         )
     if evaluation is None:
         evaluation = _evaluation(root)
+    img = out / "img"
+    try:
+        img.mkdir(parents=True, exist_ok=True)
+        for old in img.iterdir():
+            if old.is_file() and old.name.startswith(("rollout-", "episode-")):
+                old.unlink()  # a page made again names only its own images
+    except OSError as exc:
+        raise RavlaError(f"cannot write the page here ({exc.strerror or exc})", where=str(out)) from None
+    notes: list[str] = []
     page: dict[str, Any] = {
         "title": str(getattr(store, "name", None) or root.name),
         "store": str(root),

@@ -306,8 +306,10 @@ def test_the_command_writes_the_page_and_names_a_wrong_buffer_in_one_line(store,
     ok = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert ok.returncode == 0, ok.stderr[-2000:]
     assert "8 rollouts" in ok.stdout and (tmp_path / "v" / "index.html").is_file()
+    images = sorted(p.name for p in (tmp_path / "v" / "img").iterdir())
     bad = subprocess.run([*cmd, "--buffer", "nope"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2
+    assert sorted(p.name for p in (tmp_path / "v" / "img").iterdir()) == images  # the page made before is intact
     assert bad.stderr.strip() == "error: --buffer: no buffer 'nope' in the store; buffers: context, train"
 
 

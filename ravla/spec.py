@@ -430,6 +430,9 @@ class Spec(Section):
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(f"methods: duplicate name(s) {', '.join(sorted(dup))}")
+        for ref, on in (("expert", self.evaluate.expert_reference), ("random", self.evaluate.random_reference)):
+            if on and ref in names:
+                raise ValueError(f"methods: '{ref}' is the name of evaluate's {ref} reference row; rename the method")
         unknown = [n for n in self.evaluate.methods or [] if n not in names]
         if unknown:
             raise ValueError(

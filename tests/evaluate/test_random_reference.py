@@ -128,3 +128,17 @@ def test_the_random_row_is_a_reference_and_a_short_success_is_flagged_with_a_fra
         with Image.open(p) as im:
             assert im.size[0] > 4 * im.size[1]  # frames side by side
     assert md.count("not kept") == len(dash) - len(strips)
+
+
+def test_a_method_named_like_a_reference_row_is_refused_in_one_line(tmp_path):
+    import ravla
+
+    p = tmp_path / "spec.yaml"
+    p.write_text(
+        "name: clash\nembodiment: {kind: ur5e}\ntasks: {train: [press-button], held_out: [close-drawer]}\n"
+        "methods: [{name: random, grounding: {kind: none}}]\nevaluate: {random_reference: true}\n"
+    )
+    with pytest.raises(RavlaError, match="'random' is the name of evaluate's random reference row") as e:
+        ravla.load_spec(p)
+    assert "\n" not in str(e.value)
+    assert ravla.load_spec(p, ["evaluate.random_reference=false"]).methods[0].name == "random"

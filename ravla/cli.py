@@ -463,6 +463,7 @@ _EXTENSIONS = (
     ("ravla.bench.env", "register", "bench", ("bench", None)),
     ("ravla.bench.latency", "register", "bench", ("bench", None)),
     ("ravla.bench.retrieval", "register", "bench", ("bench", None)),
+    ("ravla.bench.train", "register", "bench", ("bench", None)),
     ("ravla.serve.cli", "register_bench", "bench", ("bench",)),
     ("ravla.serve.cli", "register_buffer", "buffer", ("buffer",)),
     ("ravla.serve.cli", "register", "app", ("serve", "run", None)),  # with None it adds the two above

@@ -7,8 +7,9 @@ prompt it with the retrieved segments, over the query and the K segments), then 
 left out: the context is given, as in the evaluation's latency-vs-K curve. Timed for ``none`` (no
 K), ``pairwise`` (RA-VLA), ``concat`` (RAEA) and ``ricl`` at K = 1, 2, 4, 8, all configurations
 interleaved in random order within every round so that load on the machine hits them alike;
-medians with p10 / p90 over ``--runs`` rounds after ``--warmup``. The backbone is the ``tiny`` one
-(random weights: timing does not depend on them), the head the default ``HeadSpec``.
+medians with p10 / p90 over ``--runs`` rounds after ``--warmup``. The backbone is ``--backbone``
+with its default options: ``tiny`` (random weights: timing does not depend on them) or a frozen one
+such as ``efficientnet-lite0``; the head the default ``HeadSpec``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from ravla.backbones.tiny import TinyBackbone
 from ravla.grounding.concat import ConcatGrounding
 from ravla.grounding.none import NoGrounding
 from ravla.grounding.pairwise import PairwiseGrounding
@@ -33,6 +33,7 @@ from ravla.grounding.ricl import RiclGrounding
 from ravla.policy.context import Context
 from ravla.policy.head import DiTHead
 from ravla.policy.prompt import PromptEncoder, conditioned_features
+from ravla.registry import registry
 from ravla.spec import HeadSpec
 
 CAMERAS = ("front", "wrist")
@@ -79,10 +80,17 @@ def measure(
     horizon: int,
     steps: int,
     seed: int = 0,
+    backbone_kind: str = "tiny",
 ) -> dict[str, Any]:
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    backbone = TinyBackbone(TinyBackbone.Options(), cameras=list(CAMERAS), image_size=(image_size, image_size)).eval()
+    reg = registry()
+    backbone = reg.build(
+        "backbones",
+        reg.options("backbones", {"kind": backbone_kind}, where="--backbone"),
+        cameras=list(CAMERAS),
+        image_size=(image_size, image_size),
+    ).eval()
     backbone.prepare()
     spec = HeadSpec(layers=layers, hidden=hidden, heads=heads, horizon=horizon, denoising_steps=steps)
     head = DiTHead(spec, feature_dim=backbone.feature_dim, state_dim=state_dim, action_dim=action_dim).eval()
@@ -148,6 +156,7 @@ def measure(
             "prompt": sum(p.numel() for p in prompt.parameters()),
         },
         "setup": {
+            "backbone": backbone_kind,
             "threads": threads,
             "hidden": hidden,
             "layers": layers,
@@ -182,6 +191,7 @@ def register(app: typer.Typer) -> None:
         state_dim: int = typer.Option(13, help="State dimension (UR5e: 13)."),
         action_dim: int = typer.Option(7, help="Action dimension (UR5e: 7)."),
         steps: int = typer.Option(4, help="Denoising steps."),
+        backbone: str = typer.Option("tiny", help="Backbone kind, default options (tiny, efficientnet-lite0, ...)."),
         json_out: Path | None = typer.Option(None, "--json", help="Also write the raw results here."),
     ) -> None:
         """Latency of one whole action chunk (backbone + head) for K segments, per grounding scheme."""
@@ -199,11 +209,12 @@ def register(app: typer.Typer) -> None:
             action_dim=action_dim,
             horizon=16,
             steps=steps,
+            backbone_kind=backbone,
         )
         console = Console(width=132)
         s, p = res["setup"], res["params"]
         table = Table(
-            title=f"one action chunk, backbone + head: {s['denoising_steps']} Euler steps, batch 1, "
+            title=f"one action chunk, {s['backbone']} backbone + head: {s['denoising_steps']} Euler steps, batch 1, "
             f"{s['threads']} threads; backbone {p['backbone'] / 1e6:.2f} M, head {p['head'] / 1e6:.1f} M "
             f"params ({s['layers']} blocks, {s['cross_layers']} cross); {s['runs']} runs after "
             f"{s['warmup']} warm-up"

@@ -1,0 +1,314 @@
+"""``ravla bench train``: training steps per second of the same action head on ``tiny`` (trained from
+scratch with the head) and on a frozen backbone whose outputs are cached (``efficientnet-lite0``).
+
+Timed per backbone, in one process with the same batch, head and threads:
+
+* **pretrain** (the Vanilla VLA, ``ravla.stages.pretrain``'s step): for ``tiny`` the step decodes
+  nothing (the images are in memory, as pretrain preloads them) but runs the backbone forward and
+  backward with the head; for a frozen backbone the step reads cached features (computed once,
+  timed as ``cache_s``) and trains the head alone;
+* **fit-policy, RA-VLA** (pairwise grounding, K = 1, with L_adhere; ``ravla.stages.fit_policy``'s
+  step): H_t and the retrieved segment's H' come from the cache for both backbones, so the two
+  differ only in the number and width of the tokens the head cross-attends to;
+* **fit-policy, RAEA** (``concat``, K = 1): the backbone's ``features`` runs over the query and the
+  prompt every step — ``tiny``'s fusion transformer, a frozen backbone's identity.
+
+Each is ``train`` of ``ravla.train.loop`` (AdamW, clipping) on ``samples`` random observations
+(uint8 images of the UR5e twin's size, two cameras), ``warmup`` untimed steps then ``steps`` timed;
+every (backbone, step) pair once per round, in a random order each round (load on a shared machine
+then hits them alike), the median over ``rounds`` reported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ravla.backbones.base import TokenBatch, feature_mask
+from ravla.distributed import Shard
+from ravla.policy.context import Context
+from ravla.policy.head import DiTHead
+from ravla.policy.losses import Batch, head_loss
+from ravla.policy.prompt import PromptEncoder
+from ravla.registry import registry
+from ravla.spec import AdherenceSpec, HeadSpec, TrainSpec
+
+CAMERAS = ("front", "wrist")
+INSTRUCTIONS = ("open the drawer", "press the button", "push the block to the mark")
+BACKBONES = ("tiny", "efficientnet-lite0")
+
+
+def _timed(fn: Any, params: list[torch.nn.Parameter], steps: int, warmup: int, batch: int, n: int) -> float:
+    """Steps per second of ``fn(ids, gen)`` under ``ravla.train.loop.train`` (warm-up steps untimed)."""
+    from ravla.train.loop import train
+
+    spec = TrainSpec(steps=warmup, batch_size=batch, lr=1e-4, threads=torch.get_num_threads())
+    if warmup:
+        train(params, spec, n, fn, seed=0)
+    spec = TrainSpec(steps=steps, batch_size=batch, lr=1e-4, threads=torch.get_num_threads())
+    t0 = time.perf_counter()
+    train(params, spec, n, fn, seed=1)
+    return steps / (time.perf_counter() - t0)
+
+
+def parse_backbone(text: str) -> tuple[str, dict[str, Any]]:
+    """``kind`` or ``kind/option=value/...`` (values read as YAML) → (kind, options)."""
+    import yaml
+
+    kind, *pairs = text.split("/")
+    options = {}
+    for p in pairs:
+        key, _, value = p.partition("=")
+        options[key.strip()] = yaml.safe_load(value)
+    return kind.strip(), options
+
+
+JOBS = ("pretrain", "fit_policy_ra_vla", "fit_policy_raea")
+Job = tuple[Any, list[torch.nn.Parameter], Any]  # step fn(ids, gen), trained parameters, mode setter
+
+
+def prepare_backbone(
+    kind: str,
+    *,
+    samples: int,
+    head_spec: HeadSpec,
+    image_size: int,
+    state_dim: int,
+    action_dim: int,
+    seed: int = 0,
+) -> tuple[dict[str, Any], dict[str, Job]]:
+    """One backbone's cache (built and timed here) and its three training steps."""
+    torch.manual_seed(seed)
+    reg = registry()
+    name, options = parse_backbone(kind)
+    backbone = reg.build(
+        "backbones",
+        reg.options("backbones", {"kind": name, **options}, where="--backbones"),
+        cameras=list(CAMERAS),
+        image_size=(image_size, image_size),
+    )
+    backbone.prepare()
+    frozen = bool(backbone.frozen)
+    rng = np.random.default_rng(seed)
+    images = {
+        c: torch.from_numpy(rng.integers(0, 256, (samples, image_size, image_size, 3), dtype=np.uint8)) for c in CAMERAS
+    }
+    instructions = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(samples)]
+    h_len = head_spec.horizon
+    states = torch.randn(samples, state_dim)
+    chunks = torch.randn(samples, h_len, action_dim)
+    cmask = torch.ones(samples, h_len, dtype=torch.bool)
+    # the cache: every sample's tokens and features, once, no grad (what pretrain / encode store)
+    t0 = time.perf_counter()
+    backbone.eval()
+    toks, tmask, feats = [], [], []
+    with torch.no_grad():
+        for s in range(0, samples, 64):
+            sl = slice(s, min(s + 64, samples))
+            tb, f, _ = backbone({c: v[sl] for c, v in images.items()}, instructions[sl])
+            toks.append(tb.tokens)
+            tmask.append(tb.mask)
+            feats.append(f)
+            is_text = tb.is_text
+    tokens, token_mask, features = torch.cat(toks), torch.cat(tmask), torch.cat(feats)
+    cache_s = time.perf_counter() - t0
+    head = DiTHead(head_spec, feature_dim=backbone.feature_dim, state_dim=state_dim, action_dim=action_dim)
+    none = reg.build("grounding", reg.options("grounding", {"kind": "none"}, where="g"))
+    pairwise = reg.build("grounding", reg.options("grounding", {"kind": "pairwise", "k": 1}, where="g"))
+    concat = reg.build("grounding", reg.options("grounding", {"kind": "concat", "k": 1}, where="g"))
+    head_params = [p for p in head.parameters() if p.requires_grad]
+    bb_params = [p for p in backbone.parameters() if p.requires_grad]
+    out: dict[str, Any] = {
+        "backbone": kind,
+        "frozen": frozen,
+        "tokens": list(tokens.shape[1:]),
+        "features": list(features.shape[1:]),
+        "cache_s": round(cache_s, 3),
+        "cache_bytes_per_sample": int((tokens.nbytes + features.nbytes + token_mask.nbytes) / samples),
+        "params": {
+            "backbone": sum(p.numel() for p in backbone.parameters()),
+            "trained_backbone": sum(p.numel() for p in bb_params),
+        },
+    }
+
+    def full(ids: np.ndarray) -> Batch:
+        return Batch(features[ids], feature_mask(features[ids]), states[ids], chunks[ids], cmask[ids])
+
+    def pretrain_step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        if frozen:
+            batch = full(ids)
+        else:
+            _, h, m = backbone({c: v[ids] for c, v in images.items()}, [instructions[i] for i in ids])
+            batch = Batch(h, m, states[ids], chunks[ids], cmask[ids])
+        return head_loss(head, none, batch, None, generator=gen, shard=Shard(0, len(ids), len(ids)))
+
+    def pretrain_mode() -> None:
+        if not frozen:  # tiny trains with the head in pretrain
+            backbone.train().requires_grad_(True)
+
+    def frozen_mode() -> None:
+        backbone.eval().requires_grad_(False)  # frozen after pretrain, for every backbone
+
+    jobs: dict[str, Job] = {"pretrain": (pretrain_step, head_params + ([] if frozen else bb_params), pretrain_mode)}
+
+    def context(ids: np.ndarray, gen: np.random.Generator, with_tokens: bool) -> Context:
+        other = torch.from_numpy(gen.integers(0, samples, size=(len(ids), 1)))
+        return Context(
+            features[other],
+            states[other],
+            chunks[other],
+            cmask[other],
+            torch.ones(len(ids), 1, dtype=torch.bool),
+            torch.rand(len(ids)),
+            tokens[other] if with_tokens else None,
+            token_mask[other] if with_tokens else None,
+        )
+
+    pick = np.random.default_rng(seed + 1)
+    adherence = AdherenceSpec()
+
+    def ra_vla_step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        c, rc = context(ids, pick, False), context(ids, pick, False)
+        return head.loss(pairwise, full(ids), c, rc, adherence, generator=gen, shard=Shard(0, len(ids), len(ids)))
+
+    jobs["fit_policy_ra_vla"] = (ra_vla_step, head_params, frozen_mode)
+    prompt = PromptEncoder(backbone.token_dim, state_dim, action_dim, h_len)
+
+    def raea_step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        c = context(ids, pick, True)
+        f, m = backbone.features(concat.backbone_input(TokenBatch(tokens[ids], token_mask[ids], is_text), c, prompt))
+        batch = Batch(f, m, states[ids], chunks[ids], cmask[ids])
+        return head.loss(concat, batch, c, None, None, generator=gen, shard=Shard(0, len(ids), len(ids)))
+
+    jobs["fit_policy_raea"] = (raea_step, head_params + list(prompt.parameters()), frozen_mode)
+    out["params"]["head"] = sum(p.numel() for p in head_params)
+    return out, jobs
+
+
+def measure(
+    backbones: list[str], *, batch: int, steps: int, warmup: int, rounds: int = 1, seed: int = 0, **kw: Any
+) -> dict[str, Any]:
+    """Every (backbone, step) pair timed once per round, in a random order each round, so that load
+    on the machine hits them alike; per pair the median steps/s over the rounds (and every round's)."""
+    load_start = os.getloadavg()
+    prepared = [prepare_backbone(k, seed=seed, **kw) for k in backbones]
+    samples = kw["samples"]
+    pairs = [(i, job) for i in range(len(prepared)) for job in JOBS]
+    times: dict[tuple[int, str], list[float]] = {p: [] for p in pairs}
+    order = np.random.default_rng(seed)
+    for _ in range(rounds):
+        for j in order.permutation(len(pairs)):
+            i, job = pairs[j]
+            fn, params, mode = prepared[i][1][job]
+            mode()
+            times[(i, job)].append(_timed(fn, params, steps, warmup, batch, samples))
+    rows = []
+    for i, (out, _) in enumerate(prepared):
+        for job in JOBS:
+            out[f"{job}_steps_per_s"] = float(np.median(times[(i, job)]))
+            out[f"{job}_rounds"] = [round(t, 3) for t in times[(i, job)]]
+            # against the first backbone, round by round (the two timed close together), then the median
+            ratios = np.asarray(times[(i, job)]) / np.asarray(times[(0, job)])
+            out[f"{job}_vs_first"] = float(np.median(ratios))
+        rows.append(out)
+    hs: HeadSpec = kw["head_spec"]
+    return {
+        "rows": rows,
+        "setup": {
+            "threads": torch.get_num_threads(),
+            "rounds": rounds,
+            "batch": batch,
+            "samples": samples,
+            "steps": steps,
+            "warmup": warmup,
+            "head": hs.model_dump(mode="json"),
+            "image_size": kw["image_size"],
+            "cameras": len(CAMERAS),
+            "torch": torch.__version__,
+            "machine": platform.processor() or platform.machine(),
+            "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
+        },
+    }
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("train")
+    def bench_train(
+        backbones: str = typer.Option(
+            ",".join(BACKBONES),
+            help="Backbones, comma-separated: kind, or kind/option=value/... (e.g. efficientnet-lite0/grid=4).",
+        ),
+        samples: int = typer.Option(256, help="Training samples (random observations)."),
+        batch: int = typer.Option(32, help="Batch size (the quickstart's)."),
+        steps: int = typer.Option(20, help="Timed steps per measurement."),
+        warmup: int = typer.Option(3, help="Untimed steps first, each time."),
+        rounds: int = typer.Option(3, help="Rounds: every (backbone, step) timed once per round, in random order."),
+        threads: int = typer.Option(1, help="torch intra-op threads."),
+        hidden: int = typer.Option(128, help="Head width (the quickstart's)."),
+        layers: int = typer.Option(4, help="DiT blocks."),
+        heads: int = typer.Option(4, help="Attention heads."),
+        image_size: int = typer.Option(96, help="Camera image side (two cameras, the UR5e twin's)."),
+        state_dim: int = typer.Option(13, help="State dimension (UR5e: 13)."),
+        action_dim: int = typer.Option(7, help="Action dimension (UR5e: 7)."),
+        json_out: Path | None = typer.Option(None, "--json", help="Also write the raw results here."),
+    ) -> None:
+        """Training steps/s of the same head: tiny (trained with it) vs a frozen, cached backbone."""
+        torch.set_num_threads(threads)
+        res = measure(
+            [b.strip() for b in backbones.split(",") if b.strip()],
+            samples=samples,
+            batch=batch,
+            steps=steps,
+            warmup=warmup,
+            rounds=rounds,
+            head_spec=HeadSpec(layers=layers, hidden=hidden, heads=heads, horizon=16),
+            image_size=image_size,
+            state_dim=state_dim,
+            action_dim=action_dim,
+        )
+        s = res["setup"]
+        table = Table(
+            title=f"training steps/s, batch {s['batch']}, {s['threads']} thread(s), head {layers} blocks × {hidden}; "
+            f"median of {s['rounds']} rounds of {s['steps']} steps after {s['warmup']}; "
+            f"load average {s['load_average']['start'][0]:.1f} → {s['load_average']['end'][0]:.1f}"
+        )
+        for col in ("backbone", "H (T, D)", "cache s", "cache B/sample", "pretrain", "fit RA-VLA", "fit RAEA"):
+            table.add_column(col, justify="right")
+        for r in res["rows"]:
+            table.add_row(
+                r["backbone"] + (" (frozen)" if r["frozen"] else ""),
+                f"{r['features'][0]} × {r['features'][1]}",
+                f"{r['cache_s']:.2f}",
+                f"{r['cache_bytes_per_sample']:,}",
+                f"{r['pretrain_steps_per_s']:.2f}",
+                f"{r['fit_policy_ra_vla_steps_per_s']:.2f}",
+                f"{r['fit_policy_raea_steps_per_s']:.2f}",
+            )
+        console = Console(width=132)
+        console.print(table)
+        a = res["rows"][0]
+        for b in res["rows"][1:]:
+            console.print(
+                f"{b['backbone']} / {a['backbone']}: "
+                + "; ".join(
+                    f"{name} {b[f'{job}_vs_first']:.2f}x"
+                    for name, job in (
+                        ("pretrain", "pretrain"),
+                        ("fit RA-VLA", "fit_policy_ra_vla"),
+                        ("fit RAEA", "fit_policy_raea"),
+                    )
+                )
+                + " (steps/s, median over the rounds of the ratio within a round)"
+            )
+        if json_out:
+            json_out.write_text(json.dumps(res, indent=2))

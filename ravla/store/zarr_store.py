@@ -107,7 +107,9 @@ class ZarrEpisodes(EpisodeStore):
 
     def keys(self) -> list[str]:
         root = self._group()
-        return [] if root is None else sorted(root["data"].array_keys())
+        if root is None or not len(self):  # arrays no committed episode owns are a killed append's leftovers
+            return []
+        return sorted(root["data"].array_keys())
 
     def meta(self, i: int) -> EpisodeMeta:
         if not 0 <= i < len(self):
@@ -166,7 +168,10 @@ class ZarrEpisodes(EpisodeStore):
         Each episode's rows, then its metadata, then its ``episode_ends`` entry are written past the
         last committed episode; the commit is the manifest's index (count, frames, hash of the
         ends), written last and atomically. A crash before it leaves rows and entries that readers
-        ignore and the next writer overwrites; nothing a committed episode owns is touched.
+        ignore and the next writer overwrites; nothing a committed episode owns is touched. A
+        store's first append commits an empty index before its first row, so that a crash in a new
+        store leaves no episode visible either (without the index readers would count by
+        ``episode_ends``, as for stores written before it existed).
         """
         with self._lock.hold():
             self.refresh()  # another writer may have committed since we opened
@@ -180,6 +185,10 @@ class ZarrEpisodes(EpisodeStore):
                     check_episode(episode, where=where)
                     if self._store is not None:
                         self._store._ensure_manifest()
+                        if not ends and self._index() is None:
+                            # a store's first episode: commit the empty index before any row is written, so
+                            # that readers count by it and never by episode_ends, which a kill leaves half-grown
+                            self._commit(np.zeros(0, np.int64))
                     root = self._group(create=True)
                     start = ends[-1] if ends else 0
                     self._write_rows(root, episode, start, fresh=not ends, where=where)

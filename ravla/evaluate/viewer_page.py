@@ -452,6 +452,8 @@ function actionPlots(ch) {
     if (theirs.length) g.append(line(theirs, { stroke: "#ef6c00", "stroke-dasharray": "4,2", "stroke-width": 1.4 }));
     g.append(line(mine, { stroke: "#90a4ae", "stroke-width": 1 }));
     g.append(line(mine.slice(0, ch.executed), { stroke: "#1565c0", "stroke-width": 2 }));
+    // a policy that answers one action per call (the expert, random): a dot, not a line
+    if (mine.length === 1) g.append(svg("circle", { cx: W / 2, cy: py(mine[0]), r: 3, fill: "#1565c0" }));
     g.append(svg("text", { x: 4, y: H - 2 }, `${name} [${lo.toPrecision(2)}, ${hi.toPrecision(2)}]`));
     out.push(g);
   }

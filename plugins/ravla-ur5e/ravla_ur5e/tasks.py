@@ -441,9 +441,8 @@ def _pedal_task() -> TaskDef:
                 until=success,
                 max_steps=150,
             ),
-            Phase(
-                "hold", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=CONTACT, tol=1.0, hold=RELEASE_HOLD
-            ),
+            # kept pressing until the lid has stood open for HOLD steps: a stop before then is a jump in speed
+            Phase("hold", at(lambda env: press_point(env) + [0, 0, 0.012]), 1.0, speed=CONTACT, tol=1.0, hold=HOLD),
         ]
 
     info = TaskInfo("press-pedal", "press the pedal to open the trash can", 170, subgoal="touch pedal")

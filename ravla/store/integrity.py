@@ -75,13 +75,20 @@ def _local_root(episodes: Any) -> Path | None:
 
 
 def _stat_files(root: Path) -> dict[str, list[int]]:
-    """[size, mtime_ns] of every file under ``root``."""
-    out = {}
-    for dirpath, _, names in os.walk(root):
-        for name in names:
-            p = Path(dirpath) / name
-            st = p.stat()
-            out[p.relative_to(root).as_posix()] = [st.st_size, st.st_mtime_ns]
+    """[size, mtime_ns] of every file under ``root``, by relative path (os.scandir: a sized store has
+    tens of thousands of chunk files, and pathlib per file costs more than the stat)."""
+    out: dict[str, list[int]] = {}
+    stack = [("", os.fspath(root))]
+    while stack:
+        rel, path = stack.pop()
+        with os.scandir(path) as it:
+            for entry in it:
+                name = f"{rel}{entry.name}"
+                if entry.is_dir(follow_symlinks=False):
+                    stack.append((f"{name}/", entry.path))
+                else:
+                    st = entry.stat(follow_symlinks=False)
+                    out[name] = [st.st_size, st.st_mtime_ns]
     return out
 
 

@@ -74,9 +74,8 @@ def page(store):
 @pytest.fixture(scope="module")
 def browser():
     if not (Path(CHROMIUM).is_file() and Path(DRIVER).is_file()):
-        if os.environ.get("CI"):
-            pytest.fail("chromium and chromium-driver are not installed (scripts/setup.sh --test installs them)")
-        pytest.skip("chromium and chromium-driver are not installed (scripts/setup.sh --test installs them)")
+        # the test install brings them: their absence is a broken set-up, never a pass
+        pytest.fail("chromium and chromium-driver are not installed (scripts/setup.sh --test installs them)")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 

@@ -240,22 +240,27 @@ def compose(
 @contextlib.contextmanager
 def _term_as_interrupt() -> Iterator[list[int]]:
     """``kill PID`` (SIGTERM) stops compose as Ctrl-C does — the usual way to stop a run started with
-    ``nohup ... &``, whose SIGINT the shell ignores. The signal taken is appended to the list given;
-    the previous handler is back afterwards (compose may run inside a caller's process)."""
+    ``nohup ... &``. A job a non-interactive shell starts in the background inherits SIGINT ignored,
+    so ``kill -INT PID`` would do nothing: an ignored SIGINT is taken too. The signal taken is
+    appended to the list given; the previous handlers are back afterwards (compose may run inside a
+    caller's process)."""
     got: list[int] = []
 
-    def on_term(signum: int, frame: Any) -> None:
+    def on_signal(signum: int, frame: Any) -> None:
         got.append(signum)
         raise KeyboardInterrupt
 
     if threading.current_thread() is not threading.main_thread():
         yield got
         return
-    before = signal.signal(signal.SIGTERM, on_term)
+    before = {signal.SIGTERM: signal.signal(signal.SIGTERM, on_signal)}
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        before[signal.SIGINT] = signal.signal(signal.SIGINT, on_signal)
     try:
         yield got
     finally:
-        signal.signal(signal.SIGTERM, before)
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
 
 
 def _interrupted(s: Any) -> str:

@@ -134,12 +134,28 @@ def test_a_sigkilled_fit_policy_resumes_from_its_last_checkpoint_and_ends_as_an_
 
 @pytest.mark.slow
 # SIGINT: what Ctrl-C in the terminal sends; SIGTERM: what `kill PID` sends to a run in the background
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
-def test_ctrl_c_or_kill_ends_compose_with_one_line_saying_what_the_same_command_keeps(prepared, tmp_path, sig):
+# background: `kill -INT` to a job a non-interactive shell started with `&` (it inherits SIGINT ignored)
+@pytest.mark.parametrize(
+    "sig, background",
+    [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)],
+    ids=["ctrl-c", "kill", "kill-int-background"],
+)
+def test_ctrl_c_or_kill_ends_compose_with_one_line_saying_what_the_same_command_keeps(
+    prepared, tmp_path, sig, background
+):
     spec = copy_of(prepared, tmp_path)
     store = tmp_path / "stores" / "tiny"
     cmd = ravla_cmd("compose", str(spec), "--until", "fit-policy")
-    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a test run may itself have SIGINT ignored (started in the background): set what each case needs
+    sigint = signal.SIG_IGN if background else signal.SIG_DFL
+    proc = subprocess.Popen(
+        cmd,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, sigint),
+    )
     try:
         wait_for_checkpoint(proc, store, "*/*.safetensors")
         proc.send_signal(sig)

@@ -98,6 +98,9 @@ def test_the_doc_package_installs_conforms_and_composes(tmp_path):
         **os.environ,
         "PYTHONPATH": os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p),
         "OMP_NUM_THREADS": "1",
+        # wide enough that each kind is one row of the table (a longer kind name elsewhere narrows
+        # the options column, and rich wraps it)
+        "COLUMNS": "250",
     }
     # run from a directory that is neither the sources nor the checkout: the package comes from the install
     r = subprocess.run(

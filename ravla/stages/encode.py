@@ -68,6 +68,13 @@ def encode_segments(
         "token_mask": np.concatenate(tmask),
         "is_text": is_text,
         "features": np.concatenate(feats).astype(np.float32),
+        **_segment_arrays(seg),
+    }
+
+
+def _segment_arrays(seg: Segments) -> dict[str, np.ndarray]:
+    """What a cached split keeps of its segments beside the backbone's outputs."""
+    return {
         "states": seg.states,
         "chunks": seg.chunks,
         "mask": seg.mask,
@@ -152,11 +159,5 @@ def from_pretrain_cache(ctx: StageContext, seg: Segments) -> dict[str, np.ndarra
         "token_mask": np.asarray(cache["token_mask"])[rows],
         "is_text": np.asarray(cache["is_text"]),
         "features": np.asarray(cache["features"][rows]),
-        "states": seg.states,
-        "chunks": seg.chunks,
-        "mask": seg.mask,
-        "episode": seg.episode,
-        "t": seg.t,
-        "task": seg.task.astype(str),
-        "frame": seg.frame,
+        **_segment_arrays(seg),
     }

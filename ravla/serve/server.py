@@ -17,6 +17,11 @@
   grows at test time, with no restart and no retraining;
 - the model runs on one executor thread, so the event loop keeps answering health checks,
   handshakes and malformed requests while it computes, and requests reach the model in order;
+- an observation map (``obs_map.py``; ``ravla serve --obs-map openpi-libero``) says which keys of
+  openpi's bare frames are which camera, the state and the instruction, and what the chunk is
+  called on the way out, so a client that sends its robot's own names (openpi's LIBERO example:
+  ``observation/image``, ``observation/wrist_image``, ``observation/state``, ``prompt``) works
+  unchanged; without one a bare frame is ravla's form (``prompt`` accepted for the instruction);
 - ``GET /healthz`` answers ``{"status": "ok", ...}`` without a websocket;
 - binds to loopback by default; any other address needs a token, sent by clients as
   ``Authorization: Bearer <token>``, ``Authorization: Api-Key <token>`` (openpi's client) or
@@ -59,6 +64,7 @@ from websockets.http11 import Request, Response
 
 from ravla.data.episode import Episode, EpisodeMeta, check_episode
 from ravla.errors import RavlaError
+from ravla.serve import obs_map as obs_maps
 from ravla.serve import protocol
 from ravla.version import __version__
 
@@ -87,6 +93,7 @@ class PolicyServer:
         max_sigma: float | None = protocol.MAX_SIGMA,
         max_demo_steps: int = protocol.MAX_DEMO_STEPS,
         max_connections: int = 128,
+        obs_map: Any = None,
     ):
         if not is_loopback(host) and not token:
             raise RavlaError(
@@ -98,15 +105,18 @@ class PolicyServer:
         self.policy, self.host, self.port, self.token = policy, host, port, token
         self.max_sigma, self.max_demo_steps, self.max_connections = max_sigma, max_demo_steps, max_connections
         self._connections = 0
+        # openpi-form frames through this map (obs_map.py); ravla's own form without one
+        self.obs_map = obs_maps.parse(obs_map).check(dict(policy.metadata())) if obs_map is not None else obs_maps.RAVLA
+        sizing = self.obs_map.sizing(dict(policy.metadata()))
         infer_limit, limit = protocol.request_limits(
-            dict(policy.metadata()),
+            sizing,
             max_demo_steps=max_demo_steps,
             add_demo=callable(getattr(policy, "add_episode", None)),
         )
         self.max_request_bytes = limit if max_request_bytes is None else int(max_request_bytes)
         self.max_infer_bytes = min(infer_limit, self.max_request_bytes)
         self.decode_limits = protocol.decode_limits(
-            dict(policy.metadata()),
+            sizing,
             add_demo=callable(getattr(policy, "add_episode", None)),
             max_request_bytes=self.max_request_bytes,
             max_infer_bytes=self.max_infer_bytes,
@@ -139,6 +149,7 @@ class PolicyServer:
             "max_instruction_bytes": protocol.MAX_INSTRUCTION_BYTES,
             "max_sigma": self.max_sigma,
             "max_demo_steps": self.max_demo_steps,
+            "obs_map": self.obs_map.model_dump(),
         }
         self.metadata = meta
 
@@ -271,11 +282,9 @@ class PolicyServer:
             if not isinstance(req, dict):
                 raise protocol.ProtocolError(f"a request is a map, got {type(req).__name__}")
             bare = not protocol.is_envelope(req)
-            if bare:  # openpi's form: the frame is the observation
+            if bare:  # openpi's form: the frame is the observation, read through the observation map
                 kind = "infer"
-                if "instruction" not in req and "prompt" in req:  # openpi's name for it
-                    req["instruction"] = req["prompt"]
-                req = {"obs": req}
+                req = {"obs": self.obs_map.apply(req, self.metadata)}
             else:
                 rid, kind = req.get("id"), req.get("type")
             if kind not in protocol.REQUESTS:
@@ -297,7 +306,7 @@ class PolicyServer:
                 timing = {"infer_ms": model_s * 1e3, "queue_ms": queue_s * 1e3, "server_ms": server_s * 1e3}
                 if prev_total is not None:
                     timing["prev_total_ms"] = prev_total * 1e3
-                return protocol.pack({**result, "server_timing": timing})
+                return protocol.pack({**self.obs_map.result(result), "server_timing": timing})
             timing = {"server_s": server_s, "queue_s": queue_s, "model_s": model_s}
             return protocol.pack({"id": rid, "ok": True, "result": result, "timing": timing})
         except (protocol.ProtocolError, RavlaError) as exc:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import urlsplit
 
 from ravla.errors import RavlaError
@@ -70,7 +70,7 @@ def local_path(target: str | Path) -> Path:
 
 
 class Local:
-    remote = False
+    remote: Literal[False] = False  # a Literal, so ``if loc.remote`` tells mypy which of the two it is
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -126,7 +126,7 @@ class Local:
 class Remote:
     """A prefix on an fsspec filesystem (``fs``) at ``path`` (no protocol), named by ``url``."""
 
-    remote = True
+    remote: Literal[True] = True
 
     def __init__(self, fs: Any, path: str, url: str, storage_options: dict[str, Any]):
         self.fs, self.path, self.url, self.storage_options = fs, path.rstrip("/"), url.rstrip("/"), storage_options

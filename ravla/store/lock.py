@@ -248,6 +248,8 @@ class LeaseLock(_Reentrant):
         self._beat.start()
 
     def _renew_loop(self) -> None:
+        token = self._token
+        assert token is not None, "the renewal thread starts only once the lease is taken"
         while not self._stop.wait(self.seconds / 3):
             try:
                 held = self._read()
@@ -256,9 +258,9 @@ class LeaseLock(_Reentrant):
                     log.error("%s: lost the writer lease (%s)", self.where, self._lost)
                     return
                 if self._s3:
-                    renewed = self._replace(self._etag, self._token)
+                    renewed = self._replace(self._etag, token)
                 else:  # no compare-and-swap here: overwrite (the token was ours a moment ago)
-                    self.loc.fs.pipe_file(self.loc.path, self._body(self._token))
+                    self.loc.fs.pipe_file(self.loc.path, self._body(token))
                     renewed = True
                 if not renewed:
                     self._lost = "taken over while renewing"

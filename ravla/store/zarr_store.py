@@ -146,7 +146,9 @@ class ZarrEpisodes(EpisodeStore):
         if not 0 <= i < len(self):
             raise IndexError(f"episode {i} out of range ({len(self)} episodes)")
         a, b = self.episode_start(i), int(self.episode_ends[i])
-        data = self._group()["data"]
+        root = self._group()
+        assert root is not None, "an episode in range means the episode store exists"
+        data = root["data"]
         rows = {}
         for key in self.keys():
             try:

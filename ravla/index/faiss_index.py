@@ -51,7 +51,9 @@ class FaissIndex(Index):
         self.dim = dim
         self._keys: list[np.ndarray] = []
         self._n = 0
-        self._index = None
+        # flat and HNSW: built here; IVF: trained on the first search. Any, as faiss's GPU copies are
+        # other classes than the CPU index they come from
+        self._index: Any = None
         self._gpu = self._gpu_resources()  # None: search on the CPU
         if self.options.type == "hnsw":
             self._index = faiss.IndexHNSWFlat(dim, self.options.hnsw_m, faiss.METRIC_INNER_PRODUCT)

@@ -65,7 +65,10 @@ class Siglip2Retriever(Retriever):
         self.model.eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
-        self.patch = int(self.model.config.patch_size)
+        patch = self.model.config.patch_size  # typed for every vision config; SigLIP 2's is one side
+        if not isinstance(patch, int):
+            raise RavlaError(f"SigLIP 2 patches are square: patch_size {patch!r} is not one int", where="retriever")
+        self.patch = patch
         self.cameras = list(o.cameras or cameras)
         if not self.cameras:
             raise RavlaError("siglip2 needs at least one camera", where="retriever.cameras")

@@ -219,6 +219,15 @@ class SegmentsSpec(Section):
 class AdherenceSpec(Section):
     weight: float = Field(0.1, ge=0)  # lambda (appendix E)
     margin: float = Field(0.01, ge=0)  # m (appendix E)
+    # where the hinge max(0, m − (L_irrel − L_rel)) is taken (sec. 3.3's formula reads either way):
+    # batch — once, on the batch means of L_rel and L_irrel (ravla's reading so far); sample — per
+    # sample on its own L_rel_i, L_irrel_i, then averaged over the samples. Left out of the dump at
+    # "batch", so specs written before it keep their hashes
+    hinge: Literal["batch", "sample"] = "batch"
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        return left_out(handler(self), hinge="batch")
 
 
 class PriorSpec(Section):
@@ -455,6 +464,8 @@ class Spec(Section):
         both = set(self.tasks.train) & set(self.tasks.held_out)
         if both:
             raise ValueError(f"tasks: {', '.join(sorted(both))} both in train and held_out")
+        for i, m in enumerate(self.methods):
+            _warn_unattended_segments(i, m, self.head)
         return self
 
     def resolved(self) -> dict[str, Any]:
@@ -476,6 +487,40 @@ class Spec(Section):
             if m.name == name:
                 return m
         raise RavlaError(f"unknown method '{name}'; methods: {', '.join(m.name for m in self.methods)}")
+
+
+_WARNED: set[tuple[str, int, int]] = set()
+
+
+def _warn_unattended_segments(i: int, method: MethodSpec, head: HeadSpec) -> None:
+    """Pairwise grounding gives each cross-attention layer one segment (ravla.grounding.pairwise):
+    with K above the DiT's cross layers (blocks 0, 2, …: ⌈layers / 2⌉), only that many of the most
+    relevant segments reach attention; the rest enter the informed prior only. The paper's head
+    (16 blocks, 8 cross) has a layer for each of its K ≤ 8 ("leveraging the full retrieved
+    context", sec. 3.1). A warning, not a refusal: the behaviour is defined and runs made with it
+    stay readable. Said once per method, K and layer count in a process."""
+    k = getattr(method.grounding.options, "k", None)
+    own = method.head
+    layers = head.layers if own is None else getattr(own.options, "layers", None) if own.kind == BUILTIN_HEAD else None
+    if method.grounding.kind != "pairwise" or k is None or layers is None:
+        return
+    n_cross = (layers + 1) // 2
+    key = (method.name, k, n_cross)
+    if k > n_cross and key not in _WARNED:
+        _WARNED.add(key)
+        where = f"methods[{i}].head.layers" if own is not None else "head.layers"
+        log.warning(
+            "methods[%d].grounding.k (%d) exceeds the %d cross-attention layers of %s (%d): only the %d most "
+            "relevant segments reach attention, the rest only the informed prior; use %s ≥ %d",
+            i,
+            k,
+            n_cross,
+            where,
+            layers,
+            n_cross,
+            where,
+            2 * k,
+        )
 
 
 TRAIN_SECTIONS = ("pretrain", "fit_retriever", "fit_policy")

@@ -5,10 +5,15 @@
     L_adhere = max(0, m − (L_irrel − L_rel))
     L        = L_rel + λ·L_adhere                         m = 0.01, λ = 0.1 (appendix E)
 
-Squared errors are averaged over the valid (unpadded) steps of the target chunk. With adherence,
-``hinge`` is 1.0 when the hinge is active for the step (L_irrel − L_rel < m: the margin is not
-met and L_adhere pushes) and 0.0 when it is not; its mean over steps is the share that the
-fit-policy manifest and the report show. For a blending scheme (RICL) ``executed`` is the error of
+Squared errors are averaged over the valid (unpadded) steps of the target chunk. Where the hinge
+is taken is the method's ``adherence.hinge``: ``batch`` (the default) takes it once, on the batch
+means L_rel and L_irrel; ``sample`` takes it per sample, on that sample's own errors l_rel_i and
+l_irrel_i, and averages: L_adhere = mean_i max(0, m − (l_irrel_i − l_rel_i)). The two differ when
+some samples miss the margin and others clear it by more: the batch hinge can then be 0 while
+samples still violate it. With adherence, ``hinge`` is the share of the batch whose hinge is
+active (the margin is not met and L_adhere pushes): 1.0 or 0.0 for ``batch``, the share of
+samples for ``sample``; its mean over steps is the share that the fit-policy manifest and the
+report show. For a blending scheme (RICL) ``executed`` is the error of
 the executed chunk's flow, (1 − w)·(F̂ − F): logged only, not optimised.
 """
 
@@ -40,9 +45,32 @@ def flow_mse(pred: Tensor, target: Tensor, mask: Tensor, shard: Shard | None = N
     return num / den.clamp_min(1.0)
 
 
+def sample_mse(pred: Tensor, target: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """pred, target (B, h, A), mask (B, h) bool → (B,) each sample's mean over its valid steps and
+    dimensions, and (B,) bool: the samples that have a valid step."""
+    w = mask.to(pred.dtype)[..., None]
+    num, den = ((pred - target) ** 2 * w).sum(dim=(1, 2)), w.sum(dim=(1, 2)) * pred.shape[-1]
+    return num / den.clamp_min(1.0), den > 0
+
+
 def adherence_loss(l_rel: Tensor, l_irrel: Tensor, margin: float) -> Tensor:
-    """max(0, m − (L_irrel − L_rel))."""
+    """max(0, m − (L_irrel − L_rel)), elementwise (a scalar for the batch hinge, (B,) per sample)."""
     return torch.clamp(margin - (l_irrel - l_rel), min=0.0)
+
+
+def sample_adherence(
+    pred_rel: Tensor, pred_irrel: Tensor, flow: Tensor, mask: Tensor, margin: float, shard: Shard | None = None
+) -> tuple[Tensor, Tensor]:
+    """The per-sample hinge: (mean_i max(0, m − (l_irrel_i − l_rel_i)), share of samples with an
+    active hinge), over the samples with a valid step (of the global batch, with ``shard``)."""
+    rel, valid = sample_mse(pred_rel, flow, mask)
+    irrel, _ = sample_mse(pred_irrel, flow, mask)
+    w = valid.to(rel.dtype)
+    per = adherence_loss(rel, irrel, margin) * w
+    num, active, den = per.sum(), ((per > 0).to(rel.dtype) * w).sum(), w.sum()
+    if shard is not None:
+        num, active, den = shard.sum(num), shard.sum(active), shard.sum(den)
+    return num / den.clamp_min(1.0), (active / den.clamp_min(1.0)).detach()
 
 
 @dataclass
@@ -101,13 +129,17 @@ def head_loss(
     )
     rel = flow_mse(pred[:B], flow, batch.action_mask, shard)
     irrel = flow_mse(pred[B:], flow, batch.action_mask, shard)
-    adhere = adherence_loss(rel, irrel, adherence.margin)
+    if adherence.hinge == "sample":
+        adhere, hinge = sample_adherence(pred[:B], pred[B:], flow, batch.action_mask, adherence.margin, shard)
+    else:
+        adhere = adherence_loss(rel, irrel, adherence.margin)
+        hinge = (adhere > 0).float().detach()
     return {
         "loss": rel + adherence.weight * adhere,
         "rel": rel.detach(),
         "irrel": irrel.detach(),
         "adhere": adhere.detach(),
-        "hinge": (adhere > 0).float().detach(),
+        "hinge": hinge,
         **_executed(pred[:B], flow, batch.action_mask, ctx, grounding, shard),
     }
 

@@ -336,15 +336,23 @@ def export(
     no_buffer: bool = typer.Option(False, "--no-buffer", help="Leave the context buffer out (an empty one)."),
     buffer: str = typer.Option("context", help="The buffer to bundle (split name or stored buffer)."),
     push_to_hub: str | None = typer.Option(None, "--push-to-hub", help="Then upload it as this Hub model repo."),
+    obs_map: str | None = typer.Option(
+        None, "--obs-map", help="The observation map ravla serve uses for it (a preset such as openpi-libero, …)."
+    ),
 ) -> None:
     """Write a trained method as a self-contained policy bundle (safetensors + JSON, hashed)."""
     from ravla.policy.bundle import export_bundle, upload_folder
     from ravla.store import open_store
     from ravla.store.location import local_path
 
+    serve = None
+    if obs_map is not None:
+        from ravla.serve.obs_map import parse
+
+        serve = {"obs_map": parse(obs_map).model_dump()}
     st = open_store(store, create=False)
     # a bundle is a local directory: s3:/x (a URL that lost its //) is refused, not made a directory
-    d = export_bundle(st, method, local_path(out_dir), buffer=buffer, include_buffer=not no_buffer)
+    d = export_bundle(st, method, local_path(out_dir), buffer=buffer, include_buffer=not no_buffer, serve=serve)
     files = sorted(p.name for p in d.iterdir())
     size = sum(p.stat().st_size for p in d.iterdir()) / 2**20
     out.print(f"exported {method} to {d}: {len(files)} files, {size:.1f} MiB ({', '.join(files)})", soft_wrap=True)
@@ -416,7 +424,9 @@ def buffer_verify(store: str = typer.Argument(..., help="Store directory or URL 
 
 @buffer_app.command("import")
 def buffer_import(
-    source: str = typer.Argument(..., help="The dataset: a LeRobot v3 directory, or hdf5 file(s)."),
+    source: str = typer.Argument(
+        ..., help="The dataset: a LeRobot v3 directory or Hub dataset id (lerobot/pusht), or hdf5 file(s)."
+    ),
     store: str = typer.Option(
         ..., help="Store directory or URL (created if missing), e.g. stores/my-demos or s3://bucket/prefix/name."
     ),

@@ -603,15 +603,20 @@ class LeRobotSource:
     """``source: {kind: lerobot, path: DIR}``: episodes from a LeRobot v3 dataset (image or video mode)."""
 
     class Options(Options):
-        path: str  # dataset root (with meta/info.json)
+        path: str  # dataset root (with meta/info.json), or a Hugging Face Hub dataset id (lerobot/pusht)
 
     def __init__(self, options: LeRobotSource.Options, **_: Any):
         self.options = options
         self._stats: dict[str, dict[str, int]] = {}
 
     def episodes(self, tasks: list[str], *, split: str, per_task: int, seed_base: int) -> Iterator[Episode]:
+        from ravla.data.hub import is_hub_id, snapshot
+
         taken: dict[str, int] = {}
-        for ep in read_lerobot(Path(self.options.path)):
+        root = Path(self.options.path)
+        if not root.exists() and is_hub_id(self.options.path):  # fetched through the Hub cache
+            root = snapshot(self.options.path, "dataset", what="a LeRobot dataset")
+        for ep in read_lerobot(root):
             if ep.meta.task not in tasks or (per_task and taken.get(ep.meta.task, 0) >= per_task):
                 continue
             taken[ep.meta.task] = taken.get(ep.meta.task, 0) + 1

@@ -53,11 +53,42 @@ HEAD, BACKBONE, RETRIEVER, BUFFER = (
     "buffer.safetensors",
 )
 SPEC, NORMALIZATION, CARD = "spec.yaml", "normalization.json", "README.md"
+HUB_GITATTRIBUTES, HUB_LOCAL_DIR_CACHE = ".gitattributes", ".cache"  # what the Hub adds (verify_bundle)
 REQUIRED = (INFO, HEAD, BACKBONE, RETRIEVER, SPEC, NORMALIZATION, CARD)
 
 
 def is_bundle(path: Path) -> bool:
     return Path(path).is_dir() and (Path(path) / INFO).is_file()
+
+
+def serving_config(d: Path) -> dict[str, Any]:
+    """The bundle's serving config (``ravla-bundle.json`` ``serve``: ``obs_map``, the observation map
+    ``ravla serve`` uses unless given one); {} when it has none. Read after :func:`verify_bundle`."""
+    try:
+        info = json.loads((Path(d) / INFO).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        raise RavlaError("unreadable bundle info", where=str(Path(d) / INFO)) from None
+    serve = info.get("serve") if isinstance(info, dict) else None
+    return dict(serve) if isinstance(serve, dict) else {}
+
+
+def hub_snapshot(target: Any) -> Path | None:
+    """The local snapshot of the bundle a Hub model id names (``user/repo``, as ``ravla export
+    --push-to-hub`` uploaded it), fetched through the Hub's cache (``ravla.data.hub``); None for a
+    target that is a local path, or does not read as a Hub id. A repo that is no bundle is refused."""
+    from ravla.data.hub import is_hub_id, snapshot
+
+    if not isinstance(target, str | Path) or Path(target).exists() or not is_hub_id(target):
+        return None
+    d = snapshot(str(target), "model", what="a ravla bundle")
+    if not is_bundle(d):
+        have = sorted(p.name for p in d.iterdir())[:8]
+        raise RavlaError(
+            f"the Hub model repo holds no ravla bundle (no {INFO}; it has {', '.join(have) or 'no files'}); "
+            "a bundle is what ravla export --push-to-hub uploads",
+            where=str(target),
+        )
+    return d
 
 
 def _partial_pid(name: str, out: str) -> int | None:
@@ -94,8 +125,18 @@ def clean_stale_partials(out: Path) -> list[Path]:
     return removed
 
 
-def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context", include_buffer: bool = True) -> Path:
+def export_bundle(
+    store: Any,
+    method: str,
+    out: Path,
+    *,
+    buffer: str = "context",
+    include_buffer: bool = True,
+    serve: dict[str, Any] | None = None,
+) -> Path:
     """Write ``method`` of ``store`` as a bundle at ``out`` (a new or empty directory); returns ``out``.
+
+    serve: the bundle's serving config (``{"obs_map": {...}}``, see :func:`serving_config`).
 
     Every part is checked as ``load_policy`` checks it before anything is written; the bundle
     appears whole (written beside ``out``, then renamed) or not at all.
@@ -110,6 +151,13 @@ def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context"
         raise RavlaError("the export destination is not empty; give a new or empty directory", where=str(out))
     store = open_store(store, create=False) if not hasattr(store, "episodes") else store
     parts = store_parts(store, method, buffer=buffer)
+    mapped = ((serve or {}).get("obs_map") or {}).get("images")
+    if isinstance(mapped, dict) and sorted(mapped) != sorted(parts.backbone["cameras"]):
+        raise RavlaError(
+            f"observation map names cameras {', '.join(sorted(mapped))}; '{method}' sees "
+            f"{', '.join(parts.backbone['cameras'])}",
+            where="--obs-map",
+        )
     clean_stale_partials(out)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -152,6 +200,8 @@ def export_bundle(store: Any, method: str, out: Path, *, buffer: str = "context"
             "spec_hash": parts.ckpt.get("spec_hash"),
             "source": {"store": str(getattr(store, "path", "")), "spec": spec.get("name")},
         }
+        if serve:
+            info["serve"] = serve
         (tmp / INFO).write_text(json.dumps(info, indent=1))
         (tmp / CARD).write_text(model_card(store, parts, info))
         hashes = {p.name: artifacts.file_sha256(p) for p in sorted(tmp.iterdir()) if p.is_file()}
@@ -218,11 +268,43 @@ def _plain_name(name: Any) -> bool:
     )
 
 
-def verify_bundle(d: Path) -> dict[str, Any]:
+def _hub_extra(d: Path, entry: os.DirEntry[str], snapshot: bool) -> bool:
+    """An entry the Hub puts beside a bundle's files, never read: its ``.gitattributes`` (a regular
+    file, or in a cache snapshot a link to a blob) and the ``.cache/huggingface/`` of
+    ``hf download --local-dir`` (a directory holding only that)."""
+    if entry.name == HUB_GITATTRIBUTES:
+        return entry.is_file(follow_symlinks=False) or (snapshot and _blob_link(d, entry.name) is not None)
+    if entry.name == HUB_LOCAL_DIR_CACHE and entry.is_dir(follow_symlinks=False) and not entry.is_symlink():
+        return [p.name for p in Path(entry.path).iterdir()] == ["huggingface"]
+    return False
+
+
+def _blob_link(d: Path, name: str) -> Path | None:
+    """What ``d / name`` links to when ``d`` is a Hub cache snapshot and the link is the cache's own:
+    a regular file in that repo's ``blobs/`` (``<repo>/snapshots/<rev>/name`` → ``../../blobs/<hash>``);
+    None for any other link."""
+    from ravla.data.hub import blobs_of
+
+    try:
+        target = Path(os.path.realpath(d / name))
+        blobs = Path(os.path.realpath(blobs_of(d)))
+    except OSError:
+        return None
+    if target.parent != blobs or target.is_symlink() or not target.is_file():
+        return None
+    return target
+
+
+def verify_bundle(d: Path, *, snapshot: bool = False) -> dict[str, Any]:
     """The bundle is exactly the files of ``hashes.json``, each a regular file matching its hash;
-    returns the bundle's info. Whether the parts agree with each other is :func:`read_parts`'."""
+    returns the bundle's info. Whether the parts agree with each other is :func:`read_parts`'.
+
+    snapshot: ``d`` is a Hugging Face cache snapshot (``ravla.data.hub``), whose files are symlinks
+    into the repo's ``blobs/``: there, and only there, a listed file may be such a link (its content is
+    hashed like any other). The Hub's own ``.gitattributes`` and ``.cache/huggingface/`` are allowed
+    beside the listed files; nothing else is."""
     d = Path(d)
-    if (d / HASHES).is_symlink():
+    if (d / HASHES).is_symlink() and not (snapshot and _blob_link(d, HASHES) is not None):
         raise RavlaError("is a symlink; a bundle holds regular files only", where=str(d / HASHES))
     try:
         listed = json.loads((d / HASHES).read_text())["sha256"]
@@ -247,7 +329,10 @@ def verify_bundle(d: Path) -> dict[str, Any]:
         raise RavlaError(f"cannot list the bundle ({exc.strerror or exc})", where=str(d)) from None
     for entry in entries:
         p = d / entry.name
-        if entry.is_symlink():
+        if entry.name not in listed and entry.name != HASHES and _hub_extra(d, entry, snapshot):
+            continue
+        hub_link = snapshot and entry.is_symlink() and _blob_link(d, entry.name) is not None
+        if entry.is_symlink() and not hub_link:
             raise RavlaError(
                 "is a symlink; a bundle holds regular files only (a link may point outside it)", where=str(p)
             )
@@ -257,7 +342,7 @@ def verify_bundle(d: Path) -> dict[str, Any]:
                 f"{what} not listed in {HASHES}; a bundle is exactly its listed files (remove it, or export again)",
                 where=str(p),
             )
-        if not entry.is_file(follow_symlinks=False):
+        if not (hub_link or entry.is_file(follow_symlinks=False)):
             raise RavlaError("listed in the bundle's hashes but not a regular file", where=str(p))
     for name, want in sorted(listed.items()):
         p = d / name
@@ -335,11 +420,13 @@ def _differing(a: Any, b: Any, prefix: str = "") -> list[str]:
     ]
 
 
-def read_parts(d: Path, method: str | None, *, buffer: str = "context", map_location: Any = "cpu") -> Any:
-    """A bundle's checked parts, for ``ravla.policy.load.assemble``."""
+def read_parts(
+    d: Path, method: str | None, *, buffer: str = "context", map_location: Any = "cpu", snapshot: bool = False
+) -> Any:
+    """A bundle's checked parts, for ``ravla.policy.load.assemble`` (snapshot: see :func:`verify_bundle`)."""
     from ravla.policy.load import Parts, _grounding
 
-    info = verify_bundle(d)
+    info = verify_bundle(d, snapshot=snapshot)
     if method is not None and method != info["method"]:
         raise RavlaError(f"the bundle holds method '{info['method']}', not '{method}'", where=str(d))
     if buffer not in ("context", info.get("buffer") or "context"):
@@ -395,6 +482,8 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
     episodes = (parts.backbone.get("inputs") or {}).get("episodes") or {}
     embodiment = parts.ckpt.get("embodiment", {}).get("name", spec.get("embodiment", {}).get("kind"))
     lines = [
+        *card_metadata(spec, parts, method, embodiment),
+        "",
         f"# {method} — a ravla policy",
         "",
         f"Exported by ravla {__version__} from store `{info['source']['store']}` (spec `{spec.get('name')}`).",
@@ -450,6 +539,27 @@ def model_card(store: Any, parts: Any, info: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def card_metadata(spec: dict[str, Any], parts: Any, method: str, embodiment: Any) -> list[str]:
+    """The model card's YAML header, the Hub's metadata as LeRobot writes it for its policies: library,
+    licence, pipeline tag, tags (robotics, ravla, the method, its grounding, the embodiment) and the
+    Hub datasets it was trained on (a ``lerobot`` source named by a Hub id)."""
+    from ravla.data.hub import is_hub_id
+
+    grounding = (parts.ckpt.get("grounding") or {}).get("kind")
+    tags = ["robotics", "ravla", "retrieval-augmented", method, grounding, embodiment]
+    source = spec.get("source") or {}
+    path = (source.get("options") or source).get("path") if isinstance(source, dict) else None
+    meta: dict[str, Any] = {
+        "library_name": "ravla",
+        "license": "apache-2.0",
+        "pipeline_tag": "robotics",
+        "tags": list(dict.fromkeys(str(t) for t in tags if t)),
+    }
+    if source.get("kind") == "lerobot" and isinstance(path, str) and is_hub_id(path):
+        meta["datasets"] = [path]
+    return ["---", yaml.safe_dump(meta, sort_keys=False, default_flow_style=None, width=110).strip(), "---"]
 
 
 def evaluation_of(store: Any, method: str) -> tuple[dict[str, Any] | None, str]:

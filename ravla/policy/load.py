@@ -54,16 +54,17 @@ def load_policy(
 ) -> Policy:
     """The policy of ``method``, retrieving from ``buffer`` (``context``: the held-out tasks' demos).
 
-    store: a store (or its directory), or a policy bundle written by ``ravla export`` (its method
-    is the bundle's; ``method`` may name it). buffer: split name (``context``/``train``; the
-    method's retriever picks the stored buffer) or a stored buffer's exact name. tasks: keep only
-    these tasks' segments. demos_per_task: keep only the segments of the first n demonstrations
-    (lowest episode ids) of each task, a smaller buffer N. index: ``{kind, ...}`` overriding the
-    spec's index. steps: denoising steps (default: the head's, 4). Every checkpoint is checked
-    against its own hash, its stage's manifest and the files and buffer it was made from; the
-    store's normalisation statistics must equal the checkpoints' (else RavlaError, naming the
-    file). device: where the models run (``auto``: CUDA when present, else the CPU; a
-    torch.device or a name as the spec's ``device``); checkpoints load straight onto it.
+    store: a store (or its directory), or a policy bundle written by ``ravla export`` (its method is the
+    bundle's; ``method`` may name it), local or a Hugging Face Hub model id (``user/repo``, as ``ravla
+    export --push-to-hub`` uploaded it; fetched through the Hub cache, ``ravla.data.hub``). buffer:
+    split name (``context``/``train``; the method's retriever picks the stored buffer) or a stored
+    buffer's exact name. tasks: keep only these tasks' segments. demos_per_task: keep only the segments
+    of the first n demonstrations (lowest episode ids) of each task, a smaller buffer N. index: ``{kind,
+    ...}`` overriding the spec's index. steps: denoising steps (default: the head's, 4). Every
+    checkpoint is checked against its own hash, its stage's manifest and the files and buffer it was
+    made from; the store's normalisation statistics must equal the checkpoints' (else RavlaError, naming
+    the file). device: where the models run (``auto``: CUDA when present, else the CPU; a torch.device
+    or a name as the spec's ``device``); checkpoints load straight onto it.
     precision: the autocast dtype of inference (fp32, bf16, fp16).
     """
     import torch
@@ -76,12 +77,20 @@ def load_policy(
     check_precision(precision, dev)
     if threads:
         torch.set_num_threads(threads)
-    if not isinstance(store, Store) and bundle.is_bundle(Path(store)):
-        parts = bundle.read_parts(Path(store), method, buffer=buffer, map_location=dev)
+    from ravla.data.hub import is_cache_snapshot
+
+    hub = None if isinstance(store, Store) else bundle.hub_snapshot(store)  # a Hub id: its cached snapshot
+    if hub is not None or (not isinstance(store, Store) and bundle.is_bundle(Path(store))):
+        d = hub or Path(store)
+        parts = bundle.read_parts(d, method, buffer=buffer, map_location=dev, snapshot=is_cache_snapshot(d))
     else:
+        st = open_store(store)
         if method is None:
-            raise RavlaError("which method? load_policy(store, method)", where="method")
-        parts = store_parts(open_store(store), method, buffer=buffer, map_location=dev)
+            raise RavlaError(
+                f"which method? load_policy(store, method); trained there: {', '.join(trained_methods(st)) or 'none'}",
+                where="method",
+            )
+        parts = store_parts(st, method, buffer=buffer, map_location=dev)
     return assemble(
         parts,
         method or parts.ckpt["method"]["name"],
@@ -95,6 +104,12 @@ def load_policy(
     )
 
 
+def trained_methods(store: Store) -> list[str]:
+    """The methods fit-policy wrote a checkpoint for in ``store``, sorted."""
+    fp = store.stage_dir("fit-policy")
+    return sorted(p.name[: -len(checkpoint.EXT)] for p in fp.glob(f"*{checkpoint.EXT}"))
+
+
 def store_parts(store: Store, method: str, *, buffer: str = "context", map_location: Any = "cpu") -> Parts:
     """A trained method's checkpoints and buffer from a store, each checked (see :func:`load_policy`)."""
     fp = store.stage_dir("fit-policy")
@@ -102,7 +117,7 @@ def store_parts(store: Store, method: str, *, buffer: str = "context", map_locat
     if not path.is_file():
         if (fp / f"{method}.pt").is_file():
             raise artifacts.old_format_error(fp / f"{method}.pt")
-        have = sorted(p.name[: -len(checkpoint.EXT)] for p in fp.glob(f"*{checkpoint.EXT}"))
+        have = trained_methods(store)
         raise RavlaError(
             f"no trained method '{method}'; trained: {', '.join(have) or 'none (run fit-policy)'}", where="method"
         )
@@ -195,9 +210,11 @@ def assemble(
     reg = registry()
     grounding = _grounding(ckpt, method)
     mspec = _method_spec(ckpt, method)
-    table, rows, idx, name, table_attrs = None, None, None, None, {}
+    table, rows, idx, name = None, None, None, None
+    table_attrs: dict[str, Any] = {}
     if grounding.uses_context:
         data, name = parts.buffer, parts.buffer_name
+        assert data is not None, "store_parts and the bundle reader load the buffer of a method that retrieves"
         table_attrs = data.attrs
         if data.attrs.get("retriever_id") not in (None, rid):
             raise RavlaError(
@@ -251,7 +268,7 @@ def assemble(
         "horizon": head.horizon,
         "stride": int((table_attrs.get("segments") or {}).get("stride", 4)),
         "denoising_steps": steps or head.default_steps,
-        "prior": mspec.prior.model_dump(),
+        "prior": mspec.resolved_prior.model_dump(),
         "velocity_scale": mspec.velocity_scale,
         "grounding_state": grounding.state(),
         "action_dim": head.action_dim,

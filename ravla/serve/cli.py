@@ -65,7 +65,9 @@ def _device_of(spec: Any, overrides: list[str]) -> dict[str, str]:
 
 def serve(
     spec_or_store: str = typer.Argument(
-        ..., help="A spec YAML, a store directory (stores/<name>), or a bundle (ravla export)."
+        ...,
+        help="A spec YAML, a store directory (stores/<name>), or a bundle (ravla export): a directory or a "
+        "Hugging Face Hub model id (user/repo).",
     ),
     method: str | None = typer.Option(
         None, "--method", "-m", help="The trained method to serve, e.g. ra-vla (a bundle's own by default)."
@@ -84,6 +86,12 @@ def serve(
     max_demo_steps: int = typer.Option(
         2000, min=1, help="Longest add_demo episode (its encoding holds the model thread)."
     ),
+    obs_map: str | None = typer.Option(
+        None,
+        "--obs-map",
+        help="How openpi-form frames name things: a preset (openpi-libero), a YAML file, or "
+        "image.<camera>=<key>,state=<key>,instruction=<key>,actions=<key>; default: the bundle's, else ravla's form.",
+    ),
     override: list[str] = OverrideOpt,
 ) -> None:
     """Serve one composed policy over websockets: openpi's protocol, with ravla's requests as extensions."""
@@ -96,16 +104,28 @@ def serve(
         )
     if token is not None and len(token) < 8:
         raise RavlaError("the token must be at least 8 characters", where="--token")
-    from ravla.policy.bundle import is_bundle
-    from ravla.policy.load import load_policy
+    from ravla.policy.bundle import hub_snapshot, is_bundle, serving_config
+    from ravla.policy.load import load_policy, trained_methods
+    from ravla.serve import obs_map as obs_maps
 
-    if is_bundle(Path(spec_or_store)):
-        policy = load_policy(Path(spec_or_store), method, buffer=buffer, threads=threads, **_device_of(None, override))
+    mapping = obs_maps.parse(obs_map) if obs_map is not None else None  # a bad map is refused before loading
+
+    bundle = hub_snapshot(spec_or_store) or (Path(spec_or_store) if is_bundle(Path(spec_or_store)) else None)
+    if bundle is not None:  # a local bundle, or a Hub id's cached snapshot
+        policy = load_policy(bundle, method, buffer=buffer, threads=threads, **_device_of(None, override))
         method = policy.metadata()["method"]
+        own = serving_config(bundle).get("obs_map")
+        if mapping is None and own is not None:  # the bundle's own
+            mapping = obs_maps.parse(own, where=f"{bundle}/ravla-bundle.json serve.obs_map")
     else:
-        if method is None:
-            raise RavlaError("serving from a store needs --method (one of its trained methods)", where="--method")
         spec, store = _store_of(spec_or_store, override)
+        if method is None:
+            have = trained_methods(store)
+            raise RavlaError(
+                "serving from a store needs --method, one of its trained methods: "
+                + (", ".join(have) if have else "none yet (run ravla compose)"),
+                where="--method",
+            )
         policy = load_policy(store, method, buffer=buffer, threads=threads, **_device_of(spec, override))
     server = PolicyServer(
         policy,
@@ -116,8 +136,11 @@ def serve(
         max_sigma=max_sigma,
         max_demo_steps=max_demo_steps,
         max_request_bytes=None if max_request_mb is None else int(max_request_mb * 2**20),
+        obs_map=mapping,
     )
     err.print(f"serving [bold]{method}[/] on ws://{host}:{port}  (health: http://{host}:{port}/healthz, Ctrl-C stops)")
+    if mapping is not None:
+        err.print(f"observation map {server.obs_map.describe()}", soft_wrap=True, markup=False)
     server.run()
 
 

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from ravla.data.episode import Episode, episode_hash
+from ravla.data.hub import is_hub_id, snapshot
 from ravla.data.lerobot import VideoOptions, embodiment_of, read_info, read_lerobot, write_lerobot
 from ravla.data.libero_hdf5 import read_hdf5
 from ravla.errors import RavlaError
@@ -95,11 +96,16 @@ def import_episodes(
 ) -> Imported:
     if format not in FORMATS:
         raise RavlaError(f"unknown format '{format}'; formats: {', '.join(FORMATS)}", where="--format")
+    named = str(source)
     source = _local(source, "the dataset to import")
     st = _store(store, create=True)  # a store location that cannot be is refused before the dataset is read
     existed = st.loc.exists()
     if not source.exists():
-        raise RavlaError("no such file or directory", where=str(source))
+        if format == "lerobot" and is_hub_id(named):  # a Hub dataset id, as LeRobot names datasets
+            source = snapshot(named, "dataset", what="a LeRobot dataset")
+        else:
+            also = " (nor a Hugging Face Hub dataset id, owner/name)" if format == "lerobot" else ""
+            raise RavlaError(f"no such file or directory{also}", where=str(source))
 
     record = None
     if format == "lerobot":

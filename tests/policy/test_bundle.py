@@ -18,6 +18,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 import artifact_world as aw  # noqa: E402
+import hub_cache  # noqa: E402
 
 from ravla import load_policy  # noqa: E402  (the public API: a bundle needs no method)
 from ravla.errors import RavlaError  # noqa: E402
@@ -309,3 +310,166 @@ def test_an_export_removes_what_a_killed_export_left_and_keeps_a_running_ones(tr
     assert not stale.exists() and running.is_dir() and other.is_dir()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".c.partial-" + str(dead), running.name, "b"])
     bundle.verify_bundle(tmp_path / "b")
+
+
+# -- Hub ids: a bundle read back through huggingface_hub's cache (hub_cache.py lays one out, no network) --
+
+
+def _hub_env(cache: Path) -> dict[str, str]:
+    return {"HF_HUB_CACHE": str(cache), "HF_HUB_OFFLINE": "1", "HF_HOME": str(cache.parent / "hf-home")}
+
+
+HUB_LOAD = """
+import json, sys
+import numpy as np
+import ravla
+obs = dict(np.load(sys.argv[1], allow_pickle=False))
+obs = {"images": {k[6:]: v for k, v in obs.items() if k.startswith("image.")}, "state": obs["state"],
+       "instruction": str(obs["instruction"])}
+policy = ravla.load_policy("me/ra-vla")
+np.save(sys.argv[2], policy.infer(obs)["actions"])
+errors = []
+for target in ("lerobot/some-policy", "stores/nowhere"):
+    try:
+        ravla.load_policy(target)
+    except ravla.RavlaError as exc:
+        errors.append(str(exc))
+print(json.dumps({"method": policy.metadata()["method"], "errors": errors}))
+"""
+
+
+@pytest.mark.slow
+def test_a_hub_id_loads_and_serves_the_bundle_from_the_hub_cache_offline(trained, tmp_path):
+    """load_policy("me/ra-vla") and ravla serve me/ra-vla read the bundle export --push-to-hub uploaded,
+    from huggingface_hub's cache layout (symlinks into blobs/, refs/main, the Hub's .gitattributes),
+    with HF_HUB_OFFLINE=1; an id neither local nor cached is one line saying so. Before, the id was
+    taken as a store path ("which method? load_policy(store, method)")."""
+    from ravla.serve.client import PolicyClient
+
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    snap = hub_cache.lay_out(tmp_path / "hub", "me/ra-vla", d)
+    assert (snap / "head.safetensors").is_symlink() and (snap / ".gitattributes").exists()
+    store = open_store(trained)
+    obs = aw.obs_of(store)
+    np.savez(
+        tmp_path / "obs.npz",
+        state=obs["state"],
+        instruction=obs["instruction"],
+        **{f"image.{c}": v for c, v in obs["images"].items()},
+    )
+    env = {**ENV, **_hub_env(tmp_path / "hub")}
+    r = subprocess.run(
+        [sys.executable, "-c", HUB_LOAD, str(tmp_path / "obs.npz"), str(tmp_path / "a.npy")],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["method"] == "ra-vla"
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), load_policy(d).infer(obs)["actions"])
+    missing, nowhere = got["errors"]
+    assert missing.startswith(
+        "lerobot/some-policy: neither a local path nor a downloadable Hugging Face Hub model id (a ravla bundle): "
+        "offline (HF_HUB_OFFLINE is set) and not in the Hugging Face cache"
+    )
+    assert "which method" not in missing and "\n" not in missing
+    assert "nowhere" in nowhere and "which method" not in nowhere
+    # ravla serve of the id, and of a missing id: one line, exit 2, before listening
+    r = ravla_cli("serve", "lerobot/some-policy", "--port", "0", env=_hub_env(tmp_path / "hub"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "offline (HF_HUB_OFFLINE is set) and not in the Hugging Face cache" in r.stderr
+    port = _free_port()
+    proc = subprocess.Popen(
+        RAVLA + ["serve", "me/ra-vla", "--port", str(port)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert proc.poll() is None, proc.stderr.read()
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as resp:
+                    if resp.status == 200:
+                        break
+            except OSError:
+                pass
+            assert time.monotonic() < deadline, "server did not come up"
+            time.sleep(0.2)
+        with PolicyClient(f"ws://127.0.0.1:{port}") as client:
+            assert client.metadata()["method"] == "ra-vla"
+            out = client.infer(obs)
+        np.testing.assert_array_equal(out["actions"], np.load(tmp_path / "a.npy"))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+@pytest.mark.parametrize(
+    "case, says",
+    [
+        ("as laid out", None),
+        ("a link out of blobs", "head.safetensors: is a symlink"),
+        ("an extra file", "model.pkl: a file not listed in hashes.json"),
+        ("a changed blob", "head.safetensors: hash mismatch"),
+    ],
+)
+def test_a_hub_cache_snapshot_is_a_bundle_whose_links_go_only_into_its_blobs(trained, tmp_path, case, says):
+    """The snapshot's files are symlinks into the repo's blobs/ (allowed there, and only there); the
+    Hub's .gitattributes is allowed beside them; anything else is refused as in any bundle."""
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    snap = hub_cache.lay_out(tmp_path / "hub", "me/ra-vla", d)
+    if case == "a link out of blobs":
+        (tmp_path / "elsewhere").write_bytes((snap / "head.safetensors").read_bytes())  # same bytes, same hash
+        (snap / "head.safetensors").unlink()
+        (snap / "head.safetensors").symlink_to(tmp_path / "elsewhere")
+    elif case == "an extra file":
+        (snap / "model.pkl").write_bytes(b"\x80\x04")
+    elif case == "a changed blob":
+        aw.flip((snap / "head.safetensors").resolve(), -3)
+    if says is None:
+        assert load_policy(snap).metadata()["method"] == "ra-vla"
+    else:
+        with pytest.raises(RavlaError, match=says):
+            load_policy(snap)
+
+
+def test_hf_download_local_dir_leftovers_load_and_nothing_else_does(trained, tmp_path):
+    """hf download --local-dir writes the files, the Hub's .gitattributes and .cache/huggingface/."""
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    (d / ".gitattributes").write_bytes(b"*.safetensors filter=lfs diff=lfs merge=lfs -text\n")
+    (d / ".cache" / "huggingface" / "download").mkdir(parents=True)
+    (d / ".cache" / "huggingface" / "download" / "head.safetensors.metadata").write_text("0123\netag\n1.0\n")
+    assert load_policy(d).metadata()["method"] == "ra-vla"
+    (d / ".cache" / "other").mkdir()
+    with pytest.raises(RavlaError, match=r"\.cache: a directory not listed in hashes.json"):
+        load_policy(d)
+
+
+def test_the_model_card_has_the_hubs_yaml_metadata_header(trained, tmp_path):
+    import yaml
+
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b")
+    card = (d / "README.md").read_text()
+    assert card.startswith("---\n")
+    header, body = card[4:].split("\n---\n", 1)
+    meta = yaml.safe_load(header)
+    assert meta["library_name"] == "ravla" and meta["pipeline_tag"] == "robotics" and meta["license"] == "apache-2.0"
+    assert meta["tags"][:4] == ["robotics", "ravla", "retrieval-augmented", "ra-vla"] and "pairwise" in meta["tags"]
+    assert "datasets" not in meta  # a store collected in simulation names no Hub dataset
+    assert body.lstrip().startswith("# ra-vla — a ravla policy")
+
+
+@pytest.mark.slow
+def test_serve_of_a_store_without_method_lists_its_trained_methods(trained):
+    r = ravla_cli("serve", trained, "--port", "0")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert "serving from a store needs --method, one of its trained methods: ra-vla, raea, vanilla" in r.stderr
+    with pytest.raises(RavlaError, match=r"which method\? load_policy\(store, method\); trained there: ra-vla, raea"):
+        load_policy(trained)

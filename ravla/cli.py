@@ -375,12 +375,18 @@ def buffer_info(store: str = typer.Argument(..., help="Store directory or URL (s
         table.add_column(col)
     counts: Counter[tuple[str, str]] = Counter()
     ok: Counter[tuple[str, str]] = Counter()
+    unknown: Counter[tuple[str, str]] = Counter()  # success None: a dataset (LeRobot's) that records none
     for m in eps.metas():
         counts[(m.task, m.split)] += 1
-        ok[(m.task, m.split)] += int(m.success)
+        ok[(m.task, m.split)] += int(m.success is True)
+        unknown[(m.task, m.split)] += int(m.success is None)
     for (task, split), n in sorted(counts.items()):
-        table.add_row(task, split, str(n), str(ok[(task, split)]))
+        u = unknown[(task, split)]
+        cell = "unknown" if u == n else f"{ok[(task, split)]}" + (f" ({u} unknown)" if u else "")
+        table.add_row(task, split, str(n), cell)
     out.print(table)
+    if sum(unknown.values()):
+        out.print(f"success unknown for {sum(unknown.values())} episode(s): their dataset records none")
     out.print(f"arrays: {', '.join(eps.keys()) or 'none'}")
     for name in st.buffers():
         b = st.read_buffer(name, verify=False)
@@ -442,7 +448,8 @@ def buffer_import(
 
     r = import_episodes(source, store, format=format, task=task, split=split, wait=wait)
     skipped = f" ({r.skipped} already there, skipped)" if r.skipped else ""
-    out.print(f"imported {r.imported} episodes from {source} into {store}{skipped}")
+    unknown = f"; success unknown for {r.unknown_success} (the dataset records none)" if r.unknown_success else ""
+    out.print(f"imported {r.imported} episodes from {source} into {store}{skipped}{unknown}")
 
 
 @buffer_app.command("export")

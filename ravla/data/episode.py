@@ -30,7 +30,7 @@ class EpisodeMeta:
     instruction: str
     source: str  # the source kind that made it: "scripted", "libero-hdf5", "lerobot", "rollout", ...
     split: str = "train"  # one of SPLITS
-    success: bool = True
+    success: bool | None = True  # None: unknown (a LeRobot dataset records no success)
     seed: int | None = None
     sha256: str = ""  # of the episode's arrays; filled in by the store on append
     extra: dict[str, Any] = field(default_factory=dict)

@@ -2,16 +2,18 @@
 
     meta/info.json                              codebase_version v3.0, fps, robot_type, features, paths
     meta/stats.json                             per feature mean, std, min, max, count, q01 … q99
+                                                (ravla.data.lerobot_stats: as lerobot computes them)
     meta/tasks.parquet                          task (pandas index) → task_index
     meta/episodes/chunk-XXX/file-YYY.parquet    one row per episode: index, tasks, length, from/to rows,
-                                                per video camera its file and from/to timestamps
+                                                per video camera its file and from/to timestamps,
+                                                the episode's stats/<feature>/<stat>
     data/chunk-XXX/file-YYY.parquet             one row per frame; in image mode frames as PNG bytes
     videos/<key>/chunk-XXX/file-YYY.mp4         video mode: a camera's episodes one after the other
 
 Image mode is lossless; video mode is as close as its codec (ravla.data.lerobot_video). ravla's own
 per-episode metadata (task id, split, success, seed, source, extra) rides in ``ravla/*`` columns of
 the episodes table, which LeRobot ignores; a dataset without them gets task ids from its
-instructions and the split the import is given.
+instructions, the split the import is given, and success unknown (None): LeRobot records none.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from ravla.data.episode import IMAGE_PREFIX, Episode, EpisodeMeta, check_episode
+from ravla.data.lerobot_stats import STAT_NAMES, DatasetStats, episode_stats
+from ravla.data.lerobot_stats import columns as stats_columns
 from ravla.data.lerobot_video import VideoReader, VideoWriter
 from ravla.errors import RavlaError
 from ravla.registry import Options
@@ -41,6 +45,7 @@ EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 LE_IMAGE = "observation.images."
 # ravla's own per-episode columns of the episodes table (LeRobot ignores them)
 RAVLA_COLUMNS = ("task", "split", "success", "seed", "source", "extra")
+NUMERIC = ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
 def _png(img: np.ndarray) -> bytes:
@@ -126,6 +131,9 @@ def write_lerobot(
             ep_keys += [
                 f"videos/{LE_IMAGE + c}/{k}" for k in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
             ]
+    # lerobot's per-episode statistics, one column per feature and statistic, as it orders them
+    stat_features = ["observation.state", "action", *(LE_IMAGE + c for c in cams), *NUMERIC[2:]]
+    ep_keys += [f"stats/{f}/{s}" for f in stat_features for s in STAT_NAMES]
     ep_keys += ["meta/episodes/chunk_index", "meta/episodes/file_index"] + [f"ravla/{k}" for k in RAVLA_COLUMNS]
     ep_rows: dict[str, list[Any]] = {k: [] for k in ep_keys}
     writers: dict[str, VideoWriter] = {}
@@ -141,7 +149,7 @@ def write_lerobot(
                 gop=video.gop,
                 pix_fmt=video.pix_fmt,
             )
-    stats = _Stats()
+    stats = DatasetStats()
     index = 0
     try:
         for e, ep in enumerate(episodes):
@@ -179,13 +187,27 @@ def write_lerobot(
                             f"{key}/to_timestamp": b / fps,
                         }
                     )
-                stats.add_images(LE_IMAGE + c, ep.image(c))
+            # what lerobot's save_episode computes its statistics from: the frames as given, the
+            # timestamps frame_index / fps in float64, the indices int64
+            ep_data: dict[str, np.ndarray] = {
+                "observation.state": ep.data["state"].astype(np.float32),
+                "action": ep.data["action"].astype(np.float32),
+                **{LE_IMAGE + c: ep.image(c) for c in cams},
+                "timestamp": np.arange(T) / fps,
+                "frame_index": np.arange(T, dtype=np.int64),
+                "episode_index": np.full(T, e, dtype=np.int64),
+                "index": np.arange(index, index + T, dtype=np.int64),
+                "task_index": np.full(T, ti, dtype=np.int64),
+            }
+            ep_stats = episode_stats(ep_data, [LE_IMAGE + c for c in cams])
+            stats.add(ep_stats)
+            row.update(stats_columns(ep_stats))
             m = ep.meta
             row.update(
                 {
                     "ravla/task": m.task,
                     "ravla/split": m.split,
-                    "ravla/success": bool(m.success),
+                    "ravla/success": None if m.success is None else bool(m.success),
                     "ravla/seed": m.seed,
                     "ravla/source": m.source,
                     "ravla/extra": json.dumps(m.extra, sort_keys=True, default=str),
@@ -212,7 +234,8 @@ def write_lerobot(
     (dest / "data/chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(table, dest / DATA_PATH.format(chunk_index=0, file_index=0))
     (dest / "meta/episodes/chunk-000").mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.table(ep_rows), dest / EPISODES_PATH)
+    ep_types = {"ravla/success": pa.bool_()}  # a column of unknowns is still a boolean column
+    pq.write_table(pa.table({k: pa.array(v, type=ep_types.get(k)) for k, v in ep_rows.items()}), dest / EPISODES_PATH)
     names = list(tasks)
     task_table = pa.table(
         {"task_index": pa.array([tasks[n] for n in names], pa.int64()), "task": pa.array(names, pa.string())}
@@ -255,71 +278,8 @@ def write_lerobot(
         "features": features,
     }
     (dest / "meta/info.json").write_text(json.dumps(info, indent=2))
-    for key in ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"):
-        stats.add(key, np.asarray(cols[key], dtype=np.float64))
-    (dest / "meta/stats.json").write_text(json.dumps(stats.result(), indent=2))
+    (dest / "meta/stats.json").write_text(json.dumps(stats.json(), indent=2))
     return len(episodes)
-
-
-class _Stats:
-    """meta/stats.json as LeRobot writes it: per feature mean, std, min, max, count and the quantiles
-    q01 … q99; images per channel, scaled to [0, 1], shaped (3, 1, 1). Image statistics come from
-    per-channel histograms of every frame (uint8: 256 bins hold them exactly, quantiles included)."""
-
-    QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-
-    def __init__(self) -> None:
-        self._hist: dict[str, np.ndarray] = {}  # (3, 256) counts
-        self._out: dict[str, dict[str, Any]] = {}
-
-    def add_images(self, key: str, frames: np.ndarray) -> None:  # frames uint8 (T, H, W, 3)
-        h = self._hist.setdefault(key, np.zeros((3, 256), np.int64))
-        for c in range(3):
-            h[c] += np.bincount(frames[..., c].ravel(), minlength=256)
-
-    def add(self, key: str, x: np.ndarray) -> None:  # (N, D) or (N,)
-        x = x.reshape(len(x), -1)
-        d = {
-            "mean": x.mean(0).tolist(),
-            "std": x.std(0).tolist(),
-            "min": x.min(0).tolist(),
-            "max": x.max(0).tolist(),
-            "count": [len(x)],
-        }
-        for q in self.QUANTILES:
-            d[self._qkey(q)] = np.quantile(x, q, axis=0).tolist()
-        self._out[key] = d
-
-    @staticmethod
-    def _qkey(q: float) -> str:
-        return f"q{int(round(q * 100)):02d}"
-
-    def _from_hist(self, h: np.ndarray) -> dict[str, Any]:
-        v = np.arange(256) / 255.0
-        n = h.sum(1)  # (3,)
-        mean = (h * v).sum(1) / n
-        std = np.sqrt(np.maximum((h * v**2).sum(1) / n - mean**2, 0))
-        cdf = np.cumsum(h, 1)
-        d: dict[str, Any] = {
-            "mean": mean,
-            "std": std,
-            "min": np.array([v[np.flatnonzero(r)[0]] for r in h]),
-            "max": np.array([v[np.flatnonzero(r)[-1]] for r in h]),
-        }
-        for q in self.QUANTILES:  # as np.quantile's linear interpolation over the sorted values
-            out = []
-            for c in range(3):
-                pos = q * (n[c] - 1)
-                lo, hi = int(np.floor(pos)), int(np.ceil(pos))
-                a, b = v[np.searchsorted(cdf[c], lo, side="right")], v[np.searchsorted(cdf[c], hi, side="right")]
-                out.append(a + (b - a) * (pos - lo))
-            d[self._qkey(q)] = np.array(out)
-        res = {k: a.reshape(3, 1, 1).tolist() for k, a in d.items()}
-        res["count"] = [int(n[0])]
-        return res
-
-    def result(self) -> dict[str, Any]:
-        return {**self._out, **{key: self._from_hist(h) for key, h in self._hist.items()}}
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -510,7 +470,7 @@ def _episode(
         instruction=instruction,
         source=row.get("ravla/source") or "lerobot",
         split=row.get("ravla/split") or split,
-        success=bool(row["ravla/success"]) if row.get("ravla/success") is not None else True,
+        success=bool(row["ravla/success"]) if row.get("ravla/success") is not None else None,  # unknown
         seed=row.get("ravla/seed"),
         extra=extra,
     )

@@ -219,8 +219,10 @@ class VideoWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.encoder, self.crf, self.gop, self.pix_fmt = encoder, crf, gop, pix_fmt
         options = {"crf": str(crf), "g": str(gop)}
+        self.preset: int | None = None  # the codec's own default, as lerobot leaves it for h264 / hevc
         if encoder == "libsvtav1":
-            options["preset"] = "12"  # LeRobot's default
+            self.preset = 12  # LeRobot's default
+            options["preset"] = str(self.preset)
         if encoder == "libx265":
             options["x265-params"] = "log-level=error"
         self.container = av.open(str(self.path), "w")
@@ -252,16 +254,22 @@ class VideoWriter:
             self.container.close()
 
     def info(self) -> dict[str, Any]:
-        """The feature's ``info`` block, with LeRobot's keys."""
+        """The feature's ``info`` block as lerobot (0.5 on) writes it: what the stream says, then its
+        encoder settings as ``video.<field>`` (``g``, ``crf``, ``preset``, ``fast_decode``,
+        ``video_backend``, ``extra_options``), then ``is_depth_map`` (not ``video.is_depth_map``)."""
         return {
             "video.height": self.size[0],
             "video.width": self.size[1],
             "video.codec": ENCODERS[self.encoder],
             "video.pix_fmt": self.pix_fmt,
-            "video.is_depth_map": False,
             "video.fps": int(self.fps) if float(self.fps).is_integer() else self.fps,
             "video.channels": 3,
             "has_audio": False,
             "video.g": self.gop,
             "video.crf": self.crf,
+            "video.preset": self.preset,
+            "video.fast_decode": 0,
+            "video.video_backend": "pyav",
+            "video.extra_options": {},
+            "is_depth_map": False,
         }

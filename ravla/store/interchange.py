@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 class Imported:
     imported: int  # episodes added
     skipped: int  # episodes the store already held (same content hash)
+    unknown_success: int = 0  # of those added, how many record no success (a LeRobot dataset's)
 
 
 def _store(target: str | Path, *, create: bool) -> ZarrStore:
@@ -169,7 +170,7 @@ def _import(
         record = _check_embodiment(st, record, source)
         want = _store_signature(st)
         # validate everything first: a bad episode anywhere adds nothing
-        n_new, n_skip, seen = 0, 0, set(have)
+        n_new, n_skip, n_unknown, seen = 0, 0, 0, set(have)
         for i, ep in enumerate(episodes()):
             sig = _signature(ep)
             if want is None:
@@ -185,6 +186,7 @@ def _import(
             else:
                 seen.add(h)
                 n_new += 1
+                n_unknown += ep.meta.success is None
         if n_new:
 
             def fresh() -> Iterator[Episode]:
@@ -206,7 +208,7 @@ def _import(
             st.update_manifest(embodiment=record)  # also on a re-run that found a crash left it out
     if n_skip:
         log.info("%d episode(s) of %s already in %s: skipped", n_skip, source, store)
-    return Imported(imported=n_new, skipped=n_skip)
+    return Imported(imported=n_new, skipped=n_skip, unknown_success=n_unknown)
 
 
 class _Episodes(Sequence[Episode]):

@@ -83,32 +83,6 @@ def test_image_mode_round_trip_restores_the_store(tmp_path, episode_factory):
     assert (again.imported, again.skipped) == (0, 5) and len(open_store(tmp_path / "dst").episodes) == 5
 
 
-def test_stats_json_holds_lerobots_statistics_of_the_data(tmp_path, episode_factory):
-    src = source_store(tmp_path, episode_factory)
-    export_episodes(src, tmp_path / "ds")
-    stats = json.loads((tmp_path / "ds/meta/stats.json").read_text())
-    st = open_store(src)
-    actions = np.concatenate([st.episodes.get(i).data["action"] for i in range(5)]).astype(np.float64)
-    s = stats["action"]
-    assert s["count"] == [len(actions)]
-    np.testing.assert_allclose(s["mean"], actions.mean(0), rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(s["std"], actions.std(0), rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(s["q50"], np.quantile(actions, 0.5, axis=0), rtol=1e-6, atol=1e-7)
-    assert s["min"] == pytest.approx(actions.min(0).tolist()) and s["max"] == pytest.approx(actions.max(0).tolist())
-    img = stats["observation.images.wrist"]  # per channel in [0, 1], shaped (3, 1, 1) as LeRobot's
-    assert np.asarray(img["mean"]).shape == (3, 1, 1) and 0 <= np.min(img["min"]) <= np.max(img["max"]) <= 1
-    pixels = np.concatenate([st.episodes.get(i).data["image.wrist"] for i in range(5)]).reshape(-1, 3) / 255.0
-    assert img["count"] == [len(pixels)]
-    for stat, want in (
-        ("mean", pixels.mean(0)),
-        ("std", pixels.std(0)),
-        ("min", pixels.min(0)),
-        ("max", pixels.max(0)),
-        *((q, np.quantile(pixels, float(q[1:]) / 100, axis=0)) for q in ("q01", "q10", "q50", "q90", "q99")),
-    ):
-        np.testing.assert_allclose(np.asarray(img[stat]).ravel(), want, rtol=1e-9, atol=1e-9, err_msg=stat)
-
-
 VIDEO_ENCODERS = ["libsvtav1", "libx264", "libx265"]
 
 

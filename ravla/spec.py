@@ -264,6 +264,12 @@ class MethodSpec(Section):
             self.prior = registry().get("grounding", self.grounding.kind).prior_spec()
         return self
 
+    @property
+    def resolved_prior(self) -> PriorSpec:
+        """``prior``, never None once validated (``_default_prior`` fills in the grounding's default)."""
+        assert self.prior is not None, "a validated MethodSpec has its prior"
+        return self.prior
+
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         # a method without a head of its own dumps as before heads were a group (same hashes)

@@ -32,14 +32,17 @@ class Context:
     def cat(self, other: Context) -> Context:
         """Stack two contexts along the batch (same K)."""
 
-        def both(f: str) -> Tensor | None:
-            a, b = getattr(self, f), getattr(other, f)
+        def both(a: Tensor | None, b: Tensor | None) -> Tensor | None:
             return None if a is None or b is None else torch.cat([a, b])
 
-        return Context(*(both(f) for f in FIELDS))
+        return Context(
+            **{f: torch.cat([getattr(self, f), getattr(other, f)]) for f in REQUIRED},
+            tokens=both(self.tokens, other.tokens),
+            token_mask=both(self.token_mask, other.token_mask),
+        )
 
 
-FIELDS = ("features", "states", "chunks", "chunk_mask", "valid", "distance", "tokens", "token_mask")
+REQUIRED = ("features", "states", "chunks", "chunk_mask", "valid", "distance")  # the fields never None
 
 
 class ContextTable:
@@ -85,6 +88,7 @@ class ContextTable:
                     f"{tuple(getattr(self, name).shape[1:])}"
                 )
         if self.tokens is not None:
+            assert self.token_mask is not None, "attach_tokens sets tokens and token_mask together"
             if tokens is None or token_mask is None:
                 raise ValueError("this table keeps backbone input tokens; extend it with theirs")
             if tuple(tokens.shape[1:]) != tuple(self.tokens.shape[1:]):
@@ -111,6 +115,7 @@ class ContextTable:
             dist = torch.where(valid[:, 0], dist, torch.full_like(dist, float("inf")))
         tok = tmask = None
         if self.tokens is not None:
+            assert self.token_mask is not None, "attach_tokens sets tokens and token_mask together"
             tok = self.tokens[safe] * valid[..., None, None]
             tmask = self.token_mask[safe] & valid[..., None]
         return Context(

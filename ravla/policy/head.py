@@ -89,8 +89,8 @@ class DiTHead(head_base.ActionHead):
         """Keys/values of every cross-attention layer, computed once per chunk."""
         obs = self.obs_memory(features, mask)
         # a scheme that prompts the backbone with the segments gives the head none of them directly
-        direct = ctx is not None and grounding.uses_context and not grounding.conditions_backbone
-        seg = self.segment_memory(ctx) if direct else None
+        direct = grounding.uses_context and not grounding.conditions_backbone
+        seg = self.segment_memory(ctx) if ctx is not None and direct else None
         return self.dit.cache(grounding.layer_memories(obs, seg, self.dit.n_cross))
 
     # -- flow --------------------------------------------------------------------------------

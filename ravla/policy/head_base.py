@@ -94,7 +94,7 @@ def build_head(
     if kind == BUILTIN:
         from ravla.policy.head import DiTHead
 
-        opts = options if isinstance(options, BaseModel) else DiTHead.Options.model_validate(options)
+        opts = options if isinstance(options, DiTHead.Options) else DiTHead.Options.model_validate(options)
         return DiTHead(opts, **dims)
     reg = registry()
     spec = (

@@ -109,15 +109,18 @@ def head_loss(
     k = sample_time(B, head.spec.beta_alpha, head.spec.beta_beta, generator, **rows).to(target.device)
     x = interpolate(a0, target, k)
     flow = target - a0  # F = A − A^(0)
-    use_adhere = adherence is not None and rand_ctx is not None and grounding.uses_context
-    if not use_adhere:
+    if adherence is None or rand_ctx is None or not grounding.uses_context:
         pred = head(x, k, batch.state, batch.features, batch.mask, ctx, grounding)
         rel = flow_mse(pred, flow, batch.action_mask, shard)
         return {"loss": rel, "rel": rel.detach(), **_executed(pred, flow, batch.action_mask, ctx, grounding, shard)}
+    if ctx is None:
+        raise ValueError("the adherence loss compares the retrieved context with a random one: pass ctx")
     # one forward for both contexts: A^(k), k and F are shared, and so is H_t unless the context
     # reaches the backbone (then the batch carries H_t under the random context too)
-    f_irrel = batch.features if batch.features_irrel is None else batch.features_irrel
-    m_irrel = batch.mask if batch.features_irrel is None else batch.mask_irrel
+    f_irrel, m_irrel = batch.features, batch.mask
+    if batch.features_irrel is not None:
+        assert batch.mask_irrel is not None, "a batch with features_irrel carries their mask_irrel"
+        f_irrel, m_irrel = batch.features_irrel, batch.mask_irrel
     pred = head(
         torch.cat([x, x]),
         torch.cat([k, k]),

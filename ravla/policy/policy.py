@@ -108,6 +108,11 @@ class Policy:
         n = len(self.rows)
         return self.rows[rng.choice(n, size=self.k, replace=n < self.k)].astype(np.int64)
 
+    def _table(self) -> ContextTable:
+        """The context table of a method that retrieves (``k > 0``): ``__init__`` refused one without."""
+        assert self.table is not None, "a method with k > 0 has a context table"
+        return self.table
+
     def _local(self, context: Any) -> np.ndarray:
         """Buffer rows → positions in the loaded (possibly task-filtered) table."""
         want = np.asarray(context, dtype=np.int64).reshape(-1)
@@ -135,6 +140,7 @@ class Policy:
             raise RavlaError(
                 f"method '{self._meta.get('method')}' retrieves no context; it has no buffer to add to", where="method"
             )
+        table = self._table()
         scratch = MemoryStore()
         with scratch.writer():
             scratch.episodes.append(episode)  # validated: keys, lengths, NaN/inf
@@ -147,9 +153,9 @@ class Policy:
             tok, h, _ = self.backbone(images, seg.instruction)
             z = self.retriever.embed(tok, images if self.retriever.needs_images else None)  # (n, key_dim)
         tok, h, z = to_device(tok, CPU), h.float().cpu(), z.float().cpu()
-        tokens = (tok.tokens.float(), tok.mask) if self.table.tokens is not None else (None, None)
+        tokens = (tok.tokens.float(), tok.mask) if table.tokens is not None else (None, None)
         n = len(seg)
-        number = int(self.table.episode.max()) + 1 if len(self.table) else 0
+        number = int(table.episode.max()) + 1 if len(table) else 0
         data = BufferData(
             keys=z.numpy().astype(np.float32),
             features=h.numpy().astype(np.float32),
@@ -161,7 +167,7 @@ class Policy:
             task=seg.task,
         )
         rows = np.arange(n, dtype=np.int64) + (int(self.rows.max()) + 1 if len(self.rows) else 0)
-        self.table.extend(data, self.norm_s, self.norm_a, *tokens)
+        table.extend(data, self.norm_s, self.norm_a, *tokens)
         self.index.add(data.keys)
         self.rows = np.concatenate([self.rows, rows])
         self._meta["buffer_segments"] = int(len(self.rows))
@@ -215,6 +221,7 @@ class Policy:
         ctx, local, scores = None, np.zeros((1, 0), np.int64), np.zeros((1, 0), np.float32)
         t_ret = 0.0
         if self.k:
+            table = self._table()
             t1 = time.perf_counter()
             z = self.retriever.embed(tok, images if self.retriever.needs_images else None).float().cpu()  # (1, key_dim)
             with torch.autocast("cpu", enabled=False):  # the search and the table are fp32, on the CPU
@@ -223,8 +230,8 @@ class Policy:
                 else:
                     local = self._local(context)[None]
                     safe = np.maximum(local, 0)
-                    scores = np.where(local >= 0, (z @ self.table.keys[safe[0]].T).numpy(), -np.inf).astype(np.float32)
-                ctx = self.table.gather(local, z)
+                    scores = np.where(local >= 0, (z @ table.keys[safe[0]].T).numpy(), -np.inf).astype(np.float32)
+                ctx = table.gather(local, z)
             t_ret = time.perf_counter() - t1
             ctx = to_device(ctx, self.device)
         h, m = self.condition(tok, ctx)

@@ -473,3 +473,16 @@ def test_serve_of_a_store_without_method_lists_its_trained_methods(trained):
     assert "serving from a store needs --method, one of its trained methods: ra-vla, raea, vanilla" in r.stderr
     with pytest.raises(RavlaError, match=r"which method\? load_policy\(store, method\); trained there: ra-vla, raea"):
         load_policy(trained)
+
+
+def test_a_bundle_carries_its_observation_map_and_refuses_one_for_other_cameras(trained, tmp_path):
+    from ravla.serve.obs_map import parse
+
+    m = parse("image.front=observation/image,image.wrist=observation/wrist_image,state=observation/state")
+    d = bundle.export_bundle(trained, "ra-vla", tmp_path / "b", serve={"obs_map": m.model_dump()})
+    assert load_policy(d).metadata()["method"] == "ra-vla"  # hashed with the rest
+    assert parse(bundle.serving_config(d)["obs_map"]) == m  # what ravla serve then uses
+    assert bundle.serving_config(bundle.export_bundle(trained, "ra-vla", tmp_path / "plain")) == {}
+    with pytest.raises(RavlaError, match="--obs-map: observation map names cameras agentview, wrist; 'ra-vla' sees"):
+        bundle.export_bundle(trained, "ra-vla", tmp_path / "c", serve={"obs_map": parse("openpi-libero").model_dump()})
+    assert not (tmp_path / "c").exists()

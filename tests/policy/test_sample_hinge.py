@@ -126,3 +126,28 @@ def test_hinge_option_is_left_out_of_the_resolved_spec_at_its_default(tmp_path):
     )
     with pytest.raises(RavlaError, match="hinge"):
         load_spec(path)
+
+
+def test_the_hinge_is_part_of_what_a_method_is_fitted_from():
+    from ravla.spec import MethodSpec
+
+    batch = MethodSpec(name="a", grounding={"kind": "pairwise"}, adherence={})
+    sample = MethodSpec(name="a", grounding={"kind": "pairwise"}, adherence={"hinge": "sample"})
+    assert batch.fit_dump()["adherence"] == {"weight": 0.1, "margin": 0.01}  # as before the option
+    assert sample.fit_dump()["adherence"]["hinge"] == "sample"  # changing it re-fits the method
+
+
+@pytest.mark.slow  # a tiny compose to fit-policy (about 15 s)
+def test_fit_policy_trains_a_per_sample_hinge_and_logs_its_share_of_samples():
+    from ravla.testing import tiny_compose, tiny_spec
+
+    methods = [
+        {"name": "ra-vla-sample", "grounding": {"kind": "pairwise"}, "adherence": {"hinge": "sample", "margin": 10.0}}
+    ]
+    steps = {"steps": 3, "batch_size": 16, "lr": 1e-3, "threads": 1, "log_every": 1}
+    run = tiny_compose(tiny_spec(methods=methods, fit_policy=steps), until="fit-policy")
+    fit = run.summaries["fit-policy"]["ra-vla-sample"]
+    assert fit["steps"] == 3
+    # margin 10 exceeds every sample's gap: the hinge is active on every sample of every step
+    assert [p["hinge"] for p in fit["curve"]] == [1.0, 1.0, 1.0] and fit["hinge_share"] == 1.0
+    assert all(p["adhere"] > 0 for p in fit["curve"])

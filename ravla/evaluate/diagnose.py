@@ -244,7 +244,7 @@ def render(out: dict[str, Any]) -> str:
     dim_rows: list[str] = []
     first = next(iter(out["methods"].values()), None)
     n_dims = len((first or {}).get("overall", {}).get("per_dim", {}).get("policy") or [])
-    if n_dims:
+    if first is not None and n_dims:
         names = names if names and len(names) == n_dims else [str(i) for i in range(n_dims)]
         dim_rows = ["| | " + " | ".join(names) + " |", "| --- |" + " ---: |" * n_dims]
         ref = first["overall"]["per_dim"]["mean_action"]

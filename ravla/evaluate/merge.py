@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -116,9 +117,10 @@ def _fold_keys(result: dict[str, Any], index: int) -> dict[str, str]:
     return {t: f"{t} [{fold}]" for t in result["evaluation"].get("in_distribution") or []}
 
 
-def _merge_stats(stats: list[dict[str, Any]]) -> dict[str, Any]:
-    """Count-weighted mean and median (approximate for the median), outer p10 / p90."""
-    stats = [s for s in stats if s and s.get("n")]
+def _merge_stats(parts: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
+    """Count-weighted mean and median (approximate for the median), outer p10 / p90; a part without
+    the statistic (None) or with n = 0 is left out."""
+    stats = [s for s in parts if s and s.get("n")]
     if not stats:
         return {"n": 0}
     n = sum(s["n"] for s in stats)

@@ -12,7 +12,7 @@ randomness per trial (the random reference) implements ``start_trial(task, seed)
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeGuard, runtime_checkable
 
 import numpy as np
 
@@ -55,5 +55,5 @@ class TrialSeeded(Protocol):
     def start_trial(self, task: str, seed: int) -> None: ...
 
 
-def has_context(policy: Any) -> bool:
+def has_context(policy: Any) -> TypeGuard[ContextHooks]:
     return isinstance(policy, ContextHooks)

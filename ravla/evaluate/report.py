@@ -522,7 +522,7 @@ def latency_k_table(evaluation: dict[str, Any]) -> str | None:
 def render_markdown(
     evaluation: dict[str, Any],
     info: dict[str, Any],
-    figures: dict[str, Path],
+    figures: dict[str, Path | None],  # None: a figure with nothing to draw
     videos: list[dict[str, Any]],
     main: str,
     short: list[dict[str, Any]] | None = None,
@@ -610,16 +610,16 @@ def render_markdown(
             "",
             tt,
         ]
-        if figures.get("training"):
-            parts += ["", f"![training curves]({Path(figures['training']).name})"]
-    if figures.get("losses"):
+        if (training_png := figures.get("training")) is not None:
+            parts += ["", f"![training curves]({training_png.name})"]
+    if (losses_png := figures.get("losses")) is not None:
         parts += [
             "",
             "Per-step training loss of every training stage (faint: each step; solid: moving average; "
             "dashed: L_irrel), from the CSVs under each stage's `logs/` (`step, loss, …, lr, grad_norm, "
             "steps_per_s`):",
             "",
-            f"![per-step training losses]({Path(figures['losses']).name})",
+            f"![per-step training losses]({losses_png.name})",
         ]
     parts += [
         "",

@@ -49,6 +49,8 @@ def encode_segments(
     backbone: Any, episodes: Any, seg: Segments, progress: Any = None, desc: str = "encode", precision: str = "fp32"
 ) -> dict[str, np.ndarray]:
     """The backbone's tokens and features of every segment, batch by batch on the backbone's device."""
+    if not len(seg):
+        raise ValueError("no segments to encode")
     dev = device_of(backbone)
     tokens, tmask, feats = [], [], []
     starts = range(0, len(seg), BATCH)
@@ -63,6 +65,7 @@ def encode_segments(
         tmask.append(tok.mask.cpu().numpy())
         feats.append(h.float().cpu().numpy())
         is_text = tok.is_text.cpu().numpy()
+    assert is_text is not None, "at least one batch ran"
     return {
         "tokens": np.concatenate(tokens).astype(np.float32),
         "token_mask": np.concatenate(tmask),

@@ -178,7 +178,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
                     "grounding": m.grounding.dump(),
                     "retriever": (m.retriever or spec.retriever).dump(),
                     "k": method_k(m),
-                    "prior": m.prior.model_dump(),
+                    "prior": m.resolved_prior.model_dump(),
                     "velocity_scale": m.velocity_scale,
                     "reference": reference,
                 },
@@ -394,8 +394,8 @@ def _evaluate_one(
     n_trials = len(held) * len(seeds)
     t0 = time.perf_counter()
     policy = factory(embodiment)  # in this process: S_ctx, alignment, and the rollouts when workers == 1
-    context_hooks = has_context(policy)
-    keep = math.ceil(min(ev.sctx_samples, MAX_SCTX_OBSERVATIONS) / n_trials) if context_hooks else 0
+    hooks = policy if has_context(policy) else None  # S_ctx and the latency by K act on a given context
+    keep = math.ceil(min(ev.sctx_samples, MAX_SCTX_OBSERVATIONS) / n_trials) if hooks is not None else 0
     viewed = set(seeds[: ev.keep_rollouts])  # the same seeds for every method: the viewer shows them side by side
     jobs = [
         Job(t, s, record_video=ev.videos or s in viewed, keep_observations=keep, keep_frames=s in viewed)
@@ -410,9 +410,13 @@ def _evaluate_one(
             name,
         )
         use_pool = None
+
+    def this_policy(_: Embodiment) -> Policy:  # the rollouts in this process reuse the policy built above
+        return policy
+
     results = run_trials(
         jobs,
-        factory if use_pool else (lambda _emb, p=policy: p),
+        factory if use_pool else this_policy,
         settings,
         embodiment_section=embodiment_section,
         embodiment=embodiment,
@@ -457,12 +461,12 @@ def _evaluate_one(
             100 * w["at_cap"],
             100 * MAX_AT_CAP,
         )
-    if context_hooks:
+    if hooks is not None:
         obs = [o for r in results for o in r.observations]
         log.info("method %s: S_ctx over %d samples from %d observations", name, ev.sctx_samples, len(obs))
-        record["sctx"] = contextual_sensitivity(policy, obs, ev.sctx_samples, seed=seed)
+        record["sctx"] = contextual_sensitivity(hooks, obs, ev.sctx_samples, seed=seed)
         if info.get("k"):  # a method that uses context: time it at other K too (figure 6)
-            record["latency_by_k"] = latency_by_k(policy, obs, ev.latency_ks, ev.latency_runs, seed=seed)
+            record["latency_by_k"] = latency_by_k(hooks, obs, ev.latency_ks, ev.latency_runs, seed=seed)
     if alignment is not None and info.get("kind") == "method":
         record["alignment"] = alignment(policy)
     record["seconds"] = time.perf_counter() - t0
@@ -523,6 +527,7 @@ def _save_videos(method: str, results: list[RolloutResult], video_dir: Path) -> 
             picked[key] = r
     out = []
     for (task, ok), r in sorted(picked.items()):
+        assert r.frames is not None, "picked only with frames"
         outcome = "success" if ok else "failure"
         path = video_dir / f"{method}__{task}__{outcome}.npz"
         np.savez_compressed(path, frames=r.frames)
@@ -547,7 +552,7 @@ def _files(record: dict[str, Any]) -> list[dict[str, Any]]:
 def _save_rollouts(method: str, results: list[RolloutResult], video_dir: Path, stride: int) -> list[dict[str, Any]]:
     """Each rollout the viewer keeps as one npz: ``frames`` uint8 (F, H, n_cams * W, 3), every
     ``stride`` steps and the last, and ``record``, the trial with each chunk's record (JSON bytes)."""
-    out = []
+    out: list[dict[str, Any]] = []
     for r in sorted(results, key=lambda r: (r.trial.task, r.trial.seed)):
         path = video_dir / f"rollout__{method}__{r.trial.task}__{r.trial.seed}.npz"
         record = {

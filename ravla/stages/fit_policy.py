@@ -298,6 +298,7 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     if distributed.broadcast(found is not None):  # every process keeps (or trains) the same methods
         if not ctx.main:
             return {}
+        assert found is not None, "the main process found the checkpoint it broadcast"
         kept, kept_path = found
         carry_log(kept_path.parent, kept["method"]["name"], ctx.dir, method.name)
         checkpoint.save(
@@ -315,6 +316,7 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
     if buf.attrs.get("normalization") is not None:
         check_stats(stats, buf.attrs["normalization"], where=f"buffer {buffer_name('train', rid)}")
     table = ContextTable(buf, norm_s, norm_a)
+    head: ActionHead
     head_ckpt, head = load_head(ctx)
     head_kind, head_options = "dit", head_ckpt["head"]
     if method.head is not None:  # a head of the method's own: fresh, seeded, not the pretrained one
@@ -335,7 +337,7 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         "k": grounding.k,
         "retriever": rid,
         "adherence": method.adherence is not None,
-        "prior": method.prior.model_dump(),
+        "prior": method.resolved_prior.model_dump(),
     }
     if method.head is not None:
         out["head"] = head_kind
@@ -425,6 +427,9 @@ def train_method(
         if prompt is None:
             f = samples.features[rows].to(dev)
             return f, feature_mask(f)
+        # prompting the backbone: loaded above with the encoder, and the samples carry their input tokens
+        assert backbone is not None and is_text is not None, "loaded with the prompt encoder"
+        assert samples.tokens is not None and samples.token_mask is not None, "the samples' tokens are attached"
         query = TokenBatch(samples.tokens[rows].to(dev), samples.token_mask[rows].to(dev), is_text)
         return backbone.features(grounding.backbone_input(query, c, prompt))
 

@@ -34,10 +34,11 @@ StepFn = Callable[[np.ndarray, torch.Generator, Shard], dict[str, Tensor]]
 
 class Step(nn.Module):
     """A stage's training step as a module: ``Step(fn, head=head, ...)`` trains the named modules'
-    parameters (those that require grad); ``forward(ids, gen, shard)`` is ``fn(ids, gen, shard)``.
-    ``rngs``: numpy generators ``fn`` draws from, saved and restored with a resume checkpoint."""
+    parameters (those that require grad; a module given as None is left out); ``forward(ids, gen,
+    shard)`` is ``fn(ids, gen, shard)``. ``rngs``: numpy generators ``fn`` draws from, saved and
+    restored with a resume checkpoint."""
 
-    def __init__(self, fn: StepFn, rngs: dict[str, np.random.Generator] | None = None, **modules: nn.Module):
+    def __init__(self, fn: StepFn, rngs: dict[str, np.random.Generator] | None = None, **modules: nn.Module | None):
         super().__init__()
         self.fn = fn
         self.rngs = dict(rngs or {})

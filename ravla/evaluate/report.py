@@ -105,15 +105,15 @@ def write_report(
     short = short_successes(evaluation)  # successes in under half the expert's steps on the same seed
     results = {**info, "spec": spec, "evaluation": evaluation, "short_successes": short}
     replace_text(out_dir / "results.json", json.dumps(results, indent=1))
+    training = info.get("training") or {}
+    logs = {s: {n: Path(p) for n, p in runs.items()} for s, runs in (info.get("training_logs") or {}).items()}
+    colors = plots.report_colors(evaluation, training, logs)  # one colour per method in every figure
     figures = {
-        "success_per_task": plots.success_per_task(evaluation, unlinked(out_dir / "success_per_task.png")),
-        "latency_vs_k": plots.latency_vs_k(evaluation, unlinked(out_dir / "latency_vs_k.png")),
-        "sctx_vs_success": plots.sctx_vs_success(evaluation, unlinked(out_dir / "sctx_vs_success.png")),
-        "training": plots.training_curves(info.get("training") or {}, unlinked(out_dir / "training.png")),
-        "losses": plots.training_steps(
-            {s: {n: Path(p) for n, p in runs.items()} for s, runs in (info.get("training_logs") or {}).items()},
-            unlinked(out_dir / "losses.png"),
-        ),
+        "success_per_task": plots.success_per_task(evaluation, unlinked(out_dir / "success_per_task.png"), colors),
+        "latency_vs_k": plots.latency_vs_k(evaluation, unlinked(out_dir / "latency_vs_k.png"), colors),
+        "sctx_vs_success": plots.sctx_vs_success(evaluation, unlinked(out_dir / "sctx_vs_success.png"), colors),
+        "training": plots.training_curves(training, unlinked(out_dir / "training.png"), colors),
+        "losses": plots.training_steps(logs, unlinked(out_dir / "losses.png"), colors),
     }
     videos = []
     for old in (out_dir / "videos").glob("*.gif"):
@@ -400,6 +400,7 @@ def training_table(training: dict[str, Any]) -> str | None:
             rows.append(
                 [
                     name,
+                    plots.objective(t),
                     str(t["steps"]),
                     _f(t.get("loss_last"), 4),
                     _f(t.get("rel_last"), 4),
@@ -409,7 +410,9 @@ def training_table(training: dict[str, Any]) -> str | None:
             )
     if not rows:
         return None
-    return _md(["Method", "steps", "loss (last 10 %)", "L_rel", "L_irrel", "hinge active (share of steps)"], rows)
+    return _md(
+        ["Method", "objective", "steps", "loss (last 10 %)", "L_rel", "L_irrel", "hinge active (share of steps)"], rows
+    )
 
 
 def retrieval_table(evaluation: dict[str, Any]) -> str:
@@ -605,8 +608,9 @@ def render_markdown(
             "## Training (fit-policy)",
             "",
             "Loss and, for methods with the contextual adherence loss, L_rel, L_irrel and the share of "
-            "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps; "
-            "curves in `training.png`.",
+            "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps. "
+            "Losses of different objectives are on different scales and not compared: `training.png` "
+            "draws one panel per objective.",
             "",
             tt,
         ]

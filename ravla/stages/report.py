@@ -64,13 +64,17 @@ def run(ctx: StageContext) -> dict[str, Any]:
 
 
 def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
-    """Per method: fit-policy's curves and last values (loss, L_rel, L_irrel, hinge share)."""
+    """Per method: fit-policy's curves and last values (loss, L_rel, L_irrel, hinge share), and what
+    its loss is (grounding, adherence, RICL-style interpolation: ``plots.objective``)."""
     out = {}
     for name, m in ((manifest or {}).get("summary") or {}).items():
         if isinstance(m, dict):
             out[name] = {
                 k: m.get(k)
-                for k in ("steps", "curve", "loss_last", "rel_last", "irrel_last", "hinge_share", "prior", "samples")
+                for k in (
+                    *("steps", "curve", "loss_last", "rel_last", "irrel_last", "hinge_share", "prior", "samples"),
+                    *("grounding", "adherence", "interpolation"),
+                )
                 if m.get(k) is not None
             }
     return out

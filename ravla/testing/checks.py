@@ -239,11 +239,11 @@ def check_grounding(cls: Any, options: Any = None, *, compose: bool = True) -> N
     seg_mask[-1] = False  # the last sample retrieved nothing
     seg = SegmentMemory(torch.randn(B, K, Ls, C, generator=gen) * seg_mask[..., None], seg_mask)
     if g.needs_head:
-        for ctx in ([seg] if g.uses_context else []) + ([None] if not g.uses_context or g.conditions_backbone else []):
+        for segs in ([seg] if g.uses_context else []) + ([None] if not g.uses_context or g.conditions_backbone else []):
             try:
-                mems = g.layer_memories(obs, ctx, n_cross)
+                mems = g.layer_memories(obs, segs, n_cross)
             except Exception as exc:
-                got = "None" if ctx is None else "(B, K, Ls, C)"
+                got = "None" if segs is None else "(B, K, Ls, C)"
                 raise AssertionError(
                     f"{name}.layer_memories(obs (B, T, C), {got}, "
                     f"n_cross={n_cross}) failed: {type(exc).__name__}: {exc}"
@@ -611,7 +611,7 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
         n = 5
         rng = np.random.default_rng(0)
         keys = rng.standard_normal((n, 4)).astype(np.float32)
-        data = BufferData(
+        buf = BufferData(
             keys=keys,
             features=rng.standard_normal((n, 3, 2)).astype(np.float32),
             states=rng.standard_normal((n, 3)).astype(np.float32),
@@ -622,7 +622,7 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
             task=np.array(["reach-left"] * n, dtype=object),
             attrs={"retriever": {"kind": "x"}},
         )
-        store.write_buffer("train", data)
+        store.write_buffer("train", buf)
         stage = store.stage_dir("conformance")
         (stage / "out.txt").write_text("ok")
         store.publish_stage("conformance")
@@ -630,7 +630,7 @@ def check_store(cls: Any, options: Any = None, **context: Any) -> None:
     assert store.buffers() == ["train"], f"{name}.buffers() lists {store.buffers()}, not ['train']"
     back = store.read_buffer("train")
     for field in BufferData.ARRAYS:
-        assert np.array_equal(np.asarray(getattr(back, field)), np.asarray(getattr(data, field))), (
+        assert np.array_equal(np.asarray(getattr(back, field)), np.asarray(getattr(buf, field))), (
             f"{name}: buffer field '{field}' does not read back as written"
         )
     assert back.attrs.get("retriever") == {"kind": "x"}, f"{name}: buffer attrs do not read back"
@@ -777,6 +777,7 @@ def check_head(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     from ravla.grounding.none import NoGrounding
     from ravla.grounding.pairwise import PairwiseGrounding
     from ravla.policy.context import Context
+    from ravla.policy.head_base import ActionHead
     from ravla.policy.losses import Batch
     from ravla.spec import AdherenceSpec
 
@@ -787,6 +788,7 @@ def check_head(cls: Any, options: Any = None, *, compose: bool = True) -> None:
     dims = {"feature_dim": D, "state_dim": S, "action_dim": A}
     head = _build(group, cls, options, **dims)
     assert isinstance(head, nn.Module), f"{name} must be an nn.Module (fit-policy trains and saves its parameters)"
+    assert isinstance(head, ActionHead), f"{name} must subclass ravla.policy.head_base.ActionHead"
     h = head.horizon
     assert isinstance(h, int) and h >= 1, f"{name}.horizon (the chunk length h) must be an int ≥ 1, got {h!r}"
     assert (head.feature_dim, head.state_dim, head.action_dim) == (D, S, A), (

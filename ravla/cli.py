@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import typer
-import yaml
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -149,6 +148,8 @@ def _progress() -> Progress:
 @app.command()
 def validate(spec: Path, override: list[str] = OverrideOpt) -> None:
     """Print the fully resolved spec (every default filled in), or the error."""
+    import yaml
+
     from ravla.spec import load_spec
 
     s = load_spec(spec, override)
@@ -478,24 +479,24 @@ def buffer_export(
 
 
 # Commands contributed by the parts of ravla that own them: (module, function, group, the first
-# command-line words that need them; None = no command, i.e. the help). Imported only when needed,
-# so `ravla validate` does not pay for torch.
+# command-line words that need them; None = no command, i.e. the top-level help). Imported only when
+# needed, and each module registers without importing torch or zarr (its commands import what they
+# measure or run when they run), so `ravla --help` and `ravla bench --help` start at once and `ravla
+# --version` imports none of them (tests/cli/test_startup.py; `ravla bench cli` times it).
 _EXTENSIONS = (
-    ("ravla.bench.store", "register", "bench", ("bench", None)),
-    ("ravla.bench.env", "register", "bench", ("bench", None)),
-    ("ravla.bench.latency", "register", "bench", ("bench", None)),
-    ("ravla.bench.retrieval", "register", "bench", ("bench", None)),
-    ("ravla.bench.train", "register", "bench", ("bench", None)),
+    ("ravla.bench.cli", "register", "bench", ("bench",)),
     ("ravla.serve.cli", "register_bench", "bench", ("bench",)),
     ("ravla.serve.cli", "register_buffer", "buffer", ("buffer",)),
-    ("ravla.serve.cli", "register", "app", ("serve", "run", None)),  # with None it adds the two above
+    ("ravla.serve.cli", "register", "app", ("serve", "run", None)),
     ("ravla.evaluate.cli", "register", "app", ("report", None)),
 )
 # Plugins add commands through this entry-point group: the name is the command group extended
 # (``bench``, ``buffer``, or ``app`` for top-level commands), optionally ``<group>.<anything>``; the
 # value ``module:function`` is called with that typer app. Loaded when the first word is the group
-# (``app``: always), or for the help.
+# (``app``: always, the top-level help included; never for --version). The module the entry point
+# names is imported to register: keep it light, importing torch inside the command's body.
 CLI_GROUP = "ravla.cli"
+_VALUED = ("--log-level",)  # options before the command that take a value: not the command word
 
 
 def _plugin_extensions() -> list[tuple[str, str, str, tuple[str | None, ...]]]:
@@ -513,13 +514,28 @@ def _plugin_extensions() -> list[tuple[str, str, str, tuple[str | None, ...]]]:
                 ep.value,
             )
             continue
-        path: tuple[str | None, ...] = (target, None) if target != "app" else ()
+        path: tuple[str | None, ...] = (target,) if target != "app" else ()
         out.append((module, fn, target, path))
     return out
 
 
+def _first_word(argv: list[str]) -> tuple[str | None, list[str]]:
+    """The command word (None: none, i.e. the top-level help) and the options before it."""
+    before: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if not a.startswith("-"):
+            return a, before
+        before.append(a)
+        if a in _VALUED:
+            next(it, None)
+    return None, before
+
+
 def _register_extensions(argv: list[str]) -> None:
-    first = next((a for a in argv if not a.startswith("-")), None)
+    first, before = _first_word(argv)
+    if first is None and "--version" in before:
+        return  # eager: typer prints the version before any command is looked at
     targets = {"bench": bench_app, "app": app, "buffer": buffer_app}
     for module, fn, target, wanted_by in (*_EXTENSIONS, *_plugin_extensions()):
         if wanted_by == ():

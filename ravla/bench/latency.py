@@ -9,12 +9,19 @@ K), ``pairwise`` (RA-VLA), ``concat`` (RAEA) and ``ricl`` at K = 1, 2, 4, 8, all
 interleaved in random order within every round so that load on the machine hits them alike;
 medians with p10 / p90 over ``--runs`` rounds after ``--warmup``. The backbone is ``--backbone``
 with its default options: ``tiny`` (random weights: timing does not depend on them) or a frozen one
-such as ``efficientnet-lite0``; the head the default ``HeadSpec``.
+such as ``efficientnet-lite0``; the head the default ``HeadSpec``. That mode is **synthetic**: an
+untrained model of the given size, not the quickstart's or any store's (its output says so).
+
+``ravla bench latency STORE --method M`` times the trained policy instead (``measure_store``):
+``policy.infer`` of ``ravla.load_policy(STORE, M)`` as served, i.e. the backbone, the retrieval (the
+query key, the top-K search over the store's context buffer, the gather) and the head with the
+method's own K and denoising steps, on a real observation: the first frame of the store's first
+context (held-out) demonstration, with its instruction. Medians with p10 / p90 over ``runs`` calls
+after ``warmup``, the retrieval's share from the policy's own timing.
 """
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 from pathlib import Path
@@ -22,10 +29,8 @@ from typing import Any
 
 import numpy as np
 import torch
-import typer
-from rich.console import Console
-from rich.table import Table
 
+from ravla.errors import RavlaError
 from ravla.grounding.concat import ConcatGrounding
 from ravla.grounding.none import NoGrounding
 from ravla.grounding.pairwise import PairwiseGrounding
@@ -38,7 +43,11 @@ from ravla.spec import HeadSpec
 
 CAMERAS = ("front", "wrist")
 INSTRUCTION = "close the drawer"
-SCHEMES = {"pairwise": PairwiseGrounding, "concat": ConcatGrounding, "ricl": RiclGrounding}
+SCHEMES: dict[str, type[PairwiseGrounding | ConcatGrounding | RiclGrounding]] = {
+    "pairwise": PairwiseGrounding,
+    "concat": ConcatGrounding,
+    "ricl": RiclGrounding,
+}
 FLAT = 0.10  # pairwise is "flat in K" when its largest K's median is within ±10 % of its smallest K's
 
 
@@ -101,11 +110,13 @@ def measure(
     }
     state = torch.randn(1, state_dim)
     n_tok = backbone.n_tokens
-    configs = [{"scheme": "none", "k": 0, "grounding": NoGrounding(), "ctx": None}]
+    configs: list[dict[str, Any]] = [{"scheme": "none", "k": 0, "grounding": NoGrounding(), "ctx": None}]
     for scheme, cls in SCHEMES.items():
         for k in ks:
             ctx = _context(k, n_tok, backbone.token_dim, backbone.feature_dim, state_dim, action_dim, horizon)
-            configs.append({"scheme": scheme, "k": k, "grounding": cls(cls.Options(k=k)), "ctx": ctx})
+            options: Any = cls.Options(k=k)  # each class's own (mypy would join the three into their base)
+            grounding = cls(options)
+            configs.append({"scheme": scheme, "k": k, "grounding": grounding, "ctx": ctx})
 
     def one(c: dict[str, Any]) -> int:
         """One chunk; returns the length of H_t the head cross-attends to."""
@@ -125,7 +136,7 @@ def measure(
             if r >= warmup:
                 times[j].append((time.perf_counter() - t0) * 1e3)
     seg_len = n_tok + 1 + horizon
-    rows = []
+    rows: list[dict[str, Any]] = []
     for c, t, n_h in zip(configs, times, lengths, strict=True):
         through = c["grounding"].conditions_backbone
         memory = n_h if (c["k"] == 0 or through) else n_h + seg_len  # pairwise: H_t + one segment per layer
@@ -141,14 +152,15 @@ def measure(
                 "runs": len(t),
             }
         )
-    for r in rows:
+    for row in rows:
         base = next(
             b
             for b in rows
-            if b["scheme"] == r["scheme"] and b["k"] == min(x["k"] for x in rows if x["scheme"] == r["scheme"])
+            if b["scheme"] == row["scheme"] and b["k"] == min(x["k"] for x in rows if x["scheme"] == row["scheme"])
         )
-        r["vs_k1"] = r["median_ms"] / base["median_ms"]
+        row["vs_k1"] = row["median_ms"] / base["median_ms"]
     return {
+        "mode": "synthetic",
         "rows": rows,
         "params": {
             "backbone": sum(p.numel() for p in backbone.parameters()),
@@ -177,72 +189,101 @@ def measure(
     }
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("latency")
-    def bench_latency(
-        ks: str = typer.Option("1,2,4,8", help="Numbers of retrieved segments K."),
-        runs: int = typer.Option(100, help="Timed rounds (every configuration once per round)."),
-        warmup: int = typer.Option(10, help="Untimed rounds first."),
-        threads: int = typer.Option(1, help="torch intra-op threads."),
-        hidden: int = typer.Option(256, help="Head width (HeadSpec.hidden)."),
-        layers: int = typer.Option(16, help="DiT blocks (8 cross-attend)."),
-        heads: int = typer.Option(8, help="Attention heads."),
-        image_size: int = typer.Option(96, help="Camera image side (two cameras, the UR5e twin's)."),
-        state_dim: int = typer.Option(13, help="State dimension (UR5e: 13)."),
-        action_dim: int = typer.Option(7, help="Action dimension (UR5e: 7)."),
-        steps: int = typer.Option(4, help="Denoising steps."),
-        backbone: str = typer.Option("tiny", help="Backbone kind, default options (tiny, efficientnet-lite0, ...)."),
-        json_out: Path | None = typer.Option(None, "--json", help="Also write the raw results here."),
-    ) -> None:
-        """Latency of one whole action chunk (backbone + head) for K segments, per grounding scheme."""
-        k_list = sorted({int(k) for k in ks.split(",") if k.strip()})
-        res = measure(
-            k_list,
-            runs=runs,
-            warmup=warmup,
-            threads=threads,
-            hidden=hidden,
-            layers=layers,
-            heads=heads,
-            image_size=image_size,
-            state_dim=state_dim,
-            action_dim=action_dim,
-            horizon=16,
-            steps=steps,
-            backbone_kind=backbone,
-        )
-        console = Console(width=132)
-        s, p = res["setup"], res["params"]
-        table = Table(
-            title=f"one action chunk, {s['backbone']} backbone + head: {s['denoising_steps']} Euler steps, batch 1, "
-            f"{s['threads']} threads; backbone {p['backbone'] / 1e6:.2f} M, head {p['head'] / 1e6:.1f} M "
-            f"params ({s['layers']} blocks, {s['cross_layers']} cross); {s['runs']} runs after "
-            f"{s['warmup']} warm-up"
-        )
-        for col in ("scheme", "K", "backbone tokens", "memory/layer", "median ms", "p10 ms", "p90 ms", "x K=min"):
-            table.add_column(col, justify="right")
-        for r in res["rows"]:
-            table.add_row(
-                r["scheme"],
-                str(r["k"]) if r["k"] else "–",
-                str(r["backbone_tokens"]),
-                str(r["memory_per_layer"]),
-                f"{r['median_ms']:.2f}",
-                f"{r['p10_ms']:.2f}",
-                f"{r['p90_ms']:.2f}",
-                f"{r['vs_k1']:.3f}",
-            )
-        console.print(table)
-        lo, hi = min(k_list), max(k_list)
-        by = {(r["scheme"], r["k"]): r for r in res["rows"]}
-        ratios = {sc: by[(sc, hi)]["median_ms"] / by[(sc, lo)]["median_ms"] for sc in SCHEMES}
-        flat = "within" if within(ratios["pairwise"]) else "NOT within"
-        console.print(
-            "; ".join(
-                f"{sc} K={hi} / K={lo}: {r:.3f}" + (f" ({flat} ±{FLAT:.0%} of 1)" if sc == "pairwise" else "")
-                for sc, r in ratios.items()
-            )
-        )
-        res["pairwise_flat"] = {"ratio": ratios["pairwise"], "tolerance": FLAT, "within": within(ratios["pairwise"])}
-        if json_out:
-            json_out.write_text(json.dumps(res, indent=2))
+def _stats(ms: list[float]) -> dict[str, float]:
+    return {
+        "median_ms": float(np.median(ms)),
+        "p10_ms": float(np.percentile(ms, 10)),
+        "p90_ms": float(np.percentile(ms, 90)),
+    }
+
+
+def real_observation(store: Any, cameras: list[str], *, frame: int = 0) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(observation, where it is from): ``frame`` of the store's first context (held-out) demonstration,
+    else of its first episode, as ``policy.infer`` takes it."""
+    context = store.episodes.select(split="context")
+    if not context and not len(store.episodes):
+        raise RavlaError("the store has no episodes to take an observation from", where="STORE")
+    i = context[0] if context else 0
+    ep = store.episodes.get(i, keys=["state", *(f"image.{c}" for c in cameras)])
+    t = min(frame, len(ep.data["state"]) - 1)
+    obs = {
+        "images": {c: np.asarray(ep.data[f"image.{c}"][t]) for c in cameras},
+        "state": np.asarray(ep.data["state"][t], dtype=np.float32),
+        "instruction": ep.meta.instruction,
+    }
+    return obs, {"episode": int(i), "frame": int(t), "task": ep.meta.task, "split": ep.meta.split}
+
+
+def measure_store(
+    target: str, method: str | None, *, runs: int, warmup: int, threads: int, device: str = "auto"
+) -> dict[str, Any]:
+    """Latency of the trained ``method`` of ``target`` (a store directory or URL, or the spec YAML
+    that made it): whole ``policy.infer`` calls on a real observation (see the module doc)."""
+    from ravla.policy.load import load_policy, trained_methods
+    from ravla.store import open_store
+
+    if runs < 1:
+        raise RavlaError("--runs must be at least 1", where="--runs")
+    torch.set_num_threads(threads)
+    if target.endswith((".yaml", ".yml")):
+        from ravla.spec import load_spec
+
+        store = open_store(load_spec(Path(target)))
+    else:
+        store = open_store(target)
+    have = trained_methods(store)
+    if method is None or method not in have:
+        listed = ", ".join(have) or "none (run ravla compose SPEC --until fit-policy)"
+        what = "which method? give one with --method" if method is None else f"no trained method '{method}'"
+        raise RavlaError(f"{what}; trained in {target}: {listed}", where="--method")
+    policy = load_policy(store, method, threads=threads, device=device)
+    cameras = list(policy.backbone.cameras)
+    obs, source = real_observation(store, cameras)
+    for _ in range(warmup):
+        policy.infer(obs)
+    total, retrieval = [], []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        out = policy.infer(obs)  # actions come back as numpy: a GPU chunk is finished when it returns
+        total.append((time.perf_counter() - t0) * 1e3)
+        retrieval.append(out["timing"]["retrieval_s"] * 1e3)
+    rest = [a - b for a, b in zip(total, retrieval, strict=True)]
+    meta = policy.metadata()
+    head_spec = getattr(policy.head, "spec", None)
+    return {
+        "mode": "trained",
+        "store": target,
+        "method": method,
+        "rows": [{"part": "whole chunk (policy.infer)", **_stats(total)}]
+        + (
+            [
+                {"part": "retrieval (key, top-K, gather)", **_stats(retrieval)},
+                {"part": "backbone + head (the rest)", **_stats(rest)},
+            ]
+            if policy.k
+            else []
+        ),
+        "params": {
+            "backbone": sum(p.numel() for p in policy.backbone.parameters()),
+            "head": sum(p.numel() for p in policy.head.parameters()),
+        },
+        "setup": {
+            "grounding": (meta.get("grounding") or {}).get("kind"),
+            "k": int(meta.get("k", 0)),
+            "buffer": meta.get("buffer"),
+            "buffer_segments": int(meta.get("buffer_segments", 0)),
+            "horizon": int(meta["horizon"]),
+            "denoising_steps": int(meta["denoising_steps"]),
+            "head_layers": getattr(head_spec, "layers", None),
+            "head_hidden": getattr(head_spec, "hidden", None),
+            "cameras": cameras,
+            "image_shape": list(next(iter(obs["images"].values())).shape) if cameras else [],
+            "observation": source,
+            "device": str(policy.device),
+            "threads": threads,
+            "runs": runs,
+            "warmup": warmup,
+            "torch": torch.__version__,
+            "machine": platform.processor() or platform.machine(),
+        },
+    }

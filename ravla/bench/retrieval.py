@@ -13,16 +13,11 @@ nprobe 8) and HNSW32 report recall@K against the exact result; HNSW's build is s
 from __future__ import annotations
 
 import gc
-import json
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import typer
-from rich.console import Console
-from rich.table import Table
 
 from ravla.index.exact import ExactIndex
 from ravla.index.faiss_index import FaissIndex
@@ -160,61 +155,3 @@ def measure(
             "torch": torch.__version__,
         },
     }
-
-
-def register(app: typer.Typer) -> None:
-    @app.command("retrieval")
-    def bench_retrieval(
-        sizes: str = typer.Option("1e4,1e5,1e6", help="Numbers of keys N, comma-separated."),
-        dim: int = typer.Option(512, help="Key dimension (the action-aware retriever's 512)."),
-        k: int = typer.Option(8, help="Top-K for recall@K."),
-        queries: int = typer.Option(200, help="Timed batch-1 queries per index."),
-        warmup: int = typer.Option(10, help="Untimed queries first."),
-        threads: int = typer.Option(2, help="torch / faiss threads."),
-        index: str = typer.Option("ivf,hnsw", help="faiss index types to compare with exact: ivf, hnsw, flat."),
-        hnsw_max: float = typer.Option(1e5, help="Largest N for HNSW (its build is slow: ~6 min at 1e6)."),
-        nlist: int = typer.Option(1024, help="IVF lists."),
-        nprobe: int = typer.Option(8, help="IVF lists probed per query."),
-        bandwidth: bool = typer.Option(True, help="Measure memory bandwidth (numpy copy of 1 GiB)."),
-        json_out: Path | None = typer.Option(None, "--json", help="Also write the raw results here."),
-    ) -> None:
-        """Query latency and recall@K of exact and faiss search vs buffer size N."""
-        console = Console(width=132)
-        size_list = [int(float(s)) for s in sizes.split(",") if s.strip()]
-        kinds = [s.strip() for s in index.split(",") if s.strip()]
-        bw = memory_bandwidth() if bandwidth else None
-        res = measure(
-            size_list,
-            dim=dim,
-            k=k,
-            queries=queries,
-            warmup=warmup,
-            threads=threads,
-            kinds=kinds,
-            hnsw_max=int(hnsw_max),
-            nlist=nlist,
-            nprobe=nprobe,
-            log=lambda r: console.log(f"{r['index']} N={r['n']}: {r['median_ms']:.3f} ms"),
-        )
-        res["memory_bandwidth_gbs"] = bw
-        table = Table(
-            title=f"top-{k} retrieval, {dim}-d float32 keys, batch-1 queries ({queries} timed), {threads} threads"
-        )
-        for col in ("index", "N", "build s", "median ms", "p10 ms", "p90 ms", f"recall@{k}", "scan GB/s"):
-            table.add_column(col, justify="right")
-        for r in res["rows"]:
-            table.add_row(
-                r["index"],
-                f"{r['n']:.0e}",
-                f"{r['build_s']:.2f}",
-                f"{r['median_ms']:.3f}",
-                f"{r['p10_ms']:.3f}",
-                f"{r['p90_ms']:.3f}",
-                f"{r['recall']:.3f}",
-                f"{r['scan_gbs']:.1f}" if r["scan_gbs"] is not None else "",
-            )
-        console.print(table)
-        if bw is not None:
-            console.print(f"memory bandwidth (numpy copy of 1 GiB, read + write): {bw:.1f} GB/s")
-        if json_out:
-            json_out.write_text(json.dumps(res, indent=2))

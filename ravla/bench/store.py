@@ -10,17 +10,11 @@ smaller store, which is how the defaults were chosen.
 
 from __future__ import annotations
 
-import json
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import typer
-from rich.console import Console
-from rich.table import Table
 
 from ravla.data.episode import Episode, EpisodeMeta
 from ravla.data.segments import segment_starts
@@ -125,82 +119,3 @@ def measure(
         "disk_mb": round(disk / 2**20, 1),
         "compression_ratio": round(raw / max(disk, 1), 2),
     }
-
-
-def register(app: typer.Typer) -> None:
-    @app.command("store")
-    def bench_store(
-        episodes: int = typer.Option(400, help="Episodes in the main store."),
-        frames: int = typer.Option(104, help="Frames per episode (26 segments each at stride 4)."),
-        image_size: int = typer.Option(96, help="Square image size of both cameras."),
-        batch: int = typer.Option(256, help="Segments per random batch read."),
-        batches: int = typer.Option(30, help="Batches timed."),
-        variants: bool = typer.Option(True, help="Also compare image chunking and codecs on a small store."),
-        root: Path | None = typer.Option(None, help="Where to build the bench stores (default: a temp dir)."),
-    ) -> None:
-        """Appends/s and random 256-segment batch reads/s on a store of >= 10,000 segments."""
-        console = Console()
-        base = Path(root) if root else Path(tempfile.mkdtemp(prefix="ravla-bench-"))
-        rows = []
-        try:
-            runs = [dict(episodes=episodes)]
-            if variants:
-                runs += [
-                    dict(episodes=60, image_chunk=1, image_codec="zstd"),
-                    dict(episodes=60, image_chunk=16, image_codec="lz4"),
-                    dict(episodes=60, image_chunk=1, image_codec="lz4"),
-                ]
-            for k, run in enumerate(runs):
-                d = base / f"run{k}"
-                opts = {key: v for key, v in run.items() if key != "episodes"}
-                r = measure(
-                    d,
-                    episodes=run["episodes"],
-                    frames=frames,
-                    size=image_size,
-                    batch=batch,
-                    batches=batches,
-                    horizon=16,
-                    stride=4,
-                    **opts,
-                )
-                rows.append(r)
-                shutil.rmtree(d, ignore_errors=True)
-        finally:
-            if root is None:
-                shutil.rmtree(base, ignore_errors=True)
-        table = Table(title="ravla bench store (zarr, local disk)")
-        for col in (
-            "episodes",
-            "segments",
-            "image chunk / codec",
-            "append ep/s",
-            "append frames/s",
-            "256-seg batch ms (p50/p90)",
-            "batches/s",
-            "segments/s",
-            "check s (first / again / +1 ep)",
-            "disk MB",
-            "ratio",
-        ):
-            table.add_column(col)
-        from ravla.store.zarr_store import ZarrStore
-
-        default = ZarrStore.Options()  # a row without store options is the store as it writes by default
-        for r in rows:
-            o = r["store_options"]
-            table.add_row(
-                str(r["episodes"]),
-                str(r["segments"]),
-                f"{o.get('image_chunk', default.image_chunk)} / {o.get('image_codec', default.image_codec)}",
-                str(r["append_episodes_per_s"]),
-                str(r["append_frames_per_s"]),
-                f"{r['batch_read_median_ms']} / {r['batch_read_p90_ms']}",
-                str(r["batches_per_s"]),
-                str(r["segments_per_s"]),
-                f"{r['check_first_s']} / {r['check_again_s']} / {r['check_after_append_s']}",
-                str(r["disk_mb"]),
-                str(r["compression_ratio"]),
-            )
-        console.print(table)
-        console.print(json.dumps(rows), markup=False, highlight=False, soft_wrap=True)

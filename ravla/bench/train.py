@@ -21,18 +21,13 @@ then hits them alike), the median over ``rounds`` reported.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import typer
-from rich.console import Console
-from rich.table import Table
 
 from ravla.backbones.base import TokenBatch, feature_mask
 from ravla.distributed import Shard
@@ -239,76 +234,3 @@ def measure(
             "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
         },
     }
-
-
-def register(app: typer.Typer) -> None:
-    @app.command("train")
-    def bench_train(
-        backbones: str = typer.Option(
-            ",".join(BACKBONES),
-            help="Backbones, comma-separated: kind, or kind/option=value/... (e.g. efficientnet-lite0/grid=4).",
-        ),
-        samples: int = typer.Option(256, help="Training samples (random observations)."),
-        batch: int = typer.Option(32, help="Batch size (the quickstart's)."),
-        steps: int = typer.Option(20, help="Timed steps per measurement."),
-        warmup: int = typer.Option(3, help="Untimed steps first, each time."),
-        rounds: int = typer.Option(3, help="Rounds: every (backbone, step) timed once per round, in random order."),
-        threads: int = typer.Option(1, help="torch intra-op threads."),
-        hidden: int = typer.Option(128, help="Head width (the quickstart's)."),
-        layers: int = typer.Option(4, help="DiT blocks."),
-        heads: int = typer.Option(4, help="Attention heads."),
-        image_size: int = typer.Option(96, help="Camera image side (two cameras, the UR5e twin's)."),
-        state_dim: int = typer.Option(13, help="State dimension (UR5e: 13)."),
-        action_dim: int = typer.Option(7, help="Action dimension (UR5e: 7)."),
-        json_out: Path | None = typer.Option(None, "--json", help="Also write the raw results here."),
-    ) -> None:
-        """Training steps/s of the same head: tiny (trained with it) vs a frozen, cached backbone."""
-        torch.set_num_threads(threads)
-        res = measure(
-            [b.strip() for b in backbones.split(",") if b.strip()],
-            samples=samples,
-            batch=batch,
-            steps=steps,
-            warmup=warmup,
-            rounds=rounds,
-            head_spec=HeadSpec(layers=layers, hidden=hidden, heads=heads, horizon=16),
-            image_size=image_size,
-            state_dim=state_dim,
-            action_dim=action_dim,
-        )
-        s = res["setup"]
-        table = Table(
-            title=f"training steps/s, batch {s['batch']}, {s['threads']} thread(s), head {layers} blocks × {hidden}; "
-            f"median of {s['rounds']} rounds of {s['steps']} steps after {s['warmup']}; "
-            f"load average {s['load_average']['start'][0]:.1f} → {s['load_average']['end'][0]:.1f}"
-        )
-        for col in ("backbone", "H (T, D)", "cache s", "cache B/sample", "pretrain", "fit RA-VLA", "fit RAEA"):
-            table.add_column(col, justify="right")
-        for r in res["rows"]:
-            table.add_row(
-                r["backbone"] + (" (frozen)" if r["frozen"] else ""),
-                f"{r['features'][0]} × {r['features'][1]}",
-                f"{r['cache_s']:.2f}",
-                f"{r['cache_bytes_per_sample']:,}",
-                f"{r['pretrain_steps_per_s']:.2f}",
-                f"{r['fit_policy_ra_vla_steps_per_s']:.2f}",
-                f"{r['fit_policy_raea_steps_per_s']:.2f}",
-            )
-        console = Console(width=132)
-        console.print(table)
-        a = res["rows"][0]
-        for b in res["rows"][1:]:
-            console.print(
-                f"{b['backbone']} / {a['backbone']}: "
-                + "; ".join(
-                    f"{name} {b[f'{job}_vs_first']:.2f}x"
-                    for name, job in (
-                        ("pretrain", "pretrain"),
-                        ("fit RA-VLA", "fit_policy_ra_vla"),
-                        ("fit RAEA", "fit_policy_raea"),
-                    )
-                )
-                + " (steps/s, median over the rounds of the ratio within a round)"
-            )
-        if json_out:
-            json_out.write_text(json.dumps(res, indent=2))

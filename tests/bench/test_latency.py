@@ -1,6 +1,12 @@
 """``ravla bench latency`` times the whole chunk: the backbone's input grows with K for the schemes that
 prompt it (concat, ricl), pairwise's memory per layer does not."""
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -52,10 +58,7 @@ def test_flat_in_k_is_two_sided():
 
 @pytest.mark.slow
 def test_the_bench_prints_and_records_the_two_sided_verdict(tmp_path):
-    import json
     import re
-    import subprocess
-    import sys
 
     out = tmp_path / "latency.json"
     r = subprocess.run(
@@ -87,7 +90,76 @@ def test_the_bench_prints_and_records_the_two_sided_verdict(tmp_path):
         timeout=300,
     )
     assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(out.read_text())["mode"] == "synthetic"
+    assert "synthetic (untrained model, random weights)" in " ".join(r.stdout.split()), r.stdout
     got = json.loads(out.read_text())["pairwise_flat"]
     assert got["within"] == within(got["ratio"]) and got["tolerance"] == 0.1
     verdict = "within" if got["within"] else "NOT within"
     assert re.search(rf"pairwise K=2 / K=1: {got['ratio']:.3f} \({verdict} ±10% of 1\)", r.stdout), r.stdout
+
+
+@pytest.fixture(scope="module")
+def trained_store(tmp_path_factory):
+    """A zarr store on disk whose vanilla, ra-vla and raea are trained a few steps (tests/policy/artifact_world)."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "policy"))
+    import artifact_world as aw
+
+    root = tmp_path_factory.mktemp("latency")
+    aw.run(aw.make_store(root), aw.spec())
+    return root / "toy"
+
+
+def bench_latency(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "ravla", "bench", "latency", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+@pytest.mark.slow
+def test_a_stores_trained_policy_is_timed_whole_on_a_real_observation(trained_store, tmp_path):
+    out = tmp_path / "latency.json"
+    r = bench_latency(trained_store, "--method", "ra-vla", "--runs", "3", "--warmup", "1", "--json", out)
+    assert r.returncode == 0, r.stderr[-2000:]  # was "Got unexpected extra argument"
+    res = json.loads(out.read_text())
+    assert res["mode"] == "trained" and res["method"] == "ra-vla"
+    rows = {row["part"]: row for row in res["rows"]}
+    whole, retrieval = rows["whole chunk (policy.infer)"], rows["retrieval (key, top-K, gather)"]
+    assert 0 < retrieval["median_ms"] < whole["median_ms"]  # retrieval is inside the chunk, not all of it
+    s = res["setup"]
+    assert s["k"] == 1 and s["buffer_segments"] > 0 and s["runs"] == 3 and s["warmup"] == 1
+    assert s["observation"]["split"] == "context" and s["observation"]["frame"] == 0  # a held-out demo's frame
+    assert "trained policy 'ra-vla'" in r.stdout and "synthetic" not in r.stdout, r.stdout
+
+    r = bench_latency(trained_store, "--method", "vanilla", "--runs", "2", "--warmup", "0", "--json", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert [row["part"] for row in res["rows"]] == ["whole chunk (policy.infer)"] and res["setup"]["k"] == 0
+
+
+@pytest.mark.slow
+def test_a_store_without_its_method_or_with_synthetic_sizes_is_one_line_naming_the_trained(trained_store):
+    for args, said in (
+        ((), "which method? give one with --method"),
+        (("--method", "ra_vla"), "no trained method 'ra_vla'"),
+    ):
+        r = bench_latency(trained_store, *args)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert said in r.stderr and "trained in" in r.stderr and "ra-vla, raea, vanilla" in r.stderr, r.stderr
+    r = bench_latency(trained_store, "--method", "ra-vla", "--hidden", "64")
+    assert r.returncode == 2 and "sizes the synthetic model" in r.stderr and "--hidden" in r.stderr, r.stderr
+    r = bench_latency("--method", "ra-vla")
+    assert r.returncode == 2 and "needs STORE" in r.stderr, r.stderr
+
+
+def test_the_synthetic_mode_says_it_is_synthetic_in_its_help():
+    r = subprocess.run(
+        [sys.executable, "-m", "ravla", "bench", "latency", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert r.returncode == 0 and "synthetic untrained model" in " ".join(r.stdout.split()), r.stdout

@@ -12,6 +12,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -89,7 +90,18 @@ class _Bar:
 
     def __init__(self, progress: Progress, it: Iterable[Any], total: int | None, desc: str):
         self.progress, self.it, self.desc = progress, it, desc
-        self.task = progress.add_task(desc, total=total)
+        self.task = progress.add_task(desc, total=total, unit="it")
+        self._unit = "it"
+
+    @property
+    def unit(self) -> str:
+        """What one item is (tqdm's ``unit``): the training loop sets "step", evaluation "trial"."""
+        return self._unit
+
+    @unit.setter
+    def unit(self, value: str) -> None:
+        self._unit = value
+        self.progress.update(self.task, unit=value)
 
     def __iter__(self):
         try:
@@ -110,6 +122,66 @@ class _PostfixColumn(ProgressColumn):
         return Text(task.fields.get("postfix", ""))
 
 
+class _RateColumn(ProgressColumn):
+    """Items per second (steps/s of a training loop), as the log lines say it."""
+
+    def render(self, task: Any) -> Text:
+        return Text(_rate(task.speed, task.fields.get("unit", "it")) if task.speed else "")
+
+
+class _Lines:
+    """A bar's content as log lines on a stderr that is not a terminal (a redirect, ``nohup``, CI), where
+    rich draws no bar: a line every 10 % of the total or every ``every`` seconds, whichever comes first,
+    and one at the end — ``pretrain: step 30/300 (10%), loss 1.2345, 2.95 steps/s, 0:00:10 elapsed,
+    0:01:31 left``."""
+
+    def __init__(
+        self, console: Console, it: Iterable[Any], total: int | None, desc: str, every: float = 30.0, clock: Any = None
+    ):
+        self.console, self.it, self.total, self.desc, self.every = console, it, total, desc, every
+        self.clock = clock or time.monotonic
+        self.unit = "it"  # tqdm's name for what one item is: the training loop sets "step", evaluation "trial"
+        self.postfix = ""
+
+    def set_postfix(self, **values: Any) -> None:
+        self.postfix = ", ".join(f"{k} {v}" for k, v in values.items())
+
+    def __iter__(self):
+        start = last = self.clock()
+        done = tenth = 0
+        for x in self.it:
+            yield x
+            done += 1
+            now = self.clock()
+            at = done * 10 // self.total if self.total else 0
+            if at > tenth or now - last >= self.every:
+                self.console.print(self.line(done, now - start), markup=False, highlight=False, soft_wrap=True)
+                tenth, last = at, now
+
+    def line(self, done: int, elapsed: float) -> str:
+        count = f"{done}/{self.total} ({100 * done // self.total}%)" if self.total else str(done)
+        parts = [f"{self.desc}: " + (count if self.unit == "it" else f"{self.unit} {count}")]
+        if self.postfix:
+            parts.append(self.postfix)
+        rate = done / elapsed if elapsed > 0 else None
+        if rate:
+            parts.append(_rate(rate, self.unit))
+        parts.append(f"{_clock(elapsed)} elapsed")
+        if rate and self.total:
+            parts.append(f"{_clock((self.total - done) / rate)} left")
+        return ", ".join(parts)
+
+
+def _rate(per_s: float, unit: str) -> str:
+    return f"{per_s:.3g} {unit if unit == 'it' else unit + 's'}/s"
+
+
+def _clock(seconds: float) -> str:
+    """h:mm:ss, as rich's time columns show it."""
+    s = round(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
 @contextlib.contextmanager
 def _logs_above(progress: Progress):
     """Log lines go through the live display's stderr (printed above the bars, not through them)."""
@@ -125,22 +197,28 @@ def _logs_above(progress: Progress):
 
 
 def _progress_factory(progress: Progress):
-    def wrap(it: Iterable[Any], total: int | None = None, desc: str = "") -> _Bar:
-        return _Bar(progress, it, total, desc)
+    """Bars on a terminal; where rich draws none (stderr redirected, ``nohup``, CI, TERM=dumb) the
+    same content as log lines (``_Lines``)."""
+    console = progress.console
+    bars = console.is_terminal and not console.is_dumb_terminal
+
+    def wrap(it: Iterable[Any], total: int | None = None, desc: str = "") -> _Bar | _Lines:
+        return _Bar(progress, it, total, desc) if bars else _Lines(console, it, total, desc)
 
     return wrap
 
 
-def _progress() -> Progress:
+def _progress(console: Console | None = None) -> Progress:
     return Progress(
         TextColumn("{task.description}"),
         BarColumn(bar_width=30),
         MofNCompleteColumn(),
         _PostfixColumn(),
+        _RateColumn(),
         TimeElapsedColumn(),
         TextColumn("left"),
         TimeRemainingColumn(),
-        console=err,
+        console=console or err,
         transient=True,
     )
 

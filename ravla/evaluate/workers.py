@@ -173,7 +173,10 @@ def _collect(
     out: list[RolloutResult | None] = [None] * total
     t0 = time.perf_counter()
     done = 0
-    for i, res in progress(stream, total=total, desc=desc):
+    bar = progress(stream, total=total, desc=desc)
+    if hasattr(bar, "unit"):  # tqdm's, and the CLI's bars and log lines: "trial 3/6"
+        bar.unit = "trial"
+    for i, res in bar:
         out[i] = res
         _keep_video_candidates(out, i)
         done += 1

@@ -128,7 +128,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     else:
         for task, split, missing, base in jobs:
             it = source.episodes([task], split=split, per_task=missing, seed_base=base)
-            for ep in ctx.progress(it, total=missing or None, desc=f"collect {task} ({split})"):
+            bar = ctx.progress(it, total=missing or None, desc=f"collect {task} ({split})")
+            if hasattr(bar, "unit"):  # tqdm's, and the CLI's bars and log lines: "episode 3/8"
+                bar.unit = "episode"
+            for ep in bar:
                 eps.append(ep)
                 added[(task, split)] += 1
     train_idx = eps.select(split="train", tasks=train)

@@ -97,6 +97,8 @@ def train(
             metrics.write({"step": j + 1, **history[j], **extra[j]})
     steps = range(start, spec.steps)
     it = progress(steps, total=len(steps), desc=desc) if progress else steps
+    if hasattr(it, "unit"):  # tqdm's, and the CLI's bars and log lines: "step 30/300", "2.95 steps/s"
+        it.unit = "step"
     t_last = time.perf_counter()
     try:
         for i in it:

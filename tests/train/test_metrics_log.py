@@ -52,11 +52,15 @@ def test_a_kept_run_s_log_is_carried_under_its_new_name(tmp_path):
 
 
 def test_the_cli_progress_bar_shows_the_running_loss():
+    import io
+
+    from rich.console import Console
+
     from ravla.cli import _progress, _progress_factory
 
     w = nn.Parameter(torch.ones(3))
     labels = []
-    with _progress() as progress:
+    with _progress(Console(file=io.StringIO(), force_terminal=True)) as progress:  # bars: on a terminal
         wrap = _progress_factory(progress)
 
         def watch(it, total=None, desc=""):

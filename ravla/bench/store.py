@@ -64,12 +64,12 @@ def measure(
     append_s = time.perf_counter() - t0
     ends = st.episodes.episode_ends
     starts = np.concatenate([[0], ends[:-1]])
-    seg_ep, seg_t = [], []
+    ep_parts, t_parts = [], []
     for e in range(len(ends)):
         s = segment_starts(int(ends[e] - starts[e]), horizon, stride)
-        seg_ep.append(np.full(len(s), e))
-        seg_t.append(s)
-    seg_ep, seg_t = np.concatenate(seg_ep), np.concatenate(seg_t)
+        ep_parts.append(np.full(len(s), e))
+        t_parts.append(s)
+    seg_ep, seg_t = np.concatenate(ep_parts), np.concatenate(t_parts)
     n_seg = len(seg_ep)
     reader = ZarrStore(ZarrStore.Options(root=str(root), **store_options), name="bench")  # cold caches
     rng = np.random.default_rng(0)

@@ -79,9 +79,10 @@ def load_policy(
         torch.set_num_threads(threads)
     from ravla.data.hub import is_cache_snapshot
 
-    hub = None if isinstance(store, Store) else bundle.hub_snapshot(store)  # a Hub id: its cached snapshot
-    if hub is not None or (not isinstance(store, Store) and bundle.is_bundle(Path(store))):
-        d = hub or Path(store)
+    d = None  # the bundle's directory: a Hub id's cached snapshot, or a local bundle
+    if not isinstance(store, Store):
+        d = bundle.hub_snapshot(store) or (Path(store) if bundle.is_bundle(Path(store)) else None)
+    if d is not None:
         parts = bundle.read_parts(d, method, buffer=buffer, map_location=dev, snapshot=is_cache_snapshot(d))
     else:
         st = open_store(store)

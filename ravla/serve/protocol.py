@@ -246,6 +246,7 @@ def check_episode(
         T = a.shape[0] if T is None else T
         if a.shape[0] != T or T == 0:
             raise ProtocolError(f"episode.data.{key} has {a.shape[0]} steps, 'action' has {T}")
+    assert T is not None, "the loop above read 'action' and 'state'"
     horizon = metadata.get("horizon")
     if horizon is not None and T < int(horizon):
         raise ProtocolError(

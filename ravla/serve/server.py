@@ -286,9 +286,12 @@ class PolicyServer:
                 kind = "infer"
                 req = {"obs": self.obs_map.apply(req, self.metadata)}
             else:
-                rid, kind = req.get("id"), req.get("type")
-            if kind not in protocol.REQUESTS:
-                raise protocol.ProtocolError(f"unknown request type {kind!r}; types: {', '.join(protocol.REQUESTS)}")
+                rid, asked = req.get("id"), req.get("type")
+                if not isinstance(asked, str) or asked not in protocol.REQUESTS:
+                    raise protocol.ProtocolError(
+                        f"unknown request type {asked!r}; types: {', '.join(protocol.REQUESTS)}"
+                    )
+                kind = asked
             if kind != "add_demo" and len(message) > self.max_infer_bytes:
                 raise protocol.ProtocolError(
                     f"a '{kind}' request of {len(message)} bytes; the limit for the "

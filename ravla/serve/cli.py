@@ -12,7 +12,7 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import typer
 from pydantic import ValidationError
@@ -35,7 +35,7 @@ OverrideOpt = typer.Option(
 )
 
 
-def _store_of(target: str, overrides: list[str] = ()) -> tuple[Any, Any]:
+def _store_of(target: str, overrides: list[str] | tuple[str, ...] = ()) -> tuple[Any, Any]:
     """(spec or None, store) from a spec YAML, a store directory or a store URL."""
     from ravla.spec import load_spec
     from ravla.store import open_store
@@ -49,17 +49,27 @@ def _store_of(target: str, overrides: list[str] = ()) -> tuple[Any, Any]:
     return spec, store
 
 
-def _device_of(spec: Any, overrides: list[str]) -> dict[str, str]:
+class _Device(TypedDict):
+    """load_policy's device and precision keywords."""
+
+    device: str
+    precision: str
+
+
+def _device_of(spec: Any, overrides: list[str]) -> _Device:
     """load_policy's device and precision: the spec's (overrides applied), else ``-o device=…`` /
     ``-o precision=…`` over auto / fp32 for a store directory."""
     if spec is not None:
         return {"device": spec.device, "precision": spec.precision}
-    out_ = {"device": "auto", "precision": "fp32"}
+    out_: _Device = {"device": "auto", "precision": "fp32"}
     for o in overrides:
         key, _, value = o.partition("=")
-        if key.strip() not in out_:
+        if key.strip() == "device":
+            out_["device"] = value.strip()
+        elif key.strip() == "precision":
+            out_["precision"] = value.strip()
+        else:
             raise RavlaError(f"a store directory takes only -o device=… and -o precision=…, not '{o}'", where="-o")
-        out_[key.strip()] = value.strip()
     return out_
 
 
@@ -221,7 +231,7 @@ def run(
     robot, emb_spec = _robot(reg, s.embodiment, robot, host)
     embodiment = reg.build("embodiments", emb_spec)
     es = embodiment.spec()
-    task = task or (resolve_tasks(embodiment, s.tasks.held_out, where="tasks.held_out") or [None])[0]
+    task = task or next(iter(resolve_tasks(embodiment, s.tasks.held_out, where="tasks.held_out")), None)
     if task is None:
         raise RavlaError("no --task given and the spec has no held-out task", where="--task")
     if server:

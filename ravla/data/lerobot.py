@@ -509,7 +509,7 @@ def _video_frames(
                 del readers[cam]
             codec = (info["features"][key].get("info") or {}).get("video.codec")
             reader = readers[cam] = VideoReader(path, codec_hint=codec)
-        return reader.frames(times, size=tuple(shape[:2]))
+        return reader.frames(times, size=(int(shape[0]), int(shape[1])))
     except RavlaError as exc:  # name the episode and camera beside the file
         said = str(exc)[len(exc.where) + 2 :] if exc.where else str(exc)
         raise RavlaError(f"episode {e}, camera {cam}: {said}", where=exc.where) from None
@@ -533,8 +533,9 @@ def _check_episode_index(
     eps: list[dict[str, Any]], table: pa.Table, info: dict[str, Any], where: Path, info_path: Path
 ) -> None:
     """Episode indices 0..N-1, each once, in the episodes table and the data; totals as info.json says."""
-    index = [row.get("episode_index") for row in eps]
-    if any(not isinstance(i, int) for i in index):
+    raw = [row.get("episode_index") for row in eps]
+    index = [i for i in raw if isinstance(i, int)]
+    if len(index) != len(raw):
         raise RavlaError("an episode row has no integer episode_index", where=str(where))
     seen: set[int] = set()
     for i in index:

@@ -245,7 +245,8 @@ class EfficientNetBackbone(Backbone):
     def n_tokens(self) -> int:
         return int(self._is_text.numel())
 
-    # the encoder is rebuilt from the weights package, never saved: a checkpoint holds no weights
+    # the encoder is rebuilt from the weights package, never saved: a checkpoint holds no weights.
+    # ignore[override]: nn.Module.state_dict is overloaded (destination: T); this passes every form on
     def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:  # type: ignore[override]
         return {k: v for k, v in super().state_dict(*args, **kwargs).items() if not k.startswith("net.")}
 

@@ -79,7 +79,8 @@ class VlmBackbone(Backbone):
             persistent=False,
         )
 
-    # the frozen VLM is rebuilt from the options, never saved: a checkpoint holds no VLM weights
+    # the frozen VLM is rebuilt from the options, never saved: a checkpoint holds no VLM weights.
+    # ignore[override]: nn.Module.state_dict is overloaded (destination: T); this passes every form on
     def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:  # type: ignore[override]
         return {k: v for k, v in super().state_dict(*args, **kwargs).items() if not k.startswith("vlm.")}
 

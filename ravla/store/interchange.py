@@ -220,6 +220,7 @@ class _Episodes(Sequence[Episode]):
     def __len__(self) -> int:
         return len(self.idx)
 
+    # ignore[override]: Sequence's is also typed for a slice; the exporters index one episode at a time
     def __getitem__(self, i: int) -> Episode:  # type: ignore[override]
         return self.st.episodes.get(self.idx[i])
 

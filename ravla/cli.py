@@ -305,14 +305,22 @@ def compose(
     distributed.close()
     if not main:  # under torchrun rank 0 alone reports
         return
-    table = Table(title=f"ravla compose {s.name}")
-    for col in ("stage", "status", "seconds", "summary"):
-        table.add_column(col)
+    from ravla.stages.summary import line
+
+    table = Table(title=f"ravla compose {s.name}", show_footer=True)
+    table.add_column("stage", footer="total")
+    table.add_column("status")
+    table.add_column("seconds", justify="right", footer=f"{sum(r.seconds for r in results):.1f}")
+    table.add_column("summary", overflow="fold")
     for r in results:
-        table.add_row(r.name, r.status, f"{r.seconds:.1f}", _short(r.summary))
+        table.add_row(r.name, r.status, f"{r.seconds:.1f}", Text(line(r.name, r.summary)))
     out.print(table)
     for r in results:
-        if r.name == "report" and r.summary.get("table"):
+        if r.name == "report" and r.summary.get("results"):
+            from ravla.evaluate.terminal import results_table
+
+            out.print(results_table(r.summary["results"]))
+        elif r.name == "report" and r.summary.get("table"):  # a report an older ravla wrote, skipped
             out.print(r.summary["table"], markup=False, highlight=False)
 
 
@@ -360,12 +368,6 @@ def _load(spec: Path, override: list[str]) -> Any:
     from ravla.spec import load_spec
 
     return load_spec(spec, override)
-
-
-def _short(summary: dict[str, Any], limit: int = 90) -> str:
-    parts = [f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list)) and k != "table"]
-    text = ", ".join(parts)
-    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 @app.command()

@@ -143,6 +143,7 @@ def write_report(
         "videos": len(videos),
         "report": str(out_dir / "report.md"),
         "table": main,
+        "results": main_results(evaluation),  # the same numbers, for ravla compose's terminal table
     }
 
 
@@ -307,7 +308,73 @@ def main_table(evaluation: dict[str, Any]) -> str:
     return _md(header, rows)
 
 
+def main_results(evaluation: dict[str, Any]) -> dict[str, Any]:
+    """The main table's numbers, for a front end that draws its own (``ravla compose``'s terminal
+    table): its columns, per method whether it is a reference (``expert``, ``random``, ``replay``, or
+    another reference row's grounding kind) and per cell successes / trials and whether it is the best
+    learned one. ``verdict``: ``beats-random`` (one is marked, above the random row) or ``best``
+    (marked, no random row); else why none is: ``not-above-random``, ``none-succeeded`` (no random
+    row and no learned success) or ``too-few`` (under two learned methods)."""
+    tasks = evaluation["held_out"]
+    subgoals = evaluation.get("subgoals", {})
+    in_dist = set(evaluation.get("in_distribution", []))
+    columns = []
+    for t in tasks:
+        label = f"{t} (in distribution)" if t in in_dist else t
+        if subgoals.get(t):
+            columns.append({"task": t, "what": "subgoal", "label": f"{label}: {subgoals[t]}"})
+        columns.append({"task": t, "what": "success", "label": f"{label}: success"})
+    best = _best(evaluation)
+
+    def cell(c: dict[str, Any], mark: float | None) -> dict[str, Any]:
+        return {
+            "rate": c["rate"],
+            "successes": c.get("successes"),
+            "trials": c.get("trials"),
+            "best": mark is not None and abs(c["rate"] - mark) < 1e-12,
+        }
+
+    rows = []
+    for name, m in evaluation["methods"].items():
+        r, learned = m["rates"], _learned(m)
+        cells = [
+            cell(
+                r["tasks"][c["task"]][c["what"]],
+                best.get(c["task"]) if learned and c["what"] == "success" else None,
+            )
+            for c in columns
+        ]
+        rows.append(
+            {
+                "method": name,
+                "reference": None if learned else _reference(m),
+                "cells": cells,
+                "average": cell(r["average"]["success"], best.get("__average__") if learned else None),
+            }
+        )
+    learned_avg = [row["average"]["rate"] for row in rows if row["reference"] is None]
+    random = _random_rates(evaluation)
+    if len(learned_avg) < 2:
+        verdict = "too-few"
+    elif "__average__" in best:
+        verdict = "beats-random" if random else "best"
+    elif random:
+        verdict = "not-above-random"
+    else:
+        verdict = "none-succeeded"
+    return {
+        "columns": columns,
+        "average": "Average (held-out)" if in_dist and len(in_dist) < len(tasks) else "Average",
+        "rows": rows,
+        "verdict": verdict,
+        "random": random.get("__average__"),
+        "trials_per_task": evaluation.get("trials_per_task"),
+    }
+
+
 def _best(evaluation: dict[str, Any]) -> dict[str, float]:
+    """Per task (and ``__average__``) the best learned method's success rate, where it is above
+    zero and above the random row's (a method at chance is not marked best)."""
     out: dict[str, float] = {}
     learned = {n: m for n, m in evaluation["methods"].items() if _learned(m)}
     if len(learned) < 2:
@@ -315,7 +382,27 @@ def _best(evaluation: dict[str, Any]) -> dict[str, float]:
     for t in evaluation["held_out"]:
         out[t] = max(m["rates"]["tasks"][t]["success"]["rate"] for m in learned.values())
     out["__average__"] = max(m["rates"]["average"]["success"]["rate"] for m in learned.values())
-    return out
+    random = _random_rates(evaluation)
+    return {k: v for k, v in out.items() if v > 0 and v > random.get(k, -1.0) + 1e-12}
+
+
+def _random_rates(evaluation: dict[str, Any]) -> dict[str, float]:
+    """The random reference row's success rate per task and ``__average__`` ({} without one)."""
+    for m in evaluation["methods"].values():
+        if m.get("kind") == "random":
+            r = m["rates"]
+            return {
+                **{t: r["tasks"][t]["success"]["rate"] for t in evaluation["held_out"]},
+                "__average__": r["average"]["success"]["rate"],
+            }
+    return {}
+
+
+def _reference(m: dict[str, Any]) -> str:
+    """What a reference row is: ``expert``, ``random``, or its grounding kind (``replay``)."""
+    if m.get("kind") in ("expert", "random"):
+        return str(m["kind"])
+    return str((m.get("grounding") or {}).get("kind") or "reference")
 
 
 def _learned(m: dict[str, Any]) -> bool:
@@ -565,9 +652,10 @@ def render_markdown(
         "## Success on held-out tasks (paper table 2 layout)",
         "",
         "Sub-goal rate (italic column names) and success rate per task; Average is the mean of the "
-        "per-task success rates. Bold: best learned method (the expert, replay, which executes the "
-        "retrieved chunk as it is, and random, uniformly random actions in the action space, are "
-        "references: a learned method at the random row's level has learned nothing the table can show).",
+        "per-task success rates. Bold: best learned method, where it is above random (the expert, replay, "
+        "which executes the retrieved chunk as it is, and random, uniformly random actions in the action "
+        "space, are references: a learned method at the random row's level has learned nothing the table "
+        "can show).",
         "",
         main,
         "",

@@ -164,3 +164,13 @@ def _collect_task(job: tuple[str, str, int, int]) -> tuple[list[Any], dict[str, 
     episodes = list(_worker_source.episodes([task], split=split, per_task=missing, seed_base=base))
     stats = _worker_source.stats() if hasattr(_worker_source, "stats") else {}
     return episodes, {task: stats[task]} if task in stats else {}
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """``8 episodes, 1011 frames (8 new)``; with the demonstrations the source discarded (failed)."""
+    added = sum((summary.get("added") or {}).values())
+    new = f"({added} new)" if added else "(all there)"
+    line = f"{summary['episodes']} episodes, {summary['frames']} frames {new}"
+    stats = [s for s in (summary.get("source_stats") or {}).values() if isinstance(s, dict)]
+    discarded = sum(int(s.get("discarded") or 0) for s in stats)
+    return line + (f", {discarded} failed demonstration{'s' if discarded > 1 else ''} discarded" if discarded else "")

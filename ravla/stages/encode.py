@@ -129,6 +129,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
             "episodes": len(idx),
             "features": list(arrays["features"].shape[1:]),
             "tokens": list(arrays["tokens"].shape[1:]),
+            "bytes": sum(f.stat().st_size for f in d.iterdir() if f.is_file()),  # as stored
         }
         if reused:
             summary[split]["from"] = "pretrain/cache"
@@ -164,3 +165,16 @@ def from_pretrain_cache(ctx: StageContext, seg: Segments) -> dict[str, np.ndarra
         "features": np.asarray(cache["features"][rows]),
         **_segment_arrays(seg),
     }
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """``train 194 segments (6 episodes), context 62 (2 episodes), 1.2 MB``."""
+    from ravla.stages.summary import size
+
+    splits = {k: v for k, v in summary.items() if isinstance(v, dict)}
+    parts = []
+    for i, (name, s) in enumerate(splits.items()):
+        n = f"{s['segments']} segments" if i == 0 else str(s["segments"])
+        parts.append(f"{name} {n} ({s['episodes']} episodes" + (", from pretrain's cache)" if s.get("from") else ")"))
+    stored = sum(s.get("bytes") or 0 for s in splits.values())
+    return ", ".join(parts) + (f", {size(stored)}" if stored else "")

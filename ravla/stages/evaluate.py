@@ -606,3 +606,14 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     return str(o)
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """``6 trials per method, success: expert 100%, random 17%, ra-vla 33%, replay 50%``."""
+    from ravla.stages.summary import percent
+
+    rates = {k: float(str(v).split()[0]) for k, v in summary.items() if k != "trials_per_method"}
+    n = summary["trials_per_method"]
+    return f"{n} trial{'s' if n != 1 else ''} per method, success: " + ", ".join(
+        f"{k} {percent(r)}" for k, r in rates.items()
+    )

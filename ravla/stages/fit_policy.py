@@ -472,3 +472,31 @@ def run(ctx: StageContext) -> dict[str, Any]:
     if not spec.methods:
         raise RavlaError("no methods to train; add entries to 'methods'", where="methods")
     return {m.name: fit_method(ctx, m, i) for i, m in enumerate(spec.methods)}
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """Per method its loss first → last: ``20 steps: ricl-r loss 33 → 53, ra-vla loss 1.70 → 0.948;
+    vanilla, replay: pretrain's head``."""
+    from ravla.stages.summary import loss_change
+
+    trained, reused, kept = [], [], []
+    steps = set()
+    for name, m in summary.items():
+        if not isinstance(m, dict):
+            continue
+        if m.get("kept"):
+            kept.append(name)
+        elif m.get("steps"):
+            steps.add(m["steps"])
+            trained.append(f"{name} {loss_change(m)}".strip())
+        else:
+            reused.append((name, m.get("reused")))
+    parts = []
+    if trained:
+        parts.append((f"{steps.pop()} steps: " if len(steps) == 1 else "") + ", ".join(trained))
+    for source in dict.fromkeys(r for _, r in reused):
+        names = ", ".join(n for n, r in reused if r == source)
+        parts.append(f"{names}: {source}'s head" if source else f"{names}: no training")
+    if kept:
+        parts.append(f"{', '.join(kept)}: kept (up to date)")
+    return "; ".join(parts)

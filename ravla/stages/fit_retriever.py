@@ -356,3 +356,23 @@ def run(ctx: StageContext) -> dict[str, Any]:
         )
         summary[rid] = info
     return summary
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """Per retriever: ``default: 20 steps, loss 3.54 → 2.66, held-out alignment 0.111 → 0.444`` (kept:
+    the same numbers, from the run that trained it)."""
+    from ravla.stages.summary import loss_change, num
+
+    parts = []
+    for rid, info in summary.items():
+        if not isinstance(info, dict):
+            continue
+        bits = [f"{info['steps']} steps" if info.get("steps") else "not trained"]
+        bits += [loss_change(info)] if loss_change(info) else []
+        after, before = info.get("alignment") or {}, info.get("alignment_untrained") or {}
+        if after:
+            mean = sum(after.values()) / len(after)
+            start = f"{num(sum(before.values()) / len(before))} → " if before else ""
+            bits.append(f"held-out alignment {start}{num(mean)}")
+        parts.append(f"{rid}{' (kept)' if info.get('reused') else ''}: " + ", ".join(bits))
+    return "; ".join(parts) or "no retriever to fit"

@@ -186,3 +186,17 @@ def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[n
     }
     log.info("pretrain: cached the frozen backbone's outputs of %d samples in %.1f s", len(seg), seconds)
     return arrays["features"], summary
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """``20 steps on 194 segments (6 episodes), loss 2.11 → 1.16``; a frozen backbone's cache, a resume."""
+    from ravla.stages.summary import loss_change, size
+
+    parts = [f"{summary['steps']} steps on {summary['segments']} segments ({summary['episodes']} episodes)"]
+    parts += [loss_change(summary)] if loss_change(summary) else []
+    cache = summary.get("cache")
+    if cache:
+        parts.append(f"frozen backbone's outputs cached ({size(cache['samples'] * cache['bytes_per_sample'])})")
+    if summary.get("resumed_from"):
+        parts.append(f"resumed at step {summary['resumed_from']}")
+    return ", ".join(parts)

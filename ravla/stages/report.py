@@ -89,3 +89,9 @@ def training_logs(ctx: StageContext) -> dict[str, dict[str, str]]:
         d = ctx.stage_dir(stage) / LOGS
         out[stage] = {p.stem: str(p) for p in sorted(d.glob("*.csv"))} if d.is_dir() else {}
     return out
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """``6 methods on 1 task, 6 videos: stores/quickstart/report/report.md``."""
+    m, t, v = summary["methods"], summary["tasks"], summary.get("videos", 0)
+    return f"{m} methods on {t} task{'s' if t != 1 else ''}, {v} videos: {summary['report']}"

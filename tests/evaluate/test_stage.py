@@ -1,6 +1,8 @@
 """The evaluate stage's guards and the quickstart end to end (reduced), through the real CLI."""
 
 import json
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -102,12 +104,29 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     args = [sys.executable, "-m", "ravla.cli", "compose", str(QUICKSTART)]
     for o in overrides:
         args += ["-o", o]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    env = {**os.environ, "COLUMNS": "200"}  # rich's width where stdout is not a terminal: no wrapped rows
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     lines = r.stdout.splitlines()
-    assert any(line.startswith("| Method | close-drawer: *touch drawer* | close-drawer: success") for line in lines)
-    for method in ("expert", "vanilla", "ricl-r", "ra-vla", "replay"):
-        assert any(line.startswith(f"| {method} |") for line in lines), method
+    # the ending: the stage table, one rounded line per stage and the total, then the results table
+    stages = {m.group(1): line for line in lines if (m := re.match(r"│ ([a-z-]+) +│ ran ", line))}
+    assert list(stages) == ["collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report"]
+    assert re.search(r"│ 2 steps on \d+ segments \(4 episodes\), loss [\d.]+ → [\d.]+ +│", stages["pretrain"])
+    encode = r"│ train \d+ segments \(4 episodes\), context \d+ \(2 episodes\), [\d.]+ [kM]B +│"
+    assert re.search(encode, stages["encode"])
+    assert re.search(r"│ default: 2 steps, loss [\d.]+ → [\d.]+, held-out alignment", stages["fit-retriever"])
+    fit_policy = r"│ 2 steps: ricl-r loss [\d.]+ → [\d.]+, ra-vla loss [\d.]+ → [\d.]+; vanilla"
+    assert re.search(fit_policy, stages["fit-policy"])
+    summaries = " ".join(line.split("│")[4] for line in stages.values())
+    assert "…" not in summaries and "=" not in summaries
+    digits = [re.sub(r"\D", "", x).lstrip("0") for x in re.findall(r"\d+\.\d+", summaries)]
+    assert digits and all(len(d) <= 3 for d in digits), summaries  # rounded: 2.46, 0.0741, 53.2
+    assert any(re.match(r"│ total +│ +│ +[\d.]+ │", line) for line in lines)
+    assert not any(line.startswith("| ") for line in lines)  # no Markdown table
+    assert any("close-drawer: touch drawer" in line and "close-drawer: success" in line for line in lines)
+    for method in ("expert (reference)", "random (reference)", "vanilla ", "ricl-r ", "ra-vla ", "replay (reference)"):
+        assert any(re.match(rf"│ {re.escape(method)}.*│ +\d+% [01]/1 │$", line) for line in lines), method
+    assert any(line.startswith("References, not ranked — expert: the scripted expert") for line in lines)
     report = tmp_path / "quickstart" / "report"
     results = json.loads((report / "results.json").read_text())
     ev = results["evaluation"]

@@ -69,4 +69,6 @@ def test_the_example_runs_after_the_readme_command_and_skips_every_stage(tmp_pat
     assert list(stages) == ["collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report"]
     assert set(stages.values()) == {"skipped"}, r.stdout
     chunk = [line for line in r.stdout.splitlines() if line.startswith("chunk")]
-    assert chunk == ["chunk (16, 7) from segments of ['close-drawer']"], r.stdout
+    # the UR5e's 7 action dims over the head's horizon, retrieved from the held-out task's demonstrations
+    want = f"chunk ({spec['head']['horizon']}, 7) from segments of {sorted(spec['tasks']['held_out'])}"
+    assert chunk == [want], r.stdout

@@ -261,7 +261,9 @@ def _latency(app: typer.Typer) -> None:
             help="A store (directory or URL) or its spec YAML: time its trained --method. "
             "Without it: the synthetic mode (an untrained model of the size below).",
         ),
-        method: str | None = typer.Option(None, "--method", "-m", help="The trained method to time (with STORE)."),
+        method: list[str] = typer.Option(
+            [], "--method", "-m", help="With STORE: the trained method to time (repeat it to compare several)."
+        ),
         ks: str = typer.Option("1,2,4,8", help="Synthetic: numbers of retrieved segments K."),
         runs: int = typer.Option(100, help="Timed rounds (synthetic: every configuration once per round)."),
         warmup: int = typer.Option(10, help="Untimed rounds first."),
@@ -282,7 +284,7 @@ def _latency(app: typer.Typer) -> None:
         """Latency of one whole action chunk: a store's trained policy (STORE --method M), or, without
         STORE, a synthetic untrained model per grounding scheme and K."""
         if store is None:
-            if method is not None:
+            if method:
                 raise RavlaError("needs STORE, the store the method was trained in", where="--method")
             res = _latency_synthetic(
                 ks, runs, warmup, threads, hidden, layers, heads, image_size, state_dim, action_dim, steps, backbone
@@ -306,26 +308,39 @@ def _source(ctx: typer.Context, name: str) -> str:
     return source.name if source is not None else "DEFAULT"
 
 
-def _latency_store(store: str, method: str | None, runs: int, warmup: int, threads: int, device: str) -> Any:
+def _latency_store(store: str, methods: list[str], runs: int, warmup: int, threads: int, device: str) -> Any:
     from ravla.bench.latency import measure_store
 
-    res = measure_store(store, method, runs=runs, warmup=warmup, threads=threads, device=device)
-    s, p, o = res["setup"], res["params"], res["setup"]["observation"]
+    res = measure_store(store, methods, runs=runs, warmup=warmup, threads=threads, device=device)
+    s, o = res["setup"], res["setup"]["observation"]
     console = Console(width=132)
-    retrieval = f"K={s['k']} from '{s['buffer']}' ({s['buffer_segments']} segments)" if s["k"] else "no retrieval"
-    head = f"{s['head_layers']} blocks × {s['head_hidden']}, " if s["head_layers"] else ""
     console.print(
-        f"trained policy '{res['method']}' of {store} ({s['grounding']}; {retrieval}): one action chunk, "
-        f"backbone {p['backbone'] / 1e6:.2f} M + head {p['head'] / 1e6:.2f} M params ({head}"
-        f"{s['denoising_steps']} steps, horizon {s['horizon']}), {s['device']}, {s['threads']} thread(s); "
-        f"{s['runs']} runs after {s['warmup']} warm-up",
+        f"trained policies of {store}: one action chunk (policy.infer: backbone, retrieval, head; "
+        "M params: backbone + head; head: blocks × width, denoising steps), "
+        f"{res['rows'][0]['device']}, {s['threads']} thread(s); {s['runs']} runs after {s['warmup']} warm-up"
+        + (", the methods interleaved in a random order each round" if len(res["rows"]) > 1 else ""),
         soft_wrap=True,
     )
     table = Table()
-    for col in ("part", "median ms", "p10 ms", "p90 ms"):
-        table.add_column(col, justify="left" if col == "part" else "right")
+    for col in ("method", "retrieves", "M params", "head", "part", "median ms", "p10 ms", "p90 ms"):
+        table.add_column(col, justify="right" if col.endswith(" ms") else "left")
     for r in res["rows"]:
-        table.add_row(r["part"], f"{r['median_ms']:.2f}", f"{r['p10_ms']:.2f}", f"{r['p90_ms']:.2f}")
+        p = r["params"]
+        blocks = f"{r['head_layers']}×{r['head_hidden']}, " if r["head_layers"] else ""
+        what = [
+            f"{r['method']} ({r['grounding']})",
+            f"K={r['k']} of {r['buffer_segments']}" if r["k"] else "nothing",
+            f"{p['backbone'] / 1e6:.2f} + {p['head'] / 1e6:.2f}",
+            f"{blocks}{r['denoising_steps']} steps",
+        ]
+        for i, part in enumerate(r["parts"]):
+            table.add_row(
+                *(what if i == 0 else ["", "", "", ""]),
+                part["part"],
+                f"{part['median_ms']:.2f}",
+                f"{part['p10_ms']:.2f}",
+                f"{part['p90_ms']:.2f}",
+            )
     console.print(table)
     console.print(
         f"observation: episode {o['episode']} ({o['split']}, task {o['task']}), frame {o['frame']}, "

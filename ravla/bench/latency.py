@@ -16,8 +16,9 @@ untrained model of the given size, not the quickstart's or any store's (its outp
 ``policy.infer`` of ``ravla.load_policy(STORE, M)`` as served, i.e. the backbone, the retrieval (the
 query key, the top-K search over the store's context buffer, the gather) and the head with the
 method's own K and denoising steps, on a real observation: the first frame of the store's first
-context (held-out) demonstration, with its instruction. Medians with p10 / p90 over ``runs`` calls
-after ``warmup``, the retrieval's share from the policy's own timing.
+context (held-out) demonstration, with its instruction. Several ``--method`` run interleaved, each
+once per round in a random order. Medians with p10 / p90 over ``runs`` calls after ``warmup``, the
+retrieval's share from the policy's own timing.
 """
 
 from __future__ import annotations
@@ -215,10 +216,11 @@ def real_observation(store: Any, cameras: list[str], *, frame: int = 0) -> tuple
 
 
 def measure_store(
-    target: str, method: str | None, *, runs: int, warmup: int, threads: int, device: str = "auto"
+    target: str, methods: list[str], *, runs: int, warmup: int, threads: int, device: str = "auto", seed: int = 0
 ) -> dict[str, Any]:
-    """Latency of the trained ``method`` of ``target`` (a store directory or URL, or the spec YAML
-    that made it): whole ``policy.infer`` calls on a real observation (see the module doc)."""
+    """Latency of the trained ``methods`` of ``target`` (a store directory or URL, or the spec YAML
+    that made it): whole ``policy.infer`` calls on a real observation (see the module doc), every
+    method once per round in a random order, so that load on the machine hits them alike."""
     from ravla.policy.load import load_policy, trained_methods
     from ravla.store import open_store
 
@@ -232,54 +234,64 @@ def measure_store(
     else:
         store = open_store(target)
     have = trained_methods(store)
-    if method is None or method not in have:
+    wrong = [m for m in methods if m not in have]
+    if not methods or wrong:
         listed = ", ".join(have) or "none (run ravla compose SPEC --until fit-policy)"
-        what = "which method? give one with --method" if method is None else f"no trained method '{method}'"
+        what = f"no trained method '{wrong[0]}'" if wrong else "which method? give one with --method"
         raise RavlaError(f"{what}; trained in {target}: {listed}", where="--method")
-    policy = load_policy(store, method, threads=threads, device=device)
-    cameras = list(policy.backbone.cameras)
+    policies = {m: load_policy(store, m, threads=threads, device=device) for m in dict.fromkeys(methods)}
+    cameras = list(next(iter(policies.values())).backbone.cameras)
     obs, source = real_observation(store, cameras)
-    for _ in range(warmup):
-        policy.infer(obs)
-    total, retrieval = [], []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        out = policy.infer(obs)  # actions come back as numpy: a GPU chunk is finished when it returns
-        total.append((time.perf_counter() - t0) * 1e3)
-        retrieval.append(out["timing"]["retrieval_s"] * 1e3)
-    rest = [a - b for a, b in zip(total, retrieval, strict=True)]
-    meta = policy.metadata()
-    head_spec = getattr(policy.head, "spec", None)
+    total: dict[str, list[float]] = {m: [] for m in policies}
+    retrieval: dict[str, list[float]] = {m: [] for m in policies}
+    rng = np.random.default_rng(seed)
+    names = list(policies)
+    for r in range(warmup + runs):
+        for j in rng.permutation(len(names)):
+            m = names[j]
+            t0 = time.perf_counter()
+            out = policies[m].infer(obs)  # actions come back as numpy: a GPU chunk is finished then
+            if r >= warmup:
+                total[m].append((time.perf_counter() - t0) * 1e3)
+                retrieval[m].append(out["timing"]["retrieval_s"] * 1e3)
+    rows = []
+    for m, policy in policies.items():
+        meta = policy.metadata()
+        head_spec = getattr(policy.head, "spec", None)
+        parts = [{"part": "whole chunk (policy.infer)", **_stats(total[m])}]
+        if policy.k:
+            rest = [a - b for a, b in zip(total[m], retrieval[m], strict=True)]
+            parts += [
+                {"part": "retrieval (key, top-K, gather)", **_stats(retrieval[m])},
+                {"part": "backbone + head (the rest)", **_stats(rest)},
+            ]
+        rows.append(
+            {
+                "method": m,
+                "grounding": (meta.get("grounding") or {}).get("kind"),
+                "k": int(meta.get("k", 0)),
+                "buffer": meta.get("buffer") if policy.k else None,
+                "buffer_segments": int(meta.get("buffer_segments", 0)) if policy.k else 0,
+                "horizon": int(meta["horizon"]),
+                "denoising_steps": int(meta["denoising_steps"]),
+                "head_layers": getattr(head_spec, "layers", None),
+                "head_hidden": getattr(head_spec, "hidden", None),
+                "params": {
+                    "backbone": sum(p.numel() for p in policy.backbone.parameters()),
+                    "head": sum(p.numel() for p in policy.head.parameters()),
+                },
+                "parts": parts,
+                "device": str(policy.device),
+            }
+        )
     return {
         "mode": "trained",
         "store": target,
-        "method": method,
-        "rows": [{"part": "whole chunk (policy.infer)", **_stats(total)}]
-        + (
-            [
-                {"part": "retrieval (key, top-K, gather)", **_stats(retrieval)},
-                {"part": "backbone + head (the rest)", **_stats(rest)},
-            ]
-            if policy.k
-            else []
-        ),
-        "params": {
-            "backbone": sum(p.numel() for p in policy.backbone.parameters()),
-            "head": sum(p.numel() for p in policy.head.parameters()),
-        },
+        "rows": rows,
         "setup": {
-            "grounding": (meta.get("grounding") or {}).get("kind"),
-            "k": int(meta.get("k", 0)),
-            "buffer": meta.get("buffer"),
-            "buffer_segments": int(meta.get("buffer_segments", 0)),
-            "horizon": int(meta["horizon"]),
-            "denoising_steps": int(meta["denoising_steps"]),
-            "head_layers": getattr(head_spec, "layers", None),
-            "head_hidden": getattr(head_spec, "hidden", None),
             "cameras": cameras,
             "image_shape": list(next(iter(obs["images"].values())).shape) if cameras else [],
             "observation": source,
-            "device": str(policy.device),
             "threads": threads,
             "runs": runs,
             "warmup": warmup,

@@ -124,19 +124,23 @@ def test_a_stores_trained_policy_is_timed_whole_on_a_real_observation(trained_st
     r = bench_latency(trained_store, "--method", "ra-vla", "--runs", "3", "--warmup", "1", "--json", out)
     assert r.returncode == 0, r.stderr[-2000:]  # was "Got unexpected extra argument"
     res = json.loads(out.read_text())
-    assert res["mode"] == "trained" and res["method"] == "ra-vla"
-    rows = {row["part"]: row for row in res["rows"]}
-    whole, retrieval = rows["whole chunk (policy.infer)"], rows["retrieval (key, top-K, gather)"]
+    assert res["mode"] == "trained" and [row["method"] for row in res["rows"]] == ["ra-vla"]
+    (row,) = res["rows"]
+    parts = {part["part"]: part for part in row["parts"]}
+    whole, retrieval = parts["whole chunk (policy.infer)"], parts["retrieval (key, top-K, gather)"]
     assert 0 < retrieval["median_ms"] < whole["median_ms"]  # retrieval is inside the chunk, not all of it
+    assert row["k"] == 1 and row["buffer_segments"] > 0 and row["grounding"] == "pairwise"
     s = res["setup"]
-    assert s["k"] == 1 and s["buffer_segments"] > 0 and s["runs"] == 3 and s["warmup"] == 1
+    assert s["runs"] == 3 and s["warmup"] == 1
     assert s["observation"]["split"] == "context" and s["observation"]["frame"] == 0  # a held-out demo's frame
-    assert "trained policy 'ra-vla'" in r.stdout and "synthetic" not in r.stdout, r.stdout
+    assert "trained policies of" in r.stdout and "ra-vla (pairwise)" in r.stdout, r.stdout
+    assert "synthetic" not in r.stdout, r.stdout
 
-    r = bench_latency(trained_store, "--method", "vanilla", "--runs", "2", "--warmup", "0", "--json", out)
+    r = bench_latency(trained_store, "-m", "vanilla", "-m", "raea", "--runs", "2", "--warmup", "0", "--json", out)
     assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads(out.read_text())
-    assert [row["part"] for row in res["rows"]] == ["whole chunk (policy.infer)"] and res["setup"]["k"] == 0
+    rows = {row["method"]: row for row in json.loads(out.read_text())["rows"]}
+    assert [part["part"] for part in rows["vanilla"]["parts"]] == ["whole chunk (policy.infer)"]
+    assert rows["vanilla"]["k"] == 0 and rows["raea"]["k"] == 1 and len(rows["raea"]["parts"]) == 3
 
 
 @pytest.mark.slow

@@ -11,8 +11,9 @@ would have written for the same frames, not an exact statistic of the data:
   them below 100 frames, ``max(100, T**0.75)`` evenly spaced above), each subsampled to about 150
   pixels a side when one side is 300 or more, statistics per channel over the sample's pixels,
   divided by 255 and shaped (3, 1, 1); ``count`` is the number of frames sampled, not of pixels.
-  Values are promoted to at least float32 before squaring, as lerobot 0.6 does (0.4 squares uint8
-  pixels in uint8, which wraps: its image std is wrong).
+  Values are promoted to at least float32 first and the moments summed in that type, as lerobot 0.6
+  does, so an image's mean is lerobot 0.6's (about 0.5 % from the exact mean of 96×96 frames); 0.4
+  averaged uint8 pixels exactly but squared them in uint8, which wraps: its image std is wrong.
 - **the dataset** (``aggregate_stats``, applied episode after episode as lerobot's writer does):
   count the sum, mean the count-weighted mean, std from the weighted variances and the spread of
   the means, min and max the extremes, and each quantile the count-weighted mean of the episodes'

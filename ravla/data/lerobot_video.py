@@ -254,7 +254,7 @@ class VideoWriter:
             self.container.close()
 
     def info(self) -> dict[str, Any]:
-        """The feature's ``info`` block as lerobot (0.5 on) writes it: what the stream says, then its
+        """The feature's ``info`` block as lerobot (0.6 on) writes it: what the stream says, then its
         encoder settings as ``video.<field>`` (``g``, ``crf``, ``preset``, ``fast_decode``,
         ``video_backend``, ``extra_options``), then ``is_depth_map`` (not ``video.is_depth_map``)."""
         return {

@@ -1,8 +1,10 @@
 # The whole pipeline at small size on the UR5e twin: three training tasks, one held-out task
-# (close-drawer, one of the paper's four; open-drawer shares its motion), a few demos and trials.
-# About 2.5 minutes of stages on an idle 2-core CPU machine (docs/benchmarks/quickstart.md); ends with
-# the results table printed. The training steps are cut to what a first look needs: the policies it
-# trains are far from trained.
+# (press-pedal, one of the paper's four; press-button shares its motion), a few demos and trials.
+# About 2 minutes of stages on an idle 2-core CPU machine, 5 with the install
+# (docs/benchmarks/quickstart.md); ends with the results table printed. The training steps are cut to
+# what a first look needs, so the policies it trains are far from trained: the references beside them
+# (expert, random, replay) show what the task allows, what chance reaches and how far copying the
+# retrieved chunks gets. On press-pedal chance reaches nothing (random 0/50 on the evaluation seeds).
 #
 #   ravla compose configs/quickstart.yaml
 #
@@ -14,10 +16,10 @@ store: {kind: zarr, root: stores}
 embodiment: {kind: ur5e, backend: sim, image_size: 64}      # the tiny backbone resizes to 64 px anyway
 tasks:
   train: [open-drawer, press-button, push-to-mark]
-  held_out: [close-drawer]
+  held_out: [press-pedal]
 # precheck off: the experts succeed on every seed of these tasks, so a physics-only rehearsal of each
 # demonstration before it is rendered would only double the simulation
-source: {kind: scripted, demos_per_task: 6, precheck: false}
+source: {kind: scripted, demos_per_task: 5, precheck: false}
 context: {demos_per_task: 4}                 # N = 4 as the paper's UR5e table
 segments: {horizon: 16, stride: 4}
 backbone: {kind: tiny}
@@ -32,13 +34,13 @@ methods:
   - {name: replay, grounding: {kind: replay}}
 head: {layers: 4, hidden: 128, heads: 4, horizon: 16, denoising_steps: 4}
 # one torch thread: on a busy 2-core machine two threads made a pretrain step 4-5x slower (spinning)
-pretrain: {steps: 100, batch_size: 32, threads: 1}
-fit_retriever: {steps: 60, batch_size: 64, lr: 1.0e-4, threads: 1}
-fit_policy: {steps: 60, batch_size: 32, lr: 1.0e-4, threads: 1}
+pretrain: {steps: 80, batch_size: 32, threads: 1}
+fit_retriever: {steps: 40, batch_size: 64, lr: 1.0e-4, threads: 1}
+fit_policy: {steps: 50, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:
   trials_per_task: 6
   replan_every: 8
-  max_steps: 200                           # the expert closes the drawer in 120-175 steps
+  max_steps: 200                           # the expert presses the pedal in 76-130 steps
   workers: 2                               # rollouts in two processes, one per core
   sctx_samples: 100
   latency_runs: 5

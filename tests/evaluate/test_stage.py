@@ -123,7 +123,7 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     assert digits and all(len(d) <= 3 for d in digits), summaries  # rounded: 2.46, 0.0741, 53.2
     assert any(re.match(r"│ total +│ +│ +[\d.]+ │", line) for line in lines)
     assert not any(line.startswith("| ") for line in lines)  # no Markdown table
-    assert any("close-drawer: touch drawer" in line and "close-drawer: success" in line for line in lines)
+    assert any("press-pedal: touch pedal" in line and "press-pedal: success" in line for line in lines)
     for method in ("expert (reference)", "random (reference)", "vanilla ", "ricl-r ", "ra-vla ", "replay (reference)"):
         assert any(re.match(rf"│ {re.escape(method)}.*│ +\d+% [01]/1 │$", line) for line in lines), method
     assert any(line.startswith("References, not ranked — expert: the scripted expert") for line in lines)
@@ -163,8 +163,8 @@ def test_quickstart_reduced_runs_and_prints_the_table(tmp_path):
     card = (tmp_path / "bundle" / "README.md").read_text()
     rate = ev["methods"]["ra-vla"]["rates"]["average"]["success"]["rate"]
     assert f"success rate on the held-out tasks: {rate} (" in card
-    assert ev["held_out"] == ["close-drawer"] and ev["seeds"]["close-drawer"] == [100_000]
-    assert ev["methods"]["expert"]["rates"]["tasks"]["close-drawer"]["success"]["successes"] == 1
+    assert ev["held_out"] == ["press-pedal"] and ev["seeds"]["press-pedal"] == [100_000]
+    assert ev["methods"]["expert"]["rates"]["tasks"]["press-pedal"]["success"]["successes"] == 1
     assert ev["methods"]["ra-vla"]["sctx"]["n"] == 8
     assert ev["methods"]["ra-vla"]["alignment"]["segments"] > 0
     assert ev["methods"]["vanilla"]["sctx"] is None  # vanilla has no context to vary

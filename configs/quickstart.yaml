@@ -40,7 +40,7 @@ fit_policy: {steps: 50, batch_size: 32, lr: 1.0e-4, threads: 1}
 evaluate:
   trials_per_task: 6
   replan_every: 8
-  max_steps: 200                           # the expert presses the pedal in 76-130 steps
+  max_steps: 160                           # the expert presses the pedal in 76-130 steps (50 seeds)
   workers: 2                               # rollouts in two processes, one per core
   sctx_samples: 100
   latency_runs: 5

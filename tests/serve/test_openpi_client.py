@@ -143,7 +143,8 @@ element = {
 action_chunk = client.infer(element)["actions"]
 assert len(action_chunk) >= 5, len(action_chunk)  # main.py: replan_steps
 np.savez(out_path, actions=action_chunk, **{k.replace("/", "."): v for k, v in element.items()})
-print(json.dumps({"dtype": str(action_chunk.dtype), "shape": list(action_chunk.shape), "first": action_chunk[0].tolist()}))
+summary = {"dtype": str(action_chunk.dtype), "shape": list(action_chunk.shape), "first": action_chunk[0].tolist()}
+print(json.dumps(summary))
 """
 
 

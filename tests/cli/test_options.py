@@ -22,7 +22,7 @@ def test_verbose_shows_ravla_s_info_lines_and_only_those(tmp_path):
     assert quiet.returncode == loud.returncode == 0
     assert "INFO" not in quiet.stderr
     info = [line for line in loud.stderr.splitlines() if line.startswith("INFO")]
-    assert "INFO ravla.cli: tasks.held_out: close-drawer" in info, loud.stderr
+    assert "INFO ravla.cli: tasks.held_out: press-pedal" in info, loud.stderr
     assert all(line.split()[1].startswith("ravla") for line in info), loud.stderr
     debug = ravla("--log-level", "debug", "validate", "configs/quickstart.yaml")
     assert "DEBUG" in debug.stderr

@@ -20,7 +20,8 @@ QUICKSTART = ROOT / "configs" / "quickstart.yaml"
 
 
 def _ctx(store, *overrides):
-    return StageContext(load_spec(QUICKSTART, list(overrides)), store, "evaluate")
+    """The quickstart spec with close-drawer held out, whatever task the quickstart itself holds out."""
+    return StageContext(load_spec(QUICKSTART, ["tasks.held_out=[close-drawer]", *overrides]), store, "evaluate")
 
 
 def _context_store(episode_factory, per_task):

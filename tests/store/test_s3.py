@@ -435,7 +435,7 @@ def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_eve
 
     r = compose("machine-a")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert any(line.startswith("| ra-vla |") for line in r.stdout.splitlines())
+    assert any(line.startswith("│ ra-vla ") for line in r.stdout.splitlines())  # its row of the results table
     assert not (repo / "s3:").exists()  # nothing wrote a local directory named after the URL
     fs = s3fs_(endpoint)
     store = f"{bucket[5:]}/runs/quickstart"
@@ -447,10 +447,9 @@ def test_the_quickstart_cut_to_seconds_runs_on_s3_and_a_second_machine_finds_eve
     again = compose("machine-b")
     assert again.returncode == 0, again.stderr[-3000:]
     rows = [[c.strip() for c in line.split("│")[1:3]] for line in again.stdout.splitlines() if "│" in line]
-    status = {stage: st for stage, st in rows if stage}  # the summary table: stage │ status │ …
-    assert status == dict.fromkeys(
-        ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report"), "skipped"
-    ), again.stdout
+    stages = ("collect", "pretrain", "encode", "fit-retriever", "fit-policy", "evaluate", "report")
+    status = {stage: st for stage, st in rows if stage in stages}  # the stage table: stage │ status │ …
+    assert status == dict.fromkeys(stages, "skipped"), again.stdout
 
 
 def test_buffer_import_info_verify_and_export_honour_a_store_url(bucket, endpoint, tmp_path, episode_factory):

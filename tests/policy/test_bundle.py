@@ -46,6 +46,21 @@ def ravla_cli(*args, env=None):
 
 
 @pytest.mark.parametrize("method", ["ra-vla", "raea", "vanilla"])
+def _wait_healthy(proc: subprocess.Popen, port: int, timeout: float = 120) -> None:
+    """Until the `ravla serve` in ``proc`` answers /healthz with 200 (failing if it exits first)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        assert proc.poll() is None, proc.stderr.read()
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as resp:
+                if resp.status == 200:
+                    return
+        except OSError:
+            pass
+        assert time.monotonic() < deadline, "server did not come up"
+        time.sleep(0.2)
+
+
 def test_export_then_load_policy_of_the_bundle_gives_the_stores_actions(trained, tmp_path, method):
     r = ravla_cli("export", trained, "--method", method, "--out", tmp_path / "b")
     assert r.returncode == 0, r.stderr
@@ -165,17 +180,7 @@ def test_ravla_serve_of_a_bundle_answers_a_chunk(trained, tmp_path):
         text=True,
     )
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert proc.poll() is None, proc.stderr.read()
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as resp:
-                    if resp.status == 200:
-                        break
-            except OSError:
-                pass
-            assert time.monotonic() < deadline, "server did not come up"
-            time.sleep(0.2)
+        _wait_healthy(proc, port)
         store = open_store(trained)
         with PolicyClient(f"ws://127.0.0.1:{port}") as client:
             assert client.metadata()["method"] == "ra-vla"
@@ -391,17 +396,7 @@ def test_a_hub_id_loads_and_serves_the_bundle_from_the_hub_cache_offline(trained
         cwd=tmp_path,
     )
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert proc.poll() is None, proc.stderr.read()
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as resp:
-                    if resp.status == 200:
-                        break
-            except OSError:
-                pass
-            assert time.monotonic() < deadline, "server did not come up"
-            time.sleep(0.2)
+        _wait_healthy(proc, port)
         with PolicyClient(f"ws://127.0.0.1:{port}") as client:
             assert client.metadata()["method"] == "ra-vla"
             out = client.infer(obs)

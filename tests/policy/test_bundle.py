@@ -45,7 +45,6 @@ def ravla_cli(*args, env=None):
     )
 
 
-@pytest.mark.parametrize("method", ["ra-vla", "raea", "vanilla"])
 def _wait_healthy(proc: subprocess.Popen, port: int, timeout: float = 120) -> None:
     """Until the `ravla serve` in ``proc`` answers /healthz with 200 (failing if it exits first)."""
     deadline = time.monotonic() + timeout
@@ -61,6 +60,7 @@ def _wait_healthy(proc: subprocess.Popen, port: int, timeout: float = 120) -> No
         time.sleep(0.2)
 
 
+@pytest.mark.parametrize("method", ["ra-vla", "raea", "vanilla"])
 def test_export_then_load_policy_of_the_bundle_gives_the_stores_actions(trained, tmp_path, method):
     r = ravla_cli("export", trained, "--method", method, "--out", tmp_path / "b")
     assert r.returncode == 0, r.stderr

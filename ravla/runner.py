@@ -118,9 +118,38 @@ def _say_what_changed(old: dict[str, Any], spec: Spec, stage: StageDef, inputs: 
     recorded = old.get("section_hashes") or {}
     sections = [s for s in stage.sections if s in recorded and recorded[s] != spec.section_hash(s)]
     stages = [n for n, h in inputs.items() if (old.get("inputs") or {}).get(n) != h]
-    what = [f"spec section {s}" for s in sections] + [f"the outputs of {n}" for n in stages]
+    values = old.get("section_values") or {}
+    what = []
+    for s in sections:
+        fields = _changed_fields(values[s], spec.section_values(s)[s], s) if s in values else []
+        what += fields[:_FIELDS_SAID] or [f"spec section {s}"]
+        if len(fields) > _FIELDS_SAID:
+            what.append(f"{len(fields) - _FIELDS_SAID} more field(s) of {s}")
+    what += [f"the outputs of {n}" for n in stages]
     if what:
         log.warning("%s: %s changed since its outputs were made; running it again", stage.name, ", ".join(what))
+
+
+_FIELDS_SAID = 4  # changed fields named one by one in the log line; the rest are counted
+
+
+def _changed_fields(old: Any, new: Any, path: str) -> list[str]:
+    """Each leaf that differs between two spec values, as "path old → new" (lists of equal length
+    compared item by item, as `methods[2].adherence.margin`; other lists as a whole)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k in sorted(set(old) | set(new), key=str):
+            if old.get(k) != new.get(k):
+                out += _changed_fields(old.get(k), new.get(k), f"{path}.{k}")
+        return out
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        return [f for i, (a, b) in enumerate(zip(old, new, strict=True)) for f in _changed_fields(a, b, f"{path}[{i}]")]
+    return [] if old == new else [f"{path} {_short(old)} → {_short(new)}"]
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    text = json.dumps(value, sort_keys=True, default=str)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _outputs_intact(store: Store, name: str, manifest: dict[str, Any]) -> bool:
@@ -380,6 +409,7 @@ def _run_stage(
             "version": __version__,
             "sections": list(stage.sections),
             "section_hashes": {name: spec.section_hash(name) for name in stage.sections},  # to say what changed
+            "section_values": spec.section_values(*stage.sections),  # and which of their fields
             "seconds": round(time.perf_counter() - t0 + ctx.earlier_seconds, 3),  # every part of a resumed run
             "resumed_seconds": round(ctx.earlier_seconds, 3) or None,  # of them, the earlier processes'
             "world_size": world,

@@ -478,15 +478,19 @@ class Spec(Section):
         """The spec with every default filled in, as plain data."""
         return self.model_dump(mode="json")
 
-    def section_hash(self, *sections: str) -> str:
-        """sha256 of the named sections (dotted paths allowed), the input of a stage's manifest."""
+    def section_values(self, *sections: str) -> dict[str, Any]:
+        """The named sections (dotted paths allowed) as they are hashed: what a stage's outputs
+        depend on (a stage's manifest keeps them, to say which field changed)."""
         full = self.resolved()
         for name in TRAIN_SECTIONS:  # how often a stage checkpoints does not change what it makes
             for key in UNHASHED_TRAIN_FIELDS:
                 full[name].pop(key, None)
         _neutral_at_defaults(self, full)
-        picked = {s: _get(full, s.split(".")) for s in sorted(sections)}
-        return hashlib.sha256(json.dumps(picked, sort_keys=True).encode()).hexdigest()
+        return {s: _get(full, s.split(".")) for s in sorted(sections)}
+
+    def section_hash(self, *sections: str) -> str:
+        """sha256 of the named sections (dotted paths allowed), the input of a stage's manifest."""
+        return hashlib.sha256(json.dumps(self.section_values(*sections), sort_keys=True).encode()).hexdigest()
 
     def method(self, name: str) -> MethodSpec:
         for m in self.methods:

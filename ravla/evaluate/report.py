@@ -492,14 +492,23 @@ def training_table(training: dict[str, Any]) -> str | None:
                     _f(t.get("loss_last"), 4),
                     _f(t.get("rel_last"), 4),
                     _f(t.get("irrel_last"), 4),
-                    _f(t.get("hinge_share")),
+                    _hinge_share(t),
                 ]
             )
     if not rows:
         return None
     return _md(
-        ["Method", "objective", "steps", "loss (last 10 %)", "L_rel", "L_irrel", "hinge active (share of steps)"], rows
+        ["Method", "objective", "steps", "loss (last 10 %)", "L_rel", "L_irrel", "hinge active (all steps)"], rows
     )
+
+
+def _hinge_share(t: dict[str, Any]) -> str:
+    """The hinge's active share over every step, with its unit: the share of steps for the batch
+    hinge (one hinge per step), the mean share of samples per step for the per-sample hinge."""
+    share = t.get("hinge_share")
+    if share is None:
+        return "–"
+    return f"{_f(share)} of {'samples' if t.get('hinge') == 'sample' else 'steps'}"
 
 
 def retrieval_table(evaluation: dict[str, Any]) -> str:
@@ -695,8 +704,10 @@ def render_markdown(
             "",
             "## Training (fit-policy)",
             "",
-            "Loss and, for methods with the contextual adherence loss, L_rel, L_irrel and the share of "
-            "steps whose hinge max(0, m − (L_irrel − L_rel)) was active, over the last 10 % of the steps. "
+            "Loss and, for methods with the contextual adherence loss, L_rel and L_irrel, over the last 10 % "
+            "of the steps; and over every step, how often the hinge max(0, m − (L_irrel − L_rel)) was "
+            "active: the share of steps (`adherence.hinge: batch`, one hinge per batch) or the mean share "
+            "of samples per step (`sample`, one hinge per sample). "
             "Losses of different objectives are on different scales and not compared: `training.png` "
             "draws one panel per objective.",
             "",

@@ -339,6 +339,8 @@ def fit_method(ctx: StageContext, method: MethodSpec, index: int) -> dict[str, A
         "adherence": method.adherence is not None,
         "prior": method.resolved_prior.model_dump(),
     }
+    if method.adherence is not None:
+        out["hinge"] = method.adherence.hinge  # where the hinge is taken: per batch or per sample
     if method.head is not None:
         out["head"] = head_kind
     prompt = None

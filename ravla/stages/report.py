@@ -73,7 +73,7 @@ def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
                 k: m.get(k)
                 for k in (
                     *("steps", "curve", "loss_last", "rel_last", "irrel_last", "hinge_share", "prior", "samples"),
-                    *("grounding", "adherence", "interpolation"),
+                    *("grounding", "adherence", "hinge", "interpolation"),
                 )
                 if m.get(k) is not None
             }

@@ -202,7 +202,7 @@ def test_a_changed_backbone_option_rebuilds_the_cache_and_says_why(tmp_path, cap
             second = compose(spec, until="encode", embodiment=ToyEmbodiment())
     by = {r.name: r for r in second}
     assert by["pretrain"].status == "ran" and by["encode"].status == "ran"
-    assert "pretrain: spec section backbone changed" in caplog.text
+    assert "pretrain: backbone.pos_freqs 2 → 1 changed since its outputs were made" in caplog.text
     width = {r.name: r for r in first}["pretrain"].summary["cache"]["tokens"][1]
     assert by["pretrain"].summary["cache"]["tokens"][1] == width - 4  # two fewer sin/cos pairs
     assert by["encode"].summary["train"]["from"] == "pretrain/cache"

@@ -17,7 +17,9 @@ tasks:
 source: {kind: scripted, demos_per_task: 30}
 context: {demos_per_task: 3}                 # three demonstrations per held-out task (table 1)
 segments: {horizon: 16, stride: 4}
-backbone: {kind: tiny}
+# the paper's frozen f_φ: ImageNet-pretrained EfficientNet-Lite0 beside MiniLM, nothing of it trained,
+# features cached once (docs/model.md); `-o backbone.kind=tiny` is the from-scratch CPU deviation
+backbone: {kind: efficientnet-lite0}
 # Model and training sizes fit this 2-core CPU machine (one pretrain step of the 16-block, 256-wide
 # head with the backbone took ~2 s here, this one ~0.27 s; a retriever step at hidden 256, batch 256
 # took ~3 s). On a GPU machine use appendix E's:

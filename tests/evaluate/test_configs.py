@@ -9,7 +9,7 @@ from ravla.registry import registry
 from ravla.spec import load_spec
 
 CONFIGS = Path(__file__).parents[2] / "configs"
-SPECS = ["quickstart.yaml", "ur5e-leave-one-out.yaml", "ur5e-table1.yaml", "ur5e-sizes.yaml"]
+SPECS = ["quickstart.yaml", "ur5e-leave-one-out.yaml", "ur5e-table1.yaml", "ur5e-sizes.yaml", "ur5e-frozen-table1.yaml"]
 
 
 @pytest.mark.parametrize("name", SPECS)
@@ -39,3 +39,21 @@ def test_leave_one_out_folds_by_override():
         # table 2's methods and the replay reference
         assert [m.name for m in spec.methods] == ["vanilla", "raea", "ricl-r", "ra-vla", "replay"]
         assert spec.context.demos_per_task == 4 and spec.evaluate.trials_per_task >= 12
+
+
+@pytest.mark.parametrize("name", ["ur5e-table1.yaml", "ur5e-frozen-table1.yaml", "ur5e-frozen-sizing.yaml"])
+def test_the_table_one_configs_run_on_the_frozen_pretrained_backbone(name):
+    spec = load_spec(CONFIGS / name)
+    assert spec.backbone.kind == "efficientnet-lite0"
+    assert registry().get("backbones", spec.backbone.kind).frozen
+
+
+def test_the_frozen_table_has_table_threes_rows_and_shares_the_sizing_runs_training():
+    spec = load_spec(CONFIGS / "ur5e-frozen-table1.yaml")
+    sizing = load_spec(CONFIGS / "ur5e-frozen-sizing.yaml")
+    hinge = {m.name: (m.adherence.weight, m.adherence.hinge) for m in spec.methods if m.adherence is not None}
+    assert hinge == {"ra-vla": (0.1, "batch"), "ra-vla-no-adhere": (0.0, "batch"), "ra-vla-sample": (0.1, "sample")}
+    assert spec.context.demos_per_task == 4 and spec.evaluate.trials_per_task >= 20
+    assert spec.evaluate.random_reference and spec.evaluate.expert_reference
+    for section in ("source", "segments", "backbone", "head", "pretrain", "embodiment"):
+        assert spec.section_hash(section) == sizing.section_hash(section), section

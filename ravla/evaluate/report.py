@@ -310,8 +310,9 @@ def main_table(evaluation: dict[str, Any]) -> str:
 
 def main_results(evaluation: dict[str, Any]) -> dict[str, Any]:
     """The main table's numbers, for a front end that draws its own (``ravla compose``'s terminal
-    table): its columns, per method whether it is a reference (``expert``, ``random``, ``replay``, or
-    another reference row's grounding kind) and per cell successes / trials and whether it is the best
+    table): its title (held-out tasks, or in distribution where every task is a training task), its
+    columns, per method whether it is a reference (``expert``, ``random``, ``replay``, or another
+    reference row's grounding kind) and per cell successes / trials and whether it is the best
     learned one. ``verdict``: ``beats-random`` (one is marked, above the random row) or ``best``
     (marked, no random row); else why none is: ``not-above-random``, ``none-succeeded`` (no random
     row and no learned success) or ``too-few`` (under two learned methods)."""
@@ -362,7 +363,9 @@ def main_results(evaluation: dict[str, Any]) -> dict[str, Any]:
         verdict = "not-above-random"
     else:
         verdict = "none-succeeded"
+    only_in_dist = bool(tasks) and set(tasks) <= in_dist  # a sizing run: no held-out task at all
     return {
+        "title": "success in distribution (training tasks)" if only_in_dist else "success on held-out tasks",
         "columns": columns,
         "average": "Average (held-out)" if in_dist and len(in_dist) < len(tasks) else "Average",
         "rows": rows,

@@ -21,8 +21,10 @@ REFERENCES = {
 }
 
 
-def results_table(results: dict[str, Any], title: str = "success on held-out tasks") -> Table:
-    """``results`` (the report stage's) as a rich table with its explanation as the caption."""
+def results_table(results: dict[str, Any], title: str | None = None) -> Table:
+    """``results`` (the report stage's) as a rich table with its explanation as the caption; the
+    title is the results' own (held-out tasks, or in distribution) unless one is given."""
+    title = title or results.get("title", "success on held-out tasks")
     table = Table(title=title, caption=caption(results), caption_justify="left")
     table.add_column("method")
     for c in results["columns"]:

@@ -99,3 +99,12 @@ def test_when_no_learned_method_beats_random_the_line_says_so_and_nothing_is_bol
     # the quickstart's one-trial run: random succeeded, no learned method did
     one = render(evaluation(random=6, **{"ra-vla": 0, "replay": 0}))
     assert "No learned method beats random (100% average): none is marked best." in " ".join(one.split())
+
+
+def test_a_run_with_only_training_tasks_is_titled_in_distribution_not_held_out():
+    held = render(evaluation())
+    assert "success on held-out tasks" in held and "in distribution" not in held.splitlines()[0]
+    ev = {**evaluation(), "in_distribution": ["close-drawer"]}  # a sizing run: every task is a training task
+    out = render(ev)
+    assert out.strip().splitlines()[0].strip() == "success in distribution (training tasks)"
+    assert "held-out" not in out

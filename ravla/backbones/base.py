@@ -42,9 +42,16 @@ class Backbone(nn.Module, ABC):
 
     token_dim: int  # E
     feature_dim: int  # D
-    # True: nothing of f_φ is trained, in pretrain or later. pretrain then computes the backbone's
-    # outputs for every training sample once (its cache) and trains only the head on them.
+    # True: the encoder that makes the tokens is never trained, in pretrain or later. pretrain then
+    # computes the backbone's outputs for every training sample once (its cache) and trains only the
+    # head on them — and, where the backbone has parameters that require grad (an optional fusion
+    # stage, ``trains_features``), those with the head, on the cached tokens.
     frozen: bool = False
+
+    @property
+    def trains_features(self) -> bool:
+        """Whether pretrain trains part of this backbone (tokens → features) with the head."""
+        return any(p.requires_grad for p in self.parameters())
 
     @abstractmethod
     def tokens(self, images: dict[str, Tensor], instructions: list[str]) -> TokenBatch:

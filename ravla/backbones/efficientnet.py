@@ -21,6 +21,10 @@ and passed through unchanged, so the action head's cross-attention is what reads
 head on them (``ravla.stages.pretrain``); encode reuses that cache for the train split. None of the
 encoder's weights is written into the store: a checkpoint keeps the options, and loading rebuilds
 the encoder from the package (``state_dict`` is empty).
+
+``fusion_layers`` > 0 (a deviation, off by default): H = a trained fusion stage (transformer
+layers) over the tokens, trained with the head in pretrain on the cached tokens and frozen after;
+it then reads the RAEA / RICL prompt, and it is all that ``state_dict`` holds.
 """
 
 from __future__ import annotations
@@ -206,6 +210,12 @@ class EfficientNetBackbone(Backbone):
         text_tokens: int = Field(16, ge=2)  # MiniLM tokens kept (CLS/SEP included), padded and masked
         pos_freqs: int = Field(2, ge=0)  # sinusoidal frequencies per axis of the fixed position channels
         seed: int = 0  # of the fixed text projection
+        # a deviation, off by default (docs/model.md): a trained fusion stage, transformer layers over
+        # the frozen tokens, trained with the head in pretrain and frozen afterwards (as `tiny`'s is);
+        # 0: H = the tokens, nothing trained (the paper's f_φ)
+        fusion_layers: int = Field(0, ge=0)
+        fusion_width: int = Field(128, ge=8)  # the fusion stage's width (H's width D when it is on)
+        fusion_heads: int = Field(4, ge=1)
 
     def __init__(
         self,
@@ -232,6 +242,15 @@ class EfficientNetBackbone(Backbone):
             )
         self.channels = spec[1]
         self.token_dim = self.feature_dim = self.channels + 4 * o.pos_freqs + len(self.cameras)
+        self.fusion: Fusion | None = None
+        if o.fusion_layers:
+            if o.fusion_width % o.fusion_heads:
+                raise RavlaError(
+                    f"fusion_width ({o.fusion_width}) must be divisible by fusion_heads ({o.fusion_heads})",
+                    where="backbone.fusion_width",
+                )
+            self.fusion = Fusion(self.token_dim, o.fusion_width, o.fusion_layers, o.fusion_heads)
+            self.feature_dim = o.fusion_width
         n_img = len(self.cameras) * self.side**2
         self.register_buffer("_pos", position_code(self.side, self.side, o.pos_freqs), persistent=False)
         self.register_buffer("_text_proj", text_projection(self.token_dim, o.seed), persistent=False)
@@ -245,18 +264,19 @@ class EfficientNetBackbone(Backbone):
     def n_tokens(self) -> int:
         return int(self._is_text.numel())
 
-    # the encoder is rebuilt from the weights package, never saved: a checkpoint holds no weights.
+    # the encoder is rebuilt from the weights package, never saved: a checkpoint holds only the
+    # trained fusion stage's weights (none at the default, fusion_layers 0).
     # ignore[override]: nn.Module.state_dict is overloaded (destination: T); this passes every form on
     def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:  # type: ignore[override]
         return {k: v for k, v in super().state_dict(*args, **kwargs).items() if not k.startswith("net.")}
 
     def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
-        if strict and len(state_dict):
-            raise RavlaError(
-                f"backbone weights do not fit the efficientnet-lite0 backbone (unexpected: {sorted(state_dict)[:3]})",
-                where="backbone",
-            )
-        return super().load_state_dict({}, strict=False, assign=assign)
+        own = set(self.state_dict())
+        extra, missing = sorted(set(state_dict) - own), sorted(own - set(state_dict))
+        if strict and (extra or missing):
+            what = f"unexpected: {extra[:3]}" if extra else f"missing: {missing[:3]}"
+            raise RavlaError(f"backbone weights do not fit the efficientnet-lite0 backbone ({what})", where="backbone")
+        return super().load_state_dict({k: v for k, v in state_dict.items() if k in own}, strict=False, assign=assign)
 
     def train(self, mode: bool = True) -> EfficientNetBackbone:
         super().train(mode)
@@ -298,5 +318,27 @@ class EfficientNetBackbone(Backbone):
         return TokenBatch(tokens, mask, self._is_text)
 
     def features(self, tokens: TokenBatch) -> tuple[Tensor, Tensor]:
-        """H = the tokens (identity; padding rows zero)."""
+        """H = the tokens (identity; padding rows zero), or with ``fusion_layers`` the fusion stage's
+        output over them."""
+        if self.fusion is not None:
+            return self.fusion(tokens.tokens, tokens.mask), tokens.mask
         return tokens.tokens * tokens.mask[..., None], tokens.mask
+
+
+class Fusion(nn.Module):
+    """The optional trained fusion stage: tokens (B, N, E) → a linear map to ``width``, pre-norm
+    transformer layers (self-attention over image and text tokens, padding masked), a layer norm;
+    padding rows zero."""
+
+    def __init__(self, dim: int, width: int, layers: int, heads: int):
+        super().__init__()
+        self.in_proj = nn.Linear(dim, width)
+        layer = nn.TransformerEncoderLayer(
+            width, heads, 2 * width, dropout=0.0, batch_first=True, norm_first=True, activation="gelu"
+        )
+        self.layers = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+        self.out_norm = nn.LayerNorm(width)
+
+    def forward(self, tokens: Tensor, mask: Tensor) -> Tensor:
+        h = self.out_norm(self.layers(self.in_proj(tokens), src_key_padding_mask=~mask))
+        return h * mask[..., None]

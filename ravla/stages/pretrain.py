@@ -13,7 +13,9 @@ over every training sample, without gradients, batch by batch; its outputs are k
 stage's manifest like its checkpoints, checked by ``ravla buffer verify``), and only the head is
 trained, on those cached features: no image is decoded in the training loop. ``encode`` reuses the
 cache for the train split. Image augmentation (``pretrain.shift``) cannot apply to cached outputs
-and is refused with such a backbone.
+and is refused with such a backbone. A frozen backbone with a trained part (``trains_features``:
+``efficientnet-lite0``'s optional fusion stage) trains that part with the head, on the cached
+tokens, and the cache's features are computed again with it once training ends.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
-from ravla.backbones.base import Backbone, feature_mask
+from ravla.backbones.base import Backbone, TokenBatch, feature_mask
 from ravla.device import to as to_device
 from ravla.distributed import Shard
 from ravla.errors import RavlaError
@@ -45,6 +48,7 @@ log = logging.getLogger(__name__)
 
 PRELOAD_BYTES = 1 << 30  # segment images kept in memory up to 1 GiB
 CACHE = "cache"  # pretrain/cache/: a frozen backbone's outputs of every training sample
+REFRESH_BATCH = 256  # samples per batch when a trained fusion stage's features are computed again
 
 
 def train_episodes(ctx: StageContext) -> list[int]:
@@ -81,7 +85,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     grounding = NoGrounding()
     dev = ctx.device
     backbone.to(dev).train(), head.to(dev).train()
-    images, cached, cache_summary = None, None, None
+    images, cached, cached_tokens, cache_summary = None, None, None, None
     if backbone.frozen:
         if spec.pretrain.shift:
             raise RavlaError(
@@ -89,7 +93,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
                 "augmentation cannot apply; set pretrain.shift to 0",
                 where="pretrain.shift",
             )
-        cached, cache_summary = build_cache(ctx, backbone, seg)
+        arrays, cache_summary = build_cache(ctx, backbone, seg)
+        cached = arrays["features"]
+        if backbone.trains_features:  # a trained fusion stage: its input, the frozen tokens, is what is cached
+            cached_tokens = (arrays["tokens"], arrays["token_mask"], torch.from_numpy(np.asarray(arrays["is_text"])))
+            backbone.train()
     else:
         cams = {c: eps.read(f"image.{c}", seg.frame[:1]) for c in seg.cameras}
         image_bytes = len(seg) * sum(a.nbytes for a in cams.values())
@@ -98,7 +106,15 @@ def run(ctx: StageContext) -> dict[str, Any]:
 
     def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         own = shard.take(ids)  # this process's rows of the batch (all of them in one process)
-        if cached is not None:  # a frozen backbone: its cached outputs, no image read
+        if cached_tokens is not None:  # the frozen encoder's cached tokens through the trained fusion stage
+            tok, tmask, is_text = cached_tokens
+            batch_tokens = TokenBatch(
+                torch.from_numpy(np.ascontiguousarray(tok[own])).to(dev),
+                torch.from_numpy(np.ascontiguousarray(tmask[own])).to(dev),
+                is_text.to(dev),
+            )
+            h, m = backbone.features(batch_tokens)
+        elif cached is not None:  # a frozen backbone: its cached outputs, no image read
             h = torch.from_numpy(np.ascontiguousarray(cached[own])).to(dev)
             m = feature_mask(h)
         else:
@@ -109,8 +125,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
         return head_loss(head, grounding, batch, None, generator=gen, shard=shard)
 
     summary = train(
-        # a frozen backbone is no part of the step: no parameter of f_φ reaches the optimiser
-        Step(step, head=head) if backbone.frozen else Step(step, backbone=backbone, head=head),
+        # a frozen backbone is no part of the step: no parameter of f_φ reaches the optimiser (with a
+        # fusion stage, only its parameters do: the encoder's do not require grad)
+        Step(step, head=head)
+        if backbone.frozen and not backbone.trains_features
+        else Step(step, backbone=backbone, head=head),
         spec.pretrain,
         len(seg),
         seed=spec.seed,
@@ -121,6 +140,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         metrics=ctx.metrics("pretrain"),
         resume=ctx.resume("pretrain", spec.pretrain.checkpoint_every),
     )
+    if cached_tokens is not None and ctx.main:  # the cache's features are the trained fusion stage's from here on
+        refresh_cache_features(ctx, backbone, cached_tokens)
     backbone.cpu(), head.cpu()  # checkpoints are written from the CPU; they load onto any device
     if not ctx.main:
         return summary
@@ -163,9 +184,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
     return out
 
 
-def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[np.ndarray, dict[str, Any]]:
+def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[dict[str, Any], dict[str, Any]]:
     """A frozen backbone's tokens and features of every training sample, computed once (no grad,
-    batched) and written to ``pretrain/cache/``; returns the features (N, T, D) and a summary."""
+    batched) and written to ``pretrain/cache/``; returns the arrays and a summary."""
     from ravla.stages.encode import encode_segments  # encode builds on this stage
 
     t0 = time.perf_counter()
@@ -185,7 +206,26 @@ def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[n
         "seconds": round(seconds, 3),
     }
     log.info("pretrain: cached the frozen backbone's outputs of %d samples in %.1f s", len(seg), seconds)
-    return arrays["features"], summary
+    return arrays, summary
+
+
+def refresh_cache_features(ctx: StageContext, backbone: Backbone, cached_tokens: tuple[Any, Any, Tensor]) -> None:
+    """With a trained fusion stage, the cache's features (made before it was trained) are computed
+    again from the cached tokens, so that encode's train split, which reuses them, is what the
+    trained backbone makes."""
+    tok, tmask, is_text = cached_tokens
+    dev = next(backbone.parameters()).device
+    backbone.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(tok), REFRESH_BATCH):
+            tb = TokenBatch(
+                torch.from_numpy(np.ascontiguousarray(tok[i : i + REFRESH_BATCH])).to(dev),
+                torch.from_numpy(np.ascontiguousarray(tmask[i : i + REFRESH_BATCH])).to(dev),
+                is_text.to(dev),
+            )
+            out.append(backbone.features(tb)[0].float().cpu().numpy())
+    np.save(ctx.dir / CACHE / "features.npy", np.concatenate(out) if out else np.zeros((0, 0, 0), np.float32))
 
 
 def summary_line(summary: dict[str, Any]) -> str:

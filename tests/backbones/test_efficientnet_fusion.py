@@ -125,3 +125,15 @@ def test_pretrain_trains_the_fusion_stage_not_the_encoder_and_encode_reads_the_t
     np.testing.assert_allclose(encoded, h.numpy(), atol=1e-5)
     state = torch.load(weights_path(), weights_only=True)
     assert all(torch.equal(v, state[k]) for k, v in after.net.state_dict().items())  # the encoder untouched
+
+
+def test_the_fusion_options_stay_out_of_the_resolved_spec_at_their_defaults():
+    """Specs written before the option existed keep their stage hashes (the stores made from them
+    are not re-run); set, every fusion option is in the spec and in the backbone's hash."""
+    plain = tiny_spec(backbone={"kind": "efficientnet-lite0"})
+    assert not any(k.startswith("fusion_") for k in plain.resolved()["backbone"])
+    fused = tiny_spec(backbone={"kind": "efficientnet-lite0", "fusion_layers": 2})
+    assert fused.resolved()["backbone"]["fusion_layers"] == 2
+    assert fused.section_hash("backbone") != plain.section_hash("backbone")
+    wider = tiny_spec(backbone={"kind": "efficientnet-lite0", "fusion_layers": 2, "fusion_width": 64})
+    assert wider.section_hash("backbone") != fused.section_hash("backbone")

@@ -94,6 +94,9 @@ def prepare_backbone(
     )
     backbone.prepare()
     frozen = bool(backbone.frozen)
+    # a frozen encoder with a trained part (efficientnet-lite0's fusion stage): pretrain trains
+    # that part with the head, on the cached tokens
+    fused = frozen and backbone.trains_features
     rng = np.random.default_rng(seed)
     images = {
         c: torch.from_numpy(rng.integers(0, 256, (samples, image_size, image_size, 3), dtype=np.uint8)) for c in CAMERAS
@@ -140,7 +143,10 @@ def prepare_backbone(
         return Batch(features[ids], feature_mask(features[ids]), states[ids], chunks[ids], cmask[ids])
 
     def pretrain_step(ids: np.ndarray, gen: torch.Generator) -> dict[str, torch.Tensor]:
-        if frozen:
+        if fused:
+            h, m = backbone.features(TokenBatch(tokens[ids], token_mask[ids], is_text))
+            batch = Batch(h, m, states[ids], chunks[ids], cmask[ids])
+        elif frozen:
             batch = full(ids)
         else:
             _, h, m = backbone({c: v[ids] for c, v in images.items()}, [instructions[i] for i in ids])
@@ -148,13 +154,16 @@ def prepare_backbone(
         return head_loss(head, none, batch, None, generator=gen, shard=Shard(0, len(ids), len(ids)))
 
     def pretrain_mode() -> None:
-        if not frozen:  # tiny trains with the head in pretrain
-            backbone.train().requires_grad_(True)
+        if not frozen or fused:  # tiny trains with the head in pretrain; a fusion stage too
+            backbone.train()
+            for p in bb_params:
+                p.requires_grad_(True)
 
     def frozen_mode() -> None:
         backbone.eval().requires_grad_(False)  # frozen after pretrain, for every backbone
 
-    jobs: dict[str, Job] = {"pretrain": (pretrain_step, head_params + ([] if frozen else bb_params), pretrain_mode)}
+    trained = [] if frozen and not fused else bb_params
+    jobs: dict[str, Job] = {"pretrain": (pretrain_step, head_params + trained, pretrain_mode)}
 
     def context(ids: np.ndarray, gen: np.random.Generator, with_tokens: bool) -> Context:
         other = torch.from_numpy(gen.integers(0, samples, size=(len(ids), 1)))

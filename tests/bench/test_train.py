@@ -35,3 +35,48 @@ def test_both_backbones_are_timed_and_only_tiny_trains_its_own_parameters():
     for r in res["rows"]:
         for key in ("pretrain_steps_per_s", "fit_policy_ra_vla_steps_per_s", "fit_policy_raea_steps_per_s"):
             assert r[key] > 0
+
+
+@pytest.mark.slow
+def test_a_fusion_stage_is_trained_in_pretrain_and_only_it(monkeypatch):
+    """With efficientnet-lite0's fusion stage the pretrain step trains it with the head: its
+    parameters reach one optimiser (pretrain's), the encoder's none; features are the stage's width."""
+    from ravla.backbones.efficientnet import EfficientNetBackbone
+
+    built: list[EfficientNetBackbone] = []
+    optimised: list[set[int]] = []
+    alive: list[object] = []  # the recorded parameters stay alive, so no id is reused
+    init = EfficientNetBackbone.__init__
+
+    def record(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        built.append(self)
+
+    class Recording(torch.optim.AdamW):
+        def __init__(self, params, *args, **kwargs):
+            params = list(params)
+            optimised.append({id(p) for p in params})
+            alive.extend(params)
+            super().__init__(params, *args, **kwargs)
+
+    monkeypatch.setattr(EfficientNetBackbone, "__init__", record)
+    monkeypatch.setattr(torch.optim, "AdamW", Recording)
+    res = measure(
+        ["efficientnet-lite0/resize=32/text_tokens=8/fusion_layers=1/fusion_width=32"],
+        samples=8,
+        batch=4,
+        steps=1,
+        warmup=0,
+        head_spec=HeadSpec(layers=2, hidden=32, heads=2, horizon=16),
+        image_size=32,
+        state_dim=3,
+        action_dim=2,
+    )
+    (row,) = res["rows"]
+    assert row["frozen"] and row["features"] == [2 * 4 + 8, 32]
+    (bb,) = built
+    fusion, encoder = {id(p) for p in bb.fusion.parameters()}, {id(p) for p in bb.net.parameters()}
+    assert row["params"]["trained_backbone"] == sum(p.numel() for p in bb.fusion.parameters()) > 0
+    assert len(optimised) == 3 and sum(fusion <= ids for ids in optimised) == 1  # pretrain's only
+    assert not any(encoder & ids for ids in optimised)
+    assert row["pretrain_steps_per_s"] > 0

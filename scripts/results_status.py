@@ -33,6 +33,7 @@ PAPER = {
     "ur5e-figure6": "figure 6, latency per chunk vs K",
     "libero-table1": "table 1, LIBERO (the paper's protocol: libero_goal held out)",
     "libero-table1-sized": "table 1, LIBERO sized (two training tasks, three held out)",
+    "ur5e-frozen-sizing": "sizing the frozen backbone: vanilla in distribution, trained on the eight extra tasks",
 }
 
 

@@ -107,13 +107,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         own = shard.take(ids)  # this process's rows of the batch (all of them in one process)
         if cached_tokens is not None:  # the frozen encoder's cached tokens through the trained fusion stage
-            tok, tmask, is_text = cached_tokens
-            batch_tokens = TokenBatch(
-                torch.from_numpy(np.ascontiguousarray(tok[own])).to(dev),
-                torch.from_numpy(np.ascontiguousarray(tmask[own])).to(dev),
-                is_text.to(dev),
-            )
-            h, m = backbone.features(batch_tokens)
+            h, m = backbone.features(token_rows(cached_tokens, own, dev))
         elif cached is not None:  # a frozen backbone: its cached outputs, no image read
             h = torch.from_numpy(np.ascontiguousarray(cached[own])).to(dev)
             m = feature_mask(h)
@@ -209,21 +203,27 @@ def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[d
     return arrays, summary
 
 
+def token_rows(cached_tokens: tuple[Any, Any, Tensor], rows: Any, dev: torch.device) -> TokenBatch:
+    """The rows ``rows`` (indices or a slice) of the cached (tokens, token mask, is_text) as a
+    TokenBatch on ``dev``."""
+    tok, tmask, is_text = cached_tokens
+    return TokenBatch(
+        torch.from_numpy(np.ascontiguousarray(tok[rows])).to(dev),
+        torch.from_numpy(np.ascontiguousarray(tmask[rows])).to(dev),
+        is_text.to(dev),
+    )
+
+
 def refresh_cache_features(ctx: StageContext, backbone: Backbone, cached_tokens: tuple[Any, Any, Tensor]) -> None:
     """With a trained fusion stage, the cache's features (made before it was trained) are computed
     again from the cached tokens, so that encode's train split, which reuses them, is what the
     trained backbone makes."""
-    tok, tmask, is_text = cached_tokens
     dev = next(backbone.parameters()).device
     backbone.eval()
     out = []
     with torch.no_grad():
-        for i in range(0, len(tok), REFRESH_BATCH):
-            tb = TokenBatch(
-                torch.from_numpy(np.ascontiguousarray(tok[i : i + REFRESH_BATCH])).to(dev),
-                torch.from_numpy(np.ascontiguousarray(tmask[i : i + REFRESH_BATCH])).to(dev),
-                is_text.to(dev),
-            )
+        for i in range(0, len(cached_tokens[0]), REFRESH_BATCH):
+            tb = token_rows(cached_tokens, slice(i, i + REFRESH_BATCH), dev)
             out.append(backbone.features(tb)[0].float().cpu().numpy())
     np.save(ctx.dir / CACHE / "features.npy", np.concatenate(out) if out else np.zeros((0, 0, 0), np.float32))
 

@@ -45,3 +45,41 @@ def make_episode(
 @pytest.fixture
 def episode_factory():
     return make_episode
+
+
+class TrainingRecord:
+    """What :func:`training_record` saw: every ``efficientnet-lite0`` backbone built (``built``),
+    its weights as built (``initial``), and the parameter ids given to each AdamW (``optimised``)."""
+
+    def __init__(self) -> None:
+        self.built: list = []
+        self.initial: list[dict] = []
+        self.optimised: list[set[int]] = []
+        self.alive: list = []  # every parameter recorded stays alive, so no id is reused
+
+
+@pytest.fixture
+def training_record(monkeypatch):
+    """Record the efficientnet-lite0 backbones built and the parameters each optimiser trains."""
+    import torch
+
+    from ravla.backbones.efficientnet import EfficientNetBackbone
+
+    record = TrainingRecord()
+    init = EfficientNetBackbone.__init__
+
+    def recording_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        record.built.append(self)
+        record.initial.append({k: v.clone() for k, v in self.state_dict().items()})
+
+    class Recording(torch.optim.AdamW):
+        def __init__(self, params, *args, **kwargs):
+            params = list(params)
+            record.optimised.append({id(p) for p in params})
+            record.alive.extend(params)
+            super().__init__(params, *args, **kwargs)
+
+    monkeypatch.setattr(EfficientNetBackbone, "__init__", recording_init)
+    monkeypatch.setattr(torch.optim, "AdamW", Recording)
+    return record

@@ -94,25 +94,8 @@ def test_the_backbone_passes_the_conformance_kit():
 
 
 @pytest.mark.slow
-def test_no_parameter_of_the_backbone_reaches_an_optimiser_and_its_outputs_do_not_change(monkeypatch):
-    built: list[EfficientNetBackbone] = []
-    optimised: list[set[int]] = []
-    alive: list[object] = []  # every parameter recorded stays alive, so no id is reused
-    init = EfficientNetBackbone.__init__
-
-    def record(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        built.append(self)
-
-    class Recording(torch.optim.AdamW):
-        def __init__(self, params, *args, **kwargs):
-            params = list(params)
-            optimised.append({id(p) for p in params})
-            alive.extend(params)
-            super().__init__(params, *args, **kwargs)
-
-    monkeypatch.setattr(EfficientNetBackbone, "__init__", record)
-    monkeypatch.setattr(torch.optim, "AdamW", Recording)
+def test_no_parameter_of_the_backbone_reaches_an_optimiser_and_its_outputs_do_not_change(training_record):
+    built, optimised = training_record.built, training_record.optimised
     before = build(resize=32, text_tokens=8)
     obs, text = images(side=16), ["reach left", "reach up"]
     with torch.no_grad():

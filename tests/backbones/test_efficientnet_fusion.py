@@ -76,27 +76,8 @@ def test_the_backbone_with_a_fusion_stage_passes_the_conformance_kit():
 
 
 @pytest.mark.slow
-def test_pretrain_trains_the_fusion_stage_not_the_encoder_and_encode_reads_the_trained_features(monkeypatch):
-    optimised: list[set[int]] = []
-    alive: list[object] = []
-    built: list[EfficientNetBackbone] = []
-    initial: list[dict[str, torch.Tensor]] = []  # each backbone's weights as it was built
-    init = EfficientNetBackbone.__init__
-
-    def record(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        built.append(self)
-        initial.append({k: v.clone() for k, v in self.state_dict().items()})
-
-    class Recording(torch.optim.AdamW):
-        def __init__(self, params, *args, **kwargs):
-            params = list(params)
-            optimised.append({id(p) for p in params})
-            alive.extend(params)
-            super().__init__(params, *args, **kwargs)
-
-    monkeypatch.setattr(EfficientNetBackbone, "__init__", record)
-    monkeypatch.setattr(torch.optim, "AdamW", Recording)
+def test_pretrain_trains_the_fusion_stage_not_the_encoder_and_encode_reads_the_trained_features(training_record):
+    built, initial, optimised = training_record.built, training_record.initial, training_record.optimised
     run = tiny_compose(tiny_spec(backbone=FUSED, methods=METHODS), until="fit-policy")
     pre = run.summaries["pretrain"]
     assert pre["steps"] == 2 and pre["cache"]["samples"] == pre["segments"]

@@ -10,15 +10,10 @@ from ravla.spec import HeadSpec
 torch.set_num_threads(1)
 
 
-def test_backbone_options_are_read_from_the_command_line_form():
-    assert parse_backbone("tiny") == ("tiny", {})
-    assert parse_backbone("efficientnet-lite0/grid=4/resize=64") == ("efficientnet-lite0", {"grid": 4, "resize": 64})
-
-
-@pytest.mark.slow  # builds MiniLM and the pretrained encoder
-def test_both_backbones_are_timed_and_only_tiny_trains_its_own_parameters():
-    res = measure(
-        ["tiny/grid=2/resize=16/token_dim=32/dim=32/heads=2", "efficientnet-lite0/resize=32/text_tokens=8"],
+def small_measure(backbones: list[str]) -> dict:
+    """``measure`` at a size that runs in seconds: 8 samples, batch 4, one step, a 2-block head."""
+    return measure(
+        backbones,
         samples=8,
         batch=4,
         steps=1,
@@ -27,6 +22,18 @@ def test_both_backbones_are_timed_and_only_tiny_trains_its_own_parameters():
         image_size=32,
         state_dim=3,
         action_dim=2,
+    )
+
+
+def test_backbone_options_are_read_from_the_command_line_form():
+    assert parse_backbone("tiny") == ("tiny", {})
+    assert parse_backbone("efficientnet-lite0/grid=4/resize=64") == ("efficientnet-lite0", {"grid": 4, "resize": 64})
+
+
+@pytest.mark.slow  # builds MiniLM and the pretrained encoder
+def test_both_backbones_are_timed_and_only_tiny_trains_its_own_parameters():
+    res = small_measure(
+        ["tiny/grid=2/resize=16/token_dim=32/dim=32/heads=2", "efficientnet-lite0/resize=32/text_tokens=8"]
     )
     tiny, frozen = res["rows"]
     assert not tiny["frozen"] and tiny["params"]["trained_backbone"] > 0
@@ -38,40 +45,11 @@ def test_both_backbones_are_timed_and_only_tiny_trains_its_own_parameters():
 
 
 @pytest.mark.slow
-def test_a_fusion_stage_is_trained_in_pretrain_and_only_it(monkeypatch):
+def test_a_fusion_stage_is_trained_in_pretrain_and_only_it(training_record):
     """With efficientnet-lite0's fusion stage the pretrain step trains it with the head: its
     parameters reach one optimiser (pretrain's), the encoder's none; features are the stage's width."""
-    from ravla.backbones.efficientnet import EfficientNetBackbone
-
-    built: list[EfficientNetBackbone] = []
-    optimised: list[set[int]] = []
-    alive: list[object] = []  # the recorded parameters stay alive, so no id is reused
-    init = EfficientNetBackbone.__init__
-
-    def record(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        built.append(self)
-
-    class Recording(torch.optim.AdamW):
-        def __init__(self, params, *args, **kwargs):
-            params = list(params)
-            optimised.append({id(p) for p in params})
-            alive.extend(params)
-            super().__init__(params, *args, **kwargs)
-
-    monkeypatch.setattr(EfficientNetBackbone, "__init__", record)
-    monkeypatch.setattr(torch.optim, "AdamW", Recording)
-    res = measure(
-        ["efficientnet-lite0/resize=32/text_tokens=8/fusion_layers=1/fusion_width=32"],
-        samples=8,
-        batch=4,
-        steps=1,
-        warmup=0,
-        head_spec=HeadSpec(layers=2, hidden=32, heads=2, horizon=16),
-        image_size=32,
-        state_dim=3,
-        action_dim=2,
-    )
+    built, optimised = training_record.built, training_record.optimised
+    res = small_measure(["efficientnet-lite0/resize=32/text_tokens=8/fusion_layers=1/fusion_width=32"])
     (row,) = res["rows"]
     assert row["frozen"] and row["features"] == [2 * 4 + 8, 32]
     (bb,) = built

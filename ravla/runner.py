@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from ravla.errors import RavlaError
-from ravla.spec import Spec
+from ravla.spec import Spec, values_hash
 from ravla.stages import DISTRIBUTED_STAGES, PRECISION_STAGES, STAGE_NAMES, STAGES, StageDef
 from ravla.stages.context import Progress, StageContext, _no_progress
 from ravla.store.artifacts import manifest_path, read_manifest
@@ -116,12 +116,13 @@ def _up_to_date(
 def _say_what_changed(old: dict[str, Any], spec: Spec, stage: StageDef, inputs: dict[str, str]) -> None:
     """Log which spec sections and input stages differ from what the stage's outputs were made from."""
     recorded = old.get("section_hashes") or {}
-    sections = [s for s in stage.sections if s in recorded and recorded[s] != spec.section_hash(s)]
+    current = spec.section_values(*stage.sections)
+    sections = [s for s in stage.sections if s in recorded and recorded[s] != values_hash({s: current[s]})]
     stages = [n for n, h in inputs.items() if (old.get("inputs") or {}).get(n) != h]
     values = old.get("section_values") or {}
     what = []
     for s in sections:
-        fields = _changed_fields(values[s], spec.section_values(s)[s], s) if s in values else []
+        fields = _changed_fields(values[s], current[s], s) if s in values else []
         what += fields[:_FIELDS_SAID] or [f"spec section {s}"]
         if len(fields) > _FIELDS_SAID:
             what.append(f"{len(fields) - _FIELDS_SAID} more field(s) of {s}")
@@ -401,6 +402,7 @@ def _run_stage(
         # a stage may name its outputs by path: name them where they will be
         summary = json.loads(json.dumps(summary, default=str).replace(str(partial), str(live)))
         files = files_record(partial)
+        values = spec.section_values(*stage.sections)  # what the outputs were made from
         stats = store.manifest().get("normalization")
         manifest = {
             "stage": stage.name,
@@ -408,8 +410,8 @@ def _run_stage(
             "inputs": inputs,
             "version": __version__,
             "sections": list(stage.sections),
-            "section_hashes": {name: spec.section_hash(name) for name in stage.sections},  # to say what changed
-            "section_values": spec.section_values(*stage.sections),  # and which of their fields
+            "section_hashes": {name: values_hash({name: values[name]}) for name in stage.sections},  # what changed
+            "section_values": values,  # and which of their fields
             "seconds": round(time.perf_counter() - t0 + ctx.earlier_seconds, 3),  # every part of a resumed run
             "resumed_seconds": round(ctx.earlier_seconds, 3) or None,  # of them, the earlier processes'
             "world_size": world,

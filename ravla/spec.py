@@ -176,6 +176,11 @@ def _default(section: str) -> Any:
     )
 
 
+def values_hash(values: dict[str, Any]) -> str:
+    """sha256 of sections' values as ``Spec.section_values`` gives them (what ``section_hash`` is)."""
+    return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
+
+
 def left_out(dump: dict[str, Any], **defaults: Any) -> dict[str, Any]:
     """``dump`` without the keys that hold the given default: options added after specs were
     written stay out of the resolved spec at their defaults, so those specs keep their hashes."""
@@ -490,7 +495,7 @@ class Spec(Section):
 
     def section_hash(self, *sections: str) -> str:
         """sha256 of the named sections (dotted paths allowed), the input of a stage's manifest."""
-        return hashlib.sha256(json.dumps(self.section_values(*sections), sort_keys=True).encode()).hexdigest()
+        return values_hash(self.section_values(*sections))
 
     def method(self, name: str) -> MethodSpec:
         for m in self.methods:

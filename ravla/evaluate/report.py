@@ -621,6 +621,24 @@ def latency_k_table(evaluation: dict[str, Any]) -> str | None:
     return _md(["Method", *[f"K={k} ms" for k in ks]], rows)
 
 
+_SPLIT_WORDS = {"train": "training episodes", "context": "context demonstrations", "eval": "evaluation episodes"}
+
+
+def data_line(data: dict[str, Any]) -> str | None:
+    """``Data: 240 training episodes (scripted), 16 context demonstrations (lerobot; success unknown
+    for 16: their dataset records none).``; None without a record (a merged report)."""
+    parts = []
+    for split, words in _SPLIT_WORDS.items():
+        d = data.get(split)
+        if not d:
+            continue
+        notes = [", ".join(sorted(d.get("sources") or {}))]
+        if d.get("success_unknown"):
+            notes.append(f"success unknown for {d['success_unknown']}: their dataset records none")
+        parts.append(f"{d['episodes']} {words} ({'; '.join(n for n in notes if n)})")
+    return f"Data: {', '.join(parts)}." if parts else None
+
+
 def render_markdown(
     evaluation: dict[str, Any],
     info: dict[str, Any],
@@ -660,6 +678,11 @@ def render_markdown(
         + ", ".join(f"{t} {n}" for t, n in evaluation["max_steps"].items())
         + "."
         + "".join(f" Not evaluated: {t} ({why})." for t, why in (evaluation.get("not_evaluated") or {}).items()),
+    ]
+    data = data_line(info.get("data") or {})
+    if data:
+        parts += ["", data]
+    parts += [
         "",
         "## Success on held-out tasks (paper table 2 layout)",
         "",

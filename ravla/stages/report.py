@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from typing import Any
 
 from ravla.errors import RavlaError
@@ -54,6 +55,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "resumed_seconds": resumed,
         "training": training_record(read_manifest(ctx.store, "fit-policy")),
         "training_logs": training_logs(ctx),
+        "data": data_record(ctx.store),
     }
     # the rollout viewer (ravla.evaluate.viewer) over the rollouts evaluate kept; report.md links it
     view = write_view(ctx.store, ctx.dir / VIEW, evaluation=evaluation, evaluate_dir=ctx.stage_dir("evaluate"))
@@ -78,6 +80,18 @@ def training_record(manifest: dict[str, Any] | None) -> dict[str, Any]:
                 if m.get(k) is not None
             }
     return out
+
+
+def data_record(store: Any) -> dict[str, dict[str, Any]]:
+    """Per split of the store's episodes: how many, from which sources, and how many record no
+    success (an imported LeRobot dataset records none: their success is unknown, not assumed)."""
+    out: dict[str, dict[str, Any]] = {}
+    for m in store.episodes.metas():
+        d = out.setdefault(m.split, {"episodes": 0, "sources": Counter(), "success_unknown": 0})
+        d["episodes"] += 1
+        d["sources"][m.source] += 1
+        d["success_unknown"] += int(m.success is None)
+    return {k: {**d, "sources": dict(d["sources"])} for k, d in out.items()}
 
 
 def training_logs(ctx: StageContext) -> dict[str, dict[str, str]]:

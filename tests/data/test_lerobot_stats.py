@@ -177,6 +177,14 @@ def test_a_dataset_that_records_no_success_imports_with_success_unknown(tmp_path
     assert len(rows) == 2 and all("unknown" in line for line in rows), info.output
     assert "success unknown for 4 episode(s)" in " ".join(info.output.split())
 
+    # the report says so too, from the store's episodes
+    from ravla.evaluate.report import data_line
+    from ravla.stages.report import data_record
+
+    record = data_record(ZarrStore(ZarrStore.Options(root=str(tmp_path)), name="dst"))
+    assert record["train"]["episodes"] == 4 and record["train"]["success_unknown"] == 4
+    assert "4 training episodes (test; success unknown for 4: their dataset records none)" in data_line(record)
+
     # and out again: unknown stays unknown (a null, not False or True)
     export_episodes(tmp_path / "dst", tmp_path / "ds2")
     assert pq.read_table(tmp_path / "ds2" / EPISODES_PATH).column("ravla/success").to_pylist() == [None] * 4

@@ -350,7 +350,11 @@ class PretrainSpec(TrainSpec):
     # random shift of the training images by up to this many pixels (edge-padded, cropped back;
     # DrQ / Diffusion Policy style); 0: none. Training only: features are computed unshifted
     shift: int = Field(0, ge=0)
-    LEFT_OUT: ClassVar[dict[str, Any]] = {**TrainSpec.LEFT_OUT, "stride": None, "shift": 0}
+    # a frozen backbone's cached views per training sample: view 0 the images as rendered, each
+    # further one shifted by up to `shift` pixels (one seeded draw), a view drawn per sample and
+    # step; 1: no augmentation (a backbone trained in pretrain takes a fresh shift every step instead)
+    views: int = Field(1, ge=1)
+    LEFT_OUT: ClassVar[dict[str, Any]] = {**TrainSpec.LEFT_OUT, "stride": None, "shift": 0, "views": 1}
 
 
 class FitRetrieverSpec(TrainSpec):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import ClassVar
 
 from torch import Tensor, nn
 
@@ -47,6 +48,9 @@ class Backbone(nn.Module, ABC):
     # head on them — and, where the backbone has parameters that require grad (an optional fusion
     # stage, ``trains_features``), those with the head, on the cached tokens.
     frozen: bool = False
+    # options that change only ``features`` (a trained fusion stage's), never ``tokens``: pretrain's
+    # cache of a frozen backbone's tokens, made under other values of these, is reused
+    FEATURES_ONLY: ClassVar[tuple[str, ...]] = ()
 
     @property
     def trains_features(self) -> bool:

@@ -200,6 +200,7 @@ class EfficientNetBackbone(Backbone):
     """Built as ``EfficientNetBackbone(options, cameras=[...], image_size=(H, W))``."""
 
     frozen = True
+    FEATURES_ONLY = tuple(FUSION_DEFAULTS)  # the fusion stage reads the tokens; the cache of them stays
     _is_text: torch.Tensor  # buffers (register_buffer), rebuilt from the options, not saved
     _pos: torch.Tensor
     _text_proj: torch.Tensor

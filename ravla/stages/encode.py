@@ -71,11 +71,11 @@ def encode_segments(
         "token_mask": np.concatenate(tmask),
         "is_text": is_text,
         "features": np.concatenate(feats).astype(np.float32),
-        **_segment_arrays(seg),
+        **segment_arrays(seg),
     }
 
 
-def _segment_arrays(seg: Segments) -> dict[str, np.ndarray]:
+def segment_arrays(seg: Segments) -> dict[str, np.ndarray]:
     """What a cached split keeps of its segments beside the backbone's outputs."""
     return {
         "states": seg.states,
@@ -139,7 +139,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
 def from_pretrain_cache(ctx: StageContext, seg: Segments) -> dict[str, np.ndarray] | None:
     """The encode arrays of ``seg`` taken from pretrain's cache of a frozen backbone's outputs, or
     None when the cache does not hold every one of its segments."""
-    from ravla.stages.pretrain import CACHE
+    from ravla.stages.frozen_cache import CACHE
 
     d = ctx.stage_dir("pretrain") / CACHE
     if not (d / "frame.npy").is_file():
@@ -163,7 +163,7 @@ def from_pretrain_cache(ctx: StageContext, seg: Segments) -> dict[str, np.ndarra
         "token_mask": np.asarray(cache["token_mask"])[rows],
         "is_text": np.asarray(cache["is_text"]),
         "features": np.asarray(cache["features"][rows]),
-        **_segment_arrays(seg),
+        **segment_arrays(seg),
     }
 
 

@@ -8,27 +8,24 @@ Writes ``pretrain/backbone.safetensors`` and ``pretrain/head.safetensors``; both
 episodes they were made from (``inputs.episodes``), which this stage verifies before reading.
 
 A **frozen** backbone (``Backbone.frozen``: nothing of f_φ is trained, as in the paper) is run once
-over every training sample, without gradients, batch by batch; its outputs are kept in
-``pretrain/cache/`` (the arrays of an encode split, ``ravla.store.cache``: listed and hashed in the
-stage's manifest like its checkpoints, checked by ``ravla buffer verify``), and only the head is
-trained, on those cached features: no image is decoded in the training loop. ``encode`` reuses the
-cache for the train split. Image augmentation (``pretrain.shift``) cannot apply to cached outputs
-and is refused with such a backbone. A frozen backbone with a trained part (``trains_features``:
-``efficientnet-lite0``'s optional fusion stage) trains that part with the head, on the cached
-tokens, and the cache's features are computed again with it once training ends.
+over every training sample, without gradients, batch by batch (``ravla.stages.frozen_cache``: kept
+in ``pretrain/cache/``, which encode reuses, and across pretrain runs in the store's keyed feature
+cache), and only the head is trained, on those cached features: no image is decoded in the training
+loop. Image augmentation comes as a fixed number of cached views (``pretrain.views`` with
+``pretrain.shift``); a shift without views is refused with such a backbone. A frozen backbone with a
+trained part (``trains_features``: ``efficientnet-lite0``'s optional fusion stage) trains that part
+with the head, on the cached tokens, and the cache's features are computed with it once training ends.
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
 
-from ravla.backbones.base import Backbone, TokenBatch, feature_mask
+from ravla.backbones.base import Backbone, feature_mask
 from ravla.device import to as to_device
 from ravla.distributed import Shard
 from ravla.errors import RavlaError
@@ -39,16 +36,14 @@ from ravla.policy.losses import Batch, head_loss
 from ravla.policy.normalize import Normalizer, read_stats
 from ravla.registry import registry
 from ravla.stages.context import StageContext
-from ravla.store.cache import save_split
-from ravla.store.segments import Segments, read_images, segments_of
+from ravla.stages.frozen_cache import build_cache, write_features
+from ravla.store.segments import read_images, segments_of
 from ravla.train.augment import random_shift
 from ravla.train.loop import Step, train
 
 log = logging.getLogger(__name__)
 
 PRELOAD_BYTES = 1 << 30  # segment images kept in memory up to 1 GiB
-CACHE = "cache"  # pretrain/cache/: a frozen backbone's outputs of every training sample
-REFRESH_BATCH = 256  # samples per batch when a trained fusion stage's features are computed again
 
 
 def train_episodes(ctx: StageContext) -> list[int]:
@@ -85,18 +80,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
     grounding = NoGrounding()
     dev = ctx.device
     backbone.to(dev).train(), head.to(dev).train()
-    images, cached, cached_tokens, cache_summary = None, None, None, None
+    images, cache, cache_summary = None, None, None
+    check_views(spec, backbone)
     if backbone.frozen:
-        if spec.pretrain.shift:
-            raise RavlaError(
-                f"backbone '{spec.backbone.kind}' is frozen: its outputs are computed once and cached, so image "
-                "augmentation cannot apply; set pretrain.shift to 0",
-                where="pretrain.shift",
-            )
-        arrays, cache_summary = build_cache(ctx, backbone, seg)
-        cached = arrays["features"]
-        if backbone.trains_features:  # a trained fusion stage: its input, the frozen tokens, is what is cached
-            cached_tokens = (arrays["tokens"], arrays["token_mask"], torch.from_numpy(np.asarray(arrays["is_text"])))
+        cache, cache_summary = build_cache(ctx, backbone, seg)
+        if backbone.trains_features:  # a trained fusion stage: the cached tokens go through it in training
             backbone.train()
     else:
         cams = {c: eps.read(f"image.{c}", seg.frame[:1]) for c in seg.cameras}
@@ -106,11 +94,13 @@ def run(ctx: StageContext) -> dict[str, Any]:
 
     def step(ids: np.ndarray, gen: torch.Generator, shard: Shard) -> dict[str, torch.Tensor]:
         own = shard.take(ids)  # this process's rows of the batch (all of them in one process)
-        if cached_tokens is not None:  # the frozen encoder's cached tokens through the trained fusion stage
-            h, m = backbone.features(token_rows(cached_tokens, own, dev))
-        elif cached is not None:  # a frozen backbone: its cached outputs, no image read
-            h = torch.from_numpy(np.ascontiguousarray(cached[own])).to(dev)
-            m = feature_mask(h)
+        if cache is not None:  # a frozen backbone: its cached outputs (one view per sample), no image read
+            rows, feats = cache.rows(own, gen), cache.features
+            if feats is None:  # the cached tokens through the trained fusion stage
+                h, m = backbone.features(cache.token_rows(rows, dev))
+            else:
+                h = torch.from_numpy(np.ascontiguousarray(feats[rows])).to(dev)
+                m = feature_mask(h)
         else:
             imgs = {c: images[c][own] for c in seg.cameras} if images is not None else read_images(eps, seg, own)
             shifted = {c: random_shift(torch.from_numpy(a), spec.pretrain.shift, gen) for c, a in imgs.items()}
@@ -134,8 +124,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         metrics=ctx.metrics("pretrain"),
         resume=ctx.resume("pretrain", spec.pretrain.checkpoint_every),
     )
-    if cached_tokens is not None and ctx.main:  # the cache's features are the trained fusion stage's from here on
-        refresh_cache_features(ctx, backbone, cached_tokens)
+    if cache is not None and cache.features is None:  # the cache's features: the trained fusion stage's
+        write_features(ctx, backbone, cache)
     backbone.cpu(), head.cpu()  # checkpoints are written from the CPU; they load onto any device
     if not ctx.main:
         return summary
@@ -178,54 +168,27 @@ def run(ctx: StageContext) -> dict[str, Any]:
     return out
 
 
-def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[dict[str, Any], dict[str, Any]]:
-    """A frozen backbone's tokens and features of every training sample, computed once (no grad,
-    batched) and written to ``pretrain/cache/``; returns the arrays and a summary."""
-    from ravla.stages.encode import encode_segments  # encode builds on this stage
-
-    t0 = time.perf_counter()
-    backbone.eval()
-    arrays = encode_segments(
-        backbone, ctx.store.episodes, seg, ctx.progress, desc="pretrain cache", precision=ctx.spec.precision
-    )
-    seconds = time.perf_counter() - t0
-    if ctx.main:
-        save_split(ctx.dir / CACHE, arrays, seg.instruction)
-    per = (arrays["tokens"].nbytes + arrays["features"].nbytes + arrays["token_mask"].nbytes) / max(len(seg), 1)
-    summary = {
-        "samples": len(seg),
-        "tokens": list(arrays["tokens"].shape[1:]),
-        "features": list(arrays["features"].shape[1:]),
-        "bytes_per_sample": int(per),
-        "seconds": round(seconds, 3),
-    }
-    log.info("pretrain: cached the frozen backbone's outputs of %d samples in %.1f s", len(seg), seconds)
-    return arrays, summary
-
-
-def token_rows(cached_tokens: tuple[Any, Any, Tensor], rows: Any, dev: torch.device) -> TokenBatch:
-    """The rows ``rows`` (indices or a slice) of the cached (tokens, token mask, is_text) as a
-    TokenBatch on ``dev``."""
-    tok, tmask, is_text = cached_tokens
-    return TokenBatch(
-        torch.from_numpy(np.ascontiguousarray(tok[rows])).to(dev),
-        torch.from_numpy(np.ascontiguousarray(tmask[rows])).to(dev),
-        is_text.to(dev),
-    )
-
-
-def refresh_cache_features(ctx: StageContext, backbone: Backbone, cached_tokens: tuple[Any, Any, Tensor]) -> None:
-    """With a trained fusion stage, the cache's features (made before it was trained) are computed
-    again from the cached tokens, so that encode's train split, which reuses them, is what the
-    trained backbone makes."""
-    dev = next(backbone.parameters()).device
-    backbone.eval()
-    out = []
-    with torch.no_grad():
-        for i in range(0, len(cached_tokens[0]), REFRESH_BATCH):
-            tb = token_rows(cached_tokens, slice(i, i + REFRESH_BATCH), dev)
-            out.append(backbone.features(tb)[0].float().cpu().numpy())
-    np.save(ctx.dir / CACHE / "features.npy", np.concatenate(out) if out else np.zeros((0, 0, 0), np.float32))
+def check_views(spec: Any, backbone: Backbone) -> None:
+    """Refuse augmentation options that cannot mean anything with this backbone."""
+    p, kind = spec.pretrain, spec.backbone.kind
+    if p.views > 1 and not backbone.frozen:
+        raise RavlaError(
+            f"backbone '{kind}' is trained in pretrain, which shifts its images afresh every step "
+            "(pretrain.shift); cached views are for a frozen backbone: set pretrain.views to 1",
+            where="pretrain.views",
+        )
+    if p.views > 1 and not p.shift:
+        raise RavlaError(
+            "views after the first are the images shifted by up to pretrain.shift pixels; with shift 0 they "
+            "would all be the same: set pretrain.shift (e.g. 4) or pretrain.views to 1",
+            where="pretrain.views",
+        )
+    if backbone.frozen and p.shift and p.views == 1:
+        raise RavlaError(
+            f"backbone '{kind}' is frozen: its outputs are computed once and cached, so a shift applies only "
+            "to cached views; set pretrain.views (e.g. 4) or pretrain.shift to 0",
+            where="pretrain.shift",
+        )
 
 
 def summary_line(summary: dict[str, Any]) -> str:
@@ -236,7 +199,9 @@ def summary_line(summary: dict[str, Any]) -> str:
     parts += [loss_change(summary)] if loss_change(summary) else []
     cache = summary.get("cache")
     if cache:
-        parts.append(f"frozen backbone's outputs cached ({size(cache['samples'] * cache['bytes_per_sample'])})")
+        what = f"{cache['views']} views" if cache.get("views", 1) > 1 else "outputs"
+        how = "reused" if cache.get("reused") else "cached"
+        parts.append(f"frozen backbone's {what} {how} ({size(cache['samples'] * cache['bytes_per_sample'])})")
     if summary.get("resumed_from"):
         parts.append(f"resumed at step {summary['resumed_from']}")
     return ", ".join(parts)

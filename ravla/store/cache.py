@@ -13,9 +13,14 @@ ARRAYS = ("tokens", "token_mask", "is_text", "features", "states", "chunks", "ma
 DEFAULT = "default"  # the id of the spec's own retriever (a method's own one: <kind>-<hash of its options>)
 
 
-def save_split(d: Path, arrays: dict[str, np.ndarray], instructions: list[str]) -> None:
+def save_split(d: Path, arrays: dict[str, np.ndarray], instructions: list[str], present: tuple[str, ...] = ()) -> None:
+    """Every array of a split into ``d``; ``present``: arrays already there (a hard link), not written."""
     d.mkdir(parents=True, exist_ok=True)
     for name in ARRAYS:
+        if name in present:
+            if not (d / f"{name}.npy").is_file():
+                raise FileNotFoundError(d / f"{name}.npy")
+            continue
         np.save(d / f"{name}.npy", arrays[name])
     (d / "instructions.txt").write_text("\n".join(instructions))
 

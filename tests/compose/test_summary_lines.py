@@ -117,6 +117,8 @@ def test_a_frozen_backbone_s_cache_and_a_resume_show_in_pretrain_s_line():
         "20 steps on 194 segments (6 episodes), loss 2.11 → 1.16, frozen backbone's outputs cached (9.61 MB), "
         "resumed at step 8"
     )
+    s["cache"] = {**s["cache"], "reused": True, "views": 4}  # kept from an earlier pretrain run
+    assert "frozen backbone's 4 views reused (9.61 MB)" in line("pretrain", s)
 
 
 def test_a_summary_of_another_shape_falls_back_to_its_scalars_rounded():

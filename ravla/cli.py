@@ -7,6 +7,7 @@ else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import contextlib
+import errno
 import importlib
 import logging
 import signal
@@ -640,6 +641,22 @@ def main(argv: list[str] | None = None) -> None:
     except RavlaError as exc:
         err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        err.print(f"error: {disk_full_message(exc)}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+
+
+def disk_full_message(exc: OSError) -> str:
+    """A full disk (or quota) in one line: where, and what to do. Stores write each episode and each
+    stage's manifest last, so what was committed before is intact and the same command goes on."""
+    what = "no space left on the device" if exc.errno == errno.ENOSPC else "disk quota exceeded"
+    where = f" writing {exc.filename}" if exc.filename else ""
+    return (
+        f"{what}{where}; what was stored before is intact and the unfinished stage left no manifest: "
+        "free some space and run the same command again"
+    )
 
 
 if __name__ == "__main__":

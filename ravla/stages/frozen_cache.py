@@ -152,7 +152,8 @@ def build_cache(ctx: StageContext, backbone: Backbone, seg: Segments) -> tuple[F
         "reused": reused,
     }
     how = f"reused from {root / key[:16]}" if reused and root is not None else "computed"
-    log.info("pretrain: frozen outputs of %d samples × %d views %s in %.1f s", len(seg), views, how, seconds)
+    times = f" × {views} views" if views > 1 else ""
+    log.info("pretrain: frozen outputs of %d samples%s %s in %.1f s", len(seg), times, how, seconds)
     return cache, summary
 
 

@@ -217,3 +217,37 @@ def test_a_full_disk_fails_the_import_with_one_line_and_the_store_as_it_was(tmp_
     child = subprocess.CompletedProcess([], res["rc"], "", res["stderr"])
     assert_one_line(child, "No space left on device", "nothing of this append was committed")
     assert res["n"] == 2 and res["problems"] == []
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EDQUOT"])
+def test_a_full_disk_is_one_line_naming_the_file(monkeypatch, capsys, code) -> None:
+    """A full disk cannot be made here without root, so the command itself raises what a write to
+    one would; main() must turn it into one line naming the file and what to do, exit status 2."""
+    import errno
+
+    import ravla.cli as cli
+
+    def full(*_: object, **__: object) -> None:
+        raise OSError(getattr(errno, code), os.strerror(getattr(errno, code)), "stores/s/pretrain/cache/tokens.npy")
+
+    monkeypatch.setattr(cli, "app", full)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["compose", "x.yaml"])
+    assert exc.value.code == 2
+    said = " ".join(capsys.readouterr().err.split())
+    assert said.startswith("error: ") and said.count("error:") == 1, said
+    assert "stores/s/pretrain/cache/tokens.npy" in said and "run the same command again" in said, said
+    assert ("no space left" in said) == (code == "ENOSPC"), said
+
+
+def test_other_os_errors_are_not_called_a_full_disk(monkeypatch) -> None:
+    import errno
+
+    import ravla.cli as cli
+
+    def broken(*_: object, **__: object) -> None:
+        raise OSError(errno.EIO, "Input/output error", "x")
+
+    monkeypatch.setattr(cli, "app", broken)
+    with pytest.raises(OSError, match="Input/output"):
+        cli.main(["compose", "x.yaml"])

@@ -27,7 +27,7 @@ from ravla.policy import checkpoint
 from ravla.stages.context import StageContext
 from ravla.stages.pretrain import train_episodes
 from ravla.store.cache import load_split, save_split
-from ravla.store.segments import Segments, read_images, segments_of
+from ravla.store.segments import Segments, image_batches, segments_of
 
 log = logging.getLogger(__name__)
 
@@ -53,12 +53,9 @@ def encode_segments(
         raise ValueError("no segments to encode")
     dev = device_of(backbone)
     tokens, tmask, feats = [], [], []
-    starts = range(0, len(seg), BATCH)
-    it = progress(starts, total=len(starts), desc=desc) if progress else starts
     is_text = None
-    for s in it:
-        ids = np.arange(s, min(s + BATCH, len(seg)))
-        imgs = {c: torch.from_numpy(a).to(dev) for c, a in read_images(episodes, seg, ids).items()}
+    for ids, batch in image_batches(episodes, seg, BATCH, progress, desc):
+        imgs = {c: torch.from_numpy(a).to(dev) for c, a in batch.items()}
         with autocast(dev, precision):
             tok, h, _ = backbone(imgs, [seg.instruction[i] for i in ids])
         tokens.append(tok.tokens.float().cpu().numpy())

@@ -43,7 +43,7 @@ from ravla.device import of as device_of
 from ravla.stages.context import StageContext
 from ravla.store.artifacts import file_sha256
 from ravla.store.cache import save_split
-from ravla.store.segments import Segments, read_images
+from ravla.store.segments import Segments, image_batches
 from ravla.train.augment import random_shift
 
 log = logging.getLogger(__name__)
@@ -162,13 +162,11 @@ def encode_views(ctx: StageContext, backbone: Backbone, seg: Segments, views: in
     dev = device_of(backbone)
     shift = ctx.spec.pretrain.shift
     tokens, masks, is_text = [], [], None
-    starts = range(0, len(seg), BATCH)
     for v in range(views):
         gen = torch.Generator().manual_seed(ctx.spec.seed * 1_000_003 + v)
         desc = "pretrain cache" if views == 1 else f"pretrain cache, view {v + 1}/{views}"
-        for s in ctx.progress(starts, total=len(starts), desc=desc):
-            ids = np.arange(s, min(s + BATCH, len(seg)))
-            imgs = {c: torch.from_numpy(a) for c, a in read_images(ctx.store.episodes, seg, ids).items()}
+        for ids, batch in image_batches(ctx.store.episodes, seg, BATCH, ctx.progress, desc):
+            imgs = {c: torch.from_numpy(a) for c, a in batch.items()}
             if v:
                 imgs = {c: random_shift(imgs[c], shift, gen) for c in seg.cameras}
             with torch.no_grad(), autocast(dev, ctx.spec.precision):

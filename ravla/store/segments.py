@@ -6,7 +6,9 @@ and the action chunk from there (padded past the episode's end, with a mask).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -78,3 +80,18 @@ def read_images(episodes: EpisodeStore, segments: Segments, ids: np.ndarray) -> 
     """{camera: uint8 (n, H, W, 3)} at the first step of segments ``ids``."""
     frames = segments.frame[ids]
     return {cam: episodes.read(IMAGE_PREFIX + cam, frames) for cam in segments.cameras}
+
+
+def image_batches(
+    episodes: EpisodeStore,
+    segments: Segments,
+    batch: int,
+    progress: Callable[..., Any] | None = None,
+    desc: str = "encode",
+) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """Every segment's first-step images, ``batch`` segments at a time: (ids, {camera: uint8 (n, H, W, 3)}),
+    through ``progress`` (a tqdm-like wrapper) when given."""
+    starts = range(0, len(segments), batch)
+    for s in progress(starts, total=len(starts), desc=desc) if progress else starts:
+        ids = np.arange(s, min(s + batch, len(segments)))
+        yield ids, read_images(episodes, segments, ids)

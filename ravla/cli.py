@@ -649,14 +649,12 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def disk_full_message(exc: OSError) -> str:
-    """A full disk (or quota) in one line: where, and what to do. Stores write each episode and each
-    stage's manifest last, so what was committed before is intact and the same command goes on."""
+    """A full disk (or quota) that no layer below turned into its own error (the episode store does,
+    for an append), in one line: where, and what to do. Stores write each episode and each stage's
+    manifest last, so what was committed before is intact and the same command goes on."""
     what = "no space left on the device" if exc.errno == errno.ENOSPC else "disk quota exceeded"
     where = f" writing {exc.filename}" if exc.filename else ""
-    return (
-        f"{what}{where}; what was stored before is intact and the unfinished stage left no manifest: "
-        "free some space and run the same command again"
-    )
+    return f"{what}{where}; what was stored before is intact: free some space and run the same command again"
 
 
 if __name__ == "__main__":

@@ -221,8 +221,10 @@ def test_a_full_disk_fails_the_import_with_one_line_and_the_store_as_it_was(tmp_
 
 @pytest.mark.parametrize("code", ["ENOSPC", "EDQUOT"])
 def test_a_full_disk_is_one_line_naming_the_file(monkeypatch, capsys, code) -> None:
-    """A full disk cannot be made here without root, so the command itself raises what a write to
-    one would; main() must turn it into one line naming the file and what to do, exit status 2."""
+    """main()'s last resort for a full disk any command meets outside the episode store (a stage's
+    outputs, the frozen cache): the command raises what such a write raises, and main() must turn it
+    into one line naming the file and what to do, exit status 2. A real full disk, made with a tmpfs,
+    is the import test above (the episode store's own error)."""
     import errno
 
     import ravla.cli as cli
